@@ -1,0 +1,1 @@
+"""One drone's brain: the controllers (potential field, local NMPC) behind one small interface."""

@@ -1,0 +1,121 @@
+"""The small interface every per-drone controller implements (PF and local NMPC alike).
+
+An agent process, the in-process simulator and the tests all drive a controller the same way:
+build an ``Observation`` (own state, K nearest neighbours with their plans, the obstacle map),
+call ``compute``, and use the ``Command`` (acceleration, predicted plan, solve stats).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol, Sequence
+
+import numpy as np
+
+from swarm_common.dynamics import constant_velocity
+from swarm_common.geometry import nearest_neighbours, pairwise_distances
+
+# Solve status codes, recorded per step and per agent (run record, telemetry).
+STATUS_OK = 0
+STATUS_SUBOPTIMAL = 1  # solver stopped early (iteration cap) but returned a usable plan
+STATUS_FALLBACK_PLAN = 2  # solve failed or overran its budget: shifted previous plan used
+STATUS_FALLBACK_BRAKE = 3  # no usable plan: braking within the acceleration limit
+STATUS_NAMES = {0: "ok", 1: "suboptimal", 2: "fallback-plan", 3: "fallback-brake"}
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A predicted trajectory: ``states`` (P+1, 6) of [p, v], the first one at time ``t0``."""
+
+    t0: float
+    dt: float
+    states: np.ndarray
+
+    def positions_at(self, t: float, steps: int) -> np.ndarray:
+        """Positions (steps+1, 3) at t, t+dt, ...: the plan shifted to ``t``, extrapolated at its end."""
+        offset = (t - self.t0) / self.dt
+        idx = np.arange(steps + 1) + offset
+        last = len(self.states) - 1
+        base = np.clip(np.floor(idx).astype(int), 0, last)
+        frac = np.clip(idx - base, 0.0, None)[:, None]
+        nxt = np.minimum(base + 1, last)
+        p = self.states[base, :3] + frac * (self.states[nxt, :3] - self.states[base, :3])
+        beyond = idx > last
+        if beyond.any():
+            tail = self.states[last]
+            p[beyond] = tail[:3] + ((idx[beyond] - last) * self.dt)[:, None] * tail[3:]
+        return p
+
+
+@dataclass(frozen=True)
+class Neighbour:
+    """What an agent knows of another drone: its last state and, if fresh, its last plan."""
+
+    drone: str
+    t: float
+    pos: np.ndarray
+    vel: np.ndarray
+    plan: Plan | None = None
+
+    def predicted_positions(self, t: float, steps: int, dt: float) -> np.ndarray:
+        """(steps+1, 3) positions from ``t``: its plan if it has one, else constant velocity."""
+        if self.plan is not None:
+            return self.plan.positions_at(t, steps)
+        pos = self.pos + (t - self.t) * self.vel
+        return constant_velocity(pos, self.vel, steps, dt)[:, :3]
+
+
+@dataclass(frozen=True)
+class Observation:
+    """Everything a controller may use at one control step."""
+
+    t: float
+    pos: np.ndarray
+    vel: np.ndarray
+    neighbours: Sequence[Neighbour]
+    obstacles: np.ndarray  # (M, 3) cylinders x, y, r: the map the agent knows
+
+
+@dataclass
+class SolveStats:
+    solve_time: float = 0.0
+    iterations: int = 0
+    status: int = STATUS_OK
+    violation: float = 0.0  # largest safety-constraint violation of the plan, m^2 (slack)
+    detail: str = ""
+
+
+@dataclass
+class Command:
+    acc: np.ndarray
+    plan: Plan | None = None
+    stats: SolveStats = field(default_factory=SolveStats)
+
+
+class Controller(Protocol):
+    """One drone's brain: an observation in, a command out."""
+
+    def compute(self, obs: Observation) -> Command: ...
+
+
+def observations_for_all(
+    t: float,
+    pos: np.ndarray,
+    vel: np.ndarray,
+    plans: Sequence[Plan | None],
+    obstacles: np.ndarray,
+    k: int,
+    ids: Sequence[str],
+) -> list[Observation]:
+    """Each agent's observation from the swarm's states and the plans published so far."""
+    nbr = nearest_neighbours(pairwise_distances(pos), k) if len(pos) > 1 else np.zeros((len(pos), 0), int)
+    return [
+        Observation(
+            t=t,
+            pos=pos[i],
+            vel=vel[i],
+            neighbours=[Neighbour(ids[j], t, pos[j], vel[j], plans[j]) for j in nbr[i]],
+            obstacles=obstacles,
+        )
+        for i in range(len(pos))
+    ]

@@ -1,0 +1,1 @@
+"""Motion-capture bridge: publishes drone states from a mocap system (issue: real drones)."""

@@ -1,0 +1,153 @@
+"""The ``swarm`` command: one entry point, one subcommand per job (``swarm --help``)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from swarm_common.schema import ConfigError
+from swarm_common.world import WorldGenerationError
+
+
+def _add_scenario_args(p: argparse.ArgumentParser, seed: bool = True) -> None:
+    p.add_argument("--scenario", "-s", default="forest-b", help="scenario name or TOML path")
+    p.add_argument("--overlay", action="append", default=[], help="TOML overlay merged onto it")
+    if seed:
+        p.add_argument("--seed", type=int, default=None, help="run seed (world and start)")
+
+
+def _load(args: argparse.Namespace):
+    from swarm_common.scenario import load_scenario
+
+    return load_scenario(args.scenario, args.overlay)
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from orchestrator.inprocess import run_inprocess
+    from swarm_common.metrics import format_summary
+
+    scenario = _load(args)
+    if args.agents:
+        scenario = scenario.with_overrides(swarm={"n_agents": args.agents})
+    print(f"flying {scenario.swarm.n_agents} drones through {scenario.name} "
+          f"({args.controller}, {args.mode}, seed {args.seed if args.seed is not None else scenario.seed})",
+          file=sys.stderr)
+    outcome = run_inprocess(scenario, args.controller, args.mode, args.seed, args.runs, progress=not args.quiet)
+    print(format_summary(outcome.summary, f"{scenario.name} / {args.controller} / {args.mode}"))
+    print(f"  wall time        {outcome.wall_time:.1f} s")
+    if outcome.run_dir:
+        print(f"run record: {outcome.run_dir}")
+    return 0
+
+
+def cmd_metrics(args: argparse.Namespace) -> int:
+    from swarm_common.metrics import format_summary
+    from swarm_common.runrecord import recompute_metrics
+
+    summary = recompute_metrics(args.run)
+    if args.json:
+        print(json.dumps(summary.to_dict(), indent=2))
+    else:
+        print(format_summary(summary, str(args.run)))
+    return 0
+
+
+def cmd_scenario(args: argparse.Namespace) -> int:
+    from swarm_common.scenario import list_scenarios, load_scenario
+    from swarm_common.world import make_world
+
+    if args.action == "list":
+        for name in list_scenarios():
+            print(f"{name:<10} {load_scenario(name).description}")
+        return 0
+    if not args.name:
+        raise ConfigError("name a scenario, e.g. `swarm scenario show forest-c`")
+    scenario = load_scenario(args.name, args.overlay)
+    world = make_world(scenario, args.seed)
+    if args.action == "show":
+        if args.resolved:
+            print(world.resolved_scenario().to_toml())
+            return 0
+        print(scenario.to_toml())
+        print(f"# seed {world.seed}: {len(world.obstacles)} cylinders, start positions:")
+        for row in world.start:
+            print(f"#   [{row[0]:.2f}, {row[1]:.2f}, {row[2]:.2f}]")
+        return 0
+    from orchestrator.render import render_world
+
+    out = render_world(world, args.output or f"{scenario.name}-s{world.seed}.png")
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_tune_pf(args: argparse.Namespace) -> int:
+    from orchestrator.tune_pf import tune_pf
+
+    scenario = _load(args)
+    tune_pf(
+        scenario,
+        generations=args.generations,
+        population=args.population,
+        seeds=args.seeds,
+        state_path=Path(args.state),
+        output=Path(args.output),
+        workers=args.workers,
+    )
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="swarm", description="Predictive Swarm: NMPC aerial swarms.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("sim", help="fly a swarm in-process in simulation and write a run record")
+    _add_scenario_args(p)
+    p.add_argument("--controller", choices=("pf", "nmpc"), default="nmpc")
+    p.add_argument("--mode", choices=("decentralized", "centralized"), default="decentralized")
+    p.add_argument("--agents", type=int, default=None, help="override swarm.n_agents")
+    p.add_argument("--runs", default="runs", help="folder for run records (default: runs)")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser("metrics", help="recompute the metrics of a recorded run from its files")
+    p.add_argument("run", type=Path, help="run record folder, e.g. runs/<id>")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_metrics)
+
+    p = sub.add_parser("scenario", help="list, show or render scenarios")
+    p.add_argument("action", choices=("list", "show", "render"))
+    p.add_argument("name", nargs="?", help="scenario name or TOML path")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--overlay", action="append", default=[])
+    p.add_argument("--resolved", action="store_true", help="show: print the resolved world as TOML")
+    p.add_argument("-o", "--output", help="render: output PNG path")
+    p.set_defaults(func=cmd_scenario)
+
+    p = sub.add_parser("tune-pf", help="tune the PF parameters with CMA-ES on random forests")
+    _add_scenario_args(p, seed=False)
+    p.add_argument("--generations", type=int, default=8)
+    p.add_argument("--population", type=int, default=10)
+    p.add_argument("--seeds", type=int, default=2, help="random forests per evaluation")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--state", default="runs/tune-pf-state.pkl", help="resumable optimiser state")
+    p.add_argument("--output", default="runs/pf-tuned.toml", help="tuned parameters as an overlay")
+    p.set_defaults(func=cmd_tune_pf)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ConfigError, WorldGenerationError, FileNotFoundError, ValueError) as exc:
+        print(f"swarm {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"swarm {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

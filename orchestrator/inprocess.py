@@ -1,0 +1,101 @@
+"""In-process runs: build the policy for (controller, mode), fly, write the run record."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from agent.pf import PotentialFieldController
+from simulator.flight import DecentralizedPolicy, SwarmPolicy, fly, print_progress
+from swarm_common.metrics import Summary
+from swarm_common.runrecord import new_run_dir, write_run
+from swarm_common.scenario import Scenario
+from swarm_common.world import World, make_world
+
+CONTROLLERS = ("pf", "nmpc")
+MODES = ("decentralized", "centralized")
+
+
+def make_policy(world: World, controller: str, mode: str) -> SwarmPolicy:
+    """The swarm policy of a run: per-drone PF or local NMPC, or the centralized NMPC."""
+    scenario, n = world.scenario, world.scenario.swarm.n_agents
+    if controller not in CONTROLLERS:
+        raise ValueError(f"unknown controller {controller!r}; choose one of {', '.join(CONTROLLERS)}")
+    if mode not in MODES:
+        raise ValueError(f"unknown mode {mode!r}; choose one of {', '.join(MODES)}")
+    if controller == "pf":
+        if mode != "decentralized":
+            raise ValueError("the PF swarm is purely local: use --mode decentralized")
+        return DecentralizedPolicy([PotentialFieldController(scenario) for _ in range(n)], world)
+    if mode == "decentralized":
+        from agent.nmpc.local import LocalNmpcController
+
+        return DecentralizedPolicy([LocalNmpcController(scenario) for _ in range(n)], world)
+    from orchestrator.central import CentralizedPolicy
+
+    return CentralizedPolicy(world)
+
+
+@dataclass
+class RunOutcome:
+    run_dir: Path | None
+    summary: Summary
+    wall_time: float
+
+
+def timing_stats(solve_time: np.ndarray) -> dict[str, float]:
+    """Median, p90, p99 and max of per-step solve times (seconds), over all drones."""
+    flat = np.asarray(solve_time, dtype=float)[:-1].ravel()
+    if flat.size == 0:
+        return {}
+    return {
+        "median": float(np.median(flat)),
+        "p90": float(np.percentile(flat, 90)),
+        "p99": float(np.percentile(flat, 99)),
+        "max": float(flat.max()),
+    }
+
+
+def run_inprocess(
+    scenario: Scenario,
+    controller: str,
+    mode: str = "decentralized",
+    seed: int | None = None,
+    runs_root: Path | str | None = "runs",
+    progress: bool = False,
+) -> RunOutcome:
+    """Fly one in-process run and (unless ``runs_root`` is None) write its run record."""
+    world = make_world(scenario, seed)
+    start = time.perf_counter()
+    policy = make_policy(world, controller, mode)
+    setup = time.perf_counter() - start
+    result = fly(world, policy, print_progress() if progress else None)
+    if progress:
+        print(file=__import__("sys").stderr)
+    status = result.trajectory.extra["status"][:-1]
+    info = {
+        "controller": controller,
+        "mode": mode,
+        "runtime": "in-process",
+        "seed": world.seed,
+        "scenario": scenario.name,
+        "completed": result.completed,
+        "steps": result.steps,
+        "setup_time_s": setup,
+        "wall_time_s": result.wall_time,
+        "solve_time_s": timing_stats(result.trajectory.extra["solve_time"]),
+        "status_counts": {str(code): int((status == code).sum()) for code in np.unique(status)},
+    }
+    resolved = world.resolved_scenario()
+    if runs_root is None:
+        from swarm_common.metrics import MetricParams, summarize
+
+        tr = result.trajectory
+        summary = summarize(tr.t, tr.pos, tr.vel, world.obstacles, MetricParams.from_scenario(resolved))
+        return RunOutcome(None, summary, result.wall_time)
+    run_dir = new_run_dir(runs_root, scenario.name, controller, mode, world.seed)
+    summary = write_run(run_dir, resolved, world.obstacles, result.trajectory, info)
+    return RunOutcome(run_dir, summary, result.wall_time)

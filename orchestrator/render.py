@@ -1,0 +1,44 @@
+"""Top-view pictures of a world (and, optionally, trajectories) with matplotlib."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from swarm_common.world import World  # noqa: E402
+
+
+def draw_world(ax, world: World, trajectories: np.ndarray | None = None) -> None:
+    """Cylinders, safety rings, region, start and arrival plane; trajectories (T, N, 3) on top."""
+    sc = world.scenario
+    ax.add_patch(plt.Rectangle((0, 0), sc.region.length, sc.region.width, fill=False, ls="--", color="0.5"))
+    for x, y, r in world.obstacles:
+        ax.add_patch(plt.Circle((x, y), r, color="0.35"))
+        ax.add_patch(plt.Circle((x, y), sc.d_obs, fill=False, color="0.6", lw=0.5, ls=":"))
+    ax.axvline(sc.arrival, color="tab:orange", lw=2, label="arrival plane")
+    ax.scatter(world.start[:, 0], world.start[:, 1], marker="o", color="tab:red", s=18, label="start", zorder=3)
+    if trajectories is not None:
+        for i in range(trajectories.shape[1]):
+            ax.plot(trajectories[:, i, 0], trajectories[:, i, 1], lw=1.2)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_xlim(min(-1.5, world.start[:, 0].min() - 0.5), max(sc.region.length, sc.arrival) + 0.5)
+    ax.set_ylim(-0.5, sc.region.width + 0.5)
+
+
+def render_world(world: World, out: Path | str, trajectories: np.ndarray | None = None) -> Path:
+    fig, ax = plt.subplots(figsize=(7, 6.5))
+    draw_world(ax, world, trajectories)
+    ax.set_title(f"{world.scenario.name}, seed {world.seed}: {len(world.obstacles)} cylinders")
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    out = Path(out)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out

@@ -1,0 +1,1 @@
+"""Radio bridge: fans setpoints out to Crazyflies through cflib (issue: real drones)."""

@@ -1,0 +1,1 @@
+"""Simulated drones: physics of the swarm and the quick single-process flight loop."""

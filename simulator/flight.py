@@ -1,0 +1,120 @@
+"""The quick single-process flight: physics plus a swarm policy, stepped in one loop.
+
+A *policy* maps the measured swarm state to one ``Command`` per drone. ``DecentralizedPolicy``
+runs one controller per drone on exactly the information it would get over the bus (neighbour
+plans published at the previous step); the centralized NMPC is another policy.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass
+from typing import Callable, Protocol, Sequence
+
+import numpy as np
+
+from agent.controller import Command, Controller, Plan, observations_for_all
+from simulator.physics import SwarmPhysics
+from swarm_common.runrecord import Trajectory
+from swarm_common.world import World
+
+
+def drone_ids(n: int) -> list[str]:
+    """Default drone ids: cf1 .. cfN."""
+    return [f"cf{i + 1}" for i in range(n)]
+
+
+class SwarmPolicy(Protocol):
+    def act(self, t: float, pos: np.ndarray, vel: np.ndarray) -> Sequence[Command]: ...
+
+
+class DecentralizedPolicy:
+    """One controller per drone; each sees the plans its neighbours published one step earlier."""
+
+    def __init__(self, controllers: Sequence[Controller], world: World) -> None:
+        self.controllers = list(controllers)
+        self.ids = drone_ids(len(self.controllers))
+        self.obstacles = world.obstacles
+        self.k = world.scenario.swarm.neighbours
+        self.plans: list[Plan | None] = [None] * len(self.controllers)
+
+    def act(self, t: float, pos: np.ndarray, vel: np.ndarray) -> list[Command]:
+        observations = observations_for_all(t, pos, vel, self.plans, self.obstacles, self.k, self.ids)
+        commands = [c.compute(o) for c, o in zip(self.controllers, observations)]
+        self.plans = [c.plan for c in commands]
+        return commands
+
+
+@dataclass
+class FlightResult:
+    trajectory: Trajectory
+    completed: bool
+    wall_time: float
+    steps: int
+
+
+def fly(
+    world: World,
+    policy: SwarmPolicy,
+    progress: Callable[[int, int, float], None] | None = None,
+) -> FlightResult:
+    """Fly until every drone crossed the arrival plane or the duration cap; record everything."""
+    scenario = world.scenario
+    physics = SwarmPhysics(scenario, world.start, seed=world.seed)
+    dt, n = scenario.mission.dt, physics.n
+    max_steps = int(round(scenario.mission.duration / dt))
+    u_ref = np.asarray(scenario.mission.direction)
+    t_log, pos_log, vel_log, acc_log = [], [], [], []
+    solve_time, status, violation, iterations = [], [], [], []
+    crossed = np.zeros(n, dtype=bool)
+    wall_start = time.perf_counter()
+    k = 0
+    for k in range(max_steps + 1):
+        t = k * dt
+        t_log.append(t)
+        pos_log.append(physics.pos.copy())
+        vel_log.append(physics.vel.copy())
+        crossed |= physics.pos @ u_ref >= scenario.arrival
+        if crossed.all() or k == max_steps:
+            acc_log.append(np.zeros((n, 3)))
+            solve_time.append(np.zeros(n))
+            status.append(np.zeros(n, dtype=np.int8))
+            violation.append(np.zeros(n))
+            iterations.append(np.zeros(n, dtype=np.int32))
+            break
+        commands = policy.act(t, *physics.measured())
+        acc_log.append(physics.step(np.array([c.acc for c in commands])))
+        solve_time.append([c.stats.solve_time for c in commands])
+        status.append([c.stats.status for c in commands])
+        violation.append([c.stats.violation for c in commands])
+        iterations.append([c.stats.iterations for c in commands])
+        if progress is not None:
+            progress(k, max_steps, float(np.min(physics.pos @ u_ref)))
+    trajectory = Trajectory(
+        t=np.array(t_log),
+        pos=np.array(pos_log),
+        vel=np.array(vel_log),
+        acc_cmd=np.array(acc_log),
+        extra={
+            "solve_time": np.array(solve_time, dtype=float),
+            "status": np.array(status, dtype=np.int8),
+            "violation": np.array(violation, dtype=float),
+            "iterations": np.array(iterations, dtype=np.int32),
+        },
+    )
+    return FlightResult(trajectory, bool(crossed.all()), time.perf_counter() - wall_start, k)
+
+
+def print_progress(stream=sys.stderr) -> Callable[[int, int, float], None]:
+    """A one-line progress display: step, simulated time, progress of the last drone."""
+    last = [0.0]
+
+    def show(step: int, max_steps: int, rear: float) -> None:
+        now = time.perf_counter()
+        if now - last[0] > 0.5:
+            last[0] = now
+            stream.write(f"\r  step {step:5d}/{max_steps}  rear drone at x = {rear:6.2f} m ")
+            stream.flush()
+
+    return show

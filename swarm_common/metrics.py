@@ -1,0 +1,189 @@
+"""The paper's eight swarm metrics (Supplementary Table 1; definitions in docs/metrics.md).
+
+Everything here is computed from a trajectory alone (times, positions, velocities, cylinders),
+so a simulated run and a real flight are scored the same way.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from swarm_common.geometry import axis_distances, nearest_neighbours, pairwise_distances
+
+SERIES = ("E_d", "R_d", "E_v", "R_v", "order", "agent_safety", "obs_safety")
+
+
+@dataclass(frozen=True)
+class MetricParams:
+    d_ref: float
+    v_ref: float
+    u_ref: tuple[float, float, float]
+    arrival: float
+    neighbours: int
+    drone_radius: float
+    transient: float
+
+    @classmethod
+    def from_scenario(cls, scenario) -> "MetricParams":
+        return cls(
+            d_ref=scenario.mission.d_ref,
+            v_ref=scenario.mission.v_ref,
+            u_ref=scenario.mission.direction,
+            arrival=scenario.arrival,
+            neighbours=scenario.swarm.neighbours,
+            drone_radius=scenario.swarm.drone_radius,
+            transient=scenario.mission.transient,
+        )
+
+
+@dataclass(frozen=True)
+class Series:
+    """Per-time-step values (arrays of shape (T,)) behind the summary and the paper's Fig. 2."""
+
+    t: np.ndarray
+    E_d: np.ndarray
+    R_d: np.ndarray
+    E_v: np.ndarray
+    R_v: np.ndarray
+    order: np.ndarray
+    agent_safety: np.ndarray
+    obs_safety: np.ndarray
+    dist_mean: np.ndarray
+    dist_min: np.ndarray
+    dist_max: np.ndarray
+    speed_mean: np.ndarray
+    speed_min: np.ndarray
+    speed_max: np.ndarray
+    obstacle_clearance: np.ndarray
+
+
+@dataclass(frozen=True)
+class Summary:
+    """Mean and std over the run (after the transient) of every metric, plus mission facts."""
+
+    T: float
+    completed: bool
+    mean: dict[str, float]
+    std: dict[str, float]
+    agent_collisions: int
+    obstacle_collisions: int
+    min_agent_distance: float
+    min_obstacle_clearance: float
+    samples: int
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "Summary":
+        return cls(**data)
+
+
+def mission_time(t: np.ndarray, pos: np.ndarray, params: MetricParams) -> float:
+    """First time at which every agent has crossed the arrival plane (NaN if never)."""
+    progress = pos @ np.asarray(params.u_ref)
+    crossed = (progress >= params.arrival).any(axis=0) if len(t) else np.array([False])
+    if not crossed.all():
+        return float("nan")
+    first = np.argmax(progress >= params.arrival, axis=0)
+    return float(t[first.max()])
+
+
+def _episodes(contact: np.ndarray) -> int:
+    """Number of contact episodes (rising edges over time) in a boolean (T, ...) array."""
+    if contact.size == 0:
+        return 0
+    starts = contact[0].sum() + np.logical_and(contact[1:], ~contact[:-1]).sum()
+    return int(starts)
+
+
+def series(
+    t: np.ndarray, pos: np.ndarray, vel: np.ndarray, obstacles: np.ndarray, params: MetricParams
+) -> Series:
+    """Compute every per-step metric for a trajectory (T,), (T, N, 3), (T, N, 3), cylinders (M, 3)."""
+    steps, n = pos.shape[:2]
+    m = len(obstacles)
+    out = {name: np.empty(steps) for name in Series.__dataclass_fields__ if name != "t"}
+    pairs = n * (n - 1) / 2
+    upper = np.triu_indices(n, 1)
+    for k in range(steps):
+        dist = pairwise_distances(pos[k])
+        speed = np.linalg.norm(vel[k], axis=1)
+        if n > 1:
+            nbr = nearest_neighbours(dist, params.neighbours)
+            d_nbr = np.take_along_axis(dist, nbr, axis=1)
+            unit = vel[k] / np.maximum(speed, 1e-9)[:, None]
+            cos = np.einsum("ik,ijk->ij", unit, unit[nbr])
+            out["E_d"][k] = np.mean(np.abs(d_nbr - params.d_ref)) / params.d_ref
+            out["R_d"][k] = (d_nbr.max() - d_nbr.min()) / params.d_ref
+            out["order"][k] = cos.mean()
+            out["agent_safety"][k] = 1 - np.count_nonzero(dist[upper] < 2 * params.drone_radius) / pairs
+            out["dist_mean"][k] = d_nbr.mean()
+            out["dist_min"][k] = d_nbr.min()
+            out["dist_max"][k] = d_nbr.max()
+        else:
+            for name in ("E_d", "R_d", "dist_mean", "dist_min", "dist_max"):
+                out[name][k] = np.nan
+            out["order"][k] = 1.0
+            out["agent_safety"][k] = 1.0
+        out["E_v"][k] = np.mean(np.abs(speed - params.v_ref)) / params.v_ref
+        out["R_v"][k] = (speed.max() - speed.min()) / params.v_ref
+        out["speed_mean"][k], out["speed_min"][k], out["speed_max"][k] = speed.mean(), speed.min(), speed.max()
+        if m:
+            axis = axis_distances(pos[k], obstacles)
+            out["obs_safety"][k] = 1 - np.count_nonzero(axis < obstacles[:, 2]) / (n * m)
+            out["obstacle_clearance"][k] = (axis - obstacles[:, 2]).min()
+        else:
+            out["obs_safety"][k] = 1.0
+            out["obstacle_clearance"][k] = np.inf
+    return Series(t=t, **out)
+
+
+def summarize(
+    t: np.ndarray, pos: np.ndarray, vel: np.ndarray, obstacles: np.ndarray, params: MetricParams
+) -> Summary:
+    """Mission time, collisions, and mean/std of each metric over [transient, T]."""
+    s = series(t, pos, vel, obstacles, params)
+    T = mission_time(t, pos, params)
+    end = T if np.isfinite(T) else t[-1]
+    window = (t >= params.transient) & (t <= end)
+    if not window.any():
+        window = np.ones_like(t, dtype=bool)
+    mean = {name: float(np.nanmean(getattr(s, name)[window])) for name in SERIES}
+    std = {name: float(np.nanstd(getattr(s, name)[window])) for name in SERIES}
+    n = pos.shape[1]
+    upper = np.triu_indices(n, 1)
+    all_dist = np.stack([pairwise_distances(p)[upper] for p in pos]) if n > 1 else np.zeros((len(t), 0))
+    agent_contact = all_dist < 2 * params.drone_radius
+    if len(obstacles):
+        axis = np.stack([axis_distances(p, obstacles) for p in pos])
+        obstacle_contact = axis < obstacles[:, 2]
+    else:
+        obstacle_contact = np.zeros((len(t), 0), dtype=bool)
+    return Summary(
+        T=T,
+        completed=bool(np.isfinite(T)),
+        mean=mean,
+        std=std,
+        agent_collisions=_episodes(agent_contact),
+        obstacle_collisions=_episodes(obstacle_contact),
+        min_agent_distance=float(all_dist.min()) if all_dist.size else float("inf"),
+        min_obstacle_clearance=float(np.min(s.obstacle_clearance)),
+        samples=int(window.sum()),
+    )
+
+
+def format_summary(summary: Summary, title: str = "") -> str:
+    """A plain-text table of one run's metrics."""
+    lines = [title] if title else []
+    status = "completed" if summary.completed else "NOT completed (cap reached)"
+    lines.append(f"  T                {summary.T:8.2f} s   ({status})")
+    for name in SERIES:
+        lines.append(f"  {name:<16} {summary.mean[name]:8.3f} +- {summary.std[name]:.3f}")
+    lines.append(f"  collisions       agent-agent {summary.agent_collisions}, "
+                 f"agent-obstacle {summary.obstacle_collisions}")
+    lines.append(f"  min distance     agents {summary.min_agent_distance:.3f} m, "
+                 f"obstacle surface {summary.min_obstacle_clearance:.3f} m")
+    return "\n".join(lines)

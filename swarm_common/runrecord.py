@@ -1,0 +1,125 @@
+"""The run record: one folder per run, readable by any tool (format in docs/run-record.md).
+
+    runs/<id>/trajectory.npz   t (T,), pos (T,N,3), vel (T,N,3), acc_cmd (T,N,3); optional
+                               solve_time (T,N) s, status (T,N) int, violation (T,N) m^2
+    runs/<id>/scenario.toml    the resolved scenario (obstacles and start written out)
+    runs/<id>/metrics.json     the metric summary (swarm_common.metrics.Summary)
+    runs/<id>/run.json         controller, mode, seed, versions, timing stats, events
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from swarm_common.metrics import MetricParams, Summary, summarize
+from swarm_common.scenario import Scenario, scenario_from_toml
+
+REQUIRED_ARRAYS = ("t", "pos", "vel", "acc_cmd")
+
+
+@dataclass
+class Trajectory:
+    t: np.ndarray
+    pos: np.ndarray
+    vel: np.ndarray
+    acc_cmd: np.ndarray
+    extra: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def validate(self, where: str = "trajectory") -> None:
+        steps = len(self.t)
+        for name in ("pos", "vel", "acc_cmd"):
+            arr = getattr(self, name)
+            if arr.ndim != 3 or arr.shape[0] != steps or arr.shape[2] != 3:
+                raise ValueError(f"{where}: {name} has shape {arr.shape}, expected ({steps}, N, 3)")
+
+
+def versions() -> dict[str, str]:
+    from importlib import metadata
+
+    out = {"python": platform.python_version()}
+    for dist in ("predictive-swarm", "numpy", "casadi", "eclipse-zenoh", "cflib", "rerun-sdk"):
+        try:
+            out[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+def new_run_dir(root: Path | str, scenario: str, controller: str, mode: str, seed: int) -> Path:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    base = Path(root) / f"{stamp}-{scenario}-{controller}-{mode}-s{seed}"
+    path, k = base, 1
+    while path.exists():
+        k += 1
+        path = base.with_name(f"{base.name}-{k}")
+    path.mkdir(parents=True)
+    return path
+
+
+def write_run(
+    run_dir: Path, scenario: Scenario, obstacles: np.ndarray, traj: Trajectory, info: dict[str, Any]
+) -> Summary:
+    """Write all four files of a run record and return its metric summary."""
+    traj.validate()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(
+        run_dir / "trajectory.npz", t=traj.t, pos=traj.pos, vel=traj.vel, acc_cmd=traj.acc_cmd, **traj.extra
+    )
+    (run_dir / "scenario.toml").write_text(scenario.to_toml())
+    summary = summarize(traj.t, traj.pos, traj.vel, obstacles, MetricParams.from_scenario(scenario))
+    (run_dir / "metrics.json").write_text(json.dumps(summary.to_dict(), indent=2))
+    info = {"versions": versions(), **info}
+    (run_dir / "run.json").write_text(json.dumps(info, indent=2, default=_json_default))
+    return summary
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+@dataclass
+class RunRecord:
+    path: Path
+    scenario: Scenario
+    obstacles: np.ndarray
+    trajectory: Trajectory
+    info: dict[str, Any]
+
+
+def load_run(run_dir: Path | str) -> RunRecord:
+    """Read a run record; errors name the file and what is missing."""
+    run_dir = Path(run_dir)
+    npz_path, toml_path = run_dir / "trajectory.npz", run_dir / "scenario.toml"
+    for path in (npz_path, toml_path):
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: missing; is {run_dir} a run record?")
+    with np.load(npz_path) as data:
+        missing = [name for name in REQUIRED_ARRAYS if name not in data]
+        if missing:
+            raise ValueError(f"{npz_path}: missing array(s) {', '.join(missing)}")
+        arrays = {name: data[name] for name in data.files}
+    traj = Trajectory(**{k: arrays.pop(k) for k in REQUIRED_ARRAYS}, extra=arrays)
+    traj.validate(str(npz_path))
+    scenario = scenario_from_toml(toml_path.read_text(), str(toml_path))
+    obstacles = np.array(scenario.obstacles.list, dtype=float).reshape(-1, 3)
+    info_path = run_dir / "run.json"
+    info = json.loads(info_path.read_text()) if info_path.is_file() else {}
+    return RunRecord(run_dir, scenario, obstacles, traj, info)
+
+
+def recompute_metrics(run_dir: Path | str) -> Summary:
+    """Metrics of a recorded run from its files alone."""
+    rec = load_run(run_dir)
+    t = rec.trajectory
+    return summarize(t.t, t.pos, t.vel, rec.obstacles, MetricParams.from_scenario(rec.scenario))

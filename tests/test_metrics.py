@@ -1,0 +1,74 @@
+"""Hand-computed cases for the paper's metrics."""
+
+import numpy as np
+import pytest
+
+from swarm_common.metrics import MetricParams, mission_time, series, summarize
+
+PARAMS = MetricParams(d_ref=1.0, v_ref=0.5, u_ref=(1.0, 0.0, 0.0), arrival=10.0, neighbours=3,
+                      drone_radius=0.1, transient=0.0)
+
+
+def line_formation(spacing: float, steps: int = 5, speed: float = 0.5, n: int = 4):
+    t = 0.1 * np.arange(steps)
+    pos = np.zeros((steps, n, 3))
+    vel = np.zeros((steps, n, 3))
+    for k in range(steps):
+        pos[k, :, 1] = spacing * np.arange(n)
+        pos[k, :, 0] = speed * t[k]
+        vel[k, :, 0] = speed
+    return t, pos, vel
+
+
+def test_perfect_order_and_speed():
+    t, pos, vel = line_formation(1.0)
+    s = summarize(t, pos, vel, np.zeros((0, 3)), PARAMS)
+    assert s.mean["order"] == pytest.approx(1.0)
+    assert s.mean["E_v"] == pytest.approx(0.0)
+    assert s.mean["R_v"] == pytest.approx(0.0)
+    assert s.mean["agent_safety"] == 1.0 and s.mean["obs_safety"] == 1.0
+    assert s.agent_collisions == 0 and s.obstacle_collisions == 0
+
+
+def test_exact_inter_agent_distance_error():
+    # 4 drones on a line 1.2 m apart, K = 3: every drone's neighbours are the other three.
+    # Distances per drone: ends {1.2, 2.4, 3.6}, inner {1.2, 1.2, 2.4}; |d - 1| / 1 averaged:
+    t, pos, vel = line_formation(1.2)
+    expected = (2 * np.mean([0.2, 1.4, 2.6]) + 2 * np.mean([0.2, 0.2, 1.4])) / 4
+    s = series(t, pos, vel, np.zeros((0, 3)), PARAMS)
+    np.testing.assert_allclose(s.E_d, expected)
+    np.testing.assert_allclose(s.R_d, (3.6 - 1.2) / 1.0)
+
+
+def test_opposite_velocities_give_negative_order_and_speed_error():
+    t, pos, vel = line_formation(1.0, n=2)
+    vel[:, 1, 0] = -0.25
+    s = series(t, pos, vel, np.zeros((0, 3)), PARAMS)
+    np.testing.assert_allclose(s.order, -1.0)
+    np.testing.assert_allclose(s.E_v, (0 + 0.25 / 0.5) / 2)
+    np.testing.assert_allclose(s.R_v, 0.25 / 0.5)
+
+
+def test_known_collision_counts():
+    t, pos, vel = line_formation(1.0, steps=10, n=3)
+    pos[2:4, 1] = pos[2:4, 0] + [0.05, 0, 0]  # drone 1 touches drone 0 for two steps ...
+    pos[6, 1] = pos[6, 0] + [0.1, 0, 0]        # ... and once more later: two episodes
+    cylinder = np.array([[pos[5, 2, 0], pos[5, 2, 1] + 0.2, 0.35]])  # drone 2 inside it near k=5
+    s = summarize(t, pos, vel, cylinder, PARAMS)
+    assert s.agent_collisions == 2
+    assert s.obstacle_collisions == 1
+    per_step = series(t, pos, vel, cylinder, PARAMS)
+    assert per_step.agent_safety[2] == pytest.approx(1 - 1 / 3)
+    inside = np.hypot(pos[:, 2, 0] - cylinder[0, 0], pos[:, 2, 1] - cylinder[0, 1]) < 0.35
+    np.testing.assert_allclose(per_step.obs_safety, 1 - inside / 3)
+    assert s.min_agent_distance == pytest.approx(0.05)
+
+
+def test_mission_time_is_when_the_last_drone_crosses():
+    t = 0.5 * np.arange(5)
+    pos = np.zeros((5, 2, 3))
+    pos[:, 0, 0] = [8, 9, 10, 11, 12]
+    pos[:, 1, 0] = [7, 8, 9, 10.5, 11]
+    assert mission_time(t, pos, PARAMS) == pytest.approx(1.5)
+    pos[:, 1, 0] = 0
+    assert np.isnan(mission_time(t, pos, PARAMS))
