@@ -98,6 +98,14 @@ def cmd_tune_pf(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench(args: argparse.Namespace) -> int:
+    from orchestrator.bench import bench_solver
+
+    compile = None if args.compile is None else args.compile == "on"
+    bench_solver(args.scenario, args.seed, args.case or None, args.max_steps, args.json, compile)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="swarm", description="Predictive Swarm: NMPC aerial swarms.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -134,6 +142,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--state", default="runs/tune-pf-state.pkl", help="resumable optimiser state")
     p.add_argument("--output", default="runs/pf-tuned.toml", help="tuned parameters as an overlay")
     p.set_defaults(func=cmd_tune_pf)
+    p = sub.add_parser("bench", help="benchmarks: `swarm bench solver`")
+    p.add_argument("what", choices=("solver",))
+    p.add_argument("--scenario", default="forest-c")
+    p.add_argument("--seed", type=int, default=3)
+    p.add_argument("--case", action="append", default=[],
+                   help='only this case, e.g. "local P=20" or "central N=5 P=20" (repeatable)')
+    p.add_argument("--max-steps", type=int, default=None, help="cap each flight at this many steps")
+    p.add_argument("--compile", choices=("on", "off"), default=None, help="JIT-compile the solvers")
+    p.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    p.set_defaults(func=cmd_bench)
     return parser
 
 

@@ -24,3 +24,7 @@ def env_with_repo() -> dict[str, str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
     return env
+
+
+# Tests build NMPC solvers uncompiled (0.05 s each) unless a test asks for compilation.
+os.environ.setdefault("SWARM_NMPC_COMPILE", "0")

@@ -1,0 +1,1 @@
+"""The predictive swarm model: cost terms, problem builder, solver cache, local controller."""

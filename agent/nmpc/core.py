@@ -1,0 +1,216 @@
+"""Numeric plumbing shared by the local and the centralized NMPC (no symbolic work here).
+
+Per step: pack parameters, relax velocity bounds that the current state makes unreachable,
+warm-start from the shifted previous solution, solve, unpack plans, and fall back safely:
+shifted previous plan first, then braking within the acceleration limit.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from agent.controller import (
+    STATUS_FALLBACK_BRAKE, STATUS_FALLBACK_PLAN, STATUS_OK, STATUS_SUBOPTIMAL, Command, Plan, SolveStats,
+)
+from agent.nmpc.problem import SCALARS, ProblemShape
+from agent.nmpc.solver import NlpSolver, SolveResult, make_solver
+from swarm_common.dynamics import braking_acceleration, rollout
+from swarm_common.geometry import nearest_obstacles
+from swarm_common.scenario import Scenario
+
+# An iterate that is not optimal is still used if it satisfies the dynamics to this tolerance (m).
+DYNAMICS_TOLERANCE = 1e-3
+
+
+def scalar_params(scenario: Scenario) -> np.ndarray:
+    prm, mission = scenario.nmpc, scenario.mission
+    values = {
+        "d_ref": mission.d_ref, "v_ref": mission.v_ref,
+        "u_ref_x": mission.direction[0], "u_ref_y": mission.direction[1], "u_ref_z": mission.direction[2],
+        "w_nav": prm.w_nav, "w_dir": prm.w_dir, "w_u": prm.w_u, "speed_eps": prm.speed_eps,
+        "d_agent": scenario.safety.d_agent, "d_obs": scenario.d_obs,
+        "slack_l1": prm.slack_l1, "slack_l2": prm.slack_l2,
+    }
+    return np.array([values[name] for name in SCALARS])
+
+
+def obstacle_slots(pos: np.ndarray, obstacles: np.ndarray, radius: float, slots: int) -> np.ndarray:
+    """(slots, 3) rows (cx, cy, active) of the nearest cylinders within ``radius``; rest inactive."""
+    out = np.zeros((slots, 3))
+    near = nearest_obstacles(pos, obstacles, radius, slots)
+    out[: len(near), :2] = near[:, :2]
+    out[: len(near), 2] = 1.0
+    return out
+
+
+@dataclass
+class AgentPlanState:
+    """What one drone keeps between steps for its fallback: last good inputs and their age."""
+
+    inputs: np.ndarray | None = None
+    age: int = 0
+
+
+class NmpcCore:
+    """Solver + the numeric work around each call, for n optimised drones."""
+
+    def __init__(self, scenario: Scenario, shape: ProblemShape, kind: str | None = None,
+                 compile: bool | None = None) -> None:
+        prm = scenario.nmpc
+        self.scenario = scenario
+        self.shape = shape
+        self.solver: NlpSolver = make_solver(shape, kind or prm.solver, prm.max_iter, compile)
+        self.problem = self.solver.problem
+        self.scalars = scalar_params(scenario)
+        self.dt = shape.dt
+        self.a_max = scenario.limits.a_max
+        self.a_box = scenario.limits.a_max / math.sqrt(3)
+        self.v_box = scenario.limits.v_max / math.sqrt(3)
+        self.budget = prm.time_budget
+        self.w_prev: np.ndarray | None = None
+        self.shadow: NlpSolver | None = None  # benchmarks: a second solver fed the same inputs
+        self.shadow_results: list[SolveResult] = []
+        self.fallback = [AgentPlanState() for _ in range(shape.agents)]
+        self._base_lbx, self._base_ubx = self._base_bounds()
+
+    # --- bounds and warm start -------------------------------------------------------------
+    def _base_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        lbx = np.full(self.problem.n_w, -np.inf)
+        ubx = np.full(self.problem.n_w, np.inf)
+        for idx in self.problem.u_index:
+            lbx[idx], ubx[idx] = -self.a_box, self.a_box
+        for idx in self.problem.s_index[1:]:
+            lbx[idx] = 0.0
+        return lbx, ubx
+
+    def _velocity_rows(self, k: int) -> np.ndarray:
+        per = 9 if self.shape.held_inputs else 6
+        idx = self.problem.x_index[k]
+        return np.concatenate([idx[per * i + 3 : per * i + 6] for i in range(self.shape.agents)])
+
+    def bounds(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Velocity box per stage, relaxed to what is reachable from the current velocity."""
+        lbx, ubx = self._base_lbx.copy(), self._base_ubx.copy()
+        speed0 = np.abs(x0[:, 3:6]).ravel()
+        for k in range(1, self.shape.horizon + 1):
+            limit = np.maximum(self.v_box, speed0 - k * self.dt * self.a_box + 1e-6)
+            rows = self._velocity_rows(k)
+            lbx[rows], ubx[rows] = -limit, limit
+        return lbx, ubx
+
+    def initial_guess(self, x0: np.ndarray) -> np.ndarray:
+        """Cold start: every drone coasting at its current velocity (clipped into the box)."""
+        w = np.zeros(self.problem.n_w)
+        per = 9 if self.shape.held_inputs else 6
+        for k, idx in enumerate(self.problem.x_index):
+            for i in range(self.shape.agents):
+                w[idx[per * i : per * i + 3]] = x0[i, :3] + k * self.dt * x0[i, 3:6]
+                w[idx[per * i + 3 : per * i + 6]] = x0[i, 3:6]
+        return w
+
+    def shifted(self, w: np.ndarray) -> np.ndarray:
+        """The previous solution moved one stage forward (last stage coasts), as a warm start."""
+        out = w.copy()
+        pr = self.problem
+        xs, us, ss = pr.x_index, pr.u_index, pr.s_index
+        for k in range(len(xs) - 1):
+            out[xs[k]] = w[xs[k + 1]]
+        last = w[xs[-1]].copy()
+        per = 9 if self.shape.held_inputs else 6
+        for i in range(self.shape.agents):
+            last[per * i : per * i + 3] += self.dt * last[per * i + 3 : per * i + 6]
+        out[xs[-1]] = last
+        for k in range(len(us) - 1):
+            out[us[k]] = w[us[k + 1]]
+        for k in range(1, len(ss) - 1):
+            out[ss[k]] = w[ss[k + 1]]
+        return out
+
+    # --- solve and unpack --------------------------------------------------------------------
+    def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """States (n, P+1, 6), inputs (n, P, 3) and slacks (n, P) of a solution vector."""
+        n, per = self.shape.agents, 9 if self.shape.held_inputs else 6
+        xs = np.stack([w[idx] for idx in self.problem.x_index]).reshape(-1, n, per)[:, :, :6]
+        us = np.stack([w[idx] for idx in self.problem.u_index]).reshape(-1, n, 3)
+        ss = np.stack([w[idx] for idx in self.problem.s_index[1:]])
+        return xs.transpose(1, 0, 2), us.transpose(1, 0, 2), ss.T
+
+    def dynamics_residual(self, w: np.ndarray) -> float:
+        """Largest violation of the dynamics by a solution vector (m or m/s)."""
+        states, inputs, _ = self.unpack(w)
+        nxt = states[:, :-1, :3] + self.dt * states[:, :-1, 3:] + 0.5 * self.dt**2 * inputs
+        return float(max(np.abs(states[:, 1:, :3] - nxt).max(),
+                         np.abs(states[:, 1:, 3:] - states[:, :-1, 3:] - self.dt * inputs).max()))
+
+    def solve(self, x0: np.ndarray, params: np.ndarray, t: float,
+              adjust_guess: Callable[[np.ndarray], np.ndarray] | None = None) -> list[Command]:
+        """Solve for all optimised drones; every drone gets a command, whatever the solver did."""
+        if not np.isfinite(x0).all():
+            return [self._brake(i, x0[i], t, "state not finite") for i in range(self.shape.agents)]
+        w0 = self.shifted(self.w_prev) if self.w_prev is not None else self.initial_guess(x0)
+        w0[self.problem.x_index[0]] = self._state_block(x0, w0[self.problem.x_index[0]])
+        if adjust_guess is not None:
+            w0 = adjust_guess(w0)
+        lbx, ubx = self.bounds(x0)
+        result = self.solver.solve(w0, params, lbx, ubx)
+        if self.shadow is not None:
+            self.shadow_results.append(self.shadow.solve(w0, params, lbx, ubx))
+        finite = bool(np.isfinite(result.w).all())
+        usable = result.success or (
+            result.iterations > 0 and finite and self.dynamics_residual(result.w) < DYNAMICS_TOLERANCE
+        )
+        in_time = result.solve_time <= self.budget
+        if not (usable and in_time):
+            # A late but usable solution is not applied, yet it is the best warm start we have.
+            self.w_prev = result.w if usable else (w0 if self.w_prev is not None else None)
+            reason = result.status if not usable else f"over budget ({result.solve_time * 1e3:.1f} ms)"
+            return [self._fallback(i, x0[i], t, result, reason) for i in range(self.shape.agents)]
+        self.w_prev = result.w
+        states, inputs, slacks = self.unpack(result.w)
+        status = STATUS_OK if result.success else STATUS_SUBOPTIMAL
+        commands = []
+        for i in range(self.shape.agents):
+            self.fallback[i] = AgentPlanState(inputs[i].copy(), 0)
+            stats = SolveStats(result.solve_time, result.iterations, status, float(slacks[i].max()),
+                               result.status)
+            commands.append(Command(inputs[i, 0].copy(), Plan(t, self.dt, states[i]), stats))
+        return commands
+
+    def _state_block(self, x0: np.ndarray, block: np.ndarray) -> np.ndarray:
+        per = 9 if self.shape.held_inputs else 6
+        out = block.copy()
+        for i in range(self.shape.agents):
+            out[per * i : per * i + 6] = x0[i]
+        return out
+
+    def _fallback(self, i: int, x0: np.ndarray, t: float, result: SolveResult, reason: str) -> Command:
+        """Shifted previous plan while it lasts, then braking."""
+        keep = self.fallback[i]
+        if keep.inputs is None or keep.age + 1 >= len(keep.inputs):
+            return self._brake(i, x0, t, reason, result)
+        keep.age += 1
+        remaining = keep.inputs[keep.age :]
+        held = np.vstack([remaining, np.repeat(remaining[-1:], keep.age, axis=0)])
+        plan = Plan(t, self.dt, rollout(x0[:3], x0[3:6], held, self.dt))
+        stats = SolveStats(result.solve_time, result.iterations, STATUS_FALLBACK_PLAN, 0.0, reason)
+        return Command(remaining[0].copy(), plan, stats)
+
+    def _brake(self, i: int, x0: np.ndarray, t: float, reason: str, result: SolveResult | None = None) -> Command:
+        self.fallback[i] = AgentPlanState()
+        vel = x0[3:6] if np.isfinite(x0[3:6]).all() else np.zeros(3)
+        acc = braking_acceleration(vel, self.a_max, self.dt)
+        plan = None
+        if np.isfinite(x0).all():
+            accs = np.zeros((self.shape.horizon, 3))
+            v = vel.copy()
+            for k in range(self.shape.horizon):
+                accs[k] = braking_acceleration(v, self.a_max, self.dt)
+                v = v + self.dt * accs[k]
+            plan = Plan(t, self.dt, rollout(x0[:3], vel, accs, self.dt))
+        stats = SolveStats(result.solve_time if result else 0.0, result.iterations if result else 0,
+                           STATUS_FALLBACK_BRAKE, 0.0, reason)
+        return Command(acc, plan, stats)

@@ -1,0 +1,99 @@
+"""The local (decentralized) NMPC: one drone optimises its own plan against its neighbours' plans."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agent.controller import Command, Observation
+from agent.nmpc.core import NmpcCore, obstacle_slots
+from agent.nmpc.problem import ProblemShape
+from swarm_common.scenario import Scenario
+
+
+def local_shape(scenario: Scenario) -> ProblemShape:
+    prm = scenario.nmpc
+    return ProblemShape(agents=1, external=scenario.swarm.neighbours, horizon=prm.horizon,
+                        control_horizon=prm.control_steps, obstacle_slots=prm.obstacle_slots,
+                        dt=scenario.mission.dt)
+
+
+class LocalNmpcController:
+    """Same interface as the PF controller: ``compute(observation) -> command``.
+
+    Neighbours enter as their latest plans shifted to now (constant velocity when they have
+    none); the K nearest are used, missing slots are inactive.
+    """
+
+    def __init__(self, scenario: Scenario, kind: str | None = None, compile: bool | None = None) -> None:
+        self.shape = local_shape(scenario)
+        self.core = NmpcCore(scenario, self.shape, kind, compile)
+        self.k = scenario.swarm.neighbours
+        self.w_sep = scenario.nmpc.w_sep
+        self.sensing_radius = scenario.nmpc.sensing_radius
+        self.d_agent = scenario.safety.d_agent
+        self.d_obs = scenario.d_obs
+        self.u_ref = scenario.mission.direction
+
+    def parameters(self, obs: Observation) -> np.ndarray:
+        P, k = self.shape.horizon, self.k
+        ext_pos = np.zeros((P, k, 3))
+        active = np.zeros(k)
+        neighbours = list(obs.neighbours)[:k]
+        for j, nbr in enumerate(neighbours):
+            predicted = nbr.predicted_positions(obs.t, P, self.shape.dt)
+            if np.isfinite(predicted).all():
+                ext_pos[:, j] = predicted[1:]
+                active[j] = 1.0
+        sep_w = np.zeros(1 + k)
+        if active.any():
+            sep_w[1:] = self.w_sep * active / active.sum()
+        ext_pos[:, active == 0] = obs.pos + 1e3  # far away: inactive slots stay harmless
+        slots = obstacle_slots(obs.pos, obs.obstacles, self.sensing_radius, self.shape.obstacle_slots)
+        return self.core.problem.layout.pack(
+            x0=np.concatenate([obs.pos, obs.vel]), ext_pos=ext_pos, ext_active=active, sep_w=sep_w,
+            obs=slots, scalars=self.core.scalars,
+        )
+
+    def break_symmetry(self, w0: np.ndarray, params: np.ndarray, vel: np.ndarray) -> np.ndarray:
+        """Warm-start convention for symmetric conflicts (exact head-on, aimed at a cylinder axis).
+
+        A guessed position that comes within the safety distance (plus a margin) of a neighbour's
+        prediction or of a cylinder axis is moved sideways, perpendicular to the heading, on the
+        side it already lies on; dead-centre conflicts go to the right, so two drones meeting
+        head-on pass on consistent sides. The problem and its optima are unchanged: only the
+        interior-point method's starting point, which symmetry would otherwise trap.
+        """
+        layout, P, k = self.core.problem.layout, self.shape.horizon, self.k
+        heading = vel[:2] if np.linalg.norm(vel[:2]) > 0.05 else np.asarray(self.u_ref[:2])
+        if np.linalg.norm(heading) < 1e-9:
+            return w0
+        heading = heading / np.linalg.norm(heading)
+        right = np.array([heading[1], -heading[0]])
+        active = params[layout.slices["ext_active"]] > 0
+        ext = params[layout.slices["ext_pos"]].reshape(P, k, 3)[:, active]
+        slots = params[layout.slices["obs"]].reshape(-1, 3)
+        cylinders = slots[slots[:, 2] > 0, :2]
+        if not active.any() and not len(cylinders):
+            return w0
+        out = w0.copy()
+        for stage in range(1, P + 1):
+            idx = self.core.problem.x_index[stage][:2]
+            centres = [(c, self.d_obs + 0.1) for c in cylinders]
+            centres += [(e[:2], self.d_agent + 0.15) for e in ext[stage - 1]
+                        if abs(out[self.core.problem.x_index[stage][2]] - e[2]) < self.d_agent]
+            for centre, clearance in centres:
+                gap = out[idx] - centre
+                dist = float(np.linalg.norm(gap))
+                if dist >= clearance:
+                    continue
+                side = float(gap @ right)
+                direction = right if abs(side) < 1e-3 else np.sign(side) * right
+                out[idx] += direction * (clearance - dist)
+        return out
+
+    def compute(self, obs: Observation) -> Command:
+        x0 = np.concatenate([obs.pos, obs.vel])[None]
+        if not np.isfinite(x0).all():
+            return self.core.solve(x0, np.zeros(self.core.problem.layout.size), obs.t)[0]
+        params = self.parameters(obs)
+        return self.core.solve(x0, params, obs.t, lambda w0: self.break_symmetry(w0, params, obs.vel))[0]

@@ -1,0 +1,136 @@
+"""Build NMPC solvers once, cache them on disk, call them with numpy arrays.
+
+``fatrop`` (structure-exploiting interior point for optimal control) is the fast solver;
+``ipopt`` solves the very same NLP as the reference. With ``compile`` the problem's functions
+are JIT-compiled to C and the binary is embedded in the serialized solver, which is stored
+under ``$SWARM_CACHE_DIR`` (default ``~/.cache/predictive-swarm/solvers``) keyed by a hash
+of the formulation (shape, options, the source of the term and problem builders, CasADi's
+version). Concurrent processes take a file lock, so only one of them compiles.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from agent.nmpc import problem as problem_module
+from agent.nmpc import terms as terms_module
+from agent.nmpc.problem import Problem, ProblemShape, build_problem
+
+SOLVERS = ("fatrop", "ipopt")
+
+
+def cache_dir() -> Path:
+    root = os.environ.get("SWARM_CACHE_DIR") or Path.home() / ".cache" / "predictive-swarm"
+    return Path(root) / "solvers"
+
+
+def _options(problem: Problem, kind: str, max_iter: int, compile: bool) -> dict:
+    opts: dict = {"print_time": False, "expand": True, "error_on_fail": False}
+    if kind == "fatrop":
+        opts.update(structure_detection="auto", equality=problem.equality,
+                    fatrop={"print_level": 0, "max_iter": max_iter, "mu_init": 1e-2})
+    elif kind == "ipopt":
+        opts.update(ipopt={"print_level": 0, "sb": "yes", "max_iter": max_iter, "mu_init": 1e-2,
+                           "warm_start_init_point": "yes"})
+    else:
+        raise ValueError(f"unknown solver {kind!r}; choose one of {', '.join(SOLVERS)}")
+    if compile:
+        opts.update(jit=True, compiler="shell", jit_serialize="embed", jit_temp_suffix=True,
+                    jit_options={"flags": ["-O1"], "verbose": False})
+    return opts
+
+
+def formulation_key(shape: ProblemShape, kind: str, max_iter: int, compile: bool) -> str:
+    """Hash of everything that determines the compiled solver."""
+    sources = b"".join(Path(m.__file__).read_bytes() for m in (terms_module, problem_module))
+    blob = json.dumps(
+        {"shape": shape.to_dict(), "kind": kind, "max_iter": max_iter, "compile": compile,
+         "casadi": ca.__version__, "source": hashlib.sha256(sources).hexdigest()},
+        sort_keys=True,
+    )
+    return hashlib.sha256(blob.encode()).hexdigest()[:20]
+
+
+def load_or_build(problem: Problem, kind: str, max_iter: int, compile: bool) -> ca.Function:
+    """The solver of ``problem`` from the disk cache, building (and storing) it if absent."""
+    if not compile:
+        return ca.nlpsol("nmpc", kind, problem.nlp, _options(problem, kind, max_iter, compile))
+    key = formulation_key(problem.shape, kind, max_iter, compile)
+    folder = cache_dir()
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{kind}-{key}.casadi"
+    with open(folder / f"{kind}-{key}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if path.is_file():
+            try:
+                return ca.Function.load(str(path))
+            except RuntimeError as exc:
+                print(f"solver cache {path} unreadable ({exc}); rebuilding", file=sys.stderr)
+        start = time.perf_counter()
+        shape = problem.shape
+        print(f"compiling {kind} solver (agents={shape.agents}, external={shape.external}, "
+              f"P={shape.horizon}); cached afterwards in {folder} ...", file=sys.stderr, flush=True)
+        solver = ca.nlpsol("nmpc", kind, problem.nlp, _options(problem, kind, max_iter, compile))
+        tmp = path.with_suffix(f".tmp{os.getpid()}")
+        solver.save(str(tmp))
+        tmp.replace(path)
+        print(f"compiled in {time.perf_counter() - start:.1f} s", file=sys.stderr, flush=True)
+        return solver
+
+
+@dataclass
+class SolveResult:
+    w: np.ndarray
+    success: bool
+    iterations: int
+    solve_time: float
+    status: str
+
+
+class NlpSolver:
+    """A built solver with its problem's bounds; ``solve`` is the only per-step call."""
+
+    def __init__(self, problem: Problem, kind: str = "fatrop", max_iter: int = 50, compile: bool = True) -> None:
+        self.problem = problem
+        self.kind = kind
+        self.function = load_or_build(problem, kind, max_iter, compile)
+        self.lbg, self.ubg = problem.lbg, problem.ubg
+
+    def solve(self, w0: np.ndarray, params: np.ndarray, lbx: np.ndarray, ubx: np.ndarray) -> SolveResult:
+        start = time.perf_counter()
+        if not (np.isfinite(params).all() and np.isfinite(w0).all()):
+            # Never hand NaN to the solver: fatrop's line search then never returns.
+            return SolveResult(w0, False, 0, 0.0, "refused: non-finite parameters or guess")
+        try:
+            out = self.function(x0=w0, p=params, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg)
+        except RuntimeError as exc:  # a solver crash must never take the drone down
+            return SolveResult(w0, False, 0, time.perf_counter() - start, f"error: {exc}")
+        elapsed = time.perf_counter() - start
+        stats = self.function.stats()
+        w = np.asarray(out["x"]).ravel()
+        success = bool(stats.get("success", False)) and bool(np.isfinite(w).all())
+        return SolveResult(w, success, int(stats.get("iter_count", 0)), elapsed,
+                           str(stats.get("return_status", "")))
+
+
+def make_solver(shape: ProblemShape, kind: str, max_iter: int, compile: bool | None = None) -> NlpSolver:
+    """Problem + solver for ``shape``.
+
+    ``compile`` defaults to on for the local problem (JIT saves ~15 % there) and off for the
+    centralized one, whose time goes to fatrop's Riccati recursion, not to function
+    evaluations (measured: N = 5 no faster compiled, and N = 10 takes minutes to compile).
+    ``SWARM_NMPC_COMPILE=0`` turns compilation off everywhere (the test suite does).
+    """
+    if compile is None:
+        compile = os.environ.get("SWARM_NMPC_COMPILE", "1") != "0" and shape.agents == 1
+    return NlpSolver(build_problem(shape), kind, max_iter, compile)

@@ -1,0 +1,56 @@
+"""The paper's cost terms and safety constraints (eqs. 11-16), as CasADi SX builders.
+
+One source of truth: the local (per-drone) and the centralized NMPC both assemble their
+problems from these functions. Each term is the contribution of ONE predicted stage; the
+problem builders sum them over the horizon.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+
+
+def separation(p_i: ca.SX, p_neighbours: list[ca.SX], weights: list[ca.SX], d_ref: ca.SX) -> ca.SX:
+    """Eq. 11: sum_j w_j (||p_j - p_i||^2 - d_ref^2)^2, with w_j = w_sep / |N_i| (0 for empty slots)."""
+    total = ca.SX(0)
+    for p_j, w_j in zip(p_neighbours, weights):
+        diff = p_j - p_i
+        total += w_j * (ca.dot(diff, diff) - d_ref**2) ** 2
+    return total
+
+
+def navigation(v: ca.SX, v_ref: ca.SX, w_nav: ca.SX) -> ca.SX:
+    """Eq. 12: w_nav (||v||^2 - v_ref^2)^2."""
+    return w_nav * (ca.dot(v, v) - v_ref**2) ** 2
+
+
+def direction(v: ca.SX, u_ref: ca.SX, w_dir: ca.SX, eps: ca.SX) -> ca.SX:
+    """Direction term in its odd form, w_dir (1 - v.u_ref / sqrt(||v||^2 + eps^2))^2.
+
+    The printed eq. 13 squares v.u_ref and so cannot tell forward from backward; this form is
+    0 when flying along u_ref, 1 at rest and 4 when flying backwards, and smooth at v = 0.
+    """
+    cos = ca.dot(v, u_ref) / ca.sqrt(ca.dot(v, v) + eps**2)
+    return w_dir * (1 - cos) ** 2
+
+
+def effort(u: ca.SX, w_u: ca.SX) -> ca.SX:
+    """Eq. 14: w_u ||u||^2."""
+    return w_u * ca.dot(u, u)
+
+
+def agent_clearance(p_i: ca.SX, p_j: ca.SX, d_safe: ca.SX, active: ca.SX | float = 1.0) -> ca.SX:
+    """Eq. 15 as a residual that must stay >= 0: ||p_i - p_j||^2 - d_safe^2 (1 for empty slots)."""
+    diff = p_i - p_j
+    return active * (ca.dot(diff, diff) - d_safe**2) + (1 - active)
+
+
+def obstacle_clearance(p: ca.SX, centre_xy: ca.SX, d_safe: ca.SX, active: ca.SX) -> ca.SX:
+    """Eq. 16 as a residual >= 0: horizontal ||p_xy - c||^2 - d_obs^2 (1 for empty slots)."""
+    diff = p[:2] - centre_xy
+    return active * (ca.dot(diff, diff) - d_safe**2) + (1 - active)
+
+
+def violation_penalty(slack: ca.SX, l1: ca.SX, l2: ca.SX) -> ca.SX:
+    """Exact (L1) plus quadratic penalty on a safety slack s >= 0."""
+    return l1 * slack + l2 * slack**2

@@ -1,0 +1,59 @@
+"""The paper's centralized NMPC: one problem over all N drones, solved by one process."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agent.controller import Command
+from agent.nmpc.core import NmpcCore, obstacle_slots
+from agent.nmpc.problem import ProblemShape
+from swarm_common.geometry import nearest_neighbours, pairwise_distances
+from swarm_common.scenario import Scenario
+
+
+def central_shape(scenario: Scenario, n_agents: int | None = None) -> ProblemShape:
+    prm = scenario.nmpc
+    return ProblemShape(agents=n_agents or scenario.swarm.n_agents, external=0, horizon=prm.horizon,
+                        control_horizon=prm.control_steps, obstacle_slots=prm.obstacle_slots,
+                        dt=scenario.mission.dt)
+
+
+class CentralizedSolver:
+    """Separation over each drone's K nearest (re-chosen every step), collisions over all pairs."""
+
+    def __init__(self, scenario: Scenario, obstacles: np.ndarray, kind: str | None = None,
+                 compile: bool | None = None, n_agents: int | None = None) -> None:
+        self.shape = central_shape(scenario, n_agents)
+        self.core = NmpcCore(scenario, self.shape, kind, compile)
+        self.obstacles = obstacles
+        self.k = scenario.swarm.neighbours
+        self.w_sep = scenario.nmpc.w_sep
+        self.sensing_radius = scenario.nmpc.sensing_radius
+
+    def parameters(self, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
+        n = self.shape.agents
+        sep_w = np.zeros((n, n))  # row i: weights of drone i over the others
+        if n > 1:
+            nbr = nearest_neighbours(pairwise_distances(pos), self.k)
+            for i in range(n):
+                sep_w[i, nbr[i]] = self.w_sep / nbr.shape[1]
+        slots = np.stack([obstacle_slots(p, self.obstacles, self.sensing_radius, self.shape.obstacle_slots)
+                          for p in pos])
+        return self.core.problem.layout.pack(
+            x0=np.hstack([pos, vel]), sep_w=sep_w, obs=slots, scalars=self.core.scalars,
+        )
+
+    def solve(self, t: float, pos: np.ndarray, vel: np.ndarray) -> list[Command]:
+        x0 = np.hstack([pos, vel])
+        params = self.parameters(pos, vel) if np.isfinite(x0).all() else np.zeros(self.core.problem.layout.size)
+        return self.core.solve(x0, params, t)
+
+
+class CentralizedPolicy:
+    """In-process policy wrapper: the whole swarm from one solve per step."""
+
+    def __init__(self, world, kind: str | None = None, compile: bool | None = None) -> None:
+        self.solver = CentralizedSolver(world.scenario, world.obstacles, kind, compile)
+
+    def act(self, t: float, pos: np.ndarray, vel: np.ndarray) -> list[Command]:
+        return self.solver.solve(t, pos, vel)
