@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/swarm sim --scenario forest-b --controller nmpc --mode decentralized --seed 3
+	$(BIN)/swarm run --scenario forest-b --controller nmpc --mode decentralized --seed 3
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

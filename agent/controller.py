@@ -49,13 +49,18 @@ class Plan:
 
 @dataclass(frozen=True)
 class Neighbour:
-    """What an agent knows of another drone: its last state and, if fresh, its last plan."""
+    """What an agent knows of another drone: its last state and, if fresh, its last plan.
+
+    A non-cooperative neighbour (its controller lost or stale) is an obstacle to avoid, not a
+    flockmate: it stays in the collision constraints and leaves the separation/cohesion terms.
+    """
 
     drone: str
     t: float
     pos: np.ndarray
     vel: np.ndarray
     plan: Plan | None = None
+    cooperative: bool = True
 
     def predicted_positions(self, t: float, steps: int, dt: float) -> np.ndarray:
         """(steps+1, 3) positions from ``t``: its plan if it has one, else constant velocity."""

@@ -11,8 +11,8 @@ import time
 
 import numpy as np
 
-from agent.controller import Command, Observation, SolveStats
-from swarm_common.dynamics import clip_norm
+from agent.controller import Command, Observation, Plan, SolveStats
+from swarm_common.dynamics import clip_norm, rollout
 from swarm_common.geometry import nearest_obstacles
 from swarm_common.scenario import PfParams, Scenario
 
@@ -52,7 +52,7 @@ class PotentialFieldController:
                 continue
             if r < self.d_ref:
                 v_des += prm.p_rep * (self.d_ref - r) * rel / r
-            else:
+            elif nbr.cooperative:
                 v_des -= prm.p_rep * (r - self.d_ref) * rel / r
             v_rel = nbr.vel - obs.vel
             speed_rel = float(np.linalg.norm(v_rel))
@@ -77,4 +77,5 @@ class PotentialFieldController:
         start = time.perf_counter()
         v_cmd = clip_norm(self.desired_velocity(obs), self.v_max)
         acc = clip_norm((v_cmd - obs.vel) / self.dt, self.a_max)
-        return Command(acc=acc, plan=None, stats=SolveStats(solve_time=time.perf_counter() - start))
+        plan = Plan(obs.t, self.dt, rollout(obs.pos, obs.vel, acc[None], self.dt))  # one-step prediction
+        return Command(acc=acc, plan=plan, stats=SolveStats(solve_time=time.perf_counter() - start))

@@ -98,6 +98,99 @@ def cmd_tune_pf(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bus(args: argparse.Namespace):
+    from swarm_common.bus import BusConfig
+
+    return BusConfig(hub_port=args.hub_port, config_file=args.zenoh_config, connect=tuple(args.connect))
+
+
+def _add_bus_args(p: argparse.ArgumentParser, swarm_id: bool = True) -> None:
+    if swarm_id:
+        p.add_argument("--swarm-id", default="default", help="key prefix swarm/<id>/...")
+    p.add_argument("--hub-port", type=int, default=7450, help="loopback hub port (default 7450)")
+    p.add_argument("--zenoh-config", default=None, help="Zenoh config file (e.g. to reach routers)")
+    p.add_argument("--connect", action="append", default=[], help="Zenoh endpoint, e.g. tcp/10.0.0.2:7447")
+
+
+def _logging() -> None:
+    import logging
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+
+
+def cmd_agent(args: argparse.Namespace) -> int:
+    from agent.process import AgentProcess
+    from simulator.flight import drone_ids
+    from swarm_common.world import make_world
+
+    _logging()
+    world = make_world(_load(args))
+    sc = world.scenario
+    if args.controller == "pf":
+        from agent.pf import PotentialFieldController
+
+        controller = PotentialFieldController(sc)
+    else:
+        from agent.nmpc.local import LocalNmpcController
+
+        controller = LocalNmpcController(sc)
+    proc = AgentProcess(args.drone, drone_ids(sc.swarm.n_agents), controller, world.obstacles,
+                        sc.swarm.neighbours, sc.nmpc.plan_timeout, _bus(args), args.swarm_id,
+                        lockstep=not args.realtime)
+    try:
+        return proc.run()
+    finally:
+        proc.close()
+
+
+def cmd_sim_bridge(args: argparse.Namespace) -> int:
+    from simulator.bridge import SimBridge
+    from swarm_common.world import make_world
+
+    _logging()
+    bridge = SimBridge(make_world(_load(args), args.seed), _bus(args), args.swarm_id,
+                       lockstep=not args.realtime, autostart=args.autostart)
+    try:
+        return bridge.run()
+    finally:
+        bridge.close()
+
+
+def cmd_central(args: argparse.Namespace) -> int:
+    from orchestrator.central_process import CentralProcess
+    from simulator.flight import drone_ids
+    from swarm_common.world import make_world
+
+    _logging()
+    world = make_world(_load(args))
+    proc = CentralProcess(world, drone_ids(world.scenario.swarm.n_agents), _bus(args), args.swarm_id)
+    try:
+        return proc.run()
+    finally:
+        proc.close()
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from orchestrator.distributed import Fault, run_distributed
+    from swarm_common.bus import BusConfig
+    from swarm_common.metrics import format_summary
+
+    scenario = _load(args)
+    if args.agents:
+        scenario = scenario.with_overrides(swarm={"n_agents": args.agents})
+    bus = None
+    if args.zenoh_config or args.connect:
+        bus = BusConfig(config_file=args.zenoh_config, connect=tuple(args.connect))
+    outcome = run_distributed(scenario, args.mode, args.controller, args.seed, lockstep=not args.realtime,
+                              runs_root=args.runs, faults=[Fault.parse(f) for f in args.fault], bus=bus)
+    print(format_summary(outcome.summary, f"{scenario.name} / {args.controller} / {args.mode} (distributed)"))
+    for event in outcome.events:
+        print(f"  event t={event['t']:.1f} s  {event['source']}: {event['what']} {event['drone']}")
+    print(f"  wall time        {outcome.wall_time:.1f} s")
+    print(f"run record: {outcome.run_dir}")
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from orchestrator.bench import bench_solver
 
@@ -142,6 +235,42 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--state", default="runs/tune-pf-state.pkl", help="resumable optimiser state")
     p.add_argument("--output", default="runs/pf-tuned.toml", help="tuned parameters as an overlay")
     p.set_defaults(func=cmd_tune_pf)
+    p = sub.add_parser("run", help="fly with one process per drone (or the central solver) over Zenoh")
+    _add_scenario_args(p)
+    p.add_argument("--controller", choices=("pf", "nmpc"), default="nmpc")
+    p.add_argument("--mode", choices=("decentralized", "centralized"), default="decentralized")
+    clock = p.add_mutually_exclusive_group()
+    clock.add_argument("--lockstep", action="store_true", default=True, help="reproducible clock (default)")
+    clock.add_argument("--realtime", action="store_true", help="wall clock, agents asynchronous")
+    p.add_argument("--agents", type=int, default=None, help="override swarm.n_agents")
+    p.add_argument("--runs", default="runs")
+    p.add_argument("--fault", action="append", default=[], help="inject kill:cf2@3.0 or freeze:cf2@3.0")
+    p.add_argument("--zenoh-config", default=None)
+    p.add_argument("--connect", action="append", default=[])
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("agent", help="one drone's agent process")
+    _add_scenario_args(p, seed=False)
+    p.add_argument("--drone", required=True, help="drone id, e.g. cf3")
+    p.add_argument("--controller", choices=("pf", "nmpc"), default="nmpc")
+    p.add_argument("--lockstep", action="store_true", default=True)
+    p.add_argument("--realtime", action="store_true")
+    _add_bus_args(p)
+    p.set_defaults(func=cmd_agent)
+
+    p = sub.add_parser("sim-bridge", help="simulated drones on the bus")
+    _add_scenario_args(p)
+    p.add_argument("--lockstep", action="store_true", default=True)
+    p.add_argument("--realtime", action="store_true")
+    p.add_argument("--autostart", action="store_true", help="start without waiting for a start command")
+    _add_bus_args(p)
+    p.set_defaults(func=cmd_sim_bridge)
+
+    p = sub.add_parser("central", help="the centralized NMPC as one process on the bus")
+    _add_scenario_args(p, seed=False)
+    _add_bus_args(p)
+    p.set_defaults(func=cmd_central)
+
     p = sub.add_parser("bench", help="benchmarks: `swarm bench solver`")
     p.add_argument("what", choices=("solver",))
     p.add_argument("--scenario", default="forest-c")
@@ -159,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ConfigError, WorldGenerationError, FileNotFoundError, ValueError) as exc:
+    except (ConfigError, WorldGenerationError, FileNotFoundError, ValueError, TimeoutError, RuntimeError) as exc:
         print(f"swarm {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

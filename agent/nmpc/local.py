@@ -44,9 +44,10 @@ class LocalNmpcController:
             if np.isfinite(predicted).all():
                 ext_pos[:, j] = predicted[1:]
                 active[j] = 1.0
+        flockmates = active * np.array([float(n.cooperative) for n in neighbours] + [0.0] * (k - len(neighbours)))
         sep_w = np.zeros(1 + k)
-        if active.any():
-            sep_w[1:] = self.w_sep * active / active.sum()
+        if flockmates.any():
+            sep_w[1:] = self.w_sep * flockmates / flockmates.sum()
         ext_pos[:, active == 0] = obs.pos + 1e3  # far away: inactive slots stay harmless
         slots = obstacle_slots(obs.pos, obs.obstacles, self.sensing_radius, self.shape.obstacle_slots)
         return self.core.problem.layout.pack(

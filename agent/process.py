@@ -1,0 +1,176 @@
+"""``swarm agent --drone cf3``: one drone's brain, knowing only what arrives on the bus.
+
+Subscribes to every drone's state and plan; on each clock tick (lockstep) or each new own state
+(real time) it picks its K nearest neighbours, uses their latest plans when fresh (their state
+at constant velocity otherwise), runs its controller, and publishes setpoint, plan, telemetry.
+In lockstep, tick k uses the neighbours' plans of tick k-1 and waits for them up to a deadline.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from agent.controller import Controller, Neighbour, Observation, Plan
+from swarm_common.bus import BadMessages, BusConfig, open_session, subscribe
+from swarm_common.geometry import nearest_neighbours
+from swarm_common.wire import Clock, Command, Keys, PlanMsg, Sequencer, Setpoint, State, Telemetry, encode
+
+log = logging.getLogger("swarm.agent")
+
+
+class AgentProcess:
+    def __init__(self, drone: str, drones: list[str], controller: Controller, obstacles: np.ndarray,
+                 neighbours: int, plan_timeout: float, bus: BusConfig, swarm_id: str,
+                 lockstep: bool = True, plan_wait: float = 1.0) -> None:
+        if drone not in drones:
+            raise ValueError(f"unknown drone {drone!r}; this swarm has {', '.join(drones)}")
+        self.drone, self.drones = drone, list(drones)
+        self.controller = controller
+        self.obstacles = obstacles
+        self.k = neighbours
+        self.plan_timeout = plan_timeout
+        self.lockstep = lockstep
+        self.plan_wait = plan_wait
+        self.keys = Keys(swarm_id)
+        self.cond = threading.Condition()
+        self.states: dict[str, State] = {}
+        self.plans: dict[str, dict[int, PlanMsg]] = {}  # drone -> tick -> plan (last few ticks)
+        self.alive: set[str] = set()
+        self.ticks: queue.Queue[int | None] = queue.Queue()
+        self.stopped = False
+        self.bad = BadMessages(f"agent {drone}")
+        self.seq = Sequencer()
+        self.stale_count = 0
+        known = set(self.drones)
+        self.session = open_session(bus)
+        self._subs = [
+            subscribe(self.session, self.keys.state(), State, self._on_state, self.bad, known),
+            subscribe(self.session, self.keys.plan(), PlanMsg, self._on_plan, self.bad, known),
+            subscribe(self.session, self.keys.clock(), Clock, self._on_clock, self.bad),
+            subscribe(self.session, self.keys.cmd("**"), Command, self._on_cmd, self.bad),
+            self.session.liveliness().declare_subscriber(self.keys.alive("controller"), self._on_alive, history=True),
+        ]
+        self.pub_setpoint = self.session.declare_publisher(self.keys.setpoint(drone))
+        self.pub_plan = self.session.declare_publisher(self.keys.plan(drone))
+        self.pub_telemetry = self.session.declare_publisher(self.keys.telemetry(drone))
+        self.token = self.session.liveliness().declare_token(self.keys.alive("controller", drone))
+
+    # --- bus callbacks ------------------------------------------------------------------
+    def _on_state(self, msg: State, key: str) -> None:
+        with self.cond:
+            self.states[msg.drone] = msg
+            self.cond.notify_all()
+        if not self.lockstep and msg.drone == self.drone:
+            self.ticks.put(msg.tick)
+
+    def _on_plan(self, msg: PlanMsg, key: str) -> None:
+        with self.cond:
+            history = self.plans.setdefault(msg.drone, {})
+            history[msg.tick] = msg
+            for old in [t for t in history if t < msg.tick - 3]:
+                del history[old]
+            self.cond.notify_all()
+
+    def _plan_for(self, drone: str, tick: int) -> PlanMsg | None:
+        """Lockstep: the neighbour's plan of tick-1 exactly; real time: its newest plan."""
+        history = self.plans.get(drone, {})
+        usable = [t for t in history if not self.lockstep or t <= tick - 1]
+        return history[max(usable)] if usable else None
+
+    def _on_clock(self, msg: Clock, key: str) -> None:
+        if msg.done:
+            self.stop()
+        elif self.lockstep:
+            self.ticks.put(msg.tick)
+
+    def _on_cmd(self, msg: Command, key: str) -> None:
+        if msg.target in ("all", self.drone) and msg.command in ("stop", "emergency"):
+            self.stop()
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        drone = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self.cond:
+            (self.alive.add if sample.kind == zenoh.SampleKind.PUT else self.alive.discard)(drone)
+            self.cond.notify_all()
+
+    def stop(self) -> None:
+        self.stopped = True
+        self.ticks.put(None)
+
+    # --- one control step ---------------------------------------------------------------
+    def _chosen_neighbours(self, own: State) -> list[str]:
+        others = [d for d in self.drones if d != self.drone and d in self.states]
+        if not others:
+            return []
+        pos = np.array([own.pos] + [self.states[d].pos for d in others])
+        dist = np.linalg.norm(pos[1:] - pos[0], axis=1)
+        return [others[j] for j in np.argsort(dist)[: self.k]]
+
+    def observation(self, tick: int) -> Observation | None:
+        """Wait for own state of ``tick`` and (lockstep) neighbours' plans of tick-1, then build."""
+        end = time.perf_counter() + self.plan_wait
+        with self.cond:
+            if not self.cond.wait_for(lambda: self.stopped or (self.drone in self.states
+                                      and self.states[self.drone].tick >= tick), self.plan_wait):
+                return None
+            if self.stopped:
+                return None
+            own = self.states[self.drone]
+            chosen = self._chosen_neighbours(own)
+            if self.lockstep and tick > 0:
+                def plans_in() -> bool:
+                    return all(d not in self.alive or tick - 1 in self.plans.get(d, {}) for d in chosen)
+                self.cond.wait_for(lambda: self.stopped or plans_in(), max(0.0, end - time.perf_counter()))
+            neighbours = []
+            stale = 0
+            for d in chosen:
+                st, pm = self.states[d], self._plan_for(d, tick)
+                plan = None
+                if pm is not None and d in self.alive and own.t - pm.t0 <= self.plan_timeout:
+                    plan = Plan(pm.t0, pm.dt, pm.states)
+                elif tick > 0:
+                    stale += 1
+                cooperative = d in self.alive and (plan is not None or tick == 0)
+                neighbours.append(Neighbour(d, st.t, st.pos, st.vel, plan, cooperative))
+        self.stale_count += stale
+        return Observation(own.t, own.pos, own.vel, neighbours, self.obstacles)
+
+    def step(self, tick: int) -> bool:
+        obs = self.observation(tick)
+        if obs is None:
+            return False
+        cmd = self.controller.compute(obs)
+        self.pub_setpoint.put(encode(self.seq.stamp(Setpoint(drone=self.drone, tick=tick, t=obs.t, acc=cmd.acc))))
+        if cmd.plan is not None:
+            self.pub_plan.put(encode(self.seq.stamp(PlanMsg(drone=self.drone, tick=tick, t0=cmd.plan.t0,
+                                                             dt=cmd.plan.dt, states=cmd.plan.states))))
+        s = cmd.stats
+        self.pub_telemetry.put(encode(self.seq.stamp(Telemetry(
+            drone=self.drone, tick=tick, solve_time=s.solve_time, iterations=s.iterations, status=s.status,
+            violation=s.violation, bad_messages=self.bad.total, stale_neighbours=self.stale_count))))
+        return True
+
+    def run(self) -> int:
+        while not self.stopped:
+            tick = self.ticks.get()
+            if tick is None:
+                break
+            while not self.ticks.empty():  # behind: skip to the newest tick
+                newer = self.ticks.get()
+                if newer is None:
+                    self.stopped = True
+                    break
+                tick = newer
+            if not self.stopped:
+                self.step(tick)
+        return 0
+
+    def close(self) -> None:
+        self.token.undeclare()
+        self.session.close()

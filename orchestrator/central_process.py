@@ -1,0 +1,80 @@
+"""``swarm central``: the paper's centralized NMPC as one process on the same wire contract.
+
+It consumes every drone's state and publishes every drone's setpoint, plan and telemetry,
+declaring a controller token per drone, so it drops in for the per-drone agents.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+
+import numpy as np
+
+from orchestrator.central import CentralizedSolver
+from swarm_common.bus import BadMessages, BusConfig, open_session, subscribe
+from swarm_common.wire import Clock, Command, Keys, PlanMsg, Sequencer, Setpoint, State, Telemetry, encode
+from swarm_common.world import World
+
+
+class CentralProcess:
+    def __init__(self, world: World, drones: list[str], bus: BusConfig, swarm_id: str, wait: float = 2.0) -> None:
+        self.drones = drones
+        self.solver = CentralizedSolver(world.scenario, world.obstacles)
+        self.keys = Keys(swarm_id)
+        self.wait = wait
+        self.cond = threading.Condition()
+        self.states: dict[str, State] = {}
+        self.ticks: queue.Queue[int | None] = queue.Queue()
+        self.bad = BadMessages("central")
+        self.seq = Sequencer()
+        self.session = open_session(bus)
+        self._subs = [
+            subscribe(self.session, self.keys.state(), State, self._on_state, self.bad, set(drones)),
+            subscribe(self.session, self.keys.clock(), Clock, self._on_clock, self.bad),
+            subscribe(self.session, self.keys.cmd("**"), Command, self._on_cmd, self.bad),
+        ]
+        self.tokens = [self.session.liveliness().declare_token(self.keys.alive("controller", d)) for d in drones]
+
+    def _on_state(self, msg: State, key: str) -> None:
+        with self.cond:
+            self.states[msg.drone] = msg
+            self.cond.notify_all()
+
+    def _on_clock(self, msg: Clock, key: str) -> None:
+        self.ticks.put(None if msg.done else msg.tick)
+
+    def _on_cmd(self, msg: Command, key: str) -> None:
+        if msg.command in ("stop", "emergency"):
+            self.ticks.put(None)
+
+    def step(self, tick: int) -> None:
+        with self.cond:
+            ready = self.cond.wait_for(lambda: all(d in self.states and self.states[d].tick >= tick
+                                                   for d in self.drones), self.wait)
+            if not ready:
+                return
+            snapshot = [self.states[d] for d in self.drones]
+        t = snapshot[0].t
+        pos = np.array([s.pos for s in snapshot])
+        vel = np.array([s.vel for s in snapshot])
+        for drone, cmd in zip(self.drones, self.solver.solve(t, pos, vel)):
+            self.session.put(self.keys.setpoint(drone), encode(self.seq.stamp(
+                Setpoint(drone=drone, tick=tick, t=t, acc=cmd.acc))))
+            if cmd.plan is not None:
+                self.session.put(self.keys.plan(drone), encode(self.seq.stamp(
+                    PlanMsg(drone=drone, tick=tick, t0=cmd.plan.t0, dt=cmd.plan.dt, states=cmd.plan.states))))
+            s = cmd.stats
+            self.session.put(self.keys.telemetry(drone), encode(self.seq.stamp(Telemetry(
+                drone=drone, tick=tick, solve_time=s.solve_time, iterations=s.iterations, status=s.status,
+                violation=s.violation, bad_messages=self.bad.total))))
+
+    def run(self) -> int:
+        while (tick := self.ticks.get()) is not None:
+            self.step(tick)
+        return 0
+
+    def close(self) -> None:
+        for token in self.tokens:
+            token.undeclare()
+        self.session.close()

@@ -1,0 +1,206 @@
+"""``swarm run``: spawn the simulator bridge and the agents (or the central solver) as processes,
+record the bus, stop everything cleanly, write the run record and print the metrics.
+
+The orchestrator's own session is the loopback hub every child connects to. Children are
+separate programs (``python -m orchestrator.cli ...``), each opening its own Zenoh session.
+Faults can be injected for tests and demos: ``kill:cf2@3.0`` (SIGKILL at t = 3 s) and
+``freeze:cf2@3.0`` (SIGSTOP: the process lives on but stops answering).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+from orchestrator.inprocess import timing_stats
+from orchestrator.recorder import Recorder
+from simulator.flight import drone_ids
+from swarm_common.bus import BusConfig, open_session
+from swarm_common.metrics import Summary
+from swarm_common.runrecord import new_run_dir, write_run
+from swarm_common.scenario import Scenario
+from swarm_common.wire import Command, Keys, Sequencer, encode
+from swarm_common.world import make_world
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+@dataclass(frozen=True)
+class Fault:
+    action: str  # "kill" or "freeze"
+    drone: str
+    at: float
+
+    @classmethod
+    def parse(cls, text: str) -> "Fault":
+        try:
+            action, rest = text.split(":", 1)
+            drone, at = rest.split("@", 1)
+            fault = cls(action, drone, float(at))
+        except ValueError:
+            raise ValueError(f"fault {text!r}: expected ACTION:DRONE@SECONDS, e.g. kill:cf2@3.0") from None
+        if fault.action not in ("kill", "freeze"):
+            raise ValueError(f"fault {text!r}: action must be kill or freeze")
+        return fault
+
+
+@dataclass
+class DistributedOutcome:
+    run_dir: Path
+    summary: Summary
+    events: list[dict] = field(default_factory=list)
+    wall_time: float = 0.0
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def _child_env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+def run_distributed(
+    scenario: Scenario,
+    mode: str = "decentralized",
+    controller: str = "nmpc",
+    seed: int | None = None,
+    lockstep: bool = True,
+    runs_root: Path | str = "runs",
+    faults: list[Fault] | None = None,
+    bus: BusConfig | None = None,
+    progress: bool = True,
+    start_timeout: float = 180.0,
+    swarm_id: str | None = None,
+) -> DistributedOutcome:
+    """Fly one run with one process per drone (or the central solver) over Zenoh."""
+    if mode == "centralized" and controller != "nmpc":
+        raise ValueError("the centralized mode runs the NMPC: use --controller nmpc")
+    world = make_world(scenario, seed)
+    resolved = world.resolved_scenario()
+    drones = drone_ids(scenario.swarm.n_agents)
+    run_dir = new_run_dir(runs_root, scenario.name, controller, mode, world.seed)
+    (run_dir / "scenario.toml").write_text(resolved.to_toml())
+    logs = run_dir / "logs"
+    logs.mkdir()
+    swarm_id = swarm_id or uuid.uuid4().hex[:8]
+    bus = bus or BusConfig(hub_port=free_port())
+    hub = BusConfig(hub_port=bus.hub_port, is_hub=not (bus.config_file or bus.connect),
+                    config_file=bus.config_file, connect=bus.connect)
+    keys = Keys(swarm_id)
+    session = open_session(hub)
+    recorder = Recorder(session, keys, drones)
+    alive: set[str] = set()
+
+    def on_alive(sample: zenoh.Sample) -> None:
+        name = "/".join(str(sample.key_expr).split("/")[-2:])
+        (alive.add if sample.kind == zenoh.SampleKind.PUT else alive.discard)(name)
+
+    alive_sub = session.liveliness().declare_subscriber(keys.alive(), on_alive, history=True)
+    common = ["--scenario", str(run_dir / "scenario.toml"), "--swarm-id", swarm_id, *bus.args()]
+    clock = ["--lockstep"] if lockstep else ["--realtime"]
+    commands: dict[str, list[str]] = {"sim": ["sim-bridge", *common, *clock]}
+    if mode == "centralized":
+        commands["central"] = ["central", *common]
+    else:
+        for d in drones:
+            commands[d] = ["agent", "--drone", d, "--controller", controller, *common, *clock]
+    procs: dict[str, subprocess.Popen] = {}
+    seq = Sequencer()
+    started = time.perf_counter()
+    try:
+        for name, args in commands.items():
+            with open(logs / f"{name}.log", "w") as log_file:
+                procs[name] = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", *args], env=_child_env(),
+                                               stdout=log_file, stderr=subprocess.STDOUT, cwd=str(REPO))
+        wanted = {"sim/bridge"} | {f"controller/{d}" for d in drones}
+        deadline = time.perf_counter() + start_timeout
+        while not wanted <= alive:
+            _check_children(procs, logs)
+            if time.perf_counter() > deadline:
+                raise TimeoutError(f"processes not up after {start_timeout:.0f} s: missing "
+                                   f"{', '.join(sorted(wanted - alive))}; logs in {logs}")
+            time.sleep(0.05)
+        if progress:
+            print(f"{len(procs)} processes up in {time.perf_counter() - started:.1f} s; flying", file=sys.stderr)
+        session.put(keys.cmd("all"), encode(seq.stamp(Command(target="all", command="start"))))
+        pending = sorted(faults or [], key=lambda f: f.at)
+        dt = scenario.mission.dt
+        last_print = 0.0
+        while not recorder.done.wait(0.05):
+            t = recorder.last_tick * dt
+            while pending and t >= pending[0].at:
+                _inject(pending.pop(0), procs, recorder, t)
+            if procs["sim"].poll() is not None and not recorder.done.is_set():
+                raise RuntimeError(f"simulator exited early (code {procs['sim'].returncode}); see {logs}/sim.log")
+            if progress and time.perf_counter() - last_print > 1.0:
+                last_print = time.perf_counter()
+                print(f"\r  t = {t:5.1f} s  messages {recorder.messages}", end="", file=sys.stderr, flush=True)
+        if progress:
+            print(file=sys.stderr)
+    finally:
+        session.put(keys.cmd("all"), encode(seq.stamp(Command(target="all", command="stop"))))
+        _stop_all(procs)
+        alive_sub.undeclare()
+    wall = time.perf_counter() - started
+    trajectory = recorder.trajectory(scenario.mission.dt)
+    session.close()
+    info = {
+        "controller": controller, "mode": mode, "runtime": "distributed",
+        "clock": "lockstep" if lockstep else "realtime", "seed": world.seed, "scenario": scenario.name,
+        "swarm_id": swarm_id, "wall_time_s": wall, "messages_recorded": recorder.messages,
+        "messages_per_second": recorder.messages / max(wall, 1e-9),
+        "solve_time_s": timing_stats(trajectory.extra["solve_time"]),
+        "bad_messages": dict(recorder.bad.counts), "events": recorder.events,
+        "faults": [f.__dict__ for f in faults or []],
+        "exit_codes": {name: p.returncode for name, p in procs.items()},
+    }
+    summary = write_run(run_dir, resolved, world.obstacles, trajectory, info)
+    return DistributedOutcome(run_dir, summary, recorder.events, wall)
+
+
+def _check_children(procs: dict[str, subprocess.Popen], logs: Path) -> None:
+    for name, proc in procs.items():
+        if proc.poll() is not None:
+            tail = (logs / f"{name}.log").read_text()[-2000:]
+            raise RuntimeError(f"{name} exited during start-up (code {proc.returncode}):\n{tail}")
+
+
+def _inject(fault: Fault, procs: dict[str, subprocess.Popen], recorder: Recorder, t: float) -> None:
+    proc = procs.get(fault.drone)
+    if proc is None:
+        raise ValueError(f"fault {fault}: no process for {fault.drone!r}")
+    proc.send_signal(signal.SIGKILL if fault.action == "kill" else signal.SIGSTOP)
+    recorder.events.append({"t": t, "source": "orchestrator", "what": f"fault-{fault.action}", "drone": fault.drone})
+
+
+def _stop_all(procs: dict[str, subprocess.Popen], grace: float = 5.0) -> None:
+    """Every child ends: stop command first, then SIGTERM, then SIGKILL (frozen ones too)."""
+    for proc in procs.values():
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGCONT)
+    end = time.perf_counter() + grace
+    for proc in procs.values():
+        try:
+            proc.wait(max(0.1, end - time.perf_counter()))
+        except subprocess.TimeoutExpired:
+            proc.terminate()
+    for proc in procs.values():
+        try:
+            proc.wait(2.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()

@@ -1,0 +1,75 @@
+"""Records what crosses the bus into the run record (states, setpoints, telemetry, events)."""
+
+from __future__ import annotations
+
+import threading
+from collections import defaultdict
+
+import numpy as np
+import zenoh
+
+from swarm_common.bus import BadMessages, subscribe
+from swarm_common.runrecord import Trajectory
+from swarm_common.wire import Clock, Event, Keys, Setpoint, State, Telemetry
+
+
+class Recorder:
+    def __init__(self, session: zenoh.Session, keys: Keys, drones: list[str]) -> None:
+        self.drones = drones
+        self.index = {d: i for i, d in enumerate(drones)}
+        self.lock = threading.Lock()
+        self.done = threading.Event()
+        self.states: dict[int, dict[str, State]] = defaultdict(dict)
+        self.setpoints: dict[int, dict[str, Setpoint]] = defaultdict(dict)
+        self.telemetry: dict[int, dict[str, Telemetry]] = defaultdict(dict)
+        self.events: list[dict] = []
+        self.messages = 0
+        self.last_tick = -1
+        self.bad = BadMessages("recorder")
+        known = set(drones)
+        self._subs = [
+            subscribe(session, keys.state(), State, self._store(self.states), self.bad, known),
+            subscribe(session, keys.setpoint(), Setpoint, self._store(self.setpoints), self.bad, known),
+            subscribe(session, keys.telemetry(), Telemetry, self._store(self.telemetry), self.bad, known),
+            subscribe(session, keys.clock(), Clock, self._on_clock, self.bad),
+            subscribe(session, keys.event(), Event, self._on_event, self.bad),
+        ]
+
+    def _store(self, table):
+        def handler(msg, key):
+            with self.lock:
+                table[msg.tick][msg.drone] = msg
+                self.messages += 1
+        return handler
+
+    def _on_clock(self, msg: Clock, key: str) -> None:
+        with self.lock:
+            self.last_tick = max(self.last_tick, msg.tick)
+        if msg.done:
+            self.done.set()
+
+    def _on_event(self, msg: Event, key: str) -> None:
+        with self.lock:
+            self.events.append({"t": msg.t, "source": msg.source, "what": msg.what, "drone": msg.drone})
+
+    def trajectory(self, dt: float) -> Trajectory:
+        """Arrays over the ticks at which every drone's state was received."""
+        with self.lock:
+            ticks = sorted(k for k, row in self.states.items() if len(row) == len(self.drones))
+            n, steps = len(self.drones), len(ticks)
+            pos, vel, acc = np.zeros((steps, n, 3)), np.zeros((steps, n, 3)), np.zeros((steps, n, 3))
+            solve, status = np.zeros((steps, n)), np.full((steps, n), -1, dtype=np.int8)
+            violation, iterations = np.zeros((steps, n)), np.zeros((steps, n), dtype=np.int32)
+            for row, k in enumerate(ticks):
+                for d, i in self.index.items():
+                    st = self.states[k][d]
+                    pos[row, i], vel[row, i] = st.pos, st.vel
+                    if d in self.setpoints.get(k, {}):
+                        acc[row, i] = self.setpoints[k][d].acc
+                    tm = self.telemetry.get(k, {}).get(d)
+                    if tm is not None:
+                        solve[row, i], status[row, i] = tm.solve_time, tm.status
+                        violation[row, i], iterations[row, i] = tm.violation, tm.iterations
+        return Trajectory(t=np.array(ticks) * dt, pos=pos, vel=vel, acc_cmd=acc,
+                          extra={"solve_time": solve, "status": status, "violation": violation,
+                                 "iterations": iterations})

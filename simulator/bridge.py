@@ -1,0 +1,162 @@
+"""``swarm sim-bridge``: the simulated drones on the bus.
+
+Owns the physics of every drone, publishes their states, applies the setpoints it receives.
+Lockstep clock: publish tick k (states, then the clock), wait for the setpoint of tick k from
+every live controller, or a deadline, then step; reproducible whatever the scheduling.
+Real-time clock: step every dt of wall time with the latest fresh setpoint of each drone.
+A drone without a live controller or a fresh setpoint brakes and hovers.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from simulator.flight import drone_ids
+from simulator.physics import SwarmPhysics
+from swarm_common.bus import BadMessages, BusConfig, open_session, subscribe
+from swarm_common.dynamics import braking_acceleration
+from swarm_common.wire import Clock, Command, Event, Keys, Sequencer, Setpoint, State, encode
+from swarm_common.world import World
+
+log = logging.getLogger("swarm.sim")
+
+
+class SimBridge:
+    def __init__(self, world: World, bus: BusConfig, swarm_id: str, lockstep: bool = True,
+                 deadline: float = 2.0, stale_misses: int = 3, autostart: bool = False) -> None:
+        self.world = world
+        self.scenario = world.scenario
+        self.ids = drone_ids(self.scenario.swarm.n_agents)
+        self.index = {d: i for i, d in enumerate(self.ids)}
+        self.keys = Keys(swarm_id)
+        self.lockstep = lockstep
+        self.deadline = deadline
+        self.stale_misses = stale_misses
+        self.physics = SwarmPhysics(self.scenario, world.start, seed=world.seed)
+        self.dt = self.scenario.mission.dt
+        self.cond = threading.Condition()
+        self.setpoints: dict[str, Setpoint] = {}
+        self.controllers: set[str] = set()
+        self.misses = {d: 0 for d in self.ids}
+        self.started = autostart
+        self.stopped = False
+        self.finished = False
+        self.bad = BadMessages("sim-bridge")
+        self.seq = Sequencer()
+        self.session = open_session(bus)
+        self._subs = [
+            subscribe(self.session, self.keys.setpoint(), Setpoint, self._on_setpoint, self.bad, set(self.ids)),
+            subscribe(self.session, self.keys.cmd("**"), Command, self._on_cmd, self.bad),
+            self.session.liveliness().declare_subscriber(self.keys.alive("controller"), self._on_alive, history=True),
+        ]
+        self.token = self.session.liveliness().declare_token(self.keys.alive("sim", "bridge"))
+        self.state_pubs = {d: self.session.declare_publisher(self.keys.state(d)) for d in self.ids}
+        self.clock_pub = self.session.declare_publisher(self.keys.clock())
+
+    # --- bus callbacks ------------------------------------------------------------------
+    def _on_setpoint(self, msg: Setpoint, key: str) -> None:
+        with self.cond:
+            self.setpoints[msg.drone] = msg
+            self.cond.notify_all()
+
+    def _on_cmd(self, msg: Command, key: str) -> None:
+        with self.cond:
+            if msg.command == "start":
+                self.started = True
+            elif msg.command in ("stop", "emergency", "land"):
+                self.stopped = True
+            self.cond.notify_all()
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        drone = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self.cond:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.controllers.add(drone)
+            else:
+                self.controllers.discard(drone)
+                if not self.finished:
+                    self._event("controller-lost", drone)
+            self.cond.notify_all()
+
+    def _event(self, what: str, drone: str = "") -> None:
+        t = self.physics_time
+        log.info("t=%.1f %s %s", t, what, drone)
+        self.session.put(self.keys.event(), encode(self.seq.stamp(Event(source="sim", what=what, drone=drone, t=t))))
+
+    # --- stepping -----------------------------------------------------------------------
+    physics_time = 0.0
+
+    def publish(self, tick: int, done: bool = False) -> None:
+        t = tick * self.dt
+        for d, i in self.index.items():
+            msg = State(drone=d, tick=tick, t=t, pos=self.physics.pos[i].copy(), vel=self.physics.vel[i].copy())
+            self.state_pubs[d].put(encode(self.seq.stamp(msg)))
+        self.clock_pub.put(encode(self.seq.stamp(Clock(tick=tick, t=t, done=done))))
+
+    def _waiting_for(self, tick: int) -> list[str]:
+        return [d for d in self.ids if d in self.controllers and self.misses[d] < self.stale_misses
+                and (d not in self.setpoints or self.setpoints[d].tick < tick)]
+
+    def commands(self, tick: int) -> np.ndarray:
+        """Accelerations for tick k: the drone's setpoint, or braking without a fresh one."""
+        brake = braking_acceleration(self.physics.vel, self.scenario.limits.a_max, self.dt)
+        acc = brake.copy()
+        now = time.time()
+        for d, i in self.index.items():
+            sp = self.setpoints.get(d)
+            fresh = sp is not None and (sp.tick == tick if self.lockstep else now - sp.stamp < 3 * self.dt)
+            if fresh and d in self.controllers:
+                acc[i] = sp.acc
+                if self.misses[d] >= self.stale_misses:
+                    self._event("controller-recovered", d)
+                self.misses[d] = 0
+            elif d in self.controllers:
+                self.misses[d] += 1
+                if self.misses[d] == self.stale_misses:
+                    self._event("controller-stale", d)
+        return acc
+
+    def wait_start(self, timeout: float) -> bool:
+        with self.cond:
+            return self.cond.wait_for(lambda: self.started or self.stopped, timeout)
+
+    def run(self, start_timeout: float = 300.0) -> int:
+        """Fly until every drone crossed the arrival plane, the cap, or a stop command."""
+        if not self.wait_start(start_timeout) or self.stopped:
+            log.warning("no start command; exiting")
+            return 1
+        u_ref = np.asarray(self.scenario.mission.direction)
+        crossed = np.zeros(len(self.ids), dtype=bool)
+        max_ticks = int(round(self.scenario.mission.duration / self.dt))
+        next_wall = time.perf_counter()
+        tick = 0
+        for tick in range(max_ticks + 1):
+            self.physics_time = tick * self.dt
+            crossed |= self.physics.pos @ u_ref >= self.scenario.arrival
+            if crossed.all() or tick == max_ticks or self.stopped:
+                break
+            self.publish(tick)
+            with self.cond:
+                if self.lockstep:
+                    end = time.perf_counter() + self.deadline
+                    while self._waiting_for(tick) and not self.stopped:
+                        if not self.cond.wait(max(0.0, end - time.perf_counter())):
+                            break
+                acc = self.commands(tick)
+            if not self.lockstep:
+                next_wall += self.dt
+                time.sleep(max(0.0, next_wall - time.perf_counter()))
+            self.physics.step(acc)
+        self.finished = True
+        self.publish(tick, done=True)
+        time.sleep(0.2)  # let the last samples leave before the session closes
+        return 0
+
+    def close(self) -> None:
+        self.token.undeclare()
+        self.session.close()

@@ -1,0 +1,242 @@
+"""The wire contract: every key expression and message schema on the bus (docs/wire.md).
+
+Payloads are msgpack maps with a schema version ``v``, the message ``kind``, a per-sender
+sequence number ``seq`` and the sender's wall-clock ``stamp``. ``decode`` turns bytes into a
+typed, validated record or raises ``WireError``; receivers count and log those, never crash.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, fields
+from typing import Any, ClassVar, Iterable
+
+import msgpack
+import numpy as np
+
+SCHEMA_VERSION = 1
+COMMANDS = ("takeoff", "start", "land", "stop", "emergency")
+
+
+class WireError(ValueError):
+    """A message that does not follow the contract (bad bytes, wrong version, bad values)."""
+
+
+class Keys:
+    """Key expressions of one swarm. ``<drone>`` is a drone id such as ``cf3``."""
+
+    def __init__(self, swarm_id: str) -> None:
+        if not swarm_id or any(c in swarm_id for c in "/*$#?"):
+            raise ValueError(f"invalid swarm id {swarm_id!r}")
+        self.root = f"swarm/{swarm_id}"
+
+    def state(self, drone: str = "*") -> str:  # simulator / mocap bridge -> all
+        return f"{self.root}/state/{drone}"
+
+    def plan(self, drone: str = "*") -> str:  # agent -> neighbours, recorder
+        return f"{self.root}/plan/{drone}"
+
+    def setpoint(self, drone: str = "*") -> str:  # agent / central -> simulator or radio bridge
+        return f"{self.root}/setpoint/{drone}"
+
+    def telemetry(self, drone: str = "*") -> str:  # agent / central -> recorder
+        return f"{self.root}/telemetry/{drone}"
+
+    def cmd(self, target: str = "*") -> str:  # orchestrator / CLI -> drone id or "all"
+        return f"{self.root}/cmd/{target}"
+
+    def clock(self) -> str:  # simulator -> all (lockstep ticks, end of run)
+        return f"{self.root}/clock"
+
+    def event(self) -> str:  # any process -> recorder (faults, phase changes)
+        return f"{self.root}/event"
+
+    def alive(self, role: str = "*", name: str = "*") -> str:  # liveliness tokens
+        return f"{self.root}/alive/{role}/{name}"
+
+    def all(self) -> str:
+        return f"{self.root}/**"
+
+
+def _vec(value: Any, n: int, name: str) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != (n,):
+        raise WireError(f"{name}: expected {n} numbers, got shape {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise WireError(f"{name}: not finite")
+    return arr
+
+
+def _finite(value: Any, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise WireError(f"{name}: expected a finite number, got {value!r}")
+    return float(value)
+
+
+@dataclass
+class Message:
+    kind: ClassVar[str] = ""
+    seq: int = 0
+    stamp: float = 0.0
+
+    def body(self) -> dict[str, Any]:
+        out = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            out[f.name] = value.tolist() if isinstance(value, np.ndarray) else value
+        return out
+
+    def check(self) -> None:
+        """Validate values after decoding; raise WireError."""
+
+
+@dataclass
+class State(Message):
+    kind: ClassVar[str] = "state"
+    drone: str = ""
+    tick: int = 0
+    t: float = 0.0
+    pos: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def check(self) -> None:
+        self.t = _finite(self.t, "t")
+        self.pos, self.vel = _vec(self.pos, 3, "pos"), _vec(self.vel, 3, "vel")
+
+
+@dataclass
+class PlanMsg(Message):
+    kind: ClassVar[str] = "plan"
+    drone: str = ""
+    tick: int = 0
+    t0: float = 0.0
+    dt: float = 0.1
+    states: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))
+
+    def body(self) -> dict[str, Any]:
+        out = super().body()
+        out["states"] = np.asarray(self.states, dtype=float).ravel().tolist()
+        return out
+
+    def check(self) -> None:
+        self.t0, self.dt = _finite(self.t0, "t0"), _finite(self.dt, "dt")
+        arr = np.asarray(self.states, dtype=float)
+        if arr.ndim != 1 or arr.size == 0 or arr.size % 6 or arr.size > 6 * 1001:
+            raise WireError(f"states: expected a flat list of 6 x (P+1) numbers, got {arr.size}")
+        if not np.isfinite(arr).all() or self.dt <= 0:
+            raise WireError("states/dt: not finite or dt <= 0")
+        self.states = arr.reshape(-1, 6)
+
+
+@dataclass
+class Setpoint(Message):
+    kind: ClassVar[str] = "setpoint"
+    drone: str = ""
+    tick: int = 0
+    t: float = 0.0
+    acc: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def check(self) -> None:
+        self.t = _finite(self.t, "t")
+        self.acc = _vec(self.acc, 3, "acc")
+
+
+@dataclass
+class Telemetry(Message):
+    kind: ClassVar[str] = "telemetry"
+    drone: str = ""
+    tick: int = 0
+    solve_time: float = 0.0
+    iterations: int = 0
+    status: int = 0
+    violation: float = 0.0
+    bad_messages: int = 0
+    stale_neighbours: int = 0
+
+    def check(self) -> None:
+        self.solve_time = _finite(self.solve_time, "solve_time")
+        self.violation = _finite(self.violation, "violation")
+
+
+@dataclass
+class Clock(Message):
+    kind: ClassVar[str] = "clock"
+    tick: int = 0
+    t: float = 0.0
+    done: bool = False
+
+    def check(self) -> None:
+        self.t = _finite(self.t, "t")
+
+
+@dataclass
+class Command(Message):
+    kind: ClassVar[str] = "cmd"
+    target: str = "all"
+    command: str = "stop"
+
+    def check(self) -> None:
+        if self.command not in COMMANDS:
+            raise WireError(f"command {self.command!r}: must be one of {', '.join(COMMANDS)}")
+
+
+@dataclass
+class Event(Message):
+    kind: ClassVar[str] = "event"
+    source: str = ""
+    what: str = ""
+    drone: str = ""
+    t: float = 0.0
+
+
+MESSAGES: dict[str, type[Message]] = {
+    cls.kind: cls for cls in (State, PlanMsg, Setpoint, Telemetry, Clock, Command, Event)
+}
+_TYPES = {int: (int,), float: (int, float), str: (str,), bool: (bool,)}
+
+
+def encode(msg: Message) -> bytes:
+    return msgpack.packb({"v": SCHEMA_VERSION, "kind": msg.kind, **msg.body()}, use_bin_type=True)
+
+
+def decode(payload: bytes, expect: type[Message] | None = None, drones: Iterable[str] | None = None) -> Message:
+    """Bytes -> validated message; ``expect`` pins the kind, ``drones`` the known drone ids."""
+    try:
+        data = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several unrelated types for garbage
+        raise WireError(f"not msgpack: {type(exc).__name__}") from None
+    if not isinstance(data, dict):
+        raise WireError("payload is not a map")
+    if data.get("v") != SCHEMA_VERSION:
+        raise WireError(f"schema version {data.get('v')!r}, expected {SCHEMA_VERSION}")
+    cls = MESSAGES.get(data.get("kind"))
+    if cls is None or (expect is not None and cls is not expect):
+        raise WireError(f"unexpected message kind {data.get('kind')!r}")
+    kwargs = {}
+    for f in fields(cls):
+        if f.name not in data:
+            raise WireError(f"{cls.kind}: missing field {f.name!r}")
+        value = data[f.name]
+        allowed = _TYPES.get(f.type)
+        if allowed and (not isinstance(value, allowed) or (bool not in allowed and isinstance(value, bool))):
+            raise WireError(f"{cls.kind}.{f.name}: wrong type {type(value).__name__}")
+        kwargs[f.name] = value
+    msg = cls(**kwargs)
+    msg.check()
+    drone = getattr(msg, "drone", None)
+    if drones is not None and drone and drone not in set(drones):
+        raise WireError(f"unknown drone id {drone!r}")
+    return msg
+
+
+class Sequencer:
+    """Per-sender sequence numbers and stamps for outgoing messages."""
+
+    def __init__(self) -> None:
+        self.seq = 0
+
+    def stamp(self, msg: Message) -> Message:
+        self.seq += 1
+        msg.seq, msg.stamp = self.seq, time.time()
+        return msg

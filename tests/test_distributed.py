@@ -1,0 +1,108 @@
+"""Multi-process runs over real Zenoh sessions on loopback (a fresh hub port per test)."""
+
+import threading
+
+import numpy as np
+import pytest
+
+from orchestrator.distributed import Fault, free_port, run_distributed
+from swarm_common.bus import BusConfig, open_session
+from swarm_common.runrecord import load_run
+from swarm_common.scenario import scenario_from_toml
+from swarm_common.wire import Keys
+
+SHORT = """
+name = "short"
+[region]
+length = 3.0
+width = 4.0
+[swarm]
+n_agents = 3
+[obstacles]
+density = 0.12
+x_min = 0.8
+[start]
+center = [-0.5, 2.0, 1.5]
+[mission]
+duration = 20.0
+"""
+
+
+@pytest.fixture
+def short():
+    return scenario_from_toml(SHORT)
+
+
+def crossed_all(run_dir):
+    rec = load_run(run_dir)
+    return bool((rec.trajectory.pos[:, :, 0].max(axis=0) >= rec.scenario.arrival).all()), rec
+
+
+@pytest.mark.parametrize("mode", ["decentralized", "centralized"])
+def test_lockstep_run_reaches_the_plane_and_is_reproducible(short, tmp_path, mode):
+    first = run_distributed(short, mode, seed=1, runs_root=tmp_path, progress=False)
+    done, rec = crossed_all(first.run_dir)
+    assert done and first.summary.completed
+    assert first.summary.agent_collisions == 0 and first.summary.obstacle_collisions == 0
+    assert rec.info["runtime"] == "distributed" and (rec.trajectory.extra["status"][:-1] >= 0).all()
+    second = run_distributed(short, mode, seed=1, runs_root=tmp_path, progress=False)
+    np.testing.assert_array_equal(load_run(second.run_dir).trajectory.pos, rec.trajectory.pos)
+
+
+def test_killed_agent_hovers_and_the_others_fly_on(short, tmp_path):
+    out = run_distributed(short.with_overrides(mission={"duration": 12.0}), seed=1, runs_root=tmp_path,
+                          faults=[Fault("kill", "cf2", 2.0)], progress=False)
+    rec = load_run(out.run_dir)
+    whats = {(e["what"], e["drone"]) for e in rec.info["events"]}
+    assert ("fault-kill", "cf2") in whats and ("controller-lost", "cf2") in whats
+    t, vel, pos = rec.trajectory.t, rec.trajectory.vel, rec.trajectory.pos
+    late = t > 4.0
+    assert np.linalg.norm(vel[late, 1], axis=1).max() < 0.05  # braked, hovering
+    assert (pos[:, [0, 2], 0].max(axis=0) >= rec.scenario.arrival).all()  # the others made it
+    assert out.summary.agent_collisions == 0 and out.summary.obstacle_collisions == 0
+
+
+def test_frozen_agent_is_judged_stale_by_time(short, tmp_path):
+    out = run_distributed(short.with_overrides(mission={"duration": 12.0}), seed=1, runs_root=tmp_path,
+                          faults=[Fault("freeze", "cf3", 2.0)], progress=False)
+    rec = load_run(out.run_dir)
+    first = {}
+    for e in rec.info["events"]:
+        first.setdefault((e["what"], e["drone"]), e["t"])
+    # Its liveliness lease may expire later; the timestamps catch it well before that.
+    assert first[("controller-stale", "cf3")] < first.get(("controller-lost", "cf3"), np.inf)
+    assert first[("controller-stale", "cf3")] <= 2.0 + 1.0
+    assert (rec.trajectory.pos[:, [0, 1], 0].max(axis=0) >= rec.scenario.arrival).all()
+    assert out.summary.agent_collisions == 0 and out.summary.obstacle_collisions == 0
+
+
+def test_garbage_on_the_bus_is_counted_and_ignored(short, tmp_path):
+    port, swarm_id = free_port(), "garbage"
+    keys = Keys(swarm_id)
+    stop = threading.Event()
+    payloads = [b"\x00\xff garbage", b"\x81\xa1v\x63", b"\x93\x01\x02\x03"]
+
+    def spam():
+        import msgpack
+        nan_state = msgpack.packb({"v": 1, "kind": "state", "seq": 1, "stamp": 0.0, "drone": "cf1", "tick": 0,
+                                   "t": 0.0, "pos": [float("nan")] * 3, "vel": [0.0] * 3})
+        session = open_session(BusConfig(hub_port=port))
+        try:
+            while not stop.wait(0.05):
+                for key in (keys.state("cf1"), keys.setpoint("cf2"), keys.plan("cf3"), keys.telemetry("cf1")):
+                    for payload in payloads + [nan_state]:
+                        session.put(key, payload)
+        finally:
+            session.close()
+
+    thread = threading.Thread(target=spam, daemon=True)
+    thread.start()
+    try:
+        out = run_distributed(short, seed=1, runs_root=tmp_path, progress=False,
+                              bus=BusConfig(hub_port=port), swarm_id=swarm_id)
+    finally:
+        stop.set()
+        thread.join(5)
+    rec = load_run(out.run_dir)
+    assert out.summary.completed and out.summary.agent_collisions == 0
+    assert sum(rec.info["bad_messages"].values()) > 0

@@ -1,0 +1,52 @@
+"""Compiled solvers are cached on disk and reused by other processes without recompiling."""
+
+import subprocess
+import sys
+
+import numpy as np
+
+from agent.nmpc.problem import ProblemShape
+from agent.nmpc.solver import cache_dir, formulation_key
+
+SCRIPT = """
+import sys, numpy as np
+from agent.nmpc.problem import ProblemShape
+from agent.nmpc.solver import make_solver
+shape = ProblemShape(agents=1, external=1, horizon=4, control_horizon=4, obstacle_slots=1, dt=0.1)
+solver = make_solver(shape, "fatrop", 30, compile=True)
+lay = solver.problem.layout
+p = lay.pack(x0=[0, 0, 1, 0.5, 0, 0], ext_pos=np.tile([2.0, 0.0, 1.0], 4), ext_active=[1.0],
+             sep_w=[0, 1.0], obs=[3.0, 0.5, 1.0],
+             scalars=[0.8, 0.5, 1, 0, 0, 5, 5, 0.4, 0.05, 0.2, 0.45, 1000, 100])
+lbx = np.full(solver.problem.n_w, -np.inf); ubx = -lbx
+res = solver.solve(np.zeros(solver.problem.n_w), p, lbx, ubx)
+print(repr(res.w.round(9).tolist()), res.success)
+"""
+
+
+def run(env):
+    return subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env,
+                          timeout=300, check=True)
+
+
+def test_second_process_loads_the_compiled_solver(tmp_path, env_with_repo, monkeypatch):
+    env = {**env_with_repo, "SWARM_CACHE_DIR": str(tmp_path)}
+    first = run(env)
+    assert "compiling fatrop solver" in first.stderr
+    monkeypatch.setenv("SWARM_CACHE_DIR", str(tmp_path))
+    shape = ProblemShape(agents=1, external=1, horizon=4, control_horizon=4, obstacle_slots=1, dt=0.1)
+    cached = cache_dir() / f"fatrop-{formulation_key(shape, 'fatrop', 30, True)}.casadi"
+    assert cached.is_file()
+    stamp = cached.stat().st_mtime_ns
+    second = run(env)
+    assert "compiling" not in second.stderr
+    assert cached.stat().st_mtime_ns == stamp
+    assert second.stdout == first.stdout and second.stdout.strip().endswith("True")
+
+
+def test_formulation_key_changes_with_the_formulation():
+    base = ProblemShape(agents=1, external=3, horizon=20, control_horizon=20, obstacle_slots=8, dt=0.1)
+    other = ProblemShape(agents=1, external=3, horizon=40, control_horizon=40, obstacle_slots=8, dt=0.1)
+    assert formulation_key(base, "fatrop", 50, True) == formulation_key(base, "fatrop", 50, True)
+    assert formulation_key(base, "fatrop", 50, True) != formulation_key(other, "fatrop", 50, True)
+    assert formulation_key(base, "fatrop", 50, True) != formulation_key(base, "ipopt", 50, True)
