@@ -191,6 +191,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from orchestrator.sweep import run_sweep
+
+    run_sweep(args.scenarios, args.seeds, args.models, args.json)
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from orchestrator.bench import bench_solver
 
@@ -270,6 +277,14 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario_args(p, seed=False)
     _add_bus_args(p)
     p.set_defaults(func=cmd_central)
+
+    p = sub.add_parser("sweep", help="seeds x scenarios x models in-process, as one table")
+    p.add_argument("--scenarios", nargs="+", default=["forest-a", "forest-b", "forest-c"])
+    p.add_argument("--seeds", type=int, default=10)
+    p.add_argument("--models", nargs="+", default=["pf", "nmpc-decentralized", "nmpc-centralized"],
+                   choices=("pf", "nmpc-decentralized", "nmpc-centralized"))
+    p.add_argument("--json", default=None)
+    p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("bench", help="benchmarks: `swarm bench solver`")
     p.add_argument("what", choices=("solver",))
