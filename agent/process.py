@@ -16,12 +16,31 @@ import time
 import numpy as np
 import zenoh
 
-from agent.controller import Controller, Neighbour, Observation, Plan
+from agent.controller import Command, Controller, Neighbour, Observation, Plan
 from swarm_common.bus import BadMessages, BusConfig, open_session, subscribe
 from swarm_common.geometry import nearest_neighbours
-from swarm_common.wire import Clock, Command, Keys, PlanMsg, Sequencer, Setpoint, State, Telemetry, encode
+from swarm_common.wire import Clock, Keys, Message, PlanMsg, Sequencer, Setpoint, State, Telemetry, encode
+from swarm_common.wire import Command as CommandMsg
 
 log = logging.getLogger("swarm.agent")
+
+
+def command_messages(drone: str, tick: int, t: float, cmd: Command, bad_messages: int = 0,
+                     stale_neighbours: int = 0) -> list[Message]:
+    """What a controller publishes per drone and step: setpoint, plan (if any), telemetry."""
+    out: list[Message] = [Setpoint(drone=drone, tick=tick, t=t, acc=cmd.acc)]
+    if cmd.plan is not None:
+        out.append(PlanMsg(drone=drone, tick=tick, t0=cmd.plan.t0, dt=cmd.plan.dt, states=cmd.plan.states))
+    s = cmd.stats
+    out.append(Telemetry(drone=drone, tick=tick, solve_time=s.solve_time, iterations=s.iterations,
+                         status=s.status, violation=s.violation, bad_messages=bad_messages,
+                         stale_neighbours=stale_neighbours))
+    return out
+
+
+def message_key(keys: Keys, msg: Message) -> str:
+    """The key expression a per-drone message is published on."""
+    return {"setpoint": keys.setpoint, "plan": keys.plan, "telemetry": keys.telemetry}[msg.kind](msg.drone)
 
 
 class AgentProcess:
@@ -53,12 +72,12 @@ class AgentProcess:
             subscribe(self.session, self.keys.state(), State, self._on_state, self.bad, known),
             subscribe(self.session, self.keys.plan(), PlanMsg, self._on_plan, self.bad, known),
             subscribe(self.session, self.keys.clock(), Clock, self._on_clock, self.bad),
-            subscribe(self.session, self.keys.cmd("**"), Command, self._on_cmd, self.bad),
+            subscribe(self.session, self.keys.cmd("**"), CommandMsg, self._on_cmd, self.bad),
             self.session.liveliness().declare_subscriber(self.keys.alive("controller"), self._on_alive, history=True),
         ]
-        self.pub_setpoint = self.session.declare_publisher(self.keys.setpoint(drone))
-        self.pub_plan = self.session.declare_publisher(self.keys.plan(drone))
-        self.pub_telemetry = self.session.declare_publisher(self.keys.telemetry(drone))
+        self.publishers = {kind: self.session.declare_publisher(key(drone)) for kind, key in
+                           (("setpoint", self.keys.setpoint), ("plan", self.keys.plan),
+                            ("telemetry", self.keys.telemetry))}
         self.token = self.session.liveliness().declare_token(self.keys.alive("controller", drone))
 
     # --- bus callbacks ------------------------------------------------------------------
@@ -89,7 +108,7 @@ class AgentProcess:
         elif self.lockstep:
             self.ticks.put(msg.tick)
 
-    def _on_cmd(self, msg: Command, key: str) -> None:
+    def _on_cmd(self, msg: CommandMsg, key: str) -> None:
         if msg.target in ("all", self.drone) and msg.command in ("stop", "emergency"):
             self.stop()
 
@@ -115,10 +134,16 @@ class AgentProcess:
     def observation(self, tick: int) -> Observation | None:
         """Wait for own state of ``tick`` and (lockstep) neighbours' plans of tick-1, then build."""
         end = time.perf_counter() + self.plan_wait
+        # Lockstep: every drone's state of this tick (callbacks may deliver them in any order).
+        needed = self.drones if self.lockstep else [self.drone]
+
+        def states_in() -> bool:
+            return all(d in self.states and self.states[d].tick >= tick for d in needed)
+
         with self.cond:
-            if not self.cond.wait_for(lambda: self.stopped or (self.drone in self.states
-                                      and self.states[self.drone].tick >= tick), self.plan_wait):
-                return None
+            if not self.cond.wait_for(lambda: self.stopped or states_in(), self.plan_wait):
+                if not (self.drone in self.states and self.states[self.drone].tick >= tick):
+                    return None
             if self.stopped:
                 return None
             own = self.states[self.drone]
@@ -146,14 +171,8 @@ class AgentProcess:
         if obs is None:
             return False
         cmd = self.controller.compute(obs)
-        self.pub_setpoint.put(encode(self.seq.stamp(Setpoint(drone=self.drone, tick=tick, t=obs.t, acc=cmd.acc))))
-        if cmd.plan is not None:
-            self.pub_plan.put(encode(self.seq.stamp(PlanMsg(drone=self.drone, tick=tick, t0=cmd.plan.t0,
-                                                             dt=cmd.plan.dt, states=cmd.plan.states))))
-        s = cmd.stats
-        self.pub_telemetry.put(encode(self.seq.stamp(Telemetry(
-            drone=self.drone, tick=tick, solve_time=s.solve_time, iterations=s.iterations, status=s.status,
-            violation=s.violation, bad_messages=self.bad.total, stale_neighbours=self.stale_count))))
+        for msg in command_messages(self.drone, tick, obs.t, cmd, self.bad.total, self.stale_count):
+            self.publishers[msg.kind].put(encode(self.seq.stamp(msg)))
         return True
 
     def run(self) -> int:

@@ -13,7 +13,8 @@ import numpy as np
 
 from orchestrator.central import CentralizedSolver
 from swarm_common.bus import BadMessages, BusConfig, open_session, subscribe
-from swarm_common.wire import Clock, Command, Keys, PlanMsg, Sequencer, Setpoint, State, Telemetry, encode
+from agent.process import command_messages, message_key
+from swarm_common.wire import Clock, Command, Keys, Sequencer, State, encode
 from swarm_common.world import World
 
 
@@ -59,15 +60,8 @@ class CentralProcess:
         pos = np.array([s.pos for s in snapshot])
         vel = np.array([s.vel for s in snapshot])
         for drone, cmd in zip(self.drones, self.solver.solve(t, pos, vel)):
-            self.session.put(self.keys.setpoint(drone), encode(self.seq.stamp(
-                Setpoint(drone=drone, tick=tick, t=t, acc=cmd.acc))))
-            if cmd.plan is not None:
-                self.session.put(self.keys.plan(drone), encode(self.seq.stamp(
-                    PlanMsg(drone=drone, tick=tick, t0=cmd.plan.t0, dt=cmd.plan.dt, states=cmd.plan.states))))
-            s = cmd.stats
-            self.session.put(self.keys.telemetry(drone), encode(self.seq.stamp(Telemetry(
-                drone=drone, tick=tick, solve_time=s.solve_time, iterations=s.iterations, status=s.status,
-                violation=s.violation, bad_messages=self.bad.total))))
+            for msg in command_messages(drone, tick, t, cmd, self.bad.total):
+                self.session.put(message_key(self.keys, msg), encode(self.seq.stamp(msg)))
 
     def run(self) -> int:
         while (tick := self.ticks.get()) is not None:
