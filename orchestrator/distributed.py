@@ -14,6 +14,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from dataclasses import dataclass, field
@@ -104,10 +105,13 @@ def run_distributed(
     session = open_session(hub)
     recorder = Recorder(session, keys, drones)
     alive: set[str] = set()
+    alive_changed = threading.Condition()
 
     def on_alive(sample: zenoh.Sample) -> None:
         name = "/".join(str(sample.key_expr).split("/")[-2:])
-        (alive.add if sample.kind == zenoh.SampleKind.PUT else alive.discard)(name)
+        with alive_changed:
+            (alive.add if sample.kind == zenoh.SampleKind.PUT else alive.discard)(name)
+            alive_changed.notify_all()
 
     alive_sub = session.liveliness().declare_subscriber(keys.alive(), on_alive, history=True)
     common = ["--scenario", str(run_dir / "scenario.toml"), "--swarm-id", swarm_id, *bus.args()]
@@ -128,12 +132,13 @@ def run_distributed(
                                                stdout=log_file, stderr=subprocess.STDOUT, cwd=str(REPO))
         wanted = {"sim/bridge"} | {f"controller/{d}" for d in drones}
         deadline = time.perf_counter() + start_timeout
-        while not wanted <= alive:
-            _check_children(procs, logs)
-            if time.perf_counter() > deadline:
-                raise TimeoutError(f"processes not up after {start_timeout:.0f} s: missing "
-                                   f"{', '.join(sorted(wanted - alive))}; logs in {logs}")
-            time.sleep(0.05)
+        with alive_changed:
+            while not wanted <= alive:
+                _check_children(procs, logs)  # a child that dies at start-up fails the run at once
+                if time.perf_counter() > deadline:
+                    raise TimeoutError(f"processes not up after {start_timeout:.0f} s: missing "
+                                       f"{', '.join(sorted(wanted - alive))}; logs in {logs}")
+                alive_changed.wait(0.5)
         if progress:
             print(f"{len(procs)} processes up in {time.perf_counter() - started:.1f} s; flying", file=sys.stderr)
         session.put(keys.cmd("all"), encode(seq.stamp(Command(target="all", command="start"))))
