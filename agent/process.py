@@ -18,7 +18,6 @@ import zenoh
 
 from agent.controller import Command, Controller, Neighbour, Observation, Plan
 from swarm_common.bus import BadMessages, BusConfig, open_session, subscribe
-from swarm_common.geometry import nearest_neighbours
 from swarm_common.wire import Clock, Keys, Message, PlanMsg, Sequencer, Setpoint, State, Telemetry, encode
 from swarm_common.wire import Command as CommandMsg
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import math
 import sys
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -75,7 +75,9 @@ def run_case(base: Scenario, case: Case, seed: int, max_steps: int | None, compi
         core.shadow = shadow
         core.budget = math.inf  # measure the solver, never cut it short
     result = fly(world, policy)
-    fast = [t for t in result.trajectory.extra["solve_time"][:-1, :: 1 if case.mode == "decentralized" else case.agents].ravel()]
+    solve_time = result.trajectory.extra["solve_time"][:-1]
+    # Centralized: one solve per step serves every drone, so count it once (column 0).
+    fast = (solve_time if case.mode == "decentralized" else solve_time[:, :1]).ravel()
     ref = [r.solve_time for core in cores for r in core.shadow_results]
     fast_iters = result.trajectory.extra["iterations"][:-1].ravel()
     out = {"case": case.name, "mode": case.mode, "agents": case.agents, "horizon": case.horizon,

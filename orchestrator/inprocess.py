@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -74,7 +75,7 @@ def run_inprocess(
     setup = time.perf_counter() - start
     result = fly(world, policy, print_progress() if progress else None)
     if progress:
-        print(file=__import__("sys").stderr)
+        print(file=sys.stderr)
     status = result.trajectory.extra["status"][:-1]
     info = {
         "controller": controller,

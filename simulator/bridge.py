@@ -46,6 +46,7 @@ class SimBridge:
         self.started = autostart
         self.stopped = False
         self.finished = False
+        self.physics_time = 0.0
         self.bad = BadMessages("sim-bridge")
         self.seq = Sequencer()
         self.session = open_session(bus)
@@ -89,8 +90,6 @@ class SimBridge:
         self.session.put(self.keys.event(), encode(self.seq.stamp(Event(source="sim", what=what, drone=drone, t=t))))
 
     # --- stepping -----------------------------------------------------------------------
-    physics_time = 0.0
-
     def publish(self, tick: int, done: bool = False) -> None:
         t = tick * self.dt
         for d, i in self.index.items():
@@ -125,7 +124,7 @@ class SimBridge:
         with self.cond:
             return self.cond.wait_for(lambda: self.started or self.stopped, timeout)
 
-    def run(self, start_timeout: float = 300.0) -> int:
+    def run(self, start_timeout: float = 300.0, ack_timeout: float = 5.0) -> int:
         """Fly until every drone crossed the arrival plane, the cap, or a stop command."""
         if not self.wait_start(start_timeout) or self.stopped:
             log.warning("no start command; exiting")
@@ -154,7 +153,8 @@ class SimBridge:
             self.physics.step(acc)
         self.finished = True
         self.publish(tick, done=True)
-        time.sleep(0.2)  # let the last samples leave before the session closes
+        with self.cond:  # the orchestrator answers "done" with "stop": then the last samples are out
+            self.cond.wait_for(lambda: self.stopped, timeout=ack_timeout)
         return 0
 
     def close(self) -> None:

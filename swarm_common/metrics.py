@@ -103,13 +103,26 @@ def series(
     t: np.ndarray, pos: np.ndarray, vel: np.ndarray, obstacles: np.ndarray, params: MetricParams
 ) -> Series:
     """Compute every per-step metric for a trajectory (T,), (T, N, 3), (T, N, 3), cylinders (M, 3)."""
+    return _scan(t, pos, vel, obstacles, params)[0]
+
+
+def _scan(
+    t: np.ndarray, pos: np.ndarray, vel: np.ndarray, obstacles: np.ndarray, params: MetricParams
+) -> tuple[Series, np.ndarray, np.ndarray, float]:
+    """One pass over the trajectory: the series, agent and obstacle contact flags, min distance."""
     steps, n = pos.shape[:2]
     m = len(obstacles)
     out = {name: np.empty(steps) for name in Series.__dataclass_fields__ if name != "t"}
     pairs = n * (n - 1) / 2
     upper = np.triu_indices(n, 1)
+    agent_contact = np.zeros((steps, len(upper[0])), dtype=bool)
+    obstacle_contact = np.zeros((steps, n, m), dtype=bool)
+    min_agent = np.inf
     for k in range(steps):
         dist = pairwise_distances(pos[k])
+        if n > 1:
+            agent_contact[k] = dist[upper] < 2 * params.drone_radius
+            min_agent = min(min_agent, float(dist[upper].min()))
         speed = np.linalg.norm(vel[k], axis=1)
         if n > 1:
             nbr = nearest_neighbours(dist, params.neighbours)
@@ -119,7 +132,7 @@ def series(
             out["E_d"][k] = np.mean(np.abs(d_nbr - params.d_ref)) / params.d_ref
             out["R_d"][k] = (d_nbr.max() - d_nbr.min()) / params.d_ref
             out["order"][k] = cos.mean()
-            out["agent_safety"][k] = 1 - np.count_nonzero(dist[upper] < 2 * params.drone_radius) / pairs
+            out["agent_safety"][k] = 1 - np.count_nonzero(agent_contact[k]) / pairs
             out["dist_mean"][k] = d_nbr.mean()
             out["dist_min"][k] = d_nbr.min()
             out["dist_max"][k] = d_nbr.max()
@@ -133,19 +146,20 @@ def series(
         out["speed_mean"][k], out["speed_min"][k], out["speed_max"][k] = speed.mean(), speed.min(), speed.max()
         if m:
             axis = axis_distances(pos[k], obstacles)
-            out["obs_safety"][k] = 1 - np.count_nonzero(axis < obstacles[:, 2]) / (n * m)
+            obstacle_contact[k] = axis < obstacles[:, 2]
+            out["obs_safety"][k] = 1 - np.count_nonzero(obstacle_contact[k]) / (n * m)
             out["obstacle_clearance"][k] = (axis - obstacles[:, 2]).min()
         else:
             out["obs_safety"][k] = 1.0
             out["obstacle_clearance"][k] = np.inf
-    return Series(t=t, **out)
+    return Series(t=t, **out), agent_contact, obstacle_contact, min_agent
 
 
 def summarize(
     t: np.ndarray, pos: np.ndarray, vel: np.ndarray, obstacles: np.ndarray, params: MetricParams
 ) -> Summary:
     """Mission time, collisions, and mean/std of each metric over [transient, T]."""
-    s = series(t, pos, vel, obstacles, params)
+    s, agent_contact, obstacle_contact, min_agent = _scan(t, pos, vel, obstacles, params)
     T = mission_time(t, pos, params)
     end = T if np.isfinite(T) else t[-1]
     window = (t >= params.transient) & (t <= end)
@@ -153,15 +167,6 @@ def summarize(
         window = np.ones_like(t, dtype=bool)
     mean = {name: float(np.nanmean(getattr(s, name)[window])) for name in SERIES}
     std = {name: float(np.nanstd(getattr(s, name)[window])) for name in SERIES}
-    n = pos.shape[1]
-    upper = np.triu_indices(n, 1)
-    all_dist = np.stack([pairwise_distances(p)[upper] for p in pos]) if n > 1 else np.zeros((len(t), 0))
-    agent_contact = all_dist < 2 * params.drone_radius
-    if len(obstacles):
-        axis = np.stack([axis_distances(p, obstacles) for p in pos])
-        obstacle_contact = axis < obstacles[:, 2]
-    else:
-        obstacle_contact = np.zeros((len(t), 0), dtype=bool)
     return Summary(
         T=T,
         completed=bool(np.isfinite(T)),
@@ -169,7 +174,7 @@ def summarize(
         std=std,
         agent_collisions=_episodes(agent_contact),
         obstacle_collisions=_episodes(obstacle_contact),
-        min_agent_distance=float(all_dist.min()) if all_dist.size else float("inf"),
+        min_agent_distance=min_agent,
         min_obstacle_clearance=float(np.min(s.obstacle_clearance)),
         samples=int(window.sum()),
     )

@@ -3,8 +3,6 @@
 import subprocess
 import sys
 
-import numpy as np
-
 from agent.nmpc.problem import ProblemShape
 from agent.nmpc.solver import cache_dir, formulation_key
 

@@ -75,7 +75,10 @@ class NmpcCore:
         self.shadow: NlpSolver | None = None  # benchmarks: a second solver fed the same inputs
         self.shadow_results: list[SolveResult] = []
         self.fallback = [AgentPlanState() for _ in range(shape.agents)]
+        self.pos_index, self.vel_index = self.problem.pos_index, self.problem.vel_index
         self._base_lbx, self._base_ubx = self._base_bounds()
+        self._vel_rows = self.vel_index[1:].reshape(shape.horizon, -1)  # (P, 3n), stages 1..P
+        self._stage_steps = self.dt * self.a_box * np.arange(1, shape.horizon + 1)[:, None]
 
     # --- bounds and warm start -------------------------------------------------------------
     def _base_bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -87,57 +90,39 @@ class NmpcCore:
             lbx[idx] = 0.0
         return lbx, ubx
 
-    def _velocity_rows(self, k: int) -> np.ndarray:
-        per = 9 if self.shape.held_inputs else 6
-        idx = self.problem.x_index[k]
-        return np.concatenate([idx[per * i + 3 : per * i + 6] for i in range(self.shape.agents)])
-
     def bounds(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Velocity box per stage, relaxed to what is reachable from the current velocity."""
         lbx, ubx = self._base_lbx.copy(), self._base_ubx.copy()
-        speed0 = np.abs(x0[:, 3:6]).ravel()
-        for k in range(1, self.shape.horizon + 1):
-            limit = np.maximum(self.v_box, speed0 - k * self.dt * self.a_box + 1e-6)
-            rows = self._velocity_rows(k)
-            lbx[rows], ubx[rows] = -limit, limit
+        limit = np.maximum(self.v_box, np.abs(x0[:, 3:6]).ravel() - self._stage_steps + 1e-6)
+        lbx[self._vel_rows], ubx[self._vel_rows] = -limit, limit
         return lbx, ubx
 
     def initial_guess(self, x0: np.ndarray) -> np.ndarray:
-        """Cold start: every drone coasting at its current velocity (clipped into the box)."""
+        """Cold start: every drone coasting at its current velocity."""
         w = np.zeros(self.problem.n_w)
-        per = 9 if self.shape.held_inputs else 6
-        for k, idx in enumerate(self.problem.x_index):
-            for i in range(self.shape.agents):
-                w[idx[per * i : per * i + 3]] = x0[i, :3] + k * self.dt * x0[i, 3:6]
-                w[idx[per * i + 3 : per * i + 6]] = x0[i, 3:6]
+        times = self.dt * np.arange(self.shape.horizon + 1)[:, None, None]
+        w[self.pos_index] = x0[None, :, :3] + times * x0[None, :, 3:6]
+        w[self.vel_index] = x0[None, :, 3:6]
         return w
 
     def shifted(self, w: np.ndarray) -> np.ndarray:
         """The previous solution moved one stage forward (last stage coasts), as a warm start."""
         out = w.copy()
-        pr = self.problem
-        xs, us, ss = pr.x_index, pr.u_index, pr.s_index
-        for k in range(len(xs) - 1):
-            out[xs[k]] = w[xs[k + 1]]
-        last = w[xs[-1]].copy()
-        per = 9 if self.shape.held_inputs else 6
-        for i in range(self.shape.agents):
-            last[per * i : per * i + 3] += self.dt * last[per * i + 3 : per * i + 6]
-        out[xs[-1]] = last
-        for k in range(len(us) - 1):
-            out[us[k]] = w[us[k + 1]]
-        for k in range(1, len(ss) - 1):
-            out[ss[k]] = w[ss[k + 1]]
+        xs, us, ss = self.problem.x_index, self.problem.u_index, self.problem.s_index
+        out[np.concatenate(xs[:-1])] = w[np.concatenate(xs[1:])]
+        out[self.pos_index[-1]] += self.dt * w[self.vel_index[-1]]
+        out[np.concatenate(us[:-1])] = w[np.concatenate(us[1:])]
+        if len(ss) > 2:
+            out[np.concatenate(ss[1:-1])] = w[np.concatenate(ss[2:])]
         return out
 
     # --- solve and unpack --------------------------------------------------------------------
     def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """States (n, P+1, 6), inputs (n, P, 3) and slacks (n, P) of a solution vector."""
-        n, per = self.shape.agents, 9 if self.shape.held_inputs else 6
-        xs = np.stack([w[idx] for idx in self.problem.x_index]).reshape(-1, n, per)[:, :, :6]
-        us = np.stack([w[idx] for idx in self.problem.u_index]).reshape(-1, n, 3)
+        states = np.concatenate([w[self.pos_index], w[self.vel_index]], axis=-1)
+        us = np.stack([w[idx] for idx in self.problem.u_index]).reshape(-1, self.shape.agents, 3)
         ss = np.stack([w[idx] for idx in self.problem.s_index[1:]])
-        return xs.transpose(1, 0, 2), us.transpose(1, 0, 2), ss.T
+        return states.transpose(1, 0, 2), us.transpose(1, 0, 2), ss.T
 
     def dynamics_residual(self, w: np.ndarray) -> float:
         """Largest violation of the dynamics by a solution vector (m or m/s)."""
@@ -152,7 +137,7 @@ class NmpcCore:
         if not np.isfinite(x0).all():
             return [self._brake(i, x0[i], t, "state not finite") for i in range(self.shape.agents)]
         w0 = self.shifted(self.w_prev) if self.w_prev is not None else self.initial_guess(x0)
-        w0[self.problem.x_index[0]] = self._state_block(x0, w0[self.problem.x_index[0]])
+        w0[self.pos_index[0]], w0[self.vel_index[0]] = x0[:, :3], x0[:, 3:6]
         if adjust_guess is not None:
             w0 = adjust_guess(w0)
         lbx, ubx = self.bounds(x0)
@@ -179,13 +164,6 @@ class NmpcCore:
                                result.status)
             commands.append(Command(inputs[i, 0].copy(), Plan(t, self.dt, states[i]), stats))
         return commands
-
-    def _state_block(self, x0: np.ndarray, block: np.ndarray) -> np.ndarray:
-        per = 9 if self.shape.held_inputs else 6
-        out = block.copy()
-        for i in range(self.shape.agents):
-            out[per * i : per * i + 6] = x0[i]
-        return out
 
     def _fallback(self, i: int, x0: np.ndarray, t: float, result: SolveResult, reason: str) -> Command:
         """Shifted previous plan while it lasts, then braking."""

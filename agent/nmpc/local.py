@@ -71,25 +71,24 @@ class LocalNmpcController:
         heading = heading / np.linalg.norm(heading)
         right = np.array([heading[1], -heading[0]])
         active = params[layout.slices["ext_active"]] > 0
-        ext = params[layout.slices["ext_pos"]].reshape(P, k, 3)[:, active]
         slots = params[layout.slices["obs"]].reshape(-1, 3)
         cylinders = slots[slots[:, 2] > 0, :2]
         if not active.any() and not len(cylinders):
             return w0
+        guess_idx = self.core.pos_index[1:, 0]  # (P, 3): own predicted positions, stages 1..P
+        guess = w0[guess_idx]
+        ext = params[layout.slices["ext_pos"]].reshape(P, k, 3)[:, active]  # (P, K', 3)
+        near_in_z = np.abs(guess[:, None, 2] - ext[:, :, 2]) < self.d_agent
+        centres = np.concatenate([np.broadcast_to(cylinders, (P, len(cylinders), 2)), ext[:, :, :2]], axis=1)
+        clearance = np.concatenate([np.full((P, len(cylinders)), self.d_obs + 0.1),
+                                    np.where(near_in_z, self.d_agent + 0.15, 0.0)], axis=1)
+        gap = guess[:, None, :2] - centres  # (P, C, 2)
+        dist = np.linalg.norm(gap, axis=-1)
+        side = gap @ right
+        sign = np.where(np.abs(side) < 1e-3, 1.0, np.sign(side))
+        depth = np.maximum(clearance - dist, 0.0)
         out = w0.copy()
-        for stage in range(1, P + 1):
-            idx = self.core.problem.x_index[stage][:2]
-            centres = [(c, self.d_obs + 0.1) for c in cylinders]
-            centres += [(e[:2], self.d_agent + 0.15) for e in ext[stage - 1]
-                        if abs(out[self.core.problem.x_index[stage][2]] - e[2]) < self.d_agent]
-            for centre, clearance in centres:
-                gap = out[idx] - centre
-                dist = float(np.linalg.norm(gap))
-                if dist >= clearance:
-                    continue
-                side = float(gap @ right)
-                direction = right if abs(side) < 1e-3 else np.sign(side) * right
-                out[idx] += direction * (clearance - dist)
+        out[guess_idx[:, :2]] += (sign * depth).sum(axis=1)[:, None] * right
         return out
 
     def compute(self, obs: Observation) -> Command:

@@ -44,9 +44,13 @@ class ProblemShape:
         return self.control_horizon < self.horizon
 
     @property
+    def per_agent(self) -> int:
+        """State size per drone: [p, v], plus the last input when inputs are held."""
+        return 9 if self.held_inputs else 6
+
+    @property
     def nx(self) -> int:
-        """State size per stage: [p, v] per drone, plus the last input when inputs are held."""
-        return (9 if self.held_inputs else 6) * self.agents
+        return self.per_agent * self.agents
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -94,10 +98,25 @@ class Problem:
     s_index: list[np.ndarray]  # per stage k = 1..P (entry 0 empty): indices of s_k (n)
     n_w: int
 
+    @property
+    def pos_index(self) -> np.ndarray:
+        """(P+1, n, 3) indices of every drone's predicted position."""
+        return self._state_index(0)
+
+    @property
+    def vel_index(self) -> np.ndarray:
+        """(P+1, n, 3) indices of every drone's predicted velocity."""
+        return self._state_index(3)
+
+    def _state_index(self, offset: int) -> np.ndarray:
+        per = self.shape.per_agent
+        cols = (per * np.arange(self.shape.agents)[:, None] + offset + np.arange(3)).ravel()
+        return np.stack([idx[cols] for idx in self.x_index]).reshape(len(self.x_index), self.shape.agents, 3)
+
 
 def _dynamics(shape: ProblemShape, x: ca.SX, u: ca.SX) -> ca.SX:
     a, b = (ca.DM(m) for m in double_integrator(shape.dt))
-    per = 9 if shape.held_inputs else 6
+    per = shape.per_agent
     rows = []
     for i in range(shape.agents):
         xi, ui = x[per * i : per * i + 6], u[3 * i : 3 * i + 3]
@@ -110,7 +129,7 @@ def _dynamics(shape: ProblemShape, x: ca.SX, u: ca.SX) -> ca.SX:
 def build_problem(shape: ProblemShape) -> Problem:
     """Assemble the NLP of ``shape`` from the shared term builders (no numeric data inside)."""
     n, e, P, M = shape.agents, shape.external, shape.horizon, shape.obstacle_slots
-    per = 9 if shape.held_inputs else 6
+    per = shape.per_agent
     layout = ParamLayout(shape)
     par = ca.SX.sym("par", layout.size)
     blk = {name: par[s] for name, s in layout.slices.items()}
