@@ -4,6 +4,8 @@ Subscribes to every drone's state and plan; on each clock tick (lockstep) or eac
 (real time) it picks its K nearest neighbours, uses their latest plans when fresh (their state
 at constant velocity otherwise), runs its controller, and publishes setpoint, plan, telemetry.
 In lockstep, tick k uses the neighbours' plans of tick k-1 and waits for them up to a deadline.
+A neighbour counts as cooperative until its controller's liveliness token is seen to go, so the
+order in which tokens propagate at start-up cannot change what tick 0 computes.
 """
 
 from __future__ import annotations
@@ -59,7 +61,7 @@ class AgentProcess:
         self.cond = threading.Condition()
         self.states: dict[str, State] = {}
         self.plans: dict[str, dict[int, PlanMsg]] = {}  # drone -> tick -> plan (last few ticks)
-        self.alive: set[str] = set()
+        self.gone: set[str] = set()  # controllers whose liveliness token went away
         self.ticks: queue.Queue[int | None] = queue.Queue()
         self.stopped = False
         self.bad = BadMessages(f"agent {drone}")
@@ -114,7 +116,7 @@ class AgentProcess:
     def _on_alive(self, sample: zenoh.Sample) -> None:
         drone = str(sample.key_expr).rsplit("/", 1)[-1]
         with self.cond:
-            (self.alive.add if sample.kind == zenoh.SampleKind.PUT else self.alive.discard)(drone)
+            (self.gone.discard if sample.kind == zenoh.SampleKind.PUT else self.gone.add)(drone)
             self.cond.notify_all()
 
     def stop(self) -> None:
@@ -149,18 +151,18 @@ class AgentProcess:
             chosen = self._chosen_neighbours(own)
             if self.lockstep and tick > 0:
                 def plans_in() -> bool:
-                    return all(d not in self.alive or tick - 1 in self.plans.get(d, {}) for d in chosen)
+                    return all(d in self.gone or tick - 1 in self.plans.get(d, {}) for d in chosen)
                 self.cond.wait_for(lambda: self.stopped or plans_in(), max(0.0, end - time.perf_counter()))
             neighbours = []
             stale = 0
             for d in chosen:
                 st, pm = self.states[d], self._plan_for(d, tick)
                 plan = None
-                if pm is not None and d in self.alive and own.t - pm.t0 <= self.plan_timeout:
+                if pm is not None and d not in self.gone and own.t - pm.t0 <= self.plan_timeout:
                     plan = Plan(pm.t0, pm.dt, pm.states)
                 elif tick > 0:
                     stale += 1
-                cooperative = d in self.alive and (plan is not None or tick == 0)
+                cooperative = d not in self.gone and (plan is not None or tick == 0)
                 neighbours.append(Neighbour(d, st.t, st.pos, st.vel, plan, cooperative))
         self.stale_count += stale
         return Observation(own.t, own.pos, own.vel, neighbours, self.obstacles)

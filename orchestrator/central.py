@@ -22,9 +22,9 @@ class CentralizedSolver:
     """Separation over each drone's K nearest (re-chosen every step), collisions over all pairs."""
 
     def __init__(self, scenario: Scenario, obstacles: np.ndarray, kind: str | None = None,
-                 compile: bool | None = None, n_agents: int | None = None) -> None:
+                 compile: bool | None = None, n_agents: int | None = None, enforce_deadline: bool = False) -> None:
         self.shape = central_shape(scenario, n_agents)
-        self.core = NmpcCore(scenario, self.shape, kind, compile)
+        self.core = NmpcCore(scenario, self.shape, kind, compile, enforce_deadline)
         self.obstacles = obstacles
         self.k = scenario.swarm.neighbours
         self.w_sep = scenario.nmpc.w_sep

@@ -19,9 +19,10 @@ from swarm_common.world import World
 
 
 class CentralProcess:
-    def __init__(self, world: World, drones: list[str], bus: BusConfig, swarm_id: str, wait: float = 2.0) -> None:
+    def __init__(self, world: World, drones: list[str], bus: BusConfig, swarm_id: str, wait: float = 2.0,
+                 enforce_deadline: bool = False) -> None:
         self.drones = drones
-        self.solver = CentralizedSolver(world.scenario, world.obstacles)
+        self.solver = CentralizedSolver(world.scenario, world.obstacles, enforce_deadline=enforce_deadline)
         self.keys = Keys(swarm_id)
         self.wait = wait
         self.cond = threading.Condition()

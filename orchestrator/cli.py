@@ -133,7 +133,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     else:
         from agent.nmpc.local import LocalNmpcController
 
-        controller = LocalNmpcController(sc)
+        controller = LocalNmpcController(sc, enforce_deadline=args.realtime)
     proc = AgentProcess(args.drone, drone_ids(sc.swarm.n_agents), controller, world.obstacles,
                         sc.swarm.neighbours, sc.nmpc.plan_timeout, _bus(args), args.swarm_id,
                         lockstep=not args.realtime)
@@ -163,7 +163,8 @@ def cmd_central(args: argparse.Namespace) -> int:
 
     _logging()
     world = make_world(_load(args))
-    proc = CentralProcess(world, drone_ids(world.scenario.swarm.n_agents), _bus(args), args.swarm_id)
+    proc = CentralProcess(world, drone_ids(world.scenario.swarm.n_agents), _bus(args), args.swarm_id,
+                          enforce_deadline=args.realtime)
     try:
         return proc.run()
     finally:
@@ -275,6 +276,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("central", help="the centralized NMPC as one process on the bus")
     _add_scenario_args(p, seed=False)
+    p.add_argument("--lockstep", action="store_true", default=True)
+    p.add_argument("--realtime", action="store_true", help="reject solves over the time budget")
     _add_bus_args(p)
     p.set_defaults(func=cmd_central)
 

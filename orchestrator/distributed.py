@@ -118,7 +118,7 @@ def run_distributed(
     clock = ["--lockstep"] if lockstep else ["--realtime"]
     commands: dict[str, list[str]] = {"sim": ["sim-bridge", *common, *clock]}
     if mode == "centralized":
-        commands["central"] = ["central", *common]
+        commands["central"] = ["central", *common, *clock]
     else:
         for d in drones:
             commands[d] = ["agent", "--drone", d, "--controller", controller, *common, *clock]

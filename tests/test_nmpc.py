@@ -113,7 +113,7 @@ def test_failed_and_late_solves_fall_back_to_previous_plan_then_brake():
     good = ctrl.compute(Observation(0.0, pos, vel, [], np.zeros((0, 3))))
     assert good.stats.status == STATUS_OK
     _, planned, _ = ctrl.core.unpack(ctrl.core.w_prev)
-    ctrl.core.budget = 1e-9  # every solve is now late: a real overrun, not a mock
+    ctrl.core.budget, ctrl.core.enforce_deadline = 1e-9, True  # every solve is late: a real overrun
     statuses = []
     for k in range(1, sc.nmpc.horizon + 2):
         cmd = ctrl.compute(Observation(0.1 * k, pos, vel, [], np.zeros((0, 3))))

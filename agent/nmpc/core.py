@@ -59,7 +59,7 @@ class NmpcCore:
     """Solver + the numeric work around each call, for n optimised drones."""
 
     def __init__(self, scenario: Scenario, shape: ProblemShape, kind: str | None = None,
-                 compile: bool | None = None) -> None:
+                 compile: bool | None = None, enforce_deadline: bool = False) -> None:
         prm = scenario.nmpc
         self.scenario = scenario
         self.shape = shape
@@ -71,6 +71,9 @@ class NmpcCore:
         self.a_box = scenario.limits.a_max / math.sqrt(3)
         self.v_box = scenario.limits.v_max / math.sqrt(3)
         self.budget = prm.time_budget
+        # Only a wall-clock run rejects late solves; on a simulated clock (lockstep, in-process)
+        # a late solve is applied and shows in the solve-time telemetry, so runs stay reproducible.
+        self.enforce_deadline = enforce_deadline
         self.w_prev: np.ndarray | None = None
         self.shadow: NlpSolver | None = None  # benchmarks: a second solver fed the same inputs
         self.shadow_results: list[SolveResult] = []
@@ -148,7 +151,7 @@ class NmpcCore:
         usable = result.success or (
             result.iterations > 0 and finite and self.dynamics_residual(result.w) < DYNAMICS_TOLERANCE
         )
-        in_time = result.solve_time <= self.budget
+        in_time = not self.enforce_deadline or result.solve_time <= self.budget
         if not (usable and in_time):
             # A late but usable solution is not applied, yet it is the best warm start we have.
             self.w_prev = result.w if usable else (w0 if self.w_prev is not None else None)

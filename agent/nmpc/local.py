@@ -24,9 +24,10 @@ class LocalNmpcController:
     none); the K nearest are used, missing slots are inactive.
     """
 
-    def __init__(self, scenario: Scenario, kind: str | None = None, compile: bool | None = None) -> None:
+    def __init__(self, scenario: Scenario, kind: str | None = None, compile: bool | None = None,
+                 enforce_deadline: bool = False) -> None:
         self.shape = local_shape(scenario)
-        self.core = NmpcCore(scenario, self.shape, kind, compile)
+        self.core = NmpcCore(scenario, self.shape, kind, compile, enforce_deadline)
         self.k = scenario.swarm.neighbours
         self.w_sep = scenario.nmpc.w_sep
         self.sensing_radius = scenario.nmpc.sensing_radius
