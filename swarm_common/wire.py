@@ -52,6 +52,15 @@ class Keys:
     def event(self) -> str:  # any process -> recorder (faults, phase changes)
         return f"{self.root}/event"
 
+    def mocap(self, body: str = "*") -> str:  # raw rigid-body poses (emulator, mocap sources) -> mocap bridge
+        return f"{self.root}/mocap/{body}"
+
+    def mocap_status(self) -> str:  # mocap bridge -> recorder, radio bridge
+        return f"{self.root}/mocap-status"
+
+    def link(self, drone: str = "*") -> str:  # radio bridge -> recorder (per-drone link statistics)
+        return f"{self.root}/link/{drone}"
+
     def alive(self, role: str = "*", name: str = "*") -> str:  # liveliness tokens
         return f"{self.root}/alive/{role}/{name}"
 
@@ -190,8 +199,59 @@ class Event(Message):
     t: float = 0.0
 
 
+@dataclass
+class Pose(Message):
+    """One rigid body in one motion-capture frame (position only; the swarm flies yaw-fixed)."""
+
+    kind: ClassVar[str] = "pose"
+    name: str = ""  # the rigid body's name in the mocap system
+    frame: int = 0
+    t: float = 0.0
+    pos: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def check(self) -> None:
+        if not self.name:
+            raise WireError("pose: empty rigid-body name")
+        self.t = _finite(self.t, "t")
+        self.pos = _vec(self.pos, 3, "pos")
+
+
+@dataclass
+class MocapStatus(Message):
+    """The mocap bridge's health: measured frame rate and the bodies not seen within the timeout."""
+
+    kind: ClassVar[str] = "mocap"
+    frame_rate: float = 0.0
+    frames: int = 0
+    rejected: int = 0
+    lost: list = field(default_factory=list)
+
+    def check(self) -> None:
+        self.frame_rate = _finite(self.frame_rate, "frame_rate")
+        if not isinstance(self.lost, list) or not all(isinstance(b, str) for b in self.lost):
+            raise WireError("mocap.lost: expected a list of body names")
+
+
+@dataclass
+class LinkStats(Message):
+    """A radio link's health and the drone's flight phase, from the radio bridge."""
+
+    kind: ClassVar[str] = "link"
+    drone: str = ""
+    phase: str = ""
+    connected: bool = False
+    sent: int = 0
+    acked: int = 0
+    retries: int = 0
+    latency_ms: float = -1.0  # -1: not measured
+
+    def check(self) -> None:
+        self.latency_ms = _finite(self.latency_ms, "latency_ms")
+
+
 MESSAGES: dict[str, type[Message]] = {
-    cls.kind: cls for cls in (State, PlanMsg, Setpoint, Telemetry, Clock, Command, Event)
+    cls.kind: cls for cls in (State, PlanMsg, Setpoint, Telemetry, Clock, Command, Event, Pose, MocapStatus,
+                              LinkStats)
 }
 _TYPES = {int: (int,), float: (int, float), str: (str,), bool: (bool,)}
 
