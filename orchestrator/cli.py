@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 from pathlib import Path
@@ -10,15 +11,18 @@ from pathlib import Path
 from swarm_common.schema import ConfigError
 from swarm_common.world import WorldGenerationError
 
+# Subcommands that live with the package that owns them: each module has ``add_cli(sub)``.
+SUBCOMMAND_MODULES: tuple[str, ...] = ()
 
-def _add_scenario_args(p: argparse.ArgumentParser, seed: bool = True) -> None:
+
+def add_scenario_args(p: argparse.ArgumentParser, seed: bool = True) -> None:
     p.add_argument("--scenario", "-s", default="forest-b", help="scenario name or TOML path")
     p.add_argument("--overlay", action="append", default=[], help="TOML overlay merged onto it")
     if seed:
         p.add_argument("--seed", type=int, default=None, help="run seed (world and start)")
 
 
-def _load(args: argparse.Namespace):
+def load_from_args(args: argparse.Namespace):
     from swarm_common.scenario import load_scenario
 
     return load_scenario(args.scenario, args.overlay)
@@ -28,7 +32,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from orchestrator.inprocess import run_inprocess
     from swarm_common.metrics import format_summary
 
-    scenario = _load(args)
+    scenario = load_from_args(args)
     if args.agents:
         scenario = scenario.with_overrides(swarm={"n_agents": args.agents})
     print(f"flying {scenario.swarm.n_agents} drones through {scenario.name} "
@@ -85,7 +89,7 @@ def cmd_scenario(args: argparse.Namespace) -> int:
 def cmd_tune_pf(args: argparse.Namespace) -> int:
     from orchestrator.tune_pf import tune_pf
 
-    scenario = _load(args)
+    scenario = load_from_args(args)
     tune_pf(
         scenario,
         generations=args.generations,
@@ -98,13 +102,13 @@ def cmd_tune_pf(args: argparse.Namespace) -> int:
     return 0
 
 
-def _bus(args: argparse.Namespace):
+def bus_from_args(args: argparse.Namespace):
     from swarm_common.bus import BusConfig
 
     return BusConfig(hub_port=args.hub_port, config_file=args.zenoh_config, connect=tuple(args.connect))
 
 
-def _add_bus_args(p: argparse.ArgumentParser, swarm_id: bool = True) -> None:
+def add_bus_args(p: argparse.ArgumentParser, swarm_id: bool = True) -> None:
     if swarm_id:
         p.add_argument("--swarm-id", default="default", help="key prefix swarm/<id>/...")
     p.add_argument("--hub-port", type=int, default=7450, help="loopback hub port (default 7450)")
@@ -112,7 +116,7 @@ def _add_bus_args(p: argparse.ArgumentParser, swarm_id: bool = True) -> None:
     p.add_argument("--connect", action="append", default=[], help="Zenoh endpoint, e.g. tcp/10.0.0.2:7447")
 
 
-def _logging() -> None:
+def setup_logging() -> None:
     import logging
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
@@ -123,8 +127,8 @@ def cmd_agent(args: argparse.Namespace) -> int:
     from simulator.flight import drone_ids
     from swarm_common.world import make_world
 
-    _logging()
-    world = make_world(_load(args))
+    setup_logging()
+    world = make_world(load_from_args(args))
     sc = world.scenario
     if args.controller == "pf":
         from agent.pf import PotentialFieldController
@@ -135,7 +139,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
 
         controller = LocalNmpcController(sc, enforce_deadline=args.realtime)
     proc = AgentProcess(args.drone, drone_ids(sc.swarm.n_agents), controller, world.obstacles,
-                        sc.swarm.neighbours, sc.nmpc.plan_timeout, _bus(args), args.swarm_id,
+                        sc.swarm.neighbours, sc.nmpc.plan_timeout, bus_from_args(args), args.swarm_id,
                         lockstep=not args.realtime)
     try:
         return proc.run()
@@ -147,8 +151,8 @@ def cmd_sim_bridge(args: argparse.Namespace) -> int:
     from simulator.bridge import SimBridge
     from swarm_common.world import make_world
 
-    _logging()
-    bridge = SimBridge(make_world(_load(args), args.seed), _bus(args), args.swarm_id,
+    setup_logging()
+    bridge = SimBridge(make_world(load_from_args(args), args.seed), bus_from_args(args), args.swarm_id,
                        lockstep=not args.realtime, autostart=args.autostart)
     try:
         return bridge.run()
@@ -161,9 +165,9 @@ def cmd_central(args: argparse.Namespace) -> int:
     from simulator.flight import drone_ids
     from swarm_common.world import make_world
 
-    _logging()
-    world = make_world(_load(args))
-    proc = CentralProcess(world, drone_ids(world.scenario.swarm.n_agents), _bus(args), args.swarm_id,
+    setup_logging()
+    world = make_world(load_from_args(args))
+    proc = CentralProcess(world, drone_ids(world.scenario.swarm.n_agents), bus_from_args(args), args.swarm_id,
                           enforce_deadline=args.realtime)
     try:
         return proc.run()
@@ -176,7 +180,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from swarm_common.bus import BusConfig
     from swarm_common.metrics import format_summary
 
-    scenario = _load(args)
+    scenario = load_from_args(args)
     if args.agents:
         scenario = scenario.with_overrides(swarm={"n_agents": args.agents})
     bus = None
@@ -212,7 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("sim", help="fly a swarm in-process in simulation and write a run record")
-    _add_scenario_args(p)
+    add_scenario_args(p)
     p.add_argument("--controller", choices=("pf", "nmpc"), default="nmpc")
     p.add_argument("--mode", choices=("decentralized", "centralized"), default="decentralized")
     p.add_argument("--agents", type=int, default=None, help="override swarm.n_agents")
@@ -235,7 +239,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_scenario)
 
     p = sub.add_parser("tune-pf", help="tune the PF parameters with CMA-ES on random forests")
-    _add_scenario_args(p, seed=False)
+    add_scenario_args(p, seed=False)
     p.add_argument("--generations", type=int, default=8)
     p.add_argument("--population", type=int, default=10)
     p.add_argument("--seeds", type=int, default=2, help="random forests per evaluation")
@@ -244,7 +248,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--output", default="runs/pf-tuned.toml", help="tuned parameters as an overlay")
     p.set_defaults(func=cmd_tune_pf)
     p = sub.add_parser("run", help="fly with one process per drone (or the central solver) over Zenoh")
-    _add_scenario_args(p)
+    add_scenario_args(p)
     p.add_argument("--controller", choices=("pf", "nmpc"), default="nmpc")
     p.add_argument("--mode", choices=("decentralized", "centralized"), default="decentralized")
     clock = p.add_mutually_exclusive_group()
@@ -258,27 +262,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("agent", help="one drone's agent process")
-    _add_scenario_args(p, seed=False)
+    add_scenario_args(p, seed=False)
     p.add_argument("--drone", required=True, help="drone id, e.g. cf3")
     p.add_argument("--controller", choices=("pf", "nmpc"), default="nmpc")
     p.add_argument("--lockstep", action="store_true", default=True)
     p.add_argument("--realtime", action="store_true")
-    _add_bus_args(p)
+    add_bus_args(p)
     p.set_defaults(func=cmd_agent)
 
     p = sub.add_parser("sim-bridge", help="simulated drones on the bus")
-    _add_scenario_args(p)
+    add_scenario_args(p)
     p.add_argument("--lockstep", action="store_true", default=True)
     p.add_argument("--realtime", action="store_true")
     p.add_argument("--autostart", action="store_true", help="start without waiting for a start command")
-    _add_bus_args(p)
+    add_bus_args(p)
     p.set_defaults(func=cmd_sim_bridge)
 
     p = sub.add_parser("central", help="the centralized NMPC as one process on the bus")
-    _add_scenario_args(p, seed=False)
+    add_scenario_args(p, seed=False)
     p.add_argument("--lockstep", action="store_true", default=True)
     p.add_argument("--realtime", action="store_true", help="reject solves over the time budget")
-    _add_bus_args(p)
+    add_bus_args(p)
     p.set_defaults(func=cmd_central)
 
     p = sub.add_parser("sweep", help="seeds x scenarios x models in-process, as one table")
@@ -299,6 +303,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compile", choices=("on", "off"), default=None, help="JIT-compile the solvers")
     p.add_argument("--json", default=None, help="also write the figures to this JSON file")
     p.set_defaults(func=cmd_bench)
+
+    for module in SUBCOMMAND_MODULES:
+        importlib.import_module(module).add_cli(sub)
     return parser
 
 
