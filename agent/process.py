@@ -19,7 +19,7 @@ import numpy as np
 import zenoh
 
 from agent.controller import Command, Controller, Neighbour, Observation, Plan
-from swarm_common.bus import BadMessages, BusConfig, open_session, subscribe
+from swarm_common.bus import BadMessages, BusConfig, ImpairedLink, Impairment, open_session, subscribe
 from swarm_common.wire import Clock, Keys, Message, PlanMsg, Sequencer, Setpoint, State, Telemetry, encode
 from swarm_common.wire import Command as CommandMsg
 
@@ -47,7 +47,7 @@ def message_key(keys: Keys, msg: Message) -> str:
 class AgentProcess:
     def __init__(self, drone: str, drones: list[str], controller: Controller, obstacles: np.ndarray,
                  neighbours: int, plan_timeout: float, bus: BusConfig, swarm_id: str,
-                 lockstep: bool = True, plan_wait: float = 1.0) -> None:
+                 lockstep: bool = True, plan_wait: float = 1.0, impairment: Impairment | None = None) -> None:
         if drone not in drones:
             raise ValueError(f"unknown drone {drone!r}; this swarm has {', '.join(drones)}")
         self.drone, self.drones = drone, list(drones)
@@ -67,11 +67,14 @@ class AgentProcess:
         self.bad = BadMessages(f"agent {drone}")
         self.seq = Sequencer()
         self.stale_count = 0
+        self.last_tick = -1
         known = set(self.drones)
+        # Test harness: the neighbours' states and plans cross a lossy link (own state does not).
+        lossy = dict(impaired=ImpairedLink(impairment), spared=frozenset({drone})) if impairment else {}
         self.session = open_session(bus)
         self._subs = [
-            subscribe(self.session, self.keys.state(), State, self._on_state, self.bad, known),
-            subscribe(self.session, self.keys.plan(), PlanMsg, self._on_plan, self.bad, known),
+            subscribe(self.session, self.keys.state(), State, self._on_state, self.bad, known, **lossy),
+            subscribe(self.session, self.keys.plan(), PlanMsg, self._on_plan, self.bad, known, **lossy),
             subscribe(self.session, self.keys.clock(), Clock, self._on_clock, self.bad),
             subscribe(self.session, self.keys.cmd("**"), CommandMsg, self._on_cmd, self.bad),
             self.session.liveliness().declare_subscriber(self.keys.alive("controller"), self._on_alive, history=True),
@@ -84,9 +87,13 @@ class AgentProcess:
     # --- bus callbacks ------------------------------------------------------------------
     def _on_state(self, msg: State, key: str) -> None:
         with self.cond:
+            previous = self.states.get(msg.drone)
+            if previous is not None and previous.tick > msg.tick:
+                return  # a late (reordered) state never replaces a newer one
             self.states[msg.drone] = msg
             self.cond.notify_all()
-        if not self.lockstep and msg.drone == self.drone:
+        if not self.lockstep and msg.drone == self.drone and msg.tick > self.last_tick:
+            self.last_tick = msg.tick  # real time: act once per control step, on its first state
             self.ticks.put(msg.tick)
 
     def _on_plan(self, msg: PlanMsg, key: str) -> None:

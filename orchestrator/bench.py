@@ -1,4 +1,6 @@
-"""``swarm bench solver``: NMPC solve times over closed-loop flights through forest-c.
+"""``swarm bench solver`` and ``swarm bench loop``: NMPC solve times, and the real-time loop.
+
+``bench solver``: solve times over closed-loop flights through forest-c (in-process).
 
 For each case the swarm flies with the fast solver (fatrop); IPOPT solves exactly the same
 problems (same parameters, bounds and warm start) alongside, without being applied, so the
@@ -10,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 import sys
+import tempfile
 from dataclasses import dataclass
 
 import numpy as np
@@ -122,3 +125,53 @@ def bench_solver(scenario_name: str = "forest-c", seed: int = 3, cases: list[str
             json.dump({"scenario": scenario_name, "seed": seed, "results": rows}, fh, indent=2)
         print(f"wrote {json_path}")
     return rows
+
+
+def bench_loop(scenario_name: str = "forest-c", agent_counts: tuple[int, ...] = (5, 10, 20), seed: int = 3,
+               duration: float = 15.0, json_path: str | None = None) -> list[dict]:
+    """``swarm bench loop``: real-time flights with one process per drone over Zenoh.
+
+    Per agent count: state-to-setpoint latency through the bus (median, p99), control steps
+    whose setpoint missed the period, solve times and CPU per agent process (share of one core).
+    """
+    from orchestrator.distributed import run_distributed
+    from swarm_common.runrecord import load_run
+
+    base = load_scenario(scenario_name)
+    rows = []
+    for n in agent_counts:
+        scenario = case_scenario(base, Case(f"loop N={n}", "decentralized", n, base.nmpc.horizon),
+                                 round(duration / base.mission.dt))
+        print(f"[bench loop] {n} agents, real time, {duration:.0f} s of {scenario_name} ...", file=sys.stderr, flush=True)
+        with tempfile.TemporaryDirectory() as runs:
+            out = run_distributed(scenario, "decentralized", "nmpc", seed, lockstep=False, runs_root=runs,
+                                  progress=False)
+            info = load_run(out.run_dir).info
+        agents = [v for k, v in info["cpu_fraction"].items() if k.startswith("cf")]
+        loop = info["loop_latency"]
+        rows.append({"agents": n, "rate_hz": 1 / base.mission.dt, **loop,
+                     "missed_fraction": loop["missed"] / max(loop["steps"], 1),
+                     "solve_median_ms": info["solve_time_s"]["median"] * 1e3,
+                     "solve_p99_ms": info["solve_time_s"]["p99"] * 1e3,
+                     "cpu_per_agent": float(np.mean(agents)), "cpu_sim": info["cpu_fraction"].get("sim", 0.0),
+                     "messages_per_s": info["messages_per_second"],
+                     "collisions": out.summary.agent_collisions + out.summary.obstacle_collisions})
+        print(format_loop_table(rows[-1:]).splitlines()[-1], file=sys.stderr)
+    print(format_loop_table(rows))
+    if json_path:
+        with open(json_path, "w") as fh:
+            json.dump({"scenario": scenario_name, "seed": seed, "duration_s": duration, "results": rows}, fh, indent=2)
+        print(f"wrote {json_path}")
+    return rows
+
+
+def format_loop_table(rows: list[dict]) -> str:
+    head = (f"{'agents':>6}{'steps':>7}{'missed':>8}{'latency med':>13}{'p99':>8}{'max':>8} ms"
+            f"{'solve med':>11}{'p99':>7} ms{'CPU/agent':>11}{'msgs/s':>8}")
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        lines.append(f"{r['agents']:>6}{r['steps']:>7}{r['missed']:>8}{r.get('median_ms', float('nan')):13.1f}"
+                     f"{r.get('p99_ms', float('nan')):8.1f}{r.get('max_ms', float('nan')):8.1f}   "
+                     f"{r['solve_median_ms']:11.1f}{r['solve_p99_ms']:7.1f}   {r['cpu_per_agent']:10.0%}"
+                     f"{r['messages_per_s']:8.0f}")
+    return "\n".join(lines)

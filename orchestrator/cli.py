@@ -12,7 +12,7 @@ from swarm_common.schema import ConfigError
 from swarm_common.world import WorldGenerationError
 
 # Subcommands that live with the package that owns them: each module has ``add_cli(sub)``.
-SUBCOMMAND_MODULES: tuple[str, ...] = ()
+SUBCOMMAND_MODULES: tuple[str, ...] = ("orchestrator.experiment", "mocap_bridge.cli")
 
 
 def add_scenario_args(p: argparse.ArgumentParser, seed: bool = True) -> None:
@@ -138,9 +138,15 @@ def cmd_agent(args: argparse.Namespace) -> int:
         from agent.nmpc.local import LocalNmpcController
 
         controller = LocalNmpcController(sc, enforce_deadline=args.realtime)
-    proc = AgentProcess(args.drone, drone_ids(sc.swarm.n_agents), controller, world.obstacles,
+    drones = drone_ids(sc.swarm.n_agents)
+    impairment = None
+    if args.impair:
+        from swarm_common.bus import Impairment
+
+        impairment = Impairment.parse(args.impair, seed=drones.index(args.drone) if args.drone in drones else 0)
+    proc = AgentProcess(args.drone, drones, controller, world.obstacles,
                         sc.swarm.neighbours, sc.nmpc.plan_timeout, bus_from_args(args), args.swarm_id,
-                        lockstep=not args.realtime)
+                        lockstep=not args.realtime, impairment=impairment)
     try:
         return proc.run()
     finally:
@@ -187,12 +193,46 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.zenoh_config or args.connect:
         bus = BusConfig(config_file=args.zenoh_config, connect=tuple(args.connect))
     outcome = run_distributed(scenario, args.mode, args.controller, args.seed, lockstep=not args.realtime,
-                              runs_root=args.runs, faults=[Fault.parse(f) for f in args.fault], bus=bus)
+                              runs_root=args.runs, faults=[Fault.parse(f) for f in args.fault], bus=bus,
+                              impair=args.impair, external=args.external, swarm_id=args.swarm_id)
     print(format_summary(outcome.summary, f"{scenario.name} / {args.controller} / {args.mode} (distributed)"))
     for event in outcome.events:
         print(f"  event t={event['t']:.1f} s  {event['source']}: {event['what']} {event['drone']}")
     print(f"  wall time        {outcome.wall_time:.1f} s")
     print(f"run record: {outcome.run_dir}")
+    return 0
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from orchestrator.compare import run_compare
+
+    scenario = load_from_args(args)
+    if args.agents:
+        scenario = scenario.with_overrides(swarm={"n_agents": args.agents})
+    run_compare(scenario, args.seeds, args.first_seed, not args.realtime, args.runs, args.json)
+    return 0
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    import zenoh
+
+    from swarm_common.bus import router_config
+
+    setup_logging()
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    session = zenoh.open(args.zenoh_config and zenoh.Config.from_file(args.zenoh_config)
+                         or router_config(args.listen or ["tcp/0.0.0.0:7447"]))
+    print(f"zenoh router {session.info.zid()} listening on {', '.join(args.listen or ['tcp/0.0.0.0:7447'])}; "
+          "processes join with --connect tcp/<this-host>:<port>; Ctrl-C stops", flush=True)
+    try:
+        stop.wait()
+    finally:
+        session.close()
     return 0
 
 
@@ -206,6 +246,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from orchestrator.bench import bench_solver
 
+    if args.what == "loop":
+        from orchestrator.bench import bench_loop
+
+        bench_loop(args.scenario, tuple(args.agents), args.seed, args.duration, args.json)
+        return 0
     compile = None if args.compile is None else args.compile == "on"
     bench_solver(args.scenario, args.seed, args.case or None, args.max_steps, args.json, compile)
     return 0
@@ -257,6 +302,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--agents", type=int, default=None, help="override swarm.n_agents")
     p.add_argument("--runs", default="runs")
     p.add_argument("--fault", action="append", default=[], help="inject kill:cf2@3.0 or freeze:cf2@3.0")
+    p.add_argument("--impair", default=None, help="lossy neighbour links for every agent, e.g. drop=0.2,delayed=0.3,delay=0.1")
+    p.add_argument("--external", action="append", default=[],
+                   help="a drone whose agent runs elsewhere (another machine): not spawned, waited for")
+    p.add_argument("--swarm-id", default=None, help="key prefix swarm/<id>/... (default: a fresh one)")
     p.add_argument("--zenoh-config", default=None)
     p.add_argument("--connect", action="append", default=[])
     p.set_defaults(func=cmd_run)
@@ -267,6 +316,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", choices=("pf", "nmpc"), default="nmpc")
     p.add_argument("--lockstep", action="store_true", default=True)
     p.add_argument("--realtime", action="store_true")
+    p.add_argument("--impair", default=None, help="test harness: lossy neighbour links, e.g. drop=0.2,delayed=0.3,delay=0.1")
     add_bus_args(p)
     p.set_defaults(func=cmd_agent)
 
@@ -285,6 +335,21 @@ def build_parser() -> argparse.ArgumentParser:
     add_bus_args(p)
     p.set_defaults(func=cmd_central)
 
+    p = sub.add_parser("compare", help="decentralized vs centralized NMPC over Zenoh on the same worlds")
+    add_scenario_args(p, seed=False)
+    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--first-seed", type=int, default=0)
+    p.add_argument("--agents", type=int, default=None, help="override swarm.n_agents")
+    p.add_argument("--realtime", action="store_true", help="wall clock instead of lockstep")
+    p.add_argument("--runs", default="runs")
+    p.add_argument("--json", default=None, help="also write the rows to this JSON file")
+    p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("router", help="a Zenoh router, for processes on several machines")
+    p.add_argument("--listen", action="append", default=[], help="endpoint (default tcp/0.0.0.0:7447)")
+    p.add_argument("--zenoh-config", default=None, help="a full Zenoh router config file instead")
+    p.set_defaults(func=cmd_router)
+
     p = sub.add_parser("sweep", help="seeds x scenarios x models in-process, as one table")
     p.add_argument("--scenarios", nargs="+", default=["forest-a", "forest-b", "forest-c"])
     p.add_argument("--seeds", type=int, default=10)
@@ -293,8 +358,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None)
     p.set_defaults(func=cmd_sweep)
 
-    p = sub.add_parser("bench", help="benchmarks: `swarm bench solver`")
-    p.add_argument("what", choices=("solver",))
+    p = sub.add_parser("bench", help="benchmarks: `swarm bench solver`, `swarm bench loop`")
+    p.add_argument("what", choices=("solver", "loop"))
+    p.add_argument("--agents", type=int, nargs="+", default=[5, 10, 20], help="loop: agent counts")
+    p.add_argument("--duration", type=float, default=15.0, help="loop: seconds flown per agent count")
     p.add_argument("--scenario", default="forest-c")
     p.add_argument("--seed", type=int, default=3)
     p.add_argument("--case", action="append", default=[],

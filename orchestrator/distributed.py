@@ -25,7 +25,7 @@ import zenoh
 from orchestrator.inprocess import timing_stats
 from orchestrator.recorder import Recorder
 from simulator.flight import drone_ids
-from swarm_common.bus import BusConfig, open_session
+from swarm_common.bus import BusConfig, Impairment, open_session
 from swarm_common.metrics import Summary
 from swarm_common.runrecord import new_run_dir, write_run
 from swarm_common.scenario import Scenario
@@ -86,13 +86,29 @@ def run_distributed(
     progress: bool = True,
     start_timeout: float = 180.0,
     swarm_id: str | None = None,
+    impair: str | None = None,
+    external: list[str] | None = None,
 ) -> DistributedOutcome:
-    """Fly one run with one process per drone (or the central solver) over Zenoh."""
+    """Fly one run with one process per drone (or the central solver) over Zenoh.
+
+    ``impair`` (e.g. ``drop=0.2,delayed=0.3,delay=0.1``) makes each agent's neighbour links lossy.
+    ``external`` drones have agents started elsewhere (another machine): not spawned, waited for.
+    """
     if mode == "centralized" and controller != "nmpc":
         raise ValueError("the centralized mode runs the NMPC: use --controller nmpc")
+    if impair:
+        if mode != "decentralized":
+            raise ValueError("--impair acts on the agents' neighbour links: use --mode decentralized")
+        Impairment.parse(impair)  # refuse a bad spec before any process starts
     world = make_world(scenario, seed)
     resolved = world.resolved_scenario()
     drones = drone_ids(scenario.swarm.n_agents)
+    external = list(external or [])
+    if set(external) - set(drones):
+        raise ValueError(f"external drone(s) {', '.join(sorted(set(external) - set(drones)))}: "
+                         f"this swarm has {', '.join(drones)}")
+    if external and mode != "decentralized":
+        raise ValueError("external agents need --mode decentralized")
     run_dir = new_run_dir(runs_root, scenario.name, controller, mode, world.seed)
     (run_dir / "scenario.toml").write_text(resolved.to_toml())
     logs = run_dir / "logs"
@@ -120,8 +136,9 @@ def run_distributed(
     if mode == "centralized":
         commands["central"] = ["central", *common, *clock]
     else:
-        for d in drones:
-            commands[d] = ["agent", "--drone", d, "--controller", controller, *common, *clock]
+        for d in (d for d in drones if d not in external):
+            commands[d] = ["agent", "--drone", d, "--controller", controller, *common, *clock,
+                           *(["--impair", impair] if impair else [])]
     procs: dict[str, subprocess.Popen] = {}
     seq = Sequencer()
     started = time.perf_counter()
@@ -130,6 +147,9 @@ def run_distributed(
             with open(logs / f"{name}.log", "w") as log_file:
                 procs[name] = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", *args], env=_child_env(),
                                                stdout=log_file, stderr=subprocess.STDOUT, cwd=str(REPO))
+        if external and progress:
+            print(f"waiting for the external agents {', '.join(external)} (swarm id {swarm_id}, world in "
+                  f"{run_dir / 'scenario.toml'})", file=sys.stderr)
         wanted = {"sim/bridge"} | {f"controller/{d}" for d in drones}
         deadline = time.perf_counter() + start_timeout
         with alive_changed:
@@ -142,6 +162,8 @@ def run_distributed(
         if progress:
             print(f"{len(procs)} processes up in {time.perf_counter() - started:.1f} s; flying", file=sys.stderr)
         session.put(keys.cmd("all"), encode(seq.stamp(Command(target="all", command="start"))))
+        cpu_at_start = {name: _cpu_seconds(p.pid) for name, p in procs.items()}
+        flight_start = time.perf_counter()
         pending = sorted(faults or [], key=lambda f: f.at)
         dt = scenario.mission.dt
         last_print = 0.0
@@ -154,6 +176,9 @@ def run_distributed(
             if progress and time.perf_counter() - last_print > 1.0:
                 last_print = time.perf_counter()
                 print(f"\r  t = {t:5.1f} s  messages {recorder.messages}", end="", file=sys.stderr, flush=True)
+        flight_wall = time.perf_counter() - flight_start
+        cpu = {name: (_cpu_seconds(p.pid) - cpu_at_start[name]) / flight_wall for name, p in procs.items()
+               if p.poll() is None}
         if progress:
             print(file=sys.stderr)
     finally:
@@ -166,15 +191,25 @@ def run_distributed(
     info = {
         "controller": controller, "mode": mode, "runtime": "distributed",
         "clock": "lockstep" if lockstep else "realtime", "seed": world.seed, "scenario": scenario.name,
-        "swarm_id": swarm_id, "wall_time_s": wall, "messages_recorded": recorder.messages,
-        "messages_per_second": recorder.messages / max(wall, 1e-9),
+        "swarm_id": swarm_id, "wall_time_s": wall, "flight_wall_time_s": flight_wall,
+        "messages_recorded": recorder.messages, "messages_per_second": recorder.messages / flight_wall,
+        "loop_latency": recorder.loop_latency(scenario.mission.dt), "cpu_fraction": cpu,
         "solve_time_s": timing_stats(trajectory.extra["solve_time"]),
         "bad_messages": dict(recorder.bad.counts), "events": recorder.events,
-        "faults": [f.__dict__ for f in faults or []],
+        "faults": [f.__dict__ for f in faults or []], "impairment": impair,
         "exit_codes": {name: p.returncode for name, p in procs.items()},
     }
     summary = write_run(run_dir, resolved, world.obstacles, trajectory, info)
     return DistributedOutcome(run_dir, summary, recorder.events, wall)
+
+
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a live process (Linux /proc), s; 0 where unavailable."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _check_children(procs: dict[str, subprocess.Popen], logs: Path) -> None:

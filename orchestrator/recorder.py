@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 from collections import defaultdict
 
 import numpy as np
@@ -22,6 +23,7 @@ class Recorder:
         self.states: dict[int, dict[str, State]] = defaultdict(dict)
         self.setpoints: dict[int, dict[str, Setpoint]] = defaultdict(dict)
         self.telemetry: dict[int, dict[str, Telemetry]] = defaultdict(dict)
+        self.setpoint_arrival: dict[tuple[int, str], float] = {}  # wall clock at this process
         self.events: list[dict] = []
         self.messages = 0
         self.last_tick = -1
@@ -29,7 +31,7 @@ class Recorder:
         known = set(drones)
         self._subs = [
             subscribe(session, keys.state(), State, self._store(self.states), self.bad, known),
-            subscribe(session, keys.setpoint(), Setpoint, self._store(self.setpoints), self.bad, known),
+            subscribe(session, keys.setpoint(), Setpoint, self._on_setpoint, self.bad, known),
             subscribe(session, keys.telemetry(), Telemetry, self._store(self.telemetry), self.bad, known),
             subscribe(session, keys.clock(), Clock, self._on_clock, self.bad),
             subscribe(session, keys.event(), Event, self._on_event, self.bad),
@@ -41,6 +43,36 @@ class Recorder:
                 table[msg.tick][msg.drone] = msg
                 self.messages += 1
         return handler
+
+    def _on_setpoint(self, msg: Setpoint, key: str) -> None:
+        arrival = time.time()
+        with self.lock:
+            self.setpoints[msg.tick][msg.drone] = msg
+            self.setpoint_arrival.setdefault((msg.tick, msg.drone), arrival)
+            self.messages += 1
+
+    def loop_latency(self, dt: float) -> dict[str, float]:
+        """State-to-setpoint latency through the bus (state stamp to setpoint arrival here).
+
+        A control step misses its deadline when its setpoint never came or came later than dt
+        after the state (by then the next state is out). Same-machine clocks only.
+        """
+        with self.lock:
+            ticks = sorted(self.states)[:-1]  # the last tick is the end of the run
+            latencies, missed, expected = [], 0, 0
+            for k in ticks:
+                for d, st in self.states[k].items():
+                    expected += 1
+                    arrival = self.setpoint_arrival.get((k, d))
+                    if arrival is None or arrival - st.stamp > dt:
+                        missed += 1
+                    if arrival is not None:
+                        latencies.append(arrival - st.stamp)
+        if not latencies:
+            return {"steps": expected, "missed": missed}
+        lat = np.array(latencies)
+        return {"steps": expected, "missed": missed, "median_ms": float(np.median(lat) * 1e3),
+                "p99_ms": float(np.percentile(lat, 99) * 1e3), "max_ms": float(lat.max() * 1e3)}
 
     def _on_clock(self, msg: Clock, key: str) -> None:
         with self.lock:
@@ -60,6 +92,7 @@ class Recorder:
             pos, vel, acc = np.zeros((steps, n, 3)), np.zeros((steps, n, 3)), np.zeros((steps, n, 3))
             solve, status = np.zeros((steps, n)), np.full((steps, n), -1, dtype=np.int8)
             violation, iterations = np.zeros((steps, n)), np.zeros((steps, n), dtype=np.int32)
+            stale = np.zeros((steps, n), dtype=np.int32)
             for row, k in enumerate(ticks):
                 for d, i in self.index.items():
                     st = self.states[k][d]
@@ -70,6 +103,7 @@ class Recorder:
                     if tm is not None:
                         solve[row, i], status[row, i] = tm.solve_time, tm.status
                         violation[row, i], iterations[row, i] = tm.violation, tm.iterations
+                        stale[row, i] = tm.stale_neighbours
         return Trajectory(t=np.array(ticks) * dt, pos=pos, vel=vel, acc_cmd=acc,
                           extra={"solve_time": solve, "status": status, "violation": violation,
-                                 "iterations": iterations})
+                                 "iterations": iterations, "stale_neighbours": stale})

@@ -8,10 +8,18 @@ import sys
 import numpy as np
 
 from orchestrator.inprocess import run_inprocess
+from swarm_common.metrics import Summary
 from swarm_common.scenario import load_scenario
 
 MODELS = {"pf": ("pf", "decentralized"), "nmpc-decentralized": ("nmpc", "decentralized"),
           "nmpc-centralized": ("nmpc", "centralized")}
+
+
+def summary_row(s: Summary) -> dict:
+    """One run's metrics as a flat row (mission facts plus the mean of every metric series)."""
+    return dict(T=s.T, completed=s.completed, agent_collisions=s.agent_collisions,
+                obstacle_collisions=s.obstacle_collisions, min_agent=s.min_agent_distance,
+                min_obs=s.min_obstacle_clearance, **s.mean)
 
 
 def sweep(scenarios: list[str], seeds: int, models: list[str]) -> list[dict]:
@@ -22,9 +30,7 @@ def sweep(scenarios: list[str], seeds: int, models: list[str]) -> list[dict]:
             controller, mode = MODELS[model]
             for seed in range(seeds):
                 s = run_inprocess(sc, controller, mode, seed=seed, runs_root=None).summary
-                rows.append(dict(scenario=name, model=model, seed=seed, T=s.T, completed=s.completed,
-                                 agent_collisions=s.agent_collisions, obstacle_collisions=s.obstacle_collisions,
-                                 min_agent=s.min_agent_distance, min_obs=s.min_obstacle_clearance, **s.mean))
+                rows.append(dict(scenario=name, model=model, seed=seed, **summary_row(s)))
                 print(f"[sweep] {name} {model} seed {seed}: T {s.T:.2f} s, order {s.mean['order']:.3f}, "
                       f"collisions {s.agent_collisions}/{s.obstacle_collisions}", file=sys.stderr, flush=True)
     return rows

@@ -1,15 +1,19 @@
 """Zenoh sessions and decoding subscriptions shared by every process.
 
 Default: peer mode on loopback, multicast scouting off (nothing leaves the machine), one hub
-endpoint that every process connects to; gossip makes the peers find each other. Pass a
-Zenoh config file or ``connect`` endpoints to reach routers on other machines instead.
+endpoint that every process connects to; gossip makes the peers find each other. With
+``connect`` endpoints a process is a Zenoh client of routers (``swarm router``) on any machine;
+a Zenoh config file replaces all of this.
 """
 
 from __future__ import annotations
 
+import heapq
 import json
 import logging
+import random
 import threading
+import time
 from collections import Counter
 from dataclasses import dataclass
 from typing import Callable
@@ -35,13 +39,14 @@ class BusConfig:
         if self.config_file:
             return zenoh.Config.from_file(self.config_file)
         conf = zenoh.Config()
-        conf.insert_json5("mode", '"peer"')
         conf.insert_json5("scouting/multicast/enabled", "false")
-        conf.insert_json5("scouting/gossip/enabled", "true")
-        if self.connect:
+        if self.connect:  # routers elsewhere (`swarm router`): a client, all traffic through them
+            conf.insert_json5("mode", '"client"')
             conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
-            conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
-        elif self.is_hub:
+            return conf
+        conf.insert_json5("mode", '"peer"')
+        conf.insert_json5("scouting/gossip/enabled", "true")
+        if self.is_hub:
             conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{self.hub_port}"]))
         else:
             conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
@@ -60,6 +65,15 @@ class BusConfig:
 
 def open_session(config: BusConfig) -> zenoh.Session:
     return zenoh.open(config.zenoh_config())
+
+
+def router_config(listen: list[str]) -> zenoh.Config:
+    """A Zenoh router listening on ``listen`` endpoints (no multicast scouting)."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"router"')
+    conf.insert_json5("listen/endpoints", json.dumps(listen))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
 
 
 class BadMessages:
@@ -82,6 +96,74 @@ class BadMessages:
             log.warning("%s: dropped bad message #%d on %s: %s", self.owner, n, key, reason)
 
 
+@dataclass(frozen=True)
+class Impairment:
+    """Test harness for lossy links: drop a fraction of received messages, delay another.
+
+    Parsed from ``drop=0.2,delayed=0.3,delay=0.1``: 20 % dropped, 30 % delivered 0.1 s late.
+    """
+
+    drop: float = 0.0
+    delayed: float = 0.0
+    delay: float = 0.0
+    seed: int = 0
+
+    @classmethod
+    def parse(cls, text: str, seed: int = 0) -> "Impairment":
+        values = {}
+        for item in filter(None, text.split(",")):
+            name, _, value = item.partition("=")
+            if name not in ("drop", "delayed", "delay"):
+                raise ValueError(f"impairment {text!r}: unknown {name!r}; use drop=, delayed=, delay=")
+            try:
+                values[name] = float(value)
+            except ValueError:
+                raise ValueError(f"impairment {text!r}: {name} needs a number") from None
+        out = cls(seed=seed, **values)
+        if not (0 <= out.drop <= 1 and 0 <= out.delayed <= 1 and out.drop + out.delayed <= 1 and out.delay >= 0):
+            raise ValueError(f"impairment {text!r}: fractions in [0, 1] summing to at most 1, delay >= 0")
+        return out
+
+    def text(self) -> str:
+        return f"drop={self.drop:g},delayed={self.delayed:g},delay={self.delay:g}"
+
+
+class ImpairedLink:
+    """Applies an ``Impairment`` to deliveries: drops, or hands them to one timer thread."""
+
+    def __init__(self, impairment: Impairment) -> None:
+        self.impairment = impairment
+        self.rng = random.Random(impairment.seed)
+        self.cond = threading.Condition()
+        self.queue: list[tuple[float, int, Callable[[], None]]] = []
+        self.counter = 0
+        self.dropped = 0
+        self.late = 0
+        threading.Thread(target=self._deliver_late, daemon=True, name="impaired-link").start()
+
+    def pass_on(self, deliver: Callable[[], None]) -> None:
+        with self.cond:
+            draw = self.rng.random()
+            if draw < self.impairment.drop:
+                self.dropped += 1
+                return
+            if draw < self.impairment.drop + self.impairment.delayed:
+                self.late += 1
+                self.counter += 1
+                heapq.heappush(self.queue, (time.perf_counter() + self.impairment.delay, self.counter, deliver))
+                self.cond.notify()
+                return
+        deliver()
+
+    def _deliver_late(self) -> None:
+        while True:
+            with self.cond:
+                while not self.queue or self.queue[0][0] > time.perf_counter():
+                    self.cond.wait(None if not self.queue else self.queue[0][0] - time.perf_counter())
+                _, _, deliver = heapq.heappop(self.queue)
+            deliver()
+
+
 def subscribe(
     session: zenoh.Session,
     key: str,
@@ -89,8 +171,19 @@ def subscribe(
     handler: Callable[[Message, str], None],
     bad: BadMessages,
     drones: set[str] | None = None,
+    impaired: ImpairedLink | None = None,
+    spared: frozenset[str] = frozenset(),
 ):
-    """Subscribe to ``key``; decoded, validated messages go to ``handler(msg, key)``."""
+    """Subscribe to ``key``; decoded, validated messages go to ``handler(msg, key)``.
+
+    With ``impaired``, messages (except those about a drone in ``spared``) cross a lossy link.
+    """
+
+    def deliver(msg: Message, key_str: str) -> None:
+        try:
+            handler(msg, key_str)
+        except Exception as exc:  # a handler bug must not kill the process; it is counted
+            bad.add(key_str, f"handler error: {type(exc).__name__}: {exc}")
 
     def on_sample(sample: zenoh.Sample) -> None:
         key_str = str(sample.key_expr)
@@ -99,9 +192,9 @@ def subscribe(
         except WireError as exc:
             bad.add(key_str, str(exc))
             return
-        try:
-            handler(msg, key_str)
-        except Exception as exc:  # a handler bug must not kill the process; it is counted
-            bad.add(key_str, f"handler error: {type(exc).__name__}: {exc}")
+        if impaired is not None and getattr(msg, "drone", None) not in spared:
+            impaired.pass_on(lambda: deliver(msg, key_str))
+        else:
+            deliver(msg, key_str)
 
     return session.declare_subscriber(key, on_sample)

@@ -106,3 +106,53 @@ def test_garbage_on_the_bus_is_counted_and_ignored(short, tmp_path):
     rec = load_run(out.run_dir)
     assert out.summary.completed and out.summary.agent_collisions == 0
     assert sum(rec.info["bad_messages"].values()) > 0
+
+
+def test_realtime_run_over_lossy_neighbour_links_has_no_collision(short, tmp_path):
+    """Wall clock, agents asynchronous; 60 % of neighbour states and plans dropped, 20 % late."""
+    out = run_distributed(short, seed=1, lockstep=False, runs_root=tmp_path, progress=False,
+                          impair="drop=0.6,delayed=0.2,delay=0.3")
+    done, rec = crossed_all(out.run_dir)
+    assert rec.info["clock"] == "realtime" and rec.info["impairment"]
+    assert done and out.summary.agent_collisions == 0 and out.summary.obstacle_collisions == 0
+    stale = rec.trajectory.extra["stale_neighbours"].max(axis=0)
+    assert (stale > 0).all()  # every agent flew on extrapolated neighbours for a while
+    loop = rec.info["loop_latency"]
+    assert loop["steps"] > 0 and "median_ms" in loop
+
+
+def test_processes_on_a_router_with_an_agent_started_outside_the_orchestrator(short, tmp_path):
+    """The two-machine layout on one machine: `swarm router`, `swarm agent --connect`, `swarm run --external`."""
+    import subprocess
+    import sys
+
+    from orchestrator.distributed import _child_env
+    from swarm_common.world import make_world
+
+    port, swarm_id = free_port(), "routed"
+    endpoint = f"tcp/127.0.0.1:{port}"
+    world = tmp_path / "world.toml"
+    world.write_text(make_world(short, 1).resolved_scenario().to_toml())
+    cli = [sys.executable, "-m", "orchestrator.cli"]
+    router = subprocess.Popen([*cli, "router", "--listen", endpoint], env=_child_env(),
+                              stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    agent = None
+    try:
+        assert "listening" in router.stdout.readline()
+        agent = subprocess.Popen([*cli, "agent", "--drone", "cf3", "--scenario", str(world), "--swarm-id", swarm_id,
+                                  "--connect", endpoint], env=_child_env(),
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        out = run_distributed(short, seed=1, runs_root=tmp_path, progress=False, swarm_id=swarm_id,
+                              bus=BusConfig(connect=(endpoint,)), external=["cf3"])
+        done, rec = crossed_all(out.run_dir)
+        assert done and out.summary.agent_collisions == 0
+        assert (rec.trajectory.extra["status"][:-1, 2] >= 0).all()  # cf3's telemetry came through the router
+        assert agent.wait(10) == 0  # the run's stop reached the outside agent
+    finally:
+        for proc in (agent, router):
+            if proc is not None and proc.poll() is None:
+                proc.terminate()
+                try:
+                    proc.wait(5)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
