@@ -27,7 +27,7 @@ except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
 EMULATOR_BASE_PORT = 19850  # cflib's udp:// convention: drone n answers on 19850 + n
-_URI = re.compile(r"^(radio://\d+/\d+/(250K|1M|2M)(/[0-9A-Fa-f]{10})?|udp://[\w.\-]+:\d+|usb://\d+|debug://.*)$")
+_URI = re.compile(r"^(radio://\d+/\d+/(250K|1M|2M)(/[0-9A-Fa-f]{10})?|(udp|tcp)://[\w.\-]+:\d+|usb://\d+|debug://.*)$")
 
 
 @dataclass(frozen=True)

@@ -240,12 +240,12 @@ class LinkStats(Message):
     drone: str = ""
     phase: str = ""
     connected: bool = False
-    sent: int = 0
-    acked: int = 0
-    retries: int = 0
-    latency_ms: float = -1.0  # -1: not measured
+    sent: int = 0  # packets the bridge sent to this drone (setpoints, positions, commands)
+    link_quality: float = -1.0  # % of packets acknowledged at first try (radio only); -1: unknown
+    latency_ms: float = -1.0  # cflib's p95 round-trip of link pings; -1: not measured
 
     def check(self) -> None:
+        self.link_quality = _finite(self.link_quality, "link_quality")
         self.latency_ms = _finite(self.latency_ms, "latency_ms")
 
 

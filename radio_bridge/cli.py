@@ -1,0 +1,103 @@
+"""``swarm radio``: run the radio bridge, or send it a command from any terminal.
+
+    swarm radio --crazyflies crazyflies.toml          # the bridge (Ctrl-C lands, twice: motors off)
+    swarm radio takeoff | start | land [--drone cf2]
+    swarm radio stop                                   # EMERGENCY STOP: motors off at once
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+import time
+
+ACTIONS = ("run", "takeoff", "start", "land", "stop")
+# What each CLI action sends on the wire, and the phase the bridge acknowledges it with.
+WIRE_COMMAND = {"takeoff": ("takeoff", "taking-off"), "start": ("start", "hovering"),
+                "land": ("land", "landing"), "stop": ("emergency", "stopped")}
+
+
+def add_cli(sub: argparse._SubParsersAction) -> None:
+    from orchestrator.cli import add_bus_args
+
+    p = sub.add_parser("radio", help="radio bridge to Crazyflies (cflib), or a command to it: "
+                                     "takeoff, start, land, stop (= emergency stop)")
+    p.add_argument("action", nargs="?", choices=ACTIONS, default="run")
+    p.add_argument("--crazyflies", default="config/crazyflies.toml", help="drones, URIs and flight settings")
+    p.add_argument("--drone", default="all", help="command target (default: all)")
+    p.add_argument("--timeout", type=float, default=3.0, help="commands: seconds to wait for acknowledgements")
+    add_bus_args(p)
+    p.set_defaults(func=cmd_radio)
+
+
+def cmd_radio(args: argparse.Namespace) -> int:
+    from orchestrator.cli import bus_from_args, setup_logging
+
+    if args.action != "run":
+        return send_command(bus_from_args(args), args.swarm_id, args.action, args.drone, args.timeout)
+    from radio_bridge.bridge import RadioBridge
+    from radio_bridge.config import load_crazyflies
+
+    config = load_crazyflies(args.crazyflies)  # a bad file is refused before any radio opens
+    setup_logging()
+    bridge = RadioBridge(config, bus_from_args(args), args.swarm_id)
+    signals = {"count": 0}
+
+    def on_signal(*_: object) -> None:
+        signals["count"] += 1
+        if signals["count"] == 1:
+            print("radio: landing every drone (signal again: emergency stop)", file=sys.stderr, flush=True)
+            bridge.request_stop()
+        else:
+            bridge.emergency_all()
+            bridge.request_stop()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_signal)
+    try:
+        return bridge.run()
+    finally:
+        bridge.close()
+
+
+def send_command(bus, swarm_id: str, action: str, target: str, timeout: float) -> int:
+    """Publish the command until the bridge acknowledges it (its phase events) or the timeout."""
+    from swarm_common.bus import BadMessages, open_session, subscribe
+    from swarm_common.wire import Command, Event, Keys, Sequencer, encode
+
+    command, ack_phase = WIRE_COMMAND[action]
+    keys = Keys(swarm_id)
+    acked: dict[str, str] = {}
+    changed = threading.Condition()
+
+    def on_event(msg: Event, key: str) -> None:
+        if msg.source == "radio" and msg.what.startswith(ack_phase) and (target in ("all", msg.drone)):
+            with changed:
+                acked[msg.drone] = msg.what
+                changed.notify_all()
+
+    session = open_session(bus)
+    seq = Sequencer()
+    try:
+        events = subscribe(session, keys.event(), Event, on_event, BadMessages("radio-cli"))
+        bridges = list(session.liveliness().get(keys.alive("radio", "bridge"), timeout=2.0))
+        if not any(reply.ok is not None for reply in bridges):
+            print(f"swarm radio {action}: no radio bridge seen on swarm {swarm_id!r}; sending anyway",
+                  file=sys.stderr)
+        end = time.monotonic() + timeout
+        with changed:
+            while time.monotonic() < end:
+                session.put(keys.cmd(target), encode(seq.stamp(Command(target=target, command=command))))
+                if changed.wait_for(lambda: target in acked, 0.2) and target != "all":
+                    break
+        events.undeclare()
+    finally:
+        session.close()
+    for drone, what in sorted(acked.items()):
+        print(f"  {drone}: {what}")
+    if not acked:
+        print(f"swarm radio {action}: no acknowledgement within {timeout:.0f} s", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,117 @@
+"""One Crazyflie over cflib: connect with a timeout, configure, stream, and count what was sent.
+
+cflib's ``SyncCrazyflie.open_link`` has no timeout of its own, so the link is opened with the
+asynchronous API and waited for. Radios in the field (``radio://``), the emulator over
+``udp://``: the code is the same.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+import numpy as np
+
+log = logging.getLogger("swarm.radio")
+
+# Parameters the bridge sets after connecting (name -> value), in this order.
+FLIGHT_PARAMS = (
+    ("stabilizer.estimator", "2"),  # extended Kalman filter: fuses the mocap positions
+    ("commander.enHighLevel", "1"),  # high-level commander for take-off and landing
+    ("kalman.resetEstimation", "1"),
+    ("kalman.resetEstimation", "0"),
+)
+IDENTITY_QUAT = (0.0, 0.0, 0.0, 1.0)  # the swarm flies yaw-fixed
+
+
+class LinkError(RuntimeError):
+    """A Crazyflie that cannot be reached or configured."""
+
+
+class CrazyflieLink:
+    """A cflib ``Crazyflie`` with the few calls the bridge needs, each one counted."""
+
+    def __init__(self, drone: str, uri: str) -> None:
+        from cflib.crazyflie import Crazyflie
+
+        self.drone, self.uri = drone, uri
+        self.cf = Crazyflie(rw_cache=None)
+        self.connected = threading.Event()
+        self.lost = threading.Event()
+        self.error = ""
+        self.sent = 0
+        self.latency_ms = -1.0
+        self.link_quality = -1.0
+        self.cf.fully_connected.add_callback(lambda uri: self.connected.set())
+        self.cf.connection_failed.add_callback(self._on_failure)
+        self.cf.connection_lost.add_callback(self._on_failure)
+        self.cf.link_statistics.latency_updated.add_callback(self._on_latency)
+        self.cf.link_statistics.link_quality_updated.add_callback(self._on_quality)
+
+    def _on_failure(self, uri: str, message: str) -> None:
+        self.error = message
+        self.lost.set()
+
+    def _on_latency(self, value: float) -> None:
+        self.latency_ms = float(value)
+
+    def _on_quality(self, value: float) -> None:
+        self.link_quality = float(value)
+
+    def connect(self, timeout: float) -> None:
+        """Open the link and wait until cflib has the TOCs (fully connected); LinkError if not."""
+        self.cf.open_link(self.uri)
+        if not self.connected.wait(timeout) or self.lost.is_set():
+            self.close()
+            raise LinkError(f"{self.drone} ({self.uri}): not connected after {timeout:.0f} s"
+                            + (f": {self.error}" if self.error else ""))
+
+    def configure(self) -> None:
+        """Kalman estimator, high-level commander, estimator reset; then arm."""
+        for name, value in FLIGHT_PARAMS:
+            try:
+                self.cf.param.set_value(name, value)
+            except (KeyError, AttributeError) as exc:
+                raise LinkError(f"{self.drone}: cannot set {name}: {exc}") from None
+            self.sent += 1
+        self.cf.supervisor.send_arming_request(True)
+        self.sent += 1
+
+    # --- streaming (called from the bridge's loop) --------------------------------------
+    def send_position(self, pos: np.ndarray) -> None:
+        """The mocap position, for the on-board estimator."""
+        self.cf.extpos.send_extpos(float(pos[0]), float(pos[1]), float(pos[2]))
+        self.sent += 1
+
+    def send_full_state(self, pos: np.ndarray, vel: np.ndarray, acc: np.ndarray) -> None:
+        self.cf.commander.send_full_state_setpoint(list(map(float, pos)), list(map(float, vel)),
+                                                   list(map(float, acc)), IDENTITY_QUAT, 0.0, 0.0, 0.0)
+        self.sent += 1
+
+    # --- phases ---------------------------------------------------------------------------
+    def takeoff(self, height: float, duration: float) -> None:
+        self.cf.high_level_commander.takeoff(height, duration)
+        self.sent += 1
+
+    def land(self, height: float, duration: float) -> None:
+        """Hand back to the high-level commander (low-level setpoints stop) and land."""
+        self.cf.commander.send_notify_setpoint_stop(100)
+        self.cf.high_level_commander.land(height, duration)
+        self.sent += 2
+
+    def motors_off(self) -> None:
+        """After landing: end the high-level trajectory, motors off."""
+        self.cf.high_level_commander.stop()
+        self.sent += 1
+
+    def emergency_stop(self) -> None:
+        """Motors off now (supervisor emergency stop, then a stop setpoint as a second path)."""
+        self.cf.supervisor.send_emergency_stop()
+        self.cf.commander.send_stop_setpoint()
+        self.sent += 2
+
+    def close(self) -> None:
+        try:
+            self.cf.close_link()
+        except Exception as exc:  # closing a half-open link must not mask the original problem
+            log.warning("%s: close_link: %s", self.drone, exc)
