@@ -120,16 +120,7 @@ def run_distributed(
     keys = Keys(swarm_id)
     session = open_session(hub)
     recorder = Recorder(session, keys, drones)
-    alive: set[str] = set()
-    alive_changed = threading.Condition()
-
-    def on_alive(sample: zenoh.Sample) -> None:
-        name = "/".join(str(sample.key_expr).split("/")[-2:])
-        with alive_changed:
-            (alive.add if sample.kind == zenoh.SampleKind.PUT else alive.discard)(name)
-            alive_changed.notify_all()
-
-    alive_sub = session.liveliness().declare_subscriber(keys.alive(), on_alive, history=True)
+    children = Children(session, keys, logs)
     common = ["--scenario", str(run_dir / "scenario.toml"), "--swarm-id", swarm_id, *bus.args()]
     clock = ["--lockstep"] if lockstep else ["--realtime"]
     commands: dict[str, list[str]] = {"sim": ["sim-bridge", *common, *clock]}
@@ -139,52 +130,39 @@ def run_distributed(
         for d in (d for d in drones if d not in external):
             commands[d] = ["agent", "--drone", d, "--controller", controller, *common, *clock,
                            *(["--impair", impair] if impair else [])]
-    procs: dict[str, subprocess.Popen] = {}
     seq = Sequencer()
     started = time.perf_counter()
     try:
         for name, args in commands.items():
-            with open(logs / f"{name}.log", "w") as log_file:
-                procs[name] = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", *args], env=_child_env(),
-                                               stdout=log_file, stderr=subprocess.STDOUT, cwd=str(REPO))
+            children.spawn(name, args)
         if external and progress:
             print(f"waiting for the external agents {', '.join(external)} (swarm id {swarm_id}, world in "
                   f"{run_dir / 'scenario.toml'})", file=sys.stderr)
-        wanted = {"sim/bridge"} | {f"controller/{d}" for d in drones}
-        deadline = time.perf_counter() + start_timeout
-        with alive_changed:
-            while not wanted <= alive:
-                _check_children(procs, logs)  # a child that dies at start-up fails the run at once
-                if time.perf_counter() > deadline:
-                    raise TimeoutError(f"processes not up after {start_timeout:.0f} s: missing "
-                                       f"{', '.join(sorted(wanted - alive))}; logs in {logs}")
-                alive_changed.wait(0.5)
+        children.wait_alive({"sim/bridge"} | {f"controller/{d}" for d in drones}, start_timeout)
         if progress:
-            print(f"{len(procs)} processes up in {time.perf_counter() - started:.1f} s; flying", file=sys.stderr)
+            print(f"{len(children.procs)} processes up in {time.perf_counter() - started:.1f} s; flying",
+                  file=sys.stderr)
         session.put(keys.cmd("all"), encode(seq.stamp(Command(target="all", command="start"))))
-        cpu_at_start = {name: _cpu_seconds(p.pid) for name, p in procs.items()}
-        flight_start = time.perf_counter()
+        children.start_cpu_clock()
         pending = sorted(faults or [], key=lambda f: f.at)
         dt = scenario.mission.dt
         last_print = 0.0
         while not recorder.done.wait(0.05):
             t = recorder.last_tick * dt
             while pending and t >= pending[0].at:
-                _inject(pending.pop(0), procs, recorder, t)
-            if procs["sim"].poll() is not None and not recorder.done.is_set():
-                raise RuntimeError(f"simulator exited early (code {procs['sim'].returncode}); see {logs}/sim.log")
+                recorder.events.append(children.inject(pending.pop(0), t))
+            if children.procs["sim"].poll() is not None and not recorder.done.is_set():
+                raise RuntimeError(f"simulator exited early (code {children.procs['sim'].returncode}); "
+                                   f"see {logs}/sim.log")
             if progress and time.perf_counter() - last_print > 1.0:
                 last_print = time.perf_counter()
                 print(f"\r  t = {t:5.1f} s  messages {recorder.messages}", end="", file=sys.stderr, flush=True)
-        flight_wall = time.perf_counter() - flight_start
-        cpu = {name: (_cpu_seconds(p.pid) - cpu_at_start[name]) / flight_wall for name, p in procs.items()
-               if p.poll() is None}
+        flight_wall, cpu = children.cpu_fractions()
         if progress:
             print(file=sys.stderr)
     finally:
         session.put(keys.cmd("all"), encode(seq.stamp(Command(target="all", command="stop"))))
-        _stop_all(procs)
-        alive_sub.undeclare()
+        children.stop()
     wall = time.perf_counter() - started
     trajectory = recorder.trajectory(scenario.mission.dt)
     session.close()
@@ -197,7 +175,7 @@ def run_distributed(
         "solve_time_s": timing_stats(trajectory.extra["solve_time"]),
         "bad_messages": dict(recorder.bad.counts), "events": recorder.events,
         "faults": [f.__dict__ for f in faults or []], "impairment": impair,
-        "exit_codes": {name: p.returncode for name, p in procs.items()},
+        "exit_codes": children.exit_codes(),
     }
     summary = write_run(run_dir, resolved, world.obstacles, trajectory, info)
     return DistributedOutcome(run_dir, summary, recorder.events, wall)
@@ -212,35 +190,84 @@ def _cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _check_children(procs: dict[str, subprocess.Popen], logs: Path) -> None:
-    for name, proc in procs.items():
-        if proc.poll() is not None:
-            tail = (logs / f"{name}.log").read_text()[-2000:]
-            raise RuntimeError(f"{name} exited during start-up (code {proc.returncode}):\n{tail}")
+class Children:
+    """A run's child processes: spawned with a log each, watched through their liveliness
+    tokens, faults injected on request, and always stopped (stop command, SIGTERM, SIGKILL)."""
 
+    def __init__(self, session: zenoh.Session, keys: Keys, logs: Path) -> None:
+        self.logs = logs
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.alive: set[str] = set()  # "<role>/<name>" of every live token
+        self.changed = threading.Condition()
+        self._cpu_start: tuple[float, dict[str, float]] = (time.perf_counter(), {})
+        self._sub = session.liveliness().declare_subscriber(keys.alive(), self._on_alive, history=True)
 
-def _inject(fault: Fault, procs: dict[str, subprocess.Popen], recorder: Recorder, t: float) -> None:
-    proc = procs.get(fault.drone)
-    if proc is None:
-        raise ValueError(f"fault {fault}: no process for {fault.drone!r}")
-    proc.send_signal(signal.SIGKILL if fault.action == "kill" else signal.SIGSTOP)
-    recorder.events.append({"t": t, "source": "orchestrator", "what": f"fault-{fault.action}", "drone": fault.drone})
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        name = "/".join(str(sample.key_expr).split("/")[-2:])
+        with self.changed:
+            (self.alive.add if sample.kind == zenoh.SampleKind.PUT else self.alive.discard)(name)
+            self.changed.notify_all()
 
+    def spawn(self, name: str, args: list[str]) -> None:
+        """Start ``swarm <args>`` as a separate program (its own Zenoh session), logging to logs/<name>.log."""
+        with open(self.logs / f"{name}.log", "w") as log_file:
+            self.procs[name] = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", *args], env=_child_env(),
+                                                stdout=log_file, stderr=subprocess.STDOUT, cwd=str(REPO))
 
-def _stop_all(procs: dict[str, subprocess.Popen], grace: float = 5.0) -> None:
-    """Every child ends: stop command first, then SIGTERM, then SIGKILL (frozen ones too)."""
-    for proc in procs.values():
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGCONT)
-    end = time.perf_counter() + grace
-    for proc in procs.values():
-        try:
-            proc.wait(max(0.1, end - time.perf_counter()))
-        except subprocess.TimeoutExpired:
-            proc.terminate()
-    for proc in procs.values():
-        try:
-            proc.wait(2.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+    def wait_alive(self, wanted: set[str], timeout: float) -> None:
+        """Until every token in ``wanted`` is up; a child that dies meanwhile fails at once."""
+        deadline = time.perf_counter() + timeout
+        with self.changed:
+            while not wanted <= self.alive:
+                self.check()
+                if time.perf_counter() > deadline:
+                    raise TimeoutError(f"processes not up after {timeout:.0f} s: missing "
+                                       f"{', '.join(sorted(wanted - self.alive))}; logs in {self.logs}")
+                self.changed.wait(0.5)
+
+    def check(self) -> None:
+        """RuntimeError with the log tail of any child that has exited."""
+        for name, proc in self.procs.items():
+            if proc.poll() is not None:
+                tail = (self.logs / f"{name}.log").read_text()[-2000:]
+                raise RuntimeError(f"{name} exited (code {proc.returncode}):\n{tail}")
+
+    def inject(self, fault: Fault, t: float) -> dict:
+        """SIGKILL or SIGSTOP a drone's process; returns the event for the record."""
+        proc = self.procs.get(fault.drone)
+        if proc is None:
+            raise ValueError(f"fault {fault}: no process for {fault.drone!r}")
+        proc.send_signal(signal.SIGKILL if fault.action == "kill" else signal.SIGSTOP)
+        return {"t": t, "source": "orchestrator", "what": f"fault-{fault.action}", "drone": fault.drone}
+
+    def start_cpu_clock(self) -> None:
+        self._cpu_start = (time.perf_counter(), {n: _cpu_seconds(p.pid) for n, p in self.procs.items()})
+
+    def cpu_fractions(self) -> tuple[float, dict[str, float]]:
+        """Wall time since ``start_cpu_clock`` and each live child's CPU use over it (share of a core)."""
+        start, cpu0 = self._cpu_start
+        wall = time.perf_counter() - start
+        return wall, {n: (_cpu_seconds(p.pid) - cpu0.get(n, 0.0)) / wall for n, p in self.procs.items()
+                      if p.poll() is None}
+
+    def exit_codes(self) -> dict[str, int | None]:
+        return {name: p.returncode for name, p in self.procs.items()}
+
+    def stop(self, grace: float = 5.0) -> None:
+        """Every child ends: (after the stop command) wait, then SIGTERM, then SIGKILL; frozen ones too."""
+        self._sub.undeclare()
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGCONT)
+        end = time.perf_counter() + grace
+        for proc in self.procs.values():
+            try:
+                proc.wait(max(0.1, end - time.perf_counter()))
+            except subprocess.TimeoutExpired:
+                proc.terminate()
+        for proc in self.procs.values():
+            try:
+                proc.wait(2.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()

@@ -24,7 +24,6 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
-import numpy as np
 import zenoh
 
 from radio_bridge.config import Crazyflies, Drone
