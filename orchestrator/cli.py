@@ -12,7 +12,7 @@ from swarm_common.schema import ConfigError
 from swarm_common.world import WorldGenerationError
 
 # Subcommands that live with the package that owns them: each module has ``add_cli(sub)``.
-SUBCOMMAND_MODULES: tuple[str, ...] = ("orchestrator.experiment", "mocap_bridge.cli")
+SUBCOMMAND_MODULES: tuple[str, ...] = ("orchestrator.experiment", "mocap_bridge.cli", "orchestrator.view", "simulator.cf_emulator", "radio_bridge.cli")
 
 
 def add_scenario_args(p: argparse.ArgumentParser, seed: bool = True) -> None:
@@ -203,6 +203,26 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_fly(args: argparse.Namespace) -> int:
+    from orchestrator.distributed import Fault
+    from orchestrator.fly import run_fly
+    from swarm_common.bus import BusConfig
+    from swarm_common.metrics import format_summary
+
+    scenario = load_from_args(args)
+    bus = BusConfig(config_file=args.zenoh_config, connect=tuple(args.connect)) if (
+        args.zenoh_config or args.connect) else None
+    outcome = run_fly(args.crazyflies, scenario, args.seed, emulate=args.emulate, mocap_source=args.mocap,
+                      mocap_host=args.mocap_host, runs_root=args.runs, faults=[Fault.parse(f) for f in args.fault],
+                      hide_mocap=args.hide_mocap, emergency_at=args.emergency_at, bus=bus)
+    print(format_summary(outcome.summary, f"{scenario.name} / fly{' (emulated)' if args.emulate else ''}"))
+    for drone, phase in sorted(outcome.phases.items()):
+        print(f"  {drone}: {phase}")
+    print(f"  wall time        {outcome.wall_time:.1f} s")
+    print(f"run record: {outcome.run_dir}")
+    return 0
+
+
 def cmd_compare(args: argparse.Namespace) -> int:
     from orchestrator.compare import run_compare
 
@@ -334,6 +354,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--realtime", action="store_true", help="reject solves over the time budget")
     add_bus_args(p)
     p.set_defaults(func=cmd_central)
+
+    p = sub.add_parser("fly", help="fly Crazyflies (or the emulator's) from take-off to landing")
+    add_scenario_args(p)
+    p.add_argument("--crazyflies", default="config/crazyflies.toml", help="drones, URIs and flight settings")
+    p.add_argument("--emulate", action="store_true", help="start the Crazyflie emulator (no hardware)")
+    p.add_argument("--mocap", default="optitrack", help="mocap source: optitrack, vicon, qualisys, vrpn, mock "
+                                                         "(with --emulate: the emulator)")
+    p.add_argument("--mocap-host", default="localhost", help="mocap server address")
+    p.add_argument("--runs", default="runs")
+    p.add_argument("--fault", action="append", default=[], help="test: kill:cf2@3.0 or freeze:cf2@3.0 (after hand-over)")
+    p.add_argument("--hide-mocap", action="append", default=[], help="test (--emulate): cf2@3.0 hides that body")
+    p.add_argument("--emergency-at", type=float, default=None, help="test: emergency stop at t s after hand-over")
+    p.add_argument("--zenoh-config", default=None)
+    p.add_argument("--connect", action="append", default=[])
+    p.set_defaults(func=cmd_fly)
 
     p = sub.add_parser("compare", help="decentralized vs centralized NMPC over Zenoh on the same worlds")
     add_scenario_args(p, seed=False)

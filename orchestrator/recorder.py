@@ -19,18 +19,20 @@ class Recorder:
         self.drones = drones
         self.index = {d: i for i, d in enumerate(drones)}
         self.lock = threading.Lock()
+        self.changed = threading.Condition(self.lock)  # notified on every state and event
         self.done = threading.Event()
         self.states: dict[int, dict[str, State]] = defaultdict(dict)
         self.setpoints: dict[int, dict[str, Setpoint]] = defaultdict(dict)
         self.telemetry: dict[int, dict[str, Telemetry]] = defaultdict(dict)
         self.setpoint_arrival: dict[tuple[int, str], float] = {}  # wall clock at this process
         self.events: list[dict] = []
+        self.latest: dict[str, State] = {}
         self.messages = 0
         self.last_tick = -1
         self.bad = BadMessages("recorder")
         known = set(drones)
         self._subs = [
-            subscribe(session, keys.state(), State, self._store(self.states), self.bad, known),
+            subscribe(session, keys.state(), State, self._on_state, self.bad, known),
             subscribe(session, keys.setpoint(), Setpoint, self._on_setpoint, self.bad, known),
             subscribe(session, keys.telemetry(), Telemetry, self._store(self.telemetry), self.bad, known),
             subscribe(session, keys.clock(), Clock, self._on_clock, self.bad),
@@ -43,6 +45,27 @@ class Recorder:
                 table[msg.tick][msg.drone] = msg
                 self.messages += 1
         return handler
+
+    def _on_state(self, msg: State, key: str) -> None:
+        with self.lock:
+            self.states[msg.tick][msg.drone] = msg
+            self.latest[msg.drone] = msg
+            self.messages += 1
+            self.changed.notify_all()
+
+    def latest_state(self, drone: str) -> State | None:
+        with self.lock:
+            return self.latest.get(drone)
+
+    def wait_for(self, predicate, timeout: float) -> bool:
+        """Block until ``predicate()`` holds (checked on every state and event) or the timeout."""
+        with self.changed:
+            return self.changed.wait_for(predicate, timeout)
+
+    def wait_change(self, timeout: float) -> None:
+        """Block until the next state or event arrives, or the timeout."""
+        with self.changed:
+            self.changed.wait(timeout)
 
     def _on_setpoint(self, msg: Setpoint, key: str) -> None:
         arrival = time.time()
@@ -83,27 +106,44 @@ class Recorder:
     def _on_event(self, msg: Event, key: str) -> None:
         with self.lock:
             self.events.append({"t": msg.t, "source": msg.source, "what": msg.what, "drone": msg.drone})
+            self.changed.notify_all()
 
-    def trajectory(self, dt: float) -> Trajectory:
-        """Arrays over the ticks at which every drone's state was received."""
+    def trajectory(self, dt: float, hold_missing: bool = False) -> Trajectory:
+        """Arrays over the ticks at which every drone's state was received.
+
+        ``hold_missing`` (real flights, where a body can drop out of the mocap): every tick from
+        the first at which all drones were seen, a missing drone held at its previous state
+        (the ``seen`` array marks the states that really arrived).
+        """
         with self.lock:
-            ticks = sorted(k for k, row in self.states.items() if len(row) == len(self.drones))
-            n, steps = len(self.drones), len(ticks)
+            rows: list[tuple[int, dict[str, State]]] = []
+            held: dict[str, State] = {}
+            for k in sorted(self.states):
+                row = self.states[k]
+                held.update(row)
+                if len(row) == len(self.drones):
+                    rows.append((k, dict(row)))
+                elif hold_missing and len(held) == len(self.drones):
+                    rows.append((k, {**held, **row}))
+            n, steps = len(self.drones), len(rows)
             pos, vel, acc = np.zeros((steps, n, 3)), np.zeros((steps, n, 3)), np.zeros((steps, n, 3))
             solve, status = np.zeros((steps, n)), np.full((steps, n), -1, dtype=np.int8)
             violation, iterations = np.zeros((steps, n)), np.zeros((steps, n), dtype=np.int32)
-            stale = np.zeros((steps, n), dtype=np.int32)
-            for row, k in enumerate(ticks):
+            stale, seen = np.zeros((steps, n), dtype=np.int32), np.zeros((steps, n), dtype=bool)
+            for r, (k, row) in enumerate(rows):
                 for d, i in self.index.items():
-                    st = self.states[k][d]
-                    pos[row, i], vel[row, i] = st.pos, st.vel
+                    st = row[d]
+                    pos[r, i], vel[r, i] = st.pos, st.vel
+                    seen[r, i] = st.tick == k
                     if d in self.setpoints.get(k, {}):
-                        acc[row, i] = self.setpoints[k][d].acc
+                        acc[r, i] = self.setpoints[k][d].acc
                     tm = self.telemetry.get(k, {}).get(d)
                     if tm is not None:
-                        solve[row, i], status[row, i] = tm.solve_time, tm.status
-                        violation[row, i], iterations[row, i] = tm.violation, tm.iterations
-                        stale[row, i] = tm.stale_neighbours
-        return Trajectory(t=np.array(ticks) * dt, pos=pos, vel=vel, acc_cmd=acc,
-                          extra={"solve_time": solve, "status": status, "violation": violation,
-                                 "iterations": iterations, "stale_neighbours": stale})
+                        solve[r, i], status[r, i] = tm.solve_time, tm.status
+                        violation[r, i], iterations[r, i] = tm.violation, tm.iterations
+                        stale[r, i] = tm.stale_neighbours
+        extra = {"solve_time": solve, "status": status, "violation": violation, "iterations": iterations,
+                 "stale_neighbours": stale}
+        if hold_missing:
+            extra["seen"] = seen
+        return Trajectory(t=np.array([k for k, _ in rows]) * dt, pos=pos, vel=vel, acc_cmd=acc, extra=extra)

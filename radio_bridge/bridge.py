@@ -8,7 +8,8 @@ never fires while the bridge lives.
 
 Phases per drone, on command from the bus (``swarm radio takeoff|start|land|stop``)::
 
-    connecting -> ready -> taking-off -> airborne -> flying <-> braking -> hovering -> landing -> landed
+    connecting -> ready -> taking-off -> airborne -> flying <-> braking -> hovering
+                                -> [to-pad ->] landing -> landed
                                   (any) --emergency--> stopped        link lost --> lost
 
 Watchdogs: no fresh setpoint (or the agent's liveliness token gone) -> brake, then hover;
@@ -24,6 +25,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
+import numpy as np
 import zenoh
 
 from radio_bridge.config import Crazyflies, Drone
@@ -34,7 +36,7 @@ from swarm_common.wire import Command, Event, Keys, LinkStats, Sequencer, Setpoi
 
 log = logging.getLogger("swarm.radio")
 
-AIRBORNE = ("taking-off", "airborne", "flying", "braking", "hovering")
+AIRBORNE = ("taking-off", "airborne", "flying", "braking", "hovering", "to-pad")
 DRIVEN = ("flying", "braking", "hovering")  # the bridge streams low-level setpoints
 FINAL = ("ready", "landed", "stopped", "lost")  # nothing left to do for this drone
 
@@ -62,6 +64,7 @@ class DroneFlight:
         self.last_sent = 0.0
         self.applied_tick = -1
         self.start_when_airborne = False
+        self.pad_time = 0.0
 
     def enter(self, phase: str, why: str = "") -> None:
         if phase != self.phase:
@@ -94,8 +97,27 @@ class DroneFlight:
         elif self.phase == "airborne":
             self._hand_over(now)
 
-    def land(self, why: str = "") -> None:
+    def land(self, why: str = "", pad: list[float] | None = None, now: float | None = None) -> None:
+        """Land where it is, or (``pad`` [x, y]) fly there at its altitude first (high-level go_to).
+
+        A drone already on its way to a pad keeps going; ``touch_down`` lands it in place.
+        """
+        if self.phase not in AIRBORNE or self.phase == "to-pad":
+            return
+        self.link.hand_back()
+        state = self.mocap(time.monotonic() if now is None else now)
+        if pad and state is not None:
+            target = np.array([pad[0], pad[1], state.pos[2]])
+            self.pad_time = max(1.0, float(np.linalg.norm(target - state.pos)) / self.flight.pad_speed)
+            self.link.go_to(target, self.pad_time)
+            self.enter("to-pad", why)
+        else:
+            self.touch_down(why)
+
+    def touch_down(self, why: str = "") -> None:
+        """Land in place now (high-level commander)."""
         if self.phase in AIRBORNE:
+            self.link.hand_back()
             self.link.land(self.flight.land_height, self.flight.land_duration)
             self.enter("landing", why)
 
@@ -127,11 +149,13 @@ class DroneFlight:
         if state is not None:
             self.link.send_position(state.pos)
         elif self.phase in AIRBORNE:
-            self.land("mocap lost")
+            self.touch_down("mocap lost")
         if self.phase == "taking-off" and now - self.since >= self.flight.takeoff_duration:
             self.enter("airborne")
             if self.start_when_airborne:
                 self._hand_over(now)
+        elif self.phase == "to-pad" and now - self.since >= self.pad_time:
+            self.touch_down("over the pad")
         elif self.phase == "landing" and now - self.since >= self.flight.land_duration:
             self.link.motors_off()
             self.enter("landed")
@@ -224,7 +248,7 @@ class RadioBridge:
                 elif msg.command == "start":
                     flight.start(now)
                 else:  # land, stop (end of the flight)
-                    flight.land(f"{msg.command} command")
+                    flight.land(f"{msg.command} command", msg.pos or None, now)
             if msg.command == "stop" and msg.target == "all":
                 self.stop_requested.set()
 

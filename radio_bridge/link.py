@@ -93,11 +93,18 @@ class CrazyflieLink:
         self.cf.high_level_commander.takeoff(height, duration)
         self.sent += 1
 
-    def land(self, height: float, duration: float) -> None:
-        """Hand back to the high-level commander (low-level setpoints stop) and land."""
+    def hand_back(self) -> None:
+        """Low-level setpoints end: the high-level commander takes over (holding position)."""
         self.cf.commander.send_notify_setpoint_stop(100)
+        self.sent += 1
+
+    def go_to(self, pos: np.ndarray, duration: float) -> None:
+        self.cf.high_level_commander.go_to(float(pos[0]), float(pos[1]), float(pos[2]), 0.0, duration)
+        self.sent += 1
+
+    def land(self, height: float, duration: float) -> None:
         self.cf.high_level_commander.land(height, duration)
-        self.sent += 2
+        self.sent += 1
 
     def motors_off(self) -> None:
         """After landing: end the high-level trajectory, motors off."""

@@ -184,10 +184,14 @@ class Command(Message):
     kind: ClassVar[str] = "cmd"
     target: str = "all"
     command: str = "stop"
+    pos: list = field(default_factory=list)  # land: the pad [x, y] to land on; empty: where it is
 
     def check(self) -> None:
         if self.command not in COMMANDS:
             raise WireError(f"command {self.command!r}: must be one of {', '.join(COMMANDS)}")
+        if not isinstance(self.pos, list) or len(self.pos) not in (0, 2):
+            raise WireError("cmd.pos: expected [] or [x, y]")
+        self.pos = [_finite(v, "cmd.pos") for v in self.pos]
 
 
 @dataclass

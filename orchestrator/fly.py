@@ -1,0 +1,230 @@
+"""``swarm fly``: a flight with Crazyflies (real ones, or the emulator's) from take-off to landing.
+
+Processes, each a separate program on the bus::
+
+    [emulator]  ->  mocap bridge  ->  agents (real time, one per drone)  ->  radio bridge  ->  cflib
+    (--emulate)     (states)          (setpoints, plans)                     (extpos, setpoints)
+
+Sequence: everything up (liveliness), every drone seen by the mocap, take off (high-level
+commander), hand over to the agents, and as each drone crosses the arrival plane it is told to
+stop: its agent exits and the radio bridge lands it. The run ends when every drone is on the
+ground (or stopped, or lost); the run record is written as for simulated runs, from the
+mocap states, plus the radio bridge's phase events and link statistics.
+"""
+
+from __future__ import annotations
+
+import shutil
+import sys
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from orchestrator.distributed import Children, Fault, free_port
+from orchestrator.recorder import Recorder
+from radio_bridge.config import load_crazyflies
+from simulator.flight import drone_ids
+from swarm_common.bus import BadMessages, BusConfig, open_session, subscribe
+from swarm_common.metrics import Summary
+from swarm_common.runrecord import new_run_dir, write_run
+from swarm_common.scenario import Scenario
+from swarm_common.wire import Command, Keys, LinkStats, Sequencer, encode
+from swarm_common.world import make_world
+
+GROUNDED = ("landed", "stopped", "lost", "ready")
+
+
+@dataclass
+class FlyOutcome:
+    run_dir: Path
+    summary: Summary
+    phases: dict[str, str]
+    events: list[dict] = field(default_factory=list)
+    wall_time: float = 0.0
+
+
+def radio_phases(events: list[dict]) -> dict[str, str]:
+    """The latest radio-bridge phase of every drone, from the recorded events."""
+    phases: dict[str, str] = {}
+    for e in events:
+        if e["source"] == "radio" and e["drone"]:
+            phases[e["drone"]] = e["what"].split(":", 1)[0]
+    return phases
+
+
+def landing_pads(drones: list[str], recorder: Recorder, scenario: Scenario, flight) -> dict[str, list[float]]:
+    """A row of pads ``pad_offset`` past the arrival plane, ``pad_spacing`` apart, across the
+    flight direction and centred on the swarm; drones are matched to pads in their lateral order,
+    so that their paths to the pads do not cross. No pads (land in place) if the spacing is 0."""
+    if flight.pad_spacing <= 0:
+        return {}
+    u = np.asarray(scenario.mission.direction, float)
+    side = np.array([-u[1], u[0], 0.0]) / max(np.linalg.norm(u[:2]), 1e-9)
+    pos = {d: recorder.latest_state(d).pos for d in drones}
+    lateral = {d: float(p @ side) for d, p in pos.items()}
+    order = sorted(drones, key=lateral.get)
+    centre = float(np.mean(list(lateral.values())))
+    forward = scenario.arrival + flight.pad_offset
+    pads = {}
+    for j, d in enumerate(order):
+        offset = centre + (j - (len(order) - 1) / 2) * flight.pad_spacing
+        xy = forward * u[:2] + offset * side[:2]
+        pads[d] = [float(xy[0]), float(xy[1])]
+    return pads
+
+
+def run_fly(
+    crazyflies: str | Path,
+    scenario: Scenario,
+    seed: int | None = None,
+    emulate: bool = False,
+    mocap_source: str = "optitrack",
+    mocap_host: str = "localhost",
+    runs_root: Path | str = "runs",
+    faults: list[Fault] | None = None,
+    hide_mocap: list[str] | None = None,
+    emergency_at: float | None = None,
+    bus: BusConfig | None = None,
+    progress: bool = True,
+    start_timeout: float = 120.0,
+    swarm_id: str | None = None,
+) -> FlyOutcome:
+    """Fly the drones of ``crazyflies`` through ``scenario``; ``emulate`` starts the emulator too.
+
+    Test hooks: ``faults`` (kill/freeze an agent at t s after hand-over), ``hide_mocap``
+    (``cf2@3.0``: the emulator stops showing that body 3 s after its take-off), ``emergency_at``.
+    """
+    config = load_crazyflies(crazyflies)  # refused before anything starts
+    drones = drone_ids(len(config.drone))
+    if config.ids != drones:
+        raise ValueError(f"{crazyflies}: drone ids must be {', '.join(drones)} in order (got {', '.join(config.ids)})")
+    if hide_mocap and not emulate:
+        raise ValueError("hiding a mocap body is an emulator fault: add --emulate")
+    n = len(drones)
+    positions = scenario.start.positions
+    if scenario.start.kind == "explicit" and len(positions) < n:
+        raise ValueError(f"{scenario.name}: {len(positions)} start positions for {n} drones")
+    scenario = scenario.with_overrides(swarm={"n_agents": n}, start={"positions": [list(p) for p in positions[:n]]})
+    world = make_world(scenario, seed)
+    resolved = world.resolved_scenario()
+    run_dir = new_run_dir(runs_root, scenario.name, "nmpc", "fly" + ("-emulated" if emulate else ""), world.seed)
+    (run_dir / "scenario.toml").write_text(resolved.to_toml())
+    shutil.copyfile(crazyflies, run_dir / "crazyflies.toml")
+    logs = run_dir / "logs"
+    logs.mkdir()
+    swarm_id = swarm_id or uuid.uuid4().hex[:8]
+    bus = bus or BusConfig(hub_port=free_port())
+    hub = BusConfig(hub_port=bus.hub_port, is_hub=not (bus.config_file or bus.connect),
+                    config_file=bus.config_file, connect=bus.connect)
+    keys = Keys(swarm_id)
+    session = open_session(hub)
+    recorder = Recorder(session, keys, drones)
+    links: dict[str, LinkStats] = {}
+    link_sub = subscribe(session, keys.link(), LinkStats, lambda msg, key: links.__setitem__(msg.drone, msg),
+                         BadMessages("fly"), set(drones))
+    children = Children(session, keys, logs)
+    common = ["--swarm-id", swarm_id, *bus.args()]
+    world_file = str(run_dir / "scenario.toml")
+    wanted = {"mocap/bridge", "radio/bridge"} | {f"controller/{d}" for d in drones}
+    if emulate:
+        children.spawn("emulator", ["emulator", "--crazyflies", str(crazyflies), "--scenario", world_file,
+                                    "--record", str(run_dir / "emulator.jsonl"), *common,
+                                    *[a for h in hide_mocap or [] for a in ("--hide-mocap", h)]])
+        wanted |= {f"emulator/{d}" for d in drones}
+    children.spawn("mocap", ["mocap", "--source", "bus" if emulate else mocap_source, "--host", mocap_host,
+                             "--crazyflies", str(crazyflies), "--rate", "50", "--dt", str(scenario.mission.dt),
+                             *common])
+    for d in drones:
+        children.spawn(d, ["agent", "--drone", d, "--realtime", "--scenario", world_file, *common])
+    children.spawn("radio", ["radio", "--crazyflies", str(crazyflies), *common])
+    seq = Sequencer()
+    started = time.perf_counter()
+
+    def command(target: str, what: str, pos: list[float] | None = None) -> None:
+        session.put(keys.cmd(target), encode(seq.stamp(Command(target=target, command=what, pos=pos or []))))
+
+    def say(text: str) -> None:
+        if progress:
+            print(text, file=sys.stderr, flush=True)
+
+    def wait_until(ok, timeout: float, what: str) -> None:
+        """Until ``ok()`` holds (re-checked on every state and event); a child that dies fails it."""
+        end = time.perf_counter() + timeout
+        while not recorder.wait_for(ok, 0.5):
+            children.check()
+            if time.perf_counter() > end:
+                raise TimeoutError(f"{what} not reached after {timeout:.0f} s: phases "
+                                   f"{radio_phases(recorder.events)}; logs in {logs}")
+
+    def phases_are(allowed: tuple[str, ...]):
+        return lambda: all(radio_phases(recorder.events).get(d) in allowed for d in drones)
+
+    flight = config.flight
+    arrival, u_ref = scenario.arrival, np.asarray(scenario.mission.direction)
+    try:
+        children.wait_alive(wanted, start_timeout)
+        lost = [d for d, p in radio_phases(recorder.events).items() if p == "lost"]
+        if lost:
+            raise RuntimeError(f"not connected: {', '.join(lost)}; see {logs}/radio.log")
+        wait_until(phases_are(("ready",)), 10.0, "every drone connected")
+        wait_until(lambda: all(d in recorder.latest for d in drones), 10.0, "every drone seen by the mocap")
+        say(f"{len(children.procs)} processes up in {time.perf_counter() - started:.1f} s; taking off")
+        command("all", "takeoff")
+        wait_until(phases_are(("airborne", "landing", "landed", "stopped", "lost")),
+                   flight.takeoff_duration + 10.0, "take-off")
+        say("airborne; handing over to the agents")
+        command("all", "start")
+        children.start_cpu_clock()
+        t0 = time.perf_counter()
+        pending = sorted(faults or [], key=lambda f: f.at)
+        told_to_stop: set[str] = set()
+        pads: dict[str, list[float]] = {}
+        cap = scenario.mission.duration
+        while True:
+            t = time.perf_counter() - t0
+            while pending and t >= pending[0].at:
+                recorder.events.append(children.inject(pending.pop(0), t))
+            if emergency_at is not None and t >= emergency_at:
+                command("all", "emergency")
+                emergency_at = None
+            for d in drones:
+                state = recorder.latest_state(d)
+                if d not in told_to_stop and state is not None and state.pos @ u_ref >= arrival:
+                    pads = pads or landing_pads(drones, recorder, scenario, flight)
+                    command(d, "land", pads.get(d))  # past the plane: to its pad, then down
+                    command(d, "stop")  # and its agent exits (neighbours now avoid it as an obstacle)
+                    told_to_stop.add(d)
+            phases = radio_phases(recorder.events)
+            if all(phases.get(d) in GROUNDED for d in drones):
+                break
+            if t > cap:
+                say(f"time cap {cap:.0f} s reached: landing every drone")
+                command("all", "land")
+                cap = np.inf
+            if children.procs["radio"].poll() is not None:
+                raise RuntimeError(f"radio bridge exited (code {children.procs['radio'].returncode}); "
+                                   f"see {logs}/radio.log")
+            recorder.wait_change(0.1)  # react to the next state or event
+        flight_wall, cpu = children.cpu_fractions()
+        say(f"all on the ground after {flight_wall:.1f} s: {radio_phases(recorder.events)}")
+    finally:
+        command("all", "land")
+        command("all", "stop")
+        children.stop(grace=flight.land_duration + 5.0)
+        link_sub.undeclare()
+    wall = time.perf_counter() - started
+    trajectory = recorder.trajectory(scenario.mission.dt, hold_missing=True)
+    session.close()
+    info = {
+        "controller": "nmpc", "mode": "decentralized", "runtime": "fly", "emulated": emulate,
+        "seed": world.seed, "scenario": scenario.name, "swarm_id": swarm_id, "wall_time_s": wall,
+        "flight_wall_time_s": flight_wall, "cpu_fraction": cpu, "phases": radio_phases(recorder.events),
+        "links": {d: s.body() for d, s in links.items()}, "events": recorder.events,
+        "bad_messages": dict(recorder.bad.counts), "faults": [f.__dict__ for f in faults or []],
+        "exit_codes": children.exit_codes(),
+    }
+    summary = write_run(run_dir, resolved, world.obstacles, trajectory, info)
+    return FlyOutcome(run_dir, summary, info["phases"], recorder.events, wall)
