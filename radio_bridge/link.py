@@ -94,7 +94,7 @@ class CrazyflieLink:
         self.sent += 1
 
     def hand_back(self) -> None:
-        """Low-level setpoints end: the high-level commander takes over (holding position)."""
+        """Low-level setpoints end (the last stays valid 100 ms): a go_to or land must follow."""
         self.cf.commander.send_notify_setpoint_stop(100)
         self.sent += 1
 

@@ -1,0 +1,136 @@
+"""End to end with no hardware: emulator <- real cflib <- radio bridge <- agents <- mocap bridge.
+
+Every process is real and separate (``swarm fly --emulate``): the emulated Crazyflies answer
+cflib over ``udp://``, publish their true positions as mocap poses, and record every packet
+they decode, which is what these tests check against.
+"""
+
+from __future__ import annotations
+
+import socket
+
+import numpy as np
+import pytest
+
+from orchestrator.distributed import Fault
+from orchestrator.fly import run_fly
+from radio_bridge.config import Flight
+from simulator.cf_emulator import load_record
+from swarm_common.runrecord import load_run
+from swarm_common.scenario import scenario_from_toml
+
+SMALL_FOREST = """
+name = "small-forest"
+[region]
+length = 3.0
+width = 3.0
+z_min = 0.3
+z_max = 2.0
+[swarm]
+n_agents = 3
+[obstacles]
+kind = "explicit"
+radius = 0.25
+list = [[1.4, 1.1, 0.25], [1.9, 2.1, 0.25]]
+[start]
+kind = "explicit"
+positions = [[-0.6, 1.0, 1.0], [-0.6, 2.0, 1.0], [-0.1, 1.5, 1.0]]
+[mission]
+v_ref = 0.6
+d_ref = 0.8
+duration = 30.0
+[limits]
+v_max = 1.0
+a_max = 2.0
+"""
+
+
+def free_udp_ports(n: int) -> list[int]:
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+@pytest.fixture
+def crazyflies(tmp_path):
+    ports = free_udp_ports(3)
+    text = "[flight]\ntakeoff_height = 1.0\ntakeoff_duration = 1.5\nland_duration = 1.5\nhover_timeout = 1.5\n"
+    for i, port in enumerate(ports):
+        text += f'\n[[drone]]\nid = "cf{i + 1}"\nuri = "udp://127.0.0.1:{port}"\nbody = "cf{i + 1}"\n'
+    path = tmp_path / "crazyflies.toml"
+    path.write_text(text)
+    return path
+
+
+@pytest.fixture
+def forest():
+    return scenario_from_toml(SMALL_FOREST)
+
+
+def by_drone(entries, event, drone):
+    return [e for e in entries if e.get("event") == event and e.get("drone") == drone]
+
+
+def phases_of(entries, drone):
+    return [e["what"] for e in by_drone(entries, "phase", drone)]
+
+
+def final_state(entries, drone):
+    return by_drone(entries, "state", drone)[-1]
+
+
+def test_three_drones_take_off_cross_the_forest_and_land_past_the_plane(crazyflies, forest, tmp_path):
+    out = run_fly(crazyflies, forest, emulate=True, runs_root=tmp_path, progress=False)
+    record = load_record(out.run_dir / "emulator.jsonl")
+    rec = load_run(out.run_dir)
+    limits = Flight()  # the test file keeps the default limits
+    assert out.phases == {"cf1": "landed", "cf2": "landed", "cf3": "landed"}
+    for d in ("cf1", "cf2", "cf3"):
+        end = final_state(record, d)
+        assert end["pos"][0] >= forest.arrival and end["pos"][2] < 0.02 and not end["motors"]
+        assert "takeoff" in phases_of(record, d) and "landing-done" in phases_of(record, d)
+        setpoints = [e["values"] for e in by_drone(record, "packet", d) if e["kind"] == "full_state"]
+        assert len(setpoints) > 50  # the swarm really flew it, at the streaming rate
+        vel, acc = np.array([s["vel"] for s in setpoints]), np.array([s["acc"] for s in setpoints])
+        z = np.array([s["pos"][2] for s in setpoints])
+        quantum = 2e-3  # cflib sends mm and mm/s
+        assert np.linalg.norm(vel, axis=1).max() <= limits.v_max + quantum
+        assert np.linalg.norm(acc, axis=1).max() <= limits.a_max + quantum
+        assert limits.z_min - quantum <= z.min() and z.max() <= limits.z_max + quantum
+    assert out.summary.agent_collisions == 0 and out.summary.obstacle_collisions == 0
+    assert rec.info["runtime"] == "fly" and all(link["sent"] > 0 for link in rec.info["links"].values())
+
+
+def test_a_killed_agent_hovers_then_lands_and_a_drone_without_mocap_lands(crazyflies, forest, tmp_path):
+    out = run_fly(crazyflies, forest, emulate=True, runs_root=tmp_path, progress=False,
+                  faults=[Fault("kill", "cf2", 1.0)], hide_mocap=["cf3@4.0"])
+    record = load_record(out.run_dir / "emulator.jsonl")
+    events = [(e["drone"], e["what"]) for e in load_run(out.run_dir).info["events"] if e["source"] == "radio"]
+    # cf2: its agent is gone -> brake, hover, land where it hovers (before the plane)
+    cf2 = [what for drone, what in events if drone == "cf2"]
+    assert cf2.index("braking: agent silent or setpoints stale") < cf2.index("hovering") \
+        < cf2.index("landing: hovered without an agent") < cf2.index("landed")
+    assert final_state(record, "cf2")["pos"][0] < forest.arrival
+    # cf3: its body vanished from the mocap -> it lands at once
+    assert ("cf3", "landing: mocap lost") in events and out.phases["cf3"] == "landed"
+    assert by_drone(record, "phase", "cf3") and "mocap-hidden" in phases_of(record, "cf3")
+    # cf1 flies on and lands past the plane
+    assert out.phases["cf1"] == "landed" and final_state(record, "cf1")["pos"][0] >= forest.arrival
+    for d in ("cf1", "cf2", "cf3"):
+        assert final_state(record, d)["pos"][2] < 0.02 and not final_state(record, d)["crashed"]
+
+
+def test_emergency_stop_cuts_every_motor(crazyflies, forest, tmp_path):
+    out = run_fly(crazyflies, forest, emulate=True, runs_root=tmp_path, progress=False, emergency_at=1.0)
+    record = load_record(out.run_dir / "emulator.jsonl")
+    assert out.phases == {"cf1": "stopped", "cf2": "stopped", "cf3": "stopped"}
+    for d in ("cf1", "cf2", "cf3"):
+        stop = next(e for e in by_drone(record, "phase", d) if e["what"] == "emergency-stop")
+        after = [e for e in by_drone(record, "state", d) if e["t"] > stop["t"]]
+        assert after and not any(e["motors"] for e in after)  # motors never came back on
+        assert final_state(record, d)["pos"][2] < 0.02  # fell to the ground
