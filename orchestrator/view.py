@@ -1,0 +1,632 @@
+"""The Rerun view of a flight: world, drones, plans and the paper's Fig. 2 series (docs/view.md).
+
+A ``RerunSink`` is fed what crosses the bus (states, plans, telemetry, events), from any number of
+callback threads, and logs it on the simulation-time timeline ``sim_time``. ``log_trajectory``
+feeds a recorded run through the same methods, so in-process flights and replays look the same
+as live ones. ``swarm view runs/<id>`` opens a run's ``run.rrd`` (building it first if needed).
+
+``rerun`` is imported lazily: the ``swarm`` CLI imports this module for every command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Sequence, TextIO
+from urllib.parse import quote
+
+import numpy as np
+
+from swarm_common.metrics import MetricParams, series
+
+if TYPE_CHECKING:
+    import rerun as rr
+    import rerun.blueprint as rrb
+
+    from swarm_common.runrecord import RunRecord
+    from swarm_common.scenario import Scenario
+
+VIEW_MODES = ("live", "web", "file", "none")
+TIMELINE = "sim_time"
+RRD_NAME = "run.rrd"
+APP_ID = "predictive_swarm"
+
+# Solve status codes (agent/controller.py) worth an event-log line when a drone enters or leaves them.
+_ALARMING_STATUS = {2: "fallback-plan", 3: "fallback-brake"}
+_PALETTE = np.array([
+    (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
+    (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207),
+], dtype=np.uint8)
+_PENDING_TICKS = 64  # incomplete ticks kept while waiting for the last drone's state
+_WARN_EVENTS = ("fault", "lost", "stale", "collision")
+_VIOLATION_EPS = 1e-9  # m^2: slack below this is solver round-off, not a violation
+
+
+def has_display() -> bool:
+    """Whether a native window can be opened (X11 or Wayland)."""
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def default_view_mode() -> str:
+    """``live`` with a display, ``file`` without (e.g. over SSH, in CI)."""
+    return "live" if has_display() else "file"
+
+
+def add_view_arg(parser: argparse.ArgumentParser, choices: Sequence[str] = VIEW_MODES) -> None:
+    """Add ``--view live|web|file|none`` (default None: live with a display, else file) and ``--web-port``."""
+    parser.add_argument(
+        "--view", choices=tuple(choices), default=None,
+        help="Rerun view: live (native viewer), web (browser viewer on localhost), file (run.rrd only)"
+             + (", none" if "none" in choices else "") + "; default: live with a display, file without",
+    )
+    parser.add_argument("--web-port", type=int, default=None, help="--view web: HTTP port (default: a free one)")
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def view_blueprint() -> rrb.Blueprint:
+    """3D view and event log on the left; the Fig. 2 panels and the solve times on the right."""
+    import rerun.blueprint as rrb
+
+    plots = [
+        rrb.TimeSeriesView(name="Inter-agent distance (m)", origin="/metrics/distance"),
+        rrb.TimeSeriesView(name="Speed (m/s)", origin="/metrics/speed"),
+        rrb.TimeSeriesView(name="Order", origin="/metrics/order"),
+        rrb.TimeSeriesView(name="Min distance to obstacle surfaces (m)", origin="/metrics/obstacle_clearance"),
+        rrb.TimeSeriesView(name="Solve time (ms)", origin="/solve_time"),
+    ]
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.Spatial3DView(name="Swarm", origin="/", contents=["+ /world/**", "+ /drones/**"]),
+                rrb.TextLogView(name="Events", origin="/events"),
+                row_shares=[4, 1],
+            ),
+            rrb.Vertical(*plots),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=False,
+    )
+
+
+class _Trail:
+    """The newest ``length`` positions of one drone as one contiguous slice, without copying.
+
+    Every point is written twice, at ``i`` and ``i + length``, so the window is always
+    ``buf[start:start + length]``.
+    """
+
+    def __init__(self, length: int) -> None:
+        self.length = max(2, int(length))
+        self.buf = np.zeros((2 * self.length, 3), dtype=np.float32)
+        self.count = 0
+
+    def push(self, pos: np.ndarray) -> np.ndarray:
+        i = self.count % self.length
+        self.buf[i] = pos
+        self.buf[i + self.length] = pos
+        self.count += 1
+        if self.count <= self.length:
+            return self.buf[: self.count]
+        start = self.count % self.length
+        return self.buf[start: start + self.length]
+
+
+class _Drone:
+    def __init__(self, name: str, index: int, trail_points: int) -> None:
+        self.name = name
+        self.index = index
+        self.color = _PALETTE[index % len(_PALETTE)]
+        self.path = f"drones/{name}"
+        self.trail = _Trail(trail_points)
+        self.last_pos = np.zeros(3)
+        self.violating = False
+        self.status = 0
+
+
+class RerunSink:
+    """Logs one flight into its own ``rr.RecordingStream``; every method is safe from any thread.
+
+    Build it with ``open_view``. Times are simulation seconds on the ``sim_time`` timeline; the
+    recording has no wall-clock timeline. Per-drone colours, labels and radii are logged once
+    (static), so a state costs two small log calls. Calls after ``close`` are ignored.
+    """
+
+    def __init__(
+        self, recording: rr.RecordingStream, mode: str, rrd_path: Path | None = None,
+        address: str | None = None, trail_seconds: float = 10.0,
+    ) -> None:
+        self.recording = recording
+        self.mode = mode
+        self.rrd_path = rrd_path
+        self.address = address
+        self.trail_seconds = trail_seconds
+        self._lock = threading.Lock()
+        self._drones: dict[str, _Drone] = {}
+        self._order: list[str] = []
+        self._dt = 0.1
+        self._drone_radius = 0.1
+        self._params: MetricParams | None = None
+        self._obstacles = np.zeros((0, 3))
+        self._pending: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._last_tick = -1
+        self._file_finalized = False
+        self._closed = False
+        self._viewer_lost = False
+
+    def world(self, scenario: Scenario, obstacles: np.ndarray, drones: Sequence[str] | None = None) -> None:
+        """Log the static world and fix the drone ids; enables the per-tick Fig. 2 series.
+
+        ``scenario`` is the resolved scenario, ``obstacles`` (M, 3) rows of (x, y, r), ``drones``
+        the ids in run order (default cf1..cfN): cylinders over z_min..z_max, the region as a box
+        outline, the arrival plane as a rectangle.
+        """
+        import rerun as rr
+
+        from simulator.flight import drone_ids
+
+        region, rec = scenario.region, self.recording
+        obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
+        height = region.z_max - region.z_min
+        with self._lock:
+            self._dt = scenario.mission.dt
+            self._drone_radius = scenario.swarm.drone_radius
+            self._params = MetricParams.from_scenario(scenario)
+            self._obstacles = obstacles
+            self._order = list(drones) if drones is not None else drone_ids(scenario.swarm.n_agents)
+            self._drones = {}
+            self._pending.clear()
+            for name in self._order:
+                self._drone(name)
+            rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+            rec.log("world/region", rr.Boxes3D(
+                mins=[[0.0, 0.0, region.z_min]], sizes=[[region.length, region.width, height]],
+                colors=[(150, 150, 150)], fill_mode="majorwireframe",
+            ), static=True)
+            if len(obstacles):
+                centers = np.column_stack([obstacles[:, :2], np.full(len(obstacles), region.z_min + height / 2)])
+                rec.log("world/obstacles", rr.Cylinders3D(
+                    centers=centers, lengths=np.full(len(obstacles), height), radii=obstacles[:, 2],
+                    colors=[(120, 95, 70)], fill_mode="solid",
+                ), static=True)
+            rec.log("world/arrival", rr.LineStrips3D(
+                [_arrival_rectangle(scenario)], colors=[(40, 180, 90)], radii=[0.02], labels=["arrival"],
+            ), static=True)
+            range_colors, range_widths = [(31, 119, 180), (160, 160, 160), (160, 160, 160), (60, 60, 60)], [2, 1, 1, 1]
+            rec.log("metrics/distance", rr.SeriesLines(
+                colors=range_colors, widths=range_widths,
+                names=["distance mean", "distance min", "distance max", "d_ref"]), static=True)
+            rec.log("metrics/speed", rr.SeriesLines(
+                colors=range_colors, widths=range_widths,
+                names=["speed mean", "speed min", "speed max", "v_ref"]), static=True)
+            rec.log("metrics/order", rr.SeriesLines(colors=[(44, 160, 44)], names=["order"]), static=True)
+            rec.log("metrics/obstacle_clearance", rr.SeriesLines(
+                colors=[(214, 39, 40)], names=["min distance to obstacles"]), static=True)
+
+    def _drone(self, name: str) -> _Drone:
+        """The drone's record; its static styling is logged the first time it is seen."""
+        d = self._drones.get(name)
+        if d is not None:
+            return d
+        import rerun as rr
+
+        if name not in self._order:
+            self._order.append(name)
+        d = self._drones[name] = _Drone(name, self._order.index(name), round(self.trail_seconds / self._dt))
+        plan_color = (0.6 * d.color + 0.4 * 255).astype(np.uint8)
+        rec = self.recording
+        rec.log(d.path, rr.Points3D.from_fields(
+            radii=[self._drone_radius], colors=[d.color], labels=[name], show_labels=True), static=True)
+        rec.log(f"{d.path}/trail", rr.LineStrips3D.from_fields(colors=[d.color], radii=[0.015]), static=True)
+        rec.log(f"{d.path}/plan", rr.LineStrips3D.from_fields(colors=[plan_color], radii=[0.01]), static=True)
+        rec.log(f"solve_time/{name}", rr.SeriesLines(colors=[d.color], names=[name]), static=True)
+        return d
+
+    def state(self, drone: str, t: float, pos: np.ndarray, vel: np.ndarray) -> None:
+        """One drone's state: its point and trail; completes the tick's Fig. 2 series once all are in."""
+        import rerun as rr
+
+        rec = self.recording
+        with self._lock:
+            if self._closed:
+                return
+            d = self._drone(drone)
+            d.last_pos[:] = pos
+            rec.set_time(TIMELINE, duration=t)
+            rec.log(d.path, rr.Points3D.from_fields(positions=[pos]))
+            rec.log(f"{d.path}/trail", rr.LineStrips3D.from_fields(strips=[d.trail.push(pos)]))
+            if d.violating:
+                self._log_violation_marker(d)
+            if self._params is not None:
+                self._collect(d.index, t, pos, vel)
+
+    def plan(self, drone: str, t0: float, dt: float, states: np.ndarray) -> None:
+        """A drone's predicted horizon, (P+1, 6) rows (p, v) every ``dt`` from ``t0``, as a line strip."""
+        import rerun as rr
+
+        positions = np.asarray(states, dtype=float).reshape(-1, 6)[:, :3]
+        with self._lock:
+            if self._closed:
+                return
+            d = self._drone(drone)
+            self.recording.set_time(TIMELINE, duration=t0)
+            self.recording.log(f"{d.path}/plan", rr.LineStrips3D.from_fields(strips=[positions]))
+
+    def telemetry(self, drone: str, t: float, solve_time: float, status: int, violation: float) -> None:
+        """Solve time (s; plotted in ms). A safety violation (slack > 1e-9 m^2) is marked in 3D and logged as text."""
+        import rerun as rr
+
+        rec = self.recording
+        with self._lock:
+            if self._closed:
+                return
+            d = self._drone(drone)
+            rec.set_time(TIMELINE, duration=t)
+            rec.log(f"solve_time/{drone}", rr.Scalars(1e3 * solve_time))
+            violating = violation > _VIOLATION_EPS
+            if violating and not d.violating:
+                rec.log("events", rr.TextLog(f"{drone}: safety violation {violation:.3g} m^2", level="WARN"))
+            if violating:
+                self._log_violation_marker(d)
+            elif d.violating:
+                rec.log(f"{d.path}/violation", rr.Clear(recursive=False))
+            d.violating = violating
+            if status != d.status and (status in _ALARMING_STATUS or d.status in _ALARMING_STATUS):
+                alarming = status in _ALARMING_STATUS
+                text = f"{drone}: {_ALARMING_STATUS[status]}" if alarming else f"{drone}: solving again"
+                rec.log("events", rr.TextLog(text, level="WARN" if alarming else "INFO"))
+            d.status = status
+
+    def event(self, t: float, source: str, what: str, drone: str = "") -> None:
+        """An event of the run (fault, lost or stale controller, ...) as a text log entry."""
+        import rerun as rr
+
+        text = f"{source}: {what}" + (f" {drone}" if drone else "")
+        level = "WARN" if any(word in what for word in _WARN_EVENTS) else "INFO"
+        with self._lock:
+            if self._closed:
+                return
+            self.recording.set_time(TIMELINE, duration=t)
+            self.recording.log("events", rr.TextLog(text, level=level))
+
+    def _log_violation_marker(self, d: _Drone) -> None:
+        import rerun as rr
+
+        self.recording.log(f"{d.path}/violation", rr.Points3D(
+            [d.last_pos], radii=[2.5 * self._drone_radius], colors=[(255, 0, 0, 110)], labels=["violation"]))
+
+    def _collect(self, index: int, t: float, pos: np.ndarray, vel: np.ndarray) -> None:
+        """Gather one tick's states; log the Fig. 2 series when every drone's state is in."""
+        tick = int(round(t / self._dt))
+        if tick <= self._last_tick - _PENDING_TICKS:
+            return
+        n = len(self._order)
+        row = self._pending.get(tick)
+        if row is None or len(row[2]) != n:
+            row = self._pending[tick] = (np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(n, dtype=bool))
+            if len(self._pending) > _PENDING_TICKS:
+                del self._pending[min(self._pending)]
+        row[0][index], row[1][index], row[2][index] = pos, vel, True
+        if row[2].all():
+            del self._pending[tick]
+            self._last_tick = max(self._last_tick, tick)
+            self._log_series(t, row[0], row[1])
+
+    def _log_series(self, t: float, pos: np.ndarray, vel: np.ndarray) -> None:
+        """One tick of swarm_common.metrics.series: distances (K nearest), speeds, order, clearance."""
+        import rerun as rr
+
+        params, rec = self._params, self.recording
+        s = series(np.array([t]), pos[None], vel[None], self._obstacles, params)
+        if np.isfinite(s.dist_mean[0]):
+            rec.log("metrics/distance", rr.Scalars([s.dist_mean[0], s.dist_min[0], s.dist_max[0], params.d_ref]))
+        rec.log("metrics/speed", rr.Scalars([s.speed_mean[0], s.speed_min[0], s.speed_max[0], params.v_ref]))
+        rec.log("metrics/order", rr.Scalars(s.order[0]))
+        if np.isfinite(s.obstacle_clearance[0]):
+            rec.log("metrics/obstacle_clearance", rr.Scalars(s.obstacle_clearance[0]))
+
+    def finalize_file(self) -> None:
+        """Flush and complete ``run.rrd`` (footer written); a live or web stream goes on."""
+        import rerun as rr
+
+        with self._lock:
+            if self._file_finalized or self._closed:
+                return
+            self._file_finalized = True
+            self._flush()
+            rr.bindings.finalize_deferred_sinks(recording=self.recording.to_native())
+
+    def _flush(self) -> None:
+        """Flush every sink; a viewer that went away (closed window, no GPU) costs a message, not the run."""
+        try:
+            self.recording.flush()
+        except RuntimeError as exc:
+            if not self._viewer_lost:
+                self._viewer_lost = True
+                kept = f"; {self.rrd_path} is still written" if self.rrd_path else ""
+                print(f"rerun: lost the viewer ({exc}){kept}", file=sys.stderr, flush=True)
+
+    def serve_until_interrupted(self, stop: threading.Event | None = None, stream: TextIO | None = None) -> None:
+        """Web mode: complete ``run.rrd``, then keep serving until Ctrl-C or ``stop``. Other modes: return."""
+        if self.mode != "web":
+            return
+        self.finalize_file()
+        stream = stream or sys.stderr
+        print(f"rerun web viewer at {self.address} (Ctrl-C stops)", file=stream, flush=True)
+        stop = stop or threading.Event()
+        try:
+            while not stop.wait(0.5):
+                pass
+        except KeyboardInterrupt:
+            pass
+
+    def close(self) -> None:
+        """Flush, complete ``run.rrd`` and disconnect (stops the web stream; a native viewer keeps its data)."""
+        self.finalize_file()
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._flush()
+            self.recording.disconnect()
+
+
+def _arrival_rectangle(scenario: Scenario) -> np.ndarray:
+    """Closed outline of the arrival plane p . u_ref = arrival, spanning the flight region."""
+    region = scenario.region
+    u = np.asarray(scenario.mission.direction, dtype=float)
+    extent = np.array([region.length, region.width, region.z_max - region.z_min])
+    centre = np.array([0.0, 0.0, region.z_min]) + extent / 2
+    centre = centre + (scenario.arrival - centre @ u) * u
+    e1 = np.cross([0.0, 0.0, 1.0], u)
+    e1 = e1 / np.linalg.norm(e1) if np.linalg.norm(e1) > 1e-9 else np.array([1.0, 0.0, 0.0])
+    e2 = np.cross(u, e1)
+    a1, a2 = 0.5 * np.abs(e1) @ extent, 0.5 * np.abs(e2) @ extent
+    signs = ((-1, -1), (1, -1), (1, 1), (-1, 1), (-1, -1))
+    return np.array([centre + s1 * a1 * e1 + s2 * a2 * e2 for s1, s2 in signs])
+
+
+def _rerun_executable() -> str | None:
+    beside = Path(sys.executable).with_name("rerun")
+    return str(beside) if beside.is_file() else shutil.which("rerun")
+
+
+def _spawn_native_viewer(port: int, log_path: Path | None, files: Sequence[Path] = ()) -> subprocess.Popen | None:
+    """Start the native viewer (its gRPC server on 127.0.0.1:``port``), detached; None if it cannot run.
+
+    Without ``files`` it waits until the viewer accepts connections, so data is not sent into the void.
+    """
+    exe = _rerun_executable()
+    if exe is None or not has_display():
+        return None
+    args = [exe, "--bind", "127.0.0.1", "--port", str(port), "--hide-welcome-screen", *map(str, files)]
+    if not files:
+        args.append("--expect-data-soon")
+    log: Any = subprocess.DEVNULL
+    if log_path is not None:
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        log = open(log_path, "ab")
+    try:
+        proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                start_new_session=True, env={**os.environ, "RERUN_APP_ONLY": "true"})
+    except OSError:
+        return None
+    finally:
+        if log is not subprocess.DEVNULL:
+            log.close()
+    if files:
+        return proc
+    deadline = time.monotonic() + 15.0
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.5):
+                return proc
+        except OSError:
+            time.sleep(0.1)
+    if proc.poll() is None:
+        proc.terminate()
+    return None
+
+
+def _serve_web(rec: rr.RecordingStream, file_sinks: list[Any], web_port: int | None) -> str:
+    """Serve ``rec`` over gRPC on 127.0.0.1 plus the web viewer over HTTP; the viewer's URL."""
+    import rerun as rr
+
+    grpc_port, web_port = free_port(), web_port or free_port()
+    rec.set_sinks(rr.GrpcServerSink(bind_ip="127.0.0.1", port=grpc_port), *file_sinks,
+                  default_blueprint=view_blueprint())
+    uri = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
+    rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=uri)
+    return f"http://127.0.0.1:{web_port}/?url={quote(uri, safe='')}"
+
+
+def _new_recording(app_id: str, recording_id: str | None = None) -> rr.RecordingStream:
+    """A recording stream of its own (not the global one), timed by ``sim_time`` only."""
+    import rerun as rr
+
+    rec = rr.RecordingStream(app_id, recording_id=recording_id)
+    rec.set_log_time_enabled(False)
+    rec.set_log_tick_enabled(False)
+    return rec
+
+
+def open_view(
+    mode: str | None,
+    run_dir: Path | str | None,
+    app_id: str = APP_ID,
+    *,
+    recording_name: str | None = None,
+    web_port: int | None = None,
+    trail_seconds: float = 10.0,
+    stream: TextIO | None = None,
+) -> RerunSink | None:
+    """Open the view of one run; None for ``none``.
+
+    ``mode`` None picks ``default_view_mode()``. ``live`` spawns the native viewer (falls back to
+    ``file``, with a message, when it cannot start), ``web`` serves the web viewer on 127.0.0.1 and
+    prints its address, ``file`` only writes. Every mode but ``none`` also writes
+    ``run_dir/run.rrd`` when ``run_dir`` is given (``file`` requires it).
+    """
+    import rerun as rr
+
+    stream = stream or sys.stderr
+    mode = mode or default_view_mode()
+    if mode not in VIEW_MODES:
+        raise ValueError(f"unknown view {mode!r}; choose one of {', '.join(VIEW_MODES)}")
+    if mode == "none":
+        return None
+    rrd_path = None
+    if run_dir is not None:
+        Path(run_dir).mkdir(parents=True, exist_ok=True)
+        rrd_path = Path(run_dir) / RRD_NAME
+    elif mode == "file":
+        raise ValueError("--view file needs a run folder to write run.rrd into")
+    rec = _new_recording(app_id)
+    file_sinks = [rr.FileSink(rrd_path)] if rrd_path is not None else []
+    address = None
+    if mode == "live":
+        port = free_port()
+        log_path = Path(run_dir) / "logs" / "rerun-viewer.log" if run_dir is not None else None
+        if _spawn_native_viewer(port, log_path) is not None:
+            address = f"rerun+http://127.0.0.1:{port}/proxy"
+            rec.set_sinks(rr.GrpcSink(address), *file_sinks, default_blueprint=view_blueprint())
+        else:
+            reason = "no display (DISPLAY/WAYLAND_DISPLAY unset)" if not has_display() else "the viewer did not start"
+            if rrd_path is None:
+                print(f"rerun: cannot open the native viewer ({reason}) and there is no run folder: no view",
+                      file=stream, flush=True)
+                return None
+            print(f"rerun: cannot open the native viewer ({reason}); writing {rrd_path} instead",
+                  file=stream, flush=True)
+            mode = "file"
+    if mode == "web":
+        address = _serve_web(rec, file_sinks, web_port)
+        print(f"rerun web viewer: {address}", file=stream, flush=True)
+    if mode == "file":
+        rec.set_sinks(*file_sinks, default_blueprint=view_blueprint())
+    if recording_name or run_dir is not None:
+        rec.send_recording_name(recording_name or Path(run_dir).name)
+    return RerunSink(rec, mode, rrd_path, address, trail_seconds)
+
+
+def log_trajectory(sink: RerunSink, run: RunRecord) -> None:
+    """Log a recorded run (``load_run``) step by step through the sink's bus methods, world first.
+
+    Per row: the run's events up to that time, every drone's state, then its telemetry (rows
+    with status -1, no telemetry, are skipped; so is the last row, which carries no command).
+    Run records hold no plans, so a replay has none.
+    """
+    from simulator.flight import drone_ids
+
+    traj = run.trajectory
+    steps, n = traj.pos.shape[:2]
+    drones = list(run.info.get("drones") or drone_ids(n))
+    sink.world(run.scenario, run.obstacles, drones)
+    solve, status, violation = (traj.extra.get(k) for k in ("solve_time", "status", "violation"))
+    events = sorted(run.info.get("events", []), key=lambda e: e.get("t", 0.0))
+
+    def log_event(e: dict) -> None:
+        sink.event(float(e.get("t", 0.0)), str(e.get("source", "")), str(e.get("what", "")), str(e.get("drone", "")))
+
+    next_event = 0
+    for k in range(steps):
+        t = float(traj.t[k])
+        while next_event < len(events) and events[next_event].get("t", 0.0) <= t:
+            log_event(events[next_event])
+            next_event += 1
+        for i, d in enumerate(drones):
+            sink.state(d, t, traj.pos[k, i], traj.vel[k, i])
+        if solve is None or k == steps - 1:
+            continue
+        for i, d in enumerate(drones):
+            code = int(status[k, i]) if status is not None else 0
+            if code >= 0:
+                sink.telemetry(d, t, float(solve[k, i]), code, float(violation[k, i]) if violation is not None else 0.0)
+    for e in events[next_event:]:
+        log_event(e)
+
+
+def open_recording(rrd_path: Path, mode: str, web_port: int | None = None,
+                   stream: TextIO | None = None) -> RerunSink | None:
+    """Show an existing ``.rrd``: the native viewer on the file (``live``), or serve it (``web``).
+
+    ``web`` returns the serving sink (keep it, then ``close``); the other modes return None, and
+    print the file's path when no native viewer can open it.
+    """
+    stream = stream or sys.stderr
+    if mode == "live":
+        if _spawn_native_viewer(free_port(), rrd_path.parent / "logs" / "rerun-viewer.log", [rrd_path]):
+            print(f"rerun: opened {rrd_path} in the native viewer", file=stream, flush=True)
+            return None
+        print(f"rerun: cannot open the native viewer (no display or no `rerun` executable); "
+              f"the recording is {rrd_path} (open it elsewhere with `rerun {rrd_path}`)", file=stream, flush=True)
+        return None
+    if mode != "web":
+        print(f"rerun: recording at {rrd_path} (open it with `rerun {rrd_path}`)", file=stream, flush=True)
+        return None
+    import rerun as rr
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(rrd_path)
+    stores = reader.recordings()
+    if not stores:
+        raise ValueError(f"{rrd_path}: no recording in this file")
+    rec = _new_recording(stores[0].application_id, stores[0].recording_id)
+    address = _serve_web(rec, [], web_port)
+    rr.send_chunks(reader.stream(store=stores[0]), recording=rec)
+    rec.flush()
+    print(f"rerun web viewer: {address}", file=stream, flush=True)
+    return RerunSink(rec, "web", None, address)
+
+
+def build_recording(run_dir: Path | str, mode: str = "file", web_port: int | None = None,
+                    stream: TextIO | None = None) -> RerunSink | None:
+    """Log a run record's trajectory into ``run_dir/run.rrd`` (and the chosen viewer); the sink, run.rrd complete."""
+    from swarm_common.runrecord import load_run
+
+    run = load_run(run_dir)
+    sink = open_view(mode, run_dir, recording_name=Path(run_dir).name, web_port=web_port, stream=stream)
+    if sink is not None:
+        log_trajectory(sink, run)
+        sink.finalize_file()
+    return sink
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    """``swarm view``: open run.rrd if present (and not ``--rebuild``), else build it from the run record."""
+    run_dir = Path(args.run)
+    mode = args.view or default_view_mode()
+    rrd_path = run_dir / RRD_NAME
+    if rrd_path.is_file() and not args.rebuild:
+        sink = open_recording(rrd_path, mode, args.web_port)
+    else:
+        sink = build_recording(run_dir, mode, args.web_port)
+        if sink is not None and sink.mode == "file":
+            print(f"rerun: wrote {rrd_path} (open it with `rerun {rrd_path}`)", file=sys.stderr, flush=True)
+    if sink is not None:
+        try:
+            sink.serve_until_interrupted()
+        finally:
+            sink.close()
+    return 0
+
+
+def add_cli(sub: argparse._SubParsersAction) -> None:
+    """Register ``swarm view runs/<id> [--view live|web|file] [--web-port P] [--rebuild]``."""
+    p = sub.add_parser("view", help="show a recorded run in Rerun (run.rrd; built from trajectory.npz if absent)")
+    p.add_argument("run", type=Path, help="run record folder, e.g. runs/<id>")
+    add_view_arg(p, choices=("live", "web", "file"))
+    p.add_argument("--rebuild", action="store_true", help="rebuild run.rrd from trajectory.npz first")
+    p.set_defaults(func=cmd_view)

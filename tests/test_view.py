@@ -1,0 +1,342 @@
+"""The Rerun view: run.rrd written through the sink and read back with rerun's own reader, the
+sink fed from several threads, `swarm view`, and the web viewer loading a recording in Chromium."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import threading
+import time
+from pathlib import Path
+from urllib.parse import quote
+
+import numpy as np
+import pytest
+
+from conftest import SWARM
+from orchestrator.inprocess import run_inprocess
+from orchestrator.view import RRD_NAME, TIMELINE, free_port, log_trajectory, open_recording, open_view
+from swarm_common.runrecord import load_run
+from swarm_common.scenario import scenario_from_toml
+
+# Long enough (> 10 s of flight) for the 100-point trails to wrap, with a few cylinders.
+SCENARIO = """
+name = "view"
+[region]
+length = 6.0
+width = 4.0
+[swarm]
+n_agents = 4
+[obstacles]
+density = 0.15
+x_min = 1.5
+[start]
+center = [-0.5, 2.0, 1.5]
+[mission]
+duration = 30.0
+"""
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+@pytest.fixture(scope="module")
+def flown(tmp_path_factory) -> Path:
+    """A PF flight's run record (no run.rrd yet)."""
+    out = run_inprocess(scenario_from_toml(SCENARIO), "pf", seed=2, runs_root=tmp_path_factory.mktemp("runs"))
+    return out.run_dir
+
+
+def copy_run(run_dir: Path, dest: Path) -> Path:
+    dest.mkdir(parents=True)
+    for name in ("trajectory.npz", "scenario.toml", "run.json", "metrics.json"):
+        shutil.copy(run_dir / name, dest / name)
+    return dest
+
+
+def read_rrd(path: Path) -> dict[str, list]:
+    """Entity path -> record batches of its chunks, via rerun's RrdReader."""
+    from rerun.chunk import RrdReader
+
+    out: dict[str, list] = {}
+    for chunk in RrdReader(path).stream().to_chunks():
+        out.setdefault(chunk.entity_path, []).append(chunk.to_record_batch())
+    return out
+
+
+def temporal(batches: list, column: str) -> tuple[np.ndarray, list]:
+    """(sim_time in s, values) of one component over the temporal chunks, sorted by time."""
+    times, values = [], []
+    for rb in batches:
+        if TIMELINE in rb.schema.names and column in rb.schema.names:
+            times += rb.column(TIMELINE).cast("int64").to_pylist()
+            values += rb.column(column).to_pylist()
+    order = np.argsort(times, kind="stable")
+    return np.asarray(times, dtype=float)[order] * 1e-9, [values[i] for i in order]
+
+
+def static(batches: list, column: str):
+    for rb in batches:
+        if TIMELINE not in rb.schema.names and column in rb.schema.names:
+            return rb.column(column).to_pylist()[-1]
+    raise KeyError(column)
+
+
+def order_at(pos: np.ndarray, vel: np.ndarray, k: int) -> float:
+    """Phi_order straight from the definition: mean cosine between each drone and its k nearest."""
+    dist = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+    np.fill_diagonal(dist, np.inf)
+    unit = vel / np.linalg.norm(vel, axis=1, keepdims=True)
+    nearest = np.argsort(dist, axis=1)[:, :min(k, len(pos) - 1)]
+    return float(np.mean([[unit[i] @ unit[j] for j in row] for i, row in enumerate(nearest)]))
+
+
+def test_run_rrd_has_world_drones_trails_and_fig2_series(flown, tmp_path):
+    run_dir = copy_run(flown, tmp_path / "run")
+    run = load_run(run_dir)
+    sink = open_view("file", run_dir)
+    try:
+        log_trajectory(sink, run)
+    finally:
+        sink.close()
+    data = read_rrd(run_dir / RRD_NAME)
+    traj, sc = run.trajectory, run.scenario
+    drones = [f"cf{i + 1}" for i in range(traj.pos.shape[1])]
+    expected = {"/world/region", "/world/obstacles", "/world/arrival", "/metrics/distance", "/metrics/speed",
+                "/metrics/order", "/metrics/obstacle_clearance"}
+    for d in drones:
+        expected |= {f"/drones/{d}", f"/drones/{d}/trail", f"/solve_time/{d}"}
+    assert expected - set(data) == set(), f"missing entities; present: {sorted(data)}"
+
+    # Obstacles: one cylinder per recorded row, spanning the altitude band.
+    assert len(run.obstacles) >= 2
+    centers = np.array(static(data["/world/obstacles"], "Cylinders3D:centers"))
+    np.testing.assert_allclose(centers[:, :2], run.obstacles[:, :2], atol=1e-5)
+    np.testing.assert_allclose(static(data["/world/obstacles"], "Cylinders3D:radii"), run.obstacles[:, 2], atol=1e-6)
+    np.testing.assert_allclose(static(data["/world/obstacles"], "Cylinders3D:lengths"),
+                               sc.region.z_max - sc.region.z_min, atol=1e-6)
+
+    # Simulation time is the only timeline, and every recorded step is on it.
+    for path, batches in data.items():
+        for rb in batches:
+            extra = {"rerun.controls.RowId"} | {n for n in rb.schema.names if ":" in n}
+            assert set(rb.schema.names) - extra <= {TIMELINE}, f"{path}: {rb.schema.names}"
+    t_order, order = temporal(data["/metrics/order"], "Scalars:scalars")
+    np.testing.assert_allclose(t_order, traj.t, atol=1e-9)
+
+    # Drone points and trails: the last position, and a trail of the newest 100 positions.
+    t_pos, positions = temporal(data["/drones/cf2"], "Points3D:positions")
+    np.testing.assert_allclose(t_pos, traj.t, atol=1e-9)
+    np.testing.assert_allclose(positions[-1][0], traj.pos[-1, 1], atol=1e-5)
+    assert len(traj.t) > 100
+    _, strips = temporal(data["/drones/cf2/trail"], "LineStrips3D:strips")
+    np.testing.assert_allclose(np.array(strips[-1][0]), traj.pos[-100:, 1], atol=1e-5)
+    np.testing.assert_allclose(np.array(strips[5][0]), traj.pos[:6, 1], atol=1e-5)
+
+    # Fig. 2 series against values computed directly from the trajectory.
+    k = len(traj.t) // 2
+    assert order[k][0] == pytest.approx(order_at(traj.pos[k], traj.vel[k], sc.swarm.neighbours), abs=1e-9)
+    _, speed = temporal(data["/metrics/speed"], "Scalars:scalars")
+    s = np.linalg.norm(traj.vel[k], axis=1)
+    np.testing.assert_allclose(speed[k], [s.mean(), s.min(), s.max(), sc.mission.v_ref], atol=1e-9)
+    _, distance = temporal(data["/metrics/distance"], "Scalars:scalars")
+    dist = np.linalg.norm(traj.pos[k][:, None] - traj.pos[k][None], axis=-1)
+    np.fill_diagonal(dist, np.inf)
+    nearest = np.sort(dist, axis=1)[:, :min(sc.swarm.neighbours, len(dist) - 1)]
+    np.testing.assert_allclose(distance[k], [nearest.mean(), nearest.min(), nearest.max(), sc.mission.d_ref],
+                               atol=1e-9)
+    _, clearance = temporal(data["/metrics/obstacle_clearance"], "Scalars:scalars")
+    axis = np.linalg.norm(traj.pos[k][:, None, :2] - run.obstacles[None, :, :2], axis=-1)
+    assert clearance[k][0] == pytest.approx((axis - run.obstacles[:, 2]).min(), abs=1e-9)
+
+    # Solve times in ms, one value per commanded step.
+    t_solve, solve = temporal(data["/solve_time/cf3"], "Scalars:scalars")
+    np.testing.assert_allclose(t_solve, traj.t[:-1], atol=1e-9)
+    np.testing.assert_allclose(np.ravel(solve), 1e3 * traj.extra["solve_time"][:-1, 2], rtol=1e-9)
+
+
+def test_plans_violations_and_events_from_several_threads(flown, tmp_path):
+    """One thread per drone, as Zenoh callbacks would call it; every tick's series still appears once.
+
+    A barrier per tick keeps the threads within one tick of each other, as on the bus (the bridge
+    publishes every state of tick k before it steps); within a tick the calls race freely.
+    """
+    run = load_run(flown)
+    traj = run.trajectory
+    steps, n = traj.pos.shape[:2]
+    drones = [f"cf{i + 1}" for i in range(n)]
+    sink = open_view("file", tmp_path)
+    sink.world(run.scenario, run.obstacles, drones)
+
+    tick = threading.Barrier(n)
+
+    def feed(i: int) -> None:
+        for k in range(steps):
+            tick.wait(30)
+            sink.state(drones[i], float(traj.t[k]), traj.pos[k, i], traj.vel[k, i])
+            horizon = np.hstack([traj.pos[k:k + 11, i], traj.vel[k:k + 11, i]])
+            sink.plan(drones[i], float(traj.t[k]), 0.1, horizon)
+            violation = 0.02 if (i == 0 and 30 <= k < 35) else 0.0
+            sink.telemetry(drones[i], float(traj.t[k]), 1e-3, 0, violation)
+
+    threads = [threading.Thread(target=feed, args=(i,)) for i in range(n)]
+    try:
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join()
+        sink.event(2.0, "orchestrator", "fault-kill", "cf2")
+    finally:
+        sink.close()
+    data = read_rrd(tmp_path / RRD_NAME)
+    t_order, order = temporal(data["/metrics/order"], "Scalars:scalars")
+    np.testing.assert_allclose(t_order, traj.t, atol=1e-9)
+    k = steps // 3
+    assert order[k][0] == pytest.approx(order_at(traj.pos[k], traj.vel[k], run.scenario.swarm.neighbours), abs=1e-9)
+    t_plan, plans = temporal(data["/drones/cf4/plan"], "LineStrips3D:strips")
+    assert len(t_plan) == steps
+    np.testing.assert_allclose(np.array(plans[k][0]), traj.pos[k:k + 11, 3], atol=1e-5)
+    t_marker, markers = temporal(data["/drones/cf1/violation"], "Points3D:positions")
+    marked = t_marker[[m is not None for m in markers]]
+    assert len(marked) >= 5 and marked.min() == pytest.approx(traj.t[30]) and marked.max() <= traj.t[35] + 1e-9
+    _, texts = temporal(data["/events"], "TextLog:text")
+    texts = [t[0] if isinstance(t, list) else t for t in texts]
+    assert sum("cf1: safety violation" in t for t in texts) == 1
+    assert "orchestrator: fault-kill cf2" in texts
+
+
+def test_live_without_display_falls_back_to_file(flown, tmp_path, monkeypatch, capsys):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    sink = open_view("live", tmp_path)
+    try:
+        assert sink.mode == "file"
+    finally:
+        sink.close()
+    assert "cannot open the native viewer" in capsys.readouterr().err
+    assert (tmp_path / RRD_NAME).is_file()
+    assert open_view("none", tmp_path) is None
+
+
+def test_cli_view_builds_run_rrd_from_the_record(flown, tmp_path, env_with_repo):
+    run_dir = copy_run(flown, tmp_path / "run")
+    env = {k: v for k, v in env_with_repo.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    out = subprocess.run([*SWARM, "view", str(run_dir)], capture_output=True, text=True, env=env,
+                         timeout=60, check=True)
+    assert f"wrote {run_dir / RRD_NAME}" in out.stderr
+    data = read_rrd(run_dir / RRD_NAME)
+    assert {"/drones/cf1/trail", "/metrics/order", "/world/obstacles"} <= set(data)
+    again = subprocess.run([*SWARM, "view", str(run_dir), "--view", "live"], capture_output=True, text=True,
+                           env=env, timeout=60, check=True)
+    assert "cannot open the native viewer" in again.stderr and str(run_dir / RRD_NAME) in again.stderr
+
+
+class _Relay:
+    """A TCP relay to a local port that keeps every byte it forwards, in both directions."""
+
+    def __init__(self, target_port: int) -> None:
+        self.target_port = target_port
+        self.server = socket.create_server(("127.0.0.1", 0))
+        self.port = self.server.getsockname()[1]
+        self.to_server, self.to_client = bytearray(), bytearray()
+        self.lock = threading.Lock()
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                client, _ = self.server.accept()
+                upstream = socket.create_connection(("127.0.0.1", self.target_port))
+            except OSError:
+                return
+            threading.Thread(target=self._pipe, args=(client, upstream, self.to_server), daemon=True).start()
+            threading.Thread(target=self._pipe, args=(upstream, client, self.to_client), daemon=True).start()
+
+    def _pipe(self, src: socket.socket, dst: socket.socket, kept: bytearray) -> None:
+        with src, dst:
+            while True:
+                try:
+                    data = src.recv(65536)
+                    if not data:
+                        return
+                    with self.lock:
+                        kept.extend(data)
+                    dst.sendall(data)
+                except OSError:
+                    return
+
+    def seen(self) -> tuple[bytes, bytes]:
+        with self.lock:
+            return bytes(self.to_server), bytes(self.to_client)
+
+    def close(self) -> None:
+        self.server.close()
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="needs Debian's chromium (apt-get install -y chromium) "
+                                              "for the headless web-viewer check")
+@pytest.mark.parametrize("source", ["bus-sink", "run.rrd"])
+def test_web_viewer_page_loads_the_recording_in_headless_chromium(flown, tmp_path, source):
+    """Serve a run with ``--view web`` and open the printed page in headless Chromium.
+
+    ``bus-sink``: the sink the recorder feeds, here fed by ``log_trajectory``; ``run.rrd``: an
+    existing recording served again, as ``swarm view runs/<id> --view web`` does.
+
+    What is checked, and why it is honest: the page's wasm viewer runs only in the browser, so we
+    watch what it fetches. A relay sits in front of the sink's gRPC port (the page's ``url``
+    parameter is pointed at the relay; otherwise the printed address is used as is) and keeps every
+    byte. We require that (1) the viewer, loaded from the sink's web port (the request's ``Origin``
+    header), called the ``ReadMessages`` gRPC-web method, and (2) the bytes it received contain
+    this recording's id and entity paths, the last-logged ones included: the page loaded, started
+    the viewer, and streamed this recording. Rendering itself is not judged (Chromium falls back to
+    software WebGL here). The web viewer's HTTP server stays up until the test process ends (rerun
+    has no call to stop it); the gRPC server stops with ``close``.
+    """
+    run = load_run(flown)
+    web_port = free_port()
+    if source == "bus-sink":
+        sink = open_view("web", None, web_port=web_port)
+        log_trajectory(sink, run)
+        sink.recording.flush()
+    else:
+        writer = open_view("file", tmp_path / "run")
+        log_trajectory(writer, run)
+        writer.close()
+        sink = open_recording(tmp_path / "run" / RRD_NAME, "web", web_port)
+    relay = browser = None
+    try:
+        assert sink.address.startswith(f"http://127.0.0.1:{web_port}/?url=")
+        grpc_port = int(sink.address.split("%3A")[-1].split("%2F")[0])
+        relay = _Relay(grpc_port)
+        page = sink.address.replace(quote(f":{grpc_port}/", safe=""), quote(f":{relay.port}/", safe=""))
+        assert page != sink.address
+        browser = subprocess.Popen(
+            [CHROMIUM, "--headless=new", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader",
+             "--no-first-run", "--disable-extensions", "--window-size=1280,800",
+             f"--user-data-dir={tmp_path / 'chromium'}", page],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        wanted = [sink.recording.get_recording_id().encode(), b"predictive_swarm", b"drones/cf1/trail",
+                  b"world/obstacles", b"metrics/order", b"metrics/obstacle_clearance", b"solve_time/cf4"]
+        deadline = time.monotonic() + 45
+        while time.monotonic() < deadline and browser.poll() is None:
+            request, received = relay.seen()
+            if all(w in received for w in wanted):
+                break
+            time.sleep(0.25)
+        request, received = relay.seen()
+        assert b"/rerun.sdk_comms.v1alpha1.MessageProxyService/ReadMessages" in request
+        assert f"Origin: http://127.0.0.1:{web_port}".encode() in request
+        missing = [w.decode() for w in wanted if w not in received]
+        assert not missing, f"the viewer received {len(received)} bytes without {missing}"
+    finally:
+        if browser is not None:
+            os.killpg(browser.pid, signal.SIGTERM)
+            try:
+                browser.wait(15)
+            except subprocess.TimeoutExpired:
+                os.killpg(browser.pid, signal.SIGKILL)
+                browser.wait(5)
+        if relay is not None:
+            relay.close()
+        sink.close()
