@@ -38,7 +38,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     print(f"flying {scenario.swarm.n_agents} drones through {scenario.name} "
           f"({args.controller}, {args.mode}, seed {args.seed if args.seed is not None else scenario.seed})",
           file=sys.stderr)
-    outcome = run_inprocess(scenario, args.controller, args.mode, args.seed, args.runs, progress=not args.quiet)
+    outcome = run_inprocess(scenario, args.controller, args.mode, args.seed, args.runs, progress=not args.quiet,
+                            view=view_mode(args), web_port=args.web_port)
     print(format_summary(outcome.summary, f"{scenario.name} / {args.controller} / {args.mode}"))
     print(f"  wall time        {outcome.wall_time:.1f} s")
     if outcome.run_dir:
@@ -114,6 +115,13 @@ def add_bus_args(p: argparse.ArgumentParser, swarm_id: bool = True) -> None:
     p.add_argument("--hub-port", type=int, default=7450, help="loopback hub port (default 7450)")
     p.add_argument("--zenoh-config", default=None, help="Zenoh config file (e.g. to reach routers)")
     p.add_argument("--connect", action="append", default=[], help="Zenoh endpoint, e.g. tcp/10.0.0.2:7447")
+
+
+def view_mode(args: argparse.Namespace) -> str:
+    """``--view`` as given, else live with a display and file without (orchestrator/view.py)."""
+    from orchestrator.view import default_view_mode
+
+    return args.view or default_view_mode()
 
 
 def setup_logging() -> None:
@@ -194,7 +202,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         bus = BusConfig(config_file=args.zenoh_config, connect=tuple(args.connect))
     outcome = run_distributed(scenario, args.mode, args.controller, args.seed, lockstep=not args.realtime,
                               runs_root=args.runs, faults=[Fault.parse(f) for f in args.fault], bus=bus,
-                              impair=args.impair, external=args.external, swarm_id=args.swarm_id)
+                              impair=args.impair, external=args.external, swarm_id=args.swarm_id,
+                              view=view_mode(args), web_port=args.web_port)
     print(format_summary(outcome.summary, f"{scenario.name} / {args.controller} / {args.mode} (distributed)"))
     for event in outcome.events:
         print(f"  event t={event['t']:.1f} s  {event['source']}: {event['what']} {event['drone']}")
@@ -214,7 +223,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
         args.zenoh_config or args.connect) else None
     outcome = run_fly(args.crazyflies, scenario, args.seed, emulate=args.emulate, mocap_source=args.mocap,
                       mocap_host=args.mocap_host, runs_root=args.runs, faults=[Fault.parse(f) for f in args.fault],
-                      hide_mocap=args.hide_mocap, emergency_at=args.emergency_at, bus=bus)
+                      hide_mocap=args.hide_mocap, emergency_at=args.emergency_at, bus=bus,
+                      view=view_mode(args), web_port=args.web_port)
     print(format_summary(outcome.summary, f"{scenario.name} / fly{' (emulated)' if args.emulate else ''}"))
     for drone, phase in sorted(outcome.phases.items()):
         print(f"  {drone}: {phase}")
@@ -277,6 +287,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from orchestrator.view import add_view_arg
+
     parser = argparse.ArgumentParser(prog="swarm", description="Predictive Swarm: NMPC aerial swarms.")
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -287,6 +299,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--agents", type=int, default=None, help="override swarm.n_agents")
     p.add_argument("--runs", default="runs", help="folder for run records (default: runs)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    add_view_arg(p)
     p.set_defaults(func=cmd_sim)
 
     p = sub.add_parser("metrics", help="recompute the metrics of a recorded run from its files")
@@ -328,6 +341,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--swarm-id", default=None, help="key prefix swarm/<id>/... (default: a fresh one)")
     p.add_argument("--zenoh-config", default=None)
     p.add_argument("--connect", action="append", default=[])
+    add_view_arg(p)
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("agent", help="one drone's agent process")
@@ -368,6 +382,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--emergency-at", type=float, default=None, help="test: emergency stop at t s after hand-over")
     p.add_argument("--zenoh-config", default=None)
     p.add_argument("--connect", action="append", default=[])
+    add_view_arg(p)
     p.set_defaults(func=cmd_fly)
 
     p = sub.add_parser("compare", help="decentralized vs centralized NMPC over Zenoh on the same worlds")

@@ -66,7 +66,7 @@ def side_by_side(rows: list[dict]) -> str:
         out.append(f"| {label} | " + " | ".join(cells) + " |")
     for key, label in (("agent_collisions", "collisions agent-agent (sum)"),
                        ("obstacle_collisions", "collisions agent-obstacle (sum)"),
-                       ("missed", "missed control deadlines (sum)")):
+                       ("missed", "control steps whose setpoint took longer than dt (sum)")):
         out.append(f"| {label} | " + " | ".join(str(int(sum(r[key] for r in by_mode[m]))) for m in MODES) + " |")
     completed = [f"{sum(r['completed'] for r in by_mode[m])}/{len(by_mode[m])}" for m in MODES]
     out.append("| runs completed | " + " | ".join(completed) + " |")

@@ -24,6 +24,7 @@ import zenoh
 
 from orchestrator.inprocess import timing_stats
 from orchestrator.recorder import Recorder
+from orchestrator.view import finish_view, open_world_view
 from simulator.flight import drone_ids
 from swarm_common.bus import BusConfig, Impairment, open_session
 from swarm_common.metrics import Summary
@@ -88,11 +89,14 @@ def run_distributed(
     swarm_id: str | None = None,
     impair: str | None = None,
     external: list[str] | None = None,
+    view: str = "none",
+    web_port: int | None = None,
 ) -> DistributedOutcome:
     """Fly one run with one process per drone (or the central solver) over Zenoh.
 
     ``impair`` (e.g. ``drop=0.2,delayed=0.3,delay=0.1``) makes each agent's neighbour links lossy.
     ``external`` drones have agents started elsewhere (another machine): not spawned, waited for.
+    ``view`` (live, web, file, none) logs what crosses the bus to Rerun (orchestrator/view.py).
     """
     if mode == "centralized" and controller != "nmpc":
         raise ValueError("the centralized mode runs the NMPC: use --controller nmpc")
@@ -118,8 +122,9 @@ def run_distributed(
     hub = BusConfig(hub_port=bus.hub_port, is_hub=not (bus.config_file or bus.connect),
                     config_file=bus.config_file, connect=bus.connect)
     keys = Keys(swarm_id)
+    sink = open_world_view(view, run_dir, resolved, world.obstacles, drones, web_port)
     session = open_session(hub)
-    recorder = Recorder(session, keys, drones)
+    recorder = Recorder(session, keys, drones, sink, scenario.mission.dt)
     children = Children(session, keys, logs)
     common = ["--scenario", str(run_dir / "scenario.toml"), "--swarm-id", swarm_id, *bus.args()]
     clock = ["--lockstep"] if lockstep else ["--realtime"]
@@ -178,7 +183,9 @@ def run_distributed(
         "exit_codes": children.exit_codes(),
     }
     summary = write_run(run_dir, resolved, world.obstacles, trajectory, info)
+    finish_view(sink)
     return DistributedOutcome(run_dir, summary, recorder.events, wall)
+
 
 
 def _cpu_seconds(pid: int) -> float:

@@ -25,6 +25,7 @@ import numpy as np
 
 from orchestrator.distributed import Children, Fault, free_port
 from orchestrator.recorder import Recorder
+from orchestrator.view import finish_view, open_world_view
 from radio_bridge.config import load_crazyflies
 from simulator.flight import drone_ids
 from swarm_common.bus import BadMessages, BusConfig, open_session, subscribe
@@ -91,6 +92,8 @@ def run_fly(
     progress: bool = True,
     start_timeout: float = 120.0,
     swarm_id: str | None = None,
+    view: str = "none",
+    web_port: int | None = None,
 ) -> FlyOutcome:
     """Fly the drones of ``crazyflies`` through ``scenario``; ``emulate`` starts the emulator too.
 
@@ -120,8 +123,9 @@ def run_fly(
     hub = BusConfig(hub_port=bus.hub_port, is_hub=not (bus.config_file or bus.connect),
                     config_file=bus.config_file, connect=bus.connect)
     keys = Keys(swarm_id)
+    sink = open_world_view(view, run_dir, resolved, world.obstacles, drones, web_port)
     session = open_session(hub)
-    recorder = Recorder(session, keys, drones)
+    recorder = Recorder(session, keys, drones, sink, scenario.mission.dt)
     links: dict[str, LinkStats] = {}
     link_sub = subscribe(session, keys.link(), LinkStats, lambda msg, key: links.__setitem__(msg.drone, msg),
                          BadMessages("fly"), set(drones))
@@ -227,4 +231,5 @@ def run_fly(
         "exit_codes": children.exit_codes(),
     }
     summary = write_run(run_dir, resolved, world.obstacles, trajectory, info)
+    finish_view(sink)
     return FlyOutcome(run_dir, summary, info["phases"], recorder.events, wall)

@@ -67,8 +67,13 @@ def run_inprocess(
     seed: int | None = None,
     runs_root: Path | str | None = "runs",
     progress: bool = False,
+    view: str = "none",
+    web_port: int | None = None,
 ) -> RunOutcome:
-    """Fly one in-process run and (unless ``runs_root`` is None) write its run record."""
+    """Fly one in-process run and (unless ``runs_root`` is None) write its run record.
+
+    ``view`` other than none replays the record into Rerun (orchestrator/view.py) afterwards.
+    """
     world = make_world(scenario, seed)
     start = time.perf_counter()
     policy = make_policy(world, controller, mode)
@@ -99,4 +104,8 @@ def run_inprocess(
         return RunOutcome(None, summary, result.wall_time)
     run_dir = new_run_dir(runs_root, scenario.name, controller, mode, world.seed)
     summary = write_run(run_dir, resolved, world.obstacles, result.trajectory, info)
+    if view != "none":
+        from orchestrator.view import build_recording, finish_view
+
+        finish_view(build_recording(run_dir, view, web_port))
     return RunOutcome(run_dir, summary, result.wall_time)

@@ -1,4 +1,8 @@
-"""Records what crosses the bus into the run record (states, setpoints, telemetry, events)."""
+"""Records what crosses the bus into the run record (states, setpoints, telemetry, events).
+
+With a view sink (orchestrator/view.py) it also logs everything, plans included, to Rerun as it
+arrives, so simulated, centralized and real flights look the same and no agent needs Rerun.
+"""
 
 from __future__ import annotations
 
@@ -11,12 +15,13 @@ import zenoh
 
 from swarm_common.bus import BadMessages, subscribe
 from swarm_common.runrecord import Trajectory
-from swarm_common.wire import Clock, Event, Keys, Setpoint, State, Telemetry
+from swarm_common.wire import Clock, Event, Keys, PlanMsg, Setpoint, State, Telemetry
 
 
 class Recorder:
-    def __init__(self, session: zenoh.Session, keys: Keys, drones: list[str]) -> None:
+    def __init__(self, session: zenoh.Session, keys: Keys, drones: list[str], sink=None, dt: float = 0.1) -> None:
         self.drones = drones
+        self.sink, self.dt = sink, dt
         self.index = {d: i for i, d in enumerate(drones)}
         self.lock = threading.Lock()
         self.changed = threading.Condition(self.lock)  # notified on every state and event
@@ -34,17 +39,22 @@ class Recorder:
         self._subs = [
             subscribe(session, keys.state(), State, self._on_state, self.bad, known),
             subscribe(session, keys.setpoint(), Setpoint, self._on_setpoint, self.bad, known),
-            subscribe(session, keys.telemetry(), Telemetry, self._store(self.telemetry), self.bad, known),
+            subscribe(session, keys.telemetry(), Telemetry, self._on_telemetry, self.bad, known),
             subscribe(session, keys.clock(), Clock, self._on_clock, self.bad),
             subscribe(session, keys.event(), Event, self._on_event, self.bad),
         ]
+        if sink is not None:
+            self._subs.append(subscribe(session, keys.plan(), PlanMsg, self._on_plan, self.bad, known))
 
-    def _store(self, table):
-        def handler(msg, key):
-            with self.lock:
-                table[msg.tick][msg.drone] = msg
-                self.messages += 1
-        return handler
+    def _on_telemetry(self, msg: Telemetry, key: str) -> None:
+        with self.lock:
+            self.telemetry[msg.tick][msg.drone] = msg
+            self.messages += 1
+        if self.sink is not None:
+            self.sink.telemetry(msg.drone, msg.tick * self.dt, msg.solve_time, msg.status, msg.violation)
+
+    def _on_plan(self, msg: PlanMsg, key: str) -> None:
+        self.sink.plan(msg.drone, msg.t0, msg.dt, msg.states)
 
     def _on_state(self, msg: State, key: str) -> None:
         with self.lock:
@@ -52,6 +62,8 @@ class Recorder:
             self.latest[msg.drone] = msg
             self.messages += 1
             self.changed.notify_all()
+        if self.sink is not None:
+            self.sink.state(msg.drone, msg.t, msg.pos, msg.vel)
 
     def latest_state(self, drone: str) -> State | None:
         with self.lock:
@@ -107,6 +119,8 @@ class Recorder:
         with self.lock:
             self.events.append({"t": msg.t, "source": msg.source, "what": msg.what, "drone": msg.drone})
             self.changed.notify_all()
+        if self.sink is not None:
+            self.sink.event(msg.t, msg.source, msg.what, msg.drone)
 
     def trajectory(self, dt: float, hold_missing: bool = False) -> Trajectory:
         """Arrays over the ticks at which every drone's state was received.

@@ -604,6 +604,26 @@ def build_recording(run_dir: Path | str, mode: str = "file", web_port: int | Non
     return sink
 
 
+def open_world_view(mode: str, run_dir: Path, scenario: Scenario, obstacles: np.ndarray, drones: Sequence[str],
+                    web_port: int | None = None) -> RerunSink | None:
+    """The sink a live run logs into, the world already in it; None for ``none``."""
+    if mode == "none":
+        return None
+    sink = open_view(mode, run_dir, recording_name=Path(run_dir).name, web_port=web_port)
+    if sink is not None:
+        sink.world(scenario, obstacles, drones)
+    return sink
+
+
+def finish_view(sink: RerunSink | None) -> None:
+    """Complete run.rrd and close; in web mode keep serving until Ctrl-C first."""
+    if sink is not None:
+        try:
+            sink.serve_until_interrupted()
+        finally:
+            sink.close()
+
+
 def cmd_view(args: argparse.Namespace) -> int:
     """``swarm view``: open run.rrd if present (and not ``--rebuild``), else build it from the run record."""
     run_dir = Path(args.run)
@@ -615,11 +635,7 @@ def cmd_view(args: argparse.Namespace) -> int:
         sink = build_recording(run_dir, mode, args.web_port)
         if sink is not None and sink.mode == "file":
             print(f"rerun: wrote {rrd_path} (open it with `rerun {rrd_path}`)", file=sys.stderr, flush=True)
-    if sink is not None:
-        try:
-            sink.serve_until_interrupted()
-        finally:
-            sink.close()
+    finish_view(sink)
     return 0
 
 

@@ -51,8 +51,14 @@ def test_lockstep_run_reaches_the_plane_and_is_reproducible(short, tmp_path, mod
 
 def test_killed_agent_hovers_and_the_others_fly_on(short, tmp_path):
     out = run_distributed(short.with_overrides(mission={"duration": 12.0}), seed=1, runs_root=tmp_path,
-                          faults=[Fault("kill", "cf2", 2.0)], progress=False)
+                          faults=[Fault("kill", "cf2", 2.0)], progress=False, view="file")
     rec = load_run(out.run_dir)
+    # The recorder logged the bus to Rerun: world, every drone, the plans agents broadcast, events.
+    from rerun.chunk import RrdReader
+
+    entities = {chunk.entity_path for chunk in RrdReader(out.run_dir / "run.rrd").stream().to_chunks()}
+    assert {"/world/obstacles", "/drones/cf1", "/drones/cf1/trail", "/drones/cf3/plan", "/metrics/order",
+            "/solve_time/cf1", "/events"} <= entities
     whats = {(e["what"], e["drone"]) for e in rec.info["events"]}
     assert ("fault-kill", "cf2") in whats and ("controller-lost", "cf2") in whats
     t, vel, pos = rec.trajectory.t, rec.trajectory.vel, rec.trajectory.pos
