@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -26,12 +25,12 @@ from orchestrator.inprocess import timing_stats
 from orchestrator.recorder import Recorder
 from orchestrator.view import finish_view, open_world_view
 from simulator.flight import drone_ids
-from swarm_common.bus import BusConfig, Impairment, open_session
+from swarm_common.bus import BusConfig, Impairment, free_port, open_session
 from swarm_common.metrics import Summary
 from swarm_common.runrecord import new_run_dir, write_run
 from swarm_common.scenario import Scenario
 from swarm_common.wire import Command, Keys, Sequencer, encode
-from swarm_common.world import make_world
+from swarm_common.world import World, make_world
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -61,12 +60,6 @@ class DistributedOutcome:
     summary: Summary
     events: list[dict] = field(default_factory=list)
     wall_time: float = 0.0
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def _child_env() -> dict[str, str]:
@@ -105,7 +98,6 @@ def run_distributed(
             raise ValueError("--impair acts on the agents' neighbour links: use --mode decentralized")
         Impairment.parse(impair)  # refuse a bad spec before any process starts
     world = make_world(scenario, seed)
-    resolved = world.resolved_scenario()
     drones = drone_ids(scenario.swarm.n_agents)
     external = list(external or [])
     if set(external) - set(drones):
@@ -113,19 +105,10 @@ def run_distributed(
                          f"this swarm has {', '.join(drones)}")
     if external and mode != "decentralized":
         raise ValueError("external agents need --mode decentralized")
-    run_dir = new_run_dir(runs_root, scenario.name, controller, mode, world.seed)
-    (run_dir / "scenario.toml").write_text(resolved.to_toml())
-    logs = run_dir / "logs"
-    logs.mkdir()
-    swarm_id = swarm_id or uuid.uuid4().hex[:8]
-    bus = bus or BusConfig(hub_port=free_port())
-    hub = BusConfig(hub_port=bus.hub_port, is_hub=not (bus.config_file or bus.connect),
-                    config_file=bus.config_file, connect=bus.connect)
-    keys = Keys(swarm_id)
-    sink = open_world_view(view, run_dir, resolved, world.obstacles, drones, web_port)
-    session = open_session(hub)
-    recorder = Recorder(session, keys, drones, sink, scenario.mission.dt)
-    children = Children(session, keys, logs)
+    run = open_bus_run(new_run_dir(runs_root, scenario.name, controller, mode, world.seed), world, drones, bus,
+                       swarm_id, view, web_port)
+    run_dir, logs, swarm_id, bus, keys = run.run_dir, run.logs, run.swarm_id, run.bus, run.keys
+    session, recorder, children = run.session, run.recorder, run.children
     common = ["--scenario", str(run_dir / "scenario.toml"), "--swarm-id", swarm_id, *bus.args()]
     clock = ["--lockstep"] if lockstep else ["--realtime"]
     commands: dict[str, list[str]] = {"sim": ["sim-bridge", *common, *clock]}
@@ -182,10 +165,45 @@ def run_distributed(
         "faults": [f.__dict__ for f in faults or []], "impairment": impair,
         "exit_codes": children.exit_codes(),
     }
-    summary = write_run(run_dir, resolved, world.obstacles, trajectory, info)
-    finish_view(sink)
+    summary = write_run(run_dir, run.resolved, world.obstacles, trajectory, info)
+    finish_view(run.sink)
     return DistributedOutcome(run_dir, summary, recorder.events, wall)
 
+
+
+@dataclass
+class BusRun:
+    """What a run on the bus is made of: its folder, the hub session, the recorder, the children."""
+
+    run_dir: Path
+    resolved: Scenario  # the world written out, as every child loads it
+    logs: Path
+    swarm_id: str
+    bus: BusConfig  # what the children are given
+    keys: Keys
+    session: zenoh.Session
+    recorder: Recorder
+    children: "Children"
+    sink: object | None  # Rerun sink (orchestrator/view.py) or None
+
+
+def open_bus_run(run_dir: Path, world: World, drones: list[str], bus: BusConfig | None, swarm_id: str | None,
+                 view: str = "none", web_port: int | None = None) -> BusRun:
+    """Write the resolved world into ``run_dir``, open the hub session (loopback by default) and
+    the recorder (logging to Rerun unless ``view`` is none)."""
+    resolved = world.resolved_scenario()
+    (run_dir / "scenario.toml").write_text(resolved.to_toml())
+    logs = run_dir / "logs"
+    logs.mkdir()
+    swarm_id = swarm_id or uuid.uuid4().hex[:8]
+    bus = bus or BusConfig(hub_port=free_port())
+    hub = BusConfig(hub_port=bus.hub_port, is_hub=not (bus.config_file or bus.connect),
+                    config_file=bus.config_file, connect=bus.connect)
+    keys = Keys(swarm_id)
+    sink = open_world_view(view, run_dir, resolved, world.obstacles, drones, web_port)
+    session = open_session(hub)
+    recorder = Recorder(session, keys, drones, sink, world.scenario.mission.dt)
+    return BusRun(run_dir, resolved, logs, swarm_id, bus, keys, session, recorder, Children(session, keys, logs), sink)
 
 
 def _cpu_seconds(pid: int) -> float:

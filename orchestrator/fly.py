@@ -17,22 +17,21 @@ from __future__ import annotations
 import shutil
 import sys
 import time
-import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from orchestrator.distributed import Children, Fault, free_port
+from orchestrator.distributed import Fault, open_bus_run
 from orchestrator.recorder import Recorder
-from orchestrator.view import finish_view, open_world_view
+from orchestrator.view import finish_view
 from radio_bridge.config import load_crazyflies
 from simulator.flight import drone_ids
-from swarm_common.bus import BadMessages, BusConfig, open_session, subscribe
+from swarm_common.bus import BadMessages, BusConfig, subscribe
 from swarm_common.metrics import Summary
 from swarm_common.runrecord import new_run_dir, write_run
 from swarm_common.scenario import Scenario
-from swarm_common.wire import Command, Keys, LinkStats, Sequencer, encode
+from swarm_common.wire import Command, LinkStats, Sequencer, encode
 from swarm_common.world import make_world
 
 GROUNDED = ("landed", "stopped", "lost", "ready")
@@ -112,25 +111,15 @@ def run_fly(
         raise ValueError(f"{scenario.name}: {len(positions)} start positions for {n} drones")
     scenario = scenario.with_overrides(swarm={"n_agents": n}, start={"positions": [list(p) for p in positions[:n]]})
     world = make_world(scenario, seed)
-    resolved = world.resolved_scenario()
-    run_dir = new_run_dir(runs_root, scenario.name, "nmpc", "fly" + ("-emulated" if emulate else ""), world.seed)
-    (run_dir / "scenario.toml").write_text(resolved.to_toml())
+    run = open_bus_run(new_run_dir(runs_root, scenario.name, "nmpc", "fly" + ("-emulated" if emulate else ""),
+                                   world.seed), world, drones, bus, swarm_id, view, web_port)
+    run_dir, logs, swarm_id, keys = run.run_dir, run.logs, run.swarm_id, run.keys
+    session, recorder, children = run.session, run.recorder, run.children
     shutil.copyfile(crazyflies, run_dir / "crazyflies.toml")
-    logs = run_dir / "logs"
-    logs.mkdir()
-    swarm_id = swarm_id or uuid.uuid4().hex[:8]
-    bus = bus or BusConfig(hub_port=free_port())
-    hub = BusConfig(hub_port=bus.hub_port, is_hub=not (bus.config_file or bus.connect),
-                    config_file=bus.config_file, connect=bus.connect)
-    keys = Keys(swarm_id)
-    sink = open_world_view(view, run_dir, resolved, world.obstacles, drones, web_port)
-    session = open_session(hub)
-    recorder = Recorder(session, keys, drones, sink, scenario.mission.dt)
     links: dict[str, LinkStats] = {}
     link_sub = subscribe(session, keys.link(), LinkStats, lambda msg, key: links.__setitem__(msg.drone, msg),
                          BadMessages("fly"), set(drones))
-    children = Children(session, keys, logs)
-    common = ["--swarm-id", swarm_id, *bus.args()]
+    common = ["--swarm-id", swarm_id, *run.bus.args()]
     world_file = str(run_dir / "scenario.toml")
     wanted = {"mocap/bridge", "radio/bridge"} | {f"controller/{d}" for d in drones}
     if emulate:
@@ -230,6 +219,6 @@ def run_fly(
         "bad_messages": dict(recorder.bad.counts), "faults": [f.__dict__ for f in faults or []],
         "exit_codes": children.exit_codes(),
     }
-    summary = write_run(run_dir, resolved, world.obstacles, trajectory, info)
-    finish_view(sink)
+    summary = write_run(run_dir, run.resolved, world.obstacles, trajectory, info)
+    finish_view(run.sink)
     return FlyOutcome(run_dir, summary, info["phases"], recorder.events, wall)

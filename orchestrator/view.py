@@ -24,6 +24,7 @@ from urllib.parse import quote
 
 import numpy as np
 
+from swarm_common.bus import free_port
 from swarm_common.metrics import MetricParams, series
 
 if TYPE_CHECKING:
@@ -67,13 +68,6 @@ def add_view_arg(parser: argparse.ArgumentParser, choices: Sequence[str] = VIEW_
              + (", none" if "none" in choices else "") + "; default: live with a display, file without",
     )
     parser.add_argument("--web-port", type=int, default=None, help="--view web: HTTP port (default: a free one)")
-
-
-def free_port() -> int:
-    """A TCP port free on 127.0.0.1 right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def view_blueprint() -> rrb.Blueprint:

@@ -12,6 +12,7 @@ import heapq
 import json
 import logging
 import random
+import socket
 import threading
 import time
 from collections import Counter
@@ -61,6 +62,25 @@ class BusConfig:
         for endpoint in self.connect:
             out += ["--connect", endpoint]
         return out
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 right now (for a hub, a router, a viewer)."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def free_udp_ports(n: int) -> list[int]:
+    """n distinct UDP ports free on 127.0.0.1 right now (emulated Crazyflies)."""
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    try:
+        for sock in socks:
+            sock.bind(("127.0.0.1", 0))
+        return [sock.getsockname()[1] for sock in socks]
+    finally:
+        for sock in socks:
+            sock.close()
 
 
 def open_session(config: BusConfig) -> zenoh.Session:

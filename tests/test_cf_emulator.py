@@ -34,7 +34,7 @@ from cflib.utils.encoding import compress_quaternion, decompress_quaternion
 
 from orchestrator.distributed import REPO, _child_env, free_port
 from simulator.cf_emulator import load_record
-from swarm_common.bus import BusConfig, open_session
+from swarm_common.bus import BusConfig, free_udp_ports, open_session
 from swarm_common.wire import Keys, Pose, decode
 
 DRONES = ("cf1", "cf2", "cf3", "cf4", "cf5", "cf6")
@@ -52,17 +52,6 @@ def f32(value: float) -> float:
 def mm(value: float) -> float:
     """What a value becomes after cflib packs it as int16 millimetres (truncation)."""
     return int(value * 1000) / 1000.0
-
-
-def free_udp_ports(n: int) -> list[int]:
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
 
 
 def write_crazyflies(path: Path, ports: dict[str, int]) -> Path:

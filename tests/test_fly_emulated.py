@@ -7,7 +7,6 @@ they decode, which is what these tests check against.
 
 from __future__ import annotations
 
-import socket
 
 import numpy as np
 import pytest
@@ -16,6 +15,7 @@ from orchestrator.distributed import Fault
 from orchestrator.fly import run_fly
 from radio_bridge.config import Flight
 from simulator.cf_emulator import load_record
+from swarm_common.bus import free_udp_ports
 from swarm_common.runrecord import load_run
 from swarm_common.scenario import scenario_from_toml
 
@@ -43,17 +43,6 @@ duration = 30.0
 v_max = 1.0
 a_max = 2.0
 """
-
-
-def free_udp_ports(n: int) -> list[int]:
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
 
 
 @pytest.fixture
@@ -125,10 +114,50 @@ def test_a_killed_agent_hovers_then_lands_and_a_drone_without_mocap_lands(crazyf
         assert final_state(record, d)["pos"][2] < 0.02 and not final_state(record, d)["crashed"]
 
 
-def test_emergency_stop_cuts_every_motor(crazyflies, forest, tmp_path):
-    out = run_fly(crazyflies, forest, emulate=True, runs_root=tmp_path, progress=False, emergency_at=1.0)
+def test_swarm_radio_land_and_stop_from_another_terminal(crazyflies, forest, tmp_path):
+    """`swarm radio land --drone cf2`, then `swarm radio stop` (the emergency stop), as a user types them."""
+    import subprocess
+    import sys
+    import threading
+
+    from orchestrator.distributed import _child_env
+    from swarm_common.bus import BadMessages, BusConfig, free_port, open_session, subscribe
+    from swarm_common.wire import Keys, State
+
+    port, swarm_id = free_port(), "radio-cli"
+    result = {}
+    flight = threading.Thread(target=lambda: result.setdefault("out", run_fly(
+        crazyflies, forest, emulate=True, runs_root=tmp_path, progress=False, swarm_id=swarm_id,
+        bus=BusConfig(hub_port=port))), daemon=True)
+    flight.start()
+    airborne, changed = set(), threading.Condition()
+
+    def on_state(msg, key):  # mocap states stream all along: a late joiner still sees them
+        if msg.pos[2] > 0.9:
+            with changed:
+                airborne.add(msg.drone)
+                changed.notify_all()
+
+    cli = [sys.executable, "-m", "orchestrator.cli", "radio", "--swarm-id", swarm_id, "--hub-port", str(port)]
+    session = open_session(BusConfig(hub_port=port))  # a peer of the flight's hub; Zenoh retries until it is up
+    try:
+        sub = subscribe(session, Keys(swarm_id).state(), State, on_state, BadMessages("test"))
+        with changed:
+            assert changed.wait_for(lambda: len(airborne) == 3, 90), airborne
+        land = subprocess.run([*cli, "land", "--drone", "cf2"], env=_child_env(), capture_output=True, text=True,
+                              timeout=30)
+        assert land.returncode == 0 and "cf2: landing" in land.stdout
+        stop = subprocess.run([*cli, "stop"], env=_child_env(), capture_output=True, text=True, timeout=30)
+        assert stop.returncode == 0 and stop.stdout.count("stopped") == 3, stop.stdout + stop.stderr
+        sub.undeclare()
+    finally:
+        session.close()
+        flight.join(60)
+    out = result["out"]
     record = load_record(out.run_dir / "emulator.jsonl")
     assert out.phases == {"cf1": "stopped", "cf2": "stopped", "cf3": "stopped"}
+    events = [(e["drone"], e["what"]) for e in load_run(out.run_dir).info["events"] if e["source"] == "radio"]
+    assert events.index(("cf2", "landing: land command")) < events.index(("cf2", "stopped: emergency stop"))
     for d in ("cf1", "cf2", "cf3"):
         stop = next(e for e in by_drone(record, "phase", d) if e["what"] == "emergency-stop")
         after = [e for e in by_drone(record, "state", d) if e["t"] > stop["t"]]
