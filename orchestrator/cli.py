@@ -42,8 +42,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
                             view=view_mode(args), web_port=args.web_port)
     print(format_summary(outcome.summary, f"{scenario.name} / {args.controller} / {args.mode}"))
     print(f"  wall time        {outcome.wall_time:.1f} s")
-    if outcome.run_dir:
-        print(f"run record: {outcome.run_dir}")
+    print_run_record(outcome.run_dir)
     return 0
 
 
@@ -115,6 +114,15 @@ def add_bus_args(p: argparse.ArgumentParser, swarm_id: bool = True) -> None:
     p.add_argument("--hub-port", type=int, default=7450, help="loopback hub port (default 7450)")
     p.add_argument("--zenoh-config", default=None, help="Zenoh config file (e.g. to reach routers)")
     p.add_argument("--connect", action="append", default=[], help="Zenoh endpoint, e.g. tcp/10.0.0.2:7447")
+
+
+def print_run_record(run_dir: Path | None) -> None:
+    """Where the run record is, and its Rerun recording if one was written."""
+    if run_dir is None:
+        return
+    print(f"run record: {run_dir}")
+    if (run_dir / "run.rrd").is_file():
+        print(f"rerun recording: {run_dir / 'run.rrd'} (replay: swarm view {run_dir})")
 
 
 def view_mode(args: argparse.Namespace) -> str:
@@ -208,7 +216,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     for event in outcome.events:
         print(f"  event t={event['t']:.1f} s  {event['source']}: {event['what']} {event['drone']}")
     print(f"  wall time        {outcome.wall_time:.1f} s")
-    print(f"run record: {outcome.run_dir}")
+    print_run_record(outcome.run_dir)
     return 0
 
 
@@ -229,7 +237,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
     for drone, phase in sorted(outcome.phases.items()):
         print(f"  {drone}: {phase}")
     print(f"  wall time        {outcome.wall_time:.1f} s")
-    print(f"run record: {outcome.run_dir}")
+    print_run_record(outcome.run_dir)
     return 0
 
 

@@ -13,8 +13,8 @@ Phases per drone, on command from the bus (``swarm radio takeoff|start|land|stop
                                   (any) --emergency--> stopped        link lost --> lost
 
 Watchdogs: no fresh setpoint (or the agent's liveliness token gone) -> brake, then hover;
-hovering longer than ``hover_timeout`` -> land; no mocap for ``mocap_timeout`` -> land;
-a lost link is reported and the other drones fly on.
+hovering longer than ``hover_timeout`` -> land; no mocap for ``mocap_timeout`` -> land; out
+of the ``geofence`` -> land; a lost link is reported and the other drones fly on.
 """
 
 from __future__ import annotations
@@ -148,6 +148,8 @@ class DroneFlight:
         state = self.mocap(now)
         if state is not None:
             self.link.send_position(state.pos)
+            if self.phase in AIRBORNE and self.flight.outside_geofence(state.pos):
+                self.touch_down("left the geofence")
         elif self.phase in AIRBORNE:
             self.touch_down("mocap lost")
         if self.phase == "taking-off" and now - self.since >= self.flight.takeoff_duration:

@@ -51,13 +51,25 @@ class Flight:
     a_max: float = spec(3.0, lo=0.1, hi=20.0, doc="setpoint acceleration limit, m/s^2")
     z_min: float = spec(0.2, lo=0.0, hi=10.0, doc="setpoints are clipped into [z_min, z_max], m")
     z_max: float = spec(2.5, lo=0.1, hi=10.0)
+    geofence: tuple[float, ...] = spec([], doc="[x_min, x_max, y_min, y_max], m: a drone outside lands; [] none")
 
     def validate(self, where: str) -> None:
+        if self.geofence and (len(self.geofence) != 4 or self.geofence[0] >= self.geofence[1]
+                              or self.geofence[2] >= self.geofence[3]):
+            raise ConfigError(f"{where}.geofence = {list(self.geofence)}: expected [x_min, x_max, y_min, y_max] "
+                              "with min < max")
         if self.z_max <= self.z_min:
             raise ConfigError(f"{where}.z_max = {self.z_max}: must be above z_min = {self.z_min}")
         if not self.z_min <= self.takeoff_height <= self.z_max:
             raise ConfigError(f"{where}.takeoff_height = {self.takeoff_height}: must lie in "
                               f"[z_min, z_max] = [{self.z_min}, {self.z_max}]")
+
+    def outside_geofence(self, pos) -> bool:
+        """True for a position (x, y, ...) outside the geofence (never without one)."""
+        if not self.geofence:
+            return False
+        x_min, x_max, y_min, y_max = self.geofence
+        return not (x_min <= pos[0] <= x_max and y_min <= pos[1] <= y_max)
 
 
 @dataclass(frozen=True)

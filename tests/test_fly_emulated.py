@@ -96,6 +96,10 @@ def test_three_drones_take_off_cross_the_forest_and_land_past_the_plane(crazyfli
 
 
 def test_a_killed_agent_hovers_then_lands_and_a_drone_without_mocap_lands(crazyflies, forest, tmp_path):
+    """Three faults in one flight: cf2's agent killed, cf3's body hidden, cf1 leaves the geofence."""
+    fence_x = forest.arrival - 0.5
+    crazyflies.write_text(crazyflies.read_text().replace(
+        "[flight]\n", f"[flight]\ngeofence = [-2.0, {fence_x}, -1.0, 4.0]\n"))
     out = run_fly(crazyflies, forest, emulate=True, runs_root=tmp_path, progress=False,
                   faults=[Fault("kill", "cf2", 1.0)], hide_mocap=["cf3@4.0"])
     record = load_record(out.run_dir / "emulator.jsonl")
@@ -108,8 +112,9 @@ def test_a_killed_agent_hovers_then_lands_and_a_drone_without_mocap_lands(crazyf
     # cf3: its body vanished from the mocap -> it lands at once
     assert ("cf3", "landing: mocap lost") in events and out.phases["cf3"] == "landed"
     assert by_drone(record, "phase", "cf3") and "mocap-hidden" in phases_of(record, "cf3")
-    # cf1 flies on and lands past the plane
-    assert out.phases["cf1"] == "landed" and final_state(record, "cf1")["pos"][0] >= forest.arrival
+    # cf1 flies on, past where cf2 stopped, until it leaves the geofence: there it lands
+    assert ("cf1", "landing: left the geofence") in events and out.phases["cf1"] == "landed"
+    assert final_state(record, "cf1")["pos"][0] > max(fence_x, final_state(record, "cf2")["pos"][0])
     for d in ("cf1", "cf2", "cf3"):
         assert final_state(record, d)["pos"][2] < 0.02 and not final_state(record, d)["crashed"]
 

@@ -34,6 +34,9 @@ def test_shipped_files_and_a_good_file_load(tmp_path):
     assert cfg.by_id("cf1").rigid_body == "cf1" and cfg.by_id("cf2").rigid_body == "body2"
     assert cfg.by_id("cf2").udp_port == 19851 and cfg.by_id("cf1").udp_port is None
     assert [d.udp_port for d in emulator_crazyflies(3).drone] == [19850, 19851, 19852]
+    fenced = Flight(geofence=(0.0, 5.0, 0.0, 4.0))
+    assert not fenced.outside_geofence((2.0, 2.0, 1.0)) and fenced.outside_geofence((5.1, 2.0, 1.0))
+    assert not Flight().outside_geofence((1e3, -1e3, 1.0))
 
 
 @pytest.mark.parametrize("change, message", [
@@ -43,6 +46,8 @@ def test_shipped_files_and_a_good_file_load(tmp_path):
     (("takeoff_height = 1.0", "takeoff_height = 1.0\nz_max = 0.5"), "takeoff_height"),
     (("takeoff_height = 1.0", "take_off_height = 1.0"), "unknown key"),
     (('body = "body2"', 'body = "cf1"'), "duplicate"),
+    (("takeoff_height = 1.0", "takeoff_height = 1.0\ngeofence = [0.0, 5.0, 4.0, 1.0]"), "geofence"),
+    (("takeoff_height = 1.0", "takeoff_height = 1.0\ngeofence = [0.0, 5.0]"), "geofence"),
 ])
 def test_bad_files_are_refused_with_the_field_named(tmp_path, change, message):
     with pytest.raises(ConfigError, match=message):
