@@ -223,16 +223,13 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_fly(args: argparse.Namespace) -> int:
     from orchestrator.distributed import Fault
     from orchestrator.fly import run_fly
-    from swarm_common.bus import BusConfig
     from swarm_common.metrics import format_summary
 
     scenario = load_from_args(args)
-    bus = BusConfig(config_file=args.zenoh_config, connect=tuple(args.connect)) if (
-        args.zenoh_config or args.connect) else None
     outcome = run_fly(args.crazyflies, scenario, args.seed, emulate=args.emulate, mocap_source=args.mocap,
                       mocap_host=args.mocap_host, runs_root=args.runs, faults=[Fault.parse(f) for f in args.fault],
-                      hide_mocap=args.hide_mocap, emergency_at=args.emergency_at, bus=bus,
-                      view=view_mode(args), web_port=args.web_port)
+                      hide_mocap=args.hide_mocap, emergency_at=args.emergency_at, bus=bus_from_args(args),
+                      swarm_id=args.swarm_id, view=view_mode(args), web_port=args.web_port)
     print(format_summary(outcome.summary, f"{scenario.name} / fly{' (emulated)' if args.emulate else ''}"))
     for drone, phase in sorted(outcome.phases.items()):
         print(f"  {drone}: {phase}")
@@ -388,8 +385,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fault", action="append", default=[], help="test: kill:cf2@3.0 or freeze:cf2@3.0 (after hand-over)")
     p.add_argument("--hide-mocap", action="append", default=[], help="test (--emulate): cf2@3.0 hides that body")
     p.add_argument("--emergency-at", type=float, default=None, help="test: emergency stop at t s after hand-over")
-    p.add_argument("--zenoh-config", default=None)
-    p.add_argument("--connect", action="append", default=[])
+    add_bus_args(p)  # fixed defaults, so that `swarm radio stop` from another terminal reaches this flight
     add_view_arg(p)
     p.set_defaults(func=cmd_fly)
 
@@ -439,6 +435,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.func(args)
     except (ConfigError, WorldGenerationError, FileNotFoundError, ValueError, TimeoutError, RuntimeError) as exc:
+        # RuntimeError covers swarm_common.bus.BusError (a Zenoh session that cannot open)
         print(f"swarm {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -142,18 +142,23 @@ def run_distributed(
             if children.procs["sim"].poll() is not None and not recorder.done.is_set():
                 raise RuntimeError(f"simulator exited early (code {children.procs['sim'].returncode}); "
                                    f"see {logs}/sim.log")
+            children.sample_cpu()
             if progress and time.perf_counter() - last_print > 1.0:
                 last_print = time.perf_counter()
                 print(f"\r  t = {t:5.1f} s  messages {recorder.messages}", end="", file=sys.stderr, flush=True)
         flight_wall, cpu = children.cpu_fractions()
         if progress:
             print(file=sys.stderr)
+    except BaseException:
+        if run.sink is not None:
+            run.sink.close()
+        raise
     finally:
         session.put(keys.cmd("all"), encode(seq.stamp(Command(target="all", command="stop"))))
         children.stop()
+        trajectory = recorder.trajectory(scenario.mission.dt)
+        session.close()
     wall = time.perf_counter() - started
-    trajectory = recorder.trajectory(scenario.mission.dt)
-    session.close()
     info = {
         "controller": controller, "mode": mode, "runtime": "distributed",
         "clock": "lockstep" if lockstep else "realtime", "seed": world.seed, "scenario": scenario.name,
@@ -168,7 +173,6 @@ def run_distributed(
     summary = write_run(run_dir, run.resolved, world.obstacles, trajectory, info)
     finish_view(run.sink)
     return DistributedOutcome(run_dir, summary, recorder.events, wall)
-
 
 
 @dataclass
@@ -224,7 +228,8 @@ class Children:
         self.procs: dict[str, subprocess.Popen] = {}
         self.alive: set[str] = set()  # "<role>/<name>" of every live token
         self.changed = threading.Condition()
-        self._cpu_start: tuple[float, dict[str, float]] = (time.perf_counter(), {})
+        self._cpu_start: dict[str, tuple[float, float]] = {}  # name -> (wall, cpu seconds)
+        self._cpu_last: dict[str, tuple[float, float]] = {}
         self._sub = session.liveliness().declare_subscriber(keys.alive(), self._on_alive, history=True)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
@@ -234,10 +239,23 @@ class Children:
             self.changed.notify_all()
 
     def spawn(self, name: str, args: list[str]) -> None:
-        """Start ``swarm <args>`` as a separate program (its own Zenoh session), logging to logs/<name>.log."""
+        """Start ``swarm <args>`` as a separate program (its own Zenoh session), logging to logs/<name>.log.
+
+        Each child gets a session of its own, so a Ctrl-C in the terminal reaches only the
+        orchestrator, which then stops the children in order (drones land before mocap stops).
+        """
         with open(self.logs / f"{name}.log", "w") as log_file:
             self.procs[name] = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", *args], env=_child_env(),
-                                                stdout=log_file, stderr=subprocess.STDOUT, cwd=str(REPO))
+                                                stdout=log_file, stderr=subprocess.STDOUT, cwd=str(REPO),
+                                                start_new_session=True)
+
+    def wait_exit(self, name: str, timeout: float) -> bool:
+        """Wait for one child to end by itself; True if it did."""
+        try:
+            self.procs[name].wait(timeout)
+            return True
+        except subprocess.TimeoutExpired:
+            return False
 
     def wait_alive(self, wanted: set[str], timeout: float) -> None:
         """Until every token in ``wanted`` is up; a child that dies meanwhile fails at once."""
@@ -266,14 +284,28 @@ class Children:
         return {"t": t, "source": "orchestrator", "what": f"fault-{fault.action}", "drone": fault.drone}
 
     def start_cpu_clock(self) -> None:
-        self._cpu_start = (time.perf_counter(), {n: _cpu_seconds(p.pid) for n, p in self.procs.items()})
+        now = time.perf_counter()
+        self._cpu_start = {n: (now, _cpu_seconds(p.pid)) for n, p in self.procs.items()}
+        self._cpu_last = dict(self._cpu_start)
+
+    def sample_cpu(self) -> None:
+        """Read the live children's CPU times (a child that exits keeps its last reading)."""
+        now = time.perf_counter()
+        for name, proc in self.procs.items():
+            if proc.poll() is None and name in self._cpu_start:
+                self._cpu_last[name] = (now, _cpu_seconds(proc.pid))
 
     def cpu_fractions(self) -> tuple[float, dict[str, float]]:
-        """Wall time since ``start_cpu_clock`` and each live child's CPU use over it (share of a core)."""
-        start, cpu0 = self._cpu_start
-        wall = time.perf_counter() - start
-        return wall, {n: (_cpu_seconds(p.pid) - cpu0.get(n, 0.0)) / wall for n, p in self.procs.items()
-                      if p.poll() is None}
+        """Wall time since ``start_cpu_clock`` and each child's CPU use over it (share of one core),
+        up to its last reading."""
+        self.sample_cpu()
+        wall = time.perf_counter() - min((t for t, _ in self._cpu_start.values()), default=time.perf_counter())
+        out = {}
+        for name, (t0, c0) in self._cpu_start.items():
+            t1, c1 = self._cpu_last[name]
+            if t1 > t0:
+                out[name] = (c1 - c0) / (t1 - t0)
+        return wall, out
 
     def exit_codes(self) -> dict[str, int | None]:
         return {name: p.returncode for name, p in self.procs.items()}

@@ -25,6 +25,7 @@ import numpy as np
 from orchestrator.distributed import Fault, open_bus_run
 from orchestrator.recorder import Recorder
 from orchestrator.view import finish_view
+from radio_bridge.bridge import LANDING_GRACE, PHASES
 from radio_bridge.config import load_crazyflies
 from simulator.flight import drone_ids
 from swarm_common.bus import BadMessages, BusConfig, subscribe
@@ -46,13 +47,19 @@ class FlyOutcome:
     wall_time: float = 0.0
 
 
-def radio_phases(events: list[dict]) -> dict[str, str]:
-    """The latest radio-bridge phase of every drone, from the recorded events."""
-    phases: dict[str, str] = {}
-    for e in events:
-        if e["source"] == "radio" and e["drone"]:
-            phases[e["drone"]] = e["what"].split(":", 1)[0]
-    return phases
+class RadioPhases:
+    """The latest radio-bridge phase of every drone, read incrementally from the recorded events."""
+
+    def __init__(self, events: list[dict]) -> None:
+        self.events, self.seen, self.phases = events, 0, {}
+
+    def __call__(self) -> dict[str, str]:
+        for e in self.events[self.seen:]:
+            phase = e["what"].split(":", 1)[0]
+            if e["source"] == "radio" and e["drone"] and phase in PHASES:
+                self.phases[e["drone"]] = phase
+        self.seen = len(self.events)
+        return self.phases
 
 
 def landing_pads(drones: list[str], recorder: Recorder, scenario: Scenario, flight) -> dict[str, list[float]]:
@@ -119,22 +126,13 @@ def run_fly(
     links: dict[str, LinkStats] = {}
     link_sub = subscribe(session, keys.link(), LinkStats, lambda msg, key: links.__setitem__(msg.drone, msg),
                          BadMessages("fly"), set(drones))
+    phases = RadioPhases(recorder.events)
     common = ["--swarm-id", swarm_id, *run.bus.args()]
     world_file = str(run_dir / "scenario.toml")
     wanted = {"mocap/bridge", "radio/bridge"} | {f"controller/{d}" for d in drones}
-    if emulate:
-        children.spawn("emulator", ["emulator", "--crazyflies", str(crazyflies), "--scenario", world_file,
-                                    "--record", str(run_dir / "emulator.jsonl"), *common,
-                                    *[a for h in hide_mocap or [] for a in ("--hide-mocap", h)]])
-        wanted |= {f"emulator/{d}" for d in drones}
-    children.spawn("mocap", ["mocap", "--source", "bus" if emulate else mocap_source, "--host", mocap_host,
-                             "--crazyflies", str(crazyflies), "--rate", "50", "--dt", str(scenario.mission.dt),
-                             *common])
-    for d in drones:
-        children.spawn(d, ["agent", "--drone", d, "--realtime", "--scenario", world_file, *common])
-    children.spawn("radio", ["radio", "--crazyflies", str(crazyflies), *common])
     seq = Sequencer()
     started = time.perf_counter()
+    flight = config.flight
 
     def command(target: str, what: str, pos: list[float] | None = None) -> None:
         session.put(keys.cmd(target), encode(seq.stamp(Command(target=target, command=what, pos=pos or []))))
@@ -149,72 +147,91 @@ def run_fly(
         while not recorder.wait_for(ok, 0.5):
             children.check()
             if time.perf_counter() > end:
-                raise TimeoutError(f"{what} not reached after {timeout:.0f} s: phases "
-                                   f"{radio_phases(recorder.events)}; logs in {logs}")
+                raise TimeoutError(f"{what} not reached after {timeout:.0f} s: phases {phases()}; logs in {logs}")
 
     def phases_are(allowed: tuple[str, ...]):
-        return lambda: all(radio_phases(recorder.events).get(d) in allowed for d in drones)
+        return lambda: all(phases().get(d) in allowed for d in drones)
 
-    flight = config.flight
     arrival, u_ref = scenario.arrival, np.asarray(scenario.mission.direction)
+    token = session.liveliness().declare_token(keys.alive("orchestrator", "fly"))
     try:
-        children.wait_alive(wanted, start_timeout)
-        lost = [d for d, p in radio_phases(recorder.events).items() if p == "lost"]
-        if lost:
-            raise RuntimeError(f"not connected: {', '.join(lost)}; see {logs}/radio.log")
-        wait_until(phases_are(("ready",)), 10.0, "every drone connected")
-        wait_until(lambda: all(d in recorder.latest for d in drones), 10.0, "every drone seen by the mocap")
-        say(f"{len(children.procs)} processes up in {time.perf_counter() - started:.1f} s; taking off")
-        command("all", "takeoff")
-        wait_until(phases_are(("airborne", "landing", "landed", "stopped", "lost")),
-                   flight.takeoff_duration + 10.0, "take-off")
-        say("airborne; handing over to the agents")
-        command("all", "start")
-        children.start_cpu_clock()
-        t0 = time.perf_counter()
-        pending = sorted(faults or [], key=lambda f: f.at)
-        told_to_stop: set[str] = set()
-        pads: dict[str, list[float]] = {}
-        cap = scenario.mission.duration
-        while True:
-            t = time.perf_counter() - t0
-            while pending and t >= pending[0].at:
-                recorder.events.append(children.inject(pending.pop(0), t))
-            if emergency_at is not None and t >= emergency_at:
-                command("all", "emergency")
-                emergency_at = None
+        try:
+            if emulate:
+                children.spawn("emulator", ["emulator", "--crazyflies", str(crazyflies), "--scenario", world_file,
+                                            "--record", str(run_dir / "emulator.jsonl"), *common,
+                                            *[a for h in hide_mocap or [] for a in ("--hide-mocap", h)]])
+                wanted |= {f"emulator/{d}" for d in drones}
+            children.spawn("mocap", ["mocap", "--source", "bus" if emulate else mocap_source, "--host", mocap_host,
+                                     "--crazyflies", str(crazyflies), "--rate", "50",
+                                     "--dt", str(scenario.mission.dt), *common])
             for d in drones:
-                state = recorder.latest_state(d)
-                if d not in told_to_stop and state is not None and state.pos @ u_ref >= arrival:
-                    pads = pads or landing_pads(drones, recorder, scenario, flight)
-                    command(d, "land", pads.get(d))  # past the plane: to its pad, then down
-                    command(d, "stop")  # and its agent exits (neighbours now avoid it as an obstacle)
-                    told_to_stop.add(d)
-            phases = radio_phases(recorder.events)
-            if all(phases.get(d) in GROUNDED for d in drones):
-                break
-            if t > cap:
-                say(f"time cap {cap:.0f} s reached: landing every drone")
-                command("all", "land")
-                cap = np.inf
-            if children.procs["radio"].poll() is not None:
-                raise RuntimeError(f"radio bridge exited (code {children.procs['radio'].returncode}); "
-                                   f"see {logs}/radio.log")
-            recorder.wait_change(0.1)  # react to the next state or event
-        flight_wall, cpu = children.cpu_fractions()
-        say(f"all on the ground after {flight_wall:.1f} s: {radio_phases(recorder.events)}")
+                children.spawn(d, ["agent", "--drone", d, "--realtime", "--scenario", world_file, *common])
+            children.spawn("radio", ["radio", "--crazyflies", str(crazyflies), *common])
+            say(f"emergency stop from any terminal: swarm radio stop --swarm-id {swarm_id} {' '.join(run.bus.args())}")
+            children.wait_alive(wanted, start_timeout)
+            lost = [d for d, p in phases().items() if p == "lost"]
+            if lost:
+                raise RuntimeError(f"not connected: {', '.join(lost)}; see {logs}/radio.log")
+            wait_until(phases_are(("ready",)), 10.0, "every drone connected")
+            wait_until(lambda: all(d in recorder.latest for d in drones), 10.0, "every drone seen by the mocap")
+            say(f"{len(children.procs)} processes up in {time.perf_counter() - started:.1f} s; taking off")
+            command("all", "takeoff")
+            wait_until(phases_are(("airborne", "landing", "landed", "stopped", "lost")),
+                       flight.estimator_settle + flight.takeoff_duration + 10.0, "take-off")
+            say("airborne; handing over to the agents")
+            command("all", "start")
+            children.start_cpu_clock()
+            t0 = time.perf_counter()
+            pending = sorted(faults or [], key=lambda f: f.at)
+            told_to_land: set[str] = set()
+            pads: dict[str, list[float]] = {}
+            cap = scenario.mission.duration
+            while not all(phases().get(d) in GROUNDED for d in drones):
+                t = time.perf_counter() - t0
+                while pending and t >= pending[0].at:
+                    recorder.events.append(children.inject(pending.pop(0), t))
+                if emergency_at is not None and t >= emergency_at:
+                    command("all", "emergency")
+                    emergency_at = None
+                for d in drones:
+                    state = recorder.latest_state(d)
+                    if d not in told_to_land and state is not None and state.pos @ u_ref >= arrival:
+                        pads = pads or landing_pads(drones, recorder, scenario, flight)
+                        command(d, "land", pads.get(d))  # past the plane: to its pad, then down
+                        command(d, "stop")  # and its agent exits (neighbours now avoid it as an obstacle)
+                        told_to_land.add(d)
+                if t > cap:
+                    say(f"time cap {cap:.0f} s reached: landing every drone")
+                    command("all", "land")
+                    cap = np.inf
+                if children.procs["radio"].poll() is not None:
+                    raise RuntimeError(f"radio bridge exited (code {children.procs['radio'].returncode}); "
+                                       f"see {logs}/radio.log")
+                children.sample_cpu()
+                recorder.wait_change(0.1)  # react to the next state or event
+            flight_wall, cpu = children.cpu_fractions()
+            say(f"all on the ground after {flight_wall:.1f} s: {phases()}")
+        finally:  # the drones land (to their pads or in place) before anything else stops
+            command("all", "land")
+            command("all", "stop")
+            if "radio" in children.procs:
+                longest_pad_trip = 2.0 * scenario.region.length / flight.pad_speed
+                children.wait_exit("radio", longest_pad_trip + flight.land_duration + LANDING_GRACE + 5.0)
+            children.stop()
+            link_sub.undeclare()
+            token.undeclare()
+        wall = time.perf_counter() - started
+        trajectory = recorder.trajectory(scenario.mission.dt, hold_missing=True)
+    except BaseException:
+        if run.sink is not None:
+            run.sink.close()
+        raise
     finally:
-        command("all", "land")
-        command("all", "stop")
-        children.stop(grace=flight.land_duration + 5.0)
-        link_sub.undeclare()
-    wall = time.perf_counter() - started
-    trajectory = recorder.trajectory(scenario.mission.dt, hold_missing=True)
-    session.close()
+        session.close()
     info = {
         "controller": "nmpc", "mode": "decentralized", "runtime": "fly", "emulated": emulate,
         "seed": world.seed, "scenario": scenario.name, "swarm_id": swarm_id, "wall_time_s": wall,
-        "flight_wall_time_s": flight_wall, "cpu_fraction": cpu, "phases": radio_phases(recorder.events),
+        "flight_wall_time_s": flight_wall, "cpu_fraction": cpu, "phases": dict(phases()),
         "links": {d: s.body() for d, s in links.items()}, "events": recorder.events,
         "bad_messages": dict(recorder.bad.counts), "faults": [f.__dict__ for f in faults or []],
         "exit_codes": children.exit_codes(),

@@ -58,7 +58,7 @@ class Recorder:
 
     def _on_state(self, msg: State, key: str) -> None:
         with self.lock:
-            self.states[msg.tick][msg.drone] = msg
+            self.states[msg.tick].setdefault(msg.drone, msg)  # the first of a tick: what agents act on
             self.latest[msg.drone] = msg
             self.messages += 1
             self.changed.notify_all()

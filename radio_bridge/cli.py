@@ -1,6 +1,6 @@
 """``swarm radio``: run the radio bridge, or send it a command from any terminal.
 
-    swarm radio --crazyflies crazyflies.toml          # the bridge (Ctrl-C lands, twice: motors off)
+    swarm radio --crazyflies crazyflies.toml          # the bridge (Ctrl-C or SIGTERM lands; Ctrl-C twice: motors off)
     swarm radio takeoff | start | land [--drone cf2]
     swarm radio stop                                   # EMERGENCY STOP: motors off at once
 """
@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import threading
@@ -43,15 +44,16 @@ def cmd_radio(args: argparse.Namespace) -> int:
     config = load_crazyflies(args.crazyflies)  # a bad file is refused before any radio opens
     setup_logging()
     bridge = RadioBridge(config, bus_from_args(args), args.swarm_id)
-    signals = {"count": 0}
+    interrupts = {"count": 0}
 
-    def on_signal(*_: object) -> None:
-        signals["count"] += 1
-        if signals["count"] == 1:
-            print("radio: landing every drone (signal again: emergency stop)", file=sys.stderr, flush=True)
-            bridge.request_stop()
+    def on_signal(signum: int, frame: object) -> None:  # sets events only: no radio I/O in a handler
+        if signum == signal.SIGINT:
+            interrupts["count"] += 1
+        if interrupts["count"] >= 2:
+            os.write(2, b"radio: EMERGENCY STOP\n")
+            bridge.request_emergency()
         else:
-            bridge.emergency_all()
+            os.write(2, b"radio: landing every drone (Ctrl-C again: emergency stop)\n")
             bridge.request_stop()
 
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -82,10 +84,13 @@ def send_command(bus, swarm_id: str, action: str, target: str, timeout: float) -
     seq = Sequencer()
     try:
         events = subscribe(session, keys.event(), Event, on_event, BadMessages("radio-cli"))
-        bridges = list(session.liveliness().get(keys.alive("radio", "bridge"), timeout=2.0))
-        if not any(reply.ok is not None for reply in bridges):
-            print(f"swarm radio {action}: no radio bridge seen on swarm {swarm_id!r}; sending anyway",
+        bridge_seen = threading.Event()
+        bridges = session.liveliness().declare_subscriber(
+            keys.alive("radio", "bridge"), lambda sample: bridge_seen.set(), history=True)
+        if not bridge_seen.wait(1.0):  # routes take a moment to settle on a fresh session
+            print(f"swarm radio {action}: no radio bridge seen on swarm {swarm_id!r} yet; sending anyway",
                   file=sys.stderr)
+        bridges.undeclare()
         end = time.monotonic() + timeout
         with changed:
             while time.monotonic() < end:

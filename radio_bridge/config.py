@@ -47,6 +47,8 @@ class Flight:
     hover_timeout: float = spec(3.0, lo=0.5, hi=60.0, doc="hovering without an agent this long: land")
     mocap_timeout: float = spec(0.3, lo=0.05, hi=5.0, doc="no mocap position this long: land")
     connect_timeout: float = spec(10.0, lo=1.0, hi=120.0, doc="per-drone cflib connection, s")
+    estimator_settle: float = spec(1.0, lo=0.0, hi=10.0, doc="mocap positions streamed after the estimator "
+                                                           "reset before take-off, s")
     v_max: float = spec(1.0, lo=0.1, hi=5.0, doc="setpoint speed limit, m/s")
     a_max: float = spec(3.0, lo=0.1, hi=20.0, doc="setpoint acceleration limit, m/s^2")
     z_min: float = spec(0.2, lo=0.0, hi=10.0, doc="setpoints are clipped into [z_min, z_max], m")
@@ -58,6 +60,9 @@ class Flight:
                               or self.geofence[2] >= self.geofence[3]):
             raise ConfigError(f"{where}.geofence = {list(self.geofence)}: expected [x_min, x_max, y_min, y_max] "
                               "with min < max")
+        if self.setpoint_rate > self.extpos_rate:
+            raise ConfigError(f"{where}.setpoint_rate = {self.setpoint_rate}: at most extpos_rate = "
+                              f"{self.extpos_rate} (the bridge's loop runs at extpos_rate)")
         if self.z_max <= self.z_min:
             raise ConfigError(f"{where}.z_max = {self.z_max}: must be above z_min = {self.z_min}")
         if not self.z_min <= self.takeoff_height <= self.z_max:

@@ -18,8 +18,6 @@ log = logging.getLogger("swarm.radio")
 FLIGHT_PARAMS = (
     ("stabilizer.estimator", "2"),  # extended Kalman filter: fuses the mocap positions
     ("commander.enHighLevel", "1"),  # high-level commander for take-off and landing
-    ("kalman.resetEstimation", "1"),
-    ("kalman.resetEstimation", "0"),
 )
 IDENTITY_QUAT = (0.0, 0.0, 0.0, 1.0)  # the swarm flies yaw-fixed
 
@@ -60,21 +58,38 @@ class CrazyflieLink:
 
     def connect(self, timeout: float) -> None:
         """Open the link and wait until cflib has the TOCs (fully connected); LinkError if not."""
-        self.cf.open_link(self.uri)
+        try:
+            self.cf.open_link(self.uri)
+        except Exception as exc:  # cflib raises several types for a bad URI or a missing radio
+            raise LinkError(f"{self.drone} ({self.uri}): {exc}") from None
         if not self.connected.wait(timeout) or self.lost.is_set():
             self.close()
             raise LinkError(f"{self.drone} ({self.uri}): not connected after {timeout:.0f} s"
                             + (f": {self.error}" if self.error else ""))
 
     def configure(self) -> None:
-        """Kalman estimator, high-level commander, estimator reset; then arm."""
-        for name, value in FLIGHT_PARAMS:
-            try:
-                self.cf.param.set_value(name, value)
-            except (KeyError, AttributeError) as exc:
-                raise LinkError(f"{self.drone}: cannot set {name}: {exc}") from None
+        """Kalman estimator and high-level commander; then arm. LinkError (link closed) if refused."""
+        try:
+            for name, value in FLIGHT_PARAMS:
+                self._set(name, value)
+            self.cf.supervisor.send_arming_request(True)
             self.sent += 1
-        self.cf.supervisor.send_arming_request(True)
+        except LinkError:
+            self.close()
+            raise
+
+    def reset_estimator(self, pos: np.ndarray) -> None:
+        """Restart the Kalman filter at the mocap position (it then fuses the streamed positions)."""
+        for axis, value in zip("XYZ", pos):
+            self._set(f"kalman.initial{axis}", f"{float(value):.4f}")
+        self._set("kalman.resetEstimation", "1")
+        self._set("kalman.resetEstimation", "0")
+
+    def _set(self, name: str, value: str) -> None:
+        try:
+            self.cf.param.set_value(name, value)
+        except Exception as exc:  # KeyError, AttributeError, ValueError... from cflib's param layer
+            raise LinkError(f"{self.drone}: cannot set {name}: {exc}") from None
         self.sent += 1
 
     # --- streaming (called from the bridge's loop) --------------------------------------

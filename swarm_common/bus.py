@@ -83,8 +83,17 @@ def free_udp_ports(n: int) -> list[int]:
             sock.close()
 
 
+class BusError(RuntimeError):
+    """A Zenoh session that cannot be opened (port in use, bad config file, unreachable router)."""
+
+
 def open_session(config: BusConfig) -> zenoh.Session:
-    return zenoh.open(config.zenoh_config())
+    try:
+        return zenoh.open(config.zenoh_config())
+    except zenoh.ZError as exc:
+        hint = (f" (is another run using hub port {config.hub_port}? choose --hub-port)"
+                if config.is_hub and "in use" in str(exc) else "")
+        raise BusError(f"cannot open the Zenoh session{hint}: {str(exc).splitlines()[0][:200]}") from None
 
 
 def router_config(listen: list[str]) -> zenoh.Config:
@@ -140,8 +149,9 @@ class Impairment:
             except ValueError:
                 raise ValueError(f"impairment {text!r}: {name} needs a number") from None
         out = cls(seed=seed, **values)
-        if not (0 <= out.drop <= 1 and 0 <= out.delayed <= 1 and out.drop + out.delayed <= 1 and out.delay >= 0):
-            raise ValueError(f"impairment {text!r}: fractions in [0, 1] summing to at most 1, delay >= 0")
+        if not (0 <= out.drop <= 1 and 0 <= out.delayed <= 1 and out.drop + out.delayed <= 1
+                and 0 <= out.delay <= 60):
+            raise ValueError(f"impairment {text!r}: fractions in [0, 1] summing to at most 1, delay in [0, 60] s")
         return out
 
     def text(self) -> str:

@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import math
 import time
+import typing
 from dataclasses import dataclass, field, fields
-from typing import Any, ClassVar, Iterable
+from typing import Any, ClassVar, Container
 
 import msgpack
 import numpy as np
@@ -257,15 +258,18 @@ MESSAGES: dict[str, type[Message]] = {
     cls.kind: cls for cls in (State, PlanMsg, Setpoint, Telemetry, Clock, Command, Event, Pose, MocapStatus,
                               LinkStats)
 }
-_TYPES = {int: (int,), float: (int, float), str: (str,), bool: (bool,)}
+_TYPES = {int: (int,), float: (int, float), str: (str,), bool: (bool,), list: (list,)}
+# Per message class: (field name, the Python types its value may have on the wire, or None: checked in check()).
+_FIELDS = {cls: [(f.name, _TYPES.get(typing.get_type_hints(cls)[f.name])) for f in fields(cls)]
+           for cls in MESSAGES.values()}
 
 
 def encode(msg: Message) -> bytes:
     return msgpack.packb({"v": SCHEMA_VERSION, "kind": msg.kind, **msg.body()}, use_bin_type=True)
 
 
-def decode(payload: bytes, expect: type[Message] | None = None, drones: Iterable[str] | None = None) -> Message:
-    """Bytes -> validated message; ``expect`` pins the kind, ``drones`` the known drone ids."""
+def decode(payload: bytes, expect: type[Message] | None = None, drones: Container[str] | None = None) -> Message:
+    """Bytes -> validated message; ``expect`` pins the kind, ``drones`` the known drone ids (a set)."""
     try:
         data = msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several unrelated types for garbage
@@ -278,18 +282,17 @@ def decode(payload: bytes, expect: type[Message] | None = None, drones: Iterable
     if cls is None or (expect is not None and cls is not expect):
         raise WireError(f"unexpected message kind {data.get('kind')!r}")
     kwargs = {}
-    for f in fields(cls):
-        if f.name not in data:
-            raise WireError(f"{cls.kind}: missing field {f.name!r}")
-        value = data[f.name]
-        allowed = _TYPES.get(f.type)
+    for name, allowed in _FIELDS[cls]:
+        if name not in data:
+            raise WireError(f"{cls.kind}: missing field {name!r}")
+        value = data[name]
         if allowed and (not isinstance(value, allowed) or (bool not in allowed and isinstance(value, bool))):
-            raise WireError(f"{cls.kind}.{f.name}: wrong type {type(value).__name__}")
-        kwargs[f.name] = value
+            raise WireError(f"{cls.kind}.{name}: wrong type {type(value).__name__}")
+        kwargs[name] = value
     msg = cls(**kwargs)
     msg.check()
     drone = getattr(msg, "drone", None)
-    if drones is not None and drone and drone not in set(drones):
+    if drones is not None and drone and drone not in drones:
         raise WireError(f"unknown drone id {drone!r}")
     return msg
 

@@ -41,7 +41,7 @@ def test_cli_sim_then_metrics(tmp_path, env_with_repo):
         capture_output=True, text=True, env=env_with_repo, timeout=120, check=True,
     )
     assert "order" in out.stdout and "run record:" in out.stdout
-    run_dir = out.stdout.strip().splitlines()[-1].split("run record: ")[1]
+    run_dir = next(line for line in out.stdout.splitlines() if line.startswith("run record: "))[len("run record: "):]
     again = subprocess.run([*SWARM, "metrics", run_dir, "--json"], capture_output=True, text=True,
                            env=env_with_repo, timeout=60, check=True)
     recorded = json.loads((tmp_path / run_dir.split("/")[-1] / "metrics.json").read_text())
