@@ -168,3 +168,69 @@ def test_swarm_radio_land_and_stop_from_another_terminal(crazyflies, forest, tmp
         after = [e for e in by_drone(record, "state", d) if e["t"] > stop["t"]]
         assert after and not any(e["motors"] for e in after)  # motors never came back on
         assert final_state(record, d)["pos"][2] < 0.02  # fell to the ground
+
+
+def test_a_killed_orchestrator_lands_every_drone(crazyflies, forest, tmp_path):
+    """`swarm fly` SIGKILLed in flight: its liveliness token goes, the radio bridge lands everyone."""
+    import signal
+    import subprocess
+    import sys
+    import threading
+    import time
+
+    from orchestrator.distributed import _child_env
+    from swarm_common.bus import BadMessages, BusConfig, free_port, open_session, subscribe
+    from swarm_common.wire import Keys, State
+
+    port, swarm_id = free_port(), f"orphan-{free_port()}"
+    world = tmp_path / "forest.toml"
+    world.write_text(forest.to_toml())
+    fly = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "fly", "--crazyflies", str(crazyflies),
+                            "--scenario", str(world), "--emulate", "--swarm-id", swarm_id, "--hub-port", str(port),
+                            "--runs", str(tmp_path), "--view", "none"], env=_child_env(),
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    airborne, changed = set(), threading.Condition()
+
+    def on_state(msg, key):
+        if msg.pos[2] > 0.9:
+            with changed:
+                airborne.add(msg.drone)
+                changed.notify_all()
+
+    session = open_session(BusConfig(hub_port=port))
+    try:
+        sub = subscribe(session, Keys(swarm_id).state(), State, on_state, BadMessages("test"))
+        with changed:
+            assert changed.wait_for(lambda: len(airborne) == 3, 90), airborne
+        sub.undeclare()
+        fly.send_signal(signal.SIGKILL)
+        fly.wait(10)
+        record_path = next(tmp_path.glob("*/emulator.jsonl"))
+        deadline = time.monotonic() + 30
+        landed: set[str] = set()
+        while len(landed) < 3 and time.monotonic() < deadline:  # the record is the orphans' only witness
+            landed = {e["drone"] for e in load_record(record_path)
+                      if e.get("event") == "phase" and e.get("what") == "landing-done"}
+            time.sleep(0.2)
+        assert landed == {"cf1", "cf2", "cf3"}
+        assert not any(e.get("what") == "crashed" for e in load_record(record_path))
+        assert "orchestrator lost: landing every drone" in (record_path.parent / "logs" / "radio.log").read_text()
+    finally:
+        session.close()
+        if fly.poll() is None:
+            fly.kill()
+        end_orphans(f"--swarm-id {swarm_id} ")
+
+
+def end_orphans(pattern: str, grace: float = 5.0) -> None:
+    """SIGTERM every process whose command line holds ``pattern``, SIGKILL what is left after ``grace``."""
+    import subprocess
+    import time
+
+    subprocess.run(["pkill", "-TERM", "-f", "--", pattern], check=False)
+    deadline = time.monotonic() + grace
+    while subprocess.run(["pgrep", "-f", "--", pattern], capture_output=True).returncode == 0:
+        if time.monotonic() > deadline:
+            subprocess.run(["pkill", "-KILL", "-f", "--", pattern], check=False)
+            break
+        time.sleep(0.1)
