@@ -310,12 +310,16 @@ class Children:
     def exit_codes(self) -> dict[str, int | None]:
         return {name: p.returncode for name, p in self.procs.items()}
 
-    def stop(self, grace: float = 5.0) -> None:
-        """Every child ends: (after the stop command) wait, then SIGTERM, then SIGKILL; frozen ones too."""
+    def stop(self, grace: float = 5.0, terminate: tuple[str, ...] = ()) -> None:
+        """Every child ends: (after the stop command) wait, then SIGTERM, then SIGKILL; frozen ones too.
+
+        ``terminate``: children that do not take stop commands (sources such as the mocap bridge)
+        get SIGTERM at once.
+        """
         self._sub.undeclare()
-        for proc in self.procs.values():
+        for name, proc in self.procs.items():
             if proc.poll() is None:
-                proc.send_signal(signal.SIGCONT)
+                proc.send_signal(signal.SIGTERM if name in terminate else signal.SIGCONT)
         end = time.perf_counter() + grace
         for proc in self.procs.values():
             try:

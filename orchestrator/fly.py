@@ -217,7 +217,7 @@ def run_fly(
             if "radio" in children.procs:
                 longest_pad_trip = 2.0 * scenario.region.length / flight.pad_speed
                 children.wait_exit("radio", longest_pad_trip + flight.land_duration + LANDING_GRACE + 5.0)
-            children.stop()
+            children.stop(terminate=("mocap", "emulator"))  # the drones are down: their sources may go
             link_sub.undeclare()
             token.undeclare()
         wall = time.perf_counter() - started
