@@ -7,6 +7,7 @@ they decode, which is what these tests check against.
 
 from __future__ import annotations
 
+import socket
 
 import numpy as np
 import pytest
@@ -144,7 +145,8 @@ def test_swarm_radio_land_and_stop_from_another_terminal(crazyflies, forest, tmp
                 changed.notify_all()
 
     cli = [sys.executable, "-m", "orchestrator.cli", "radio", "--swarm-id", swarm_id, "--hub-port", str(port)]
-    session = open_session(BusConfig(hub_port=port))  # a peer of the flight's hub; Zenoh retries until it is up
+    wait_for_listener(port, 60)
+    session = open_session(BusConfig(hub_port=port))  # a peer of the flight's hub
     try:
         sub = subscribe(session, Keys(swarm_id).state(), State, on_state, BadMessages("test"))
         with changed:
@@ -197,6 +199,7 @@ def test_a_killed_orchestrator_lands_every_drone(crazyflies, forest, tmp_path):
                 airborne.add(msg.drone)
                 changed.notify_all()
 
+    wait_for_listener(port, 60)
     session = open_session(BusConfig(hub_port=port))
     try:
         sub = subscribe(session, Keys(swarm_id).state(), State, on_state, BadMessages("test"))
@@ -220,6 +223,22 @@ def test_a_killed_orchestrator_lands_every_drone(crazyflies, forest, tmp_path):
         if fly.poll() is None:
             fly.kill()
         end_orphans(f"--swarm-id {swarm_id} ")
+
+
+def wait_for_listener(port: int, timeout: float) -> None:
+    """Until the flight's hub accepts connections on 127.0.0.1:port (a session opened before it
+    would depend on Zenoh's reconnection timing)."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=1.0).close()
+            return
+        except OSError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.1)
 
 
 def end_orphans(pattern: str, grace: float = 5.0) -> None:
