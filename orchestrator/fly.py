@@ -161,8 +161,11 @@ def run_fly(
                                             "--record", str(run_dir / "emulator.jsonl"), *common,
                                             *[a for h in hide_mocap or [] for a in ("--hide-mocap", h)]])
                 wanted |= {f"emulator/{d}" for d in drones}
+            # The mocap bridge holds a body's last estimate until its own timeout; half the radio
+            # bridge's keeps a lost body from landing later than 1.5 x mocap_timeout.
             children.spawn("mocap", ["mocap", "--source", "bus" if emulate else mocap_source, "--host", mocap_host,
                                      "--crazyflies", str(crazyflies), "--rate", "50",
+                                     "--timeout", f"{flight.mocap_timeout / 2:g}",
                                      "--dt", str(scenario.mission.dt), *common])
             for d in drones:
                 children.spawn(d, ["agent", "--drone", d, "--realtime", "--scenario", world_file, *common])
