@@ -65,23 +65,32 @@ class FrameSource(ABC):
 class BusPoseSource(FrameSource):
     """Raw ``Pose`` messages from the bus; bad payloads are counted in ``bad``, never raised."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, bad: BadMessages, queue_size: int = 10000) -> None:
+    def __init__(self, session: zenoh.Session, keys: Keys, bad: BadMessages, queue_size: int = 256) -> None:
         self.session, self.keys, self.bad = session, keys, bad
         self.description = f"poses on {keys.mocap()}"
         self.queue: queue.Queue[BodyFrame] = queue.Queue(maxsize=queue_size)
-        self.dropped = 0  # frames lost because the bridge fell behind by queue_size frames
+        self.dropped = 0  # oldest frames dropped because the bridge fell behind by queue_size frames
         self._subscriber = None
 
     def open(self) -> None:
         self._subscriber = subscribe(self.session, self.keys.mocap("*"), Pose, self._on_pose, self.bad)
 
     def _on_pose(self, msg: Pose, key: str) -> None:
-        try:
-            self.queue.put_nowait(BodyFrame(msg.name, msg.t, msg.pos))
-        except queue.Full:
-            self.dropped += 1
-            if self.dropped <= 3 or self.dropped % 1000 == 0:
-                log.warning("mocap: bridge behind, dropped pose #%d", self.dropped)
+        """Queue the pose; a bridge that falls behind loses the oldest poses, never the newest
+        (a short queue: positions that wait long would go out as current ones)."""
+        frame = BodyFrame(msg.name, msg.t, msg.pos)
+        while True:
+            try:
+                self.queue.put_nowait(frame)
+                return
+            except queue.Full:
+                try:
+                    self.queue.get_nowait()
+                except queue.Empty:
+                    continue
+                self.dropped += 1
+                if self.dropped <= 3 or self.dropped % 1000 == 0:
+                    log.warning("mocap: bridge behind, dropped the oldest pose (#%d)", self.dropped)
 
     def frames(self, stop: threading.Event) -> Iterator[BodyFrame]:
         while not stop.is_set():

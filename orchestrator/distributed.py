@@ -192,7 +192,7 @@ class BusRun:
 
 
 def open_bus_run(run_dir: Path, world: World, drones: list[str], bus: BusConfig | None, swarm_id: str | None,
-                 view: str = "none", web_port: int | None = None) -> BusRun:
+                 view: str = "none", web_port: int | None = None, wall_clock_events: bool = False) -> BusRun:
     """Write the resolved world into ``run_dir``, open the hub session (loopback by default) and
     the recorder (logging to Rerun unless ``view`` is none)."""
     resolved = world.resolved_scenario()
@@ -206,7 +206,7 @@ def open_bus_run(run_dir: Path, world: World, drones: list[str], bus: BusConfig 
     keys = Keys(swarm_id)
     sink = open_world_view(view, run_dir, resolved, world.obstacles, drones, web_port)
     session = open_session(hub)
-    recorder = Recorder(session, keys, drones, sink, world.scenario.mission.dt)
+    recorder = Recorder(session, keys, drones, sink, world.scenario.mission.dt, wall_clock_events)
     return BusRun(run_dir, resolved, logs, swarm_id, bus, keys, session, recorder, Children(session, keys, logs), sink)
 
 

@@ -232,7 +232,7 @@ def is_finished(job: RunJob) -> bool:
         json.loads((run / "metrics.json").read_text())
         info = json.loads((run / "run.json").read_text())
         recorded = (run / "scenario.toml").read_text()
-    except (OSError, json.JSONDecodeError):
+    except (OSError, ValueError):  # missing, torn or not text (UnicodeDecodeError, JSONDecodeError)
         return False
     controller, mode = MODELS[job.model]
     if (info.get("controller"), info.get("mode"), info.get("seed")) != (controller, mode, job.seed):
@@ -479,6 +479,7 @@ class ExperimentResult:
     runs_dir: Path
     runs_total: int
     runs_flown: int
+    runs_reused: int  # finished before this invocation started
     failures: list[RunDone]
     wall_time: float
     cells: list[CellResult]
@@ -509,7 +510,7 @@ def write_report(exp: ExperimentSet, seeds: int, cells: Sequence[CellResult], fi
         f"invocation(s) on {log_workers} worker(s), load average at their start {log_load} "
         f"(from `{runs_shown}/{LOG_NAME}`; the cores may be shared with other jobs)",
         f"- this invocation: {_clock(result.wall_time)} ({result.runs_flown} runs flown, "
-        f"{result.runs_total - result.runs_flown} reused from `{runs_shown}/`)"
+        f"{result.runs_reused} reused from `{runs_shown}/`)"
         + (f", **{len(result.failures)} failed**" if result.failures else ""),
         f"- sum of the per-run wall times (setup + flight, all runs): {flown_total:.0f} s",
         f"- machine: {machine.cores} cores ({machine.processor}, {machine.platform})",
@@ -616,7 +617,8 @@ def run_experiment(
             append_log(runs, Invocation(stamp, time.perf_counter() - started, flown, workers, machine.cores,
                                         machine.load_at_start[0]))
     cells = collect_cells(exp, jobs)
-    result = ExperimentResult(out, out / "report.md", runs, len(jobs), flown, failures, 0.0, cells, read_log(runs))
+    result = ExperimentResult(out, out / "report.md", runs, len(jobs), flown, len(jobs) - len(pending), failures, 0.0,
+                              cells, read_log(runs))
     from orchestrator.figures import write_figures
 
     result.figures = write_figures(exp, cells, jobs, out)
@@ -640,7 +642,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     exp = SETS[args.set](**kwargs)
     command = "swarm experiment " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["experiment"] else None
     result = run_experiment(exp, args.seeds, args.out, args.workers, args.runs, command)
-    print(f"report: {result.report} ({result.runs_flown} runs flown, {result.runs_total - result.runs_flown} "
+    print(f"report: {result.report} ({result.runs_flown} runs flown, {result.runs_reused} "
           f"reused, {_clock(result.wall_time)})")
     return 1 if result.failures else 0
 

@@ -119,7 +119,7 @@ def run_fly(
     scenario = scenario.with_overrides(swarm={"n_agents": n}, start={"positions": [list(p) for p in positions[:n]]})
     world = make_world(scenario, seed)
     run = open_bus_run(new_run_dir(runs_root, scenario.name, "nmpc", "fly" + ("-emulated" if emulate else ""),
-                                   world.seed), world, drones, bus, swarm_id, view, web_port)
+                                   world.seed), world, drones, bus, swarm_id, view, web_port, wall_clock_events=True)
     run_dir, logs, swarm_id, keys = run.run_dir, run.logs, run.swarm_id, run.keys
     session, recorder, children = run.session, run.recorder, run.children
     shutil.copyfile(crazyflies, run_dir / "crazyflies.toml")

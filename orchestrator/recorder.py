@@ -19,9 +19,14 @@ from swarm_common.wire import Clock, Event, Keys, PlanMsg, Setpoint, State, Tele
 
 
 class Recorder:
-    def __init__(self, session: zenoh.Session, keys: Keys, drones: list[str], sink=None, dt: float = 0.1) -> None:
+    def __init__(self, session: zenoh.Session, keys: Keys, drones: list[str], sink=None, dt: float = 0.1,
+                 events_on_state_clock: bool = False) -> None:
+        """``events_on_state_clock`` (real flights, where every process has a clock of its own):
+        an event's time is re-read from its wall-clock stamp onto the states' clock."""
         self.drones = drones
         self.sink, self.dt = sink, dt
+        self.events_on_state_clock = events_on_state_clock
+        self.state_clock_origin: float | None = None  # wall-clock stamp of the states' t = 0
         self.index = {d: i for i, d in enumerate(drones)}
         self.lock = threading.Lock()
         self.changed = threading.Condition(self.lock)  # notified on every state and event
@@ -58,6 +63,8 @@ class Recorder:
 
     def _on_state(self, msg: State, key: str) -> None:
         with self.lock:
+            if self.state_clock_origin is None:
+                self.state_clock_origin = msg.stamp - msg.t
             self.states[msg.tick].setdefault(msg.drone, msg)  # the first of a tick: what agents act on
             self.latest[msg.drone] = msg
             self.messages += 1
@@ -117,6 +124,8 @@ class Recorder:
 
     def _on_event(self, msg: Event, key: str) -> None:
         with self.lock:
+            if self.events_on_state_clock and self.state_clock_origin is not None:
+                msg.t = msg.stamp - self.state_clock_origin
             self.events.append({"t": msg.t, "source": msg.source, "what": msg.what, "drone": msg.drone})
             self.changed.notify_all()
         if self.sink is not None:

@@ -367,13 +367,20 @@ class RerunSink:
             pass
 
     def close(self) -> None:
-        """Flush, complete ``run.rrd`` and disconnect (stops the web stream; a native viewer keeps its data)."""
-        self.finalize_file()
+        """Flush, complete ``run.rrd`` and disconnect (stops the web stream; a native viewer keeps its data).
+
+        One locked section: nothing logged from another thread can land after the file's footer.
+        """
+        import rerun as rr
+
         with self._lock:
             if self._closed:
                 return
             self._closed = True
             self._flush()
+            if not self._file_finalized:
+                self._file_finalized = True
+                rr.bindings.finalize_deferred_sinks(recording=self.recording.to_native())
             self.recording.disconnect()
 
 

@@ -1100,7 +1100,8 @@ class Emulator:
                 for drone in self.drones.values():
                     drone.model.step(t, dt)
                     drone.emit_log_data(t)
-                poses = {d: (c.spec.body, c.model.pos.copy(), c.model.took_off_at) for d, c in self.drones.items()}
+                self._hide_due_bodies(t)  # under the lock, as the UDP thread's phases are
+                poses = {d: (c.spec.body, c.model.pos.copy()) for d, c in self.drones.items() if d not in self.hidden}
                 if t >= next_state:
                     next_state = max(next_state + state_period, t - state_period)
                     for d, c in self.drones.items():
@@ -1109,16 +1110,17 @@ class Emulator:
                 next_mocap = max(next_mocap + mocap_period, t - mocap_period)
                 self._publish_mocap(t, poses)
 
-    def _publish_mocap(self, t: float, poses: dict[str, tuple[str, np.ndarray, float | None]]) -> None:
-        self.frame += 1
-        for drone, (body, pos, took_off_at) in poses.items():
-            hide_after = self.config.hide_mocap.get(drone)
-            if drone in self.hidden:
-                continue
-            if hide_after is not None and took_off_at is not None and t >= took_off_at + hide_after:
+    def _hide_due_bodies(self, t: float) -> None:
+        """``--hide-mocap``: a body stops being published once its time after take-off has come."""
+        for drone, hide_after in self.config.hide_mocap.items():
+            model = self.drones[drone].model
+            if drone not in self.hidden and model.took_off_at is not None and t >= model.took_off_at + hide_after:
                 self.hidden.add(drone)
-                self.drones[drone].model.emit("mocap-hidden", body=body, frame=self.frame)
-                continue
+                model.emit("mocap-hidden", body=self.drones[drone].spec.body, frame=self.frame + 1)  # first without it
+
+    def _publish_mocap(self, t: float, poses: dict[str, tuple[str, np.ndarray]]) -> None:
+        self.frame += 1
+        for drone, (body, pos) in poses.items():
             msg = Pose(name=body, frame=self.frame, t=t, pos=pos)
             self.publishers[drone].put(encode(self._stamp(msg)))
 
