@@ -12,7 +12,6 @@ get every accepted frame's estimate through ``add_listener``.
 from __future__ import annotations
 
 import logging
-import re
 import threading
 import time
 from collections import Counter
@@ -27,10 +26,9 @@ from mocap_bridge.sources import SOURCES, BodyFrame, FrameSource, make_source
 from radio_bridge.config import load_crazyflies
 from swarm_common.bus import BadMessages, BusConfig, open_session
 from swarm_common.schema import ConfigError, build, spec, to_plain
-from swarm_common.wire import Event, Keys, MocapStatus, Sequencer, State, encode
+from swarm_common.wire import DRONE_ID, Event, Keys, MocapStatus, Sequencer, State, encode
 
 log = logging.getLogger("swarm.mocap")
-_DRONE_ID = re.compile(r"[A-Za-z][\w\-]*")
 _TICK_SLACK = 1e-6  # s: a wake-up on the tick boundary, less float rounding, still counts as that tick
 
 Listener = Callable[[str, Estimate], None]
@@ -64,7 +62,7 @@ class MocapConfig:
         for body, drone in self.bodies:
             if not body:
                 raise ConfigError(f"{prefix}bodies: empty rigid-body name for drone {drone!r}")
-            if not _DRONE_ID.fullmatch(drone):
+            if not DRONE_ID.fullmatch(drone):
                 raise ConfigError(f"{prefix}bodies: drone id {drone!r} for body {body!r}: letters, digits, "
                                   "- and _ only, starting with a letter")
 

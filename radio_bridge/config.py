@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from swarm_common.schema import ConfigError, build, spec
+from swarm_common.wire import DRONE_ID
 
 try:
     import tomllib
@@ -84,7 +85,7 @@ class Drone:
     body: str = spec("", doc="rigid-body name in the mocap system (default: the id)")
 
     def validate(self, where: str) -> None:
-        if not re.fullmatch(r"[A-Za-z][\w\-]*", self.id):
+        if not DRONE_ID.fullmatch(self.id):
             raise ConfigError(f"{where}.id = {self.id!r}: letters, digits, - and _ only, starting with a letter")
         if not _URI.match(self.uri):
             raise ConfigError(f"{where}.uri = {self.uri!r}: not a cflib URI (radio://0/80/2M/E7E7E7E701, "

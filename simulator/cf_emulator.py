@@ -31,6 +31,7 @@ import numpy as np
 from simulator import crtp
 from simulator.crtp import CrtpError, Decoded, Packet, Port
 from swarm_common.bus import BusConfig, open_session
+from swarm_common.runrecord import json_default
 from swarm_common.schema import ConfigError
 from swarm_common.wire import Event, Keys, Message, Pose, Sequencer, encode
 
@@ -158,7 +159,7 @@ class FlightRecord:
     def write(self, entry: dict[str, Any]) -> None:
         if self.file is None:
             return
-        line = json.dumps(entry, separators=(",", ":"), allow_nan=False, default=_jsonable) + "\n"
+        line = json.dumps(entry, separators=(",", ":"), allow_nan=False, default=json_default) + "\n"
         with self.lock:
             if self.file is not None:
                 self.file.write(line)
@@ -169,14 +170,6 @@ class FlightRecord:
             if self.file is not None:
                 self.file.close()
                 self.file = None
-
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, (np.floating, np.integer, np.bool_)):
-        return value.item()
-    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
 
 
 def load_record(path: str | Path) -> list[dict[str, Any]]:

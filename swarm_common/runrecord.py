@@ -76,11 +76,12 @@ def write_run(
     summary = summarize(traj.t, traj.pos, traj.vel, obstacles, MetricParams.from_scenario(scenario))
     (run_dir / "metrics.json").write_text(json.dumps(summary.to_dict(), indent=2))
     info = {"versions": versions(), **info}
-    (run_dir / "run.json").write_text(json.dumps(info, indent=2, default=_json_default))
+    (run_dir / "run.json").write_text(json.dumps(info, indent=2, default=json_default))
     return summary
 
 
-def _json_default(obj: Any) -> Any:
+def json_default(obj: Any) -> Any:
+    """``json.dumps(default=...)`` for numpy scalars and arrays."""
     if isinstance(obj, np.generic):
         return obj.item()
     if isinstance(obj, np.ndarray):

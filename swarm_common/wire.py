@@ -8,6 +8,7 @@ typed, validated record or raises ``WireError``; receivers count and log those, 
 from __future__ import annotations
 
 import math
+import re
 import time
 import typing
 from dataclasses import dataclass, field, fields
@@ -17,6 +18,7 @@ import msgpack
 import numpy as np
 
 SCHEMA_VERSION = 1
+DRONE_ID = re.compile(r"[A-Za-z][\w\-]*")  # a drone id is one key-expression chunk: cf1, drone-7
 COMMANDS = ("takeoff", "start", "land", "stop", "emergency")
 
 
