@@ -65,11 +65,11 @@ class Recorder:
         with self.lock:
             if self.state_clock_origin is None:
                 self.state_clock_origin = msg.stamp - msg.t
-            self.states[msg.tick].setdefault(msg.drone, msg)  # the first of a tick: what agents act on
+            first_of_tick = self.states[msg.tick].setdefault(msg.drone, msg) is msg  # what agents act on
             self.latest[msg.drone] = msg
             self.messages += 1
             self.changed.notify_all()
-        if self.sink is not None:
+        if self.sink is not None and first_of_tick:  # one state per drone and control step, as simulated
             self.sink.state(msg.drone, msg.t, msg.pos, msg.vel)
 
     def latest_state(self, drone: str) -> State | None:
