@@ -23,7 +23,7 @@ import numpy as np
 
 from mocap_bridge.filter import BodyTrack, Estimate, FilterConfig, Outcome
 from mocap_bridge.sources import SOURCES, BodyFrame, FrameSource, make_source
-from radio_bridge.config import load_crazyflies
+from swarm_common.fleet import load_crazyflies
 from swarm_common.bus import BadMessages, BusConfig, open_session
 from swarm_common.schema import ConfigError, build, spec, to_plain
 from swarm_common.wire import DRONE_ID, Event, Keys, MocapStatus, Sequencer, State, encode

@@ -1,4 +1,4 @@
-"""``swarm mocap``: run the mocap bridge (registered in ``orchestrator.cli.SUBCOMMAND_MODULES``)."""
+"""``swarm mocap``: run the mocap bridge (registered by ``orchestrator/cli.py``)."""
 
 from __future__ import annotations
 
@@ -6,12 +6,11 @@ import argparse
 import signal
 
 from mocap_bridge.sources import SOURCES
+from swarm_common.cli import add_bus_args, bus_from_args, setup_logging
 
 
 def add_cli(sub: argparse._SubParsersAction) -> None:
     """Add the ``mocap`` subcommand to the ``swarm`` parser."""
-    from orchestrator.cli import add_bus_args
-
     p = sub.add_parser("mocap", help="motion-capture frames in, drone State messages out (docs/mocap.md)",
                        description="Publish each drone's position and filtered velocity from a motion-capture "
                                    "system or from Pose messages on the bus.")
@@ -72,7 +71,6 @@ def _raise_terminated(signum: int, frame) -> None:
 def cmd_mocap(args: argparse.Namespace) -> int:
     """Run the bridge until SIGINT (exit code 130) or SIGTERM (0)."""
     from mocap_bridge.bridge import MocapBridge
-    from orchestrator.cli import bus_from_args, setup_logging
 
     setup_logging()
     bridge = MocapBridge(config_from_args(args), bus_from_args(args), args.swarm_id)

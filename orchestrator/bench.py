@@ -60,7 +60,7 @@ def case_scenario(base: Scenario, case: Case, max_steps: int | None) -> Scenario
 
 def run_case(base: Scenario, case: Case, seed: int, max_steps: int | None, compile: bool | None) -> dict:
     from agent.nmpc.local import LocalNmpcController
-    from orchestrator.central import CentralizedPolicy
+    from agent.nmpc.central import CentralizedPolicy
 
     scenario = case_scenario(base, case, max_steps)
     world = make_world(scenario, seed)

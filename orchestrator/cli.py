@@ -3,29 +3,23 @@
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import sys
 from pathlib import Path
 
+from agent import cli as agent_cli
+from mocap_bridge import cli as mocap_cli
+from orchestrator import experiment
+from orchestrator import view
+from radio_bridge import cli as radio_cli
+from simulator import cf_emulator as emulator_cli
+from simulator import cli as simulator_cli
+from swarm_common.cli import add_bus_args, add_scenario_args, bus_from_args, load_from_args, setup_logging
 from swarm_common.schema import ConfigError
 from swarm_common.world import WorldGenerationError
 
-# Subcommands that live with the package that owns them: each module has ``add_cli(sub)``.
-SUBCOMMAND_MODULES: tuple[str, ...] = ("orchestrator.experiment", "mocap_bridge.cli", "orchestrator.view", "simulator.cf_emulator", "radio_bridge.cli")
-
-
-def add_scenario_args(p: argparse.ArgumentParser, seed: bool = True) -> None:
-    p.add_argument("--scenario", "-s", default="forest-b", help="scenario name or TOML path")
-    p.add_argument("--overlay", action="append", default=[], help="TOML overlay merged onto it")
-    if seed:
-        p.add_argument("--seed", type=int, default=None, help="run seed (world and start)")
-
-
-def load_from_args(args: argparse.Namespace):
-    from swarm_common.scenario import load_scenario
-
-    return load_scenario(args.scenario, args.overlay)
+# The processes' own subcommands, each registered by the package that owns the process.
+ROLE_CLIS = (agent_cli, simulator_cli, emulator_cli, mocap_cli, radio_cli)
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -102,20 +96,6 @@ def cmd_tune_pf(args: argparse.Namespace) -> int:
     return 0
 
 
-def bus_from_args(args: argparse.Namespace):
-    from swarm_common.bus import BusConfig
-
-    return BusConfig(hub_port=args.hub_port, config_file=args.zenoh_config, connect=tuple(args.connect))
-
-
-def add_bus_args(p: argparse.ArgumentParser, swarm_id: bool = True) -> None:
-    if swarm_id:
-        p.add_argument("--swarm-id", default="default", help="key prefix swarm/<id>/...")
-    p.add_argument("--hub-port", type=int, default=7450, help="loopback hub port (default 7450)")
-    p.add_argument("--zenoh-config", default=None, help="Zenoh config file (e.g. to reach routers)")
-    p.add_argument("--connect", action="append", default=[], help="Zenoh endpoint, e.g. tcp/10.0.0.2:7447")
-
-
 def print_run_record(run_dir: Path | None) -> None:
     """Where the run record is, and its Rerun recording if one was written."""
     if run_dir is None:
@@ -130,71 +110,6 @@ def view_mode(args: argparse.Namespace) -> str:
     from orchestrator.view import default_view_mode
 
     return args.view or default_view_mode()
-
-
-def setup_logging() -> None:
-    import logging
-
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-
-
-def cmd_agent(args: argparse.Namespace) -> int:
-    from agent.process import AgentProcess
-    from simulator.flight import drone_ids
-    from swarm_common.world import make_world
-
-    setup_logging()
-    world = make_world(load_from_args(args))
-    sc = world.scenario
-    if args.controller == "pf":
-        from agent.pf import PotentialFieldController
-
-        controller = PotentialFieldController(sc)
-    else:
-        from agent.nmpc.local import LocalNmpcController
-
-        controller = LocalNmpcController(sc, enforce_deadline=args.realtime)
-    drones = drone_ids(sc.swarm.n_agents)
-    impairment = None
-    if args.impair:
-        from swarm_common.bus import Impairment
-
-        impairment = Impairment.parse(args.impair, seed=drones.index(args.drone) if args.drone in drones else 0)
-    proc = AgentProcess(args.drone, drones, controller, world.obstacles,
-                        sc.swarm.neighbours, sc.nmpc.plan_timeout, bus_from_args(args), args.swarm_id,
-                        lockstep=not args.realtime, impairment=impairment)
-    try:
-        return proc.run()
-    finally:
-        proc.close()
-
-
-def cmd_sim_bridge(args: argparse.Namespace) -> int:
-    from simulator.bridge import SimBridge
-    from swarm_common.world import make_world
-
-    setup_logging()
-    bridge = SimBridge(make_world(load_from_args(args), args.seed), bus_from_args(args), args.swarm_id,
-                       lockstep=not args.realtime, autostart=args.autostart)
-    try:
-        return bridge.run()
-    finally:
-        bridge.close()
-
-
-def cmd_central(args: argparse.Namespace) -> int:
-    from orchestrator.central_process import CentralProcess
-    from simulator.flight import drone_ids
-    from swarm_common.world import make_world
-
-    setup_logging()
-    world = make_world(load_from_args(args))
-    proc = CentralProcess(world, drone_ids(world.scenario.swarm.n_agents), bus_from_args(args), args.swarm_id,
-                          enforce_deadline=args.realtime)
-    try:
-        return proc.run()
-    finally:
-        proc.close()
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -349,31 +264,6 @@ def build_parser() -> argparse.ArgumentParser:
     add_view_arg(p)
     p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("agent", help="one drone's agent process")
-    add_scenario_args(p, seed=False)
-    p.add_argument("--drone", required=True, help="drone id, e.g. cf3")
-    p.add_argument("--controller", choices=("pf", "nmpc"), default="nmpc")
-    p.add_argument("--lockstep", action="store_true", default=True)
-    p.add_argument("--realtime", action="store_true")
-    p.add_argument("--impair", default=None, help="test harness: lossy neighbour links, e.g. drop=0.2,delayed=0.3,delay=0.1")
-    add_bus_args(p)
-    p.set_defaults(func=cmd_agent)
-
-    p = sub.add_parser("sim-bridge", help="simulated drones on the bus")
-    add_scenario_args(p)
-    p.add_argument("--lockstep", action="store_true", default=True)
-    p.add_argument("--realtime", action="store_true")
-    p.add_argument("--autostart", action="store_true", help="start without waiting for a start command")
-    add_bus_args(p)
-    p.set_defaults(func=cmd_sim_bridge)
-
-    p = sub.add_parser("central", help="the centralized NMPC as one process on the bus")
-    add_scenario_args(p, seed=False)
-    p.add_argument("--lockstep", action="store_true", default=True)
-    p.add_argument("--realtime", action="store_true", help="reject solves over the time budget")
-    add_bus_args(p)
-    p.set_defaults(func=cmd_central)
-
     p = sub.add_parser("fly", help="fly Crazyflies (or the emulator's) from take-off to landing")
     add_scenario_args(p)
     p.add_argument("--crazyflies", default="config/crazyflies.toml", help="drones, URIs and flight settings")
@@ -425,8 +315,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None, help="also write the figures to this JSON file")
     p.set_defaults(func=cmd_bench)
 
-    for module in SUBCOMMAND_MODULES:
-        importlib.import_module(module).add_cli(sub)
+    for module in (*ROLE_CLIS, experiment, view):
+        module.add_cli(sub)
     return parser
 
 

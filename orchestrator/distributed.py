@@ -24,7 +24,7 @@ import zenoh
 from orchestrator.inprocess import timing_stats
 from orchestrator.recorder import Recorder
 from orchestrator.view import finish_view, open_world_view
-from simulator.flight import drone_ids
+from swarm_common.wire import drone_ids
 from swarm_common.bus import BusConfig, Impairment, free_port, open_session
 from swarm_common.metrics import Summary
 from swarm_common.runrecord import new_run_dir, write_run

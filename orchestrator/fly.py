@@ -26,8 +26,8 @@ from orchestrator.distributed import Fault, open_bus_run
 from orchestrator.recorder import Recorder
 from orchestrator.view import finish_view
 from radio_bridge.bridge import LANDING_GRACE, PHASES
-from radio_bridge.config import load_crazyflies
-from simulator.flight import drone_ids
+from swarm_common.fleet import load_crazyflies
+from swarm_common.wire import drone_ids
 from swarm_common.bus import BadMessages, BusConfig, subscribe
 from swarm_common.metrics import Summary
 from swarm_common.runrecord import new_run_dir, write_run

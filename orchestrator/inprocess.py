@@ -35,7 +35,7 @@ def make_policy(world: World, controller: str, mode: str) -> SwarmPolicy:
         from agent.nmpc.local import LocalNmpcController
 
         return DecentralizedPolicy([LocalNmpcController(scenario) for _ in range(n)], world)
-    from orchestrator.central import CentralizedPolicy
+    from agent.nmpc.central import CentralizedPolicy
 
     return CentralizedPolicy(world)
 

@@ -169,7 +169,7 @@ class RerunSink:
         """
         import rerun as rr
 
-        from simulator.flight import drone_ids
+        from swarm_common.wire import drone_ids
 
         region, rec = scenario.region, self.recording
         obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
@@ -529,7 +529,7 @@ def log_trajectory(sink: RerunSink, run: RunRecord) -> None:
     with status -1, no telemetry, are skipped; so is the last row, which carries no command).
     Run records hold no plans, so a replay has none.
     """
-    from simulator.flight import drone_ids
+    from swarm_common.wire import drone_ids
 
     traj = run.trajectory
     steps, n = traj.pos.shape[:2]

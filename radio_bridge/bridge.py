@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from radio_bridge.config import Crazyflies, Drone
+from swarm_common.fleet import Crazyflies, Drone
 from radio_bridge.link import CrazyflieLink, LinkError
 from radio_bridge.setpoints import SetpointIntegrator
 from swarm_common.bus import BadMessages, BusConfig, open_session, subscribe

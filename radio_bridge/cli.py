@@ -14,6 +14,8 @@ import sys
 import threading
 import time
 
+from swarm_common.cli import add_bus_args, bus_from_args, setup_logging
+
 ACTIONS = ("run", "takeoff", "start", "land", "stop")
 # What each CLI action sends on the wire, and the phase the bridge acknowledges it with.
 WIRE_COMMAND = {"takeoff": ("takeoff", "taking-off"), "start": ("start", "hovering"),
@@ -21,8 +23,7 @@ WIRE_COMMAND = {"takeoff": ("takeoff", "taking-off"), "start": ("start", "hoveri
 
 
 def add_cli(sub: argparse._SubParsersAction) -> None:
-    from orchestrator.cli import add_bus_args
-
+    """Register ``swarm radio``."""
     p = sub.add_parser("radio", help="radio bridge to Crazyflies (cflib), or a command to it: "
                                      "takeoff, start, land, stop (= emergency stop)")
     p.add_argument("action", nargs="?", choices=ACTIONS, default="run")
@@ -34,12 +35,11 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_radio(args: argparse.Namespace) -> int:
-    from orchestrator.cli import bus_from_args, setup_logging
 
     if args.action != "run":
         return send_command(bus_from_args(args), args.swarm_id, args.action, args.drone, args.timeout)
     from radio_bridge.bridge import RadioBridge
-    from radio_bridge.config import load_crazyflies
+    from swarm_common.fleet import load_crazyflies
 
     config = load_crazyflies(args.crazyflies)  # a bad file is refused before any radio opens
     setup_logging()

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from radio_bridge.config import Flight
+from swarm_common.fleet import Flight
 from swarm_common.dynamics import braking_acceleration, clip_norm
 
 

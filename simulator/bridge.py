@@ -16,7 +16,7 @@ import time
 import numpy as np
 import zenoh
 
-from simulator.flight import drone_ids
+from swarm_common.wire import drone_ids
 from simulator.physics import SwarmPhysics
 from swarm_common.bus import BadMessages, BusConfig, open_session, subscribe
 from swarm_common.dynamics import braking_acceleration

@@ -34,6 +34,7 @@ from swarm_common.bus import BusConfig, open_session
 from swarm_common.runrecord import json_default
 from swarm_common.schema import ConfigError
 from swarm_common.wire import Event, Keys, Message, Pose, Sequencer, encode
+from swarm_common.cli import add_bus_args, add_scenario_args, bus_from_args, load_from_args, setup_logging
 
 log = logging.getLogger("swarm.emulator")
 
@@ -127,7 +128,7 @@ def _udp_host(uri: str) -> str:
 def build_config(crazyflies_path: str | Path, starts: list[tuple[float, float]] | None = None,
                  **options: Any) -> EmulatorConfig:
     """An EmulatorConfig from a crazyflies file; starts default to a line along x, 0.5 m apart."""
-    from radio_bridge.config import load_crazyflies
+    from swarm_common.fleet import load_crazyflies
 
     fleet = load_crazyflies(crazyflies_path)
     not_udp = [d.id for d in fleet.drone if d.udp_port is None]
@@ -1152,8 +1153,7 @@ def _parse_start(text: str) -> tuple[float, float]:
 
 def config_from_args(args: argparse.Namespace) -> EmulatorConfig:
     """EmulatorConfig from the ``swarm emulator`` arguments."""
-    from orchestrator.cli import bus_from_args, load_from_args
-    from radio_bridge.config import load_crazyflies
+    from swarm_common.fleet import load_crazyflies
 
     fleet = load_crazyflies(args.crazyflies)
     ids = fleet.ids
@@ -1176,7 +1176,6 @@ def config_from_args(args: argparse.Namespace) -> EmulatorConfig:
 
 
 def cmd_emulator(args: argparse.Namespace) -> int:
-    from orchestrator.cli import setup_logging
 
     setup_logging()
     emulator = Emulator(config_from_args(args))
@@ -1202,7 +1201,6 @@ def cmd_emulator(args: argparse.Namespace) -> int:
 
 def add_cli(sub: argparse._SubParsersAction) -> None:
     """Register ``swarm emulator``."""
-    from orchestrator.cli import add_bus_args, add_scenario_args
 
     p = sub.add_parser("emulator", help="emulated Crazyflies for cflib on udp://, poses on the bus as mocap")
     p.add_argument("--crazyflies", required=True, help="crazyflies.toml; every drone needs a udp://host:port URI")

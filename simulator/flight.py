@@ -17,12 +17,8 @@ import numpy as np
 from agent.controller import Command, Controller, Plan, observations_for_all
 from simulator.physics import SwarmPhysics
 from swarm_common.runrecord import Trajectory
+from swarm_common.wire import drone_ids
 from swarm_common.world import World
-
-
-def drone_ids(n: int) -> list[str]:
-    """Default drone ids: cf1 .. cfN."""
-    return [f"cf{i + 1}" for i in range(n)]
 
 
 class SwarmPolicy(Protocol):

@@ -22,6 +22,11 @@ DRONE_ID = re.compile(r"[A-Za-z][\w\-]*")  # a drone id is one key-expression ch
 COMMANDS = ("takeoff", "start", "land", "stop", "emergency")
 
 
+def drone_ids(n: int) -> list[str]:
+    """The default drone ids of an n-drone swarm: cf1 .. cfN."""
+    return [f"cf{i + 1}" for i in range(n)]
+
+
 class WireError(ValueError):
     """A message that does not follow the contract (bad bytes, wrong version, bad values)."""
 

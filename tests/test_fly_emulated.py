@@ -14,7 +14,7 @@ import pytest
 
 from orchestrator.distributed import Fault
 from orchestrator.fly import run_fly
-from radio_bridge.config import Flight
+from swarm_common.fleet import Flight
 from simulator.cf_emulator import load_record
 from swarm_common.bus import free_udp_ports
 from swarm_common.runrecord import load_run

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from radio_bridge.config import Flight, emulator_crazyflies, load_crazyflies
+from swarm_common.fleet import Flight, emulator_crazyflies, load_crazyflies
 from radio_bridge.setpoints import SetpointIntegrator
 from swarm_common.schema import ConfigError
 

@@ -11,7 +11,7 @@ import threading
 
 import numpy as np
 
-from orchestrator.central import CentralizedSolver
+from agent.nmpc.central import CentralizedSolver
 from swarm_common.bus import BadMessages, BusConfig, open_session, subscribe
 from agent.process import command_messages, message_key
 from swarm_common.wire import Clock, Command, Keys, Sequencer, State, encode

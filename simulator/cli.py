@@ -1,0 +1,31 @@
+"""``swarm sim-bridge``: the simulated drones as a process on the bus."""
+
+from __future__ import annotations
+
+import argparse
+
+from swarm_common.cli import add_bus_args, add_scenario_args, bus_from_args, load_from_args, setup_logging
+
+
+def cmd_sim_bridge(args: argparse.Namespace) -> int:
+    from simulator.bridge import SimBridge
+    from swarm_common.world import make_world
+
+    setup_logging()
+    bridge = SimBridge(make_world(load_from_args(args), args.seed), bus_from_args(args), args.swarm_id,
+                       lockstep=not args.realtime, autostart=args.autostart)
+    try:
+        return bridge.run()
+    finally:
+        bridge.close()
+
+
+def add_cli(sub: argparse._SubParsersAction) -> None:
+    """Register ``swarm sim-bridge``."""
+    p = sub.add_parser("sim-bridge", help="simulated drones on the bus")
+    add_scenario_args(p)
+    p.add_argument("--lockstep", action="store_true", default=True)
+    p.add_argument("--realtime", action="store_true")
+    p.add_argument("--autostart", action="store_true", help="start without waiting for a start command")
+    add_bus_args(p)
+    p.set_defaults(func=cmd_sim_bridge)

@@ -1,0 +1,46 @@
+"""Command-line plumbing every process shares: scenario and bus arguments, logging.
+
+Each role registers its own subcommands (``add_cli(sub)`` beside its process: ``agent/cli.py``,
+``simulator/cli.py``, ``mocap_bridge/cli.py``, ...); ``orchestrator/cli.py`` assembles them into
+the one ``swarm`` command. This module is what they have in common, so imports point down.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+from swarm_common.bus import BusConfig
+from swarm_common.scenario import Scenario, load_scenario
+
+
+def add_scenario_args(p: argparse.ArgumentParser, seed: bool = True) -> None:
+    """``--scenario``, ``--overlay`` and (optionally) ``--seed``."""
+    p.add_argument("--scenario", "-s", default="forest-b", help="scenario name or TOML path")
+    p.add_argument("--overlay", action="append", default=[], help="TOML overlay merged onto it")
+    if seed:
+        p.add_argument("--seed", type=int, default=None, help="run seed (world and start)")
+
+
+def load_from_args(args: argparse.Namespace) -> Scenario:
+    """The scenario named by ``--scenario`` with its ``--overlay`` files merged on."""
+    return load_scenario(args.scenario, args.overlay)
+
+
+def add_bus_args(p: argparse.ArgumentParser, swarm_id: bool = True) -> None:
+    """How a process reaches the bus: swarm id, loopback hub port, Zenoh config or endpoints."""
+    if swarm_id:
+        p.add_argument("--swarm-id", default="default", help="key prefix swarm/<id>/...")
+    p.add_argument("--hub-port", type=int, default=7450, help="loopback hub port (default 7450)")
+    p.add_argument("--zenoh-config", default=None, help="Zenoh config file (e.g. to reach routers)")
+    p.add_argument("--connect", action="append", default=[], help="Zenoh endpoint, e.g. tcp/10.0.0.2:7447")
+
+
+def bus_from_args(args: argparse.Namespace) -> BusConfig:
+    """The ``BusConfig`` that ``add_bus_args`` describes."""
+    return BusConfig(hub_port=args.hub_port, config_file=args.zenoh_config, connect=tuple(args.connect))
+
+
+def setup_logging() -> None:
+    """One log format for every process (each writes its own log file under a run's ``logs/``)."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
