@@ -9,8 +9,8 @@ from pathlib import Path
 
 from agent import cli as agent_cli
 from mocap_bridge import cli as mocap_cli
-from orchestrator import experiment
-from orchestrator import view
+from orchestrator.experiments import cli as experiments_cli
+from orchestrator.view import rerun_view
 from radio_bridge import cli as radio_cli
 from simulator import cf_emulator as emulator_cli
 from simulator import cli as simulator_cli
@@ -73,26 +73,10 @@ def cmd_scenario(args: argparse.Namespace) -> int:
         for row in world.start:
             print(f"#   [{row[0]:.2f}, {row[1]:.2f}, {row[2]:.2f}]")
         return 0
-    from orchestrator.render import render_world
+    from orchestrator.view.render import render_world
 
     out = render_world(world, args.output or f"{scenario.name}-s{world.seed}.png")
     print(f"wrote {out}")
-    return 0
-
-
-def cmd_tune_pf(args: argparse.Namespace) -> int:
-    from orchestrator.tune_pf import tune_pf
-
-    scenario = load_from_args(args)
-    tune_pf(
-        scenario,
-        generations=args.generations,
-        population=args.population,
-        seeds=args.seeds,
-        state_path=Path(args.state),
-        output=Path(args.output),
-        workers=args.workers,
-    )
     return 0
 
 
@@ -106,8 +90,8 @@ def print_run_record(run_dir: Path | None) -> None:
 
 
 def view_mode(args: argparse.Namespace) -> str:
-    """``--view`` as given, else live with a display and file without (orchestrator/view.py)."""
-    from orchestrator.view import default_view_mode
+    """``--view`` as given, else live with a display and file without (orchestrator/view/rerun_view.py)."""
+    from orchestrator.view.rerun_view import default_view_mode
 
     return args.view or default_view_mode()
 
@@ -153,16 +137,6 @@ def cmd_fly(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_compare(args: argparse.Namespace) -> int:
-    from orchestrator.compare import run_compare
-
-    scenario = load_from_args(args)
-    if args.agents:
-        scenario = scenario.with_overrides(swarm={"n_agents": args.agents})
-    run_compare(scenario, args.seeds, args.first_seed, not args.realtime, args.runs, args.json)
-    return 0
-
-
 def cmd_router(args: argparse.Namespace) -> int:
     import signal
     import threading
@@ -186,28 +160,8 @@ def cmd_router(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_sweep(args: argparse.Namespace) -> int:
-    from orchestrator.sweep import run_sweep
-
-    run_sweep(args.scenarios, args.seeds, args.models, args.json)
-    return 0
-
-
-def cmd_bench(args: argparse.Namespace) -> int:
-    from orchestrator.bench import bench_solver
-
-    if args.what == "loop":
-        from orchestrator.bench import bench_loop
-
-        bench_loop(args.scenario, tuple(args.agents), args.seed, args.duration, args.json)
-        return 0
-    compile = None if args.compile is None else args.compile == "on"
-    bench_solver(args.scenario, args.seed, args.case or None, args.max_steps, args.json, compile)
-    return 0
-
-
 def build_parser() -> argparse.ArgumentParser:
-    from orchestrator.view import add_view_arg
+    from orchestrator.view.rerun_view import add_view_arg
 
     parser = argparse.ArgumentParser(prog="swarm", description="Predictive Swarm: NMPC aerial swarms.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -236,15 +190,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", help="render: output PNG path")
     p.set_defaults(func=cmd_scenario)
 
-    p = sub.add_parser("tune-pf", help="tune the PF parameters with CMA-ES on random forests")
-    add_scenario_args(p, seed=False)
-    p.add_argument("--generations", type=int, default=8)
-    p.add_argument("--population", type=int, default=10)
-    p.add_argument("--seeds", type=int, default=2, help="random forests per evaluation")
-    p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--state", default="runs/tune-pf-state.pkl", help="resumable optimiser state")
-    p.add_argument("--output", default="runs/pf-tuned.toml", help="tuned parameters as an overlay")
-    p.set_defaults(func=cmd_tune_pf)
     p = sub.add_parser("run", help="fly with one process per drone (or the central solver) over Zenoh")
     add_scenario_args(p)
     p.add_argument("--controller", choices=("pf", "nmpc"), default="nmpc")
@@ -279,43 +224,12 @@ def build_parser() -> argparse.ArgumentParser:
     add_view_arg(p)
     p.set_defaults(func=cmd_fly)
 
-    p = sub.add_parser("compare", help="decentralized vs centralized NMPC over Zenoh on the same worlds")
-    add_scenario_args(p, seed=False)
-    p.add_argument("--seeds", type=int, default=5)
-    p.add_argument("--first-seed", type=int, default=0)
-    p.add_argument("--agents", type=int, default=None, help="override swarm.n_agents")
-    p.add_argument("--realtime", action="store_true", help="wall clock instead of lockstep")
-    p.add_argument("--runs", default="runs")
-    p.add_argument("--json", default=None, help="also write the rows to this JSON file")
-    p.set_defaults(func=cmd_compare)
-
     p = sub.add_parser("router", help="a Zenoh router, for processes on several machines")
     p.add_argument("--listen", action="append", default=[], help="endpoint (default tcp/0.0.0.0:7447)")
     p.add_argument("--zenoh-config", default=None, help="a full Zenoh router config file instead")
     p.set_defaults(func=cmd_router)
 
-    p = sub.add_parser("sweep", help="seeds x scenarios x models in-process, as one table")
-    p.add_argument("--scenarios", nargs="+", default=["forest-a", "forest-b", "forest-c"])
-    p.add_argument("--seeds", type=int, default=10)
-    p.add_argument("--models", nargs="+", default=["pf", "nmpc-decentralized", "nmpc-centralized"],
-                   choices=("pf", "nmpc-decentralized", "nmpc-centralized"))
-    p.add_argument("--json", default=None)
-    p.set_defaults(func=cmd_sweep)
-
-    p = sub.add_parser("bench", help="benchmarks: `swarm bench solver`, `swarm bench loop`")
-    p.add_argument("what", choices=("solver", "loop"))
-    p.add_argument("--agents", type=int, nargs="+", default=[5, 10, 20], help="loop: agent counts")
-    p.add_argument("--duration", type=float, default=15.0, help="loop: seconds flown per agent count")
-    p.add_argument("--scenario", default="forest-c")
-    p.add_argument("--seed", type=int, default=3)
-    p.add_argument("--case", action="append", default=[],
-                   help='only this case, e.g. "local P=20" or "central N=5 P=20" (repeatable)')
-    p.add_argument("--max-steps", type=int, default=None, help="cap each flight at this many steps")
-    p.add_argument("--compile", choices=("on", "off"), default=None, help="JIT-compile the solvers")
-    p.add_argument("--json", default=None, help="also write the figures to this JSON file")
-    p.set_defaults(func=cmd_bench)
-
-    for module in (*ROLE_CLIS, experiment, view):
+    for module in (*ROLE_CLIS, experiments_cli, rerun_view):
         module.add_cli(sub)
     return parser
 

@@ -23,7 +23,7 @@ import zenoh
 
 from orchestrator.inprocess import timing_stats
 from orchestrator.recorder import Recorder
-from orchestrator.view import finish_view, open_world_view
+from orchestrator.view.rerun_view import finish_view, open_world_view
 from swarm_common.wire import drone_ids
 from swarm_common.bus import BusConfig, Impairment, free_port, open_session
 from swarm_common.metrics import Summary
@@ -89,7 +89,7 @@ def run_distributed(
 
     ``impair`` (e.g. ``drop=0.2,delayed=0.3,delay=0.1``) makes each agent's neighbour links lossy.
     ``external`` drones have agents started elsewhere (another machine): not spawned, waited for.
-    ``view`` (live, web, file, none) logs what crosses the bus to Rerun (orchestrator/view.py).
+    ``view`` (live, web, file, none) logs what crosses the bus to Rerun (orchestrator/view/rerun_view.py).
     """
     if mode == "centralized" and controller != "nmpc":
         raise ValueError("the centralized mode runs the NMPC: use --controller nmpc")
@@ -188,7 +188,7 @@ class BusRun:
     session: zenoh.Session
     recorder: Recorder
     children: "Children"
-    sink: object | None  # Rerun sink (orchestrator/view.py) or None
+    sink: object | None  # Rerun sink (orchestrator/view/rerun_view.py) or None
 
 
 def open_bus_run(run_dir: Path, world: World, drones: list[str], bus: BusConfig | None, swarm_id: str | None,

@@ -72,7 +72,7 @@ def run_inprocess(
 ) -> RunOutcome:
     """Fly one in-process run and (unless ``runs_root`` is None) write its run record.
 
-    ``view`` other than none replays the record into Rerun (orchestrator/view.py) afterwards.
+    ``view`` other than none replays the record into Rerun (orchestrator/view/rerun_view.py) afterwards.
     """
     world = make_world(scenario, seed)
     start = time.perf_counter()
@@ -105,7 +105,7 @@ def run_inprocess(
     run_dir = new_run_dir(runs_root, scenario.name, controller, mode, world.seed)
     summary = write_run(run_dir, resolved, world.obstacles, result.trajectory, info)
     if view != "none":
-        from orchestrator.view import build_recording, finish_view
+        from orchestrator.view.rerun_view import build_recording, finish_view
 
         finish_view(build_recording(run_dir, view, web_port))
     return RunOutcome(run_dir, summary, result.wall_time)

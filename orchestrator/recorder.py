@@ -1,6 +1,6 @@
 """Records what crosses the bus into the run record (states, setpoints, telemetry, events).
 
-With a view sink (orchestrator/view.py) it also logs everything, plans included, to Rerun as it
+With a view sink (orchestrator/view/rerun_view.py) it also logs everything, plans included, to Rerun as it
 arrives, so simulated, centralized and real flights look the same and no agent needs Rerun.
 """
 

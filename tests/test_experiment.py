@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 
 from orchestrator.cli import build_parser
-from orchestrator.experiment import (
-    METRICS, MODEL_LABELS, PAPER_VALUES, SETS, Aggregate, Case, ExperimentSet, ProgressBar, format_aggregate,
-    is_finished, plan_jobs, run_experiment,
-)
-from orchestrator.sweep import MODELS, summary_row
+from orchestrator.experiments.cli import run_experiment
+from orchestrator.experiments.report import Aggregate, format_aggregate
+from orchestrator.experiments.runner import ProgressBar, is_finished, plan_jobs
+from orchestrator.experiments.sets import METRICS, MODEL_LABELS, PAPER_VALUES, SETS, Case, ExperimentSet
+from orchestrator.experiments.sweep import MODELS, summary_row
 from swarm_common.metrics import SERIES, Summary
 from swarm_common.scenario import Scenario, load_scenario
 
@@ -134,7 +134,7 @@ def test_cli_registers_experiment(tmp_path):
     args = build_parser().parse_args(["experiment", "compare", "--seeds", "3", "--workers", "1",
                                       "--out", str(tmp_path), "--scenario", "forest-a"])
     assert (args.set, args.seeds, args.workers, args.scenario) == ("compare", 3, 1, "forest-a")
-    assert args.func.__module__ == "orchestrator.experiment"
+    assert args.func.__module__ == "orchestrator.experiments.cli"
 
 
 def test_progress_bar_shows_runs_elapsed_and_eta(capsys):

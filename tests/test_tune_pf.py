@@ -1,5 +1,5 @@
 from swarm_common.scenario import load_scenario
-from orchestrator.tune_pf import tune_pf
+from orchestrator.experiments.tune_pf import tune_pf
 
 
 def test_tune_pf_writes_a_loadable_overlay_and_resumes(tmp_path, capsys):

@@ -18,7 +18,7 @@ import pytest
 
 from conftest import SWARM
 from orchestrator.inprocess import run_inprocess
-from orchestrator.view import RRD_NAME, TIMELINE, free_port, log_trajectory, open_recording, open_view
+from orchestrator.view.rerun_view import RRD_NAME, TIMELINE, free_port, log_trajectory, open_recording, open_view
 from swarm_common.runrecord import load_run
 from swarm_common.scenario import scenario_from_toml
 

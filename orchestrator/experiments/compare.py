@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from orchestrator.distributed import run_distributed
-from orchestrator.sweep import summary_row
+from orchestrator.experiments.sweep import summary_row
 from swarm_common.metrics import SERIES
 from swarm_common.runrecord import load_run
 from swarm_common.scenario import Scenario

@@ -16,10 +16,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from orchestrator.experiment import (  # noqa: E402
-    GROUP_AXES, METRICS, MODEL_LABELS, Case, CellResult, ExperimentSet, RunJob, is_finished,
-)
-from orchestrator.render import draw_world  # noqa: E402
+from orchestrator.experiments.report import CellResult  # noqa: E402
+from orchestrator.experiments.runner import RunJob, is_finished  # noqa: E402
+from orchestrator.experiments.sets import GROUP_AXES, METRICS, MODEL_LABELS, Case, ExperimentSet  # noqa: E402
+from orchestrator.view.render import draw_world  # noqa: E402
 from swarm_common.metrics import MetricParams, Series, series  # noqa: E402
 from swarm_common.runrecord import RunRecord, load_run  # noqa: E402
 from swarm_common.world import make_world  # noqa: E402

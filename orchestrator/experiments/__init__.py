@@ -1,0 +1,1 @@
+"""Batch jobs over many runs: the paper's experiments, sweeps, comparisons, benchmarks, PF tuning."""

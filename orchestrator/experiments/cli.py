@@ -1,0 +1,186 @@
+"""``swarm experiment density|scalability|compare``: the paper's simulation experiments as reports.
+
+Each experiment flies every (case, model, seed) in-process, in parallel (``runner.py``), and
+rebuilds ``report.md``, ``results.json`` and the figures from the run records alone
+(``report.py``, ``figures.py``). Also here: the other batch jobs' subcommands (``swarm sweep``,
+``swarm compare``, ``swarm bench``, ``swarm tune-pf``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+from orchestrator.experiments.figures import write_figures
+from orchestrator.experiments.report import (
+    ExperimentResult, collect_cells, this_machine, write_report, write_results_json,
+)
+from orchestrator.experiments.runner import (
+    Invocation, append_log, clock_text, fly_pending, is_finished, plan_jobs, read_log,
+)
+from orchestrator.experiments.sets import SETS, ExperimentSet
+from orchestrator.experiments.sweep import MODELS
+from swarm_common.cli import add_scenario_args, load_from_args
+
+def run_experiment(
+    exp: ExperimentSet,
+    seeds: int = 10,
+    out: Path | str | None = None,
+    workers: int | None = None,
+    runs_dir: Path | str | None = None,
+    command: str | None = None,
+    progress: bool = True,
+) -> ExperimentResult:
+    """Fly what is missing of ``exp`` and (re)write its report folder from the run records."""
+    if seeds < 1:
+        raise ValueError(f"--seeds {seeds}: need at least one seed")
+    out = Path(out) if out is not None else Path("reports") / exp.name
+    runs = Path(runs_dir) if runs_dir is not None else out / "runs"
+    workers = workers or os.cpu_count() or 1
+    out.mkdir(parents=True, exist_ok=True)
+    runs.mkdir(parents=True, exist_ok=True)
+    machine = this_machine(workers)
+    started, stamp = time.perf_counter(), time.strftime("%Y-%m-%d %H:%M:%S")
+    jobs = plan_jobs(exp, seeds, runs)
+    pending = [job for job in jobs if not is_finished(job)]
+    try:
+        failures = fly_pending(pending, len(jobs), workers, progress)
+    finally:
+        flown = sum(is_finished(job) for job in pending)
+        partial = runs / ".partial"
+        if partial.is_dir() and not any(partial.iterdir()):
+            partial.rmdir()
+        if flown:
+            append_log(runs, Invocation(stamp, time.perf_counter() - started, flown, workers, machine.cores,
+                                        machine.load_at_start[0]))
+    cells = collect_cells(exp, jobs)
+    result = ExperimentResult(out, out / "report.md", runs, len(jobs), flown, len(jobs) - len(pending), failures, 0.0,
+                              cells, read_log(runs))
+    result.figures = write_figures(exp, cells, jobs, out)
+    result.wall_time = time.perf_counter() - started
+    command = command or f"swarm experiment {exp.name} --seeds {seeds}"
+    write_report(exp, seeds, cells, result.figures, result, machine, command)
+    write_results_json(exp, seeds, cells, result, machine)
+    return result
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    models = tuple(args.models) if args.models else None
+    kwargs = {"models": models} if models else {}
+    if args.set == "compare":
+        kwargs["scenario"] = args.scenario or "forest-c"
+    elif args.scenario:
+        raise ValueError("--scenario applies to `swarm experiment compare` only")
+    exp = SETS[args.set](**kwargs)
+    command = "swarm experiment " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["experiment"] else None
+    result = run_experiment(exp, args.seeds, args.out, args.workers, args.runs, command)
+    print(f"report: {result.report} ({result.runs_flown} runs flown, {result.runs_reused} "
+          f"reused, {clock_text(result.wall_time)})")
+    return 1 if result.failures else 0
+
+
+def cmd_tune_pf(args: argparse.Namespace) -> int:
+    from orchestrator.experiments.tune_pf import tune_pf
+
+    scenario = load_from_args(args)
+    tune_pf(
+        scenario,
+        generations=args.generations,
+        population=args.population,
+        seeds=args.seeds,
+        state_path=Path(args.state),
+        output=Path(args.output),
+        workers=args.workers,
+    )
+    return 0
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from orchestrator.experiments.compare import run_compare
+
+    scenario = load_from_args(args)
+    if args.agents:
+        scenario = scenario.with_overrides(swarm={"n_agents": args.agents})
+    run_compare(scenario, args.seeds, args.first_seed, not args.realtime, args.runs, args.json)
+    return 0
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from orchestrator.experiments.sweep import run_sweep
+
+    run_sweep(args.scenarios, args.seeds, args.models, args.json)
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from orchestrator.experiments.bench import bench_solver
+
+    if args.what == "loop":
+        from orchestrator.experiments.bench import bench_loop
+
+        bench_loop(args.scenario, tuple(args.agents), args.seed, args.duration, args.json)
+        return 0
+    compile = None if args.compile is None else args.compile == "on"
+    bench_solver(args.scenario, args.seed, args.case or None, args.max_steps, args.json, compile)
+    return 0
+
+
+def add_cli(sub: argparse._SubParsersAction) -> None:
+    """Register ``swarm experiment``, ``sweep``, ``compare``, ``bench`` and ``tune-pf``."""
+    p = sub.add_parser("experiment", help="the paper's experiments (density, scalability, compare) as a report")
+    p.add_argument("set", choices=tuple(SETS), help="density: forests A/B/C; scalability: dref-*/vref-*; "
+                   "compare: PF vs NMPC on one scenario")
+    p.add_argument("--seeds", type=int, default=10, help="seeds 0..N-1 per case and model (default 10)")
+    p.add_argument("--workers", type=int, default=os.cpu_count(), help="parallel runs (default: all cores)")
+    p.add_argument("--out", default=None, help="report folder (default reports/<set>)")
+    p.add_argument("--runs", default=None, help="run records folder (default <out>/runs)")
+    p.add_argument("--scenario", default=None, help="compare: the scenario (default forest-c)")
+    p.add_argument("--models", nargs="+", choices=tuple(MODELS), default=None,
+                   help="override the set's models")
+    p.set_defaults(func=cmd_experiment)
+
+    p = sub.add_parser("tune-pf", help="tune the PF parameters with CMA-ES on random forests")
+    add_scenario_args(p, seed=False)
+    p.add_argument("--generations", type=int, default=8)
+    p.add_argument("--population", type=int, default=10)
+    p.add_argument("--seeds", type=int, default=2, help="random forests per evaluation")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--state", default="runs/tune-pf-state.pkl", help="resumable optimiser state")
+    p.add_argument("--output", default="runs/pf-tuned.toml", help="tuned parameters as an overlay")
+    p.set_defaults(func=cmd_tune_pf)
+    p = sub.add_parser("compare", help="decentralized vs centralized NMPC over Zenoh on the same worlds")
+    add_scenario_args(p, seed=False)
+    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--first-seed", type=int, default=0)
+    p.add_argument("--agents", type=int, default=None, help="override swarm.n_agents")
+    p.add_argument("--realtime", action="store_true", help="wall clock instead of lockstep")
+    p.add_argument("--runs", default="runs")
+    p.add_argument("--json", default=None, help="also write the rows to this JSON file")
+    p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("sweep", help="seeds x scenarios x models in-process, as one table")
+    p.add_argument("--scenarios", nargs="+", default=["forest-a", "forest-b", "forest-c"])
+    p.add_argument("--seeds", type=int, default=10)
+    p.add_argument("--models", nargs="+", default=["pf", "nmpc-decentralized", "nmpc-centralized"],
+                   choices=("pf", "nmpc-decentralized", "nmpc-centralized"))
+    p.add_argument("--json", default=None)
+    p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("bench", help="benchmarks: `swarm bench solver`, `swarm bench loop`")
+    p.add_argument("what", choices=("solver", "loop"))
+    p.add_argument("--agents", type=int, nargs="+", default=[5, 10, 20], help="loop: agent counts")
+    p.add_argument("--duration", type=float, default=15.0, help="loop: seconds flown per agent count")
+    p.add_argument("--scenario", default="forest-c")
+    p.add_argument("--seed", type=int, default=3)
+    p.add_argument("--case", action="append", default=[],
+                   help='only this case, e.g. "local P=20" or "central N=5 P=20" (repeatable)')
+    p.add_argument("--max-steps", type=int, default=None, help="cap each flight at this many steps")
+    p.add_argument("--compile", choices=("on", "off"), default=None, help="JIT-compile the solvers")
+    p.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    p.set_defaults(func=cmd_bench)
