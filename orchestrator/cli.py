@@ -12,7 +12,7 @@ from mocap_bridge import cli as mocap_cli
 from orchestrator.experiments import cli as experiments_cli
 from orchestrator.view import rerun_view
 from radio_bridge import cli as radio_cli
-from simulator import cf_emulator as emulator_cli
+from simulator.emulator import cli as emulator_cli
 from simulator import cli as simulator_cli
 from swarm_common.cli import add_bus_args, add_scenario_args, bus_from_args, load_from_args, setup_logging
 from swarm_common.schema import ConfigError

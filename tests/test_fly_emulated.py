@@ -15,7 +15,7 @@ import pytest
 from orchestrator.distributed import Fault
 from orchestrator.fly import run_fly
 from swarm_common.fleet import Flight
-from simulator.cf_emulator import load_record
+from simulator.emulator.record import load_record
 from swarm_common.bus import free_udp_ports
 from swarm_common.runrecord import load_run
 from swarm_common.scenario import scenario_from_toml

@@ -33,7 +33,7 @@ from cflib.crazyflie.syncCrazyflie import SyncCrazyflie
 from cflib.utils.encoding import compress_quaternion, decompress_quaternion
 
 from orchestrator.distributed import REPO, _child_env, free_port
-from simulator.cf_emulator import load_record
+from simulator.emulator.record import load_record
 from swarm_common.bus import BusConfig, free_udp_ports, open_session
 from swarm_common.wire import Keys, Pose, decode
 
