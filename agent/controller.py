@@ -2,7 +2,7 @@
 
 An agent process, the in-process simulator and the tests all drive a controller the same way:
 build an ``Observation`` (own state, K nearest neighbours with their plans, the obstacle map),
-call ``compute``, and use the ``Command`` (acceleration, predicted plan, solve stats).
+call ``compute``, and use the ``ControlOutput`` (acceleration, predicted plan, solve stats).
 """
 
 from __future__ import annotations
@@ -91,7 +91,9 @@ class SolveStats:
 
 
 @dataclass
-class Command:
+class ControlOutput:
+    """What a controller decides at one step: the acceleration to apply, its predicted plan, solve stats."""
+
     acc: np.ndarray
     plan: Plan | None = None
     stats: SolveStats = field(default_factory=SolveStats)
@@ -100,7 +102,7 @@ class Command:
 class Controller(Protocol):
     """One drone's brain: an observation in, a command out."""
 
-    def compute(self, obs: Observation) -> Command: ...
+    def compute(self, obs: Observation) -> ControlOutput: ...
 
 
 def observations_for_all(

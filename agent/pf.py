@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from agent.controller import Command, Observation, Plan, SolveStats
+from agent.controller import ControlOutput, Observation, Plan, SolveStats
 from swarm_common.dynamics import clip_norm, rollout
 from swarm_common.geometry import nearest_obstacles
 from swarm_common.scenario import PfParams, Scenario
@@ -73,9 +73,9 @@ class PotentialFieldController:
                 v_des += (speed_rel - v_allowed) * v_rel / speed_rel
         return v_des
 
-    def compute(self, obs: Observation) -> Command:
+    def compute(self, obs: Observation) -> ControlOutput:
         start = time.perf_counter()
         v_cmd = clip_norm(self.desired_velocity(obs), self.v_max)
         acc = clip_norm((v_cmd - obs.vel) / self.dt, self.a_max)
         plan = Plan(obs.t, self.dt, rollout(obs.pos, obs.vel, acc[None], self.dt))  # one-step prediction
-        return Command(acc=acc, plan=plan, stats=SolveStats(solve_time=time.perf_counter() - start))
+        return ControlOutput(acc=acc, plan=plan, stats=SolveStats(solve_time=time.perf_counter() - start))

@@ -18,15 +18,15 @@ import time
 import numpy as np
 import zenoh
 
-from agent.controller import Command, Controller, Neighbour, Observation, Plan
+from agent.controller import ControlOutput, Controller, Neighbour, Observation, Plan
 from swarm_common.bus import BadMessages, BusConfig, ImpairedLink, Impairment, open_session, subscribe
 from swarm_common.wire import Clock, Keys, Message, PlanMsg, Sequencer, Setpoint, State, Telemetry, encode
-from swarm_common.wire import Command as CommandMsg
+from swarm_common.wire import Command
 
 log = logging.getLogger("swarm.agent")
 
 
-def command_messages(drone: str, tick: int, t: float, cmd: Command, bad_messages: int = 0,
+def command_messages(drone: str, tick: int, t: float, cmd: ControlOutput, bad_messages: int = 0,
                      stale_neighbours: int = 0) -> list[Message]:
     """What a controller publishes per drone and step: setpoint, plan (if any), telemetry."""
     out: list[Message] = [Setpoint(drone=drone, tick=tick, t=t, acc=cmd.acc)]
@@ -76,7 +76,7 @@ class AgentProcess:
             subscribe(self.session, self.keys.state(), State, self._on_state, self.bad, known, **lossy),
             subscribe(self.session, self.keys.plan(), PlanMsg, self._on_plan, self.bad, known, **lossy),
             subscribe(self.session, self.keys.clock(), Clock, self._on_clock, self.bad),
-            subscribe(self.session, self.keys.cmd("**"), CommandMsg, self._on_cmd, self.bad),
+            subscribe(self.session, self.keys.cmd("**"), Command, self._on_cmd, self.bad),
             self.session.liveliness().declare_subscriber(self.keys.alive("controller"), self._on_alive, history=True),
         ]
         self.publishers = {kind: self.session.declare_publisher(key(drone)) for kind, key in
@@ -116,7 +116,7 @@ class AgentProcess:
         elif self.lockstep:
             self.ticks.put(msg.tick)
 
-    def _on_cmd(self, msg: CommandMsg, key: str) -> None:
+    def _on_cmd(self, msg: Command, key: str) -> None:
         if msg.target in ("all", self.drone) and msg.command in ("stop", "emergency"):
             self.stop()
 

@@ -19,7 +19,9 @@ from swarm_common.dynamics import braking_acceleration, clip_norm
 
 
 @dataclass
-class Reference:
+class FullStateReference:
+    """The position, velocity and acceleration streamed to a Crazyflie as one full-state setpoint."""
+
     pos: np.ndarray = field(default_factory=lambda: np.zeros(3))
     vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
     acc: np.ndarray = field(default_factory=lambda: np.zeros(3))
@@ -30,11 +32,11 @@ class SetpointIntegrator:
 
     def __init__(self, flight: Flight) -> None:
         self.flight = flight
-        self.ref = Reference()
+        self.ref = FullStateReference()
 
     def anchor(self, pos: np.ndarray, vel: np.ndarray) -> None:
         """Restart the reference at a measured state."""
-        self.ref = Reference(self._clip_pos(np.asarray(pos, float)), clip_norm(np.asarray(vel, float),
+        self.ref = FullStateReference(self._clip_pos(np.asarray(pos, float)), clip_norm(np.asarray(vel, float),
                                                                               self.flight.v_max), np.zeros(3))
 
     def command(self, acc: np.ndarray) -> None:
@@ -50,7 +52,7 @@ class SetpointIntegrator:
         """Stay where the reference is (hover)."""
         self.ref.vel, self.ref.acc = np.zeros(3), np.zeros(3)
 
-    def step(self, dt: float) -> Reference:
+    def step(self, dt: float) -> FullStateReference:
         """Advance the reference by dt and return it (within the limits)."""
         ref = self.ref
         vel = clip_norm(ref.vel + dt * ref.acc, self.flight.v_max)
@@ -59,8 +61,8 @@ class SetpointIntegrator:
         pos = self._clip_pos(unclipped)
         if pos[2] != unclipped[2]:
             vel[2], acc[2] = 0.0, 0.0  # at an altitude bound: no vertical motion into it
-        self.ref = Reference(pos, vel, ref.acc)
-        return Reference(pos.copy(), vel.copy(), acc.copy())
+        self.ref = FullStateReference(pos, vel, ref.acc)
+        return FullStateReference(pos.copy(), vel.copy(), acc.copy())
 
     def _clip_pos(self, pos: np.ndarray) -> np.ndarray:
         out = pos.copy()

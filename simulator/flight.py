@@ -1,6 +1,6 @@
 """The quick single-process flight: physics plus a swarm policy, stepped in one loop.
 
-A *policy* maps the measured swarm state to one ``Command`` per drone. ``DecentralizedPolicy``
+A *policy* maps the measured swarm state to one ``ControlOutput`` per drone. ``DecentralizedPolicy``
 runs one controller per drone on exactly the information it would get over the bus (neighbour
 plans published at the previous step); the centralized NMPC is another policy.
 """
@@ -14,7 +14,7 @@ from typing import Callable, Protocol, Sequence
 
 import numpy as np
 
-from agent.controller import Command, Controller, Plan, observations_for_all
+from agent.controller import ControlOutput, Controller, Plan, observations_for_all
 from simulator.physics import SwarmPhysics
 from swarm_common.runrecord import Trajectory
 from swarm_common.wire import drone_ids
@@ -22,7 +22,7 @@ from swarm_common.world import World
 
 
 class SwarmPolicy(Protocol):
-    def act(self, t: float, pos: np.ndarray, vel: np.ndarray) -> Sequence[Command]: ...
+    def act(self, t: float, pos: np.ndarray, vel: np.ndarray) -> Sequence[ControlOutput]: ...
 
 
 class DecentralizedPolicy:
@@ -35,7 +35,7 @@ class DecentralizedPolicy:
         self.k = world.scenario.swarm.neighbours
         self.plans: list[Plan | None] = [None] * len(self.controllers)
 
-    def act(self, t: float, pos: np.ndarray, vel: np.ndarray) -> list[Command]:
+    def act(self, t: float, pos: np.ndarray, vel: np.ndarray) -> list[ControlOutput]:
         observations = observations_for_all(t, pos, vel, self.plans, self.obstacles, self.k, self.ids)
         commands = [c.compute(o) for c, o in zip(self.controllers, observations)]
         self.plans = [c.plan for c in commands]

@@ -16,7 +16,7 @@ from orchestrator.cli import build_parser
 from orchestrator.experiments.cli import run_experiment
 from orchestrator.experiments.report import Aggregate, format_aggregate
 from orchestrator.experiments.runner import ProgressBar, is_finished, plan_jobs
-from orchestrator.experiments.sets import METRICS, MODEL_LABELS, PAPER_VALUES, SETS, Case, ExperimentSet
+from orchestrator.experiments.sets import METRICS, MODEL_LABELS, PAPER_VALUES, SETS, ExperimentCase, ExperimentSet
 from orchestrator.experiments.sweep import MODELS, summary_row
 from swarm_common.metrics import SERIES, Summary
 from swarm_common.scenario import Scenario, load_scenario
@@ -33,7 +33,7 @@ def tiny(name: str) -> Scenario:
 
 
 def tiny_set() -> ExperimentSet:
-    cases = tuple(Case(n, tiny(n), "density", tiny(n).obstacles.density) for n in ("forest-a", "forest-c"))
+    cases = tuple(ExperimentCase(n, tiny(n), "density", tiny(n).obstacles.density) for n in ("forest-a", "forest-c"))
     return ExperimentSet("tiny", "tiny forests", cases, MODELS_UNDER_TEST)
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from agent.controller import Command
+from agent.controller import ControlOutput
 from agent.nmpc.core import NmpcCore, obstacle_slots
 from agent.nmpc.problem import ProblemShape
 from swarm_common.geometry import nearest_neighbours, pairwise_distances
@@ -43,7 +43,7 @@ class CentralizedSolver:
             x0=np.hstack([pos, vel]), sep_w=sep_w, obs=slots, scalars=self.core.scalars,
         )
 
-    def solve(self, t: float, pos: np.ndarray, vel: np.ndarray) -> list[Command]:
+    def solve(self, t: float, pos: np.ndarray, vel: np.ndarray) -> list[ControlOutput]:
         x0 = np.hstack([pos, vel])
         params = self.parameters(pos, vel) if np.isfinite(x0).all() else np.zeros(self.core.problem.layout.size)
         return self.core.solve(x0, params, t)
@@ -55,5 +55,5 @@ class CentralizedPolicy:
     def __init__(self, world, kind: str | None = None, compile: bool | None = None) -> None:
         self.solver = CentralizedSolver(world.scenario, world.obstacles, kind, compile)
 
-    def act(self, t: float, pos: np.ndarray, vel: np.ndarray) -> list[Command]:
+    def act(self, t: float, pos: np.ndarray, vel: np.ndarray) -> list[ControlOutput]:
         return self.solver.solve(t, pos, vel)

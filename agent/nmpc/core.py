@@ -14,7 +14,7 @@ from typing import Callable
 import numpy as np
 
 from agent.controller import (
-    STATUS_FALLBACK_BRAKE, STATUS_FALLBACK_PLAN, STATUS_OK, STATUS_SUBOPTIMAL, Command, Plan, SolveStats,
+    STATUS_FALLBACK_BRAKE, STATUS_FALLBACK_PLAN, STATUS_OK, STATUS_SUBOPTIMAL, ControlOutput, Plan, SolveStats,
 )
 from agent.nmpc.problem import SCALARS, ProblemShape
 from agent.nmpc.solver import NlpSolver, SolveResult, make_solver
@@ -135,7 +135,7 @@ class NmpcCore:
                          np.abs(states[:, 1:, 3:] - states[:, :-1, 3:] - self.dt * inputs).max()))
 
     def solve(self, x0: np.ndarray, params: np.ndarray, t: float,
-              adjust_guess: Callable[[np.ndarray], np.ndarray] | None = None) -> list[Command]:
+              adjust_guess: Callable[[np.ndarray], np.ndarray] | None = None) -> list[ControlOutput]:
         """Solve for all optimised drones; every drone gets a command, whatever the solver did."""
         if not np.isfinite(x0).all():
             return [self._brake(i, x0[i], t, "state not finite") for i in range(self.shape.agents)]
@@ -165,10 +165,10 @@ class NmpcCore:
             self.fallback[i] = AgentPlanState(inputs[i].copy(), 0)
             stats = SolveStats(result.solve_time, result.iterations, status, float(slacks[i].max()),
                                result.status)
-            commands.append(Command(inputs[i, 0].copy(), Plan(t, self.dt, states[i]), stats))
+            commands.append(ControlOutput(inputs[i, 0].copy(), Plan(t, self.dt, states[i]), stats))
         return commands
 
-    def _fallback(self, i: int, x0: np.ndarray, t: float, result: SolveResult, reason: str) -> Command:
+    def _fallback(self, i: int, x0: np.ndarray, t: float, result: SolveResult, reason: str) -> ControlOutput:
         """Shifted previous plan while it lasts, then braking."""
         keep = self.fallback[i]
         if keep.inputs is None or keep.age + 1 >= len(keep.inputs):
@@ -178,9 +178,9 @@ class NmpcCore:
         held = np.vstack([remaining, np.repeat(remaining[-1:], keep.age, axis=0)])
         plan = Plan(t, self.dt, rollout(x0[:3], x0[3:6], held, self.dt))
         stats = SolveStats(result.solve_time, result.iterations, STATUS_FALLBACK_PLAN, 0.0, reason)
-        return Command(remaining[0].copy(), plan, stats)
+        return ControlOutput(remaining[0].copy(), plan, stats)
 
-    def _brake(self, i: int, x0: np.ndarray, t: float, reason: str, result: SolveResult | None = None) -> Command:
+    def _brake(self, i: int, x0: np.ndarray, t: float, reason: str, result: SolveResult | None = None) -> ControlOutput:
         self.fallback[i] = AgentPlanState()
         vel = x0[3:6] if np.isfinite(x0[3:6]).all() else np.zeros(3)
         acc = braking_acceleration(vel, self.a_max, self.dt)
@@ -194,4 +194,4 @@ class NmpcCore:
             plan = Plan(t, self.dt, rollout(x0[:3], vel, accs, self.dt))
         stats = SolveStats(result.solve_time if result else 0.0, result.iterations if result else 0,
                            STATUS_FALLBACK_BRAKE, 0.0, reason)
-        return Command(acc, plan, stats)
+        return ControlOutput(acc, plan, stats)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from agent.controller import Command, Observation
+from agent.controller import ControlOutput, Observation
 from agent.nmpc.core import NmpcCore, obstacle_slots
 from agent.nmpc.problem import ProblemShape
 from swarm_common.scenario import Scenario
@@ -92,7 +92,7 @@ class LocalNmpcController:
         out[guess_idx[:, :2]] += (sign * depth).sum(axis=1)[:, None] * right
         return out
 
-    def compute(self, obs: Observation) -> Command:
+    def compute(self, obs: Observation) -> ControlOutput:
         x0 = np.concatenate([obs.pos, obs.vel])[None]
         if not np.isfinite(x0).all():
             return self.core.solve(x0, np.zeros(self.core.problem.layout.size), obs.t)[0]

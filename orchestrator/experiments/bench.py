@@ -24,7 +24,7 @@ from swarm_common.world import make_world
 
 
 @dataclass
-class Case:
+class BenchCase:
     name: str
     mode: str
     agents: int
@@ -33,11 +33,11 @@ class Case:
 
 
 DEFAULT_CASES = [
-    Case("local P=20", "decentralized", 5, 20),
-    Case("local P=40", "decentralized", 5, 40),
-    Case("central N=5 P=20", "centralized", 5, 20),
-    Case("central N=10 P=20", "centralized", 10, 20, 100),
-    Case("central N=20 P=20", "centralized", 20, 20, 40),
+    BenchCase("local P=20", "decentralized", 5, 20),
+    BenchCase("local P=40", "decentralized", 5, 40),
+    BenchCase("central N=5 P=20", "centralized", 5, 20),
+    BenchCase("central N=10 P=20", "centralized", 10, 20, 100),
+    BenchCase("central N=20 P=20", "centralized", 20, 20, 40),
 ]
 
 
@@ -47,7 +47,7 @@ def percentiles(times: list[float]) -> dict[str, float]:
             "p99_ms": float(np.percentile(arr, 99)), "max_ms": float(arr.max()), "solves": int(arr.size)}
 
 
-def case_scenario(base: Scenario, case: Case, max_steps: int | None) -> Scenario:
+def case_scenario(base: Scenario, case: BenchCase, max_steps: int | None) -> Scenario:
     side = (case.agents / 5) ** (1 / 3)
     duration = base.mission.duration if max_steps is None else max_steps * base.mission.dt
     return base.with_overrides(
@@ -58,7 +58,7 @@ def case_scenario(base: Scenario, case: Case, max_steps: int | None) -> Scenario
     )
 
 
-def run_case(base: Scenario, case: Case, seed: int, max_steps: int | None, compile: bool | None) -> dict:
+def run_case(base: Scenario, case: BenchCase, seed: int, max_steps: int | None, compile: bool | None) -> dict:
     from agent.nmpc.local import LocalNmpcController
     from agent.nmpc.central import CentralizedPolicy
 
@@ -140,7 +140,7 @@ def bench_loop(scenario_name: str = "forest-c", agent_counts: tuple[int, ...] = 
     base = load_scenario(scenario_name)
     rows = []
     for n in agent_counts:
-        scenario = case_scenario(base, Case(f"loop N={n}", "decentralized", n, base.nmpc.horizon),
+        scenario = case_scenario(base, BenchCase(f"loop N={n}", "decentralized", n, base.nmpc.horizon),
                                  round(duration / base.mission.dt))
         print(f"[bench loop] {n} agents, real time, {duration:.0f} s of {scenario_name} ...", file=sys.stderr, flush=True)
         with tempfile.TemporaryDirectory() as runs:

@@ -18,7 +18,7 @@ import numpy as np  # noqa: E402
 
 from orchestrator.experiments.report import CellResult  # noqa: E402
 from orchestrator.experiments.runner import RunJob, is_finished  # noqa: E402
-from orchestrator.experiments.sets import GROUP_AXES, METRICS, MODEL_LABELS, Case, ExperimentSet  # noqa: E402
+from orchestrator.experiments.sets import GROUP_AXES, METRICS, MODEL_LABELS, ExperimentCase, ExperimentSet  # noqa: E402
 from orchestrator.view.render import draw_world  # noqa: E402
 from swarm_common.metrics import MetricParams, Series, series  # noqa: E402
 from swarm_common.runrecord import RunRecord, load_run  # noqa: E402
@@ -63,7 +63,7 @@ def _save(fig: plt.Figure, path: Path) -> Path:
     return path
 
 
-def plot_trajectories(cases: Sequence[Case], models: Sequence[str], shown: dict[tuple[str, str], ShownRun],
+def plot_trajectories(cases: Sequence[ExperimentCase], models: Sequence[str], shown: dict[tuple[str, str], ShownRun],
                       path: Path) -> Path:
     """Top views (paper Figs. 2a, 3a/d, 4a/d): one row per model, one column per case."""
     fig, axes = plt.subplots(len(models), len(cases), figsize=(3.4 * len(cases), 3.2 * len(models)),
@@ -85,7 +85,7 @@ def plot_trajectories(cases: Sequence[Case], models: Sequence[str], shown: dict[
     return _save(fig, path)
 
 
-def plot_timeseries(case: Case, models: Sequence[str], shown: dict[tuple[str, str], ShownRun], path: Path) -> Path:
+def plot_timeseries(case: ExperimentCase, models: Sequence[str], shown: dict[tuple[str, str], ShownRun], path: Path) -> Path:
     """Paper Fig. 2b-e for one case: distance and speed bands, order, obstacle clearance over time."""
     fig, axes = plt.subplots(2, 2, figsize=(10, 6), sharex=True)
     (ax_d, ax_v), (ax_o, ax_c) = axes
@@ -124,11 +124,11 @@ def plot_timeseries(case: Case, models: Sequence[str], shown: dict[tuple[str, st
     return _save(fig, path)
 
 
-def _case_tick(case: Case) -> str:
+def _case_tick(case: ExperimentCase) -> str:
     return f"{case.value:g}" if case.value is not None else case.name
 
 
-def plot_bars(exp: ExperimentSet, group: str, cases: Sequence[Case], cells: Sequence[CellResult],
+def plot_bars(exp: ExperimentSet, group: str, cases: Sequence[ExperimentCase], cells: Sequence[CellResult],
               path: Path) -> Path:
     """Paper Fig. 3g: mean ± std over seeds of the metrics per case, with the paper's means."""
     titles = {key: title for key, title, _ in METRICS}

@@ -105,7 +105,7 @@ PAPER_SOURCES = {
 
 
 @dataclass(frozen=True)
-class Case:
+class ExperimentCase:
     """One world of an experiment: ``group`` names the swept quantity, ``value`` its value."""
 
     name: str
@@ -120,11 +120,11 @@ class ExperimentSet:
 
     name: str
     title: str
-    cases: tuple[Case, ...]
+    cases: tuple[ExperimentCase, ...]
     models: tuple[str, ...]
 
-    def groups(self) -> dict[str, list[Case]]:
-        out: dict[str, list[Case]] = {}
+    def groups(self) -> dict[str, list[ExperimentCase]]:
+        out: dict[str, list[ExperimentCase]] = {}
         for case in self.cases:
             out.setdefault(case.group, []).append(case)
         return out
@@ -143,7 +143,7 @@ def density_set(models: Sequence[str] = ALL_MODELS) -> ExperimentSet:
     cases = []
     for name in ("forest-a", "forest-b", "forest-c"):
         sc = load_scenario(name)
-        cases.append(Case(name, sc, "density", sc.obstacles.density))
+        cases.append(ExperimentCase(name, sc, "density", sc.obstacles.density))
     return ExperimentSet("density", "Obstacle density (paper section 2.2, Fig. 3)", tuple(cases), tuple(models))
 
 
@@ -152,10 +152,10 @@ def scalability_set(models: Sequence[str] = SCALABILITY_MODELS) -> ExperimentSet
     cases = []
     for value in ("0.5", "1.0", "1.5"):
         sc = load_scenario(f"dref-{value}")
-        cases.append(Case(sc.name, sc, "d_ref", sc.mission.d_ref))
+        cases.append(ExperimentCase(sc.name, sc, "d_ref", sc.mission.d_ref))
     for value in ("0.5", "1.0", "1.5"):
         sc = load_scenario(f"vref-{value}")
-        cases.append(Case(sc.name, sc, "v_ref", sc.mission.v_ref))
+        cases.append(ExperimentCase(sc.name, sc, "v_ref", sc.mission.v_ref))
     return ExperimentSet("scalability", "Scalability in d_ref and v_ref (paper section 2.3, Fig. 4)",
                          tuple(cases), tuple(models))
 
@@ -164,7 +164,7 @@ def compare_set(scenario: str = "forest-c", models: Sequence[str] = ALL_MODELS) 
     """Paper section 2.1 / Fig. 2: PF vs NMPC (centralized and decentralized) on one scenario."""
     sc = load_scenario(scenario)
     return ExperimentSet("compare", f"PF vs NMPC on {sc.name} (paper section 2.1, Fig. 2)",
-                         (Case(sc.name, sc, "compare"),), tuple(models))
+                         (ExperimentCase(sc.name, sc, "compare"),), tuple(models))
 
 
 SETS: dict[str, Callable[..., ExperimentSet]] = {
