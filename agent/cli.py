@@ -8,6 +8,7 @@ from swarm_common.cli import add_bus_args, add_scenario_args, bus_from_args, loa
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
+    from agent.factory import make_controller
     from agent.process import AgentProcess
     from swarm_common.wire import drone_ids
     from swarm_common.world import make_world
@@ -15,14 +16,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     setup_logging()
     world = make_world(load_from_args(args))
     sc = world.scenario
-    if args.controller == "pf":
-        from agent.pf import PotentialFieldController
-
-        controller = PotentialFieldController(sc)
-    else:
-        from agent.nmpc.local import LocalNmpcController
-
-        controller = LocalNmpcController(sc, enforce_deadline=args.realtime)
+    controller = make_controller(args.controller, sc, realtime=args.realtime)
     drones = drone_ids(sc.swarm.n_agents)
     impairment = None
     if args.impair:

@@ -1,8 +1,9 @@
 """The small interface every per-drone controller implements (PF and local NMPC alike).
 
 An agent process, the in-process simulator and the tests all drive a controller the same way:
-build an ``Observation`` (own state, K nearest neighbours with their plans, the obstacle map),
-call ``compute``, and use the ``ControlOutput`` (acceleration, predicted plan, solve stats).
+build an ``Observation`` (own state, K nearest neighbours with their plans, the obstacle map;
+``agent/observation.py`` builds it), call ``compute``, and use the ``ControlOutput``
+(acceleration, predicted plan, solve stats). ``agent/factory.py`` makes one from a scenario.
 """
 
 from __future__ import annotations
@@ -13,7 +14,6 @@ from typing import Protocol, Sequence
 import numpy as np
 
 from swarm_common.dynamics import constant_velocity
-from swarm_common.geometry import nearest_neighbours, pairwise_distances
 
 # Solve status codes, recorded per step and per agent (run record, telemetry).
 STATUS_OK = 0
@@ -103,26 +103,3 @@ class Controller(Protocol):
     """One drone's brain: an observation in, a command out."""
 
     def compute(self, obs: Observation) -> ControlOutput: ...
-
-
-def observations_for_all(
-    t: float,
-    pos: np.ndarray,
-    vel: np.ndarray,
-    plans: Sequence[Plan | None],
-    obstacles: np.ndarray,
-    k: int,
-    ids: Sequence[str],
-) -> list[Observation]:
-    """Each agent's observation from the swarm's states and the plans published so far."""
-    nbr = nearest_neighbours(pairwise_distances(pos), k) if len(pos) > 1 else np.zeros((len(pos), 0), int)
-    return [
-        Observation(
-            t=t,
-            pos=pos[i],
-            vel=vel[i],
-            neighbours=[Neighbour(ids[j], t, pos[j], vel[j], plans[j]) for j in nbr[i]],
-            obstacles=obstacles,
-        )
-        for i in range(len(pos))
-    ]

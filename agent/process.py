@@ -2,7 +2,8 @@
 
 Subscribes to every drone's state and plan; on each clock tick (lockstep) or each new own state
 (real time) it picks its K nearest neighbours, uses their latest plans when fresh (their state
-at constant velocity otherwise), runs its controller, and publishes setpoint, plan, telemetry.
+at constant velocity otherwise; the rule is ``agent/observation.py``), runs its controller, and
+publishes setpoint, plan, telemetry.
 In lockstep, tick k uses the neighbours' plans of tick k-1 and waits for them up to a deadline.
 A neighbour counts as cooperative until its controller's liveliness token is seen to go, so the
 order in which tokens propagate at start-up cannot change what tick 0 computes.
@@ -18,7 +19,8 @@ import time
 import numpy as np
 import zenoh
 
-from agent.controller import ControlOutput, Controller, Neighbour, Observation, Plan
+from agent.controller import ControlOutput, Controller, Observation, Plan
+from agent.observation import Heard, build_observation, choose_neighbours
 from swarm_common.bus import BadMessages, BusConfig, ImpairedLink, Impairment, open_session, subscribe
 from swarm_common.wire import Clock, Keys, Message, PlanMsg, Sequencer, Setpoint, State, Telemetry, encode
 from swarm_common.wire import Command
@@ -135,9 +137,8 @@ class AgentProcess:
         others = [d for d in self.drones if d != self.drone and d in self.states]
         if not others:
             return []
-        pos = np.array([own.pos] + [self.states[d].pos for d in others])
-        dist = np.linalg.norm(pos[1:] - pos[0], axis=1)
-        return [others[j] for j in np.argsort(dist)[: self.k]]
+        nearest = choose_neighbours(own.pos, np.array([self.states[d].pos for d in others]), self.k)
+        return [others[j] for j in nearest]
 
     def observation(self, tick: int) -> Observation | None:
         """Wait for own state of ``tick`` and (lockstep) neighbours' plans of tick-1, then build."""
@@ -160,19 +161,15 @@ class AgentProcess:
                 def plans_in() -> bool:
                     return all(d in self.gone or tick - 1 in self.plans.get(d, {}) for d in chosen)
                 self.cond.wait_for(lambda: self.stopped or plans_in(), max(0.0, end - time.perf_counter()))
-            neighbours = []
-            stale = 0
+            heard = []
             for d in chosen:
                 st, pm = self.states[d], self._plan_for(d, tick)
-                plan = None
-                if pm is not None and d not in self.gone and own.t - pm.t0 <= self.plan_timeout:
-                    plan = Plan(pm.t0, pm.dt, pm.states)
-                elif tick > 0:
-                    stale += 1
-                cooperative = d not in self.gone and (plan is not None or tick == 0)
-                neighbours.append(Neighbour(d, st.t, st.pos, st.vel, plan, cooperative))
+                plan = Plan(pm.t0, pm.dt, pm.states) if pm is not None else None
+                heard.append(Heard(d, st.t, st.pos, st.vel, plan, alive=d not in self.gone))
+        obs, stale = build_observation(own.t, own.pos, own.vel, heard, self.obstacles, self.plan_timeout,
+                                       first_step=tick == 0)
         self.stale_count += stale
-        return Observation(own.t, own.pos, own.vel, neighbours, self.obstacles)
+        return obs
 
     def step(self, tick: int) -> bool:
         obs = self.observation(tick)

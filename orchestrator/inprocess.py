@@ -9,14 +9,13 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.pf import PotentialFieldController
+from agent.factory import CONTROLLERS, make_controller
 from simulator.flight import DecentralizedPolicy, SwarmPolicy, fly, print_progress
 from swarm_common.metrics import Summary
 from swarm_common.runrecord import new_run_dir, write_run
 from swarm_common.scenario import Scenario
 from swarm_common.world import World, make_world
 
-CONTROLLERS = ("pf", "nmpc")
 MODES = ("decentralized", "centralized")
 
 
@@ -27,15 +26,11 @@ def make_policy(world: World, controller: str, mode: str) -> SwarmPolicy:
         raise ValueError(f"unknown controller {controller!r}; choose one of {', '.join(CONTROLLERS)}")
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}; choose one of {', '.join(MODES)}")
-    if controller == "pf":
-        if mode != "decentralized":
-            raise ValueError("the PF swarm is purely local: use --mode decentralized")
-        return DecentralizedPolicy([PotentialFieldController(scenario) for _ in range(n)], world)
+    if controller == "pf" and mode != "decentralized":
+        raise ValueError("the PF swarm is purely local: use --mode decentralized")
     if mode == "decentralized":
-        from agent.nmpc.local import LocalNmpcController
-
-        return DecentralizedPolicy([LocalNmpcController(scenario) for _ in range(n)], world)
-    from agent.nmpc.central import CentralizedPolicy
+        return DecentralizedPolicy([make_controller(controller, scenario) for _ in range(n)], world)
+    from agent.nmpc.central import CentralizedPolicy  # on demand, as in make_controller
 
     return CentralizedPolicy(world)
 

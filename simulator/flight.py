@@ -14,7 +14,8 @@ from typing import Callable, Protocol, Sequence
 
 import numpy as np
 
-from agent.controller import ControlOutput, Controller, Plan, observations_for_all
+from agent.controller import ControlOutput, Controller, Observation, Plan
+from agent.observation import Heard, build_observation, choose_neighbours
 from simulator.physics import SwarmPhysics
 from swarm_common.runrecord import Trajectory
 from swarm_common.wire import drone_ids
@@ -26,19 +27,37 @@ class SwarmPolicy(Protocol):
 
 
 class DecentralizedPolicy:
-    """One controller per drone; each sees the plans its neighbours published one step earlier."""
+    """One controller per drone; each sees the plans its neighbours published one step earlier.
+
+    Observations follow the bus agent's rule (``agent/observation.py``): the same neighbour
+    choice, plan staleness and cooperative flag, with every message delivered on time.
+    """
 
     def __init__(self, controllers: Sequence[Controller], world: World) -> None:
         self.controllers = list(controllers)
         self.ids = drone_ids(len(self.controllers))
         self.obstacles = world.obstacles
         self.k = world.scenario.swarm.neighbours
+        self.plan_timeout = world.scenario.nmpc.plan_timeout
         self.plans: list[Plan | None] = [None] * len(self.controllers)
+        self.first_step = True
+
+    def observations(self, t: float, pos: np.ndarray, vel: np.ndarray) -> list[Observation]:
+        """Each drone's observation of the swarm at ``t``, from the plans published at the last step."""
+        out = []
+        for i in range(len(pos)):
+            others = [j for j in range(len(pos)) if j != i]
+            chosen = [others[j] for j in choose_neighbours(pos[i], pos[others], self.k)]
+            heard = [Heard(self.ids[j], t, pos[j], vel[j], self.plans[j]) for j in chosen]
+            obs, _ = build_observation(t, pos[i], vel[i], heard, self.obstacles, self.plan_timeout, self.first_step)
+            out.append(obs)
+        return out
 
     def act(self, t: float, pos: np.ndarray, vel: np.ndarray) -> list[ControlOutput]:
-        observations = observations_for_all(t, pos, vel, self.plans, self.obstacles, self.k, self.ids)
+        observations = self.observations(t, pos, vel)
         commands = [c.compute(o) for c, o in zip(self.controllers, observations)]
         self.plans = [c.plan for c in commands]
+        self.first_step = False
         return commands
 
 

@@ -59,14 +59,14 @@ def case_scenario(base: Scenario, case: BenchCase, max_steps: int | None) -> Sce
 
 
 def run_case(base: Scenario, case: BenchCase, seed: int, max_steps: int | None, compile: bool | None) -> dict:
-    from agent.nmpc.local import LocalNmpcController
+    from agent.factory import make_controller
     from agent.nmpc.central import CentralizedPolicy
 
     scenario = case_scenario(base, case, max_steps)
     world = make_world(scenario, seed)
     prm = scenario.nmpc
     if case.mode == "decentralized":
-        controllers = [LocalNmpcController(scenario, "fatrop", compile) for _ in range(case.agents)]
+        controllers = [make_controller("nmpc", scenario, solver="fatrop", compile=compile) for _ in range(case.agents)]
         shadow = make_solver(controllers[0].shape, "ipopt", prm.max_iter, compile)
         cores = [c.core for c in controllers]
         policy = DecentralizedPolicy(controllers, world)
