@@ -25,7 +25,7 @@ import numpy as np
 from orchestrator.distributed import Fault, open_bus_run
 from orchestrator.recorder import Recorder
 from orchestrator.view.rerun_view import finish_view
-from radio_bridge.bridge import LANDING_GRACE, PHASES
+from radio_bridge.phases import LANDING_GRACE, PHASES
 from swarm_common.fleet import load_crazyflies
 from swarm_common.wire import drone_ids
 from swarm_common.bus import BadMessages, BusConfig, subscribe

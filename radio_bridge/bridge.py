@@ -7,16 +7,12 @@ setpoints (radio_bridge/setpoints.py) and streamed at a fixed rate, so the firmw
 commander watchdog (level after 0.5 s without setpoints, motors cut after 2 s) never fires
 while the bridge lives.
 
-Phases per drone, on command from the bus (``swarm radio takeoff|start|land|stop``)::
-
-    connecting -> ready -> arming -> taking-off -> airborne -> flying <-> braking -> hovering
-                                                    -> [to-pad ->] landing -> landed
-    (any) --emergency--> stopped          link lost --> lost
-
-Watchdogs: no fresh setpoint (or the agent's liveliness token gone) -> brake, then hover;
-hovering longer than ``hover_timeout`` -> land; no mocap for ``mocap_timeout`` -> land; out
-of the ``geofence`` -> land; a lost link is reported and the other drones fly on. Emergency
-stops go out from threads of their own, never queued behind a drone's loop.
+Each drone's phases and watchdogs (take-off to landing, braking and hovering when its agent
+goes silent, landing on lost mocap or outside the geofence) are ``radio_bridge/phases.py``, a
+plain object this bridge feeds with what arrives (commands from ``swarm radio
+takeoff|start|land|stop``, mocap states, setpoints, liveliness) and whose decisions it carries
+out on the link. A lost link is reported and the other drones fly on. Emergency stops go out
+from threads of their own, never queued behind a drone's loop.
 """
 
 from __future__ import annotations
@@ -26,39 +22,18 @@ import queue
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
-
-import numpy as np
 import zenoh
 
-from swarm_common.fleet import Crazyflies, Drone
 from radio_bridge.link import CrazyflieLink, LinkError
-from radio_bridge.setpoints import SetpointIntegrator
+from radio_bridge.phases import FINAL, Action, DronePhases, Inputs, Received
+from swarm_common.fleet import Crazyflies, Drone
 from swarm_common.bus import BadMessages, BusConfig, open_session, subscribe
 from swarm_common.wire import Command, Event, Keys, LinkStats, Sequencer, Setpoint, State, encode
 
 log = logging.getLogger("swarm.radio")
 
-PHASES = ("connecting", "ready", "arming", "taking-off", "airborne", "flying", "braking", "hovering", "to-pad",
-          "landing", "landed", "stopped", "lost")
-AIRBORNE = ("taking-off", "airborne", "flying", "braking", "hovering", "to-pad")
-DRIVEN = ("flying", "braking", "hovering")  # the bridge streams low-level setpoints
-FINAL = ("ready", "landed", "stopped", "lost")  # nothing left to do for this drone
-LANDED_HEIGHT = 0.1  # m above the landing height: on the ground, motors may stop
-LANDING_SETTLE = 0.3  # s after the landing duration before the motors stop (the trajectory has ended)
-LANDING_GRACE = 2.0  # s after the landing duration: motors stop whatever the mocap says
-
-
-@dataclass
-class Received:
-    """A bus message with the wall-clock time it arrived here."""
-
-    msg: State | Setpoint
-    at: float
-
-
 class DroneFlight:
-    """One drone's phase, watchdogs and setpoint reference, driven by its own thread."""
+    """One drone's thread: feeds its ``DronePhases`` the latest inputs and carries out the decisions."""
 
     def __init__(self, drone: Drone, bridge: "RadioBridge") -> None:
         self.drone = drone
@@ -66,110 +41,47 @@ class DroneFlight:
         self.bridge = bridge
         self.flight = bridge.config.flight
         self.link: CrazyflieLink | None = None
-        self.lock = threading.RLock()  # phase and reference; held by the loop and by commands
+        self.lock = threading.RLock()  # the phase machine; held by the loop and by emergency stops
         self.commands: queue.SimpleQueue[Command] = queue.SimpleQueue()
-        self.phase = "connecting"
-        self.since = time.monotonic()
-        self.integrator = SetpointIntegrator(self.flight)
-        self.ref_time = 0.0  # the time the integrator's reference stands at
-        self.next_setpoint = 0.0
-        self.applied_tick = -1
-        self.last_position: State | None = None  # the last mocap state sent as extpos
-        self.positions_since: float | None = None  # extpos streaming without a gap since then
-        self.start_when_airborne = False
-        self.pad_time = 0.0
+        self.phases = DronePhases(drone.id, self.flight, time.monotonic(), act=self._carry_out)
 
-    def enter(self, phase: str, why: str = "") -> None:
-        """Change phase; the event says ``phase`` or ``phase: why`` (other radio events never start with a phase)."""
-        if phase != self.phase:
-            self.phase, self.since = phase, time.monotonic()
-            self.bridge.event(phase if not why else f"{phase}: {why}", self.id)
+    @property
+    def phase(self) -> str:
+        return self.phases.phase
 
-    # --- checks on the latest inputs ---------------------------------------------------
-    def mocap(self, now: float) -> State | None:
-        got = self.bridge.states.get(self.id)
-        return got.msg if got is not None and now - got.at <= self.flight.mocap_timeout else None
+    def inputs(self, now: float) -> Inputs:
+        """What this thread knows now: the newest mocap state and setpoint, liveness, the link."""
+        link = self.link
+        lost = (link.error or "link lost") if link is not None and link.lost.is_set() else None
+        return Inputs(now, self.bridge.states.get(self.id), self.bridge.setpoints.get(self.id),
+                      self.id not in self.bridge.controllers_gone, lost)
 
-    def agent_setpoint(self, now: float) -> Setpoint | None:
-        got = self.bridge.setpoints.get(self.id)
-        fresh = got is not None and now - got.at <= self.flight.agent_timeout
-        return got.msg if fresh and self.id not in self.bridge.controllers_gone else None
-
-    # --- commands (run by this drone's thread) -------------------------------------------
-    def handle(self, cmd: Command, now: float) -> None:
-        if cmd.command == "takeoff":
-            self.takeoff(now)
-        elif cmd.command == "start":
-            self.start(now)
-        else:  # land, stop (end of the flight)
-            self.land(f"{cmd.command} command", cmd.pos or None, now)
-
-    def takeoff(self, now: float) -> None:
-        """Reset the estimator at the mocap position; take off once it has had positions a while."""
-        if self.phase != "ready":
-            return
-        state = self.mocap(now)
-        if state is None:
-            self.bridge.event("takeoff refused: no mocap position", self.id)
-            return
-        self.link.reset_estimator(state.pos)
-        self.positions_since = now
-        self.enter("arming", "estimator reset at the mocap position")
-
-    def start(self, now: float) -> None:
-        if self.phase in ("arming", "taking-off"):
-            self.start_when_airborne = True
-        elif self.phase == "airborne":
-            self._hand_over(now)
-
-    def land(self, why: str = "", pad: list[float] | None = None, now: float | None = None) -> None:
-        """Land where it is, or (``pad`` [x, y]) fly there at its altitude first (high-level go_to).
-
-        A drone already on its way to a pad keeps going; ``touch_down`` lands it in place.
-        """
-        if self.phase == "arming":
-            self.enter("ready", why)
-            return
-        if self.phase not in AIRBORNE or self.phase == "to-pad":
-            return
-        state = self.mocap(time.monotonic() if now is None else now)
-        if pad and state is not None:
-            self.link.hand_back()
-            target = np.array([pad[0], pad[1], state.pos[2]])
-            self.pad_time = max(1.0, float(np.linalg.norm(target - state.pos)) / self.flight.pad_speed)
-            self.link.go_to(target, self.pad_time)
-            self.enter("to-pad", why)
+    def _carry_out(self, action: Action) -> None:
+        """A decision of the phase machine, as it is made: an event to the bus, or a link call."""
+        if action.name == "event":
+            self.bridge.event(action.args[0], self.id)
         else:
-            self.touch_down(why)
+            getattr(self.link, action.name)(*action.args)
 
-    def touch_down(self, why: str = "") -> None:
-        """Land in place now (high-level commander)."""
-        if self.phase in AIRBORNE:
-            self.link.hand_back()
-            self.link.land(self.flight.land_height, self.flight.land_duration)
-            self.enter("landing", why)
+    def connected(self, link: CrazyflieLink) -> None:
+        self.link = link
+        with self.lock:
+            self.phases.connected(time.monotonic())
+
+    def connect_failed(self, why: str) -> None:
+        with self.lock:
+            self.phases.connect_failed(why, time.monotonic())
 
     def emergency(self) -> None:
         """Motors off at once: the packets go out first (from the caller's thread), then the phase."""
-        if self.link is None or self.phase in ("lost", "connecting"):
+        if self.link is None or not self.phases.can_emergency_stop():
             return
         try:
             self.link.emergency_stop()
         finally:
             with self.lock:
-                self.enter("stopped", "emergency stop")
+                self.phases.emergency_sent(time.monotonic())
 
-    def _hand_over(self, now: float) -> None:
-        state = self.mocap(now)
-        if state is None:
-            self.touch_down("no mocap at hand-over")
-            return
-        self.integrator.anchor(state.pos, state.vel)
-        self.integrator.hold()
-        self.ref_time = self.next_setpoint = now
-        self.enter("hovering", "waiting for the agent")
-
-    # --- the drone's loop ----------------------------------------------------------------
     def run(self) -> None:
         """Until the bridge closes: commands, then one update, at the extpos rate."""
         period = 1.0 / self.flight.extpos_rate
@@ -179,8 +91,8 @@ class DroneFlight:
             with self.lock:
                 try:
                     while not self.commands.empty():
-                        self.handle(self.commands.get_nowait(), now)
-                    self.update(now)
+                        self.phases.command(self.commands.get_nowait(), self.inputs(now))
+                    self.phases.update(self.inputs(now))
                 except Exception as exc:  # one drone's failure must not take the others down
                     log.exception("%s: %s", self.id, exc)
                     self.bridge.event(f"error: {type(exc).__name__}: {exc}", self.id)
@@ -190,72 +102,9 @@ class DroneFlight:
 
     def _land_after_error(self) -> None:
         try:
-            self.touch_down("after an error")
+            self.phases.after_error(time.monotonic())
         except Exception as exc:
             log.error("%s: cannot land after an error: %s", self.id, exc)
-
-    def update(self, now: float) -> None:
-        if self.link is None or self.phase in ("connecting", "lost", "stopped"):
-            return
-        if self.link.lost.is_set():
-            self.enter("lost", self.link.error or "link lost")
-            return
-        state = self.mocap(now)
-        if state is not None:
-            if state is not self.last_position:  # a new mocap sample: to the on-board estimator
-                self.link.send_position(state.pos)
-                self.last_position = state
-            if self.phase in AIRBORNE and self.flight.outside_geofence(state.pos):
-                self.touch_down("left the geofence")
-        else:
-            self.positions_since = None
-            if self.phase in AIRBORNE:
-                self.touch_down("mocap lost")
-            elif self.phase == "arming":
-                self.enter("ready", "mocap lost before take-off")
-        if self.phase == "arming" and self.positions_since is not None \
-                and now - self.positions_since >= self.flight.estimator_settle:
-            self.link.takeoff(self.flight.takeoff_height, self.flight.takeoff_duration)
-            self.enter("taking-off")
-        elif self.phase == "taking-off" and now - self.since >= self.flight.takeoff_duration:
-            self.enter("airborne")
-            if self.start_when_airborne:
-                self._hand_over(now)
-        elif self.phase == "to-pad" and now - self.since >= self.pad_time:
-            self.touch_down("over the pad")
-        elif self.phase == "landing" and now - self.since >= self.flight.land_duration + LANDING_SETTLE:
-            down = state is not None and state.pos[2] <= self.flight.land_height + LANDED_HEIGHT
-            if down or now - self.since >= self.flight.land_duration + LANDING_GRACE:
-                self.link.motors_off()
-                self.enter("landed", "" if down else "motors off after the grace time")
-        if self.phase in DRIVEN:
-            self._drive(now, state)
-
-    def _drive(self, now: float, state: State | None) -> None:
-        setpoint = self.agent_setpoint(now)
-        if setpoint is not None and state is not None:
-            if self.phase != "flying":
-                self.enter("flying")
-            if setpoint.tick != self.applied_tick:  # a new acceleration acts on the drone as it is now
-                self.applied_tick = setpoint.tick
-                self.integrator.anchor(state.pos, state.vel)
-                self.integrator.command(setpoint.acc)
-                self.ref_time = now
-        elif self.phase == "flying":
-            self.enter("braking", "agent silent or setpoints stale")
-        step = min(now - self.ref_time, 2.0 / self.flight.setpoint_rate)  # a stall never jumps the reference
-        if self.phase == "braking" and self.integrator.brake(max(step, 1e-3)):
-            self.enter("hovering")
-        if self.phase == "hovering":
-            self.integrator.hold()
-            if now - self.since >= self.flight.hover_timeout:
-                self.land("hovered without an agent")
-                return
-        if now >= self.next_setpoint:
-            ref = self.integrator.step(step)
-            self.ref_time = now
-            self.link.send_full_state(ref.pos, ref.vel, ref.acc)
-            self.next_setpoint = max(self.next_setpoint + 1.0 / self.flight.setpoint_rate, now)
 
 
 class RadioBridge:
@@ -349,10 +198,9 @@ class RadioBridge:
                 link.connect(self.config.flight.connect_timeout)
                 link.configure()
             except LinkError as exc:
-                flight.enter("lost", str(exc))
+                flight.connect_failed(str(exc))
                 return
-            flight.link = link
-            flight.enter("ready")
+            flight.connected(link)
 
         with ThreadPoolExecutor(max_workers=len(self.flights)) as pool:
             list(pool.map(one, self.flights.values()))

@@ -1,0 +1,284 @@
+"""The radio bridge's per-drone phase machine (radio_bridge/phases.py), phase by phase.
+
+No link, thread or bus: a simulated clock at the bridge's loop rate feeds ``DronePhases`` the
+inputs a drone's thread would see, and the tests read its decisions (link calls and events),
+with their timing.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from radio_bridge.phases import LANDING_GRACE, LANDING_SETTLE, Action, DronePhases, Inputs, Received
+from swarm_common.fleet import Flight
+from swarm_common.wire import Command, Setpoint, State
+
+FLIGHT = Flight(geofence=(-1.0, 6.0, -2.0, 2.0))
+PERIOD = 1.0 / FLIGHT.extpos_rate
+
+
+class Pilot:
+    """Drives one ``DronePhases`` on a simulated clock, as the radio bridge's drone thread does."""
+
+    def __init__(self, flight: Flight = FLIGHT, act=None) -> None:
+        self.flight = flight
+        self.phases = DronePhases("cf1", flight, 0.0, act=act)
+        self.t = 0.0
+        self.pos = np.array([0.0, 0.0, 0.0])
+        self.mocap_on = True
+        self.mocap: Received | None = None
+        self.setpoint: Received | None = None
+        self.agent_rate: float | None = None  # Hz: an agent publishing fresh setpoints
+        self.agent_alive = True
+        self.link_lost: str | None = None
+        self.log: list[tuple[float, Action]] = []
+        self.phases.connected(0.0)
+
+    def inputs(self) -> Inputs:
+        if self.mocap_on:
+            self.mocap = Received(State(drone="cf1", tick=int(self.t * 10), t=self.t, pos=self.pos.copy(),
+                                        vel=np.zeros(3)), self.t)
+        if self.agent_rate and (self.setpoint is None or self.t - self.setpoint.at >= 1.0 / self.agent_rate - 1e-9):
+            tick = 0 if self.setpoint is None else self.setpoint.msg.tick + 1
+            self.setpoint = Received(Setpoint(drone="cf1", tick=tick, t=self.t, acc=np.array([0.2, 0.0, 0.0])),
+                                     self.t)
+        return Inputs(self.t, self.mocap, self.setpoint, self.agent_alive, self.link_lost)
+
+    def record(self, actions: list[Action]) -> list[Action]:
+        self.log += [(self.t, a) for a in actions]
+        return actions
+
+    def command(self, what: str, pos: list[float] | None = None) -> list[Action]:
+        return self.record(self.phases.command(Command(target="cf1", command=what, pos=pos or []), self.inputs()))
+
+    def run(self, seconds: float) -> None:
+        """Loop ticks for ``seconds`` of simulated time."""
+        for _ in range(int(round(seconds / PERIOD))):
+            self.t = round(self.t + PERIOD, 9)
+            self.record(self.phases.update(self.inputs()))
+
+    def run_until(self, phase: str, limit: float = 30.0) -> float:
+        """Tick until the phase is ``phase``; the simulated time it was entered."""
+        end = self.t + limit
+        while self.phases.phase != phase:
+            assert self.t < end, f"never reached {phase}; events: {self.events()}"
+            self.run(PERIOD)
+        return self.t
+
+    def events(self) -> list[str]:
+        return [a.args[0] for _, a in self.log if a.name == "event"]
+
+    def calls(self, name: str) -> list[tuple[float, tuple]]:
+        return [(t, a.args) for t, a in self.log if a.name == name]
+
+    def airborne(self) -> None:
+        """Take off and hand over to the agent: the drone hovers at 1 m, waiting for setpoints."""
+        self.command("takeoff")
+        self.run_until("taking-off")
+        self.pos = np.array([0.0, 0.0, self.flight.takeoff_height])
+        self.run_until("airborne")
+        self.command("start")
+        assert self.phases.phase == "hovering"
+
+    def flying(self) -> None:
+        self.airborne()
+        self.agent_rate = 10.0
+        self.run_until("flying")
+
+
+def test_takeoff_resets_the_estimator_then_waits_for_it_to_settle():
+    pilot = Pilot()
+    pilot.pos = np.array([0.3, -0.2, 0.0])
+    actions = pilot.command("takeoff")
+    assert [a.name for a in actions] == ["reset_estimator", "event"]
+    assert np.allclose(actions[0].args[0], [0.3, -0.2, 0.0])
+    assert pilot.phases.phase == "arming"
+    started = pilot.run_until("taking-off")
+    assert started == pytest.approx(FLIGHT.estimator_settle, abs=PERIOD + 1e-9)
+    (t, args), = pilot.calls("takeoff")
+    assert args == (FLIGHT.takeoff_height, FLIGHT.takeoff_duration)
+    airborne = pilot.run_until("airborne")
+    assert airborne - started == pytest.approx(FLIGHT.takeoff_duration, abs=PERIOD + 1e-9)
+
+
+def test_takeoff_is_refused_without_mocap():
+    pilot = Pilot()
+    pilot.mocap_on = False
+    assert [a.args[0] for a in pilot.command("takeoff")] == ["takeoff refused: no mocap position"]
+    assert pilot.phases.phase == "ready"
+    pilot.run(2.0)
+    assert pilot.calls("takeoff") == [] and pilot.calls("reset_estimator") == []
+
+
+def test_mocap_lost_while_arming_returns_to_ready():
+    pilot = Pilot()
+    pilot.command("takeoff")
+    pilot.mocap_on = False
+    pilot.run(FLIGHT.mocap_timeout + 2 * PERIOD)
+    assert pilot.phases.phase == "ready"
+    assert "ready: mocap lost before take-off" in pilot.events()
+    pilot.run(2.0)
+    assert pilot.calls("takeoff") == []
+
+
+def test_land_while_arming_cancels_the_takeoff():
+    pilot = Pilot()
+    pilot.command("takeoff")
+    pilot.command("land")
+    assert pilot.phases.phase == "ready"
+    pilot.run(2.0)
+    assert pilot.calls("takeoff") == []
+
+
+def test_a_failed_estimator_reset_stops_the_takeoff():
+    """Decisions are carried out as they are made: a link call that raises stops the rest."""
+    def act(action: Action) -> None:
+        if action.name == "reset_estimator":
+            raise OSError("radio timeout")
+
+    pilot = Pilot(act=act)
+    with pytest.raises(OSError):
+        pilot.command("takeoff")
+    assert pilot.phases.phase == "ready"
+    pilot.run(2.0)
+    assert pilot.calls("takeoff") == []
+
+
+def test_fresh_setpoints_fly_and_stream_full_state_at_the_setpoint_rate():
+    pilot = Pilot()
+    pilot.flying()
+    before = len(pilot.calls("send_full_state"))
+    pilot.run(2.0)
+    sent = pilot.calls("send_full_state")[before:]
+    assert len(sent) == pytest.approx(2.0 * FLIGHT.setpoint_rate, abs=1)
+    assert pilot.phases.phase == "flying"
+    _, (pos, vel, acc) = sent[-1]
+    assert np.allclose(acc, [0.2, 0.0, 0.0])  # the agent's acceleration, integrated from the drone's state
+    assert vel[0] > 0.0
+
+
+def test_silent_agent_brakes_hovers_then_lands_after_the_hover_timeout():
+    pilot = Pilot()
+    pilot.flying()
+    pilot.agent_rate = None
+    silent_from = pilot.setpoint.at
+    braking = pilot.run_until("braking")
+    assert braking - silent_from == pytest.approx(FLIGHT.agent_timeout, abs=PERIOD + 1e-9)
+    hovering = pilot.run_until("hovering")
+    landing = pilot.run_until("landing")
+    assert landing - hovering == pytest.approx(FLIGHT.hover_timeout, abs=PERIOD + 1e-9)
+    assert "landing: hovered without an agent" in pilot.events()
+    assert [t for t, _ in pilot.calls("hand_back")] == [landing]
+    assert pilot.calls("land") == [(landing, (FLIGHT.land_height, FLIGHT.land_duration))]
+
+
+def test_a_gone_agent_token_brakes_even_with_fresh_setpoints():
+    pilot = Pilot()
+    pilot.flying()
+    pilot.agent_alive = False  # setpoints keep arriving (e.g. replayed), but the agent is gone
+    pilot.run(2 * PERIOD)
+    assert pilot.phases.phase in ("braking", "hovering")
+
+
+def test_setpoints_resume_a_hovering_drone():
+    pilot = Pilot()
+    pilot.flying()
+    pilot.agent_rate = None
+    pilot.run_until("hovering")
+    pilot.agent_rate = 10.0
+    pilot.setpoint = None
+    pilot.run(2 * PERIOD)
+    assert pilot.phases.phase == "flying"
+
+
+def test_lost_mocap_in_flight_lands_within_the_mocap_timeout():
+    pilot = Pilot()
+    pilot.flying()
+    pilot.mocap_on = False
+    last_seen = pilot.mocap.at
+    landing = pilot.run_until("landing")
+    assert landing - last_seen == pytest.approx(FLIGHT.mocap_timeout, abs=PERIOD + 1e-9)
+    assert "landing: mocap lost" in pilot.events()
+
+
+@pytest.mark.parametrize("where", [(6.1, 0.0), (-1.1, 0.0), (3.0, 2.1), (3.0, -2.1)],
+                         ids=["x-above", "x-below", "y-above", "y-below"])
+def test_leaving_the_geofence_on_any_side_lands(where):
+    pilot = Pilot()
+    pilot.flying()
+    pilot.pos = np.array([where[0], where[1], 1.0])
+    pilot.run(PERIOD)
+    assert pilot.phases.phase == "landing"
+    assert "landing: left the geofence" in pilot.events()
+
+
+def test_inside_the_geofence_keeps_flying():
+    pilot = Pilot()
+    pilot.flying()
+    for x, y in [(5.9, 1.9), (-0.9, -1.9), (3.0, 0.0)]:
+        pilot.pos = np.array([x, y, 1.0])
+        pilot.run(PERIOD)
+    assert pilot.phases.phase == "flying"
+
+
+def test_land_on_a_pad_flies_there_at_altitude_then_lands_and_stops_the_motors():
+    pilot = Pilot()
+    pilot.flying()
+    pilot.pos = np.array([2.0, 0.0, 1.0])
+    actions = pilot.command("land", [2.0, 1.2])
+    assert [a.name for a in actions] == ["hand_back", "go_to", "event"]
+    target, duration = actions[1].args
+    assert np.allclose(target, [2.0, 1.2, 1.0])
+    assert duration == pytest.approx(max(1.0, 1.2 / FLIGHT.pad_speed))
+    to_pad = pilot.t
+    pilot.agent_rate = None
+    landing = pilot.run_until("landing")
+    assert landing - to_pad == pytest.approx(duration, abs=PERIOD + 1e-9)
+    assert "landing: over the pad" in pilot.events()
+    pilot.pos = np.array([2.0, 1.2, FLIGHT.land_height])  # touched down
+    landed = pilot.run_until("landed")
+    assert landed - landing == pytest.approx(FLIGHT.land_duration + LANDING_SETTLE, abs=PERIOD + 1e-9)
+    assert pilot.calls("motors_off") == [(landed, ())]
+
+
+def test_motors_stop_after_the_grace_time_when_the_mocap_never_sees_it_down():
+    pilot = Pilot()
+    pilot.flying()
+    pilot.command("land")
+    landing = pilot.t
+    landed = pilot.run_until("landed")  # pos stays at 1 m: the mocap never sees the touch-down
+    assert landed - landing == pytest.approx(FLIGHT.land_duration + LANDING_GRACE, abs=PERIOD + 1e-9)
+    assert "landed: motors off after the grace time" in pilot.events()
+
+
+def test_stop_command_lands_an_airborne_drone():
+    pilot = Pilot()
+    pilot.flying()
+    pilot.command("stop")
+    assert pilot.phases.phase == "landing"
+    assert "landing: stop command" in pilot.events()
+
+
+def test_a_lost_link_ends_every_decision_for_that_drone():
+    pilot = Pilot()
+    pilot.flying()
+    pilot.link_lost = "Too many packets lost"
+    pilot.run(PERIOD)
+    assert pilot.phases.phase == "lost"
+    assert "lost: Too many packets lost" in pilot.events()
+    count = len(pilot.log)
+    pilot.run(1.0)
+    assert len(pilot.log) == count
+
+
+def test_emergency_stop_needs_a_link_and_then_ends_every_decision():
+    machine = DronePhases("cf1", FLIGHT)
+    assert not machine.can_emergency_stop()  # still connecting: nothing to send it on
+    pilot = Pilot()
+    pilot.flying()
+    assert pilot.phases.can_emergency_stop()
+    assert [a.args[0] for a in pilot.phases.emergency_sent(pilot.t)] == ["stopped: emergency stop"]
+    count = len(pilot.log)
+    pilot.run(1.0)
+    assert pilot.phases.phase == "stopped" and len(pilot.log) == count
