@@ -1,6 +1,6 @@
 """The reactive potential-field (PF) swarm: the modified Vásárhelyi model the paper compares against.
 
-Terms (docs/pf.md): repulsion and cohesion around d_ref, friction (velocity alignment), shill
+Terms (docs/scenarios.md, "PF baseline"): repulsion and cohesion around d_ref, friction (velocity alignment), shill
 agents on the cylinder surfaces, migration; the summed desired velocity is cut at v_max and
 tracked with an acceleration cut at a_max (paper eqs. 1-6).
 """

@@ -1,4 +1,4 @@
-"""The paper's eight swarm metrics (Supplementary Table 1; definitions in docs/metrics.md).
+"""The paper's eight swarm metrics (Supplementary Table 1; definitions in docs/scenarios.md, "Metrics").
 
 Everything here is computed from a trajectory alone (times, positions, velocities, cylinders),
 so a simulated run and a real flight are scored the same way.
