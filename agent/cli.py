@@ -52,7 +52,8 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("agent", help="one drone's agent process")
     add_scenario_args(p, seed=False)
     p.add_argument("--drone", required=True, help="drone id, e.g. cf3")
-    p.add_argument("--controller", choices=("pf", "nmpc"), default="nmpc")
+    p.add_argument("--controller", default="nmpc", metavar="pf|nmpc|MODULE:FACTORY|FILE.py:FACTORY",
+                   help="pf, nmpc (default), or a plug-in controller (examples/custom_controller.py)")
     p.add_argument("--lockstep", action="store_true", default=True)
     p.add_argument("--realtime", action="store_true")
     p.add_argument("--impair", default=None, help="test harness: lossy neighbour links, e.g. drop=0.2,delayed=0.3,delay=0.1")

@@ -168,7 +168,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("sim", help="fly a swarm in-process in simulation and write a run record")
     add_scenario_args(p)
-    p.add_argument("--controller", choices=("pf", "nmpc"), default="nmpc")
+    p.add_argument("--controller", default="nmpc", metavar="pf|nmpc|MODULE:FACTORY|FILE.py:FACTORY",
+                   help="pf, nmpc (default), or a plug-in controller (examples/custom_controller.py)")
     p.add_argument("--mode", choices=("decentralized", "centralized"), default="decentralized")
     p.add_argument("--agents", type=int, default=None, help="override swarm.n_agents")
     p.add_argument("--runs", default="runs", help="folder for run records (default: runs)")

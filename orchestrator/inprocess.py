@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.factory import CONTROLLERS, make_controller
+from agent.factory import check_kind, controller_label, make_controller
 from simulator.flight import DecentralizedPolicy, SwarmPolicy, fly, print_progress
 from swarm_common.metrics import Summary
 from swarm_common.runrecord import new_run_dir, write_run
@@ -22,12 +22,11 @@ MODES = ("decentralized", "centralized")
 def make_policy(world: World, controller: str, mode: str) -> SwarmPolicy:
     """The swarm policy of a run: per-drone PF or local NMPC, or the centralized NMPC."""
     scenario, n = world.scenario, world.scenario.swarm.n_agents
-    if controller not in CONTROLLERS:
-        raise ValueError(f"unknown controller {controller!r}; choose one of {', '.join(CONTROLLERS)}")
+    check_kind(controller)
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}; choose one of {', '.join(MODES)}")
-    if controller == "pf" and mode != "decentralized":
-        raise ValueError("the PF swarm is purely local: use --mode decentralized")
+    if controller != "nmpc" and mode != "decentralized":
+        raise ValueError(f"the centralized mode runs the NMPC; {controller} flies --mode decentralized")
     if mode == "decentralized":
         return DecentralizedPolicy([make_controller(controller, scenario) for _ in range(n)], world)
     from agent.nmpc.central import CentralizedPolicy  # on demand, as in make_controller
@@ -97,7 +96,7 @@ def run_inprocess(
         tr = result.trajectory
         summary = summarize(tr.t, tr.pos, tr.vel, world.obstacles, MetricParams.from_scenario(resolved))
         return RunOutcome(None, summary, result.wall_time)
-    run_dir = new_run_dir(runs_root, scenario.name, controller, mode, world.seed)
+    run_dir = new_run_dir(runs_root, scenario.name, controller_label(controller), mode, world.seed)
     summary = write_run(run_dir, resolved, world.obstacles, result.trajectory, info)
     if view != "none":
         from orchestrator.view.rerun_view import build_recording, finish_view
