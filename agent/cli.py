@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 
-from swarm_common.cli import add_bus_args, add_scenario_args, bus_from_args, load_from_args, setup_logging
+from swarm_common.cli import (
+    add_bus_args, add_scenario_args, bus_from_args, load_from_args, run_process, setup_logging,
+)
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
@@ -26,10 +28,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     proc = AgentProcess(args.drone, drones, controller, world.obstacles,
                         sc.swarm.neighbours, sc.nmpc.plan_timeout, bus_from_args(args), args.swarm_id,
                         lockstep=not args.realtime, impairment=impairment)
-    try:
-        return proc.run()
-    finally:
-        proc.close()
+    return run_process(proc)
 
 
 def cmd_central(args: argparse.Namespace) -> int:
@@ -41,10 +40,7 @@ def cmd_central(args: argparse.Namespace) -> int:
     world = make_world(load_from_args(args))
     proc = CentralProcess(world, drone_ids(world.scenario.swarm.n_agents), bus_from_args(args), args.swarm_id,
                           enforce_deadline=args.realtime)
-    try:
-        return proc.run()
-    finally:
-        proc.close()
+    return run_process(proc)
 
 
 def add_cli(sub: argparse._SubParsersAction) -> None:

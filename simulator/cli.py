@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 
-from swarm_common.cli import add_bus_args, add_scenario_args, bus_from_args, load_from_args, setup_logging
+from swarm_common.cli import (
+    add_bus_args, add_scenario_args, bus_from_args, load_from_args, run_process, setup_logging,
+)
 
 
 def cmd_sim_bridge(args: argparse.Namespace) -> int:
@@ -14,10 +16,7 @@ def cmd_sim_bridge(args: argparse.Namespace) -> int:
     setup_logging()
     bridge = SimBridge(make_world(load_from_args(args), args.seed), bus_from_args(args), args.swarm_id,
                        lockstep=not args.realtime, autostart=args.autostart)
-    try:
-        return bridge.run()
-    finally:
-        bridge.close()
+    return run_process(bridge)
 
 
 def add_cli(sub: argparse._SubParsersAction) -> None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+from typing import Protocol
 
 from swarm_common.bus import BusConfig
 from swarm_common.scenario import Scenario, load_scenario
@@ -44,3 +45,17 @@ def bus_from_args(args: argparse.Namespace) -> BusConfig:
 def setup_logging() -> None:
     """One log format for every process (each writes its own log file under a run's ``logs/``)."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+
+
+class Process(Protocol):
+    def run(self) -> int: ...
+
+    def close(self) -> None: ...
+
+
+def run_process(proc: Process) -> int:
+    """Run a bus process until it ends, then close it (its session and tokens) whatever happened."""
+    try:
+        return proc.run()
+    finally:
+        proc.close()

@@ -18,6 +18,11 @@ FLIGHT = Flight(geofence=(-1.0, 6.0, -2.0, 2.0))
 PERIOD = 1.0 / FLIGHT.extpos_rate
 
 
+def within_a_tick(seconds: float):
+    """A duration as the drone's loop can measure it: to one loop period."""
+    return pytest.approx(seconds, abs=PERIOD + 1e-9)
+
+
 class Pilot:
     """Drives one ``DronePhases`` on a simulated clock, as the radio bridge's drone thread does."""
 
@@ -95,11 +100,11 @@ def test_takeoff_resets_the_estimator_then_waits_for_it_to_settle():
     assert np.allclose(actions[0].args[0], [0.3, -0.2, 0.0])
     assert pilot.phases.phase == "arming"
     started = pilot.run_until("taking-off")
-    assert started == pytest.approx(FLIGHT.estimator_settle, abs=PERIOD + 1e-9)
+    assert started == within_a_tick(FLIGHT.estimator_settle)
     (t, args), = pilot.calls("takeoff")
     assert args == (FLIGHT.takeoff_height, FLIGHT.takeoff_duration)
     airborne = pilot.run_until("airborne")
-    assert airborne - started == pytest.approx(FLIGHT.takeoff_duration, abs=PERIOD + 1e-9)
+    assert airborne - started == within_a_tick(FLIGHT.takeoff_duration)
 
 
 def test_takeoff_is_refused_without_mocap():
@@ -164,10 +169,10 @@ def test_silent_agent_brakes_hovers_then_lands_after_the_hover_timeout():
     pilot.agent_rate = None
     silent_from = pilot.setpoint.at
     braking = pilot.run_until("braking")
-    assert braking - silent_from == pytest.approx(FLIGHT.agent_timeout, abs=PERIOD + 1e-9)
+    assert braking - silent_from == within_a_tick(FLIGHT.agent_timeout)
     hovering = pilot.run_until("hovering")
     landing = pilot.run_until("landing")
-    assert landing - hovering == pytest.approx(FLIGHT.hover_timeout, abs=PERIOD + 1e-9)
+    assert landing - hovering == within_a_tick(FLIGHT.hover_timeout)
     assert "landing: hovered without an agent" in pilot.events()
     assert [t for t, _ in pilot.calls("hand_back")] == [landing]
     assert pilot.calls("land") == [(landing, (FLIGHT.land_height, FLIGHT.land_duration))]
@@ -198,7 +203,7 @@ def test_lost_mocap_in_flight_lands_within_the_mocap_timeout():
     pilot.mocap_on = False
     last_seen = pilot.mocap.at
     landing = pilot.run_until("landing")
-    assert landing - last_seen == pytest.approx(FLIGHT.mocap_timeout, abs=PERIOD + 1e-9)
+    assert landing - last_seen == within_a_tick(FLIGHT.mocap_timeout)
     assert "landing: mocap lost" in pilot.events()
 
 
@@ -234,11 +239,11 @@ def test_land_on_a_pad_flies_there_at_altitude_then_lands_and_stops_the_motors()
     to_pad = pilot.t
     pilot.agent_rate = None
     landing = pilot.run_until("landing")
-    assert landing - to_pad == pytest.approx(duration, abs=PERIOD + 1e-9)
+    assert landing - to_pad == within_a_tick(duration)
     assert "landing: over the pad" in pilot.events()
     pilot.pos = np.array([2.0, 1.2, FLIGHT.land_height])  # touched down
     landed = pilot.run_until("landed")
-    assert landed - landing == pytest.approx(FLIGHT.land_duration + LANDING_SETTLE, abs=PERIOD + 1e-9)
+    assert landed - landing == within_a_tick(FLIGHT.land_duration + LANDING_SETTLE)
     assert pilot.calls("motors_off") == [(landed, ())]
 
 
@@ -248,7 +253,7 @@ def test_motors_stop_after_the_grace_time_when_the_mocap_never_sees_it_down():
     pilot.command("land")
     landing = pilot.t
     landed = pilot.run_until("landed")  # pos stays at 1 m: the mocap never sees the touch-down
-    assert landed - landing == pytest.approx(FLIGHT.land_duration + LANDING_GRACE, abs=PERIOD + 1e-9)
+    assert landed - landing == within_a_tick(FLIGHT.land_duration + LANDING_GRACE)
     assert "landed: motors off after the grace time" in pilot.events()
 
 
