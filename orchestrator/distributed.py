@@ -21,6 +21,7 @@ from pathlib import Path
 
 import zenoh
 
+from agent.factory import absolute_kind, check_kind, controller_label, is_plugin, load_plugin
 from orchestrator.inprocess import timing_stats
 from orchestrator.recorder import Recorder
 from orchestrator.view.rerun_view import finish_view, open_world_view
@@ -93,6 +94,10 @@ def run_distributed(
     """
     if mode == "centralized" and controller != "nmpc":
         raise ValueError("the centralized mode runs the NMPC: use --controller nmpc")
+    check_kind(controller)
+    if is_plugin(controller):
+        load_plugin(controller)  # refuse a plug-in that cannot load before any process starts
+        controller = absolute_kind(controller)  # the agents run in the repository's folder
     if impair:
         if mode != "decentralized":
             raise ValueError("--impair acts on the agents' neighbour links: use --mode decentralized")
@@ -105,7 +110,8 @@ def run_distributed(
                          f"this swarm has {', '.join(drones)}")
     if external and mode != "decentralized":
         raise ValueError("external agents need --mode decentralized")
-    run = open_bus_run(new_run_dir(runs_root, scenario.name, controller, mode, world.seed), world, drones, bus,
+    run = open_bus_run(new_run_dir(runs_root, scenario.name, controller_label(controller), mode, world.seed),
+                       world, drones, bus,
                        swarm_id, view, web_port)
     run_dir, logs, swarm_id, bus, keys = run.run_dir, run.logs, run.swarm_id, run.bus, run.keys
     session, recorder, children = run.session, run.recorder, run.children
@@ -194,7 +200,9 @@ class BusRun:
 def open_bus_run(run_dir: Path, world: World, drones: list[str], bus: BusConfig | None, swarm_id: str | None,
                  view: str = "none", web_port: int | None = None, wall_clock_events: bool = False) -> BusRun:
     """Write the resolved world into ``run_dir``, open the hub session (loopback by default) and
-    the recorder (logging to Rerun unless ``view`` is none)."""
+    the recorder (logging to Rerun unless ``view`` is none). Children run in the repository, so
+    every path they are given is absolute."""
+    run_dir = run_dir.resolve()
     resolved = world.resolved_scenario()
     (run_dir / "scenario.toml").write_text(resolved.to_toml())
     logs = run_dir / "logs"

@@ -107,6 +107,7 @@ def run_fly(
     (``cf2@3.0``: the emulator stops showing that body 3 s after its take-off), ``emergency_at``.
     """
     config = load_crazyflies(crazyflies)  # refused before anything starts
+    crazyflies = Path(crazyflies).resolve()  # the file checked is the file every child reads
     drones = drone_ids(len(config.drone))
     if config.ids != drones:
         raise ValueError(f"{crazyflies}: drone ids must be {', '.join(drones)} in order (got {', '.join(config.ids)})")
@@ -161,6 +162,8 @@ def run_fly(
                                             "--record", str(run_dir / "emulator.jsonl"), *common,
                                             *[a for h in hide_mocap or [] for a in ("--hide-mocap", h)]])
                 wanted |= {f"emulator/{d}" for d in drones}
+                # cflib gets "connection refused" from a port not yet bound: the radio starts after.
+                children.wait_alive({f"emulator/{d}" for d in drones}, start_timeout)
             # The mocap bridge holds a body's last estimate until its own timeout; half the radio
             # bridge's keeps a lost body from landing later than 1.5 x mocap_timeout.
             children.spawn("mocap", ["mocap", "--source", "bus" if emulate else mocap_source, "--host", mocap_host,

@@ -17,6 +17,7 @@ import threading
 import time
 from collections import Counter
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable
 
 import zenoh
@@ -57,8 +58,8 @@ class BusConfig:
     def args(self) -> list[str]:
         """Command-line flags that give a child process the same bus."""
         out = ["--hub-port", str(self.hub_port)]
-        if self.config_file:
-            out += ["--zenoh-config", self.config_file]
+        if self.config_file:  # absolute: a child may run in another folder
+            out += ["--zenoh-config", str(Path(self.config_file).resolve())]
         for endpoint in self.connect:
             out += ["--connect", endpoint]
         return out

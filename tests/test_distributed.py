@@ -162,3 +162,24 @@ def test_processes_on_a_router_with_an_agent_started_outside_the_orchestrator(sh
                     proc.wait(5)
                 except subprocess.TimeoutExpired:
                     proc.kill()
+
+
+def test_run_from_another_folder_with_relative_paths_and_a_plugin_controller(tmp_path, env_with_repo):
+    """Children run in the repository: every path they get (run folder, plug-in file) must be absolute."""
+    import shutil
+    import subprocess
+
+    from conftest import REPO, SWARM
+
+    (tmp_path / "short.toml").write_text(SHORT)
+    shutil.copy(REPO / "examples" / "custom_controller.py", tmp_path / "mine.py")
+    done = subprocess.run([*SWARM, "run", "--scenario", "short.toml", "--seed", "1", "--view", "none",
+                           "--controller", "mine.py:make", "--runs", "records"], cwd=tmp_path, env=env_with_repo,
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    (run_dir,) = (tmp_path / "records").iterdir()
+    rec = load_run(run_dir)
+    assert rec.info["controller"] == f"{tmp_path / 'mine.py'}:make" and "plugin-make" in run_dir.name
+    assert rec.info["exit_codes"] and all(code == 0 for code in rec.info["exit_codes"].values())
+    done_all, _ = crossed_all(run_dir)
+    assert done_all
