@@ -43,7 +43,8 @@ class DroneFlight:
         self.link: CrazyflieLink | None = None
         self.lock = threading.RLock()  # the phase machine; held by the loop and by emergency stops
         self.commands: queue.SimpleQueue[Command] = queue.SimpleQueue()
-        self.phases = DronePhases(drone.id, self.flight, time.monotonic(), act=self._carry_out)
+        self.phases = DronePhases(drone.id, self.flight, time.monotonic(), act=self._carry_out,
+                                  clock=time.monotonic)
 
     @property
     def phase(self) -> str:

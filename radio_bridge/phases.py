@@ -6,7 +6,8 @@ times, whether the agent is alive, whether the link is lost) and returns the ``A
 decided, in order: link calls (``CrazyflieLink`` method names) and events for the bus. Given an
 ``act`` callback (the radio bridge, ``radio_bridge/bridge.py``, passes one) it also carries out
 each decision the moment it is made, so a link call that raises stops the decisions after it,
-as a failed ``reset_estimator`` must stop the take-off. Tests feed it inputs directly.
+as a failed ``reset_estimator`` must stop the take-off; given a ``clock``, a phase's timer starts
+once the calls that began it have returned. Tests feed it inputs directly.
 
 Phases::
 
@@ -71,9 +72,10 @@ class DronePhases:
     """One drone's phase, watchdogs and setpoint reference. Not thread-safe: its owner serialises calls."""
 
     def __init__(self, drone: str, flight: Flight, now: float = 0.0,
-                 act: Callable[[Action], None] | None = None) -> None:
+                 act: Callable[[Action], None] | None = None, clock: Callable[[], float] | None = None) -> None:
         self.id = drone
         self.act = act
+        self.clock = clock
         self.flight = flight
         self.phase = "connecting"
         self.since = now
@@ -102,9 +104,13 @@ class DronePhases:
         return out
 
     def enter(self, phase: str, now: float, why: str = "") -> None:
-        """Change phase; the event says ``phase`` or ``phase: why`` (other radio events never start with a phase)."""
+        """Change phase; the event says ``phase`` or ``phase: why`` (other radio events never start with a phase).
+
+        With a ``clock``, the phase starts when it is entered, after the link calls that began it
+        returned (a blocked ``land`` must not eat into the landing's time); without one, at ``now``.
+        """
         if phase != self.phase:
-            self.phase, self.since = phase, now
+            self.phase, self.since = phase, self.clock() if self.clock is not None else now
             self._do("event", phase if not why else f"{phase}: {why}")
 
     # --- the inputs, judged -----------------------------------------------------------

@@ -287,3 +287,25 @@ def test_emergency_stop_needs_a_link_and_then_ends_every_decision():
     count = len(pilot.log)
     pilot.run(1.0)
     assert pilot.phases.phase == "stopped" and len(pilot.log) == count
+
+
+def test_a_blocked_link_call_does_not_shorten_the_phase_it_starts():
+    """cflib can block a send for seconds: the landing's time counts from when ``land`` returned."""
+    returned = {}
+
+    def act(action: Action) -> None:
+        if action.name in ("takeoff", "land"):
+            pilot.t = round(pilot.t + 0.5, 9)  # the call blocks half a second of real time
+            returned[action.name] = pilot.t
+
+    pilot = Pilot(act=act)
+    pilot.phases.clock = lambda: pilot.t
+    pilot.command("takeoff")
+    pilot.run_until("taking-off")
+    pilot.pos = np.array([0.0, 0.0, FLIGHT.takeoff_height])
+    airborne = pilot.run_until("airborne")
+    assert airborne - returned["takeoff"] == within_a_tick(FLIGHT.takeoff_duration)
+    pilot.command("start")
+    pilot.command("land")
+    landed = pilot.run_until("landed")  # the mocap never sees it down: motors off after the grace time
+    assert landed - returned["land"] == within_a_tick(FLIGHT.land_duration + LANDING_GRACE)
