@@ -9,15 +9,17 @@ benchmarks all ask here, so the choice of controller is made once.
 
 from __future__ import annotations
 
+import functools
 import importlib
 import importlib.util
 import re
+import sys
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
-from agent.controller import ControlOutput, Controller, Observation
+from agent.controller import ControlOutput, Controller, Observation, Plan, SolveStats
 from swarm_common.scenario import Scenario
 
 CONTROLLERS = ("pf", "nmpc")
@@ -30,9 +32,19 @@ def is_plugin(kind: str) -> bool:
 
 def check_kind(kind: str) -> None:
     """A clear error for a controller that is neither built in nor shaped like a plug-in."""
+    if kind.endswith(".py") and not is_plugin(kind):
+        raise ValueError(f"controller {kind!r}: name the factory too, e.g. {kind}:make")
     if kind not in CONTROLLERS and not is_plugin(kind):
         raise ValueError(f"unknown controller {kind!r}; choose one of {', '.join(CONTROLLERS)}, "
                          "or a plug-in as package.module:factory or path/to/file.py:factory")
+
+
+def absolute_kind(kind: str) -> str:
+    """The same controller for a process started in another folder: a plug-in file's path made absolute."""
+    where, sep, attr = kind.rpartition(":")
+    if sep and where.endswith(".py"):
+        return f"{Path(where).expanduser().resolve()}:{attr}"
+    return kind
 
 
 def controller_label(kind: str) -> str:
@@ -42,23 +54,28 @@ def controller_label(kind: str) -> str:
     return "plugin-" + re.sub(r"[^\w.-]", "-", kind.rpartition(":")[2])
 
 
+@functools.lru_cache(maxsize=None)
 def load_plugin(spec: str) -> Callable[[Scenario], Controller]:
-    """The factory a plug-in spec names; ValueError / FileNotFoundError say what is wrong with it."""
+    """The factory a plug-in spec names, its module loaded once; ValueError / FileNotFoundError say what is wrong."""
     where, _, attr = spec.rpartition(":")
     if not where or not attr:
         raise ValueError(f"controller {spec!r}: expected package.module:factory or path/to/file.py:factory")
-    if where.endswith(".py"):
-        path = Path(where).expanduser()
-        if not path.is_file():
-            raise FileNotFoundError(f"controller {spec!r}: no file {path}")
-        module_spec = importlib.util.spec_from_file_location(f"swarm_plugin_{path.stem}", path)
-        module = importlib.util.module_from_spec(module_spec)
-        module_spec.loader.exec_module(module)
-    else:
-        try:
+    try:
+        if where.endswith(".py"):
+            path = Path(where).expanduser()
+            if not path.is_file():
+                raise FileNotFoundError(f"controller {spec!r}: no file {path}")
+            name = f"swarm_plugin_{path.stem}"
+            module_spec = importlib.util.spec_from_file_location(name, path)
+            module = importlib.util.module_from_spec(module_spec)
+            sys.modules[name] = module  # dataclasses and pickling look their module up here
+            module_spec.loader.exec_module(module)
+        else:
             module = importlib.import_module(where)
-        except ImportError as exc:
-            raise ValueError(f"controller {spec!r}: cannot import {where}: {exc}") from None
+    except FileNotFoundError:
+        raise
+    except (Exception, SystemExit) as exc:  # whatever the plug-in's own code raises while loading
+        raise ValueError(f"controller {spec!r}: cannot load {where}: {type(exc).__name__}: {exc}") from None
     factory = getattr(module, attr, None)
     if not callable(factory):
         raise ValueError(f"controller {spec!r}: {where} has no callable {attr!r}")
@@ -74,14 +91,26 @@ class PluginController:
     def compute(self, obs: Observation) -> ControlOutput:
         try:
             out = self.inner.compute(obs)
-        except Exception as exc:
-            raise RuntimeError(f"controller {self.spec}: {type(exc).__name__}: {exc}") from exc
+        except (Exception, SystemExit) as exc:
+            raise RuntimeError(f"controller {self.spec}: {type(exc).__name__}: {exc}") from None
+        return self.checked(out)
+
+    def checked(self, out: object) -> ControlOutput:
+        """``out`` if it keeps the interface: a ControlOutput, a finite acceleration (3,), a Plan or None."""
         if not isinstance(out, ControlOutput):
             raise RuntimeError(f"controller {self.spec}: compute returned {type(out).__name__}, "
                                "expected agent.controller.ControlOutput")
         acc = np.asarray(out.acc, dtype=float)
-        if acc.shape != (3,):
-            raise RuntimeError(f"controller {self.spec}: acc has shape {acc.shape}, expected (3,)")
+        if acc.shape != (3,) or not np.isfinite(acc).all():
+            raise RuntimeError(f"controller {self.spec}: acc must be 3 finite numbers, got {out.acc!r}")
+        if out.plan is not None:
+            states = np.asarray(getattr(out.plan, "states", None), dtype=float) if isinstance(out.plan, Plan) else None
+            if states is None or states.ndim != 2 or states.shape[1] != 6 or len(states) < 1 \
+                    or not np.isfinite(states).all():
+                raise RuntimeError(f"controller {self.spec}: plan must be an agent.controller.Plan with finite "
+                                   "states of shape (P+1, 6), or None")
+        if not isinstance(out.stats, SolveStats):
+            raise RuntimeError(f"controller {self.spec}: stats must be an agent.controller.SolveStats")
         out.acc = acc
         return out
 
@@ -104,7 +133,11 @@ def make_controller(kind: str, scenario: Scenario, *, realtime: bool = False, so
         from agent.nmpc.local import LocalNmpcController
 
         return LocalNmpcController(scenario, solver, compile, enforce_deadline=realtime)
-    inner = load_plugin(kind)(scenario)
+    factory = load_plugin(kind)
+    try:
+        inner = factory(scenario)
+    except (Exception, SystemExit) as exc:
+        raise ValueError(f"controller {kind!r}: the factory failed: {type(exc).__name__}: {exc}") from None
     if not callable(getattr(inner, "compute", None)):
         raise ValueError(f"controller {kind!r}: the factory returned {type(inner).__name__}, "
                          "which has no compute(observation)")

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from agent import cli as agent_cli
+from agent.factory import check_kind, is_plugin, load_plugin
 from mocap_bridge import cli as mocap_cli
 from orchestrator.experiments import cli as experiments_cli
 from orchestrator.view import rerun_view
@@ -29,6 +30,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
     scenario = load_from_args(args)
     if args.agents:
         scenario = scenario.with_overrides(swarm={"n_agents": args.agents})
+    check_kind(args.controller)
+    if is_plugin(args.controller):
+        load_plugin(args.controller)  # a plug-in that cannot load is refused before anything flies
     print(f"flying {scenario.swarm.n_agents} drones through {scenario.name} "
           f"({args.controller}, {args.mode}, seed {args.seed if args.seed is not None else scenario.seed})",
           file=sys.stderr)
@@ -193,8 +197,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help="fly with one process per drone (or the central solver) over Zenoh")
     add_scenario_args(p)
-    p.add_argument("--controller", choices=("pf", "nmpc"), default="nmpc")
-    p.add_argument("--mode", choices=("decentralized", "centralized"), default="decentralized")
+    p.add_argument("--controller", default="nmpc", metavar="pf|nmpc|MODULE:FACTORY|FILE.py:FACTORY",
+                   help="each agent's controller: pf, nmpc (default), or a plug-in (examples/custom_controller.py)")
+    p.add_argument("--mode", choices=("decentralized", "centralized"), default="decentralized",
+                   help="one agent per drone (default), or the paper's centralized NMPC as one process")
     clock = p.add_mutually_exclusive_group()
     clock.add_argument("--lockstep", action="store_true", default=True, help="reproducible clock (default)")
     clock.add_argument("--realtime", action="store_true", help="wall clock, agents asynchronous")

@@ -45,7 +45,8 @@ def test_custom_controller_flies_through_swarm_sim_and_its_record_reads_with_num
     ("nosuch", "unknown controller 'nosuch'"),
     ("examples/missing.py:make", "no file examples/missing.py"),
     ("examples/custom_controller.py:nothing", "has no callable 'nothing'"),
-    ("no_such_module_here:make", "cannot import no_such_module_here"),
+    ("no_such_module_here:make", "cannot load no_such_module_here: ModuleNotFoundError"),
+    ("examples/custom_controller.py", "name the factory too, e.g. examples/custom_controller.py:make"),
 ])
 def test_a_bad_plugin_is_one_clear_error(tmp_path, env_with_repo, spec, message):
     done = subprocess.run([*SWARM, "sim", *SHORT, "--runs", str(tmp_path), "--controller", spec],
@@ -63,3 +64,64 @@ def test_a_plugin_that_breaks_the_interface_is_named(tmp_path, env_with_repo):
     done = sim(runs, env_with_repo, "--controller", f"{plugin}:make")
     assert done.returncode == 2
     assert "compute returned list, expected agent.controller.ControlOutput" in done.stderr
+
+
+PLUGIN_BASE = """
+from __future__ import annotations
+from dataclasses import dataclass
+import numpy as np
+from agent.controller import ControlOutput
+
+LOADS = []
+LOADS.append(1)
+print("plug-in loaded", len(LOADS), flush=True)
+
+@dataclass
+class Steady:
+    acc: tuple = (0.0, 0.0, 0.0)
+
+    def compute(self, obs):
+        return ControlOutput(acc=np.array(ACC))
+
+def make(scenario):
+    return Steady()
+
+def broken(scenario):
+    raise KeyError("no such gain")
+
+def no_args():
+    return Steady()
+"""
+
+
+@pytest.mark.parametrize("acc, factory, rc, message", [
+    ("(0.1, 0.0, 0.0)", "make", 0, None),
+    ("(float('nan'), 0.0, 0.0)", "make", 2, "acc must be 3 finite numbers"),
+    ("(0.1, 0.0)", "make", 2, "acc must be 3 finite numbers"),
+    ("(0.0, 0.0, 0.0)", "broken", 2, "the factory failed: KeyError"),
+    ("(0.0, 0.0, 0.0)", "no_args", 2, "the factory failed: TypeError"),
+])
+def test_plugin_files_load_once_and_their_faults_are_named(tmp_path, env_with_repo, acc, factory, rc, message):
+    plugin = tmp_path / "steady.py"
+    plugin.write_text(PLUGIN_BASE.replace("ACC", acc))
+    done = sim(tmp_path / "runs", env_with_repo, "--controller", f"{plugin}:{factory}",
+               "--overlay", str(write_overlay(tmp_path)))
+    assert done.returncode == rc, done.stderr
+    assert done.stdout.count("plug-in loaded") == 1  # one module for every drone, dataclasses work
+    if message:
+        assert message in done.stderr and "Traceback" not in done.stderr
+
+
+def write_overlay(tmp_path):
+    overlay = tmp_path / "short.toml"
+    overlay.write_text("[mission]\nduration = 2.0\n")
+    return overlay
+
+
+def test_a_plugin_file_that_fails_to_import_is_named(tmp_path, env_with_repo):
+    plugin = tmp_path / "needs.py"
+    plugin.write_text("import no_such_dependency_here\n")
+    done = sim(tmp_path / "runs", env_with_repo, "--controller", f"{plugin}:make")
+    assert done.returncode == 2
+    assert "cannot load" in done.stderr and "ModuleNotFoundError" in done.stderr
+    assert "Traceback" not in done.stderr and "flying" not in done.stderr
