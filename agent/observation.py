@@ -14,6 +14,8 @@ import numpy as np
 
 from agent.controller import Neighbour, Observation, Plan
 
+AGE_TOLERANCE = 1e-9  # s: a plan exactly plan_timeout old (t - t0 in floating point) is still fresh
+
 
 @dataclass(frozen=True)
 class Heard:
@@ -40,14 +42,14 @@ def build_observation(t: float, pos: np.ndarray, vel: np.ndarray, neighbours: Se
     """The observation at ``t`` from the chosen neighbours, and how many of them had no fresh plan.
 
     A plan is used while its controller is alive and it is at most ``plan_timeout`` old (from its
-    ``t0``); otherwise the neighbour is predicted at constant velocity. A neighbour is cooperative
+    ``t0``, to a nanosecond, so that ``plan_timeout = dt`` keeps last step's plans); otherwise the neighbour is predicted at constant velocity. A neighbour is cooperative
     (a flockmate, not only an obstacle) while alive and planning; at the first step nobody has
     published a plan yet, so everyone alive counts as cooperative and nobody as stale.
     """
     out = []
     stale = 0
     for h in neighbours:
-        plan = h.plan if h.plan is not None and h.alive and t - h.plan.t0 <= plan_timeout else None
+        plan = h.plan if h.plan is not None and h.alive and t - h.plan.t0 <= plan_timeout + AGE_TOLERANCE else None
         if plan is None and not first_step:
             stale += 1
         cooperative = h.alive and (plan is not None or first_step)

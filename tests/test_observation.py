@@ -1,0 +1,62 @@
+"""What a controller sees (agent/observation.py), the rule the bus agent and the in-process flight share."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agent.controller import Plan
+from agent.observation import Heard, build_observation, choose_neighbours
+
+OBSTACLES = np.zeros((0, 3))
+
+
+def plan_at(t0: float) -> Plan:
+    return Plan(t0, 0.1, np.zeros((21, 6)))
+
+
+def test_the_k_nearest_are_chosen_nearest_first_when_more_drones_are_heard():
+    own = np.array([0.0, 0.0, 1.0])
+    others = np.array([[3.0, 0, 1], [0.5, 0, 1], [0, -2.0, 1], [0, 1.0, 1], [6.0, 0, 1], [0, 0, 2.5]])
+    assert choose_neighbours(own, others, 3).tolist() == [1, 3, 5]
+    assert choose_neighbours(own, others, 1).tolist() == [1]
+    assert choose_neighbours(own, others, 10).tolist() == [1, 3, 5, 2, 0, 4]
+    assert choose_neighbours(own, np.zeros((0, 3)), 3).tolist() == []
+
+
+def observe(heard, t=1.0, timeout=0.5, first=False):
+    return build_observation(t, np.zeros(3), np.zeros(3), heard, OBSTACLES, timeout, first)
+
+
+def test_fresh_plans_are_used_and_stale_ones_are_not():
+    fresh, edge, stale = plan_at(0.7), plan_at(0.5), plan_at(0.4)
+    obs, stale_count = observe([Heard("cf2", 1.0, np.ones(3), np.zeros(3), fresh),
+                                Heard("cf3", 1.0, np.ones(3), np.zeros(3), edge),
+                                Heard("cf4", 1.0, np.ones(3), np.zeros(3), stale),
+                                Heard("cf5", 1.0, np.ones(3), np.zeros(3), None)])
+    assert [n.plan for n in obs.neighbours] == [fresh, edge, None, None]
+    assert [n.cooperative for n in obs.neighbours] == [True, True, False, False]
+    assert stale_count == 2
+
+
+def test_a_plan_exactly_one_step_old_is_fresh_with_plan_timeout_dt():
+    t, dt = 2.3, 0.1
+    obs, stale = observe([Heard("cf2", t, np.ones(3), np.zeros(3), plan_at(t - dt))], t=t, timeout=dt)
+    assert obs.neighbours[0].plan is not None and stale == 0
+
+
+def test_a_gone_controller_is_an_obstacle_without_a_plan_even_at_the_first_step():
+    for first in (False, True):
+        obs, _ = observe([Heard("cf2", 1.0, np.ones(3), np.zeros(3), plan_at(0.9), alive=False)], first=first)
+        assert obs.neighbours[0].plan is None and not obs.neighbours[0].cooperative
+
+
+def test_at_the_first_step_nobody_is_stale_and_everyone_alive_cooperates():
+    obs, stale = observe([Heard("cf2", 0.0, np.ones(3), np.zeros(3), None)], t=0.0, first=True)
+    assert stale == 0 and obs.neighbours[0].cooperative
+
+
+def test_the_observation_carries_the_neighbours_state_and_predicts_it_at_constant_velocity_without_a_plan():
+    obs, _ = observe([Heard("cf2", 0.8, np.array([1.0, 0, 1]), np.array([0.5, 0, 0]), None)])
+    n = obs.neighbours[0]
+    assert n.drone == "cf2" and n.t == 0.8
+    np.testing.assert_allclose(n.predicted_positions(1.0, 2, 0.1)[:, 0], [1.1, 1.15, 1.2])
