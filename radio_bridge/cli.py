@@ -25,8 +25,10 @@ WIRE_COMMAND = {"takeoff": ("takeoff", "taking-off"), "start": ("start", "hoveri
 def add_cli(sub: argparse._SubParsersAction) -> None:
     """Register ``swarm radio``."""
     p = sub.add_parser("radio", help="radio bridge to Crazyflies (cflib), or a command to it: "
-                                     "takeoff, start, land, stop (= emergency stop)")
-    p.add_argument("action", nargs="?", choices=ACTIONS, default="run")
+                                     "takeoff, start, land, stop (= emergency stop)",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("action", nargs="?", choices=ACTIONS, default="run",
+                   help="run (default): the bridge; takeoff, start, land: commands to it; stop: EMERGENCY STOP")
     p.add_argument("--crazyflies", default="config/crazyflies.toml", help="drones, URIs and flight settings")
     p.add_argument("--drone", default="all", help="command target (default: all)")
     p.add_argument("--timeout", type=float, default=3.0, help="commands: seconds to wait for acknowledgements")

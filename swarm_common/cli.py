@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import argparse
 import logging
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
-from swarm_common.bus import BusConfig
 from swarm_common.scenario import Scenario, load_scenario
+
+if TYPE_CHECKING:
+    from swarm_common.bus import BusConfig
 
 
 def add_scenario_args(p: argparse.ArgumentParser, seed: bool = True) -> None:
@@ -39,6 +41,8 @@ def add_bus_args(p: argparse.ArgumentParser, swarm_id: bool = True) -> None:
 
 def bus_from_args(args: argparse.Namespace) -> BusConfig:
     """The ``BusConfig`` that ``add_bus_args`` describes."""
+    from swarm_common.bus import BusConfig  # Zenoh loads only in the processes that join the bus
+
     return BusConfig(hub_port=args.hub_port, config_file=args.zenoh_config, connect=tuple(args.connect))
 
 

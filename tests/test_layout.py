@@ -39,6 +39,15 @@ def _type_checking_only(node: ast.AST, parents: dict[ast.AST, ast.AST]) -> bool:
     return False
 
 
+def _absolute(name: str, path: Path, node: ast.ImportFrom) -> str:
+    """The module a ``from ... import`` names, relative imports resolved."""
+    if node.level == 0:
+        return node.module or ""
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    parts = package.split(".")[: len(package.split(".")) - (node.level - 1)]
+    return ".".join(parts + ([node.module] if node.module else []))
+
+
 def imports() -> dict[str, set[str]]:
     """Module -> the project modules it imports (anywhere in it, except under ``if TYPE_CHECKING``)."""
     mods = modules()
@@ -47,8 +56,9 @@ def imports() -> dict[str, set[str]]:
         tree = ast.parse(path.read_text(encoding="utf-8"))
         parents = {child: node for node in ast.walk(tree) for child in ast.iter_child_nodes(node)}
         for node in ast.walk(tree):
-            if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-                targets = [node.module, *(f"{node.module}.{a.name}" for a in node.names)]
+            if isinstance(node, ast.ImportFrom):
+                base = _absolute(name, path, node)
+                targets = [base, *(f"{base}.{a.name}" for a in node.names)]
             elif isinstance(node, ast.Import):
                 targets = [a.name for a in node.names]
             else:
@@ -82,9 +92,14 @@ def test_no_import_cycles_between_modules():
     for node in sorted(graph):
         if node not in state:
             visit(node, [node])
-    # a package importing its own submodules (its __init__) is not a cycle of concern
-    cycles = [c for c in cycles if not all(m.startswith(c.split(" -> ")[0]) for m in c.split(" -> "))]
     assert cycles == []
+
+
+def test_modules_are_imported_by_name_not_looked_up_at_run_time():
+    """importlib hides dependencies from readers (and from the checks above): plug-ins only."""
+    users = sorted(name for name, path in modules().items()
+                   if re.search(r"import_module|spec_from_file_location|__import__\(", path.read_text(encoding="utf-8")))
+    assert users == ["agent.factory"]
 
 
 def test_every_doc_a_source_file_points_to_exists():

@@ -18,7 +18,7 @@ def local_shape(scenario: Scenario) -> ProblemShape:
 
 
 class LocalNmpcController:
-    """Same interface as the PF controller: ``compute(observation) -> command``.
+    """Same interface as the PF controller: ``compute(observation) -> ControlOutput``.
 
     Neighbours enter as their latest plans shifted to now (constant velocity when they have
     none); the K nearest are used, missing slots are inactive.

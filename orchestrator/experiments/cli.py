@@ -14,7 +14,6 @@ import sys
 import time
 from pathlib import Path
 
-from orchestrator.experiments.figures import write_figures
 from orchestrator.experiments.report import (
     ExperimentResult, collect_cells, this_machine, write_report, write_results_json,
 )
@@ -59,6 +58,8 @@ def run_experiment(
     cells = collect_cells(exp, jobs)
     result = ExperimentResult(out, out / "report.md", runs, len(jobs), flown, len(jobs) - len(pending), failures, 0.0,
                               cells, read_log(runs))
+    from orchestrator.experiments.figures import write_figures  # matplotlib: loaded only when a report is made
+
     result.figures = write_figures(exp, cells, jobs, out)
     result.wall_time = time.perf_counter() - started
     command = command or f"swarm experiment {exp.name} --seeds {seeds}"
