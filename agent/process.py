@@ -29,7 +29,7 @@ log = logging.getLogger("swarm.agent")
 
 
 def command_messages(drone: str, tick: int, t: float, cmd: ControlOutput, bad_messages: int = 0,
-                     stale_neighbours: int = 0) -> list[Message]:
+                     stale_neighbours: int = 0, received: int = 0) -> list[Message]:
     """What a controller publishes per drone and step: setpoint, plan (if any), telemetry."""
     out: list[Message] = [Setpoint(drone=drone, tick=tick, t=t, acc=cmd.acc)]
     if cmd.plan is not None:
@@ -37,7 +37,7 @@ def command_messages(drone: str, tick: int, t: float, cmd: ControlOutput, bad_me
     s = cmd.stats
     out.append(Telemetry(drone=drone, tick=tick, solve_time=s.solve_time, iterations=s.iterations,
                          status=s.status, violation=s.violation, bad_messages=bad_messages,
-                         stale_neighbours=stale_neighbours))
+                         stale_neighbours=stale_neighbours, received=received))
     return out
 
 
@@ -69,6 +69,7 @@ class AgentProcess:
         self.bad = BadMessages(f"agent {drone}")
         self.seq = Sequencer()
         self.stale_count = 0
+        self.received = 0  # states and plans taken in (the traffic this agent's cost depends on)
         self.last_tick = -1
         known = set(self.drones)
         # Test harness: the neighbours' states and plans cross a lossy link (own state does not).
@@ -89,6 +90,7 @@ class AgentProcess:
     # --- bus callbacks ------------------------------------------------------------------
     def _on_state(self, msg: State, key: str) -> None:
         with self.cond:
+            self.received += 1
             previous = self.states.get(msg.drone)
             if previous is not None and previous.tick > msg.tick:
                 return  # a late (reordered) state never replaces a newer one
@@ -100,6 +102,7 @@ class AgentProcess:
 
     def _on_plan(self, msg: PlanMsg, key: str) -> None:
         with self.cond:
+            self.received += 1
             history = self.plans.setdefault(msg.drone, {})
             history[msg.tick] = msg
             for old in [t for t in history if t < msg.tick - 3]:
@@ -176,7 +179,7 @@ class AgentProcess:
         if obs is None:
             return False
         cmd = self.controller.compute(obs)
-        for msg in command_messages(self.drone, tick, obs.t, cmd, self.bad.total, self.stale_count):
+        for msg in command_messages(self.drone, tick, obs.t, cmd, self.bad.total, self.stale_count, self.received):
             self.publishers[msg.kind].put(encode(self.seq.stamp(msg)))
         return True
 

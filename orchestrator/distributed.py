@@ -133,9 +133,9 @@ def run_distributed(
             print(f"waiting for the external agents {', '.join(external)} (swarm id {swarm_id}, world in "
                   f"{run_dir / 'scenario.toml'})", file=sys.stderr)
         children.wait_alive({"sim/bridge"} | {f"controller/{d}" for d in drones}, start_timeout)
+        startup = time.perf_counter() - started
         if progress:
-            print(f"{len(children.procs)} processes up in {time.perf_counter() - started:.1f} s; flying",
-                  file=sys.stderr)
+            print(f"{len(children.procs)} processes up in {startup:.1f} s; flying", file=sys.stderr)
         session.put(keys.cmd("all"), encode(seq.stamp(Command(target="all", command="start"))))
         children.start_cpu_clock()
         pending = sorted(faults or [], key=lambda f: f.at)
@@ -170,7 +170,8 @@ def run_distributed(
         "clock": "lockstep" if lockstep else "realtime", "seed": world.seed, "scenario": scenario.name,
         "swarm_id": swarm_id, "wall_time_s": wall, "flight_wall_time_s": flight_wall,
         "messages_recorded": recorder.messages, "messages_per_second": recorder.messages / flight_wall,
-        "loop_latency": recorder.loop_latency(scenario.mission.dt), "cpu_fraction": cpu,
+        "startup_s": startup, "loop_latency": recorder.loop_latency(scenario.mission.dt), "cpu_fraction": cpu,
+        "rss_mb": children.rss_mb, "received_per_second": recorder.received_per_second(),
         "solve_time_s": timing_stats(trajectory.extra["solve_time"]),
         "bad_messages": dict(recorder.bad.counts), "events": recorder.events,
         "faults": [f.__dict__ for f in faults or []], "impairment": impair,
@@ -218,6 +219,17 @@ def open_bus_run(run_dir: Path, world: World, drones: list[str], bus: BusConfig 
     return BusRun(run_dir, resolved, logs, swarm_id, bus, keys, session, recorder, Children(session, keys, logs), sink)
 
 
+def _rss_mb(pid: int) -> float:
+    """Resident memory of a live process (Linux /proc), MB; 0 where unavailable."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return 0.0
+
+
 def _cpu_seconds(pid: int) -> float:
     """User + system CPU time of a live process (Linux /proc), s; 0 where unavailable."""
     try:
@@ -238,6 +250,7 @@ class Children:
         self.changed = threading.Condition()
         self._cpu_start: dict[str, tuple[float, float]] = {}  # name -> (wall, cpu seconds)
         self._cpu_last: dict[str, tuple[float, float]] = {}
+        self.rss_mb: dict[str, float] = {}  # the largest resident memory seen per child
         self._sub = session.liveliness().declare_subscriber(keys.alive(), self._on_alive, history=True)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
@@ -302,6 +315,7 @@ class Children:
         for name, proc in self.procs.items():
             if proc.poll() is None and name in self._cpu_start:
                 self._cpu_last[name] = (now, _cpu_seconds(proc.pid))
+                self.rss_mb[name] = max(self.rss_mb.get(name, 0.0), _rss_mb(proc.pid))
 
     def cpu_fractions(self) -> tuple[float, dict[str, float]]:
         """Wall time since ``start_cpu_clock`` and each child's CPU use over it (share of one core),

@@ -93,6 +93,18 @@ class Recorder:
             self.setpoint_arrival.setdefault((msg.tick, msg.drone), arrival)
             self.messages += 1
 
+    def received_per_second(self) -> dict[str, float]:
+        """Each controller's intake (states and plans it took in) per second of flight, from its telemetry."""
+        with self.lock:
+            first: dict[str, Telemetry] = {}
+            last: dict[str, Telemetry] = {}
+            for tick in sorted(self.telemetry):
+                for drone, msg in self.telemetry[tick].items():
+                    first.setdefault(drone, msg)
+                    last[drone] = msg
+        return {d: (last[d].received - first[d].received) / ((last[d].tick - first[d].tick) * self.dt)
+                for d in last if last[d].tick > first[d].tick}
+
     def loop_latency(self, dt: float) -> dict[str, float]:
         """State-to-setpoint latency through the bus (state stamp to setpoint arrival here).
 

@@ -170,6 +170,7 @@ class Telemetry(Message):
     violation: float = 0.0
     bad_messages: int = 0
     stale_neighbours: int = 0
+    received: int = 0  # states and plans this controller has taken in since it started
 
     def check(self) -> None:
         self.solve_time = _finite(self.solve_time, "solve_time")

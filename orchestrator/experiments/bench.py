@@ -131,8 +131,10 @@ def bench_loop(scenario_name: str = "forest-c", agent_counts: tuple[int, ...] = 
                duration: float = 15.0, json_path: str | None = None) -> list[dict]:
     """``swarm bench loop``: real-time flights with one process per drone over Zenoh.
 
-    Per agent count: state-to-setpoint latency through the bus (median, p99), control steps
-    whose setpoint missed the period, solve times and CPU per agent process (share of one core).
+    Per agent count: state-to-setpoint latency through the bus (median, p99, max), control steps
+    whose setpoint missed the period, solve times, CPU per agent process per control step (ms,
+    everything the process did: bus, decode, neighbours, solve, publish), its resident memory,
+    the swarm's start-up time, and the states and plans each agent took in per second.
     """
     from orchestrator.distributed import run_distributed
     from swarm_common.runrecord import load_run
@@ -148,12 +150,18 @@ def bench_loop(scenario_name: str = "forest-c", agent_counts: tuple[int, ...] = 
                                   progress=False)
             info = load_run(out.run_dir).info
         agents = [v for k, v in info["cpu_fraction"].items() if k.startswith("cf")]
+        rss = [v for k, v in info["rss_mb"].items() if k.startswith("cf")]
+        intake = list(info["received_per_second"].values())
         loop = info["loop_latency"]
         rows.append({"agents": n, "rate_hz": 1 / base.mission.dt, **loop,
                      "missed_fraction": loop["missed"] / max(loop["steps"], 1),
                      "solve_median_ms": info["solve_time_s"]["median"] * 1e3,
                      "solve_p99_ms": info["solve_time_s"]["p99"] * 1e3,
                      "cpu_per_agent": float(np.mean(agents)), "cpu_sim": info["cpu_fraction"].get("sim", 0.0),
+                     "cpu_ms_per_step": float(np.mean(agents)) * base.mission.dt * 1e3,
+                     "rss_mb_per_agent": float(np.mean(rss)) if rss else float("nan"),
+                     "startup_s": info["startup_s"],
+                     "received_per_agent_per_s": float(np.mean(intake)) if intake else float("nan"),
                      "messages_per_s": info["messages_per_second"],
                      "collisions": out.summary.agent_collisions + out.summary.obstacle_collisions})
         print(format_loop_table(rows[-1:]).splitlines()[-1], file=sys.stderr)
@@ -166,12 +174,15 @@ def bench_loop(scenario_name: str = "forest-c", agent_counts: tuple[int, ...] = 
 
 
 def format_loop_table(rows: list[dict]) -> str:
-    head = (f"{'agents':>6}{'steps':>7}{'missed':>8}{'latency med':>13}{'p99':>8}{'max':>8} ms"
-            f"{'solve med':>11}{'p99':>7} ms{'CPU/agent':>11}{'msgs/s':>8}")
+    """One line per agent count: missed steps, latency, solve, CPU and memory per agent, start-up, intake."""
+    head = (f"{'agents':>6}{'steps':>7}{'missed':>8}{'latency med':>13}{'p99':>7}{'max':>7} ms"
+            f"{'solve med':>11}{'p99':>6} ms{'CPU/step':>10} ms{'RSS':>6} MB{'start':>7} s{'in/s':>7}"
+            f"{'coll':>6}")
     lines = [head, "-" * len(head)]
     for r in rows:
         lines.append(f"{r['agents']:>6}{r['steps']:>7}{r['missed']:>8}{r.get('median_ms', float('nan')):13.1f}"
-                     f"{r.get('p99_ms', float('nan')):8.1f}{r.get('max_ms', float('nan')):8.1f}   "
-                     f"{r['solve_median_ms']:11.1f}{r['solve_p99_ms']:7.1f}   {r['cpu_per_agent']:10.0%}"
-                     f"{r['messages_per_s']:8.0f}")
+                     f"{r.get('p99_ms', float('nan')):7.1f}{r.get('max_ms', float('nan')):7.1f}   "
+                     f"{r['solve_median_ms']:11.1f}{r['solve_p99_ms']:6.1f}   {r['cpu_ms_per_step']:10.1f}   "
+                     f"{r['rss_mb_per_agent']:6.0f}   {r['startup_s']:7.1f}  {r['received_per_agent_per_s']:7.0f}"
+                     f"{r['collisions']:6d}")
     return "\n".join(lines)
