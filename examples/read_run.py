@@ -46,7 +46,9 @@ def main(argv: list[str]) -> int:
     print(f"closest approach {closest_approach(pos):.3f} m (recorded: {metrics['min_agent_distance']:.3f} m)")
     speeds = np.linalg.norm(vel, axis=-1).mean(axis=0)
     print("mean speed " + "  ".join(f"cf{i + 1} {s:.2f}" for i, s in enumerate(speeds)) + " m/s")
-    print(f"T {metrics['T']} s, order {metrics['mean']['order']:.3f}, "
+    reached = "never (not every drone crossed)" if metrics["T"] is None else f"{metrics['T']} s"  # JSON null
+    order = metrics["mean"]["order"]
+    print(f"T {reached}, order {'n/a' if order is None else f'{order:.3f}'}, "
           f"collisions {metrics['agent_collisions']} agent, {metrics['obstacle_collisions']} obstacle")
     return 0
 

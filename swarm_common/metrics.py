@@ -78,7 +78,15 @@ class Summary:
 
     @classmethod
     def from_dict(cls, data: dict) -> "Summary":
-        return cls(**data)
+        """From ``to_dict`` or a metrics.json, where undefined values are null: NaN again here."""
+        def number(value):
+            return float("nan") if value is None else value
+
+        return cls(**{**data, "T": number(data["T"]),
+                      "mean": {k: number(v) for k, v in data["mean"].items()},
+                      "std": {k: number(v) for k, v in data["std"].items()},
+                      "min_agent_distance": number(data["min_agent_distance"]),
+                      "min_obstacle_clearance": number(data["min_obstacle_clearance"])})
 
 
 def mission_time(t: np.ndarray, pos: np.ndarray, params: MetricParams) -> float:

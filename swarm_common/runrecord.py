@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import json
+import math
 import platform
 import time
 from dataclasses import dataclass, field
@@ -74,9 +75,9 @@ def write_run(
     )
     (run_dir / "scenario.toml").write_text(scenario.to_toml())
     summary = summarize(traj.t, traj.pos, traj.vel, obstacles, MetricParams.from_scenario(scenario))
-    (run_dir / "metrics.json").write_text(json.dumps(summary.to_dict(), indent=2))
+    (run_dir / "metrics.json").write_text(to_json(summary.to_dict()))
     info = {"versions": versions(), **info}
-    (run_dir / "run.json").write_text(json.dumps(info, indent=2, default=json_default))
+    (run_dir / "run.json").write_text(to_json(info))
     return summary
 
 
@@ -87,6 +88,24 @@ def json_default(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
         return obj.tolist()
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def json_safe(value: Any) -> Any:
+    """``value`` with numpy turned into Python and every non-finite float into None (JSON null)."""
+    if isinstance(value, (np.generic, np.ndarray)):
+        value = value.tolist()
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    return value
+
+
+def to_json(value: Any) -> str:
+    """Strict JSON of a run record's file: null where a value is undefined (a T never reached), never NaN."""
+    return json.dumps(json_safe(value), indent=2, allow_nan=False, default=json_default)
 
 
 @dataclass

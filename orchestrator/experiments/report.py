@@ -18,6 +18,7 @@ from orchestrator.experiments.sets import (
 )
 from orchestrator.experiments.sweep import summary_row
 from swarm_common.metrics import Summary
+from swarm_common.runrecord import to_json
 
 # ----------------------------------------------------------------------------- aggregation
 
@@ -245,5 +246,5 @@ def write_results_json(exp: ExperimentSet, seeds: int, cells: Sequence[CellResul
                   for model in exp.models if exp.paper(case, model)},
     }
     path = result.out / "results.json"
-    path.write_text(json.dumps(data, indent=1, allow_nan=True))
+    path.write_text(to_json(data))
     return path

@@ -1,0 +1,45 @@
+"""The run record's JSON files are strict JSON: null where a value is undefined, never NaN."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import REPO
+from orchestrator.inprocess import run_inprocess
+from swarm_common.metrics import Summary
+from swarm_common.runrecord import json_safe, to_json
+
+
+def strict(text: str):
+    def refuse(name: str):
+        raise ValueError(f"not JSON: {name}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_a_run_that_never_arrives_is_recorded_with_null_not_nan(forest_a, tmp_path):
+    short = forest_a.with_overrides(mission={"duration": 2.0})  # nobody crosses in 2 s
+    out = run_inprocess(short, "pf", seed=1, runs_root=tmp_path)
+    assert math.isnan(out.summary.T) and not out.summary.completed
+    metrics = strict((out.run_dir / "metrics.json").read_text())
+    strict((out.run_dir / "run.json").read_text())
+    assert metrics["T"] is None and metrics["completed"] is False
+    again = Summary.from_dict(metrics)
+    assert math.isnan(again.T) and again.mean == pytest.approx(out.summary.mean, nan_ok=True)
+    read = subprocess.run([sys.executable, str(REPO / "examples" / "read_run.py"), str(out.run_dir)],
+                          capture_output=True, text=True, timeout=60)
+    assert read.returncode == 0 and "T never (not every drone crossed)" in read.stdout
+
+
+def test_json_safe_turns_every_non_finite_number_into_null():
+    value = {"a": float("nan"), "b": [1.0, float("inf"), np.float64(-np.inf)], "c": np.array([np.nan, 2.0]),
+             "d": {"e": np.int64(3), "f": (float("nan"),)}, "g": "nan"}
+    assert json_safe(value) == {"a": None, "b": [1.0, None, None], "c": [None, 2.0],
+                                "d": {"e": 3, "f": [None]}, "g": "nan"}
+    assert strict(to_json(value))["c"] == [None, 2.0]
