@@ -47,6 +47,8 @@ class CentralProcess:
         self.ticks.put(None if msg.done else msg.tick)
 
     def _on_cmd(self, msg: Command, key: str) -> None:
+        if msg.target != "all":
+            return  # one drone's command is not the whole swarm's
         if msg.command in ("stop", "emergency"):
             self.ticks.put(None)
 

@@ -122,7 +122,9 @@ class AgentProcess:
             self.ticks.put(msg.tick)
 
     def _on_cmd(self, msg: Command, key: str) -> None:
-        if msg.target in ("all", self.drone) and msg.command in ("stop", "emergency"):
+        if msg.target not in ("all", self.drone):
+            return  # another drone's command
+        if msg.command in ("stop", "emergency"):
             self.stop()
 
     def _on_alive(self, sample: zenoh.Sample) -> None:

@@ -66,6 +66,9 @@ class SimBridge:
             self.cond.notify_all()
 
     def _on_cmd(self, msg: Command, key: str) -> None:
+        """start / stop the whole simulation: only commands to ``all`` (one drone's stop is not the run's)."""
+        if msg.target != "all":
+            return
         with self.cond:
             if msg.command == "start":
                 self.started = True

@@ -22,7 +22,7 @@ from typing import Callable
 
 import zenoh
 
-from swarm_common.wire import Message, WireError, decode
+from swarm_common.wire import Message, WireError, decode, key_mismatch
 
 log = logging.getLogger("swarm.bus")
 DEFAULT_PORT = 7450
@@ -207,6 +207,8 @@ def subscribe(
 ):
     """Subscribe to ``key``; decoded, validated messages go to ``handler(msg, key)``.
 
+    A message whose drone (target, body) is not the key it came on is dropped and counted.
+
     With ``impaired``, messages (except those about a drone in ``spared``) cross a lossy link.
     """
 
@@ -222,6 +224,10 @@ def subscribe(
             msg = decode(sample.payload.to_bytes(), kind, drones)
         except WireError as exc:
             bad.add(key_str, str(exc))
+            return
+        wrong_key = key_mismatch(msg, key_str)
+        if wrong_key:
+            bad.add(key_str, wrong_key)
             return
         if impaired is not None and getattr(msg, "drone", None) not in spared:
             impaired.pass_on(lambda: deliver(msg, key_str))

@@ -76,24 +76,35 @@ class Keys:
         return f"{self.root}/**"
 
 
+# Sanity bounds every receiver applies, whatever the scenario: far beyond any flight, yet small
+# enough that no arithmetic on them overflows (counters fit the run record's int32 arrays).
+MAX_INT = 2**31 - 1  # ticks, sequence numbers, counters, iterations: 0 .. MAX_INT
+MAX_VECTOR = 1e6  # m, m/s, m/s^2: positions, velocities, accelerations, plan states
+MAX_SCALAR = 1e12  # s and the like: times (wall-clock stamps are ~1.8e9), rates, qualities
+MAX_TEXT = 1024  # characters of any string field
+
+
 def _vec(value: Any, n: int, name: str) -> np.ndarray:
+    if not isinstance(value, list) or len(value) != n \
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+        raise WireError(f"{name}: expected a list of {n} numbers")
     arr = np.asarray(value, dtype=float)
-    if arr.shape != (n,):
-        raise WireError(f"{name}: expected {n} numbers, got shape {arr.shape}")
-    if not np.isfinite(arr).all():
-        raise WireError(f"{name}: not finite")
+    if not np.isfinite(arr).all() or np.abs(arr).max(initial=0.0) > MAX_VECTOR:
+        raise WireError(f"{name}: not finite or beyond {MAX_VECTOR:g}")
     return arr
 
 
-def _finite(value: Any, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise WireError(f"{name}: expected a finite number, got {value!r}")
+def _finite(value: Any, name: str, lo: float = -MAX_SCALAR, hi: float = MAX_SCALAR) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+            or not lo <= value <= hi:
+        raise WireError(f"{name}: expected a finite number in [{lo:g}, {hi:g}], got {value!r}")
     return float(value)
 
 
 @dataclass
 class Message:
     kind: ClassVar[str] = ""
+    key_field: ClassVar[str | None] = None  # the field the key's last chunk must equal (drone, target, name)
     seq: int = 0
     stamp: float = 0.0
 
@@ -111,6 +122,7 @@ class Message:
 @dataclass
 class State(Message):
     kind: ClassVar[str] = "state"
+    key_field: ClassVar[str | None] = "drone"
     drone: str = ""
     tick: int = 0
     t: float = 0.0
@@ -125,6 +137,7 @@ class State(Message):
 @dataclass
 class PlanMsg(Message):
     kind: ClassVar[str] = "plan"
+    key_field: ClassVar[str | None] = "drone"
     drone: str = ""
     tick: int = 0
     t0: float = 0.0
@@ -137,18 +150,17 @@ class PlanMsg(Message):
         return out
 
     def check(self) -> None:
-        self.t0, self.dt = _finite(self.t0, "t0"), _finite(self.dt, "dt")
-        arr = np.asarray(self.states, dtype=float)
-        if arr.ndim != 1 or arr.size == 0 or arr.size % 6 or arr.size > 6 * 1001:
-            raise WireError(f"states: expected a flat list of 6 x (P+1) numbers, got {arr.size}")
-        if not np.isfinite(arr).all() or self.dt <= 0:
-            raise WireError("states/dt: not finite or dt <= 0")
-        self.states = arr.reshape(-1, 6)
+        self.t0, self.dt = _finite(self.t0, "t0"), _finite(self.dt, "dt", 1e-3, 10.0)
+        states = self.states
+        if not isinstance(states, list) or not states or len(states) % 6 or len(states) > 6 * 1001:
+            raise WireError("states: expected a flat list of 6 x (P+1) numbers, P <= 1000")
+        self.states = _vec(states, len(states), "states").reshape(-1, 6)
 
 
 @dataclass
 class Setpoint(Message):
     kind: ClassVar[str] = "setpoint"
+    key_field: ClassVar[str | None] = "drone"
     drone: str = ""
     tick: int = 0
     t: float = 0.0
@@ -162,6 +174,7 @@ class Setpoint(Message):
 @dataclass
 class Telemetry(Message):
     kind: ClassVar[str] = "telemetry"
+    key_field: ClassVar[str | None] = "drone"
     drone: str = ""
     tick: int = 0
     solve_time: float = 0.0
@@ -191,6 +204,7 @@ class Clock(Message):
 @dataclass
 class Command(Message):
     kind: ClassVar[str] = "cmd"
+    key_field: ClassVar[str | None] = "target"
     target: str = "all"
     command: str = "stop"
     pos: list = field(default_factory=list)  # land: the pad [x, y] to land on; empty: where it is
@@ -217,6 +231,7 @@ class Pose(Message):
     """One rigid body in one motion-capture frame (position only; the swarm flies yaw-fixed)."""
 
     kind: ClassVar[str] = "pose"
+    key_field: ClassVar[str | None] = "name"
     name: str = ""  # the rigid body's name in the mocap system
     frame: int = 0
     t: float = 0.0
@@ -250,6 +265,7 @@ class LinkStats(Message):
     """A radio link's health and the drone's flight phase, from the radio bridge."""
 
     kind: ClassVar[str] = "link"
+    key_field: ClassVar[str | None] = "drone"
     drone: str = ""
     phase: str = ""
     connected: bool = False
@@ -276,6 +292,25 @@ def encode(msg: Message) -> bytes:
     return msgpack.packb({"v": SCHEMA_VERSION, "kind": msg.kind, **msg.body()}, use_bin_type=True)
 
 
+def key_mismatch(msg: Message, key: str) -> str | None:
+    """Why ``msg`` cannot have come on ``key`` (its drone, target or body is not the key's), or None."""
+    if msg.key_field is None:
+        return None
+    claimed = getattr(msg, msg.key_field)
+    return None if key.rsplit("/", 1)[-1] == claimed else f"{msg.kind}.{msg.key_field} {claimed!r} on key {key}"
+
+
+def _bounded(cls: type[Message], name: str, value: Any, allowed: tuple[type, ...] | None) -> Any:
+    """Counters and ticks within [0, MAX_INT], every float finite within MAX_SCALAR, strings short."""
+    if allowed == _TYPES[float]:
+        return _finite(value, f"{cls.kind}.{name}")
+    if isinstance(value, int) and not isinstance(value, bool) and not 0 <= value <= MAX_INT:
+        raise WireError(f"{cls.kind}.{name}: {value} outside [0, {MAX_INT}]")
+    if isinstance(value, str) and len(value) > MAX_TEXT:
+        raise WireError(f"{cls.kind}.{name}: longer than {MAX_TEXT} characters")
+    return value
+
+
 def decode(payload: bytes, expect: type[Message] | None = None, drones: Container[str] | None = None) -> Message:
     """Bytes -> validated message; ``expect`` pins the kind, ``drones`` the known drone ids (a set)."""
     try:
@@ -286,7 +321,8 @@ def decode(payload: bytes, expect: type[Message] | None = None, drones: Containe
         raise WireError("payload is not a map")
     if data.get("v") != SCHEMA_VERSION:
         raise WireError(f"schema version {data.get('v')!r}, expected {SCHEMA_VERSION}")
-    cls = MESSAGES.get(data.get("kind"))
+    kind = data.get("kind")
+    cls = MESSAGES.get(kind) if isinstance(kind, str) else None
     if cls is None or (expect is not None and cls is not expect):
         raise WireError(f"unexpected message kind {data.get('kind')!r}")
     kwargs = {}
@@ -296,9 +332,14 @@ def decode(payload: bytes, expect: type[Message] | None = None, drones: Containe
         value = data[name]
         if allowed and (not isinstance(value, allowed) or (bool not in allowed and isinstance(value, bool))):
             raise WireError(f"{cls.kind}.{name}: wrong type {type(value).__name__}")
-        kwargs[name] = value
+        kwargs[name] = _bounded(cls, name, value, allowed)
     msg = cls(**kwargs)
-    msg.check()
+    try:
+        msg.check()
+    except WireError:
+        raise
+    except (TypeError, ValueError, OverflowError, AttributeError) as exc:  # a shape check() did not foresee
+        raise WireError(f"{cls.kind}: malformed ({type(exc).__name__}: {exc})") from None
     drone = getattr(msg, "drone", None)
     if drones is not None and drone and drone not in drones:
         raise WireError(f"unknown drone id {drone!r}")

@@ -183,3 +183,88 @@ def test_run_from_another_folder_with_relative_paths_and_a_plugin_controller(tmp
     assert rec.info["exit_codes"] and all(code == 0 for code in rec.info["exit_codes"].values())
     done_all, _ = crossed_all(run_dir)
     assert done_all
+
+
+def test_well_formed_forgeries_receivers_can_reject_leave_a_lockstep_run_bit_identical(short, tmp_path):
+    """Wrong-key, extreme and malformed messages on state, plan, telemetry and cmd change nothing."""
+    import msgpack
+
+    from swarm_common.wire import Command, PlanMsg, State, Telemetry, encode
+
+    clean = run_distributed(short, seed=1, runs_root=tmp_path / "clean", progress=False)
+    port, swarm_id = free_port(), "forged"
+    keys = Keys(swarm_id)
+    far = State(drone="cf1", tick=0, t=0.0, pos=np.array([0.0, 2.0, 1.5]), vel=np.zeros(3))
+    extreme = msgpack.packb({**msgpack.unpackb(encode(far)), "pos": [1e308, 0.0, 0.0], "tick": 2**40})
+    overflow = msgpack.packb({**msgpack.unpackb(encode(Telemetry(drone="cf1", tick=5))), "iterations": 2**63 - 1})
+    tiny_dt = msgpack.packb({**msgpack.unpackb(encode(PlanMsg(drone="cf2", tick=0, t0=0.0, dt=0.1,
+                                                              states=np.zeros((21, 6))))), "dt": 1e-300})
+    mapped = msgpack.packb({**msgpack.unpackb(encode(far)), "vel": {"x": 1.0}})
+    forged = [
+        (keys.state("cf2"), encode(far)),  # cf1's state on cf2's key: would move cf1 in every agent
+        (keys.state("cf1"), extreme), (keys.state("cf1"), mapped),
+        (keys.telemetry("cf1"), overflow), (keys.plan("cf2"), tiny_dt),
+        (keys.cmd("cf3"), encode(Command(target="all", command="stop"))),  # a stop for all on one drone's key
+    ]
+    stop = threading.Event()
+
+    def forge():
+        session = open_session(BusConfig(hub_port=port))
+        try:
+            while not stop.wait(0.02):
+                for key, payload in forged:
+                    session.put(key, payload)
+        finally:
+            session.close()
+
+    thread = threading.Thread(target=forge, daemon=True)
+    thread.start()
+    try:
+        attacked = run_distributed(short, seed=1, runs_root=tmp_path / "attacked", progress=False,
+                                   bus=BusConfig(hub_port=port), swarm_id=swarm_id)
+    finally:
+        stop.set()
+        thread.join(5)
+    a, b = load_run(clean.run_dir), load_run(attacked.run_dir)
+    np.testing.assert_array_equal(a.trajectory.pos, b.trajectory.pos)
+    np.testing.assert_array_equal(a.trajectory.acc_cmd, b.trajectory.acc_cmd)
+    bad = b.info["bad_messages"]
+    assert bad.get(keys.state("cf2"), 0) > 0 and bad.get(keys.state("cf1"), 0) > 0
+    assert bad.get(keys.telemetry("cf1"), 0) > 0
+    assert b.trajectory.extra["iterations"].max() < 1000  # the forged 2**63 - 1 never reached the record
+
+
+def test_one_drones_stop_stops_that_drone_not_the_run(short, tmp_path):
+    """``cmd/cf3 stop`` ends cf3's agent (its drone brakes and hovers); the simulation flies the others on."""
+    from swarm_common.wire import Command, Sequencer, encode
+
+    port, swarm_id = free_port(), "one-stop"
+    keys = Keys(swarm_id)
+    sent = threading.Event()
+
+    def stop_cf3():
+        session = open_session(BusConfig(hub_port=port))
+        got_state = threading.Event()
+        sub = session.declare_subscriber(keys.state("cf3"), lambda s: got_state.set())
+        try:
+            if got_state.wait(60):
+                session.put(keys.cmd("cf3"), encode(Sequencer().stamp(Command(target="cf3", command="stop"))))
+                sent.set()
+        finally:
+            sub.undeclare()
+            session.close()
+
+    thread = threading.Thread(target=stop_cf3, daemon=True)
+    thread.start()
+    try:
+        out = run_distributed(short.with_overrides(mission={"duration": 12.0}), seed=1, runs_root=tmp_path,
+                              progress=False, bus=BusConfig(hub_port=port), swarm_id=swarm_id)
+    finally:
+        thread.join(5)
+    assert sent.is_set()
+    rec = load_run(out.run_dir)
+    lost = [e for e in rec.info["events"] if e["drone"] == "cf3"]
+    assert lost and lost[0]["what"].startswith("controller-")
+    x = rec.trajectory.pos[:, :, 0]
+    assert (x[:, :2].max(axis=0) >= rec.scenario.arrival).all()  # cf1 and cf2 flew on and crossed
+    assert x[-1, 2] < rec.scenario.arrival  # cf3 hovers where it was stopped
