@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 from pathlib import Path
 
@@ -100,6 +101,16 @@ def view_mode(args: argparse.Namespace) -> str:
     return args.view or default_view_mode()
 
 
+def end_like_ctrl_c() -> None:
+    """SIGTERM and SIGHUP end ``swarm run`` / ``swarm fly`` as Ctrl-C does: every child stopped (drones
+    landed first), the run record kept."""
+    def interrupt(signum: int, frame) -> None:
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, interrupt)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from orchestrator.distributed import Fault, run_distributed
     from swarm_common.bus import BusConfig
@@ -108,6 +119,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     scenario = load_from_args(args)
     if args.agents:
         scenario = scenario.with_overrides(swarm={"n_agents": args.agents})
+    end_like_ctrl_c()
     bus = None
     if args.zenoh_config or args.connect:
         bus = BusConfig(config_file=args.zenoh_config, connect=tuple(args.connect))
@@ -129,6 +141,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
     from swarm_common.metrics import format_summary
 
     scenario = load_from_args(args)
+    end_like_ctrl_c()
     outcome = run_fly(args.crazyflies, scenario, args.seed, emulate=args.emulate, mocap_source=args.mocap,
                       mocap_host=args.mocap_host, runs_root=args.runs, faults=[Fault.parse(f) for f in args.fault],
                       hide_mocap=args.hide_mocap, emergency_at=args.emergency_at, bus=bus_from_args(args),
@@ -141,8 +154,23 @@ def cmd_fly(args: argparse.Namespace) -> int:
     return 0
 
 
+DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"  # loopback unless asked: other machines need --listen
+
+
+def _loopback_endpoint(endpoint: str) -> bool:
+    """Whether a Zenoh endpoint (``tcp/127.0.0.1:7447``, ``tcp/[::1]:7447``, ``tcp/localhost:7447``) is loopback."""
+    import ipaddress
+
+    host = endpoint.split("/", 1)[-1].rsplit(":", 1)[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 def cmd_router(args: argparse.Namespace) -> int:
-    import signal
     import threading
 
     import zenoh
@@ -153,10 +181,14 @@ def cmd_router(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    session = zenoh.open(args.zenoh_config and zenoh.Config.from_file(args.zenoh_config)
-                         or router_config(args.listen or ["tcp/0.0.0.0:7447"]))
-    print(f"zenoh router {session.info.zid()} listening on {', '.join(args.listen or ['tcp/0.0.0.0:7447'])}; "
-          "processes join with --connect tcp/<this-host>:<port>; Ctrl-C stops", flush=True)
+    listen = args.listen or [DEFAULT_ROUTER_ENDPOINT]
+    beyond = [e for e in listen if not _loopback_endpoint(e)]
+    if beyond and not args.zenoh_config:
+        print(f"swarm router: warning: listening on {', '.join(beyond)}: anyone on that network can reach "
+              "the bus, and through it the drones; there is no authentication yet", file=sys.stderr)
+    session = zenoh.open(args.zenoh_config and zenoh.Config.from_file(args.zenoh_config) or router_config(listen))
+    print(f"zenoh router {session.info.zid()} listening on {', '.join(listen)}; "
+          "processes join with --connect <endpoint>; Ctrl-C stops", flush=True)
     try:
         stop.wait()
     finally:
@@ -232,7 +264,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_fly)
 
     p = sub.add_parser("router", help="a Zenoh router, for processes on several machines")
-    p.add_argument("--listen", action="append", default=[], help="endpoint (default tcp/0.0.0.0:7447)")
+    p.add_argument("--listen", action="append", default=[],
+                   help=f"endpoint (default {DEFAULT_ROUTER_ENDPOINT}, this machine only; for other machines "
+                        "e.g. tcp/0.0.0.0:7447, with a warning)")
     p.add_argument("--zenoh-config", default=None, help="a full Zenoh router config file instead")
     p.set_defaults(func=cmd_router)
 

@@ -23,12 +23,12 @@ import zenoh
 
 from agent.factory import absolute_kind, check_kind, controller_label, is_plugin, load_plugin
 from orchestrator.inprocess import timing_stats
-from orchestrator.recorder import Recorder
+from orchestrator.recorder import Checkpoint, Recorder
 from orchestrator.view.rerun_view import finish_view, open_world_view
 from swarm_common.wire import drone_ids
 from swarm_common.bus import BusConfig, Impairment, free_port, open_session
 from swarm_common.metrics import Summary
-from swarm_common.runrecord import new_run_dir, write_run
+from swarm_common.runrecord import new_run_dir, write_info, write_run, write_trajectory
 from swarm_common.scenario import Scenario
 from swarm_common.wire import Command, Keys, Sequencer, encode
 from swarm_common.world import World, make_world
@@ -126,6 +126,15 @@ def run_distributed(
                            *(["--impair", impair] if impair else [])]
     seq = Sequencer()
     started = time.perf_counter()
+    dt = scenario.mission.dt
+    about = {"controller": controller, "mode": mode, "runtime": "distributed",
+             "clock": "lockstep" if lockstep else "realtime", "seed": world.seed, "scenario": scenario.name,
+             "swarm_id": swarm_id, "faults": [f.__dict__ for f in faults or []], "impairment": impair}
+    checkpoint = Checkpoint(recorder, run_dir, dt, lambda: {**about, "events": list(recorder.events),
+                                                            "bad_messages": dict(recorder.bad.counts)}).start()
+    startup = flight_wall = 0.0
+    cpu: dict[str, float] = {}
+    failure: BaseException | None = None
     try:
         for name, args in commands.items():
             children.spawn(name, args)
@@ -139,7 +148,6 @@ def run_distributed(
         session.put(keys.cmd("all"), encode(seq.stamp(Command(target="all", command="start"))))
         children.start_cpu_clock()
         pending = sorted(faults or [], key=lambda f: f.at)
-        dt = scenario.mission.dt
         last_print = 0.0
         while not recorder.done.wait(0.05):
             t = recorder.last_tick * dt
@@ -155,28 +163,29 @@ def run_distributed(
         flight_wall, cpu = children.cpu_fractions()
         if progress:
             print(file=sys.stderr)
-    except BaseException:
-        if run.sink is not None:
-            run.sink.close()
-        raise
+    except BaseException as exc:  # Ctrl-C, SIGTERM, SIGHUP, a child that died: stop, keep the record, re-raise
+        failure = exc
     finally:
+        checkpoint.stop()
         session.put(keys.cmd("all"), encode(seq.stamp(Command(target="all", command="stop"))))
         children.stop()
-        trajectory = recorder.trajectory(scenario.mission.dt)
+        trajectory = recorder.trajectory(dt)
         session.close()
     wall = time.perf_counter() - started
     info = {
-        "controller": controller, "mode": mode, "runtime": "distributed",
-        "clock": "lockstep" if lockstep else "realtime", "seed": world.seed, "scenario": scenario.name,
-        "swarm_id": swarm_id, "wall_time_s": wall, "flight_wall_time_s": flight_wall,
-        "messages_recorded": recorder.messages, "messages_per_second": recorder.messages / flight_wall,
-        "startup_s": startup, "loop_latency": recorder.loop_latency(scenario.mission.dt), "cpu_fraction": cpu,
+        **about, "wall_time_s": wall, "flight_wall_time_s": flight_wall,
+        "messages_recorded": recorder.messages, "messages_per_second": recorder.messages / max(flight_wall, 1e-9),
+        "startup_s": startup, "loop_latency": recorder.loop_latency(dt), "cpu_fraction": cpu,
         "rss_mb": children.rss_mb, "received_per_second": recorder.received_per_second(),
         "solve_time_s": timing_stats(trajectory.extra["solve_time"]),
         "bad_messages": dict(recorder.bad.counts), "events": recorder.events,
-        "faults": [f.__dict__ for f in faults or []], "impairment": impair,
         "exit_codes": children.exit_codes(),
     }
+    if failure is not None:
+        keep_partial_record(run_dir, trajectory, {**info, "status": f"ended early: {type(failure).__name__}"})
+        if run.sink is not None:
+            run.sink.close()
+        raise failure
     summary = write_run(run_dir, run.resolved, world.obstacles, trajectory, info)
     finish_view(run.sink)
     return DistributedOutcome(run_dir, summary, recorder.events, wall)
@@ -217,6 +226,16 @@ def open_bus_run(run_dir: Path, world: World, drones: list[str], bus: BusConfig 
     session = open_session(hub)
     recorder = Recorder(session, keys, drones, sink, world.scenario.mission.dt, wall_clock_events)
     return BusRun(run_dir, resolved, logs, swarm_id, bus, keys, session, recorder, Children(session, keys, logs), sink)
+
+
+def keep_partial_record(run_dir: Path, trajectory, info: dict) -> None:
+    """What a run that ended early flew (trajectory.npz, run.json); ``swarm metrics`` reads it."""
+    try:
+        if len(trajectory.t):
+            write_trajectory(run_dir, trajectory)
+        write_info(run_dir, info)
+    except OSError as exc:
+        print(f"cannot write the run record in {run_dir}: {exc.strerror or exc}", file=sys.stderr)
 
 
 def _rss_mb(pid: int) -> float:

@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from orchestrator.distributed import Fault, open_bus_run
-from orchestrator.recorder import Recorder
+from orchestrator.distributed import Fault, keep_partial_record, open_bus_run
+from orchestrator.recorder import Checkpoint, Recorder
 from orchestrator.view.rerun_view import finish_view
 from radio_bridge.phases import LANDING_GRACE, PHASES
 from swarm_common.fleet import load_crazyflies
@@ -155,6 +155,13 @@ def run_fly(
 
     arrival, u_ref = scenario.arrival, np.asarray(scenario.mission.direction)
     token = session.liveliness().declare_token(keys.alive("orchestrator", "fly"))
+    about = {"controller": "nmpc", "mode": "decentralized", "runtime": "fly", "emulated": emulate,
+             "seed": world.seed, "scenario": scenario.name, "swarm_id": swarm_id}
+    checkpoint = Checkpoint(recorder, run_dir, scenario.mission.dt,
+                            lambda: {**about, "events": list(recorder.events), "phases": dict(phases())},
+                            hold_missing=True).start()
+    flight_wall, cpu = 0.0, {}
+    failure: BaseException | None = None
     try:
         try:
             if emulate:
@@ -226,22 +233,25 @@ def run_fly(
             children.stop(terminate=("mocap", "emulator"))  # the drones are down: their sources may go
             link_sub.undeclare()
             token.undeclare()
-        wall = time.perf_counter() - started
-        trajectory = recorder.trajectory(scenario.mission.dt, hold_missing=True)
-    except BaseException:
-        if run.sink is not None:
-            run.sink.close()
-        raise
+    except BaseException as exc:  # Ctrl-C, SIGTERM, SIGHUP, a failed start: the drones are down; keep the record
+        failure = exc
     finally:
+        checkpoint.stop()
         session.close()
+    wall = time.perf_counter() - started
+    trajectory = recorder.trajectory(scenario.mission.dt, hold_missing=True)
     info = {
-        "controller": "nmpc", "mode": "decentralized", "runtime": "fly", "emulated": emulate,
-        "seed": world.seed, "scenario": scenario.name, "swarm_id": swarm_id, "wall_time_s": wall,
+        **about, "wall_time_s": wall,
         "flight_wall_time_s": flight_wall, "cpu_fraction": cpu, "phases": dict(phases()),
         "links": {d: s.body() for d, s in links.items()}, "events": recorder.events,
         "bad_messages": dict(recorder.bad.counts), "faults": [f.__dict__ for f in faults or []],
         "exit_codes": children.exit_codes(),
     }
+    if failure is not None:
+        keep_partial_record(run_dir, trajectory, {**info, "status": f"ended early: {type(failure).__name__}"})
+        if run.sink is not None:
+            run.sink.close()
+        raise failure
     summary = write_run(run_dir, run.resolved, world.obstacles, trajectory, info)
     finish_view(run.sink)
     return FlyOutcome(run_dir, summary, info["phases"], recorder.events, wall)

@@ -6,16 +6,21 @@ arrives, so simulated, centralized and real flights look the same and no agent n
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections import defaultdict
+from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import zenoh
 
 from swarm_common.bus import BadMessages, subscribe
-from swarm_common.runrecord import Trajectory
+from swarm_common.runrecord import Trajectory, write_info, write_trajectory
 from swarm_common.wire import Clock, Event, Keys, PlanMsg, Setpoint, State, Telemetry
+
+log = logging.getLogger("swarm.recorder")
 
 
 class Recorder:
@@ -182,3 +187,43 @@ class Recorder:
         if hold_missing:
             extra["seen"] = seen
         return Trajectory(t=np.array([k for k, _ in rows]) * dt, pos=pos, vel=vel, acc_cmd=acc, extra=extra)
+
+
+class Checkpoint:
+    """Writes the run record while the flight goes: ``trajectory.npz`` and ``run.json`` every ``period`` s.
+
+    Each file is replaced whole, so a killed orchestrator (``kill -9``) leaves the record of the
+    last second, readable by ``swarm metrics`` and ``swarm view``. A write that fails (a full
+    disk) is reported once and the flight goes on.
+    """
+
+    def __init__(self, recorder: Recorder, run_dir: Path, dt: float, info: Callable[[], dict],
+                 hold_missing: bool = False, period: float = 1.0) -> None:
+        self.recorder, self.run_dir, self.dt, self.info = recorder, run_dir, dt, info
+        self.hold_missing, self.period = hold_missing, period
+        self.stopping = threading.Event()
+        self.failed: str | None = None
+        self.thread = threading.Thread(target=self._loop, name="checkpoint", daemon=True)
+
+    def start(self) -> "Checkpoint":
+        self.thread.start()
+        return self
+
+    def stop(self) -> None:
+        self.stopping.set()
+        self.thread.join(10.0)
+
+    def _loop(self) -> None:
+        while not self.stopping.wait(self.period):
+            self.write()
+
+    def write(self) -> None:
+        try:
+            trajectory = self.recorder.trajectory(self.dt, self.hold_missing)
+            if len(trajectory.t):
+                write_trajectory(self.run_dir, trajectory)
+            write_info(self.run_dir, {**self.info(), "status": "flying (partial record)"})
+        except OSError as exc:
+            if self.failed is None:
+                self.failed = f"cannot write the run record in {self.run_dir}: {exc.strerror or exc}"
+                log.error(self.failed)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import platform
 import time
 from dataclasses import dataclass, field
@@ -64,20 +65,43 @@ def new_run_dir(root: Path | str, scenario: str, controller: str, mode: str, see
     return path
 
 
+def _replace(path: Path, write) -> None:
+    """Write through a temporary file and rename it over ``path``: a reader (or a kill) never sees half a file."""
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def write_trajectory(run_dir: Path, traj: Trajectory) -> None:
+    """``trajectory.npz``, replaced whole (runs on the bus rewrite it every second while they fly)."""
+    traj.validate()
+
+    def save(tmp: Path) -> None:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, t=traj.t, pos=traj.pos, vel=traj.vel, acc_cmd=traj.acc_cmd, **traj.extra)
+
+    _replace(run_dir / "trajectory.npz", save)
+
+
+def write_info(run_dir: Path, info: dict[str, Any]) -> None:
+    """``run.json``, replaced whole, with the versions of what ran."""
+    text = to_json({"versions": versions(), **info})
+    _replace(run_dir / "run.json", lambda tmp: tmp.write_text(text))
+
+
 def write_run(
     run_dir: Path, scenario: Scenario, obstacles: np.ndarray, traj: Trajectory, info: dict[str, Any]
 ) -> Summary:
     """Write all four files of a run record and return its metric summary."""
-    traj.validate()
     run_dir.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(
-        run_dir / "trajectory.npz", t=traj.t, pos=traj.pos, vel=traj.vel, acc_cmd=traj.acc_cmd, **traj.extra
-    )
+    write_trajectory(run_dir, traj)
     (run_dir / "scenario.toml").write_text(scenario.to_toml())
     summary = summarize(traj.t, traj.pos, traj.vel, obstacles, MetricParams.from_scenario(scenario))
-    (run_dir / "metrics.json").write_text(to_json(summary.to_dict()))
-    info = {"versions": versions(), **info}
-    (run_dir / "run.json").write_text(to_json(info))
+    _replace(run_dir / "metrics.json", lambda tmp: tmp.write_text(to_json(summary.to_dict())))
+    write_info(run_dir, info)
     return summary
 
 

@@ -1,6 +1,7 @@
 """Multi-process runs over real Zenoh sessions on loopback (a fresh hub port per test)."""
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -268,3 +269,90 @@ def test_one_drones_stop_stops_that_drone_not_the_run(short, tmp_path):
     x = rec.trajectory.pos[:, :, 0]
     assert (x[:, :2].max(axis=0) >= rec.scenario.arrival).all()  # cf1 and cf2 flew on and crossed
     assert x[-1, 2] < rec.scenario.arrival  # cf3 hovers where it was stopped
+
+
+def _children_of(pid: int) -> list[int]:
+    """PIDs whose parent is ``pid`` (Linux /proc)."""
+    from pathlib import Path
+
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _start_run(tmp_path, env):
+    import subprocess
+
+    from conftest import SWARM
+
+    (tmp_path / "short.toml").write_text(SHORT)
+    proc = subprocess.Popen([*SWARM, "run", "--scenario", "short.toml", "--seed", "1", "--realtime", "--view",
+                             "none", "--runs", "records"], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    records = tmp_path / "records"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:  # until a checkpoint on disk holds 2 s of flight
+        found = list(records.glob("*/trajectory.npz")) if records.is_dir() else []
+        if found and proc.poll() is None and len(np.load(found[0])["t"]) >= 20:
+            return proc, found[0].parent
+        if proc.poll() is not None:
+            raise AssertionError(f"swarm run ended before its first checkpoint: {proc.communicate()}")
+        time.sleep(0.1)
+    proc.kill()
+    raise AssertionError("no checkpoint within 60 s")
+
+
+def test_sigkill_mid_flight_leaves_a_readable_partial_record(tmp_path, env_with_repo):
+    import os
+    import signal
+
+    from swarm_common.runrecord import recompute_metrics
+
+    proc, run_dir = _start_run(tmp_path, env_with_repo)
+    children = _children_of(proc.pid)
+    try:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        for pid in children:  # orphans of the killed orchestrator: stopped by PID
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+    rec = load_run(run_dir)
+    assert rec.info["status"] == "flying (partial record)" and rec.info["controller"] == "nmpc"
+    assert len(rec.trajectory.t) >= 20 and np.isfinite(rec.trajectory.pos).all()
+    summary = recompute_metrics(run_dir)  # what swarm metrics does
+    assert summary.samples > 0
+
+
+def test_sigterm_stops_every_child_and_writes_the_record(tmp_path, env_with_repo):
+    import signal
+
+    proc, run_dir = _start_run(tmp_path, env_with_repo)
+    children = _children_of(proc.pid)
+    assert len(children) == 4  # simulator bridge and three agents
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "interrupted" in err
+    still = [pid for pid in children if _alive(pid)]
+    assert still == []
+    rec = load_run(run_dir)
+    assert rec.info["status"] == "ended early: KeyboardInterrupt"
+    assert all(code is not None for code in rec.info["exit_codes"].values())
+
+
+def _alive(pid: int) -> bool:
+    from pathlib import Path
+
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
