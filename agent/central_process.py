@@ -12,15 +12,15 @@ import threading
 import numpy as np
 
 from agent.nmpc.central import CentralizedSolver
-from swarm_common.bus import BadMessages, BusConfig, open_session, subscribe
-from agent.process import command_messages, message_key
+from swarm_common.bus import BadMessages, BusConfig, open_session, subscribe, wait_matched
+from agent.process import command_messages
 from swarm_common.wire import Clock, Command, Keys, Sequencer, State, encode
 from swarm_common.world import World
 
 
 class CentralProcess:
     def __init__(self, world: World, drones: list[str], bus: BusConfig, swarm_id: str, wait: float = 2.0,
-                 enforce_deadline: bool = False) -> None:
+                 enforce_deadline: bool = False, ready_wait: float = 3.0) -> None:
         self.drones = drones
         self.solver = CentralizedSolver(world.scenario, world.obstacles, enforce_deadline=enforce_deadline)
         self.keys = Keys(swarm_id)
@@ -36,6 +36,12 @@ class CentralProcess:
             subscribe(self.session, self.keys.clock(), Clock, self._on_clock, self.bad),
             subscribe(self.session, self.keys.cmd("**"), Command, self._on_cmd, self.bad),
         ]
+        self.publishers = {(kind, d): self.session.declare_publisher(key(d)) for d in drones for kind, key in
+                           (("setpoint", self.keys.setpoint), ("plan", self.keys.plan),
+                            ("telemetry", self.keys.telemetry))}
+        self.sent: list[tuple[tuple[str, str], bytes]] = []  # the newest tick's messages, encoded
+        self.stepped = -1
+        wait_matched([self.publishers["setpoint", drones[0]], self.publishers["telemetry", drones[0]]], ready_wait)
         self.tokens = [self.session.liveliness().declare_token(self.keys.alive("controller", d)) for d in drones]
 
     def _on_state(self, msg: State, key: str) -> None:
@@ -53,6 +59,11 @@ class CentralProcess:
             self.ticks.put(None)
 
     def step(self, tick: int) -> None:
+        if tick <= self.stepped:  # the simulator repeats a tick it still waits for: send it again
+            if tick == self.stepped:
+                for key, payload in self.sent:
+                    self.publishers[key].put(payload)
+            return
         with self.cond:
             ready = self.cond.wait_for(lambda: all(d in self.states and self.states[d].tick >= tick
                                                    for d in self.drones), self.wait)
@@ -62,9 +73,12 @@ class CentralProcess:
         t = snapshot[0].t
         pos = np.array([s.pos for s in snapshot])
         vel = np.array([s.vel for s in snapshot])
-        for drone, cmd in zip(self.drones, self.solver.solve(t, pos, vel)):
-            for msg in command_messages(drone, tick, t, cmd, self.bad.total):
-                self.session.put(message_key(self.keys, msg), encode(self.seq.stamp(msg)))
+        self.sent = [((msg.kind, drone), encode(self.seq.stamp(msg)))
+                     for drone, cmd in zip(self.drones, self.solver.solve(t, pos, vel))
+                     for msg in command_messages(drone, tick, t, cmd, self.bad.total)]
+        for key, payload in self.sent:
+            self.publishers[key].put(payload)
+        self.stepped = tick
 
     def run(self) -> int:
         while (tick := self.ticks.get()) is not None:

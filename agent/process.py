@@ -21,7 +21,9 @@ import zenoh
 
 from agent.controller import ControlOutput, Controller, Observation, Plan
 from agent.observation import Heard, build_observation, choose_neighbours
-from swarm_common.bus import BadMessages, BusConfig, ImpairedLink, Impairment, open_session, subscribe
+from swarm_common.bus import (
+    BadMessages, BusConfig, ImpairedLink, Impairment, open_session, subscribe, wait_matched,
+)
 from swarm_common.wire import Clock, Keys, Message, PlanMsg, Sequencer, Setpoint, State, Telemetry, encode
 from swarm_common.wire import Command
 
@@ -41,15 +43,11 @@ def command_messages(drone: str, tick: int, t: float, cmd: ControlOutput, bad_me
     return out
 
 
-def message_key(keys: Keys, msg: Message) -> str:
-    """The key expression a per-drone message is published on."""
-    return {"setpoint": keys.setpoint, "plan": keys.plan, "telemetry": keys.telemetry}[msg.kind](msg.drone)
-
-
 class AgentProcess:
     def __init__(self, drone: str, drones: list[str], controller: Controller, obstacles: np.ndarray,
                  neighbours: int, plan_timeout: float, bus: BusConfig, swarm_id: str,
-                 lockstep: bool = True, plan_wait: float = 1.0, impairment: Impairment | None = None) -> None:
+                 lockstep: bool = True, plan_wait: float = 1.0, impairment: Impairment | None = None,
+                 ready_wait: float = 3.0) -> None:
         if drone not in drones:
             raise ValueError(f"unknown drone {drone!r}; this swarm has {', '.join(drones)}")
         self.drone, self.drones = drone, list(drones)
@@ -85,6 +83,11 @@ class AgentProcess:
         self.publishers = {kind: self.session.declare_publisher(key(drone)) for kind, key in
                            (("setpoint", self.keys.setpoint), ("plan", self.keys.plan),
                             ("telemetry", self.keys.telemetry))}
+        self.sent: dict[int, list[tuple[str, bytes]]] = {}  # lockstep: the last two ticks' messages, encoded
+        self.stepped = -1  # the newest tick computed
+        # Ready once the simulator's and recorder's subscriptions have reached this session (if any
+        # run within a few seconds): the first setpoint and telemetry then reach them.
+        wait_matched([self.publishers["setpoint"], self.publishers["telemetry"]], ready_wait)
         self.token = self.session.liveliness().declare_token(self.keys.alive("controller", drone))
 
     # --- bus callbacks ------------------------------------------------------------------
@@ -177,12 +180,24 @@ class AgentProcess:
         return obs
 
     def step(self, tick: int) -> bool:
+        if self.lockstep and tick <= self.stepped:
+            # The simulator repeats a tick whose setpoints it still waits for (a message lost while
+            # the mesh formed): send this tick's messages, and the plan of the one before, again.
+            if tick == self.stepped:
+                previous_plan = [(kind, payload) for kind, payload in self.sent.get(tick - 1, []) if kind == "plan"]
+                for kind, payload in previous_plan + self.sent.get(tick, []):
+                    self.publishers[kind].put(payload)
+            return True
         obs = self.observation(tick)
         if obs is None:
             return False
         cmd = self.controller.compute(obs)
-        for msg in command_messages(self.drone, tick, obs.t, cmd, self.bad.total, self.stale_count, self.received):
-            self.publishers[msg.kind].put(encode(self.seq.stamp(msg)))
+        out = [(msg.kind, encode(self.seq.stamp(msg))) for msg in
+               command_messages(self.drone, tick, obs.t, cmd, self.bad.total, self.stale_count, self.received)]
+        for kind, payload in out:
+            self.publishers[kind].put(payload)
+        self.stepped = tick
+        self.sent = {k: v for k, v in self.sent.items() if k == tick - 1} | {tick: out}
         return True
 
     def run(self) -> int:

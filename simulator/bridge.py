@@ -28,7 +28,8 @@ log = logging.getLogger("swarm.sim")
 
 class SimBridge:
     def __init__(self, world: World, bus: BusConfig, swarm_id: str, lockstep: bool = True,
-                 deadline: float = 2.0, stale_misses: int = 3, autostart: bool = False) -> None:
+                 deadline: float = 2.0, stale_misses: int = 3, autostart: bool = False,
+                 repeat: float = 0.25) -> None:
         self.world = world
         self.scenario = world.scenario
         self.ids = drone_ids(self.scenario.swarm.n_agents)
@@ -36,6 +37,7 @@ class SimBridge:
         self.keys = Keys(swarm_id)
         self.lockstep = lockstep
         self.deadline = deadline
+        self.repeat = repeat  # lockstep: s between repeats of a tick whose setpoints are missing
         self.stale_misses = stale_misses
         self.physics = SwarmPhysics(self.scenario, world.start, seed=world.seed)
         self.dt = self.scenario.mission.dt
@@ -123,6 +125,25 @@ class SimBridge:
                     self._event("controller-stale", d)
         return acc
 
+    def _await_setpoints(self, tick: int) -> None:
+        """Lockstep: until every live controller's setpoint of ``tick`` is in, or the deadline.
+
+        While some are missing the tick is published again every ``repeat`` s: a message lost
+        while the mesh was still forming (a subscription not yet known to its publisher) is sent
+        again, and controllers answer a repeated tick by resending, not recomputing, so the
+        result does not depend on when the mesh settled.
+        """
+        end = time.perf_counter() + self.deadline
+        while True:
+            with self.cond:
+                next_repeat = min(end, time.perf_counter() + self.repeat)
+                while self._waiting_for(tick) and not self.stopped:
+                    if not self.cond.wait(max(0.0, next_repeat - time.perf_counter())):
+                        break
+                if not self._waiting_for(tick) or self.stopped or time.perf_counter() >= end:
+                    return
+            self.publish(tick)
+
     def wait_start(self, timeout: float) -> bool:
         with self.cond:
             return self.cond.wait_for(lambda: self.started or self.stopped, timeout)
@@ -143,12 +164,9 @@ class SimBridge:
             if crossed.all() or tick == max_ticks or self.stopped:
                 break
             self.publish(tick)
+            if self.lockstep:
+                self._await_setpoints(tick)
             with self.cond:
-                if self.lockstep:
-                    end = time.perf_counter() + self.deadline
-                    while self._waiting_for(tick) and not self.stopped:
-                        if not self.cond.wait(max(0.0, end - time.perf_counter())):
-                            break
                 acc = self.commands(tick)
             if not self.lockstep:
                 next_wall += self.dt

@@ -97,6 +97,25 @@ def open_session(config: BusConfig) -> zenoh.Session:
         raise BusError(f"cannot open the Zenoh session{hint}: {str(exc).splitlines()[0][:200]}") from None
 
 
+def wait_matched(publishers, timeout: float) -> bool:
+    """Until every publisher has a matching subscriber somewhere (their declarations reached this
+    session), or ``timeout`` s; whether they all matched. Declaring "ready" after this keeps a
+    process's first messages from going nowhere while the mesh is still forming."""
+    deadline = time.monotonic() + timeout
+    flags, listeners = [], []
+    for pub in publishers:
+        matched = threading.Event()
+        listeners.append(pub.declare_matching_listener(lambda status, m=matched: status.matching and m.set()))
+        if pub.matching_status.matching:
+            matched.set()
+        flags.append(matched)
+    try:
+        return all(flag.wait(max(0.0, deadline - time.monotonic())) for flag in flags)
+    finally:
+        for listener in listeners:
+            listener.undeclare()
+
+
 def router_config(listen: list[str]) -> zenoh.Config:
     """A Zenoh router listening on ``listen`` endpoints (no multicast scouting)."""
     conf = zenoh.Config()
