@@ -34,6 +34,30 @@ def short():
     return scenario_from_toml(SHORT)
 
 
+def run_under_fire(scenario, tmp_path, swarm_id: str, messages: list[tuple[str, bytes]], period: float):
+    """A lockstep run while an outside process puts ``messages`` (key, payload) every ``period`` s."""
+    port = free_port()
+    stop = threading.Event()
+
+    def fire():
+        session = open_session(BusConfig(hub_port=port))
+        try:
+            while not stop.wait(period):
+                for key, payload in messages:
+                    session.put(key, payload)
+        finally:
+            session.close()
+
+    thread = threading.Thread(target=fire, daemon=True)
+    thread.start()
+    try:
+        return run_distributed(scenario, seed=1, runs_root=tmp_path, progress=False,
+                               bus=BusConfig(hub_port=port), swarm_id=swarm_id)
+    finally:
+        stop.set()
+        thread.join(5)
+
+
 def crossed_all(run_dir):
     rec = load_run(run_dir)
     return bool((rec.trajectory.pos[:, :, 0].max(axis=0) >= rec.scenario.arrival).all()), rec
@@ -84,35 +108,19 @@ def test_frozen_agent_is_judged_stale_by_time(short, tmp_path):
 
 
 def test_garbage_on_the_bus_is_counted_and_ignored(short, tmp_path):
-    port, swarm_id = free_port(), "garbage"
-    keys = Keys(swarm_id)
-    stop = threading.Event()
+    import msgpack
+
+    keys = Keys("garbage")
     payloads = [b"\x00\xff garbage", b"\x81\xa1v\x63", b"\x93\x01\x02\x03"]
-
-    def spam():
-        import msgpack
-        nan_state = msgpack.packb({"v": 1, "kind": "state", "seq": 1, "stamp": 0.0, "drone": "cf1", "tick": 0,
-                                   "t": 0.0, "pos": [float("nan")] * 3, "vel": [0.0] * 3})
-        session = open_session(BusConfig(hub_port=port))
-        try:
-            while not stop.wait(0.05):
-                for key in (keys.state("cf1"), keys.setpoint("cf2"), keys.plan("cf3"), keys.telemetry("cf1")):
-                    for payload in payloads + [nan_state]:
-                        session.put(key, payload)
-        finally:
-            session.close()
-
-    thread = threading.Thread(target=spam, daemon=True)
-    thread.start()
-    try:
-        out = run_distributed(short, seed=1, runs_root=tmp_path, progress=False,
-                              bus=BusConfig(hub_port=port), swarm_id=swarm_id)
-    finally:
-        stop.set()
-        thread.join(5)
+    nan_state = msgpack.packb({"v": 1, "kind": "state", "seq": 1, "stamp": 0.0, "drone": "cf1", "tick": 0,
+                               "t": 0.0, "pos": [float("nan")] * 3, "vel": [0.0] * 3})
+    keyed = [(key, payload) for key in (keys.state("cf1"), keys.setpoint("cf2"), keys.plan("cf3"),
+                                        keys.telemetry("cf1")) for payload in payloads + [nan_state]]
+    out = run_under_fire(short, tmp_path, "garbage", keyed, 0.05)
     rec = load_run(out.run_dir)
     assert out.summary.completed and out.summary.agent_collisions == 0
-    assert sum(rec.info["bad_messages"].values()) > 0
+    bad = rec.info["bad_messages"]  # the recorder's counts: every key it listens to was hit
+    assert all(bad.get(key, 0) > 0 for key in (keys.state("cf1"), keys.setpoint("cf2"), keys.telemetry("cf1")))
 
 
 def test_realtime_run_over_lossy_neighbour_links_has_no_collision(short, tmp_path):
@@ -193,8 +201,7 @@ def test_well_formed_forgeries_receivers_can_reject_leave_a_lockstep_run_bit_ide
     from swarm_common.wire import Command, PlanMsg, State, Telemetry, encode
 
     clean = run_distributed(short, seed=1, runs_root=tmp_path / "clean", progress=False)
-    port, swarm_id = free_port(), "forged"
-    keys = Keys(swarm_id)
+    keys = Keys("forged")
     far = State(drone="cf1", tick=0, t=0.0, pos=np.array([0.0, 2.0, 1.5]), vel=np.zeros(3))
     extreme = msgpack.packb({**msgpack.unpackb(encode(far)), "pos": [1e308, 0.0, 0.0], "tick": 2**40})
     overflow = msgpack.packb({**msgpack.unpackb(encode(Telemetry(drone="cf1", tick=5))), "iterations": 2**63 - 1})
@@ -207,25 +214,7 @@ def test_well_formed_forgeries_receivers_can_reject_leave_a_lockstep_run_bit_ide
         (keys.telemetry("cf1"), overflow), (keys.plan("cf2"), tiny_dt),
         (keys.cmd("cf3"), encode(Command(target="all", command="stop"))),  # a stop for all on one drone's key
     ]
-    stop = threading.Event()
-
-    def forge():
-        session = open_session(BusConfig(hub_port=port))
-        try:
-            while not stop.wait(0.02):
-                for key, payload in forged:
-                    session.put(key, payload)
-        finally:
-            session.close()
-
-    thread = threading.Thread(target=forge, daemon=True)
-    thread.start()
-    try:
-        attacked = run_distributed(short, seed=1, runs_root=tmp_path / "attacked", progress=False,
-                                   bus=BusConfig(hub_port=port), swarm_id=swarm_id)
-    finally:
-        stop.set()
-        thread.join(5)
+    attacked = run_under_fire(short, tmp_path / "attacked", "forged", forged, 0.02)
     a, b = load_run(clean.run_dir), load_run(attacked.run_dir)
     np.testing.assert_array_equal(a.trajectory.pos, b.trajectory.pos)
     np.testing.assert_array_equal(a.trajectory.acc_cmd, b.trajectory.acc_cmd)
