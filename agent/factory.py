@@ -19,7 +19,7 @@ from typing import Callable
 
 import numpy as np
 
-from agent.controller import ControlOutput, Controller, Observation, Plan, SolveStats
+from agent.controller import STATUS_NAMES, ControlOutput, Controller, Observation, Plan, SolveStats
 from swarm_common.scenario import Scenario
 
 CONTROLLERS = ("pf", "nmpc")
@@ -109,8 +109,9 @@ class PluginController:
                     or not np.isfinite(states).all():
                 raise RuntimeError(f"controller {self.spec}: plan must be an agent.controller.Plan with finite "
                                    "states of shape (P+1, 6), or None")
-        if not isinstance(out.stats, SolveStats):
-            raise RuntimeError(f"controller {self.spec}: stats must be an agent.controller.SolveStats")
+        if not isinstance(out.stats, SolveStats) or out.stats.status not in STATUS_NAMES:
+            raise RuntimeError(f"controller {self.spec}: stats must be an agent.controller.SolveStats "
+                               f"with a status among {sorted(STATUS_NAMES)}")
         out.acc = acc
         return out
 

@@ -101,13 +101,19 @@ def view_mode(args: argparse.Namespace) -> str:
     return args.view or default_view_mode()
 
 
-def end_like_ctrl_c() -> None:
+def end_like_ctrl_c(also_sigint: bool) -> None:
     """SIGTERM and SIGHUP end ``swarm run`` / ``swarm fly`` as Ctrl-C does: every child stopped (drones
-    landed first), the run record kept."""
+    landed first), the run record kept. Once one arrived, further ones are ignored, so nothing cuts
+    that clean-up short (with ``also_sigint``, a second Ctrl-C too; ``swarm fly`` leaves Ctrl-C to
+    its default, and the radio bridge's own second Ctrl-C remains the emergency stop)."""
+    caught = (signal.SIGTERM, signal.SIGHUP, *((signal.SIGINT,) if also_sigint else ()))
+
     def interrupt(signum: int, frame) -> None:
+        for sig in caught:
+            signal.signal(sig, signal.SIG_IGN)
         raise KeyboardInterrupt(signal.Signals(signum).name)
 
-    for sig in (signal.SIGTERM, signal.SIGHUP):
+    for sig in caught:
         signal.signal(sig, interrupt)
 
 
@@ -119,7 +125,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     scenario = load_from_args(args)
     if args.agents:
         scenario = scenario.with_overrides(swarm={"n_agents": args.agents})
-    end_like_ctrl_c()
+    end_like_ctrl_c(also_sigint=True)
     bus = None
     if args.zenoh_config or args.connect:
         bus = BusConfig(config_file=args.zenoh_config, connect=tuple(args.connect))
@@ -141,7 +147,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
     from swarm_common.metrics import format_summary
 
     scenario = load_from_args(args)
-    end_like_ctrl_c()
+    end_like_ctrl_c(also_sigint=False)
     outcome = run_fly(args.crazyflies, scenario, args.seed, emulate=args.emulate, mocap_source=args.mocap,
                       mocap_host=args.mocap_host, runs_root=args.runs, faults=[Fault.parse(f) for f in args.fault],
                       hide_mocap=args.hide_mocap, emergency_at=args.emergency_at, bus=bus_from_args(args),
@@ -161,6 +167,8 @@ def _loopback_endpoint(endpoint: str) -> bool:
     """Whether a Zenoh endpoint (``tcp/127.0.0.1:7447``, ``tcp/[::1]:7447``, ``tcp/localhost:7447``) is loopback."""
     import ipaddress
 
+    if endpoint.startswith("unixsock"):
+        return True
     host = endpoint.split("/", 1)[-1].rsplit(":", 1)[0].strip("[]")
     if host == "localhost":
         return True
@@ -279,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ConfigError, WorldGenerationError, FileNotFoundError, ValueError, TimeoutError, RuntimeError) as exc:
+    except (ConfigError, WorldGenerationError, OSError, ValueError, TimeoutError, RuntimeError) as exc:
         # RuntimeError covers swarm_common.bus.BusError (a Zenoh session that cannot open)
         print(f"swarm {args.command}: error: {exc}", file=sys.stderr)
         return 2

@@ -101,6 +101,9 @@ def run_distributed(
     if impair:
         if mode != "decentralized":
             raise ValueError("--impair acts on the agents' neighbour links: use --mode decentralized")
+        if lockstep:
+            raise ValueError("--impair drops and delays messages on the wall clock, which a lockstep run waits "
+                             "out or repeats: use --realtime")
         Impairment.parse(impair)  # refuse a bad spec before any process starts
     world = make_world(scenario, seed)
     drones = drone_ids(scenario.swarm.n_agents)
@@ -166,11 +169,13 @@ def run_distributed(
     except BaseException as exc:  # Ctrl-C, SIGTERM, SIGHUP, a child that died: stop, keep the record, re-raise
         failure = exc
     finally:
-        checkpoint.stop()
-        session.put(keys.cmd("all"), encode(seq.stamp(Command(target="all", command="stop"))))
-        children.stop()
-        trajectory = recorder.trajectory(dt)
-        session.close()
+        try:
+            checkpoint.stop()
+            session.put(keys.cmd("all"), encode(seq.stamp(Command(target="all", command="stop"))))
+            children.stop()
+        finally:
+            session.close()
+    trajectory = recorder.trajectory(dt)
     wall = time.perf_counter() - started
     info = {
         **about, "wall_time_s": wall, "flight_wall_time_s": flight_wall,

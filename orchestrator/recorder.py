@@ -214,16 +214,21 @@ class Checkpoint:
         self.thread.join(10.0)
 
     def _loop(self) -> None:
-        while not self.stopping.wait(self.period):
+        wait = self.period
+        while not self.stopping.wait(wait):
+            started = time.perf_counter()
             self.write()
+            # A long record costs more to write: never spend more than a tenth of the time on it.
+            wait = max(self.period, 9.0 * (time.perf_counter() - started))
 
     def write(self) -> None:
+        """One checkpoint; a failure (a full disk, a value the arrays cannot hold) is reported once."""
         try:
             trajectory = self.recorder.trajectory(self.dt, self.hold_missing)
             if len(trajectory.t):
                 write_trajectory(self.run_dir, trajectory)
             write_info(self.run_dir, {**self.info(), "status": "flying (partial record)"})
-        except OSError as exc:
+        except Exception as exc:  # the flight goes on without checkpoints; the final write reports it again
             if self.failed is None:
-                self.failed = f"cannot write the run record in {self.run_dir}: {exc.strerror or exc}"
+                self.failed = f"cannot write the run record in {self.run_dir}: {type(exc).__name__}: {exc}"
                 log.error(self.failed)

@@ -98,9 +98,10 @@ def open_session(config: BusConfig) -> zenoh.Session:
 
 
 def wait_matched(publishers, timeout: float) -> bool:
-    """Until every publisher has a matching subscriber somewhere (their declarations reached this
-    session), or ``timeout`` s; whether they all matched. Declaring "ready" after this keeps a
-    process's first messages from going nowhere while the mesh is still forming."""
+    """Until every publisher has at least one matching subscriber (a declaration reached this
+    session), or ``timeout`` s; whether they all matched. Any subscriber counts (the recorder's, for
+    setpoints and telemetry), so this shortens the window in which a first message goes nowhere
+    but does not close it: lockstep runs also repeat a tick whose answers are missing."""
     deadline = time.monotonic() + timeout
     flags, listeners = [], []
     for pub in publishers:

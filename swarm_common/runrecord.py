@@ -13,6 +13,7 @@ import json
 import math
 import os
 import platform
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -67,7 +68,7 @@ def new_run_dir(root: Path | str, scenario: str, controller: str, mode: str, see
 
 def _replace(path: Path, write) -> None:
     """Write through a temporary file and rename it over ``path``: a reader (or a kill) never sees half a file."""
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}-{threading.get_ident()}")  # one per writer
     try:
         write(tmp)
         os.replace(tmp, path)

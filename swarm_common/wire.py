@@ -8,6 +8,7 @@ typed, validated record or raises ``WireError``; receivers count and log those, 
 from __future__ import annotations
 
 import math
+import reprlib
 import re
 import time
 import typing
@@ -82,6 +83,14 @@ MAX_INT = 2**31 - 1  # ticks, sequence numbers, counters, iterations: 0 .. MAX_I
 MAX_VECTOR = 1e6  # m, m/s, m/s^2: positions, velocities, accelerations, plan states
 MAX_SCALAR = 1e12  # s and the like: times (wall-clock stamps are ~1.8e9), rates, qualities
 MAX_TEXT = 1024  # characters of any string field
+MAX_LIST = 256  # entries of a list of names (mocap status)
+MAX_STATUS = 3  # solve status codes (agent/controller.py STATUS_*)
+
+
+def _short(value: Any) -> str:
+    """A bounded repr for error texts (a hostile value may be huge or nested deep)."""
+    return reprlib.repr(value) if isinstance(value, (int, float, bool, type(None))) else \
+        f"<{type(value).__name__}>" if not isinstance(value, str) else reprlib.repr(value[:64])
 
 
 def _vec(value: Any, n: int, name: str) -> np.ndarray:
@@ -97,7 +106,7 @@ def _vec(value: Any, n: int, name: str) -> np.ndarray:
 def _finite(value: Any, name: str, lo: float = -MAX_SCALAR, hi: float = MAX_SCALAR) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
             or not lo <= value <= hi:
-        raise WireError(f"{name}: expected a finite number in [{lo:g}, {hi:g}], got {value!r}")
+        raise WireError(f"{name}: expected a finite number in [{lo:g}, {hi:g}], got {_short(value)}")
     return float(value)
 
 
@@ -188,6 +197,8 @@ class Telemetry(Message):
     def check(self) -> None:
         self.solve_time = _finite(self.solve_time, "solve_time")
         self.violation = _finite(self.violation, "violation")
+        if not 0 <= self.status <= MAX_STATUS:
+            raise WireError(f"telemetry.status {self.status}: solve status codes are 0..{MAX_STATUS}")
 
 
 @dataclass
@@ -211,10 +222,10 @@ class Command(Message):
 
     def check(self) -> None:
         if self.command not in COMMANDS:
-            raise WireError(f"command {self.command!r}: must be one of {', '.join(COMMANDS)}")
+            raise WireError(f"command {_short(self.command)}: must be one of {', '.join(COMMANDS)}")
         if not isinstance(self.pos, list) or len(self.pos) not in (0, 2):
             raise WireError("cmd.pos: expected [] or [x, y]")
-        self.pos = [_finite(v, "cmd.pos") for v in self.pos]
+        self.pos = [_finite(v, "cmd.pos", -MAX_VECTOR, MAX_VECTOR) for v in self.pos]
 
 
 @dataclass
@@ -256,7 +267,8 @@ class MocapStatus(Message):
 
     def check(self) -> None:
         self.frame_rate = _finite(self.frame_rate, "frame_rate")
-        if not isinstance(self.lost, list) or not all(isinstance(b, str) for b in self.lost):
+        if not isinstance(self.lost, list) or len(self.lost) > MAX_LIST \
+                or not all(isinstance(b, str) and len(b) <= MAX_TEXT for b in self.lost):
             raise WireError("mocap.lost: expected a list of body names")
 
 
@@ -312,19 +324,31 @@ def _bounded(cls: type[Message], name: str, value: Any, allowed: tuple[type, ...
 
 
 def decode(payload: bytes, expect: type[Message] | None = None, drones: Container[str] | None = None) -> Message:
-    """Bytes -> validated message; ``expect`` pins the kind, ``drones`` the known drone ids (a set)."""
+    """Bytes -> validated message; ``expect`` pins the kind, ``drones`` the known drone ids (a set).
+
+    Raises WireError and nothing else, whatever arrives (deep nesting and huge values included).
+    """
+    try:
+        return _decode(payload, expect, drones)
+    except WireError:
+        raise
+    except Exception as exc:  # a shape no check foresaw (e.g. nesting beyond the recursion limit)
+        raise WireError(f"malformed payload ({type(exc).__name__})") from None
+
+
+def _decode(payload: bytes, expect: type[Message] | None, drones: Container[str] | None) -> Message:
     try:
         data = msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several unrelated types for garbage
         raise WireError(f"not msgpack: {type(exc).__name__}") from None
     if not isinstance(data, dict):
         raise WireError("payload is not a map")
-    if data.get("v") != SCHEMA_VERSION:
-        raise WireError(f"schema version {data.get('v')!r}, expected {SCHEMA_VERSION}")
+    if type(data.get("v")) is not int or data.get("v") != SCHEMA_VERSION:
+        raise WireError(f"schema version {_short(data.get('v'))}, expected {SCHEMA_VERSION}")
     kind = data.get("kind")
     cls = MESSAGES.get(kind) if isinstance(kind, str) else None
     if cls is None or (expect is not None and cls is not expect):
-        raise WireError(f"unexpected message kind {data.get('kind')!r}")
+        raise WireError(f"unexpected message kind {_short(data.get('kind'))}")
     kwargs = {}
     for name, allowed in _FIELDS[cls]:
         if name not in data:

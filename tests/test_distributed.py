@@ -328,6 +328,7 @@ def test_sigterm_stops_every_child_and_writes_the_record(tmp_path, env_with_repo
     children = _children_of(proc.pid)
     assert len(children) == 4  # simulator bridge and three agents
     proc.send_signal(signal.SIGTERM)
+    proc.send_signal(signal.SIGTERM)  # a second one must not cut the clean-up short
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130 and "interrupted" in err
     still = [pid for pid in children if _alive(pid)]

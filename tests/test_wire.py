@@ -64,6 +64,10 @@ def tampered(which: str, **changes) -> bytes:
     (tampered("state", t=float("inf")), "expected a finite number"),
     (tampered("state", drone="cf9"), "unknown drone id"),
     (tampered("telemetry", iterations=2**63 - 1), "outside [0"),
+    (tampered("telemetry", status=200), "solve status codes are 0..3"),
+    (tampered("state", v=True), "schema version"),
+    (tampered("mocap", lost=["b"] * 1000), "list of body names"),
+    (tampered("cmd", pos=[1e9, 0.0]), "cmd.pos"),
     (tampered("telemetry", solve_time="fast"), "wrong type str"),
     (tampered("plan", dt=0.0), "dt: expected a finite number in [0.001, 10]"),
     (tampered("plan", dt=1e-300), "dt: expected a finite number in [0.001, 10]"),
@@ -120,3 +124,14 @@ def test_fuzz_any_field_any_value_gives_a_record_or_a_wire_error():
             if isinstance(value, (int, float)) and not isinstance(value, bool):
                 assert abs(value) <= 1e12
     assert 0 < accepted < 4000  # both outcomes were exercised
+
+
+def test_nesting_past_the_recursion_limit_is_a_wire_error():
+    deep = [0]
+    for _ in range(1010):
+        deep = [deep]
+    for field in ("v", "kind"):
+        data = raw(GOOD[0])
+        data[field] = deep
+        with pytest.raises(WireError):
+            decode(msgpack.packb(data), State)
