@@ -89,8 +89,11 @@ MAX_STATUS = 3  # solve status codes (agent/controller.py STATUS_*)
 
 def _short(value: Any) -> str:
     """A bounded repr for error texts (a hostile value may be huge or nested deep)."""
-    return reprlib.repr(value) if isinstance(value, (int, float, bool, type(None))) else \
-        f"<{type(value).__name__}>" if not isinstance(value, str) else reprlib.repr(value[:64])
+    if isinstance(value, str):
+        return reprlib.repr(value[:64])
+    if value is None or isinstance(value, (int, float)):
+        return reprlib.repr(value)
+    return f"<{type(value).__name__}>"  # containers: their type only, never their contents
 
 
 def _vec(value: Any, n: int, name: str) -> np.ndarray:
