@@ -150,6 +150,7 @@ class NmpcParams:
     sensing_radius: float = spec(4.0, lo=0.0, hi=1000.0, doc="obstacles seen within, m")
     solver: str = spec("fatrop", choices=("fatrop", "ipopt"))
     max_iter: int = spec(50, lo=1, hi=10000)
+    tolerance: float = spec(1e-4, lo=1e-12, hi=1.0, doc="solver convergence tolerance (fatrop/IPOPT tol)")
     time_budget: float = spec(0.08, lo=0.0, hi=10.0, lo_open=True, doc="solve deadline, s")
     plan_timeout: float = spec(0.5, lo=0.0, hi=60.0, doc="neighbour plan older than this is stale, s")
 

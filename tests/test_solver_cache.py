@@ -4,14 +4,14 @@ import subprocess
 import sys
 
 from agent.nmpc.problem import ProblemShape
-from agent.nmpc.solver import cache_dir, formulation_key
+from agent.nmpc.solver import SolverSettings, cache_dir, formulation_key
 
 SCRIPT = """
 import sys, numpy as np
 from agent.nmpc.problem import ProblemShape
-from agent.nmpc.solver import make_solver
+from agent.nmpc.solver import SolverSettings, make_solver
 shape = ProblemShape(agents=1, external=1, horizon=4, control_horizon=4, obstacle_slots=1, dt=0.1)
-solver = make_solver(shape, "fatrop", 30, compile=True)
+solver = make_solver(shape, SolverSettings("fatrop", 30), compile=True)
 lay = solver.problem.layout
 p = lay.pack(x0=[0, 0, 1, 0.5, 0, 0], ext_pos=np.tile([2.0, 0.0, 1.0], 4), ext_active=[1.0],
              sep_w=[0, 1.0], obs=[3.0, 0.5, 1.0],
@@ -33,7 +33,7 @@ def test_second_process_loads_the_compiled_solver(tmp_path, env_with_repo, monke
     assert "compiling fatrop solver" in first.stderr
     monkeypatch.setenv("SWARM_CACHE_DIR", str(tmp_path))
     shape = ProblemShape(agents=1, external=1, horizon=4, control_horizon=4, obstacle_slots=1, dt=0.1)
-    cached = cache_dir() / f"fatrop-{formulation_key(shape, 'fatrop', 30, True)}.casadi"
+    cached = cache_dir() / f"fatrop-{formulation_key(shape, SolverSettings('fatrop', 30), True)}.casadi"
     assert cached.is_file()
     stamp = cached.stat().st_mtime_ns
     second = run(env)
@@ -45,6 +45,8 @@ def test_second_process_loads_the_compiled_solver(tmp_path, env_with_repo, monke
 def test_formulation_key_changes_with_the_formulation():
     base = ProblemShape(agents=1, external=3, horizon=20, control_horizon=20, obstacle_slots=8, dt=0.1)
     other = ProblemShape(agents=1, external=3, horizon=40, control_horizon=40, obstacle_slots=8, dt=0.1)
-    assert formulation_key(base, "fatrop", 50, True) == formulation_key(base, "fatrop", 50, True)
-    assert formulation_key(base, "fatrop", 50, True) != formulation_key(other, "fatrop", 50, True)
-    assert formulation_key(base, "fatrop", 50, True) != formulation_key(base, "ipopt", 50, True)
+    fatrop = SolverSettings("fatrop", 50)
+    assert formulation_key(base, fatrop, True) == formulation_key(base, SolverSettings("fatrop", 50), True)
+    assert formulation_key(base, fatrop, True) != formulation_key(other, fatrop, True)
+    assert formulation_key(base, fatrop, True) != formulation_key(base, fatrop.with_kind("ipopt"), True)
+    assert formulation_key(base, fatrop, True) != formulation_key(base, SolverSettings("fatrop", 50, 1e-8), True)

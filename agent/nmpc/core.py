@@ -17,7 +17,7 @@ from agent.controller import (
     STATUS_FALLBACK_BRAKE, STATUS_FALLBACK_PLAN, STATUS_OK, STATUS_SUBOPTIMAL, ControlOutput, Plan, SolveStats,
 )
 from agent.nmpc.problem import SCALARS, ProblemShape
-from agent.nmpc.solver import NlpSolver, SolveResult, make_solver
+from agent.nmpc.solver import NlpSolver, SolveResult, SolverSettings, make_solver
 from swarm_common.dynamics import braking_acceleration, rollout
 from swarm_common.geometry import nearest_obstacles
 from swarm_common.scenario import Scenario
@@ -36,6 +36,12 @@ def scalar_params(scenario: Scenario) -> np.ndarray:
         "slack_l1": prm.slack_l1, "slack_l2": prm.slack_l2,
     }
     return np.array([values[name] for name in SCALARS])
+
+
+def solver_settings(scenario: Scenario, kind: str | None = None) -> SolverSettings:
+    """The scenario's solver settings (``kind`` overrides its choice of solver)."""
+    prm = scenario.nmpc
+    return SolverSettings(kind or prm.solver, prm.max_iter, prm.tolerance)
 
 
 def obstacle_slots(pos: np.ndarray, obstacles: np.ndarray, radius: float, slots: int) -> np.ndarray:
@@ -63,7 +69,7 @@ class NmpcCore:
         prm = scenario.nmpc
         self.scenario = scenario
         self.shape = shape
-        self.solver: NlpSolver = make_solver(shape, kind or prm.solver, prm.max_iter, compile)
+        self.solver: NlpSolver = make_solver(shape, solver_settings(scenario, kind), compile)
         self.problem = self.solver.problem
         self.scalars = scalar_params(scenario)
         self.dt = shape.dt

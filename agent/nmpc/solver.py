@@ -16,7 +16,7 @@ import json
 import os
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import casadi as ca
@@ -29,43 +29,57 @@ from agent.nmpc.problem import Problem, ProblemShape, build_problem
 SOLVERS = ("fatrop", "ipopt")
 
 
+@dataclass(frozen=True)
+class SolverSettings:
+    """Which NLP solver, and when it stops: iteration cap and convergence tolerance."""
+
+    kind: str = "fatrop"
+    max_iter: int = 50
+    tol: float = 1e-4
+
+    def __post_init__(self) -> None:
+        if self.kind not in SOLVERS:
+            raise ValueError(f"unknown solver {self.kind!r}; choose one of {', '.join(SOLVERS)}")
+
+    def with_kind(self, kind: str) -> "SolverSettings":
+        return SolverSettings(kind, self.max_iter, self.tol)
+
+
 def cache_dir() -> Path:
     root = os.environ.get("SWARM_CACHE_DIR") or Path.home() / ".cache" / "predictive-swarm"
     return Path(root) / "solvers"
 
 
-def _options(problem: Problem, kind: str, max_iter: int, compile: bool) -> dict:
+def _options(problem: Problem, settings: SolverSettings, compile: bool) -> dict:
     opts: dict = {"print_time": False, "expand": True, "error_on_fail": False}
-    if kind == "fatrop":
-        opts.update(structure_detection="auto", equality=problem.equality,
-                    fatrop={"print_level": 0, "max_iter": max_iter, "mu_init": 1e-2})
-    elif kind == "ipopt":
-        opts.update(ipopt={"print_level": 0, "sb": "yes", "max_iter": max_iter, "mu_init": 1e-2,
-                           "warm_start_init_point": "yes"})
+    common = {"max_iter": settings.max_iter, "mu_init": 1e-2, "tol": settings.tol}
+    if settings.kind == "fatrop":
+        opts.update(structure_detection="auto", equality=problem.equality, fatrop={"print_level": 0, **common})
     else:
-        raise ValueError(f"unknown solver {kind!r}; choose one of {', '.join(SOLVERS)}")
+        opts.update(ipopt={"print_level": 0, "sb": "yes", "warm_start_init_point": "yes", **common})
     if compile:
         opts.update(jit=True, compiler="shell", jit_serialize="embed", jit_temp_suffix=True,
                     jit_options={"flags": ["-O1"], "verbose": False})
     return opts
 
 
-def formulation_key(shape: ProblemShape, kind: str, max_iter: int, compile: bool) -> str:
+def formulation_key(shape: ProblemShape, settings: SolverSettings, compile: bool) -> str:
     """Hash of everything that determines the compiled solver."""
     sources = b"".join(Path(m.__file__).read_bytes() for m in (terms_module, problem_module))
     blob = json.dumps(
-        {"shape": shape.to_dict(), "kind": kind, "max_iter": max_iter, "compile": compile,
+        {"shape": shape.to_dict(), "settings": asdict(settings), "compile": compile,
          "casadi": ca.__version__, "source": hashlib.sha256(sources).hexdigest()},
         sort_keys=True,
     )
     return hashlib.sha256(blob.encode()).hexdigest()[:20]
 
 
-def load_or_build(problem: Problem, kind: str, max_iter: int, compile: bool) -> ca.Function:
+def load_or_build(problem: Problem, settings: SolverSettings, compile: bool) -> ca.Function:
     """The solver of ``problem`` from the disk cache, building (and storing) it if absent."""
+    kind = settings.kind
     if not compile:
-        return ca.nlpsol("nmpc", kind, problem.nlp, _options(problem, kind, max_iter, compile))
-    key = formulation_key(problem.shape, kind, max_iter, compile)
+        return ca.nlpsol("nmpc", kind, problem.nlp, _options(problem, settings, compile))
+    key = formulation_key(problem.shape, settings, compile)
     folder = cache_dir()
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"{kind}-{key}.casadi"
@@ -80,7 +94,7 @@ def load_or_build(problem: Problem, kind: str, max_iter: int, compile: bool) -> 
         shape = problem.shape
         print(f"compiling {kind} solver (agents={shape.agents}, external={shape.external}, "
               f"P={shape.horizon}); cached afterwards in {folder} ...", file=sys.stderr, flush=True)
-        solver = ca.nlpsol("nmpc", kind, problem.nlp, _options(problem, kind, max_iter, compile))
+        solver = ca.nlpsol("nmpc", kind, problem.nlp, _options(problem, settings, compile))
         tmp = path.with_suffix(f".tmp{os.getpid()}")
         solver.save(str(tmp))
         tmp.replace(path)
@@ -100,10 +114,10 @@ class SolveResult:
 class NlpSolver:
     """A built solver with its problem's bounds; ``solve`` is the only per-step call."""
 
-    def __init__(self, problem: Problem, kind: str = "fatrop", max_iter: int = 50, compile: bool = True) -> None:
+    def __init__(self, problem: Problem, settings: SolverSettings = SolverSettings(), compile: bool = True) -> None:
         self.problem = problem
-        self.kind = kind
-        self.function = load_or_build(problem, kind, max_iter, compile)
+        self.kind = settings.kind
+        self.function = load_or_build(problem, settings, compile)
         self.lbg, self.ubg = problem.lbg, problem.ubg
 
     def solve(self, w0: np.ndarray, params: np.ndarray, lbx: np.ndarray, ubx: np.ndarray) -> SolveResult:
@@ -123,7 +137,7 @@ class NlpSolver:
                            str(stats.get("return_status", "")))
 
 
-def make_solver(shape: ProblemShape, kind: str, max_iter: int, compile: bool | None = None) -> NlpSolver:
+def make_solver(shape: ProblemShape, settings: SolverSettings, compile: bool | None = None) -> NlpSolver:
     """Problem + solver for ``shape``.
 
     ``compile`` defaults to on for the local problem (JIT saves ~15 % there) and off for the
@@ -133,4 +147,4 @@ def make_solver(shape: ProblemShape, kind: str, max_iter: int, compile: bool | N
     """
     if compile is None:
         compile = os.environ.get("SWARM_NMPC_COMPILE", "1") != "0" and shape.agents == 1
-    return NlpSolver(build_problem(shape), kind, max_iter, compile)
+    return NlpSolver(build_problem(shape), settings, compile)

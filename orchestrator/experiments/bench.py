@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agent.nmpc.core import solver_settings
 from agent.nmpc.solver import make_solver
 from simulator.flight import DecentralizedPolicy, fly
 from swarm_common.scenario import Scenario, load_scenario
@@ -67,12 +68,12 @@ def run_case(base: Scenario, case: BenchCase, seed: int, max_steps: int | None, 
     prm = scenario.nmpc
     if case.mode == "decentralized":
         controllers = [make_controller("nmpc", scenario, solver="fatrop", compile=compile) for _ in range(case.agents)]
-        shadow = make_solver(controllers[0].shape, "ipopt", prm.max_iter, compile)
+        shadow = make_solver(controllers[0].shape, solver_settings(scenario, "ipopt"), compile)
         cores = [c.core for c in controllers]
         policy = DecentralizedPolicy(controllers, world)
     else:
         policy = CentralizedPolicy(world, "fatrop", compile)
-        shadow = make_solver(policy.solver.shape, "ipopt", prm.max_iter, compile)
+        shadow = make_solver(policy.solver.shape, solver_settings(scenario, "ipopt"), compile)
         cores = [policy.solver.core]
     for core in cores:
         core.shadow = shadow
