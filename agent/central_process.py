@@ -75,7 +75,7 @@ class CentralProcess:
         vel = np.array([s.vel for s in snapshot])
         self.sent = [((msg.kind, drone), encode(self.seq.stamp(msg)))
                      for drone, cmd in zip(self.drones, self.solver.solve(t, pos, vel))
-                     for msg in command_messages(drone, tick, t, cmd, self.bad.total)]
+                     for msg in command_messages(drone, tick, t, cmd, bad_messages=self.bad.total)]
         for key, payload in self.sent:
             self.publishers[key].put(payload)
         self.stepped = tick

@@ -11,7 +11,7 @@ from swarm_common.cli import (
 
 def cmd_agent(args: argparse.Namespace) -> int:
     from agent.factory import make_controller
-    from agent.process import AgentProcess
+    from agent.process import AgentProcess, Hearing
     from swarm_common.wire import drone_ids
     from swarm_common.world import make_world
 
@@ -25,9 +25,11 @@ def cmd_agent(args: argparse.Namespace) -> int:
         from swarm_common.bus import Impairment
 
         impairment = Impairment.parse(args.impair, seed=drones.index(args.drone) if args.drone in drones else 0)
+    lockstep = not args.realtime
     proc = AgentProcess(args.drone, drones, controller, world.obstacles,
                         sc.swarm.neighbours, sc.nmpc.plan_timeout, bus_from_args(args), args.swarm_id,
-                        lockstep=not args.realtime, impairment=impairment)
+                        lockstep=lockstep, impairment=impairment, hearing=Hearing.from_scenario(sc, lockstep),
+                        starts=dict(zip(drones, world.start)))
     return run_process(proc)
 
 

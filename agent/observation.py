@@ -29,12 +29,17 @@ class Heard:
     alive: bool = True  # its controller's liveliness token has not been seen to go
 
 
-def choose_neighbours(own_pos: np.ndarray, others_pos: np.ndarray, k: int) -> np.ndarray:
-    """Indices into ``others_pos`` (M, 3) of the ``k`` nearest to ``own_pos``, nearest first."""
+def choose_neighbours(own_pos: np.ndarray, others_pos: np.ndarray, k: int,
+                      comm_radius: float | None = None) -> np.ndarray:
+    """Indices into ``others_pos`` (M, 3) of the ``k`` nearest to ``own_pos``, nearest first;
+    with a communication range, only those within ``comm_radius`` (m)."""
     if len(others_pos) == 0:
         return np.zeros(0, dtype=int)
     dist = np.linalg.norm(others_pos - own_pos, axis=1)
-    return np.argsort(dist)[:k]
+    order = np.argsort(dist)
+    if comm_radius is not None:
+        order = order[dist[order] <= comm_radius]
+    return order[:k]
 
 
 def build_observation(t: float, pos: np.ndarray, vel: np.ndarray, neighbours: Sequence[Heard],

@@ -1,9 +1,10 @@
 """``swarm agent --drone cf3``: one drone's brain, knowing only what arrives on the bus.
 
-Subscribes to every drone's state and plan; on each clock tick (lockstep) or each new own state
-(real time) it picks its K nearest neighbours, uses their latest plans when fresh (their state
-at constant velocity otherwise; the rule is ``agent/observation.py``), runs its controller, and
-publishes setpoint, plan, telemetry.
+Hears the drones' states and plans (every drone's, or with a communication range only those
+near it, see ``Hearing``); on each clock tick (lockstep) or each new own state (real time) it
+picks its K nearest neighbours, uses their latest plans when fresh (their state at constant
+velocity otherwise; the rule is ``agent/observation.py``), runs its controller, and publishes
+setpoint, plan, telemetry.
 In lockstep, tick k uses the neighbours' plans of tick k-1 and waits for them up to a deadline.
 A neighbour counts as cooperative until its controller's liveliness token is seen to go, so the
 order in which tokens propagate at start-up cannot change what tick 0 computes.
@@ -15,6 +16,7 @@ import logging
 import queue
 import threading
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import zenoh
@@ -24,30 +26,70 @@ from agent.observation import Heard, build_observation, choose_neighbours
 from swarm_common.bus import (
     BadMessages, BusConfig, ImpairedLink, Impairment, open_session, subscribe, wait_matched,
 )
-from swarm_common.wire import Clock, Keys, Message, PlanMsg, Sequencer, Setpoint, State, Telemetry, encode
-from swarm_common.wire import Command
+from swarm_common.scenario import Scenario
+from swarm_common.wire import (
+    Clock, Command, Keys, Message, PlanMsg, Sequencer, Setpoint, State, Telemetry, cells_within, encode,
+)
 
 log = logging.getLogger("swarm.agent")
 
 
-def command_messages(drone: str, tick: int, t: float, cmd: ControlOutput, bad_messages: int = 0,
-                     stale_neighbours: int = 0, received: int = 0) -> list[Message]:
-    """What a controller publishes per drone and step: setpoint, plan (if any), telemetry."""
+def command_messages(drone: str, tick: int, t: float, cmd: ControlOutput, **counters: int) -> list[Message]:
+    """What a controller publishes per drone and step: setpoint, plan (if any), telemetry
+    (``counters``: its other fields, such as bad_messages, received, neighbours)."""
     out: list[Message] = [Setpoint(drone=drone, tick=tick, t=t, acc=cmd.acc)]
     if cmd.plan is not None:
         out.append(PlanMsg(drone=drone, tick=tick, t0=cmd.plan.t0, dt=cmd.plan.dt, states=cmd.plan.states))
     s = cmd.stats
     out.append(Telemetry(drone=drone, tick=tick, solve_time=s.solve_time, iterations=s.iterations,
-                         status=s.status, violation=s.violation, bad_messages=bad_messages,
-                         stale_neighbours=stale_neighbours, received=received))
+                         status=s.status, violation=s.violation, **counters))
     return out
+
+
+@dataclass(frozen=True)
+class Hearing:
+    """A communication range: an agent uses the drones within ``radius`` (m) and subscribes to
+    their traffic ``margin`` beyond it, so that a drone coming into range was already heard.
+
+    States travel on cell keys (``state/<cell>/<drone>``): the agent subscribes to the cells
+    within ``radius + margin`` and re-declares as it moves; plans on per-drone keys, subscribed
+    for the drones heard within ``radius + margin``. Subscriptions are dropped only beyond
+    ``radius + 2 margin`` (no churn at a boundary).
+    """
+
+    radius: float
+    margin: float
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario, lockstep: bool) -> "Hearing | None":
+        """The scenario's range (None: every drone is heard). The margin is what two drones
+        closing at top speed cover in one control step (real time: a drone coming into range
+        is heard a step later at worst, as over a lossy link), or in three (lockstep, so that
+        nothing is missed: a state of tick k reaches an agent whose cells follow its position
+        at tick k-1, a plan of tick k-1 one whose plan subscriptions were made at tick k-2)."""
+        radius = scenario.swarm.comm_radius
+        if radius is None:
+            return None
+        return cls(radius, (3 if lockstep else 1) * 2 * scenario.limits.v_max * scenario.mission.dt)
+
+    @property
+    def heard(self) -> float:
+        return self.radius + self.margin
+
+    @property
+    def kept(self) -> float:
+        return self.radius + 2 * self.margin
 
 
 class AgentProcess:
     def __init__(self, drone: str, drones: list[str], controller: Controller, obstacles: np.ndarray,
                  neighbours: int, plan_timeout: float, bus: BusConfig, swarm_id: str,
                  lockstep: bool = True, plan_wait: float = 1.0, impairment: Impairment | None = None,
-                 ready_wait: float = 3.0) -> None:
+                 ready_wait: float = 3.0, hearing: Hearing | None = None,
+                 starts: dict[str, np.ndarray] | None = None) -> None:
+        """``hearing``: a communication range (None: every drone's states and plans); ``starts``:
+        where the drones start (the first cells and plans to subscribe to, so that tick 0's states
+        and plans are heard; without it, they follow the first own state)."""
         if drone not in drones:
             raise ValueError(f"unknown drone {drone!r}; this swarm has {', '.join(drones)}")
         self.drone, self.drones = drone, list(drones)
@@ -68,14 +110,27 @@ class AgentProcess:
         self.seq = Sequencer()
         self.stale_count = 0
         self.received = 0  # states and plans taken in (the traffic this agent's cost depends on)
+        self.overheard = 0  # states and plans delivered from beyond the range (cells are square): dropped
+        self.neighbours_used = 0
         self.last_tick = -1
-        known = set(self.drones)
+        self.hearing = hearing
+        self.known = set(self.drones)
         # Test harness: the neighbours' states and plans cross a lossy link (own state does not).
-        lossy = dict(impaired=ImpairedLink(impairment), spared=frozenset({drone})) if impairment else {}
+        self.lossy = dict(impaired=ImpairedLink(impairment), spared=frozenset({drone})) if impairment else {}
         self.session = open_session(bus)
+        self.cell_subs: dict[str, zenoh.Subscriber] = {}  # with a range: cell -> its states' subscription
+        self.plan_subs: dict[str, zenoh.Subscriber] = {}  # with a range: drone -> its plans' subscription
+        if hearing is None:
+            heard = [subscribe(self.session, self.keys.state(), State, self._on_state, self.bad, self.known,
+                               **self.lossy),
+                     subscribe(self.session, self.keys.plan(), PlanMsg, self._on_plan, self.bad, self.known,
+                               **self.lossy)]
+        else:
+            heard = [subscribe(self.session, self.keys.state(drone), State, self._on_state, self.bad, self.known)]
+            if starts and drone in starts:
+                self._follow(np.asarray(starts[drone], dtype=float), starts)
         self._subs = [
-            subscribe(self.session, self.keys.state(), State, self._on_state, self.bad, known, **lossy),
-            subscribe(self.session, self.keys.plan(), PlanMsg, self._on_plan, self.bad, known, **lossy),
+            *heard,
             subscribe(self.session, self.keys.clock(), Clock, self._on_clock, self.bad),
             subscribe(self.session, self.keys.cmd("**"), Command, self._on_cmd, self.bad),
             self.session.liveliness().declare_subscriber(self.keys.alive("controller"), self._on_alive, history=True),
@@ -91,10 +146,21 @@ class AgentProcess:
         self.token = self.session.liveliness().declare_token(self.keys.alive("controller", drone))
 
     # --- bus callbacks ------------------------------------------------------------------
+    def _beyond_hearing(self, pos: np.ndarray) -> bool:
+        """With a range: ``pos`` is beyond ``radius + margin`` of this drone's latest state."""
+        own = self.states.get(self.drone)
+        return own is not None and float(np.linalg.norm(pos - own.pos)) > self.hearing.heard
+
     def _on_state(self, msg: State, key: str) -> None:
         with self.cond:
-            self.received += 1
             previous = self.states.get(msg.drone)
+            if previous is not None and ((previous.seq, previous.stamp) == (msg.seq, msg.stamp)
+                                         or (self.lockstep and previous.tick == msg.tick)):
+                return  # its own state twice (own key and cell key), or a repeated lockstep tick
+            if self.hearing is not None and msg.drone != self.drone and self._beyond_hearing(msg.pos):
+                self.overheard += 1
+                return
+            self.received += 1
             if previous is not None and previous.tick > msg.tick:
                 return  # a late (reordered) state never replaces a newer one
             self.states[msg.drone] = msg
@@ -105,8 +171,13 @@ class AgentProcess:
 
     def _on_plan(self, msg: PlanMsg, key: str) -> None:
         with self.cond:
-            self.received += 1
+            if self.hearing is not None and self._beyond_hearing(msg.states[0, :3]):
+                self.overheard += 1
+                return
             history = self.plans.setdefault(msg.drone, {})
+            if self.lockstep and msg.tick in history:
+                return  # resent for a repeated tick
+            self.received += 1
             history[msg.tick] = msg
             for old in [t for t in history if t < msg.tick - 3]:
                 del history[old]
@@ -140,22 +211,63 @@ class AgentProcess:
         self.stopped = True
         self.ticks.put(None)
 
+    # --- with a range: subscriptions follow the drone ----------------------------------
+    def _follow(self, pos: np.ndarray, positions: dict[str, np.ndarray] | None = None) -> None:
+        """Subscribe to the cells within ``radius + margin`` of ``pos`` and to the plans of the
+        drones heard there (at ``positions``, default: their latest states); drop what lies
+        beyond ``radius + 2 margin``."""
+        hearing = self.hearing
+        wanted, kept = cells_within(pos, hearing.heard), cells_within(pos, hearing.kept)
+        for cell in wanted - self.cell_subs.keys():
+            self.cell_subs[cell] = subscribe(self.session, self.keys.state("*", cell), State, self._on_state,
+                                             self.bad, self.known, **self.lossy)
+        for cell in self.cell_subs.keys() - kept:
+            self.cell_subs.pop(cell).undeclare()
+        if positions is None:
+            with self.cond:
+                positions = {d: st.pos for d, st in self.states.items()}
+        distance = {d: float(np.linalg.norm(p - pos)) for d, p in positions.items() if d != self.drone}
+        for d, dist in distance.items():
+            if dist <= hearing.heard and d not in self.plan_subs:
+                self.plan_subs[d] = subscribe(self.session, self.keys.plan(d), PlanMsg, self._on_plan, self.bad,
+                                              self.known, **self.lossy)
+        for d in [d for d in self.plan_subs if distance.get(d, np.inf) > hearing.kept]:
+            self.plan_subs.pop(d).undeclare()
+
     # --- one control step ---------------------------------------------------------------
+    def _candidates(self, own: State) -> list[str]:
+        """The drones this step may choose from: every drone heard; with a range, those heard
+        lately (lockstep: those the simulated radio says are in range at this tick)."""
+        if self.hearing is None:
+            return [d for d in self.drones if d != self.drone and d in self.states]
+        if self.lockstep:
+            return [d for d in own.in_range if d in self.states and self.states[d].tick == own.tick]
+        return [d for d, st in self.states.items() if d != self.drone and own.t - st.t <= self.plan_timeout]
+
     def _chosen_neighbours(self, own: State) -> list[str]:
-        others = [d for d in self.drones if d != self.drone and d in self.states]
+        others = self._candidates(own)
         if not others:
             return []
-        nearest = choose_neighbours(own.pos, np.array([self.states[d].pos for d in others]), self.k)
+        radius = self.hearing.radius if self.hearing is not None else None
+        nearest = choose_neighbours(own.pos, np.array([self.states[d].pos for d in others]), self.k, radius)
         return [others[j] for j in nearest]
+
+    def _needed(self, tick: int) -> list[str]:
+        """Lockstep: the drones whose states of ``tick`` this step waits for (every drone, or with a
+        range those in range); real time: only its own."""
+        if not self.lockstep:
+            return [self.drone]
+        if self.hearing is None:
+            return self.drones
+        own = self.states.get(self.drone)
+        return [self.drone] + (list(own.in_range) if own is not None and own.tick >= tick else [])
 
     def observation(self, tick: int) -> Observation | None:
         """Wait for own state of ``tick`` and (lockstep) neighbours' plans of tick-1, then build."""
         end = time.perf_counter() + self.plan_wait
-        # Lockstep: every drone's state of this tick (callbacks may deliver them in any order).
-        needed = self.drones if self.lockstep else [self.drone]
 
-        def states_in() -> bool:
-            return all(d in self.states and self.states[d].tick >= tick for d in needed)
+        def states_in() -> bool:  # callbacks may deliver them in any order
+            return all(d in self.states and self.states[d].tick >= tick for d in self._needed(tick))
 
         with self.cond:
             if not self.cond.wait_for(lambda: self.stopped or states_in(), self.plan_wait):
@@ -177,6 +289,7 @@ class AgentProcess:
         obs, stale = build_observation(own.t, own.pos, own.vel, heard, self.obstacles, self.plan_timeout,
                                        first_step=tick == 0)
         self.stale_count += stale
+        self.neighbours_used = len(obs.neighbours)
         return obs
 
     def step(self, tick: int) -> bool:
@@ -192,10 +305,14 @@ class AgentProcess:
         if obs is None:
             return False
         cmd = self.controller.compute(obs)
+        counters = dict(bad_messages=self.bad.total, stale_neighbours=self.stale_count, received=self.received,
+                        overheard=self.overheard, neighbours=self.neighbours_used)
         out = [(msg.kind, encode(self.seq.stamp(msg))) for msg in
-               command_messages(self.drone, tick, obs.t, cmd, self.bad.total, self.stale_count, self.received)]
+               command_messages(self.drone, tick, obs.t, cmd, **counters)]
         for kind, payload in out:
             self.publishers[kind].put(payload)
+        if self.hearing is not None:  # after publishing: off this step's latency
+            self._follow(obs.pos)
         self.stepped = tick
         self.sent = {k: v for k, v in self.sent.items() if k == tick - 1} | {tick: out}
         return True

@@ -129,8 +129,6 @@ class MocapBridge:
         self.session = open_session(bus)
         self.source = source or make_source(self.config.source, self.session, self.keys, self.bad,
                                             self.config.host, dict(self.config.options))
-        self.state_pubs = {drone: self.session.declare_publisher(self.keys.state(drone))
-                           for drone in self.drone_of.values()}
         self.event_pub = self.session.declare_publisher(self.keys.event())
         self.status_pub = self.session.declare_publisher(self.keys.mocap_status())
         self.token = self.session.liveliness().declare_token(self.keys.alive("mocap", "bridge"))
@@ -223,7 +221,7 @@ class MocapBridge:
             log.info("mocap: t=%.2f %s %s", t, what, drone)
             self.event_pub.put(encode(self.seq.stamp(Event(source="mocap", what=what, drone=drone, t=t))))
         for state in states:
-            self.state_pubs[state.drone].put(encode(self.seq.stamp(state)))
+            self.session.put(self.keys.state_of(state), encode(self.seq.stamp(state)))  # on its cell's key
         self.stats.states_published += len(states)
 
     def status(self, window: float) -> MocapStatus:

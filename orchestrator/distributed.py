@@ -182,6 +182,7 @@ def run_distributed(
         "messages_recorded": recorder.messages, "messages_per_second": recorder.messages / max(flight_wall, 1e-9),
         "startup_s": startup, "loop_latency": recorder.loop_latency(dt), "cpu_fraction": cpu,
         "rss_mb": children.rss_mb, "received_per_second": recorder.received_per_second(),
+        "intake": recorder.intake(),
         "solve_time_s": timing_stats(trajectory.extra["solve_time"]),
         "bad_messages": dict(recorder.bad.counts), "events": recorder.events,
         "exit_codes": children.exit_codes(),

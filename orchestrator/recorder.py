@@ -110,6 +110,15 @@ class Recorder:
         return {d: (last[d].received - first[d].received) / ((last[d].tick - first[d].tick) * self.dt)
                 for d in last if last[d].tick > first[d].tick}
 
+    def intake(self) -> dict[str, dict[str, int]]:
+        """Per controller, from its latest telemetry: states and plans taken in, and those that
+        reached it from beyond its communication range and were dropped."""
+        with self.lock:
+            latest: dict[str, Telemetry] = {}
+            for tick in sorted(self.telemetry):
+                latest.update(self.telemetry[tick])
+        return {d: {"received": m.received, "overheard": m.overheard} for d, m in sorted(latest.items())}
+
     def loop_latency(self, dt: float) -> dict[str, float]:
         """State-to-setpoint latency through the bus (state stamp to setpoint arrival here).
 
@@ -170,6 +179,7 @@ class Recorder:
             solve, status = np.zeros((steps, n)), np.full((steps, n), -1, dtype=np.int8)
             violation, iterations = np.zeros((steps, n)), np.zeros((steps, n), dtype=np.int32)
             stale, seen = np.zeros((steps, n), dtype=np.int32), np.zeros((steps, n), dtype=bool)
+            used = np.zeros((steps, n), dtype=np.int32)
             for r, (k, row) in enumerate(rows):
                 for d, i in self.index.items():
                     st = row[d]
@@ -181,9 +191,9 @@ class Recorder:
                     if tm is not None:
                         solve[r, i], status[r, i] = tm.solve_time, tm.status
                         violation[r, i], iterations[r, i] = tm.violation, tm.iterations
-                        stale[r, i] = tm.stale_neighbours
+                        stale[r, i], used[r, i] = tm.stale_neighbours, tm.neighbours
         extra = {"solve_time": solve, "status": status, "violation": violation, "iterations": iterations,
-                 "stale_neighbours": stale}
+                 "stale_neighbours": stale, "neighbours": used}
         if hold_missing:
             extra["seen"] = seen
         return Trajectory(t=np.array([k for k, _ in rows]) * dt, pos=pos, vel=vel, acc_cmd=acc, extra=extra)

@@ -58,7 +58,6 @@ class SimBridge:
             self.session.liveliness().declare_subscriber(self.keys.alive("controller"), self._on_alive, history=True),
         ]
         self.token = self.session.liveliness().declare_token(self.keys.alive("sim", "bridge"))
-        self.state_pubs = {d: self.session.declare_publisher(self.keys.state(d)) for d in self.ids}
         self.clock_pub = self.session.declare_publisher(self.keys.clock())
 
     # --- bus callbacks ------------------------------------------------------------------
@@ -95,11 +94,22 @@ class SimBridge:
         self.session.put(self.keys.event(), encode(self.seq.stamp(Event(source="sim", what=what, drone=drone, t=t))))
 
     # --- stepping -----------------------------------------------------------------------
+    def in_range(self) -> list[list[str]]:
+        """Lockstep with a communication range: per drone, the others within range (the simulated
+        radio), so each agent knows whose states of this tick to wait for. Empty lists otherwise."""
+        radius = self.scenario.swarm.comm_radius
+        if not self.lockstep or radius is None:
+            return [[] for _ in self.ids]
+        pos = self.physics.pos
+        near = np.linalg.norm(pos[:, None] - pos[None], axis=-1) <= radius
+        return [[d for j, d in enumerate(self.ids) if near[i, j] and j != i] for i in range(len(self.ids))]
+
     def publish(self, tick: int, done: bool = False) -> None:
         t = tick * self.dt
-        for d, i in self.index.items():
-            msg = State(drone=d, tick=tick, t=t, pos=self.physics.pos[i].copy(), vel=self.physics.vel[i].copy())
-            self.state_pubs[d].put(encode(self.seq.stamp(msg)))
+        for (d, i), heard in zip(self.index.items(), self.in_range()):
+            msg = State(drone=d, tick=tick, t=t, pos=self.physics.pos[i].copy(), vel=self.physics.vel[i].copy(),
+                        in_range=heard)
+            self.session.put(self.keys.state_of(msg), encode(self.seq.stamp(msg)))  # on its cell's key
         self.clock_pub.put(encode(self.seq.stamp(Clock(tick=tick, t=t, done=done))))
 
     def _waiting_for(self, tick: int) -> list[str]:

@@ -38,6 +38,7 @@ class DecentralizedPolicy:
         self.ids = drone_ids(len(self.controllers))
         self.obstacles = world.obstacles
         self.k = world.scenario.swarm.neighbours
+        self.comm_radius = world.scenario.swarm.comm_radius
         self.plan_timeout = world.scenario.nmpc.plan_timeout
         self.plans: list[Plan | None] = [None] * len(self.controllers)
         self.first_step = True
@@ -47,7 +48,7 @@ class DecentralizedPolicy:
         out = []
         for i in range(len(pos)):
             others = [j for j in range(len(pos)) if j != i]
-            chosen = [others[j] for j in choose_neighbours(pos[i], pos[others], self.k)]
+            chosen = [others[j] for j in choose_neighbours(pos[i], pos[others], self.k, self.comm_radius)]
             heard = [Heard(self.ids[j], t, pos[j], vel[j], self.plans[j]) for j in chosen]
             obs, _ = build_observation(t, pos[i], vel[i], heard, self.obstacles, self.plan_timeout, self.first_step)
             out.append(obs)

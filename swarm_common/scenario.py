@@ -43,6 +43,9 @@ class Swarm:
     n_agents: int = spec(5, lo=1, hi=200)
     drone_radius: float = spec(0.1, lo=0.01, hi=2.0, doc="r_coll, m (code)")
     neighbours: int = spec(3, lo=1, hi=50, doc="K nearest neighbours (code)")
+    comm_radius: float | None = spec(None, lo=0.1, hi=1000.0,
+                                     doc="an agent hears the states and plans of drones within this range, m; "
+                                         "unset: every drone")
 
 
 @dataclass(frozen=True)

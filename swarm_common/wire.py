@@ -28,6 +28,29 @@ def drone_ids(n: int) -> list[str]:
     return [f"cf{i + 1}" for i in range(n)]
 
 
+# States travel on a key that names the horizontal cell the drone is in (``state/<cell>/<drone>``),
+# so an agent with a communication range subscribes to the cells near it, not to the swarm.
+CELL_SIZE = 1.0  # m, side of a square cell in the x-y plane
+
+
+def cell_of(pos: np.ndarray | list[float]) -> str:
+    """The key chunk of the cell holding ``pos``: ``c<ix>_<iy>``, e.g. ``c3_-2``."""
+    return f"c{math.floor(pos[0] / CELL_SIZE)}_{math.floor(pos[1] / CELL_SIZE)}"
+
+
+def cells_within(pos: np.ndarray | list[float], radius: float) -> set[str]:
+    """Every cell that has a point within ``radius`` (horizontally) of ``pos``."""
+    x, y = float(pos[0]), float(pos[1])
+    out = set()
+    for ix in range(math.floor((x - radius) / CELL_SIZE), math.floor((x + radius) / CELL_SIZE) + 1):
+        dx = max(ix * CELL_SIZE - x, 0.0, x - (ix + 1) * CELL_SIZE)  # distance to the cell along x
+        for iy in range(math.floor((y - radius) / CELL_SIZE), math.floor((y + radius) / CELL_SIZE) + 1):
+            dy = max(iy * CELL_SIZE - y, 0.0, y - (iy + 1) * CELL_SIZE)
+            if dx * dx + dy * dy <= radius * radius:
+                out.add(f"c{ix}_{iy}")
+    return out
+
+
 class WireError(ValueError):
     """A message that does not follow the contract (bad bytes, wrong version, bad values)."""
 
@@ -40,8 +63,11 @@ class Keys:
             raise ValueError(f"invalid swarm id {swarm_id!r}")
         self.root = f"swarm/{swarm_id}"
 
-    def state(self, drone: str = "*") -> str:  # simulator / mocap bridge -> all
-        return f"{self.root}/state/{drone}"
+    def state(self, drone: str = "*", cell: str = "*") -> str:  # simulator / mocap bridge -> all
+        return f"{self.root}/state/{cell}/{drone}"
+
+    def state_of(self, msg: "State") -> str:  # the one key a state may travel on
+        return self.state(msg.drone, cell_of(msg.pos))
 
     def plan(self, drone: str = "*") -> str:  # agent -> neighbours, recorder
         return f"{self.root}/plan/{drone}"
@@ -130,6 +156,10 @@ class Message:
     def check(self) -> None:
         """Validate values after decoding; raise WireError."""
 
+    def key_chunks(self) -> tuple[str, ...]:
+        """The last chunks of the only key this message may travel on (its drone, target, body)."""
+        return (getattr(self, self.key_field),) if self.key_field else ()
+
 
 @dataclass
 class State(Message):
@@ -140,10 +170,19 @@ class State(Message):
     t: float = 0.0
     pos: np.ndarray = field(default_factory=lambda: np.zeros(3))
     vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    # Lockstep simulation with a communication range only: the drones whose states of this tick
+    # reach this drone, so that its agent knows whom to wait for (real time: always empty).
+    in_range: list = field(default_factory=list)
 
     def check(self) -> None:
         self.t = _finite(self.t, "t")
         self.pos, self.vel = _vec(self.pos, 3, "pos"), _vec(self.vel, 3, "vel")
+        if not isinstance(self.in_range, list) or len(self.in_range) > MAX_LIST \
+                or not all(isinstance(d, str) and DRONE_ID.fullmatch(d) and len(d) <= 64 for d in self.in_range):
+            raise WireError("state.in_range: expected a list of drone ids")
+
+    def key_chunks(self) -> tuple[str, ...]:
+        return cell_of(self.pos), self.drone
 
 
 @dataclass
@@ -196,6 +235,8 @@ class Telemetry(Message):
     bad_messages: int = 0
     stale_neighbours: int = 0
     received: int = 0  # states and plans this controller has taken in since it started
+    overheard: int = 0  # states and plans that reached it from beyond its communication range (dropped)
+    neighbours: int = 0  # neighbours in this step's observation
 
     def check(self) -> None:
         self.solve_time = _finite(self.solve_time, "solve_time")
@@ -308,11 +349,13 @@ def encode(msg: Message) -> bytes:
 
 
 def key_mismatch(msg: Message, key: str) -> str | None:
-    """Why ``msg`` cannot have come on ``key`` (its drone, target or body is not the key's), or None."""
-    if msg.key_field is None:
+    """Why ``msg`` cannot have come on ``key`` (its drone, target, body or a state's cell is not
+    the key's), or None."""
+    expected = msg.key_chunks()
+    if not expected:
         return None
-    claimed = getattr(msg, msg.key_field)
-    return None if key.rsplit("/", 1)[-1] == claimed else f"{msg.kind}.{msg.key_field} {claimed!r} on key {key}"
+    tail = tuple(key.rsplit("/", len(expected))[-len(expected):])
+    return None if tail == expected else f"{msg.kind} for {'/'.join(expected)} on key {key}"
 
 
 def _bounded(cls: type[Message], name: str, value: Any, allowed: tuple[type, ...] | None) -> Any:
@@ -370,6 +413,8 @@ def _decode(payload: bytes, expect: type[Message] | None, drones: Container[str]
     drone = getattr(msg, "drone", None)
     if drones is not None and drone and drone not in drones:
         raise WireError(f"unknown drone id {drone!r}")
+    if drones is not None and any(d not in drones for d in getattr(msg, "in_range", ())):
+        raise WireError("state.in_range: an unknown drone id")
     return msg
 
 

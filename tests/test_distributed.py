@@ -114,13 +114,14 @@ def test_garbage_on_the_bus_is_counted_and_ignored(short, tmp_path):
     payloads = [b"\x00\xff garbage", b"\x81\xa1v\x63", b"\x93\x01\x02\x03"]
     nan_state = msgpack.packb({"v": 1, "kind": "state", "seq": 1, "stamp": 0.0, "drone": "cf1", "tick": 0,
                                "t": 0.0, "pos": [float("nan")] * 3, "vel": [0.0] * 3})
-    keyed = [(key, payload) for key in (keys.state("cf1"), keys.setpoint("cf2"), keys.plan("cf3"),
+    keyed = [(key, payload) for key in (keys.state("cf1", "c0_5"), keys.setpoint("cf2"), keys.plan("cf3"),
                                         keys.telemetry("cf1")) for payload in payloads + [nan_state]]
     out = run_under_fire(short, tmp_path, "garbage", keyed, 0.05)
     rec = load_run(out.run_dir)
     assert out.summary.completed and out.summary.agent_collisions == 0
     bad = rec.info["bad_messages"]  # the recorder's counts: every key it listens to was hit
-    assert all(bad.get(key, 0) > 0 for key in (keys.state("cf1"), keys.setpoint("cf2"), keys.telemetry("cf1")))
+    assert all(bad.get(key, 0) > 0 for key in (keys.state("cf1", "c0_5"), keys.setpoint("cf2"),
+                                               keys.telemetry("cf1")))
 
 
 def test_realtime_run_over_lossy_neighbour_links_has_no_collision(short, tmp_path):
@@ -198,7 +199,7 @@ def test_well_formed_forgeries_receivers_can_reject_leave_a_lockstep_run_bit_ide
     """Wrong-key, extreme and malformed messages on state, plan, telemetry and cmd change nothing."""
     import msgpack
 
-    from swarm_common.wire import Command, PlanMsg, State, Telemetry, encode
+    from swarm_common.wire import Command, PlanMsg, State, Telemetry, cell_of, encode
 
     clean = run_distributed(short, seed=1, runs_root=tmp_path / "clean", progress=False)
     keys = Keys("forged")
@@ -208,9 +209,11 @@ def test_well_formed_forgeries_receivers_can_reject_leave_a_lockstep_run_bit_ide
     tiny_dt = msgpack.packb({**msgpack.unpackb(encode(PlanMsg(drone="cf2", tick=0, t0=0.0, dt=0.1,
                                                               states=np.zeros((21, 6))))), "dt": 1e-300})
     mapped = msgpack.packb({**msgpack.unpackb(encode(far)), "vel": {"x": 1.0}})
+    cell = cell_of(far.pos)
     forged = [
-        (keys.state("cf2"), encode(far)),  # cf1's state on cf2's key: would move cf1 in every agent
-        (keys.state("cf1"), extreme), (keys.state("cf1"), mapped),
+        (keys.state("cf2", cell), encode(far)),  # cf1's state on cf2's key: would move cf1 in every agent
+        (keys.state("cf1", "c9_9"), encode(far)),  # on another cell's key than its position's
+        (keys.state("cf1", cell), extreme), (keys.state("cf1", cell), mapped),
         (keys.telemetry("cf1"), overflow), (keys.plan("cf2"), tiny_dt),
         (keys.cmd("cf3"), encode(Command(target="all", command="stop"))),  # a stop for all on one drone's key
     ]
@@ -219,7 +222,8 @@ def test_well_formed_forgeries_receivers_can_reject_leave_a_lockstep_run_bit_ide
     np.testing.assert_array_equal(a.trajectory.pos, b.trajectory.pos)
     np.testing.assert_array_equal(a.trajectory.acc_cmd, b.trajectory.acc_cmd)
     bad = b.info["bad_messages"]
-    assert bad.get(keys.state("cf2"), 0) > 0 and bad.get(keys.state("cf1"), 0) > 0
+    assert bad.get(keys.state("cf2", cell), 0) > 0 and bad.get(keys.state("cf1", cell), 0) > 0
+    assert bad.get(keys.state("cf1", "c9_9"), 0) > 0
     assert bad.get(keys.telemetry("cf1"), 0) > 0
     assert b.trajectory.extra["iterations"].max() < 1000  # the forged 2**63 - 1 never reached the record
 

@@ -49,11 +49,19 @@ def percentiles(times: list[float]) -> dict[str, float]:
 
 
 def case_scenario(base: Scenario, case: BenchCase, max_steps: int | None) -> Scenario:
-    side = (case.agents / 5) ** (1 / 3)
+    """``base`` with ``case.agents`` drones. With a communication range the start box widens
+    along y in proportion (same density: what one agent hears stays the same); without one the
+    5-drone box grows as the cube root of N (a denser, all-hearing swarm)."""
     duration = base.mission.duration if max_steps is None else max_steps * base.mission.dt
+    size = list(base.start.size)
+    if base.swarm.comm_radius is not None:
+        size[1] = max(1.0, size[1] * case.agents / base.swarm.n_agents)
+    else:
+        side = (case.agents / 5) ** (1 / 3)
+        size = [side, max(1.0, side * 2), side]
     return base.with_overrides(
         swarm={"n_agents": case.agents},
-        start={"size": [side, max(1.0, side * 2), side]},
+        start={"size": size},
         nmpc={"horizon": case.horizon},
         mission={"duration": duration},
     )
@@ -65,7 +73,6 @@ def run_case(base: Scenario, case: BenchCase, seed: int, max_steps: int | None, 
 
     scenario = case_scenario(base, case, max_steps)
     world = make_world(scenario, seed)
-    prm = scenario.nmpc
     if case.mode == "decentralized":
         controllers = [make_controller("nmpc", scenario, solver="fatrop", compile=compile) for _ in range(case.agents)]
         shadow = make_solver(controllers[0].shape, solver_settings(scenario, "ipopt"), compile)
@@ -128,7 +135,7 @@ def bench_solver(scenario_name: str = "forest-c", seed: int = 3, cases: list[str
     return rows
 
 
-def bench_loop(scenario_name: str = "forest-c", agent_counts: tuple[int, ...] = (5, 10, 20), seed: int = 3,
+def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = (5, 10, 20), seed: int = 3,
                duration: float = 15.0, json_path: str | None = None) -> list[dict]:
     """``swarm bench loop``: real-time flights with one process per drone over Zenoh.
 

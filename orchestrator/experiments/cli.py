@@ -125,10 +125,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "loop":
         from orchestrator.experiments.bench import bench_loop
 
-        bench_loop(args.scenario, tuple(args.agents), args.seed, args.duration, args.json)
+        bench_loop(args.scenario or "swarm-50", tuple(args.agents), args.seed, args.duration, args.json)
         return 0
     compile = None if args.compile is None else args.compile == "on"
-    bench_solver(args.scenario, args.seed, args.case or None, args.max_steps, args.json, compile)
+    bench_solver(args.scenario or "forest-c", args.seed, args.case or None, args.max_steps, args.json, compile)
     return 0
 
 
@@ -177,8 +177,10 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("what", choices=("solver", "loop"))
     p.add_argument("--agents", type=int, nargs="+", default=[5, 10, 20], help="loop: agent counts")
     p.add_argument("--duration", type=float, default=15.0, help="loop: seconds flown per agent count")
-    p.add_argument("--scenario", default="forest-c")
-    p.add_argument("--seed", type=int, default=3)
+    p.add_argument("--scenario", default=None,
+                   help="solver: the forest flown (default forest-c); loop: the swarm scaled to each agent count "
+                        "(default swarm-50: a 1.5 m communication range, the start box widened with N)")
+    p.add_argument("--seed", type=int, default=3, help="world and start seed")
     p.add_argument("--case", action="append", default=[],
                    help='only this case, e.g. "local P=20" or "central N=5 P=20" (repeatable)')
     p.add_argument("--max-steps", type=int, default=None, help="cap each flight at this many steps")
