@@ -64,6 +64,20 @@ def test_a_state_travels_only_on_its_own_cells_key():
     assert key_mismatch(st, keys.state("cf2", "c0_-3")) is not None  # another drone
 
 
+def test_in_range_must_name_known_drones():
+    import msgpack
+
+    from swarm_common.wire import WireError, decode, encode
+
+    known = {"cf1", "cf2"}
+    good = encode(State(drone="cf1", pos=np.zeros(3), vel=np.zeros(3), in_range=["cf2"]))
+    assert decode(good, State, known).in_range == ["cf2"]
+    for bad in (["cf9"], "cf2", [3], ["cf2"] * 300):
+        payload = msgpack.packb({**msgpack.unpackb(good), "in_range": bad})
+        with pytest.raises(WireError, match="in_range"):
+            decode(payload, State, known)
+
+
 def test_only_drones_within_the_range_are_chosen():
     own = np.zeros(3)
     others = np.array([[1.6, 0, 0], [0.5, 0, 0], [0, 3.0, 0], [0, 0, 1.0]])
