@@ -36,7 +36,7 @@ def choose_neighbours(own_pos: np.ndarray, others_pos: np.ndarray, k: int,
     if len(others_pos) == 0:
         return np.zeros(0, dtype=int)
     dist = np.linalg.norm(others_pos - own_pos, axis=1)
-    order = np.argsort(dist)
+    order = np.argsort(dist, kind="stable")  # ties: the first listed (drone-id order) wins
     if comm_radius is not None:
         order = order[dist[order] <= comm_radius]
     return order[:k]

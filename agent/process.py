@@ -28,10 +28,11 @@ from swarm_common.bus import (
 )
 from swarm_common.scenario import Scenario
 from swarm_common.wire import (
-    Clock, Command, Keys, Message, PlanMsg, Sequencer, Setpoint, State, Telemetry, cells_within, encode,
+    CELL_SIZE, Clock, Command, Keys, Message, PlanMsg, Sequencer, Setpoint, State, Telemetry, cells_within, encode,
 )
 
 log = logging.getLogger("swarm.agent")
+MAX_CELLS = 400  # a range needing more cells than this subscribes to every state (one subscription)
 
 
 def command_messages(drone: str, tick: int, t: float, cmd: ControlOutput, **counters: int) -> list[Message]:
@@ -70,7 +71,9 @@ class Hearing:
         radius = scenario.swarm.comm_radius
         if radius is None:
             return None
-        return cls(radius, (3 if lockstep else 1) * 2 * scenario.limits.v_max * scenario.mission.dt)
+        dt, limits = scenario.mission.dt, scenario.limits
+        step = limits.v_max * dt + 0.5 * limits.a_max * dt**2  # the most a drone moves in one step
+        return cls(radius, (3 if lockstep else 1) * 2 * step)
 
     @property
     def heard(self) -> float:
@@ -89,7 +92,7 @@ class AgentProcess:
                  starts: dict[str, np.ndarray] | None = None) -> None:
         """``hearing``: a communication range (None: every drone's states and plans); ``starts``:
         where the drones start (the first cells and plans to subscribe to, so that tick 0's states
-        and plans are heard; without it, they follow the first own state)."""
+        and plans are heard; without it, subscriptions start after the first step)."""
         if drone not in drones:
             raise ValueError(f"unknown drone {drone!r}; this swarm has {', '.join(drones)}")
         self.drone, self.drones = drone, list(drones)
@@ -118,7 +121,9 @@ class AgentProcess:
         # Test harness: the neighbours' states and plans cross a lossy link (own state does not).
         self.lossy = dict(impaired=ImpairedLink(impairment), spared=frozenset({drone})) if impairment else {}
         self.session = open_session(bus)
-        self.cell_subs: dict[str, zenoh.Subscriber] = {}  # with a range: cell -> its states' subscription
+        self.cell_subs: dict[str, zenoh.Subscriber] = {}  # with a range: cell ("*": all) -> its states' subscription
+        self.followed_at: np.ndarray | None = None  # where the cell subscriptions were last worked out
+        self.starts = {d: np.asarray(p, dtype=float) for d, p in (starts or {}).items()}
         self.plan_subs: dict[str, zenoh.Subscriber] = {}  # with a range: drone -> its plans' subscription
         if hearing is None:
             heard = [subscribe(self.session, self.keys.state(), State, self._on_state, self.bad, self.known,
@@ -154,13 +159,15 @@ class AgentProcess:
     def _on_state(self, msg: State, key: str) -> None:
         with self.cond:
             previous = self.states.get(msg.drone)
-            if previous is not None and ((previous.seq, previous.stamp) == (msg.seq, msg.stamp)
-                                         or (self.lockstep and previous.tick == msg.tick)):
-                return  # its own state twice (own key and cell key), or a repeated lockstep tick
+            if previous is not None and (previous.seq, previous.stamp) == (msg.seq, msg.stamp):
+                return  # its own state twice: on its own key and on its cell's
             if self.hearing is not None and msg.drone != self.drone and self._beyond_hearing(msg.pos):
-                self.overheard += 1
+                self.overheard += 1  # out of range now: forgotten, so neither chosen nor its plans kept
+                self.states.pop(msg.drone, None)
+                self.plans.pop(msg.drone, None)
                 return
-            self.received += 1
+            if not (self.lockstep and previous is not None and previous.tick == msg.tick):
+                self.received += 1  # (a repeated lockstep tick is the same state again)
             if previous is not None and previous.tick > msg.tick:
                 return  # a late (reordered) state never replaces a newer one
             self.states[msg.drone] = msg
@@ -175,9 +182,8 @@ class AgentProcess:
                 self.overheard += 1
                 return
             history = self.plans.setdefault(msg.drone, {})
-            if self.lockstep and msg.tick in history:
-                return  # resent for a repeated tick
-            self.received += 1
+            if not (self.lockstep and msg.tick in history):
+                self.received += 1  # (a plan resent for a repeated lockstep tick is not new)
             history[msg.tick] = msg
             for old in [t for t in history if t < msg.tick - 3]:
                 del history[old]
@@ -214,18 +220,25 @@ class AgentProcess:
     # --- with a range: subscriptions follow the drone ----------------------------------
     def _follow(self, pos: np.ndarray, positions: dict[str, np.ndarray] | None = None) -> None:
         """Subscribe to the cells within ``radius + margin`` of ``pos`` and to the plans of the
-        drones heard there (at ``positions``, default: their latest states); drop what lies
-        beyond ``radius + 2 margin``."""
+        drones heard there (at ``positions``, default: their latest states, else their starts);
+        drop what lies beyond ``radius + 2 margin``. Cells are worked out again only once the
+        drone has moved a quarter cell (their radius includes that quarter); a range wider than
+        ``MAX_CELLS`` cells subscribes to every state instead, and filters by distance."""
         hearing = self.hearing
-        wanted, kept = cells_within(pos, hearing.heard), cells_within(pos, hearing.kept)
-        for cell in wanted - self.cell_subs.keys():
-            self.cell_subs[cell] = subscribe(self.session, self.keys.state("*", cell), State, self._on_state,
-                                             self.bad, self.known, **self.lossy)
-        for cell in self.cell_subs.keys() - kept:
-            self.cell_subs.pop(cell).undeclare()
+        if self.followed_at is None or np.linalg.norm(pos[:2] - self.followed_at[:2]) > CELL_SIZE / 4:
+            self.followed_at = pos.copy()
+            wanted = cells_within(pos, hearing.heard + CELL_SIZE / 4, MAX_CELLS)
+            kept = cells_within(pos, hearing.kept + CELL_SIZE / 4, MAX_CELLS)
+            if wanted is None or kept is None:
+                wanted = kept = {"*"}
+            for cell in wanted - self.cell_subs.keys():
+                self.cell_subs[cell] = subscribe(self.session, self.keys.state("*", cell), State, self._on_state,
+                                                 self.bad, self.known, **self.lossy)
+            for cell in self.cell_subs.keys() - kept:
+                self.cell_subs.pop(cell).undeclare()
         if positions is None:
             with self.cond:
-                positions = {d: st.pos for d, st in self.states.items()}
+                positions = {**self.starts, **{d: st.pos for d, st in self.states.items()}}
         distance = {d: float(np.linalg.norm(p - pos)) for d, p in positions.items() if d != self.drone}
         for d, dist in distance.items():
             if dist <= hearing.heard and d not in self.plan_subs:
@@ -241,8 +254,9 @@ class AgentProcess:
         if self.hearing is None:
             return [d for d in self.drones if d != self.drone and d in self.states]
         if self.lockstep:
-            return [d for d in own.in_range if d in self.states and self.states[d].tick == own.tick]
-        return [d for d, st in self.states.items() if d != self.drone and own.t - st.t <= self.plan_timeout]
+            return [d for d in own.in_range if d != self.drone and d in self.states and self.states[d].tick == own.tick]
+        return [d for d in self.drones if d != self.drone and d in self.states
+                and own.t - self.states[d].t <= self.plan_timeout]
 
     def _chosen_neighbours(self, own: State) -> list[str]:
         others = self._candidates(own)

@@ -24,7 +24,7 @@ import numpy as np
 from mocap_bridge.filter import BodyTrack, Estimate, FilterConfig, Outcome
 from mocap_bridge.sources import SOURCES, BodyFrame, FrameSource, make_source
 from swarm_common.fleet import load_crazyflies
-from swarm_common.bus import BadMessages, BusConfig, open_session
+from swarm_common.bus import BadMessages, BusConfig, StatePublishers, open_session
 from swarm_common.schema import ConfigError, build, spec, to_plain
 from swarm_common.wire import DRONE_ID, Event, Keys, MocapStatus, Sequencer, State, encode
 
@@ -129,6 +129,7 @@ class MocapBridge:
         self.session = open_session(bus)
         self.source = source or make_source(self.config.source, self.session, self.keys, self.bad,
                                             self.config.host, dict(self.config.options))
+        self.state_pubs = StatePublishers(self.session, self.keys)
         self.event_pub = self.session.declare_publisher(self.keys.event())
         self.status_pub = self.session.declare_publisher(self.keys.mocap_status())
         self.token = self.session.liveliness().declare_token(self.keys.alive("mocap", "bridge"))
@@ -221,7 +222,7 @@ class MocapBridge:
             log.info("mocap: t=%.2f %s %s", t, what, drone)
             self.event_pub.put(encode(self.seq.stamp(Event(source="mocap", what=what, drone=drone, t=t))))
         for state in states:
-            self.session.put(self.keys.state_of(state), encode(self.seq.stamp(state)))  # on its cell's key
+            self.state_pubs.put(state, encode(self.seq.stamp(state)))  # on its cell's key
         self.stats.states_published += len(states)
 
     def status(self, window: float) -> MocapStatus:

@@ -18,7 +18,7 @@ import zenoh
 
 from swarm_common.wire import drone_ids
 from simulator.physics import SwarmPhysics
-from swarm_common.bus import BadMessages, BusConfig, open_session, subscribe
+from swarm_common.bus import BadMessages, BusConfig, StatePublishers, open_session, subscribe
 from swarm_common.dynamics import braking_acceleration
 from swarm_common.wire import Clock, Command, Event, Keys, Sequencer, Setpoint, State, encode
 from swarm_common.world import World
@@ -58,6 +58,7 @@ class SimBridge:
             self.session.liveliness().declare_subscriber(self.keys.alive("controller"), self._on_alive, history=True),
         ]
         self.token = self.session.liveliness().declare_token(self.keys.alive("sim", "bridge"))
+        self.state_pubs = StatePublishers(self.session, self.keys)
         self.clock_pub = self.session.declare_publisher(self.keys.clock())
 
     # --- bus callbacks ------------------------------------------------------------------
@@ -109,7 +110,7 @@ class SimBridge:
         for (d, i), heard in zip(self.index.items(), self.in_range()):
             msg = State(drone=d, tick=tick, t=t, pos=self.physics.pos[i].copy(), vel=self.physics.vel[i].copy(),
                         in_range=heard)
-            self.session.put(self.keys.state_of(msg), encode(self.seq.stamp(msg)))  # on its cell's key
+            self.state_pubs.put(msg, encode(self.seq.stamp(msg)))  # on its cell's key
         self.clock_pub.put(encode(self.seq.stamp(Clock(tick=tick, t=t, done=done))))
 
     def _waiting_for(self, tick: int) -> list[str]:

@@ -117,6 +117,27 @@ def wait_matched(publishers, timeout: float) -> bool:
             listener.undeclare()
 
 
+class StatePublishers:
+    """One declared publisher per drone on its current cell's key, re-declared when the drone
+    changes cell (a declared publisher keeps its routes; a bare ``session.put`` recomputes them
+    on every call, at a cost that grows with the subscriptions the session knows)."""
+
+    def __init__(self, session: zenoh.Session, keys) -> None:
+        self.session, self.keys = session, keys
+        self.publishers: dict[str, zenoh.Publisher] = {}
+        self.lock = threading.Lock()
+
+    def put(self, state, payload: bytes) -> None:
+        key = self.keys.state_of(state)
+        with self.lock:
+            pub = self.publishers.get(state.drone)
+            if pub is None or str(pub.key_expr) != key:
+                if pub is not None:
+                    pub.undeclare()
+                pub = self.publishers[state.drone] = self.session.declare_publisher(key)
+            pub.put(payload)
+
+
 def router_config(listen: list[str]) -> zenoh.Config:
     """A Zenoh router listening on ``listen`` endpoints (no multicast scouting)."""
     conf = zenoh.Config()

@@ -18,7 +18,7 @@ from typing import Any, ClassVar, Container
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: states on cell keys, State.in_range, Telemetry.overheard / neighbours
 DRONE_ID = re.compile(r"[A-Za-z][\w\-]*")  # a drone id is one key-expression chunk: cf1, drone-7
 COMMANDS = ("takeoff", "start", "land", "stop", "emergency")
 
@@ -38,9 +38,12 @@ def cell_of(pos: np.ndarray | list[float]) -> str:
     return f"c{math.floor(pos[0] / CELL_SIZE)}_{math.floor(pos[1] / CELL_SIZE)}"
 
 
-def cells_within(pos: np.ndarray | list[float], radius: float) -> set[str]:
-    """Every cell that has a point within ``radius`` (horizontally) of ``pos``."""
+def cells_within(pos: np.ndarray | list[float], radius: float, limit: int | None = None) -> set[str] | None:
+    """Every cell that has a point within ``radius`` (horizontally) of ``pos``; None when that
+    would be more than ``limit`` cells (then subscribe to every state instead)."""
     x, y = float(pos[0]), float(pos[1])
+    if limit is not None and (2 * radius / CELL_SIZE + 2) ** 2 > limit:
+        return None
     out = set()
     for ix in range(math.floor((x - radius) / CELL_SIZE), math.floor((x + radius) / CELL_SIZE) + 1):
         dx = max(ix * CELL_SIZE - x, 0.0, x - (ix + 1) * CELL_SIZE)  # distance to the cell along x
@@ -109,7 +112,7 @@ MAX_INT = 2**31 - 1  # ticks, sequence numbers, counters, iterations: 0 .. MAX_I
 MAX_VECTOR = 1e6  # m, m/s, m/s^2: positions, velocities, accelerations, plan states
 MAX_SCALAR = 1e12  # s and the like: times (wall-clock stamps are ~1.8e9), rates, qualities
 MAX_TEXT = 1024  # characters of any string field
-MAX_LIST = 256  # entries of a list of names (mocap status)
+MAX_LIST = 256  # entries of a list of names (mocap status, a state's in_range): above swarm.n_agents' cap
 MAX_STATUS = 3  # solve status codes (agent/controller.py STATUS_*)
 
 
@@ -180,6 +183,8 @@ class State(Message):
         if not isinstance(self.in_range, list) or len(self.in_range) > MAX_LIST \
                 or not all(isinstance(d, str) and DRONE_ID.fullmatch(d) and len(d) <= 64 for d in self.in_range):
             raise WireError("state.in_range: expected a list of drone ids")
+        if len(set(self.in_range)) != len(self.in_range) or self.drone in self.in_range:
+            raise WireError("state.in_range: a drone named twice, or the drone itself")
 
     def key_chunks(self) -> tuple[str, ...]:
         return cell_of(self.pos), self.drone

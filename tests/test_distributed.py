@@ -112,8 +112,8 @@ def test_garbage_on_the_bus_is_counted_and_ignored(short, tmp_path):
 
     keys = Keys("garbage")
     payloads = [b"\x00\xff garbage", b"\x81\xa1v\x63", b"\x93\x01\x02\x03"]
-    nan_state = msgpack.packb({"v": 1, "kind": "state", "seq": 1, "stamp": 0.0, "drone": "cf1", "tick": 0,
-                               "t": 0.0, "pos": [float("nan")] * 3, "vel": [0.0] * 3})
+    nan_state = msgpack.packb({"v": 2, "kind": "state", "seq": 1, "stamp": 0.0, "drone": "cf1", "tick": 0,
+                               "t": 0.0, "pos": [float("nan")] * 3, "vel": [0.0] * 3, "in_range": []})
     keyed = [(key, payload) for key in (keys.state("cf1", "c0_5"), keys.setpoint("cf2"), keys.plan("cf3"),
                                         keys.telemetry("cf1")) for payload in payloads + [nan_state]]
     out = run_under_fire(short, tmp_path, "garbage", keyed, 0.05)

@@ -55,6 +55,11 @@ def test_cells_within_are_exactly_the_cells_that_reach_into_the_disc():
         assert all(cell_distance(pos, c) > radius for c in ring)  # and no cell beyond it is listed
 
 
+def test_a_range_too_wide_for_cells_gives_none_not_millions_of_cells():
+    assert cells_within([0.0, 0.0], 1000.0, limit=400) is None
+    assert len(cells_within([0.3, 0.4], 2.7, limit=400)) < 400
+
+
 def test_a_state_travels_only_on_its_own_cells_key():
     keys = Keys("t")
     st = State(drone="cf1", pos=np.array([0.5, -2.5, 1.0]), vel=np.zeros(3))
@@ -72,7 +77,7 @@ def test_in_range_must_name_known_drones():
     known = {"cf1", "cf2"}
     good = encode(State(drone="cf1", pos=np.zeros(3), vel=np.zeros(3), in_range=["cf2"]))
     assert decode(good, State, known).in_range == ["cf2"]
-    for bad in (["cf9"], "cf2", [3], ["cf2"] * 300):
+    for bad in (["cf9"], "cf2", [3], ["cf2"] * 300, ["cf2", "cf2"], ["cf1"]):
         payload = msgpack.packb({**msgpack.unpackb(good), "in_range": bad})
         with pytest.raises(WireError, match="in_range"):
             decode(payload, State, known)
@@ -107,15 +112,18 @@ def test_twenty_drones_with_a_range_fly_as_in_process_and_use_only_drones_in_ran
     assert (in_range < k).any() and (in_range < n - 1).all()  # the range did cut, and always did
 
     # Each agent took in every state of the drones in range, and nothing from beyond its
-    # hearing (range + margin, judged on its own latest state, hence one step of slack).
+    # hearing (range + margin, judged on its own latest state, hence one step of slack): states
+    # of every tick including the last (the end of the run), plans of every tick but the last.
     hearing = Hearing.from_scenario(scenario, lockstep=True)
     slack = 2 * scenario.limits.v_max * scenario.mission.dt
+    every = rec.trajectory.pos
+    gap_all = np.linalg.norm(every[:, :, None] - every[:, None, :], axis=-1)
     steps = len(pos)
     received = []
     for i, drone in enumerate(drone_ids(n)):
         intake = rec.info["intake"][drone]["received"]
-        near = (np.delete(gap[:, i], i, axis=1) <= hearing.heard + slack).sum()
+        near = np.delete(gap_all[:, i], i, axis=1) <= hearing.heard + slack  # (T, N-1)
         states_in_range = in_range[:, i].sum()
-        assert states_in_range + steps <= intake <= 2 * near + steps + 1, drone  # + the final tick's own state
+        assert states_in_range + steps <= intake <= near.sum() + near[:-1].sum() + len(every), drone
         received.append(intake)
     assert sum(received) < n * (2 * (n - 1) + 1) * steps / 2  # under half of what hearing everyone takes

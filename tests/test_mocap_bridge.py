@@ -268,8 +268,8 @@ def test_bridge_process_turns_bus_poses_into_states(hub, start_process):
         watch.wait(lambda: watch.count("cf1") >= 10 and watch.count("cf2") >= 10 or proc.poll() is not None,
                    30, "the first states")
         assert proc.poll() is None
-        for payload in (b"\x00\xff garbage", msgpack.packb({"v": 1, "kind": "pose", "name": "cf1"}),
-                        msgpack.packb({"v": 1, "kind": "pose", "seq": 1, "stamp": 0.0, "name": "cf1", "frame": 1,
+        for payload in (b"\x00\xff garbage", msgpack.packb({"v": 2, "kind": "pose", "name": "cf1"}),
+                        msgpack.packb({"v": 2, "kind": "pose", "seq": 1, "stamp": 0.0, "name": "cf1", "frame": 1,
                                        "t": 1.0, "pos": [float("nan")] * 3})):
             session.put(keys.mocap("cf1"), payload)
         poses.glitch.set()

@@ -175,15 +175,17 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("bench", help="benchmarks: `swarm bench solver`, `swarm bench loop`")
     p.add_argument("what", choices=("solver", "loop"))
-    p.add_argument("--agents", type=int, nargs="+", default=[5, 10, 20], help="loop: agent counts")
-    p.add_argument("--duration", type=float, default=15.0, help="loop: seconds flown per agent count")
+    p.add_argument("--agents", type=int, nargs="+", default=[5, 10, 20],
+                   help="loop only: agent counts (default: 5 10 20)")
+    p.add_argument("--duration", type=float, default=15.0, help="loop only: seconds flown per agent count (default 15)")
     p.add_argument("--scenario", default=None,
                    help="solver: the forest flown (default forest-c); loop: the swarm scaled to each agent count "
                         "(default swarm-50: a 1.5 m communication range, the start box widened with N)")
-    p.add_argument("--seed", type=int, default=3, help="world and start seed")
+    p.add_argument("--seed", type=int, default=3, help="world and start seed (default 3)")
     p.add_argument("--case", action="append", default=[],
-                   help='only this case, e.g. "local P=20" or "central N=5 P=20" (repeatable)')
-    p.add_argument("--max-steps", type=int, default=None, help="cap each flight at this many steps")
-    p.add_argument("--compile", choices=("on", "off"), default=None, help="JIT-compile the solvers")
-    p.add_argument("--json", default=None, help="also write the figures to this JSON file")
+                   help='solver only: only this case, e.g. "local P=20" or "central N=5 P=20" (repeatable)')
+    p.add_argument("--max-steps", type=int, default=None, help="solver only: cap each flight at this many steps")
+    p.add_argument("--compile", choices=("on", "off"), default=None,
+                   help="solver only: JIT-compile the solvers (default: local on, centralized off)")
+    p.add_argument("--json", default=None, help="also write the measured numbers to this JSON file")
     p.set_defaults(func=cmd_bench)
