@@ -36,8 +36,8 @@ class Plan:
         offset = (t - self.t0) / self.dt
         idx = np.arange(steps + 1) + offset
         last = len(self.states) - 1
-        base = np.clip(np.floor(idx).astype(int), 0, last)
-        frac = np.clip(idx - base, 0.0, None)[:, None]
+        base = np.minimum(np.maximum(np.floor(idx).astype(int), 0), last)  # (np.clip is slower)
+        frac = np.maximum(idx - base, 0.0)[:, None]
         nxt = np.minimum(base + 1, last)
         p = self.states[base, :3] + frac * (self.states[nxt, :3] - self.states[base, :3])
         beyond = idx > last

@@ -87,6 +87,8 @@ class NmpcCore:
         self.pos_index, self.vel_index = self.problem.pos_index, self.problem.vel_index
         self._base_lbx, self._base_ubx = self._base_bounds()
         self._vel_rows = self.vel_index[1:].reshape(shape.horizon, -1)  # (P, 3n), stages 1..P
+        self._u_all = np.concatenate(self.problem.u_index)  # every input, stage by stage
+        self._s_all = np.concatenate(self.problem.s_index[1:])  # every slack, stages 1..P
         self._stage_steps = self.dt * self.a_box * np.arange(1, shape.horizon + 1)[:, None]
 
     # --- bounds and warm start -------------------------------------------------------------
@@ -129,8 +131,8 @@ class NmpcCore:
     def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """States (n, P+1, 6), inputs (n, P, 3) and slacks (n, P) of a solution vector."""
         states = np.concatenate([w[self.pos_index], w[self.vel_index]], axis=-1)
-        us = np.stack([w[idx] for idx in self.problem.u_index]).reshape(-1, self.shape.agents, 3)
-        ss = np.stack([w[idx] for idx in self.problem.s_index[1:]])
+        us = w[self._u_all].reshape(-1, self.shape.agents, 3)
+        ss = w[self._s_all].reshape(self.shape.horizon, self.shape.agents)
         return states.transpose(1, 0, 2), us.transpose(1, 0, 2), ss.T
 
     def dynamics_residual(self, w: np.ndarray) -> float:
