@@ -26,7 +26,7 @@ from orchestrator.inprocess import timing_stats
 from orchestrator.recorder import Checkpoint, Recorder
 from orchestrator.view.rerun_view import finish_view, open_world_view
 from swarm_common.wire import drone_ids
-from swarm_common.bus import BusConfig, Impairment, free_port, open_session
+from swarm_common.bus import CONTROL, BusConfig, Impairment, free_port, open_session
 from swarm_common.metrics import Summary
 from swarm_common.runrecord import new_run_dir, write_info, write_run, write_trajectory
 from swarm_common.scenario import Scenario
@@ -148,7 +148,7 @@ def run_distributed(
         startup = time.perf_counter() - started
         if progress:
             print(f"{len(children.procs)} processes up in {startup:.1f} s; flying", file=sys.stderr)
-        session.put(keys.cmd("all"), encode(seq.stamp(Command(target="all", command="start"))))
+        session.put(keys.cmd("all"), encode(seq.stamp(Command(target="all", command="start"))), **CONTROL)
         children.start_cpu_clock()
         pending = sorted(faults or [], key=lambda f: f.at)
         last_print = 0.0
@@ -157,6 +157,9 @@ def run_distributed(
             while pending and t >= pending[0].at:
                 recorder.events.append(children.inject(pending.pop(0), t))
             if children.procs["sim"].poll() is not None and not recorder.done.is_set():
+                if children.procs["sim"].returncode == 0:  # it finished; its last clock did not get here
+                    print("the simulator finished but its end-of-run message was not received", file=sys.stderr)
+                    break
                 raise RuntimeError(f"simulator exited early (code {children.procs['sim'].returncode}); "
                                    f"see {logs}/sim.log")
             children.sample_cpu()
@@ -171,7 +174,7 @@ def run_distributed(
     finally:
         try:
             checkpoint.stop()
-            session.put(keys.cmd("all"), encode(seq.stamp(Command(target="all", command="stop"))))
+            session.put(keys.cmd("all"), encode(seq.stamp(Command(target="all", command="stop"))), **CONTROL)
             children.stop()
         finally:
             session.close()

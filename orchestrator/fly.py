@@ -28,7 +28,7 @@ from orchestrator.view.rerun_view import finish_view
 from radio_bridge.phases import LANDING_GRACE, PHASES
 from swarm_common.fleet import load_crazyflies
 from swarm_common.wire import drone_ids
-from swarm_common.bus import BadMessages, BusConfig, subscribe
+from swarm_common.bus import CONTROL, BadMessages, BusConfig, subscribe
 from swarm_common.metrics import Summary
 from swarm_common.runrecord import new_run_dir, write_run
 from swarm_common.scenario import Scenario
@@ -136,7 +136,8 @@ def run_fly(
     flight = config.flight
 
     def command(target: str, what: str, pos: list[float] | None = None) -> None:
-        session.put(keys.cmd(target), encode(seq.stamp(Command(target=target, command=what, pos=pos or []))))
+        session.put(keys.cmd(target), encode(seq.stamp(Command(target=target, command=what, pos=pos or []))),
+                    **CONTROL)
 
     def say(text: str) -> None:
         if progress:

@@ -18,7 +18,7 @@ import zenoh
 
 from swarm_common.wire import drone_ids
 from simulator.physics import SwarmPhysics
-from swarm_common.bus import BadMessages, BusConfig, StatePublishers, open_session, subscribe
+from swarm_common.bus import CONTROL, BadMessages, BusConfig, StatePublishers, open_session, subscribe
 from swarm_common.dynamics import braking_acceleration
 from swarm_common.wire import Clock, Command, Event, Keys, Sequencer, Setpoint, State, encode
 from swarm_common.world import World
@@ -59,7 +59,7 @@ class SimBridge:
         ]
         self.token = self.session.liveliness().declare_token(self.keys.alive("sim", "bridge"))
         self.state_pubs = StatePublishers(self.session, self.keys)
-        self.clock_pub = self.session.declare_publisher(self.keys.clock())
+        self.clock_pub = self.session.declare_publisher(self.keys.clock(), **CONTROL)
 
     # --- bus callbacks ------------------------------------------------------------------
     def _on_setpoint(self, msg: Setpoint, key: str) -> None:
@@ -92,7 +92,8 @@ class SimBridge:
     def _event(self, what: str, drone: str = "") -> None:
         t = self.physics_time
         log.info("t=%.1f %s %s", t, what, drone)
-        self.session.put(self.keys.event(), encode(self.seq.stamp(Event(source="sim", what=what, drone=drone, t=t))))
+        self.session.put(self.keys.event(), encode(self.seq.stamp(Event(source="sim", what=what, drone=drone, t=t))),
+                         **CONTROL)
 
     # --- stepping -----------------------------------------------------------------------
     def in_range(self) -> list[list[str]]:

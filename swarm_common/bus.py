@@ -26,6 +26,9 @@ from swarm_common.wire import Message, WireError, decode, key_mismatch
 
 log = logging.getLogger("swarm.bus")
 DEFAULT_PORT = 7450
+# Control traffic (the clock, commands, events) waits for room rather than being dropped when a
+# link is congested (Zenoh's default for puts is to drop): a lost "done" or "stop" ends nothing.
+CONTROL = {"congestion_control": zenoh.CongestionControl.BLOCK}
 
 
 @dataclass(frozen=True)
