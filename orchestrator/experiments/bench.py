@@ -183,14 +183,14 @@ def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = 
 
 def format_loop_table(rows: list[dict]) -> str:
     """One line per agent count: missed steps, latency, solve, CPU and memory per agent, start-up, intake."""
-    head = (f"{'agents':>6}{'steps':>7}{'missed':>8}{'latency med':>13}{'p99':>7}{'max':>7} ms"
-            f"{'solve med':>11}{'p99':>6} ms{'CPU/step':>10} ms{'RSS':>6} MB{'start':>7} s{'in/s':>7}"
-            f"{'coll':>6}")
+    columns = [("agents", 6, "{:d}", "agents"), ("steps", 7, "{:d}", "steps"), ("missed", 7, "{:d}", "missed"),
+               ("latency med ms", 15, "{:.1f}", "median_ms"), ("p99", 9, "{:.1f}", "p99_ms"),
+               ("max", 9, "{:.1f}", "max_ms"), ("solve med ms", 13, "{:.1f}", "solve_median_ms"),
+               ("p99", 8, "{:.1f}", "solve_p99_ms"), ("CPU/step ms", 12, "{:.1f}", "cpu_ms_per_step"),
+               ("RSS MB", 7, "{:.0f}", "rss_mb_per_agent"), ("start s", 8, "{:.1f}", "startup_s"),
+               ("in/s", 7, "{:.0f}", "received_per_agent_per_s"), ("coll", 5, "{:d}", "collisions")]
+    head = " ".join(f"{title:>{width}}" for title, width, _, _ in columns)
     lines = [head, "-" * len(head)]
     for r in rows:
-        lines.append(f"{r['agents']:>6}{r['steps']:>7}{r['missed']:>8}{r.get('median_ms', float('nan')):13.1f}"
-                     f"{r.get('p99_ms', float('nan')):7.1f}{r.get('max_ms', float('nan')):7.1f}   "
-                     f"{r['solve_median_ms']:11.1f}{r['solve_p99_ms']:6.1f}   {r['cpu_ms_per_step']:10.1f}   "
-                     f"{r['rss_mb_per_agent']:6.0f}   {r['startup_s']:7.1f}  {r['received_per_agent_per_s']:7.0f}"
-                     f"{r['collisions']:6d}")
+        lines.append(" ".join(f"{fmt.format(r.get(key, float('nan'))):>{width}}" for _, width, fmt, key in columns))
     return "\n".join(lines)

@@ -1,0 +1,30 @@
+"""``swarm bench``: the scaled scenarios and the loop table (the timings themselves are never asserted)."""
+
+import pytest
+
+from orchestrator.experiments.bench import BenchCase, case_scenario, format_loop_table
+from swarm_common.scenario import load_scenario
+
+
+def test_a_swarm_with_a_range_is_widened_at_constant_density():
+    base = load_scenario("swarm-50")
+    for n in (5, 20, 50):
+        sc = case_scenario(base, BenchCase("loop", "decentralized", n, 20), 300)
+        assert sc.swarm.n_agents == n and sc.swarm.comm_radius == base.swarm.comm_radius
+        assert sc.start.size[1] == pytest.approx(max(1.0, base.start.size[1] * n / 50))
+        assert sc.start.size[0] == base.start.size[0] and sc.mission.duration == pytest.approx(30.0)
+
+
+def test_a_swarm_hearing_everyone_grows_its_box_as_the_cube_root():
+    sc = case_scenario(load_scenario("forest-c"), BenchCase("loop", "decentralized", 40, 20), None)
+    assert sc.start.size == pytest.approx((2.0, 4.0, 2.0)) and sc.swarm.comm_radius is None
+
+
+def test_loop_table_columns_stay_apart_with_large_numbers():
+    row = {"agents": 50, "steps": 5775, "missed": 5775, "median_ms": 5945.5, "p99_ms": 30279.3, "max_ms": 39417.0,
+           "solve_median_ms": 122.8, "solve_p99_ms": 1020.3, "cpu_ms_per_step": 3.8, "rss_mb_per_agent": 86.0,
+           "startup_s": 34.4, "received_per_agent_per_s": 95.0, "collisions": 0}
+    head, _, line = format_loop_table([row]).splitlines()
+    assert line.split() == ["50", "5775", "5775", "5945.5", "30279.3", "39417.0", "122.8", "1020.3", "3.8",
+                            "86", "34.4", "95", "0"]
+    assert len(line) == len(head)
