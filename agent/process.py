@@ -124,6 +124,7 @@ class AgentProcess:
         self.cell_subs: dict[str, zenoh.Subscriber] = {}  # with a range: cell ("*": all) -> its states' subscription
         self.followed_at: np.ndarray | None = None  # where the cell subscriptions were last worked out
         self.starts = {d: np.asarray(p, dtype=float) for d, p in (starts or {}).items()}
+        self.last_seen: dict[str, np.ndarray] = {}  # with a range: each drone's latest position heard, in range or not
         self.plan_subs: dict[str, zenoh.Subscriber] = {}  # with a range: drone -> its plans' subscription
         if hearing is None:
             heard = [subscribe(self.session, self.keys.state(), State, self._on_state, self.bad, self.known,
@@ -161,15 +162,18 @@ class AgentProcess:
             previous = self.states.get(msg.drone)
             if previous is not None and (previous.seq, previous.stamp) == (msg.seq, msg.stamp):
                 return  # its own state twice: on its own key and on its cell's
-            if self.hearing is not None and msg.drone != self.drone and self._beyond_hearing(msg.pos):
-                self.overheard += 1  # out of range now: forgotten, so neither chosen nor its plans kept
-                self.states.pop(msg.drone, None)
-                self.plans.pop(msg.drone, None)
-                return
+            if previous is not None and previous.tick > msg.tick:
+                self.received += 1
+                return  # a late (reordered) state never replaces a newer one, nor makes it forgotten
+            if self.hearing is not None and msg.drone != self.drone:
+                self.last_seen[msg.drone] = msg.pos  # where its plan subscription is judged from
+                if self._beyond_hearing(msg.pos):
+                    self.overheard += 1  # out of range now: forgotten, so neither chosen nor its plans kept
+                    self.states.pop(msg.drone, None)
+                    self.plans.pop(msg.drone, None)
+                    return
             if not (self.lockstep and previous is not None and previous.tick == msg.tick):
                 self.received += 1  # (a repeated lockstep tick is the same state again)
-            if previous is not None and previous.tick > msg.tick:
-                return  # a late (reordered) state never replaces a newer one
             self.states[msg.drone] = msg
             self.cond.notify_all()
         if not self.lockstep and msg.drone == self.drone and msg.tick > self.last_tick:
@@ -236,9 +240,9 @@ class AgentProcess:
                                                  self.bad, self.known, **self.lossy)
             for cell in self.cell_subs.keys() - kept:
                 self.cell_subs.pop(cell).undeclare()
-        if positions is None:
+        if positions is None:  # where each drone was last heard of (its start until then)
             with self.cond:
-                positions = {**self.starts, **{d: st.pos for d, st in self.states.items()}}
+                positions = {**self.starts, **self.last_seen}
         distance = {d: float(np.linalg.norm(p - pos)) for d, p in positions.items() if d != self.drone}
         for d, dist in distance.items():
             if dist <= hearing.heard and d not in self.plan_subs:
@@ -296,7 +300,7 @@ class AgentProcess:
                     return all(d in self.gone or tick - 1 in self.plans.get(d, {}) for d in chosen)
                 self.cond.wait_for(lambda: self.stopped or plans_in(), max(0.0, end - time.perf_counter()))
             heard = []
-            for d in chosen:
+            for d in [d for d in chosen if d in self.states]:  # (one may have gone out of range meanwhile)
                 st, pm = self.states[d], self._plan_for(d, tick)
                 plan = Plan(pm.t0, pm.dt, pm.states) if pm is not None else None
                 heard.append(Heard(d, st.t, st.pos, st.vel, plan, alive=d not in self.gone))

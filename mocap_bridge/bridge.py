@@ -24,7 +24,7 @@ import numpy as np
 from mocap_bridge.filter import BodyTrack, Estimate, FilterConfig, Outcome
 from mocap_bridge.sources import SOURCES, BodyFrame, FrameSource, make_source
 from swarm_common.fleet import load_crazyflies
-from swarm_common.bus import CONTROL, BadMessages, BusConfig, StatePublishers, open_session
+from swarm_common.bus import BadMessages, BusConfig, StatePublishers, open_session
 from swarm_common.schema import ConfigError, build, spec, to_plain
 from swarm_common.wire import DRONE_ID, Event, Keys, MocapStatus, Sequencer, State, encode
 
@@ -130,7 +130,7 @@ class MocapBridge:
         self.source = source or make_source(self.config.source, self.session, self.keys, self.bad,
                                             self.config.host, dict(self.config.options))
         self.state_pubs = StatePublishers(self.session, self.keys)
-        self.event_pub = self.session.declare_publisher(self.keys.event(), **CONTROL)
+        self.event_pub = self.session.declare_publisher(self.keys.event())
         self.status_pub = self.session.declare_publisher(self.keys.mocap_status())
         self.token = self.session.liveliness().declare_token(self.keys.alive("mocap", "bridge"))
 

@@ -156,12 +156,11 @@ def run_distributed(
             t = recorder.last_tick * dt
             while pending and t >= pending[0].at:
                 recorder.events.append(children.inject(pending.pop(0), t))
-            if children.procs["sim"].poll() is not None and not recorder.done.is_set():
-                if children.procs["sim"].returncode == 0:  # it finished; its last clock did not get here
-                    print("the simulator finished but its end-of-run message was not received", file=sys.stderr)
-                    break
-                raise RuntimeError(f"simulator exited early (code {children.procs['sim'].returncode}); "
-                                   f"see {logs}/sim.log")
+            if children.procs["sim"].poll() is not None and not recorder.done.wait(2.0):
+                code = children.procs["sim"].returncode
+                what = ("finished, but its end-of-run clock never reached the recorder (traffic lost: the "
+                        "record may have gaps)" if code == 0 else f"exited early (code {code})")
+                raise RuntimeError(f"simulator {what}; see {logs}/sim.log")
             children.sample_cpu()
             if progress and time.perf_counter() - last_print > 1.0:
                 last_print = time.perf_counter()

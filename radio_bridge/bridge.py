@@ -27,7 +27,7 @@ import zenoh
 from radio_bridge.link import CrazyflieLink, LinkError
 from radio_bridge.phases import FINAL, Action, DronePhases, Inputs, Received
 from swarm_common.fleet import Crazyflies, Drone
-from swarm_common.bus import CONTROL, BadMessages, BusConfig, open_session, subscribe
+from swarm_common.bus import BadMessages, BusConfig, open_session, subscribe
 from swarm_common.wire import Command, Event, Keys, LinkStats, Sequencer, Setpoint, State, encode
 
 log = logging.getLogger("swarm.radio")
@@ -144,8 +144,7 @@ class RadioBridge:
     def event(self, what: str, drone: str = "") -> None:
         t = time.monotonic() - self.started
         log.info("t=%.2f %s %s", t, drone, what)
-        self.session.put(self.keys.event(), encode(self.seq.stamp(Event(source="radio", what=what, drone=drone, t=t))),
-                         **CONTROL)
+        self.session.put(self.keys.event(), encode(self.seq.stamp(Event(source="radio", what=what, drone=drone, t=t))))
 
     def _on_state(self, msg: State, key: str) -> None:
         self.states[msg.drone] = Received(msg, time.monotonic())

@@ -68,7 +68,7 @@ def cmd_radio(args: argparse.Namespace) -> int:
 
 def send_command(bus, swarm_id: str, action: str, target: str, timeout: float) -> int:
     """Publish the command until the bridge acknowledges it (its phase events) or the timeout."""
-    from swarm_common.bus import CONTROL, BadMessages, open_session, subscribe
+    from swarm_common.bus import BadMessages, open_session, subscribe
     from swarm_common.wire import Command, Event, Keys, Sequencer, encode
 
     command, ack_phase = WIRE_COMMAND[action]
@@ -96,7 +96,7 @@ def send_command(bus, swarm_id: str, action: str, target: str, timeout: float) -
         end = time.monotonic() + timeout
         with changed:
             while time.monotonic() < end:
-                session.put(keys.cmd(target), encode(seq.stamp(Command(target=target, command=command))), **CONTROL)
+                session.put(keys.cmd(target), encode(seq.stamp(Command(target=target, command=command))))
                 if changed.wait_for(lambda: target in acked, 0.2) and target != "all":
                     break
         events.undeclare()

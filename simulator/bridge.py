@@ -18,7 +18,7 @@ import zenoh
 
 from swarm_common.wire import drone_ids
 from simulator.physics import SwarmPhysics
-from swarm_common.bus import CONTROL, BadMessages, BusConfig, StatePublishers, open_session, subscribe
+from swarm_common.bus import BadMessages, BusConfig, StatePublishers, open_session, subscribe
 from swarm_common.dynamics import braking_acceleration
 from swarm_common.wire import Clock, Command, Event, Keys, Sequencer, Setpoint, State, encode
 from swarm_common.world import World
@@ -28,15 +28,18 @@ log = logging.getLogger("swarm.sim")
 
 class SimBridge:
     def __init__(self, world: World, bus: BusConfig, swarm_id: str, lockstep: bool = True,
-                 deadline: float = 2.0, stale_misses: int = 3, autostart: bool = False,
+                 deadline: float | None = None, stale_misses: int = 3, autostart: bool = False,
                  repeat: float = 0.25) -> None:
+        """``deadline``: lockstep, s to wait for a tick's setpoints before braking the late drones;
+        default 2 s, or 0.1 s per drone when that is longer (5 s at 50: every agent of a large swarm
+        shares a laptop's cores, and a missed deadline makes the run depend on the scheduling)."""
         self.world = world
         self.scenario = world.scenario
         self.ids = drone_ids(self.scenario.swarm.n_agents)
         self.index = {d: i for i, d in enumerate(self.ids)}
         self.keys = Keys(swarm_id)
         self.lockstep = lockstep
-        self.deadline = deadline
+        self.deadline = deadline if deadline is not None else max(2.0, 0.1 * len(self.ids))
         self.repeat = repeat  # lockstep: s between repeats of a tick whose setpoints are missing
         self.stale_misses = stale_misses
         self.physics = SwarmPhysics(self.scenario, world.start, seed=world.seed)
@@ -59,7 +62,7 @@ class SimBridge:
         ]
         self.token = self.session.liveliness().declare_token(self.keys.alive("sim", "bridge"))
         self.state_pubs = StatePublishers(self.session, self.keys)
-        self.clock_pub = self.session.declare_publisher(self.keys.clock(), **CONTROL)
+        self.clock_pub = self.session.declare_publisher(self.keys.clock())
 
     # --- bus callbacks ------------------------------------------------------------------
     def _on_setpoint(self, msg: Setpoint, key: str) -> None:
@@ -81,19 +84,19 @@ class SimBridge:
     def _on_alive(self, sample: zenoh.Sample) -> None:
         drone = str(sample.key_expr).rsplit("/", 1)[-1]
         with self.cond:
+            lost = sample.kind != zenoh.SampleKind.PUT and not self.finished
             if sample.kind == zenoh.SampleKind.PUT:
                 self.controllers.add(drone)
             else:
                 self.controllers.discard(drone)
-                if not self.finished:
-                    self._event("controller-lost", drone)
             self.cond.notify_all()
+        if lost:
+            self._event("controller-lost", drone)
 
     def _event(self, what: str, drone: str = "") -> None:
         t = self.physics_time
         log.info("t=%.1f %s %s", t, what, drone)
-        self.session.put(self.keys.event(), encode(self.seq.stamp(Event(source="sim", what=what, drone=drone, t=t))),
-                         **CONTROL)
+        self.session.put(self.keys.event(), encode(self.seq.stamp(Event(source="sim", what=what, drone=drone, t=t))))
 
     # --- stepping -----------------------------------------------------------------------
     def in_range(self) -> list[list[str]]:
@@ -118,10 +121,12 @@ class SimBridge:
         return [d for d in self.ids if d in self.controllers and self.misses[d] < self.stale_misses
                 and (d not in self.setpoints or self.setpoints[d].tick < tick)]
 
-    def commands(self, tick: int) -> np.ndarray:
-        """Accelerations for tick k: the drone's setpoint, or braking without a fresh one."""
+    def commands(self, tick: int) -> tuple[np.ndarray, list[tuple[str, str]]]:
+        """Accelerations for tick k (the drone's setpoint, or braking without a fresh one), and
+        the events (what, drone) to publish once the lock is released."""
         brake = braking_acceleration(self.physics.vel, self.scenario.limits.a_max, self.dt)
         acc = brake.copy()
+        events: list[tuple[str, str]] = []
         now = time.time()
         for d, i in self.index.items():
             sp = self.setpoints.get(d)
@@ -129,13 +134,13 @@ class SimBridge:
             if fresh and d in self.controllers:
                 acc[i] = sp.acc
                 if self.misses[d] >= self.stale_misses:
-                    self._event("controller-recovered", d)
+                    events.append(("controller-recovered", d))
                 self.misses[d] = 0
             elif d in self.controllers:
                 self.misses[d] += 1
                 if self.misses[d] == self.stale_misses:
-                    self._event("controller-stale", d)
-        return acc
+                    events.append(("controller-stale", d))
+        return acc, events
 
     def _await_setpoints(self, tick: int) -> None:
         """Lockstep: until every live controller's setpoint of ``tick`` is in, or the deadline.
@@ -179,15 +184,25 @@ class SimBridge:
             if self.lockstep:
                 self._await_setpoints(tick)
             with self.cond:
-                acc = self.commands(tick)
+                acc, events = self.commands(tick)
+            for what, drone in events:  # no Zenoh call under the lock its callbacks take
+                self._event(what, drone)
             if not self.lockstep:
                 next_wall += self.dt
                 time.sleep(max(0.0, next_wall - time.perf_counter()))
             self.physics.step(acc)
         self.finished = True
         self.publish(tick, done=True)
-        with self.cond:  # the orchestrator answers "done" with "stop": then the last samples are out
-            self.cond.wait_for(lambda: self.stopped, timeout=ack_timeout)
+        # The orchestrator answers "done" with "stop" (then the last samples are out); "done" goes
+        # again every `repeat` s meanwhile: a congested link that drops it delays the end, no more.
+        end = time.perf_counter() + ack_timeout
+        while True:
+            with self.cond:
+                if self.cond.wait_for(lambda: self.stopped, min(self.repeat, max(0.0, end - time.perf_counter()))):
+                    break
+            if time.perf_counter() >= end:
+                break
+            self.clock_pub.put(encode(self.seq.stamp(Clock(tick=tick, t=tick * self.dt, done=True))))
         return 0
 
     def close(self) -> None:

@@ -26,8 +26,11 @@ from swarm_common.wire import Message, WireError, decode, key_mismatch
 
 log = logging.getLogger("swarm.bus")
 DEFAULT_PORT = 7450
-# Control traffic (the clock, commands, events) waits for room rather than being dropped when a
-# link is congested (Zenoh's default for puts is to drop): a lost "done" or "stop" ends nothing.
+# The orchestrator's start and stop wait for room rather than being dropped on a congested link
+# (Zenoh drops puts by default). Only for puts made once, by a thread that holds no lock a
+# callback takes: a blocked put waits up to Zenoh's wait_before_close (5 s), then closes the link.
+# Everything that repeats (lockstep ticks, the end-of-run clock, `swarm radio` commands until
+# acknowledged) or is latest-value data (states, plans, setpoints) stays droppable.
 CONTROL = {"congestion_control": zenoh.CongestionControl.BLOCK}
 
 
@@ -278,4 +281,6 @@ def subscribe(
         else:
             deliver(msg, key_str)
 
-    return session.declare_subscriber(key, on_sample)
+    # Called on the Zenoh thread that received the sample (indirect=False): an indirect callback
+    # gets a Python thread of its own per subscription, and an agent with a range holds dozens.
+    return session.declare_subscriber(key, zenoh.handlers.Callback(on_sample, indirect=False))

@@ -15,7 +15,7 @@ from simulator.emulator.config import EmulatorConfig
 from simulator.emulator.firmware import DroneModel
 from simulator.emulator.record import FlightRecord
 from simulator.emulator.service import EmulatedCrazyflie
-from swarm_common.bus import CONTROL, open_session
+from swarm_common.bus import open_session
 from swarm_common.schema import ConfigError
 from swarm_common.wire import Event, Keys, Message, Pose, Sequencer, encode
 
@@ -75,7 +75,7 @@ class Emulator:
             self.record.write({"t": round(t, 4), "event": "phase", "drone": drone, "what": what, **details})
             if self.session is not None:
                 msg = Event(source="emulator", what=what, drone=drone, t=t)
-                self.session.put(self.keys.event(), encode(self._stamp(msg)), **CONTROL)
+                self.session.put(self.keys.event(), encode(self._stamp(msg)))
         return emit
 
     def start(self) -> None:
