@@ -136,13 +136,14 @@ def bench_solver(scenario_name: str = "forest-c", seed: int = 3, cases: list[str
 
 
 def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = (5, 10, 20), seed: int = 3,
-               duration: float = 15.0, json_path: str | None = None) -> list[dict]:
+               duration: float = 15.0, json_path: str | None = None, runs_root: str | None = None) -> list[dict]:
     """``swarm bench loop``: real-time flights with one process per drone over Zenoh.
 
     Per agent count: state-to-setpoint latency through the bus (median, p99, max), control steps
     whose setpoint missed the period, solve times, CPU per agent process per control step (ms,
     everything the process did: bus, decode, neighbours, solve, publish), its resident memory,
     the swarm's start-up time, and the states and plans each agent took in per second.
+    ``runs_root``: keep each flight's run record there (default: a temporary folder, removed).
     """
     from orchestrator.distributed import run_distributed
     from swarm_common.runrecord import load_run
@@ -153,10 +154,12 @@ def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = 
         scenario = case_scenario(base, BenchCase(f"loop N={n}", "decentralized", n, base.nmpc.horizon),
                                  round(duration / base.mission.dt))
         print(f"[bench loop] {n} agents, real time, {duration:.0f} s of {scenario_name} ...", file=sys.stderr, flush=True)
-        with tempfile.TemporaryDirectory() as runs:
-            out = run_distributed(scenario, "decentralized", "nmpc", seed, lockstep=False, runs_root=runs,
-                                  progress=False)
+        with tempfile.TemporaryDirectory() as scratch:
+            out = run_distributed(scenario, "decentralized", "nmpc", seed, lockstep=False,
+                                  runs_root=runs_root or scratch, progress=False)
             info = load_run(out.run_dir).info
+        if runs_root:
+            print(f"[bench loop] run record: {out.run_dir}", file=sys.stderr)
         agents = [v for k, v in info["cpu_fraction"].items() if k.startswith("cf")]
         rss = [v for k, v in info["rss_mb"].items() if k.startswith("cf")]
         intake = list(info["received_per_second"].values())

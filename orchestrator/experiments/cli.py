@@ -125,7 +125,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "loop":
         from orchestrator.experiments.bench import bench_loop
 
-        bench_loop(args.scenario or "swarm-50", tuple(args.agents), args.seed, args.duration, args.json)
+        bench_loop(args.scenario or "swarm-50", tuple(args.agents), args.seed, args.duration, args.json, args.runs)
         return 0
     compile = None if args.compile is None else args.compile == "on"
     bench_solver(args.scenario or "forest-c", args.seed, args.case or None, args.max_steps, args.json, compile)
@@ -188,4 +188,6 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--compile", choices=("on", "off"), default=None,
                    help="solver only: JIT-compile the solvers (default: local on, centralized off)")
     p.add_argument("--json", default=None, help="also write the measured numbers to this JSON file")
+    p.add_argument("--runs", default=None, help="loop only: keep each flight's run record in this folder "
+                                                "(default: not kept)")
     p.set_defaults(func=cmd_bench)
