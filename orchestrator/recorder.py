@@ -46,15 +46,18 @@ class Recorder:
         self.last_tick = -1
         self.bad = BadMessages("recorder")
         known = set(drones)
+        # Its handlers wait on the lock a checkpoint holds while it copies the record: on threads of
+        # their own, so that Zenoh's receiving thread never waits with them.
+        own = {"own_thread": True}
         self._subs = [
-            subscribe(session, keys.state(), State, self._on_state, self.bad, known),
-            subscribe(session, keys.setpoint(), Setpoint, self._on_setpoint, self.bad, known),
-            subscribe(session, keys.telemetry(), Telemetry, self._on_telemetry, self.bad, known),
-            subscribe(session, keys.clock(), Clock, self._on_clock, self.bad),
-            subscribe(session, keys.event(), Event, self._on_event, self.bad),
+            subscribe(session, keys.state(), State, self._on_state, self.bad, known, **own),
+            subscribe(session, keys.setpoint(), Setpoint, self._on_setpoint, self.bad, known, **own),
+            subscribe(session, keys.telemetry(), Telemetry, self._on_telemetry, self.bad, known, **own),
+            subscribe(session, keys.clock(), Clock, self._on_clock, self.bad, **own),
+            subscribe(session, keys.event(), Event, self._on_event, self.bad, **own),
         ]
         if sink is not None:
-            self._subs.append(subscribe(session, keys.plan(), PlanMsg, self._on_plan, self.bad, known))
+            self._subs.append(subscribe(session, keys.plan(), PlanMsg, self._on_plan, self.bad, known, **own))
 
     def _on_telemetry(self, msg: Telemetry, key: str) -> None:
         with self.lock:

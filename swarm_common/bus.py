@@ -251,8 +251,13 @@ def subscribe(
     drones: set[str] | None = None,
     impaired: ImpairedLink | None = None,
     spared: frozenset[str] = frozenset(),
+    own_thread: bool = False,
 ):
     """Subscribe to ``key``; decoded, validated messages go to ``handler(msg, key)``.
+
+    The handler runs on the Zenoh thread that received the sample (an agent with a range holds
+    dozens of subscriptions: a Python thread each would thrash a laptop); ``own_thread`` gives it
+    a Python thread of its own instead, for a handler that may wait on a lock held for long.
 
     A message whose drone (target, body) is not the key it came on is dropped and counted.
 
@@ -281,6 +286,4 @@ def subscribe(
         else:
             deliver(msg, key_str)
 
-    # Called on the Zenoh thread that received the sample (indirect=False): an indirect callback
-    # gets a Python thread of its own per subscription, and an agent with a range holds dozens.
-    return session.declare_subscriber(key, zenoh.handlers.Callback(on_sample, indirect=False))
+    return session.declare_subscriber(key, zenoh.handlers.Callback(on_sample, indirect=own_thread))
