@@ -157,9 +157,12 @@ class SimBridge:
                 while self._waiting_for(tick) and not self.stopped:
                     if not self.cond.wait(max(0.0, next_repeat - time.perf_counter())):
                         break
-                if not self._waiting_for(tick) or self.stopped or time.perf_counter() >= end:
-                    return
+                late = self._waiting_for(tick) if time.perf_counter() >= end and not self.stopped else []
+                if not self._waiting_for(tick) or self.stopped or late:
+                    break
             self.publish(tick)
+        for drone in late:  # the run now depends on the scheduling: the record says where
+            self._event("deadline-missed", drone)
 
     def wait_start(self, timeout: float) -> bool:
         with self.cond:
