@@ -101,8 +101,8 @@ class Recorder:
             self.setpoint_arrival.setdefault((msg.tick, msg.drone), arrival)
             self.messages += 1
 
-    def received_per_second(self) -> dict[str, float]:
-        """Each controller's intake (states and plans it took in) per second of flight, from its telemetry."""
+    def _first_and_last_telemetry(self) -> tuple[dict[str, Telemetry], dict[str, Telemetry]]:
+        """Per controller, its first and its latest telemetry."""
         with self.lock:
             first: dict[str, Telemetry] = {}
             last: dict[str, Telemetry] = {}
@@ -110,17 +110,19 @@ class Recorder:
                 for drone, msg in self.telemetry[tick].items():
                     first.setdefault(drone, msg)
                     last[drone] = msg
+        return first, last
+
+    def received_per_second(self) -> dict[str, float]:
+        """Each controller's intake (states and plans it took in) per second of flight, from its telemetry."""
+        first, last = self._first_and_last_telemetry()
         return {d: (last[d].received - first[d].received) / ((last[d].tick - first[d].tick) * self.dt)
                 for d in last if last[d].tick > first[d].tick}
 
     def intake(self) -> dict[str, dict[str, int]]:
         """Per controller, from its latest telemetry: states and plans taken in, and those that
         reached it from beyond its communication range and were dropped."""
-        with self.lock:
-            latest: dict[str, Telemetry] = {}
-            for tick in sorted(self.telemetry):
-                latest.update(self.telemetry[tick])
-        return {d: {"received": m.received, "overheard": m.overheard} for d, m in sorted(latest.items())}
+        _, last = self._first_and_last_telemetry()
+        return {d: {"received": m.received, "overheard": m.overheard} for d, m in sorted(last.items())}
 
     def loop_latency(self, dt: float) -> dict[str, float]:
         """State-to-setpoint latency through the bus (state stamp to setpoint arrival here).

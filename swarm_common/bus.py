@@ -22,7 +22,7 @@ from typing import Callable
 
 import zenoh
 
-from swarm_common.wire import Message, WireError, decode, key_mismatch
+from swarm_common.wire import Keys, Message, State, WireError, decode, key_mismatch
 
 log = logging.getLogger("swarm.bus")
 DEFAULT_PORT = 7450
@@ -128,12 +128,12 @@ class StatePublishers:
     changes cell (a declared publisher keeps its routes; a bare ``session.put`` recomputes them
     on every call, at a cost that grows with the subscriptions the session knows)."""
 
-    def __init__(self, session: zenoh.Session, keys) -> None:
+    def __init__(self, session: zenoh.Session, keys: Keys) -> None:
         self.session, self.keys = session, keys
         self.publishers: dict[str, zenoh.Publisher] = {}
         self.lock = threading.Lock()
 
-    def put(self, state, payload: bytes) -> None:
+    def put(self, state: State, payload: bytes) -> None:
         key = self.keys.state_of(state)
         with self.lock:
             pub = self.publishers.get(state.drone)
