@@ -12,6 +12,7 @@ from swarm_common.cli import (
 def cmd_agent(args: argparse.Namespace) -> int:
     from agent.factory import make_controller
     from agent.process import AgentProcess, Hearing
+    from swarm_common.security import agent_identity
     from swarm_common.wire import drone_ids
     from swarm_common.world import make_world
 
@@ -27,7 +28,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
         impairment = Impairment.parse(args.impair, seed=drones.index(args.drone) if args.drone in drones else 0)
     lockstep = not args.realtime
     proc = AgentProcess(args.drone, drones, controller, world.obstacles,
-                        sc.swarm.neighbours, sc.nmpc.plan_timeout, bus_from_args(args), args.swarm_id,
+                        sc.swarm.neighbours, sc.nmpc.plan_timeout, bus_from_args(args, agent_identity(args.drone)), args.swarm_id,
                         lockstep=lockstep, impairment=impairment, hearing=Hearing.from_scenario(sc, lockstep),
                         starts=dict(zip(drones, world.start)))
     return run_process(proc)
@@ -40,7 +41,7 @@ def cmd_central(args: argparse.Namespace) -> int:
 
     setup_logging()
     world = make_world(load_from_args(args))
-    proc = CentralProcess(world, drone_ids(world.scenario.swarm.n_agents), bus_from_args(args), args.swarm_id,
+    proc = CentralProcess(world, drone_ids(world.scenario.swarm.n_agents), bus_from_args(args, "central"), args.swarm_id,
                           enforce_deadline=args.realtime)
     return run_process(proc)
 

@@ -130,7 +130,7 @@ class MocapBridge:
         self.source = source or make_source(self.config.source, self.session, self.keys, self.bad,
                                             self.config.host, dict(self.config.options))
         self.state_pubs = StatePublishers(self.session, self.keys)
-        self.event_pub = self.session.declare_publisher(self.keys.event())
+        self.event_pub = self.session.declare_publisher(self.keys.event("mocap"))
         self.status_pub = self.session.declare_publisher(self.keys.mocap_status())
         self.token = self.session.liveliness().declare_token(self.keys.alive("mocap", "bridge"))
 

@@ -73,7 +73,7 @@ def cmd_mocap(args: argparse.Namespace) -> int:
     from mocap_bridge.bridge import MocapBridge
 
     setup_logging()
-    bridge = MocapBridge(config_from_args(args), bus_from_args(args), args.swarm_id)
+    bridge = MocapBridge(config_from_args(args), bus_from_args(args, "mocap"), args.swarm_id)
     try:
         # A vendor connect may block holding the GIL, where no Python handler can run: until the
         # source is open, SIGINT and SIGTERM end the process at once (peers see its token go).

@@ -12,11 +12,14 @@ from agent import cli as agent_cli
 from agent.factory import check_kind, is_plugin, load_plugin
 from mocap_bridge import cli as mocap_cli
 from orchestrator.experiments import cli as experiments_cli
+from orchestrator import router
 from orchestrator.view import rerun_view
 from radio_bridge import cli as radio_cli
 from simulator.emulator import cli as emulator_cli
 from simulator import cli as simulator_cli
-from swarm_common.cli import add_bus_args, add_scenario_args, bus_from_args, load_from_args, setup_logging
+from swarm_common.cli import (
+    add_bus_args, add_scenario_args, add_secure_args, bus_from_args, load_from_args,
+)
 from swarm_common.schema import ConfigError
 from swarm_common.world import WorldGenerationError
 
@@ -119,7 +122,7 @@ def end_like_ctrl_c(also_sigint: bool) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from orchestrator.distributed import Fault, run_distributed
-    from swarm_common.bus import BusConfig
+    from swarm_common.bus import BusConfig, free_port
     from swarm_common.metrics import format_summary
 
     scenario = load_from_args(args)
@@ -127,8 +130,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         scenario = scenario.with_overrides(swarm={"n_agents": args.agents})
     end_like_ctrl_c(also_sigint=True)
     bus = None
-    if args.zenoh_config or args.connect:
-        bus = BusConfig(config_file=args.zenoh_config, connect=tuple(args.connect))
+    if args.zenoh_config or args.connect or args.secure:
+        bus = BusConfig(hub_port=free_port(), config_file=args.zenoh_config, connect=tuple(args.connect),
+                        pki=args.pki if args.secure else None)
     outcome = run_distributed(scenario, args.mode, args.controller, args.seed, lockstep=not args.realtime,
                               runs_root=args.runs, faults=[Fault.parse(f) for f in args.fault], bus=bus,
                               impair=args.impair, external=args.external, swarm_id=args.swarm_id,
@@ -150,57 +154,13 @@ def cmd_fly(args: argparse.Namespace) -> int:
     end_like_ctrl_c(also_sigint=False)
     outcome = run_fly(args.crazyflies, scenario, args.seed, emulate=args.emulate, mocap_source=args.mocap,
                       mocap_host=args.mocap_host, runs_root=args.runs, faults=[Fault.parse(f) for f in args.fault],
-                      hide_mocap=args.hide_mocap, emergency_at=args.emergency_at, bus=bus_from_args(args),
+                      hide_mocap=args.hide_mocap, emergency_at=args.emergency_at, bus=bus_from_args(args, "orchestrator"),
                       swarm_id=args.swarm_id, view=view_mode(args), web_port=args.web_port)
     print(format_summary(outcome.summary, f"{scenario.name} / fly{' (emulated)' if args.emulate else ''}"))
     for drone, phase in sorted(outcome.phases.items()):
         print(f"  {drone}: {phase}")
     print(f"  wall time        {outcome.wall_time:.1f} s")
     print_run_record(outcome.run_dir)
-    return 0
-
-
-DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"  # loopback unless asked: other machines need --listen
-
-
-def _loopback_endpoint(endpoint: str) -> bool:
-    """Whether a Zenoh endpoint (``tcp/127.0.0.1:7447``, ``tcp/[::1]:7447``, ``tcp/localhost:7447``) is loopback."""
-    import ipaddress
-
-    if endpoint.startswith("unixsock"):
-        return True
-    host = endpoint.split("/", 1)[-1].rsplit(":", 1)[0].strip("[]")
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
-
-
-def cmd_router(args: argparse.Namespace) -> int:
-    import threading
-
-    import zenoh
-
-    from swarm_common.bus import router_config
-
-    setup_logging()
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    listen = args.listen or [DEFAULT_ROUTER_ENDPOINT]
-    beyond = [e for e in listen if not _loopback_endpoint(e)]
-    if beyond and not args.zenoh_config:
-        print(f"swarm router: warning: listening on {', '.join(beyond)}: anyone on that network can reach "
-              "the bus, and through it the drones; there is no authentication yet", file=sys.stderr)
-    session = zenoh.open(args.zenoh_config and zenoh.Config.from_file(args.zenoh_config) or router_config(listen))
-    print(f"zenoh router {session.info.zid()} listening on {', '.join(listen)}; "
-          "processes join with --connect <endpoint>; Ctrl-C stops", flush=True)
-    try:
-        stop.wait()
-    finally:
-        session.close()
     return 0
 
 
@@ -253,6 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--swarm-id", default=None, help="key prefix swarm/<id>/... (default: a fresh one)")
     p.add_argument("--zenoh-config", default=None)
     p.add_argument("--connect", action="append", default=[])
+    add_secure_args(p)
     add_view_arg(p)
     p.set_defaults(func=cmd_run)
 
@@ -271,14 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_view_arg(p)
     p.set_defaults(func=cmd_fly)
 
-    p = sub.add_parser("router", help="a Zenoh router, for processes on several machines")
-    p.add_argument("--listen", action="append", default=[],
-                   help=f"endpoint (default {DEFAULT_ROUTER_ENDPOINT}, this machine only; for other machines "
-                        "e.g. tcp/0.0.0.0:7447, with a warning)")
-    p.add_argument("--zenoh-config", default=None, help="a full Zenoh router config file instead")
-    p.set_defaults(func=cmd_router)
-
-    for module in (*ROLE_CLIS, experiments_cli, rerun_view):
+    for module in (*ROLE_CLIS, router, experiments_cli, rerun_view):
         module.add_cli(sub)
     return parser
 

@@ -24,12 +24,14 @@ import zenoh
 from agent.factory import absolute_kind, check_kind, controller_label, is_plugin, load_plugin
 from orchestrator.inprocess import timing_stats
 from orchestrator.recorder import Checkpoint, Recorder
+from orchestrator.router import start_router, stop_router
 from orchestrator.view.rerun_view import finish_view, open_world_view
 from swarm_common.wire import drone_ids
 from swarm_common.bus import CONTROL, BusConfig, Impairment, free_port, open_session
 from swarm_common.metrics import Summary
 from swarm_common.runrecord import new_run_dir, write_info, write_run, write_trajectory
 from swarm_common.scenario import Scenario
+from swarm_common.security import Pki, identities
 from swarm_common.wire import Command, Keys, Sequencer, encode
 from swarm_common.world import World, make_world
 
@@ -176,7 +178,7 @@ def run_distributed(
             session.put(keys.cmd("all"), encode(seq.stamp(Command(target="all", command="stop"))), **CONTROL)
             children.stop()
         finally:
-            session.close()
+            run.close()
     trajectory = recorder.trajectory(dt)
     wall = time.perf_counter() - started
     info = {
@@ -213,6 +215,14 @@ class BusRun:
     recorder: Recorder
     children: "Children"
     sink: object | None  # Rerun sink (orchestrator/view/rerun_view.py) or None
+    router: subprocess.Popen | None = None  # secure mode: the run's own router, stopped last
+
+    def close(self) -> None:
+        """Close the orchestrator's session, then stop the run's router (if it started one)."""
+        try:
+            self.session.close()
+        finally:
+            stop_router(self.router)
 
 
 def open_bus_run(run_dir: Path, world: World, drones: list[str], bus: BusConfig | None, swarm_id: str | None,
@@ -227,13 +237,27 @@ def open_bus_run(run_dir: Path, world: World, drones: list[str], bus: BusConfig 
     logs.mkdir()
     swarm_id = swarm_id or uuid.uuid4().hex[:8]
     bus = bus or BusConfig(hub_port=free_port())
-    hub = BusConfig(hub_port=bus.hub_port, is_hub=not (bus.config_file or bus.connect),
-                    config_file=bus.config_file, connect=bus.connect)
+    router = None
+    if bus.secure:  # every process a client of one router that checks certificates and access rules
+        created = Pki(Path(bus.pki)).ensure(identities(drones))
+        if created:
+            print(f"PKI {bus.pki}: created {', '.join(created)}", file=sys.stderr)
+        if not (bus.config_file or bus.connect):
+            router = start_router(str(Path(bus.pki).resolve()), swarm_id, drones, bus.hub_port, logs / "router.log")
+        hub = bus.as_identity("orchestrator")
+    else:
+        hub = BusConfig(hub_port=bus.hub_port, is_hub=not (bus.config_file or bus.connect),
+                        config_file=bus.config_file, connect=bus.connect)
     keys = Keys(swarm_id)
-    sink = open_world_view(view, run_dir, resolved, world.obstacles, drones, web_port)
-    session = open_session(hub)
+    try:
+        sink = open_world_view(view, run_dir, resolved, world.obstacles, drones, web_port)
+        session = open_session(hub)
+    except BaseException:
+        stop_router(router)
+        raise
     recorder = Recorder(session, keys, drones, sink, world.scenario.mission.dt, wall_clock_events)
-    return BusRun(run_dir, resolved, logs, swarm_id, bus, keys, session, recorder, Children(session, keys, logs), sink)
+    return BusRun(run_dir, resolved, logs, swarm_id, bus, keys, session, recorder, Children(session, keys, logs),
+                  sink, router)
 
 
 def keep_partial_record(run_dir: Path, trajectory, info: dict) -> None:

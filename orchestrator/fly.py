@@ -238,7 +238,7 @@ def run_fly(
         failure = exc
     finally:
         checkpoint.stop()
-        session.close()
+        run.close()
     wall = time.perf_counter() - started
     trajectory = recorder.trajectory(scenario.mission.dt, hold_missing=True)
     info = {

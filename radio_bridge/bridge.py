@@ -144,7 +144,7 @@ class RadioBridge:
     def event(self, what: str, drone: str = "") -> None:
         t = time.monotonic() - self.started
         log.info("t=%.2f %s %s", t, drone, what)
-        self.session.put(self.keys.event(), encode(self.seq.stamp(Event(source="radio", what=what, drone=drone, t=t))))
+        self.session.put(self.keys.event("radio"), encode(self.seq.stamp(Event(source="radio", what=what, drone=drone, t=t))))
 
     def _on_state(self, msg: State, key: str) -> None:
         self.states[msg.drone] = Received(msg, time.monotonic())

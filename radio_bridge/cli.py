@@ -39,13 +39,13 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
 def cmd_radio(args: argparse.Namespace) -> int:
 
     if args.action != "run":
-        return send_command(bus_from_args(args), args.swarm_id, args.action, args.drone, args.timeout)
+        return send_command(bus_from_args(args, "operator"), args.swarm_id, args.action, args.drone, args.timeout)
     from radio_bridge.bridge import RadioBridge
     from swarm_common.fleet import load_crazyflies
 
     config = load_crazyflies(args.crazyflies)  # a bad file is refused before any radio opens
     setup_logging()
-    bridge = RadioBridge(config, bus_from_args(args), args.swarm_id)
+    bridge = RadioBridge(config, bus_from_args(args, "radio"), args.swarm_id)
     interrupts = {"count": 0}
 
     def on_signal(signum: int, frame: object) -> None:  # sets events only: no radio I/O in a handler
@@ -85,7 +85,7 @@ def send_command(bus, swarm_id: str, action: str, target: str, timeout: float) -
     session = open_session(bus)
     seq = Sequencer()
     try:
-        events = subscribe(session, keys.event(), Event, on_event, BadMessages("radio-cli"))
+        events = subscribe(session, keys.event("radio"), Event, on_event, BadMessages("radio-cli"))
         bridge_seen = threading.Event()
         bridges = session.liveliness().declare_subscriber(
             keys.alive("radio", "bridge"), lambda sample: bridge_seen.set(), history=True)

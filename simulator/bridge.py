@@ -96,7 +96,7 @@ class SimBridge:
     def _event(self, what: str, drone: str = "") -> None:
         t = self.physics_time
         log.info("t=%.1f %s %s", t, what, drone)
-        self.session.put(self.keys.event(), encode(self.seq.stamp(Event(source="sim", what=what, drone=drone, t=t))))
+        self.session.put(self.keys.event("sim"), encode(self.seq.stamp(Event(source="sim", what=what, drone=drone, t=t))))
 
     # --- stepping -----------------------------------------------------------------------
     def in_range(self) -> list[list[str]]:

@@ -14,7 +14,7 @@ def cmd_sim_bridge(args: argparse.Namespace) -> int:
     from swarm_common.world import make_world
 
     setup_logging()
-    bridge = SimBridge(make_world(load_from_args(args), args.seed), bus_from_args(args), args.swarm_id,
+    bridge = SimBridge(make_world(load_from_args(args), args.seed), bus_from_args(args, "sim"), args.swarm_id,
                        lockstep=not args.realtime, autostart=args.autostart)
     return run_process(bridge)
 

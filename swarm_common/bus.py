@@ -16,7 +16,7 @@ import socket
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -36,18 +36,43 @@ CONTROL = {"congestion_control": zenoh.CongestionControl.BLOCK}
 
 @dataclass(frozen=True)
 class BusConfig:
-    """How a process joins the bus: the loopback hub by default, or a Zenoh config / routers."""
+    """How a process joins the bus: the loopback hub by default, or a Zenoh config / routers.
+
+    Secure (``pki`` set; docs/security.md): a client of the router on ``tls/localhost:<hub_port>``
+    (or of the ``connect`` endpoints), with ``identity``'s certificate, over mutually
+    authenticated TLS only; the router's access control decides what it may put.
+    """
 
     hub_port: int = DEFAULT_PORT
     is_hub: bool = False
     config_file: str | None = None
     connect: tuple[str, ...] = ()
+    pki: str | None = None
+    identity: str = ""
+
+    @property
+    def secure(self) -> bool:
+        return self.pki is not None
+
+    def as_identity(self, identity: str) -> "BusConfig":
+        """The same bus, joined as ``identity`` (what each role's process does with its flags)."""
+        return replace(self, identity=identity)
 
     def zenoh_config(self) -> zenoh.Config:
         if self.config_file:
             return zenoh.Config.from_file(self.config_file)
         conf = zenoh.Config()
         conf.insert_json5("scouting/multicast/enabled", "false")
+        if self.secure:
+            if not self.identity:
+                raise BusError("secure bus: this process has no identity (a bug: BusConfig.as_identity)")
+            from swarm_common.security import Pki
+
+            conf.insert_json5("mode", '"client"')
+            conf.insert_json5("connect/endpoints", json.dumps(list(self.connect) or [f"tls/localhost:{self.hub_port}"]))
+            conf.insert_json5("transport/link/protocols", '["tls"]')
+            conf.insert_json5("transport/link/tls", json.dumps(Pki(Path(self.pki)).tls(self.identity)))
+            return conf
         if self.connect:  # routers elsewhere (`swarm router`): a client, all traffic through them
             conf.insert_json5("mode", '"client"')
             conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
@@ -62,12 +87,14 @@ class BusConfig:
         return conf
 
     def args(self) -> list[str]:
-        """Command-line flags that give a child process the same bus."""
+        """Command-line flags that give a child process the same bus (it adds its own identity)."""
         out = ["--hub-port", str(self.hub_port)]
         if self.config_file:  # absolute: a child may run in another folder
             out += ["--zenoh-config", str(Path(self.config_file).resolve())]
         for endpoint in self.connect:
             out += ["--connect", endpoint]
+        if self.pki is not None:
+            out += ["--secure", "--pki", str(Path(self.pki).resolve())]
         return out
 
 
@@ -144,12 +171,20 @@ class StatePublishers:
             pub.put(payload)
 
 
-def router_config(listen: list[str]) -> zenoh.Config:
-    """A Zenoh router listening on ``listen`` endpoints (no multicast scouting)."""
+def router_config(listen: list[str], pki: str | None = None, access_control: dict | None = None) -> zenoh.Config:
+    """A Zenoh router listening on ``listen`` endpoints (no multicast scouting); with ``pki``, on
+    mutually authenticated TLS only, as identity ``router``, enforcing ``access_control``."""
     conf = zenoh.Config()
     conf.insert_json5("mode", '"router"')
     conf.insert_json5("listen/endpoints", json.dumps(listen))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    if pki is not None:
+        from swarm_common.security import Pki
+
+        conf.insert_json5("transport/link/protocols", '["tls"]')
+        conf.insert_json5("transport/link/tls", json.dumps(Pki(Path(pki)).tls("router")))
+    if access_control is not None:
+        conf.insert_json5("access_control", json.dumps(access_control))
     return conf
 
 

@@ -37,13 +37,26 @@ def add_bus_args(p: argparse.ArgumentParser, swarm_id: bool = True) -> None:
     p.add_argument("--hub-port", type=int, default=7450, help="loopback hub port (default 7450)")
     p.add_argument("--zenoh-config", default=None, help="Zenoh config file (e.g. to reach routers)")
     p.add_argument("--connect", action="append", default=[], help="Zenoh endpoint, e.g. tcp/10.0.0.2:7447")
+    add_secure_args(p)
 
 
-def bus_from_args(args: argparse.Namespace) -> BusConfig:
-    """The ``BusConfig`` that ``add_bus_args`` describes."""
+def add_secure_args(p: argparse.ArgumentParser) -> None:
+    """``--secure`` and ``--pki`` (docs/security.md)."""
+    from swarm_common.security import DEFAULT_PKI
+
+    p.add_argument("--secure", action="store_true",
+                   help="mutually authenticated TLS and access control through one router (docs/security.md)")
+    p.add_argument("--pki", default=str(DEFAULT_PKI),
+                   help=f"with --secure: folder of the fleet's CA, keys and certificates (default {DEFAULT_PKI}; "
+                        "env SWARM_PKI_DIR)")
+
+
+def bus_from_args(args: argparse.Namespace, identity: str = "") -> BusConfig:
+    """The ``BusConfig`` that ``add_bus_args`` describes, joined as ``identity`` when secure."""
     from swarm_common.bus import BusConfig  # Zenoh loads only in the processes that join the bus
 
-    return BusConfig(hub_port=args.hub_port, config_file=args.zenoh_config, connect=tuple(args.connect))
+    return BusConfig(hub_port=args.hub_port, config_file=args.zenoh_config, connect=tuple(args.connect),
+                     pki=args.pki if args.secure else None, identity=identity)
 
 
 def setup_logging() -> None:

@@ -18,7 +18,7 @@ from typing import Any, ClassVar, Container
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 2  # 2: states on cell keys, State.in_range, Telemetry.overheard / neighbours
+SCHEMA_VERSION = 3  # 2: states on cell keys, State.in_range, Telemetry.overheard / neighbours; 3: event/<source>
 DRONE_ID = re.compile(r"[A-Za-z][\w\-]*")  # a drone id is one key-expression chunk: cf1, drone-7
 COMMANDS = ("takeoff", "start", "land", "stop", "emergency")
 
@@ -87,8 +87,8 @@ class Keys:
     def clock(self) -> str:  # simulator -> all (lockstep ticks, end of run)
         return f"{self.root}/clock"
 
-    def event(self) -> str:  # any process -> recorder (faults, phase changes)
-        return f"{self.root}/event"
+    def event(self, source: str = "*") -> str:  # a process -> recorder (faults, phase changes); source: its role
+        return f"{self.root}/event/{source}"
 
     def mocap(self, body: str = "*") -> str:  # raw rigid-body poses (emulator, mocap sources) -> mocap bridge
         return f"{self.root}/mocap/{body}"
@@ -280,6 +280,7 @@ class Command(Message):
 @dataclass
 class Event(Message):
     kind: ClassVar[str] = "event"
+    key_field: ClassVar[str | None] = "source"
     source: str = ""
     what: str = ""
     drone: str = ""

@@ -44,7 +44,7 @@ def config_from_args(args: argparse.Namespace) -> EmulatorConfig:
         starts = [(float(row[0]), float(row[1])) for row in world.start]
     if args.mocap_rate <= 0 or args.mocap_rate > 1000:
         raise ConfigError(f"--mocap-rate {args.mocap_rate}: must lie in (0, 1000] Hz")
-    return build_config(args.crazyflies, starts, swarm_id=args.swarm_id, bus=bus_from_args(args),
+    return build_config(args.crazyflies, starts, swarm_id=args.swarm_id, bus=bus_from_args(args, "emulator"),
                         record=Path(args.record) if args.record else None,
                         hide_mocap=parse_hide_mocap(args.hide_mocap, {d.id: d.rigid_body for d in fleet.drone}),
                         mocap_rate=args.mocap_rate,

@@ -75,7 +75,7 @@ class Emulator:
             self.record.write({"t": round(t, 4), "event": "phase", "drone": drone, "what": what, **details})
             if self.session is not None:
                 msg = Event(source="emulator", what=what, drone=drone, t=t)
-                self.session.put(self.keys.event(), encode(self._stamp(msg)))
+                self.session.put(self.keys.event("emulator"), encode(self._stamp(msg)))
         return emit
 
     def start(self) -> None:
