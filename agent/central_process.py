@@ -12,7 +12,7 @@ import threading
 import numpy as np
 
 from agent.nmpc.central import CentralizedSolver
-from swarm_common.bus import BadMessages, BusConfig, open_session, subscribe, wait_matched
+from swarm_common.bus import BadMessages, BusConfig, TickOrder, open_session, subscribe, wait_matched
 from agent.process import command_messages
 from swarm_common.wire import Clock, Command, Keys, Sequencer, State, encode
 from swarm_common.world import World
@@ -31,9 +31,10 @@ class CentralProcess:
         self.bad = BadMessages("central")
         self.seq = Sequencer()
         self.session = open_session(bus)
+        order = TickOrder(world.scenario.mission.dt)  # newest first; forged far-future ticks dropped
         self._subs = [
-            subscribe(self.session, self.keys.state(), State, self._on_state, self.bad, set(drones)),
-            subscribe(self.session, self.keys.clock(), Clock, self._on_clock, self.bad),
+            subscribe(self.session, self.keys.state(), State, self._on_state, self.bad, set(drones), order=order),
+            subscribe(self.session, self.keys.clock(), Clock, self._on_clock, self.bad, order=order),
             subscribe(self.session, self.keys.cmd("**"), Command, self._on_cmd, self.bad),
         ]
         self.publishers = {(kind, d): self.session.declare_publisher(key(d)) for d in drones for kind, key in

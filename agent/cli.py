@@ -30,7 +30,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     proc = AgentProcess(args.drone, drones, controller, world.obstacles,
                         sc.swarm.neighbours, sc.nmpc.plan_timeout, bus_from_args(args, agent_identity(args.drone)), args.swarm_id,
                         lockstep=lockstep, impairment=impairment, hearing=Hearing.from_scenario(sc, lockstep),
-                        starts=dict(zip(drones, world.start)))
+                        starts=dict(zip(drones, world.start)), dt=sc.mission.dt)
     return run_process(proc)
 
 

@@ -24,7 +24,7 @@ import zenoh
 from agent.controller import ControlOutput, Controller, Observation, Plan
 from agent.observation import Heard, build_observation, choose_neighbours
 from swarm_common.bus import (
-    BadMessages, BusConfig, ImpairedLink, Impairment, open_session, subscribe, wait_matched,
+    BadMessages, BusConfig, ImpairedLink, Impairment, TickOrder, open_session, subscribe, wait_matched,
 )
 from swarm_common.scenario import Scenario
 from swarm_common.wire import (
@@ -89,10 +89,11 @@ class AgentProcess:
                  neighbours: int, plan_timeout: float, bus: BusConfig, swarm_id: str,
                  lockstep: bool = True, plan_wait: float = 1.0, impairment: Impairment | None = None,
                  ready_wait: float = 3.0, hearing: Hearing | None = None,
-                 starts: dict[str, np.ndarray] | None = None) -> None:
+                 starts: dict[str, np.ndarray] | None = None, dt: float = 0.1) -> None:
         """``hearing``: a communication range (None: every drone's states and plans); ``starts``:
         where the drones start (the first cells and plans to subscribe to, so that tick 0's states
-        and plans are heard; without it, subscriptions start after the first step)."""
+        and plans are heard; without it, subscriptions start after the first step); ``dt``: the
+        control period (how far ahead a stream's next tick may plausibly be)."""
         if drone not in drones:
             raise ValueError(f"unknown drone {drone!r}; this swarm has {', '.join(drones)}")
         self.drone, self.drones = drone, list(drones)
@@ -120,6 +121,9 @@ class AgentProcess:
         self.known = set(self.drones)
         # Test harness: the neighbours' states and plans cross a lossy link (own state does not).
         self.lossy = dict(impaired=ImpairedLink(impairment), spared=frozenset({drone})) if impairment else {}
+        self.order = TickOrder(dt)  # states and clock: newest first, forged far-future ticks dropped
+        self.plan_order = TickOrder(dt, keep_old=True)  # plans are filed by tick: a resent older one counts
+        self.lossy["order"] = self.order
         self.session = open_session(bus)
         self.cell_subs: dict[str, zenoh.Subscriber] = {}  # with a range: cell ("*": all) -> its states' subscription
         self.followed_at: np.ndarray | None = None  # where the cell subscriptions were last worked out
@@ -130,14 +134,15 @@ class AgentProcess:
             heard = [subscribe(self.session, self.keys.state(), State, self._on_state, self.bad, self.known,
                                **self.lossy),
                      subscribe(self.session, self.keys.plan(), PlanMsg, self._on_plan, self.bad, self.known,
-                               **self.lossy)]
+                               **{**self.lossy, "order": self.plan_order})]
         else:
-            heard = [subscribe(self.session, self.keys.state(drone), State, self._on_state, self.bad, self.known)]
+            heard = [subscribe(self.session, self.keys.state(drone), State, self._on_state, self.bad, self.known,
+                               order=self.order)]
             if starts and drone in starts:
                 self._follow(np.asarray(starts[drone], dtype=float), starts)
         self._subs = [
             *heard,
-            subscribe(self.session, self.keys.clock(), Clock, self._on_clock, self.bad),
+            subscribe(self.session, self.keys.clock(), Clock, self._on_clock, self.bad, order=self.order),
             subscribe(self.session, self.keys.cmd("**"), Command, self._on_cmd, self.bad),
             self.session.liveliness().declare_subscriber(self.keys.alive("controller"), self._on_alive, history=True),
         ]
@@ -171,6 +176,8 @@ class AgentProcess:
                     self.overheard += 1  # out of range now: forgotten, so neither chosen nor its plans kept
                     self.states.pop(msg.drone, None)
                     self.plans.pop(msg.drone, None)
+                    self.order.forget(f"state/{msg.drone}")  # it may come back many ticks on
+                    self.plan_order.forget(f"plan/{msg.drone}")
                     return
             if not (self.lockstep and previous is not None and previous.tick == msg.tick):
                 self.received += 1  # (a repeated lockstep tick is the same state again)
@@ -247,7 +254,7 @@ class AgentProcess:
         for d, dist in distance.items():
             if dist <= hearing.heard and d not in self.plan_subs:
                 self.plan_subs[d] = subscribe(self.session, self.keys.plan(d), PlanMsg, self._on_plan, self.bad,
-                                              self.known, **self.lossy)
+                                              self.known, **{**self.lossy, "order": self.plan_order})
         for d in [d for d in self.plan_subs if distance.get(d, np.inf) > hearing.kept]:
             self.plan_subs.pop(d).undeclare()
 

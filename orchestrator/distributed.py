@@ -136,7 +136,8 @@ def run_distributed(
              "clock": "lockstep" if lockstep else "realtime", "seed": world.seed, "scenario": scenario.name,
              "swarm_id": swarm_id, "faults": [f.__dict__ for f in faults or []], "impairment": impair}
     checkpoint = Checkpoint(recorder, run_dir, dt, lambda: {**about, "events": list(recorder.events),
-                                                            "bad_messages": dict(recorder.bad.counts)}).start()
+                                                            "bad_messages": dict(recorder.bad.counts),
+                                                            "bad_reasons": recorder.bad.reasons()}).start()
     startup = flight_wall = 0.0
     cpu: dict[str, float] = {}
     failure: BaseException | None = None
@@ -188,7 +189,8 @@ def run_distributed(
         "rss_mb": children.rss_mb, "received_per_second": recorder.received_per_second(),
         "intake": recorder.intake(),
         "solve_time_s": timing_stats(trajectory.extra["solve_time"]),
-        "bad_messages": dict(recorder.bad.counts), "events": recorder.events,
+        "bad_messages": dict(recorder.bad.counts),
+        "bad_reasons": recorder.bad.reasons(), "events": recorder.events,
         "exit_codes": children.exit_codes(),
     }
     if failure is not None:
@@ -256,8 +258,10 @@ def open_bus_run(run_dir: Path, world: World, drones: list[str], bus: BusConfig 
         stop_router(router)
         raise
     recorder = Recorder(session, keys, drones, sink, world.scenario.mission.dt, wall_clock_events)
-    return BusRun(run_dir, resolved, logs, swarm_id, bus, keys, session, recorder, Children(session, keys, logs),
-                  sink, router)
+    children = Children(session, keys, logs)
+    if router is not None:
+        children.observe("router", router)
+    return BusRun(run_dir, resolved, logs, swarm_id, bus, keys, session, recorder, children, sink, router)
 
 
 def keep_partial_record(run_dir: Path, trajectory, info: dict) -> None:
@@ -302,6 +306,7 @@ class Children:
         self._cpu_start: dict[str, tuple[float, float]] = {}  # name -> (wall, cpu seconds)
         self._cpu_last: dict[str, tuple[float, float]] = {}
         self.rss_mb: dict[str, float] = {}  # the largest resident memory seen per child
+        self.observed: dict[str, subprocess.Popen] = {}  # measured (CPU, memory) but not managed: the router
         self._sub = session.liveliness().declare_subscriber(keys.alive(), self._on_alive, history=True)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
@@ -355,15 +360,19 @@ class Children:
         proc.send_signal(signal.SIGKILL if fault.action == "kill" else signal.SIGSTOP)
         return {"t": t, "source": "orchestrator", "what": f"fault-{fault.action}", "drone": fault.drone}
 
+    def observe(self, name: str, proc: subprocess.Popen) -> None:
+        """Measure ``proc``'s CPU and memory with the children's (it is started and stopped elsewhere)."""
+        self.observed[name] = proc
+
     def start_cpu_clock(self) -> None:
         now = time.perf_counter()
-        self._cpu_start = {n: (now, _cpu_seconds(p.pid)) for n, p in self.procs.items()}
+        self._cpu_start = {n: (now, _cpu_seconds(p.pid)) for n, p in {**self.procs, **self.observed}.items()}
         self._cpu_last = dict(self._cpu_start)
 
     def sample_cpu(self) -> None:
         """Read the live children's CPU times (a child that exits keeps its last reading)."""
         now = time.perf_counter()
-        for name, proc in self.procs.items():
+        for name, proc in {**self.procs, **self.observed}.items():
             if proc.poll() is None and name in self._cpu_start:
                 self._cpu_last[name] = (now, _cpu_seconds(proc.pid))
                 self.rss_mb[name] = max(self.rss_mb.get(name, 0.0), _rss_mb(proc.pid))

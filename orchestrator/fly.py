@@ -180,7 +180,7 @@ def run_fly(
                                      "--dt", str(scenario.mission.dt), *common])
             for d in drones:
                 children.spawn(d, ["agent", "--drone", d, "--realtime", "--scenario", world_file, *common])
-            children.spawn("radio", ["radio", "--crazyflies", str(crazyflies), *common])
+            children.spawn("radio", ["radio", "--crazyflies", str(crazyflies), "--scenario", world_file, *common])
             say(f"emergency stop from any terminal: swarm radio stop --swarm-id {swarm_id} {' '.join(run.bus.args())}")
             children.wait_alive(wanted, start_timeout)
             lost = [d for d, p in phases().items() if p == "lost"]
@@ -245,7 +245,8 @@ def run_fly(
         **about, "wall_time_s": wall,
         "flight_wall_time_s": flight_wall, "cpu_fraction": cpu, "phases": dict(phases()),
         "links": {d: s.body() for d, s in links.items()}, "events": recorder.events,
-        "bad_messages": dict(recorder.bad.counts), "faults": [f.__dict__ for f in faults or []],
+        "bad_messages": dict(recorder.bad.counts),
+        "bad_reasons": recorder.bad.reasons(), "faults": [f.__dict__ for f in faults or []],
         "exit_codes": children.exit_codes(),
     }
     if failure is not None:

@@ -16,7 +16,7 @@ from typing import Callable
 import numpy as np
 import zenoh
 
-from swarm_common.bus import BadMessages, subscribe
+from swarm_common.bus import BadMessages, TickOrder, subscribe
 from swarm_common.runrecord import Trajectory, write_info, write_trajectory
 from swarm_common.wire import Clock, Event, Keys, PlanMsg, Setpoint, State, Telemetry
 
@@ -49,11 +49,13 @@ class Recorder:
         # Its handlers wait on the lock a checkpoint holds while it copies the record: on threads of
         # their own, so that Zenoh's receiving thread never waits with them.
         own = {"own_thread": True}
+        # Filed by tick, so older ones count (reordered on the way); forged far-future ticks do not.
+        ticked = {**own, "order": TickOrder(dt, keep_old=True)}
         self._subs = [
-            subscribe(session, keys.state(), State, self._on_state, self.bad, known, **own),
-            subscribe(session, keys.setpoint(), Setpoint, self._on_setpoint, self.bad, known, **own),
-            subscribe(session, keys.telemetry(), Telemetry, self._on_telemetry, self.bad, known, **own),
-            subscribe(session, keys.clock(), Clock, self._on_clock, self.bad, **own),
+            subscribe(session, keys.state(), State, self._on_state, self.bad, known, **ticked),
+            subscribe(session, keys.setpoint(), Setpoint, self._on_setpoint, self.bad, known, **ticked),
+            subscribe(session, keys.telemetry(), Telemetry, self._on_telemetry, self.bad, known, **ticked),
+            subscribe(session, keys.clock(), Clock, self._on_clock, self.bad, **ticked),
             subscribe(session, keys.event(), Event, self._on_event, self.bad, **own),
         ]
         if sink is not None:

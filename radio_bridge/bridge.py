@@ -22,15 +22,19 @@ import queue
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
+import numpy as np
 import zenoh
 
 from radio_bridge.link import CrazyflieLink, LinkError
 from radio_bridge.phases import FINAL, Action, DronePhases, Inputs, Received
 from swarm_common.fleet import Crazyflies, Drone
-from swarm_common.bus import BadMessages, BusConfig, open_session, subscribe
+from swarm_common.bus import BadMessages, BusConfig, TickOrder, open_session, subscribe
 from swarm_common.wire import Command, Event, Keys, LinkStats, Sequencer, Setpoint, State, encode
 
 log = logging.getLogger("swarm.radio")
+# The shortest control period a fleet flies, s: bounds how far ahead a state's or setpoint's tick may be.
+TICK_DT = 0.01
+
 
 class DroneFlight:
     """One drone's thread: feeds its ``DronePhases`` the latest inputs and carries out the decisions."""
@@ -44,7 +48,7 @@ class DroneFlight:
         self.lock = threading.RLock()  # the phase machine; held by the loop and by emergency stops
         self.commands: queue.SimpleQueue[Command] = queue.SimpleQueue()
         self.phases = DronePhases(drone.id, self.flight, time.monotonic(), act=self._carry_out,
-                                  clock=time.monotonic)
+                                  clock=time.monotonic, obstacles=bridge.obstacles, clearance=bridge.clearance)
 
     @property
     def phase(self) -> str:
@@ -109,11 +113,14 @@ class DroneFlight:
 
 
 class RadioBridge:
-    def __init__(self, config: Crazyflies, bus: BusConfig, swarm_id: str) -> None:
+    def __init__(self, config: Crazyflies, bus: BusConfig, swarm_id: str, obstacles: np.ndarray | None = None,
+                 clearance: float = 0.0) -> None:
+        """``obstacles`` (x, y, r) of the world and ``clearance`` (m): what a flight to a pad keeps clear of."""
         import cflib.crtp
 
         cflib.crtp.init_drivers()
         self.config = config
+        self.obstacles, self.clearance = obstacles, clearance
         self.keys = Keys(swarm_id)
         self.flights = {d.id: DroneFlight(d, self) for d in config.drone}
         self.states: dict[str, Received] = {}
@@ -128,9 +135,10 @@ class RadioBridge:
         self.seq = Sequencer()
         self.session = open_session(bus)
         known = set(self.flights)
+        order = TickOrder(TICK_DT)  # newest first; forged far-future ticks dropped
         self._subs = [
-            subscribe(self.session, self.keys.state(), State, self._on_state, self.bad, known),
-            subscribe(self.session, self.keys.setpoint(), Setpoint, self._on_setpoint, self.bad, known),
+            subscribe(self.session, self.keys.state(), State, self._on_state, self.bad, known, order=order),
+            subscribe(self.session, self.keys.setpoint(), Setpoint, self._on_setpoint, self.bad, known, order=order),
             subscribe(self.session, self.keys.cmd("**"), Command, self._on_cmd, self.bad),
             self.session.liveliness().declare_subscriber(self.keys.alive("controller"), self._on_alive,
                                                          history=True),

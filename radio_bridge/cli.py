@@ -31,6 +31,8 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
                    help="run (default): the bridge; takeoff, start, land: commands to it; stop: EMERGENCY STOP")
     p.add_argument("--crazyflies", default="config/crazyflies.toml", help="drones, URIs and flight settings")
     p.add_argument("--drone", default="all", help="command target (default: all)")
+    p.add_argument("--scenario", default=None,
+                   help="the bridge: the world flown (its cylinders); a landing pad whose way crosses one is refused")
     p.add_argument("--timeout", type=float, default=3.0, help="commands: seconds to wait for acknowledgements")
     add_bus_args(p)
     p.set_defaults(func=cmd_radio)
@@ -44,8 +46,15 @@ def cmd_radio(args: argparse.Namespace) -> int:
     from swarm_common.fleet import load_crazyflies
 
     config = load_crazyflies(args.crazyflies)  # a bad file is refused before any radio opens
+    obstacles, clearance = None, 0.0
+    if args.scenario:  # the cylinders a flight to a landing pad must keep clear of
+        from swarm_common.scenario import load_scenario
+        from swarm_common.world import make_world
+
+        world = make_world(load_scenario(args.scenario))
+        obstacles, clearance = world.obstacles, 2 * world.scenario.swarm.drone_radius
     setup_logging()
-    bridge = RadioBridge(config, bus_from_args(args, "radio"), args.swarm_id)
+    bridge = RadioBridge(config, bus_from_args(args, "radio"), args.swarm_id, obstacles, clearance)
     interrupts = {"count": 0}
 
     def on_signal(signum: int, frame: object) -> None:  # sets events only: no radio I/O in a handler

@@ -72,8 +72,13 @@ class DronePhases:
     """One drone's phase, watchdogs and setpoint reference. Not thread-safe: its owner serialises calls."""
 
     def __init__(self, drone: str, flight: Flight, now: float = 0.0,
-                 act: Callable[[Action], None] | None = None, clock: Callable[[], float] | None = None) -> None:
+                 act: Callable[[Action], None] | None = None, clock: Callable[[], float] | None = None,
+                 obstacles: np.ndarray | None = None, clearance: float = 0.0) -> None:
+        """``obstacles`` (x, y, r) and ``clearance`` (m from a cylinder's surface): what a flight
+        to a landing pad must keep clear of."""
         self.id = drone
+        self.obstacles = np.zeros((0, 3)) if obstacles is None else np.asarray(obstacles, dtype=float).reshape(-1, 3)
+        self.clearance = clearance
         self.act = act
         self.clock = clock
         self.flight = flight
@@ -193,7 +198,11 @@ class DronePhases:
         if self.phase not in AIRBORNE or self.phase == "to-pad":
             return
         state = self.mocap(inputs)
-        if pad and state is not None:
+        refusal = self.pad_refusal(pad, state.pos) if pad and state is not None else None
+        if refusal:
+            self._do("event", f"pad {list(pad)} refused: {refusal}")
+            self._touch_down(inputs.now, f"{why}; in place")
+        elif pad and state is not None:
             self._do("hand_back")
             target = np.array([pad[0], pad[1], state.pos[2]])
             self.pad_time = max(1.0, float(np.linalg.norm(target - state.pos)) / self.flight.pad_speed)
@@ -201,6 +210,24 @@ class DronePhases:
             self.enter("to-pad", inputs.now, why)
         else:
             self._touch_down(inputs.now, why)
+
+    def pad_refusal(self, pad: list[float], pos: np.ndarray) -> str | None:
+        """Why the drone must not fly from ``pos`` to ``pad`` [x, y] at its altitude (outside the
+        geofence, or a cylinder in the way), or None. A command's pad is checked, never believed."""
+        target = np.asarray(pad[:2], dtype=float)
+        if len(pad) != 2 or not np.isfinite(target).all():
+            return "not a finite [x, y]"
+        if self.flight.outside_geofence(target):
+            return "outside the geofence"
+        start = np.asarray(pos[:2], dtype=float)
+        path = target - start
+        length2 = float(path @ path)
+        for x, y, r in self.obstacles:
+            centre = np.array([x, y])
+            along = 0.0 if length2 == 0 else float(np.clip((centre - start) @ path / length2, 0.0, 1.0))
+            if np.linalg.norm(start + along * path - centre) < r + self.clearance:
+                return f"the way there passes the cylinder at ({x:.2f}, {y:.2f}) closer than {self.clearance:.2f} m"
+        return None
 
     def _touch_down(self, now: float, why: str = "") -> None:
         """Land in place now (high-level commander)."""

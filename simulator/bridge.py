@@ -18,7 +18,7 @@ import zenoh
 
 from swarm_common.wire import drone_ids
 from simulator.physics import SwarmPhysics
-from swarm_common.bus import BadMessages, BusConfig, StatePublishers, open_session, subscribe
+from swarm_common.bus import BadMessages, BusConfig, StatePublishers, TickOrder, open_session, subscribe
 from swarm_common.dynamics import braking_acceleration
 from swarm_common.wire import Clock, Command, Event, Keys, Sequencer, Setpoint, State, encode
 from swarm_common.world import World
@@ -56,7 +56,8 @@ class SimBridge:
         self.seq = Sequencer()
         self.session = open_session(bus)
         self._subs = [
-            subscribe(self.session, self.keys.setpoint(), Setpoint, self._on_setpoint, self.bad, set(self.ids)),
+            subscribe(self.session, self.keys.setpoint(), Setpoint, self._on_setpoint, self.bad, set(self.ids),
+                      order=TickOrder(self.dt)),
             subscribe(self.session, self.keys.cmd("**"), Command, self._on_cmd, self.bad),
             self.session.liveliness().declare_subscriber(self.keys.alive("controller"), self._on_alive, history=True),
         ]
@@ -168,11 +169,22 @@ class SimBridge:
         with self.cond:
             return self.cond.wait_for(lambda: self.started or self.stopped, timeout)
 
-    def run(self, start_timeout: float = 300.0, ack_timeout: float = 5.0) -> int:
+    def wait_controllers(self, timeout: float) -> None:
+        """Until this bridge has seen every drone's controller token (or ``timeout`` s). The start
+        command comes once the orchestrator saw them all, but this session may learn of them a
+        little later: a drone whose controller it does not know yet is not waited for, and in
+        lockstep it would brake through tick 0 (a run that then depends on the scheduling)."""
+        with self.cond:
+            if not self.cond.wait_for(lambda: self.stopped or set(self.ids) <= self.controllers, timeout):
+                log.warning("starting without the controllers of %s",
+                            ", ".join(d for d in self.ids if d not in self.controllers))
+
+    def run(self, start_timeout: float = 300.0, ack_timeout: float = 5.0, controller_timeout: float = 10.0) -> int:
         """Fly until every drone crossed the arrival plane, the cap, or a stop command."""
         if not self.wait_start(start_timeout) or self.stopped:
             log.warning("no start command; exiting")
             return 1
+        self.wait_controllers(controller_timeout)
         u_ref = np.asarray(self.scenario.mission.direction)
         crossed = np.zeros(len(self.ids), dtype=bool)
         max_ticks = int(round(self.scenario.mission.duration / self.dt))

@@ -188,24 +188,106 @@ def router_config(listen: list[str], pki: str | None = None, access_control: dic
     return conf
 
 
+# Kinds of rejection, as run.json's ``bad_reasons`` counts them.
+MALFORMED = "malformed"  # not a valid message of the key's kind (bytes, schema, bounds)
+WRONG_KEY = "wrong key"  # its drone, target, body or cell is not its key's
+FAR_AHEAD = "tick far ahead"  # TickOrder: implausibly far ahead of the newest tick
+HANDLER_ERROR = "handler error"  # the receiver failed on it (a bug, counted rather than fatal)
+
+
 class BadMessages:
-    """Counts (and logs, rate-limited) messages dropped for breaking the contract."""
+    """Counts (and logs, rate-limited) messages dropped for breaking the contract: per key, and per
+    key and kind of rejection (``MALFORMED``, ``WRONG_KEY``, ``FAR_AHEAD``, ``HANDLER_ERROR``)."""
 
     def __init__(self, owner: str) -> None:
         self.owner = owner
         self.counts: Counter[str] = Counter()
+        self.by_reason: dict[str, Counter[str]] = {}
         self.lock = threading.Lock()
 
     @property
     def total(self) -> int:
         return sum(self.counts.values())
 
-    def add(self, key: str, reason: str) -> None:
+    def reasons(self) -> dict[str, dict[str, int]]:
+        """key -> kind of rejection -> count (for run.json)."""
+        with self.lock:
+            return {key: dict(kinds) for key, kinds in self.by_reason.items()}
+
+    def add(self, key: str, reason: str, kind: str = MALFORMED) -> None:
         with self.lock:
             self.counts[key] += 1
+            self.by_reason.setdefault(key, Counter())[kind] += 1
             n = self.counts[key]
         if n <= 3 or n % 100 == 0:
             log.warning("%s: dropped bad message #%d on %s: %s", self.owner, n, key, reason)
+
+
+class TickOrder:
+    """Which ticks of each stream (a message kind from one drone, or the clock) to believe.
+
+    A tick behind its stream's newest is a replay or was reordered on the way ("old": dropped,
+    unless ``keep_old``, for receivers that file messages by tick); the newest again is "same". A
+    tick further ahead of the newest tick seen on any stream than ``slack`` ticks plus twice the
+    time since then allows is forged or garbled ("far": dropped and counted as bad), so one forged
+    far-future tick is never adopted and cannot shut out the real stream. A stream that keeps
+    arriving where the order says it should not (``confirm`` advancing ticks in a row) is real: a
+    restarted sender, a receiver that joined late, or the real sender after a forgery that got in.
+    It is adopted from there. (So is a forger that keeps sending an advancing stream: on the plain
+    bus nothing tells it from a sender; secure mode keeps it off the key, docs/security.md.)
+    """
+
+    def __init__(self, dt: float, keep_old: bool = False, slack: int = 20, confirm: int = 5,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.dt, self.keep_old, self.slack, self.confirm, self.clock = dt, keep_old, slack, confirm, clock
+        self.newest: dict[str, int] = {}  # stream -> its newest tick accepted
+        self.front = (0, clock())  # the newest tick accepted on any stream, and when
+        self.rival: dict[tuple[str, str], tuple[int, int]] = {}  # (stream, verdict) -> (last, advances in a row)
+        self.lock = threading.Lock()
+        self.old = 0  # refused as behind their stream (replays, reordering)
+        self.far = 0  # refused as implausibly far ahead
+
+    def admit(self, stream: str, tick: int) -> str:
+        """"new" (adopted), "same", or "old" / "far" (refused)."""
+        now = self.clock()
+        with self.lock:
+            newest = self.newest.get(stream)
+            if newest == tick:
+                return "same"
+            if newest is not None and tick < newest:
+                verdict = "old"
+            else:
+                front, when = self.front
+                verdict = "new" if tick <= front + self.slack + 2 * (now - when) / self.dt else "far"
+            if verdict != "new":
+                rival = (stream, verdict)  # behind and ahead are told apart: replays do not mix with restarts
+                last, run = self.rival.get(rival, (tick, 0))
+                if 0 <= tick - last <= self.slack:
+                    last, run = tick, run + (tick > last)
+                elif run == 0:  # (one that fits neither is ignored: a stray between a rival's ticks)
+                    last = tick
+                self.rival[rival] = (last, run)
+                if run < self.confirm:
+                    self.far += verdict == "far"
+                    self.old += verdict == "old"
+                    return verdict
+            self.newest[stream] = tick
+            self.rival.pop((stream, "old"), None)
+            self.rival.pop((stream, "far"), None)
+            if tick > self.front[0]:
+                self.front = (tick, now)
+            return "new"
+
+    def newest_tick(self, stream: str) -> int | None:
+        with self.lock:
+            return self.newest.get(stream)
+
+    def forget(self, stream: str) -> None:
+        """Start ``stream`` afresh (its sender went out of hearing: it comes back many ticks on)."""
+        with self.lock:
+            self.newest.pop(stream, None)
+            self.rival.pop((stream, "old"), None)
+            self.rival.pop((stream, "far"), None)
 
 
 @dataclass(frozen=True)
@@ -287,6 +369,7 @@ def subscribe(
     impaired: ImpairedLink | None = None,
     spared: frozenset[str] = frozenset(),
     own_thread: bool = False,
+    order: TickOrder | None = None,
 ):
     """Subscribe to ``key``; decoded, validated messages go to ``handler(msg, key)``.
 
@@ -295,6 +378,8 @@ def subscribe(
     a Python thread of its own instead, for a handler that may wait on a lock held for long.
 
     A message whose drone (target, body) is not the key it came on is dropped and counted.
+    With ``order``, so is a message whose tick is far ahead of its stream's (``TickOrder``); one
+    behind its stream's newest is dropped quietly, unless the order keeps old ones.
 
     With ``impaired``, messages (except those about a drone in ``spared``) cross a lossy link.
     """
@@ -303,19 +388,27 @@ def subscribe(
         try:
             handler(msg, key_str)
         except Exception as exc:  # a handler bug must not kill the process; it is counted
-            bad.add(key_str, f"handler error: {type(exc).__name__}: {exc}")
+            bad.add(key_str, f"handler error: {type(exc).__name__}: {exc}", HANDLER_ERROR)
 
     def on_sample(sample: zenoh.Sample) -> None:
         key_str = str(sample.key_expr)
         try:
             msg = decode(sample.payload.to_bytes(), kind, drones)
         except WireError as exc:
-            bad.add(key_str, str(exc))
+            bad.add(key_str, str(exc), MALFORMED)
             return
         wrong_key = key_mismatch(msg, key_str)
         if wrong_key:
-            bad.add(key_str, wrong_key)
+            bad.add(key_str, wrong_key, WRONG_KEY)
             return
+        if order is not None:
+            stream = f"{msg.kind}/{getattr(msg, 'drone', '')}"
+            verdict = order.admit(stream, msg.tick)
+            if verdict == "far":
+                bad.add(key_str, f"{msg.kind} tick {msg.tick} far ahead of the newest ({order.front[0]})", FAR_AHEAD)
+                return
+            if verdict == "old" and not order.keep_old:
+                return
         if impaired is not None and getattr(msg, "drone", None) not in spared:
             impaired.pass_on(lambda: deliver(msg, key_str))
         else:

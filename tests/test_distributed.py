@@ -137,8 +137,10 @@ def test_realtime_run_over_lossy_neighbour_links_has_no_collision(short, tmp_pat
     assert loop["steps"] > 0 and "median_ms" in loop
 
 
-def test_processes_on_a_router_with_an_agent_started_outside_the_orchestrator(short, tmp_path):
-    """The two-machine layout on one machine: `swarm router`, `swarm agent --connect`, `swarm run --external`."""
+@pytest.mark.parametrize("secure", [False, True], ids=["plain", "secure"])
+def test_processes_on_a_router_with_an_agent_started_outside_the_orchestrator(short, tmp_path, secure):
+    """The two-machine layout on one machine: `swarm router`, `swarm agent --connect`, `swarm run --external`
+    (secure: as docs/security.md has it, `swarm pki init`, then every command with --secure)."""
     import subprocess
     import sys
 
@@ -146,20 +148,26 @@ def test_processes_on_a_router_with_an_agent_started_outside_the_orchestrator(sh
     from swarm_common.world import make_world
 
     port, swarm_id = free_port(), "routed"
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"{'tls' if secure else 'tcp'}/127.0.0.1:{port}"
     world = tmp_path / "world.toml"
     world.write_text(make_world(short, 1).resolved_scenario().to_toml())
     cli = [sys.executable, "-m", "orchestrator.cli"]
-    router = subprocess.Popen([*cli, "router", "--listen", endpoint], env=_child_env(),
+    pki = str(tmp_path / "pki")
+    secure_args = ["--secure", "--pki", pki] if secure else []
+    if secure:
+        subprocess.run([*cli, "pki", "init", "--agents", "3", "--pki", pki], env=_child_env(), check=True,
+                       capture_output=True)
+    router = subprocess.Popen([*cli, "router", "--listen", endpoint, *secure_args,
+                               *(["--swarm-id", swarm_id, "--agents", "3"] if secure else [])], env=_child_env(),
                               stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     agent = None
     try:
         assert "listening" in router.stdout.readline()
         agent = subprocess.Popen([*cli, "agent", "--drone", "cf3", "--scenario", str(world), "--swarm-id", swarm_id,
-                                  "--connect", endpoint], env=_child_env(),
+                                  "--connect", endpoint, *secure_args], env=_child_env(),
                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         out = run_distributed(short, seed=1, runs_root=tmp_path, progress=False, swarm_id=swarm_id,
-                              bus=BusConfig(connect=(endpoint,)), external=["cf3"])
+                              bus=BusConfig(connect=(endpoint,), pki=pki if secure else None), external=["cf3"])
         done, rec = crossed_all(out.run_dir)
         assert done and out.summary.agent_collisions == 0
         assert (rec.trajectory.extra["status"][:-1, 2] >= 0).all()  # cf3's telemetry came through the router
@@ -196,14 +204,16 @@ def test_run_from_another_folder_with_relative_paths_and_a_plugin_controller(tmp
 
 
 def test_well_formed_forgeries_receivers_can_reject_leave_a_lockstep_run_bit_identical(short, tmp_path):
-    """Wrong-key, extreme and malformed messages on state, plan, telemetry and cmd change nothing."""
+    """Wrong-key, extreme, malformed, far-future and replayed messages on state, plan, telemetry, clock,
+    setpoint and cmd change nothing."""
     import msgpack
 
-    from swarm_common.wire import Command, PlanMsg, State, Telemetry, cell_of, encode
+    from swarm_common.wire import Clock, Command, PlanMsg, Setpoint, State, Telemetry, cell_of, encode
 
     clean = run_distributed(short, seed=1, runs_root=tmp_path / "clean", progress=False)
     keys = Keys("forged")
     far = State(drone="cf1", tick=0, t=0.0, pos=np.array([0.0, 2.0, 1.5]), vel=np.zeros(3))
+    future = State(drone="cf1", tick=10**6, t=1e5, pos=far.pos, vel=np.zeros(3))
     extreme = msgpack.packb({**msgpack.unpackb(encode(far)), "pos": [1e308, 0.0, 0.0], "tick": 2**40})
     overflow = msgpack.packb({**msgpack.unpackb(encode(Telemetry(drone="cf1", tick=5))), "iterations": 2**63 - 1})
     tiny_dt = msgpack.packb({**msgpack.unpackb(encode(PlanMsg(drone="cf2", tick=0, t0=0.0, dt=0.1,
@@ -216,6 +226,10 @@ def test_well_formed_forgeries_receivers_can_reject_leave_a_lockstep_run_bit_ide
         (keys.state("cf1", cell), extreme), (keys.state("cf1", cell), mapped),
         (keys.telemetry("cf1"), overflow), (keys.plan("cf2"), tiny_dt),
         (keys.cmd("cf3"), encode(Command(target="all", command="stop"))),  # a stop for all on one drone's key
+        (keys.state("cf1", cell), encode(future)),  # far-future: would pin cf1's state in every agent
+        (keys.clock(), encode(Clock(tick=10**6, t=1e5))),  # far-future tick
+        (keys.clock(), encode(Clock(tick=0, t=0.0))),  # replayed: tick 0 again and again
+        (keys.setpoint("cf2"), encode(Setpoint(drone="cf2", tick=10**6, acc=np.array([3.0, 0.0, 0.0])))),
     ]
     attacked = run_under_fire(short, tmp_path / "attacked", "forged", forged, 0.02)
     a, b = load_run(clean.run_dir), load_run(attacked.run_dir)
@@ -225,6 +239,11 @@ def test_well_formed_forgeries_receivers_can_reject_leave_a_lockstep_run_bit_ide
     assert bad.get(keys.state("cf2", cell), 0) > 0 and bad.get(keys.state("cf1", cell), 0) > 0
     assert bad.get(keys.state("cf1", "c9_9"), 0) > 0
     assert bad.get(keys.telemetry("cf1"), 0) > 0
+    reasons = b.info["bad_reasons"]
+    assert reasons[keys.clock()] == {"tick far ahead": bad[keys.clock()]}  # the replays were not "bad": dropped
+    assert reasons[keys.setpoint("cf2")] == {"tick far ahead": bad[keys.setpoint("cf2")]}
+    assert reasons[keys.state("cf2", cell)] == {"wrong key": bad[keys.state("cf2", cell)]}
+    assert set(reasons[keys.state("cf1", cell)]) == {"malformed", "tick far ahead"}
     assert b.trajectory.extra["iterations"].max() < 1000  # the forged 2**63 - 1 never reached the record
 
 

@@ -120,8 +120,10 @@ def test_a_killed_agent_hovers_then_lands_and_a_drone_without_mocap_lands(crazyf
         assert final_state(record, d)["pos"][2] < 0.02 and not final_state(record, d)["crashed"]
 
 
-def test_swarm_radio_land_and_stop_from_another_terminal(crazyflies, forest, tmp_path):
-    """`swarm radio land --drone cf2`, then `swarm radio stop` (the emergency stop), as a user types them."""
+@pytest.mark.parametrize("secure", [False, True], ids=["plain", "secure"])
+def test_swarm_radio_land_and_stop_from_another_terminal(crazyflies, forest, tmp_path, secure):
+    """`swarm radio land --drone cf2`, then `swarm radio stop` (the emergency stop), as a user types
+    them; secure: the flight over mTLS and access control, the commands with the operator's certificate."""
     import subprocess
     import sys
     import threading
@@ -131,10 +133,11 @@ def test_swarm_radio_land_and_stop_from_another_terminal(crazyflies, forest, tmp
     from swarm_common.wire import Keys, State
 
     port, swarm_id = free_port(), "radio-cli"
+    pki = str(tmp_path / "pki") if secure else None
     result = {}
     flight = threading.Thread(target=lambda: result.setdefault("out", run_fly(
         crazyflies, forest, emulate=True, runs_root=tmp_path, progress=False, swarm_id=swarm_id,
-        bus=BusConfig(hub_port=port))), daemon=True)
+        bus=BusConfig(hub_port=port, pki=pki))), daemon=True)
     flight.start()
     airborne, changed = set(), threading.Condition()
 
@@ -144,9 +147,10 @@ def test_swarm_radio_land_and_stop_from_another_terminal(crazyflies, forest, tmp
                 airborne.add(msg.drone)
                 changed.notify_all()
 
-    cli = [sys.executable, "-m", "orchestrator.cli", "radio", "--swarm-id", swarm_id, "--hub-port", str(port)]
+    cli = [sys.executable, "-m", "orchestrator.cli", "radio", "--swarm-id", swarm_id, "--hub-port", str(port),
+           *(["--secure", "--pki", pki] if secure else [])]
     wait_for_listener(port, 60)
-    session = open_session(BusConfig(hub_port=port))  # a peer of the flight's hub
+    session = open_session(BusConfig(hub_port=port, pki=pki, identity="operator"))  # joins the flight's bus
     try:
         sub = subscribe(session, Keys(swarm_id).state(), State, on_state, BadMessages("test"))
         with changed:

@@ -247,6 +247,36 @@ def test_land_on_a_pad_flies_there_at_altitude_then_lands_and_stops_the_motors()
     assert pilot.calls("motors_off") == [(landed, ())]
 
 
+@pytest.mark.parametrize("pad, why", [
+    ([7.5, 0.0], "outside the geofence"),  # x beyond 6
+    ([2.0, -2.5], "outside the geofence"),  # y below -2
+    ([3.0, 0.0], "passes the cylinder at (2.50, 0.10)"),  # the way there crosses a tree
+    ([2.5, 0.1], "passes the cylinder at (2.50, 0.10)"),  # a pad in the tree
+    ([float("nan"), 0.0], "not a finite [x, y]"),
+])
+def test_a_pad_that_is_unsafe_to_fly_to_is_refused_and_the_drone_lands_in_place(pad, why):
+    pilot = Pilot()
+    pilot.phases = DronePhases("cf1", FLIGHT, 0.0, obstacles=np.array([[2.5, 0.1, 0.2], [4.0, 1.5, 0.3]]),
+                               clearance=0.2)
+    pilot.phases.connected(0.0)
+    pilot.flying()
+    pilot.pos = np.array([2.0, 0.0, 1.0])
+    actions = pilot.command("land", pad)
+    assert [a.name for a in actions] == ["event", "hand_back", "land", "event"]
+    assert why in actions[0].args[0] and "refused" in actions[0].args[0]
+    assert pilot.phases.phase == "landing" and not pilot.calls("go_to")
+
+
+def test_a_pad_clear_of_every_cylinder_is_flown_to():
+    pilot = Pilot()
+    pilot.phases = DronePhases("cf1", FLIGHT, 0.0, obstacles=np.array([[2.5, 0.7, 0.2]]), clearance=0.2)
+    pilot.phases.connected(0.0)
+    pilot.flying()
+    pilot.pos = np.array([2.0, 0.0, 1.0])
+    actions = pilot.command("land", [3.0, 0.0])  # passes 0.7 - 0.2 = 0.5 m from the surface
+    assert [a.name for a in actions] == ["hand_back", "go_to", "event"]
+
+
 def test_motors_stop_after_the_grace_time_when_the_mocap_never_sees_it_down():
     pilot = Pilot()
     pilot.flying()

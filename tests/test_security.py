@@ -180,20 +180,20 @@ def test_only_the_owner_may_put_on_its_keys(pki, router):
 
 
 def test_liveliness_tokens_only_for_ones_own_role(pki, router):
+    """A token for another drone's controller (or another role) never appears; the forger's own
+    token, declared afterwards on the same link, does."""
     keys = Keys(SWARM)
     observer = Observer(pki, router)
     forger = client(pki, router, agent_identity("cf2"))
-    owner = client(pki, router, agent_identity("cf3"))
     try:
         forger.liveliness().declare_token(keys.alive("controller", "cf1"))  # pretend cf1's agent lives
         forger.liveliness().declare_token(keys.alive("radio", "bridge"))
-        owner.liveliness().declare_token(keys.alive("controller", "cf3"))
+        forger.liveliness().declare_token(keys.alive("controller", "cf2"))
         with observer.cond:
-            assert observer.cond.wait_for(lambda: keys.alive("controller", "cf3") in observer.tokens, 10)
-        assert observer.tokens == [keys.alive("controller", "cf3")]
+            assert observer.cond.wait_for(lambda: keys.alive("controller", "cf2") in observer.tokens, 10)
+        assert set(observer.tokens) == {keys.alive("controller", "cf2")}, observer.tokens
     finally:
-        for s in (forger, owner):
-            s.close()
+        forger.close()
         observer.close()
 
 

@@ -290,8 +290,7 @@ def test_web_viewer_page_loads_the_recording_in_headless_chromium(flown, tmp_pat
     header), called the ``ReadMessages`` gRPC-web method, and (2) the bytes it received contain
     this recording's id and entity paths, the last-logged ones included: the page loaded, started
     the viewer, and streamed this recording. Rendering itself is not judged (Chromium falls back to
-    software WebGL here). The web viewer's HTTP server stays up until the test process ends (rerun
-    has no call to stop it); the gRPC server stops with ``close``.
+    software WebGL here). Both servers listen on loopback only, and both stop with ``close``.
     """
     run = load_run(flown)
     web_port = free_port()
@@ -308,6 +307,8 @@ def test_web_viewer_page_loads_the_recording_in_headless_chromium(flown, tmp_pat
     try:
         assert sink.address.startswith(f"http://127.0.0.1:{web_port}/?url=")
         grpc_port = int(sink.address.split("%3A")[-1].split("%2F")[0])
+        assert listening_addresses(web_port) == {"127.0.0.1"}  # nobody else on the network sees the run
+        assert listening_addresses(grpc_port) == {"127.0.0.1"}
         relay = _Relay(grpc_port)
         page = sink.address.replace(quote(f":{grpc_port}/", safe=""), quote(f":{relay.port}/", safe=""))
         assert page != sink.address
@@ -340,3 +341,28 @@ def test_web_viewer_page_loads_the_recording_in_headless_chromium(flown, tmp_pat
         if relay is not None:
             relay.close()
         sink.close()
+    assert listening_addresses(web_port) == set()  # the viewer's server went with the sink
+
+
+def listening_addresses(port: int) -> set[str]:
+    """The IPv4/IPv6 addresses with a TCP socket listening on ``port`` (Linux /proc/net)."""
+    import ipaddress
+
+    out = set()
+    for table, width in (("/proc/net/tcp", 4), ("/proc/net/tcp6", 16)):
+        try:
+            lines = open(table).read().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            local, state = line.split()[1], line.split()[3]
+            address, hex_port = local.split(":")
+            if state == "0A" and int(hex_port, 16) == port:  # 0A: LISTEN
+                raw = bytes.fromhex(address)
+                if width == 4:
+                    raw = raw[::-1]
+                else:  # four little-endian 32-bit words
+                    raw = b"".join(raw[i:i + 4][::-1] for i in range(0, 16, 4))
+                ip = ipaddress.ip_address(raw)
+                out.add(str(ip.ipv4_mapped or ip) if width == 16 else str(ip))
+    return out

@@ -136,7 +136,8 @@ def bench_solver(scenario_name: str = "forest-c", seed: int = 3, cases: list[str
 
 
 def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = (5, 10, 20), seed: int = 3,
-               duration: float = 15.0, json_path: str | None = None, runs_root: str | None = None) -> list[dict]:
+               duration: float = 15.0, json_path: str | None = None, runs_root: str | None = None,
+               pki: str | None = None) -> list[dict]:
     """``swarm bench loop``: real-time flights with one process per drone over Zenoh.
 
     Per agent count: state-to-setpoint latency through the bus (median, p99, max), control steps
@@ -144,8 +145,10 @@ def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = 
     everything the process did: bus, decode, neighbours, solve, publish), its resident memory,
     the swarm's start-up time, and the states and plans each agent took in per second.
     ``runs_root``: keep each flight's run record there (default: a temporary folder, removed).
+    ``pki``: fly in secure mode (mTLS through one router, access control) with that PKI folder.
     """
     from orchestrator.distributed import run_distributed
+    from swarm_common.bus import BusConfig, free_port
     from swarm_common.runrecord import load_run
 
     base = load_scenario(scenario_name)
@@ -153,10 +156,12 @@ def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = 
     for n in agent_counts:
         scenario = case_scenario(base, BenchCase(f"loop N={n}", "decentralized", n, base.nmpc.horizon),
                                  round(duration / base.mission.dt))
-        print(f"[bench loop] {n} agents, real time, {duration:.0f} s of {scenario_name} ...", file=sys.stderr, flush=True)
+        print(f"[bench loop] {n} agents, real time, {duration:.0f} s of {scenario_name}"
+              f"{', secure' if pki else ''} ...", file=sys.stderr, flush=True)
+        bus = BusConfig(hub_port=free_port(), pki=pki) if pki else None
         with tempfile.TemporaryDirectory() as scratch:
             out = run_distributed(scenario, "decentralized", "nmpc", seed, lockstep=False,
-                                  runs_root=runs_root or scratch, progress=False)
+                                  runs_root=runs_root or scratch, progress=False, bus=bus)
             info = load_run(out.run_dir).info
         if runs_root:
             print(f"[bench loop] run record: {out.run_dir}", file=sys.stderr)
@@ -169,6 +174,7 @@ def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = 
                      "solve_median_ms": info["solve_time_s"]["median"] * 1e3,
                      "solve_p99_ms": info["solve_time_s"]["p99"] * 1e3,
                      "cpu_per_agent": float(np.mean(agents)), "cpu_sim": info["cpu_fraction"].get("sim", 0.0),
+                     "router_percent": 100 * info["cpu_fraction"].get("router", 0.0),  # secure mode's router
                      "cpu_ms_per_step": float(np.mean(agents)) * base.mission.dt * 1e3,
                      "rss_mb_per_agent": float(np.mean(rss)) if rss else float("nan"),
                      "startup_s": info["startup_s"],
@@ -179,19 +185,22 @@ def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = 
     print(format_loop_table(rows))
     if json_path:
         with open(json_path, "w") as fh:
-            json.dump({"scenario": scenario_name, "seed": seed, "duration_s": duration, "results": rows}, fh, indent=2)
+            json.dump({"scenario": scenario_name, "seed": seed, "duration_s": duration, "secure": bool(pki),
+                       "results": rows}, fh, indent=2)
         print(f"wrote {json_path}")
     return rows
 
 
 def format_loop_table(rows: list[dict]) -> str:
-    """One line per agent count: missed steps, latency, solve, CPU and memory per agent, start-up, intake."""
+    """One line per agent count: missed steps, latency, solve, CPU and memory per agent, start-up, intake,
+    and (secure mode) the router's CPU, % of one core."""
     columns = [("agents", 6, "{:d}", "agents"), ("steps", 7, "{:d}", "steps"), ("missed", 7, "{:d}", "missed"),
                ("latency med ms", 15, "{:.1f}", "median_ms"), ("p99", 9, "{:.1f}", "p99_ms"),
                ("max", 9, "{:.1f}", "max_ms"), ("solve med ms", 13, "{:.1f}", "solve_median_ms"),
                ("p99", 8, "{:.1f}", "solve_p99_ms"), ("CPU/step ms", 12, "{:.1f}", "cpu_ms_per_step"),
                ("RSS MB", 7, "{:.0f}", "rss_mb_per_agent"), ("start s", 8, "{:.1f}", "startup_s"),
-               ("in/s", 7, "{:.0f}", "received_per_agent_per_s"), ("coll", 5, "{:d}", "collisions")]
+               ("in/s", 7, "{:.0f}", "received_per_agent_per_s"), ("router %", 9, "{:.0f}", "router_percent"),
+               ("coll", 5, "{:d}", "collisions")]
     head = " ".join(f"{title:>{width}}" for title, width, _, _ in columns)
     lines = [head, "-" * len(head)]
     for r in rows:

@@ -22,6 +22,7 @@ from orchestrator.experiments.runner import (
 )
 from orchestrator.experiments.sets import SETS, ExperimentSet
 from orchestrator.experiments.sweep import MODELS
+from swarm_common.cli import add_secure_args
 from swarm_common.cli import add_scenario_args, load_from_args
 
 def run_experiment(
@@ -125,7 +126,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "loop":
         from orchestrator.experiments.bench import bench_loop
 
-        bench_loop(args.scenario or "swarm-50", tuple(args.agents), args.seed, args.duration, args.json, args.runs)
+        bench_loop(args.scenario or "swarm-50", tuple(args.agents), args.seed, args.duration, args.json, args.runs,
+                   args.pki if args.secure else None)
         return 0
     compile = None if args.compile is None else args.compile == "on"
     bench_solver(args.scenario or "forest-c", args.seed, args.case or None, args.max_steps, args.json, compile)
@@ -190,4 +192,5 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", default=None, help="also write the measured numbers to this JSON file")
     p.add_argument("--runs", default=None, help="loop only: keep each flight's run record in this folder "
                                                 "(default: not kept)")
+    add_secure_args(p)
     p.set_defaults(func=cmd_bench)

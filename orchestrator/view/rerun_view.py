@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -140,9 +141,10 @@ class RerunSink:
 
     def __init__(
         self, recording: rr.RecordingStream, mode: str, rrd_path: Path | None = None,
-        address: str | None = None, trail_seconds: float = 10.0,
+        address: str | None = None, trail_seconds: float = 10.0, server: subprocess.Popen | None = None,
     ) -> None:
         self.recording = recording
+        self.server = server  # web mode: the process serving the viewer (stopped by ``close``)
         self.mode = mode
         self.rrd_path = rrd_path
         self.address = address
@@ -382,6 +384,8 @@ class RerunSink:
                 self._file_finalized = True
                 rr.bindings.finalize_deferred_sinks(recording=self.recording.to_native())
             self.recording.disconnect()
+            if self.server is not None:
+                _stop_group(self.server)
 
 
 def _arrival_rectangle(scenario: Scenario) -> np.ndarray:
@@ -397,6 +401,30 @@ def _arrival_rectangle(scenario: Scenario) -> np.ndarray:
     a1, a2 = 0.5 * np.abs(e1) @ extent, 0.5 * np.abs(e2) @ extent
     signs = ((-1, -1), (1, -1), (1, 1), (-1, 1), (-1, -1))
     return np.array([centre + s1 * a1 * e1 + s2 * a2 * e2 for s1, s2 in signs])
+
+
+def _stop_group(proc: subprocess.Popen, grace: float = 5.0) -> None:
+    """End ``proc``'s process group (``rerun`` is a launcher: the viewer is its child): SIGTERM,
+    then SIGKILL what is left after ``grace`` s."""
+    try:
+        os.killpg(proc.pid, signal.SIGTERM)
+    except ProcessLookupError:
+        return
+    deadline = time.monotonic() + grace
+    while True:
+        proc.poll()  # reap the launcher, so that only live members keep the group
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            return
+        if time.monotonic() > deadline:
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            proc.wait()
+            return
+        time.sleep(0.05)
 
 
 def _rerun_executable() -> str | None:
@@ -441,16 +469,41 @@ def _spawn_native_viewer(port: int, log_path: Path | None, files: Sequence[Path]
     return None
 
 
-def _serve_web(rec: rr.RecordingStream, file_sinks: list[Any], web_port: int | None) -> str:
-    """Serve ``rec`` over gRPC on 127.0.0.1 plus the web viewer over HTTP; the viewer's URL."""
+def _serve_web(rec: rr.RecordingStream, file_sinks: list[Any], web_port: int | None,
+               log_path: Path | None = None) -> tuple[str, subprocess.Popen]:
+    """Serve ``rec`` over gRPC on 127.0.0.1, and the web viewer over HTTP on 127.0.0.1 too; the
+    viewer's URL and the process serving it. (The SDK's ``serve_web_viewer`` binds every
+    interface; the ``rerun`` program beside it takes ``--bind``.)"""
     import rerun as rr
 
+    exe = _rerun_executable()
+    if exe is None:
+        raise RuntimeError("--view web needs the `rerun` program of rerun-sdk (not found beside Python or on PATH)")
     grpc_port, web_port = free_port(), web_port or free_port()
     rec.set_sinks(rr.GrpcServerSink(bind_ip="127.0.0.1", port=grpc_port), *file_sinks,
                   default_blueprint=view_blueprint())
     uri = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
-    rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=uri)
-    return f"http://127.0.0.1:{web_port}/?url={quote(uri, safe='')}"
+    log: Any = subprocess.DEVNULL
+    if log_path is not None:
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        log = open(log_path, "ab")
+    try:
+        proc = subprocess.Popen([exe, "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web_port), uri],
+                                stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
+    finally:
+        if log is not subprocess.DEVNULL:
+            log.close()
+    deadline = time.monotonic() + 15.0
+    while proc.poll() is None:
+        try:
+            with socket.create_connection(("127.0.0.1", web_port), timeout=0.5):
+                return f"http://127.0.0.1:{web_port}/?url={quote(uri, safe='')}", proc
+        except OSError:
+            if time.monotonic() > deadline:
+                break
+            time.sleep(0.1)
+    _stop_group(proc)
+    raise RuntimeError(f"the rerun web viewer did not start on 127.0.0.1:{web_port} (port taken?)")
 
 
 def _new_recording(app_id: str, recording_id: str | None = None) -> rr.RecordingStream:
@@ -512,14 +565,16 @@ def open_view(
             print(f"rerun: cannot open the native viewer ({reason}); writing {rrd_path} instead",
                   file=stream, flush=True)
             mode = "file"
+    server = None
     if mode == "web":
-        address = _serve_web(rec, file_sinks, web_port)
+        log_path = Path(run_dir) / "logs" / "rerun-web.log" if run_dir is not None else None
+        address, server = _serve_web(rec, file_sinks, web_port, log_path)
         print(f"rerun web viewer: {address}", file=stream, flush=True)
     if mode == "file":
         rec.set_sinks(*file_sinks, default_blueprint=view_blueprint())
     if recording_name or run_dir is not None:
         rec.send_recording_name(recording_name or Path(run_dir).name)
-    return RerunSink(rec, mode, rrd_path, address, trail_seconds)
+    return RerunSink(rec, mode, rrd_path, address, trail_seconds, server)
 
 
 def log_trajectory(sink: RerunSink, run: RunRecord) -> None:
@@ -585,11 +640,11 @@ def open_recording(rrd_path: Path, mode: str, web_port: int | None = None,
     if not stores:
         raise ValueError(f"{rrd_path}: no recording in this file")
     rec = _new_recording(stores[0].application_id, stores[0].recording_id)
-    address = _serve_web(rec, [], web_port)
+    address, server = _serve_web(rec, [], web_port)
     rr.send_chunks(reader.stream(store=stores[0]), recording=rec)
     rec.flush()
     print(f"rerun web viewer: {address}", file=stream, flush=True)
-    return RerunSink(rec, "web", None, address)
+    return RerunSink(rec, "web", None, address, server=server)
 
 
 def build_recording(run_dir: Path | str, mode: str = "file", web_port: int | None = None,

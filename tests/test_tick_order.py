@@ -1,0 +1,73 @@
+"""TickOrder: which ticks of a stream a receiver believes (swarm_common/bus.py)."""
+
+from swarm_common.bus import TickOrder
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def test_in_order_ticks_repeats_and_late_ones():
+    order = TickOrder(0.1, clock=Clock())
+    assert [order.admit("state/cf1", k) for k in (0, 1, 1, 2, 1)] == ["new", "new", "same", "new", "old"]
+    assert order.old == 1 and order.far == 0
+
+
+def test_a_far_future_tick_is_refused_and_the_real_stream_goes_on():
+    clock = Clock()
+    order = TickOrder(0.1, clock=clock)
+    for k in range(5):
+        clock.now = 0.1 * k
+        assert order.admit("state/cf1", k) == "new"
+    assert order.admit("state/cf1", 10**6) == "far"
+    assert order.admit("state/cf2", 10**6) == "far"  # a stream seen first is bounded by the others
+    assert order.admit("state/cf1", 5) == "new"
+    assert order.far == 2 and order.newest_tick("state/cf1") == 5
+
+
+def test_the_bound_grows_with_the_time_since_the_newest_tick():
+    clock = Clock()
+    order = TickOrder(0.1, slack=20, clock=clock)
+    assert order.admit("state/cf1", 0) == "new"
+    assert order.admit("state/cf1", 21) == "far"  # more than the slack at once
+    clock.now = 3.0  # 3 s without news: a real stream may be 20 + 60 ticks on
+    assert order.admit("state/cf1", 80) == "new"
+    assert order.admit("state/cf1", 180) == "far"
+
+
+def test_a_forgery_that_got_in_first_loses_to_the_real_stream():
+    """One forged tick adopted (within the slack of a fresh receiver), then the real stream from 0,
+    with refused far-future forgeries between its messages: adopted after ``confirm`` advances."""
+    clock = Clock()
+    order = TickOrder(0.1, confirm=5, clock=clock)
+    assert order.admit("state/cf1", 15) == "new"
+    verdicts = []
+    for k in range(8):
+        clock.now = 0.1 * k
+        verdicts.append(order.admit("state/cf1", k))
+        assert order.admit("state/cf1", 10**6) == "far"  # the same forgery, replayed
+    assert verdicts == ["old"] * 5 + ["new"] * 3
+    assert order.newest_tick("state/cf1") == 7
+
+
+def test_a_late_joiner_locks_on_to_a_running_stream():
+    clock = Clock()
+    order = TickOrder(0.1, confirm=5, clock=clock)
+    clock.now = 0.5  # joined 0.5 s after the sender's tick 0: 20 + 10 ticks allowed
+    verdicts = [order.admit("state/cf1", 400 + k // 5) for k in range(30)]  # 50 Hz mocap, tick = int(t/dt)
+    assert verdicts[0] == "far" and "new" in verdicts and verdicts[-1] in ("new", "same")
+
+
+def test_keep_old_still_reports_old_and_forget_starts_afresh():
+    clock = Clock()
+    order = TickOrder(0.1, keep_old=True, clock=clock)
+    for k in (0, 1, 2):
+        order.admit("plan/cf2", k)
+    assert order.admit("plan/cf2", 1) == "old"  # the subscriber still delivers it (keep_old)
+    clock.now = 0.3
+    order.forget("plan/cf2")
+    assert order.admit("plan/cf2", 1) == "new"
