@@ -12,7 +12,7 @@ import threading
 import numpy as np
 
 from agent.nmpc.central import CentralizedSolver
-from swarm_common.bus import BadMessages, BusConfig, TickOrder, open_session, subscribe, wait_matched
+from swarm_common.bus import BadMessages, BusConfig, PhysicalBounds, TickOrder, open_session, subscribe, wait_matched
 from agent.process import command_messages
 from swarm_common.wire import Clock, Command, Keys, Sequencer, State, encode
 from swarm_common.world import World
@@ -33,7 +33,8 @@ class CentralProcess:
         self.session = open_session(bus)
         order = TickOrder(world.scenario.mission.dt)  # newest first; forged far-future ticks dropped
         self._subs = [
-            subscribe(self.session, self.keys.state(), State, self._on_state, self.bad, set(drones), order=order),
+            subscribe(self.session, self.keys.state(), State, self._on_state, self.bad, set(drones), order=order,
+                      bounds=PhysicalBounds.of_scenario(world.scenario)),
             subscribe(self.session, self.keys.clock(), Clock, self._on_clock, self.bad, order=order),
             subscribe(self.session, self.keys.cmd("**"), Command, self._on_cmd, self.bad),
         ]

@@ -12,6 +12,7 @@ from swarm_common.cli import (
 def cmd_agent(args: argparse.Namespace) -> int:
     from agent.factory import make_controller
     from agent.process import AgentProcess, Hearing
+    from swarm_common.bus import PhysicalBounds
     from swarm_common.security import agent_identity
     from swarm_common.wire import drone_ids
     from swarm_common.world import make_world
@@ -30,7 +31,8 @@ def cmd_agent(args: argparse.Namespace) -> int:
     proc = AgentProcess(args.drone, drones, controller, world.obstacles,
                         sc.swarm.neighbours, sc.nmpc.plan_timeout, bus_from_args(args, agent_identity(args.drone)), args.swarm_id,
                         lockstep=lockstep, impairment=impairment, hearing=Hearing.from_scenario(sc, lockstep),
-                        starts=dict(zip(drones, world.start)), dt=sc.mission.dt)
+                        starts=dict(zip(drones, world.start)), dt=sc.mission.dt,
+                        bounds=PhysicalBounds.of_scenario(sc))
     return run_process(proc)
 
 

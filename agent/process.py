@@ -24,7 +24,8 @@ import zenoh
 from agent.controller import ControlOutput, Controller, Observation, Plan
 from agent.observation import Heard, build_observation, choose_neighbours
 from swarm_common.bus import (
-    BadMessages, BusConfig, ImpairedLink, Impairment, TickOrder, open_session, subscribe, wait_matched,
+    BadMessages, BusConfig, ImpairedLink, Impairment, PhysicalBounds, TickOrder, open_session, subscribe,
+    wait_matched,
 )
 from swarm_common.scenario import Scenario
 from swarm_common.wire import (
@@ -89,11 +90,13 @@ class AgentProcess:
                  neighbours: int, plan_timeout: float, bus: BusConfig, swarm_id: str,
                  lockstep: bool = True, plan_wait: float = 1.0, impairment: Impairment | None = None,
                  ready_wait: float = 3.0, hearing: Hearing | None = None,
-                 starts: dict[str, np.ndarray] | None = None, dt: float = 0.1) -> None:
+                 starts: dict[str, np.ndarray] | None = None, dt: float = 0.1,
+                 bounds: PhysicalBounds | None = None) -> None:
         """``hearing``: a communication range (None: every drone's states and plans); ``starts``:
         where the drones start (the first cells and plans to subscribe to, so that tick 0's states
         and plans are heard; without it, subscriptions start after the first step); ``dt``: the
-        control period (how far ahead a stream's next tick may plausibly be)."""
+        control period (how far ahead a stream's next tick may plausibly be); ``bounds``: states and
+        plans beyond what a drone can do are dropped (``PhysicalBounds.of_scenario``)."""
         if drone not in drones:
             raise ValueError(f"unknown drone {drone!r}; this swarm has {', '.join(drones)}")
         self.drone, self.drones = drone, list(drones)
@@ -124,6 +127,7 @@ class AgentProcess:
         self.order = TickOrder(dt)  # states and clock: newest first, forged far-future ticks dropped
         self.plan_order = TickOrder(dt, keep_old=True)  # plans are filed by tick: a resent older one counts
         self.lossy["order"] = self.order
+        self.lossy["bounds"] = bounds
         self.session = open_session(bus)
         self.cell_subs: dict[str, zenoh.Subscriber] = {}  # with a range: cell ("*": all) -> its states' subscription
         self.followed_at: np.ndarray | None = None  # where the cell subscriptions were last worked out
@@ -137,7 +141,7 @@ class AgentProcess:
                                **{**self.lossy, "order": self.plan_order})]
         else:
             heard = [subscribe(self.session, self.keys.state(drone), State, self._on_state, self.bad, self.known,
-                               order=self.order)]
+                               order=self.order, bounds=bounds)]
             if starts and drone in starts:
                 self._follow(np.asarray(starts[drone], dtype=float), starts)
         self._subs = [

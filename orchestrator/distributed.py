@@ -27,7 +27,7 @@ from orchestrator.recorder import Checkpoint, Recorder
 from orchestrator.router import start_router, stop_router
 from orchestrator.view.rerun_view import finish_view, open_world_view
 from swarm_common.wire import drone_ids
-from swarm_common.bus import CONTROL, BusConfig, Impairment, free_port, open_session
+from swarm_common.bus import CONTROL, BusConfig, Impairment, PhysicalBounds, free_port, open_session
 from swarm_common.metrics import Summary
 from swarm_common.runrecord import new_run_dir, write_info, write_run, write_trajectory
 from swarm_common.scenario import Scenario
@@ -257,7 +257,8 @@ def open_bus_run(run_dir: Path, world: World, drones: list[str], bus: BusConfig 
     except BaseException:
         stop_router(router)
         raise
-    recorder = Recorder(session, keys, drones, sink, world.scenario.mission.dt, wall_clock_events)
+    recorder = Recorder(session, keys, drones, sink, world.scenario.mission.dt, wall_clock_events,
+                        PhysicalBounds.of_scenario(world.scenario))
     children = Children(session, keys, logs)
     if router is not None:
         children.observe("router", router)

@@ -16,7 +16,7 @@ from typing import Callable
 import numpy as np
 import zenoh
 
-from swarm_common.bus import BadMessages, TickOrder, subscribe
+from swarm_common.bus import BadMessages, PhysicalBounds, TickOrder, subscribe
 from swarm_common.runrecord import Trajectory, write_info, write_trajectory
 from swarm_common.wire import Clock, Event, Keys, PlanMsg, Setpoint, State, Telemetry
 
@@ -25,9 +25,10 @@ log = logging.getLogger("swarm.recorder")
 
 class Recorder:
     def __init__(self, session: zenoh.Session, keys: Keys, drones: list[str], sink=None, dt: float = 0.1,
-                 events_on_state_clock: bool = False) -> None:
+                 events_on_state_clock: bool = False, bounds: PhysicalBounds | None = None) -> None:
         """``events_on_state_clock`` (real flights, where every process has a clock of its own):
-        an event's time is re-read from its wall-clock stamp onto the states' clock."""
+        an event's time is re-read from its wall-clock stamp onto the states' clock. ``bounds``:
+        states and setpoints beyond what a drone can do are not recorded (counted as bad)."""
         self.drones = drones
         self.sink, self.dt = sink, dt
         self.events_on_state_clock = events_on_state_clock
@@ -50,7 +51,7 @@ class Recorder:
         # their own, so that Zenoh's receiving thread never waits with them.
         own = {"own_thread": True}
         # Filed by tick, so older ones count (reordered on the way); forged far-future ticks do not.
-        ticked = {**own, "order": TickOrder(dt, keep_old=True)}
+        ticked = {**own, "order": TickOrder(dt, keep_old=True), "bounds": bounds}
         self._subs = [
             subscribe(session, keys.state(), State, self._on_state, self.bad, known, **ticked),
             subscribe(session, keys.setpoint(), Setpoint, self._on_setpoint, self.bad, known, **ticked),

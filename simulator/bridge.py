@@ -18,7 +18,7 @@ import zenoh
 
 from swarm_common.wire import drone_ids
 from simulator.physics import SwarmPhysics
-from swarm_common.bus import BadMessages, BusConfig, StatePublishers, TickOrder, open_session, subscribe
+from swarm_common.bus import BadMessages, BusConfig, PhysicalBounds, StatePublishers, TickOrder, open_session, subscribe
 from swarm_common.dynamics import braking_acceleration
 from swarm_common.wire import Clock, Command, Event, Keys, Sequencer, Setpoint, State, encode
 from swarm_common.world import World
@@ -57,7 +57,7 @@ class SimBridge:
         self.session = open_session(bus)
         self._subs = [
             subscribe(self.session, self.keys.setpoint(), Setpoint, self._on_setpoint, self.bad, set(self.ids),
-                      order=TickOrder(self.dt)),
+                      order=TickOrder(self.dt), bounds=PhysicalBounds.of_scenario(self.scenario)),
             subscribe(self.session, self.keys.cmd("**"), Command, self._on_cmd, self.bad),
             self.session.liveliness().declare_subscriber(self.keys.alive("controller"), self._on_alive, history=True),
         ]

@@ -22,7 +22,9 @@ from typing import Callable
 
 import zenoh
 
-from swarm_common.wire import Keys, Message, State, WireError, decode, key_mismatch
+import numpy as np
+
+from swarm_common.wire import Keys, Message, PlanMsg, Setpoint, State, WireError, decode, key_mismatch
 
 log = logging.getLogger("swarm.bus")
 DEFAULT_PORT = 7450
@@ -193,11 +195,12 @@ MALFORMED = "malformed"  # not a valid message of the key's kind (bytes, schema,
 WRONG_KEY = "wrong key"  # its drone, target, body or cell is not its key's
 FAR_AHEAD = "tick far ahead"  # TickOrder: implausibly far ahead of the newest tick
 HANDLER_ERROR = "handler error"  # the receiver failed on it (a bug, counted rather than fatal)
+IMPLAUSIBLE = "implausible"  # beyond what a drone of this scenario can do (PhysicalBounds)
 
 
 class BadMessages:
     """Counts (and logs, rate-limited) messages dropped for breaking the contract: per key, and per
-    key and kind of rejection (``MALFORMED``, ``WRONG_KEY``, ``FAR_AHEAD``, ``HANDLER_ERROR``)."""
+    key and kind of rejection (``MALFORMED``, ``WRONG_KEY``, ``IMPLAUSIBLE``, ``FAR_AHEAD``, ``HANDLER_ERROR``)."""
 
     def __init__(self, owner: str) -> None:
         self.owner = owner
@@ -221,6 +224,58 @@ class BadMessages:
             n = self.counts[key]
         if n <= 3 or n % 100 == 0:
             log.warning("%s: dropped bad message #%d on %s: %s", self.owner, n, key, reason)
+
+
+@dataclass(frozen=True)
+class PhysicalBounds:
+    """What a drone can physically do, as receivers check it: speeds up to ``speed``, accelerations
+    up to ``acc``, and (when ``lo``/``hi`` are set) positions inside that box. Generous on purpose
+    (a real drone overshoots its limits, a mocap velocity is noisy): it catches values no drone
+    produces, not a forgery that looks like a flight."""
+
+    speed: float
+    acc: float
+    lo: tuple[float, float, float] | None = None
+    hi: tuple[float, float, float] | None = None
+
+    @classmethod
+    def of_scenario(cls, scenario) -> "PhysicalBounds":
+        """Three times the scenario's limits (plus 1), and the region grown by what a drone at
+        ``v_max`` covers in the mission's duration (z: not below 1 m under the ground)."""
+        limits, region = scenario.limits, scenario.region
+        reach = limits.v_max * scenario.mission.duration + 5.0
+        return cls(speed=3 * limits.v_max + 1.0, acc=3 * limits.a_max + 1.0,
+                   lo=(-reach, -reach, -1.0), hi=(region.length + reach, region.width + reach, region.z_max + reach))
+
+    @classmethod
+    def of_limits(cls, v_max: float, a_max: float) -> "PhysicalBounds":
+        """Speed and acceleration only (a fleet file's ``[flight]`` limits), no box."""
+        return cls(speed=3 * v_max + 1.0, acc=3 * a_max + 1.0)
+
+    def _where(self, pos: np.ndarray) -> str | None:
+        if self.lo is not None and (np.any(pos < self.lo) or np.any(pos > self.hi)):
+            return f"position {np.round(pos, 2).tolist()} outside the reachable box"
+        return None
+
+    def violation(self, msg: Message) -> str | None:
+        """Why ``msg`` is beyond what a drone can do, or None (kinds other than state, plan and
+        setpoint always pass)."""
+        if isinstance(msg, State):
+            if float(np.linalg.norm(msg.vel)) > self.speed:
+                return f"speed {np.linalg.norm(msg.vel):.1f} m/s above {self.speed:.1f}"
+            return self._where(msg.pos)
+        if isinstance(msg, PlanMsg):
+            speeds = np.linalg.norm(msg.states[:, 3:6], axis=1)
+            if speeds.max() > self.speed:
+                return f"plan speed {speeds.max():.1f} m/s above {self.speed:.1f}"
+            for pos in (msg.states[0, :3], msg.states[-1, :3]):
+                why = self._where(pos)
+                if why:
+                    return f"plan {why}"
+            return None
+        if isinstance(msg, Setpoint) and float(np.linalg.norm(msg.acc)) > self.acc:
+            return f"acceleration {np.linalg.norm(msg.acc):.1f} m/s^2 above {self.acc:.1f}"
+        return None
 
 
 class TickOrder:
@@ -370,6 +425,7 @@ def subscribe(
     spared: frozenset[str] = frozenset(),
     own_thread: bool = False,
     order: TickOrder | None = None,
+    bounds: PhysicalBounds | None = None,
 ):
     """Subscribe to ``key``; decoded, validated messages go to ``handler(msg, key)``.
 
@@ -379,7 +435,8 @@ def subscribe(
 
     A message whose drone (target, body) is not the key it came on is dropped and counted.
     With ``order``, so is a message whose tick is far ahead of its stream's (``TickOrder``); one
-    behind its stream's newest is dropped quietly, unless the order keeps old ones.
+    behind its stream's newest is dropped quietly, unless the order keeps old ones. With
+    ``bounds``, a state, plan or setpoint beyond what a drone can do is dropped and counted.
 
     With ``impaired``, messages (except those about a drone in ``spared``) cross a lossy link.
     """
@@ -401,6 +458,11 @@ def subscribe(
         if wrong_key:
             bad.add(key_str, wrong_key, WRONG_KEY)
             return
+        if bounds is not None:
+            why = bounds.violation(msg)
+            if why:
+                bad.add(key_str, why, IMPLAUSIBLE)
+                return
         if order is not None:
             stream = f"{msg.kind}/{getattr(msg, 'drone', '')}"
             verdict = order.admit(stream, msg.tick)

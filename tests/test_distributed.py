@@ -214,6 +214,7 @@ def test_well_formed_forgeries_receivers_can_reject_leave_a_lockstep_run_bit_ide
     keys = Keys("forged")
     far = State(drone="cf1", tick=0, t=0.0, pos=np.array([0.0, 2.0, 1.5]), vel=np.zeros(3))
     future = State(drone="cf1", tick=10**6, t=1e5, pos=far.pos, vel=np.zeros(3))
+    fast = State(drone="cf1", tick=2, t=0.2, pos=far.pos, vel=np.array([40.0, 0.0, 0.0]))
     extreme = msgpack.packb({**msgpack.unpackb(encode(far)), "pos": [1e308, 0.0, 0.0], "tick": 2**40})
     overflow = msgpack.packb({**msgpack.unpackb(encode(Telemetry(drone="cf1", tick=5))), "iterations": 2**63 - 1})
     tiny_dt = msgpack.packb({**msgpack.unpackb(encode(PlanMsg(drone="cf2", tick=0, t0=0.0, dt=0.1,
@@ -230,6 +231,8 @@ def test_well_formed_forgeries_receivers_can_reject_leave_a_lockstep_run_bit_ide
         (keys.clock(), encode(Clock(tick=10**6, t=1e5))),  # far-future tick
         (keys.clock(), encode(Clock(tick=0, t=0.0))),  # replayed: tick 0 again and again
         (keys.setpoint("cf2"), encode(Setpoint(drone="cf2", tick=10**6, acc=np.array([3.0, 0.0, 0.0])))),
+        (keys.state("cf1", cell), encode(fast)),  # no drone flies at 40 m/s
+        (keys.setpoint("cf3"), encode(Setpoint(drone="cf3", tick=2, acc=np.array([0.0, 90.0, 0.0])))),
     ]
     attacked = run_under_fire(short, tmp_path / "attacked", "forged", forged, 0.02)
     a, b = load_run(clean.run_dir), load_run(attacked.run_dir)
@@ -243,7 +246,8 @@ def test_well_formed_forgeries_receivers_can_reject_leave_a_lockstep_run_bit_ide
     assert reasons[keys.clock()] == {"tick far ahead": bad[keys.clock()]}  # the replays were not "bad": dropped
     assert reasons[keys.setpoint("cf2")] == {"tick far ahead": bad[keys.setpoint("cf2")]}
     assert reasons[keys.state("cf2", cell)] == {"wrong key": bad[keys.state("cf2", cell)]}
-    assert set(reasons[keys.state("cf1", cell)]) == {"malformed", "tick far ahead"}
+    assert set(reasons[keys.state("cf1", cell)]) == {"malformed", "tick far ahead", "implausible"}
+    assert reasons[keys.setpoint("cf3")] == {"implausible": bad[keys.setpoint("cf3")]}
     assert b.trajectory.extra["iterations"].max() < 1000  # the forged 2**63 - 1 never reached the record
 
 

@@ -1,6 +1,11 @@
-"""TickOrder: which ticks of a stream a receiver believes (swarm_common/bus.py)."""
+"""What receivers check beyond decoding (swarm_common/bus.py): the order of ticks (TickOrder)
+and what a drone can physically do (PhysicalBounds)."""
 
-from swarm_common.bus import TickOrder
+import numpy as np
+
+from swarm_common.bus import PhysicalBounds, TickOrder
+from swarm_common.scenario import load_scenario
+from swarm_common.wire import PlanMsg, Setpoint, State
 
 
 class Clock:
@@ -71,3 +76,21 @@ def test_keep_old_still_reports_old_and_forget_starts_afresh():
     clock.now = 0.3
     order.forget("plan/cf2")
     assert order.admit("plan/cf2", 1) == "new"
+
+
+def test_physical_bounds_of_a_scenario():
+    sc = load_scenario("forest-b")
+    bounds = PhysicalBounds.of_scenario(sc)
+    v, a = sc.limits.v_max, sc.limits.a_max
+    assert bounds.violation(State(drone="cf1", pos=np.array([1.0, 2.0, 1.5]), vel=np.array([v, 0, 0]))) is None
+    assert "speed" in bounds.violation(State(drone="cf1", pos=np.zeros(3), vel=np.array([0, 0, -(3 * v + 1.5)])))
+    reach = v * sc.mission.duration + 5.0
+    assert "outside" in bounds.violation(State(drone="cf1", pos=np.array([0.0, sc.region.width + reach + 1, 1.0])))
+    assert "outside" in bounds.violation(State(drone="cf1", pos=np.array([0.0, 0.0, -1.5])))  # under the ground
+    plan = np.zeros((21, 6))
+    plan[:, 0] = np.linspace(0, 2, 21)
+    assert bounds.violation(PlanMsg(drone="cf1", states=plan)) is None
+    plan[5, 4] = 3 * v + 2
+    assert "plan speed" in bounds.violation(PlanMsg(drone="cf1", states=plan))
+    assert bounds.violation(Setpoint(drone="cf1", acc=np.array([a, 0, 0]))) is None
+    assert "acceleration" in bounds.violation(Setpoint(drone="cf1", acc=np.array([0, 0, 3 * a + 1.5])))
