@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -24,7 +25,6 @@ import zenoh
 from agent.factory import absolute_kind, check_kind, controller_label, is_plugin, load_plugin
 from orchestrator.inprocess import timing_stats
 from orchestrator.recorder import Checkpoint, Recorder
-from orchestrator.router import start_router, stop_router
 from orchestrator.view.rerun_view import finish_view, open_world_view
 from swarm_common.wire import drone_ids
 from swarm_common.bus import CONTROL, BusConfig, Impairment, PhysicalBounds, free_port, open_session
@@ -263,6 +263,41 @@ def open_bus_run(run_dir: Path, world: World, drones: list[str], bus: BusConfig 
     if router is not None:
         children.observe("router", router)
     return BusRun(run_dir, resolved, logs, swarm_id, bus, keys, session, recorder, children, sink, router)
+
+
+def start_router(pki: str, swarm_id: str, drones: list[str], port: int, log: Path,
+                 timeout: float = 20.0) -> subprocess.Popen:
+    """A secure router for one run on ``tls/127.0.0.1:<port>`` as a child process (its output in
+    ``log``), returned once it accepts connections."""
+    with open(log, "w") as log_file:
+        proc = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "router", "--secure", "--pki", pki,
+                                 "--swarm-id", swarm_id, "--drones", ",".join(drones),
+                                 "--listen", f"tls/127.0.0.1:{port}"],
+                                env=_child_env(), stdout=log_file, stderr=subprocess.STDOUT, cwd=str(REPO),
+                                start_new_session=True)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"the secure router exited (code {proc.returncode}):\n{log.read_text()[-2000:]}")
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                return proc
+        except OSError:
+            time.sleep(0.05)
+    stop_router(proc)
+    raise TimeoutError(f"the secure router did not listen on port {port} within {timeout:.0f} s; see {log}")
+
+
+def stop_router(proc: subprocess.Popen | None) -> None:
+    """SIGTERM, then SIGKILL after 5 s."""
+    if proc is None or proc.poll() is not None:
+        return
+    proc.terminate()
+    try:
+        proc.wait(5.0)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
 
 
 def keep_partial_record(run_dir: Path, trajectory, info: dict) -> None:

@@ -9,11 +9,8 @@ from __future__ import annotations
 
 import argparse
 import signal
-import socket
-import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 from swarm_common.cli import add_secure_args, setup_logging
@@ -120,43 +117,6 @@ def cmd_pki(args: argparse.Namespace) -> int:
           + (f"created {', '.join(created)}" if created else "nothing new"))
     print("each machine needs ca.pem and the .pem/.key of the processes it runs; keep ca.key on this one")
     return 0
-
-
-def start_router(pki: str, swarm_id: str, drones: list[str], port: int, log: Path,
-                 timeout: float = 20.0) -> subprocess.Popen:
-    """A secure router for one run on ``tls/127.0.0.1:<port>`` as a child process (its output in
-    ``log``), returned once it accepts connections."""
-    from orchestrator.distributed import REPO, _child_env  # circular at module level
-
-    with open(log, "w") as log_file:
-        proc = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "router", "--secure", "--pki", pki,
-                                 "--swarm-id", swarm_id, "--drones", ",".join(drones),
-                                 "--listen", f"tls/127.0.0.1:{port}"],
-                                env=_child_env(), stdout=log_file, stderr=subprocess.STDOUT, cwd=str(REPO),
-                                start_new_session=True)
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"the secure router exited (code {proc.returncode}):\n{log.read_text()[-2000:]}")
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-                return proc
-        except OSError:
-            time.sleep(0.05)
-    stop_router(proc)
-    raise TimeoutError(f"the secure router did not listen on port {port} within {timeout:.0f} s; see {log}")
-
-
-def stop_router(proc: subprocess.Popen | None) -> None:
-    """SIGTERM, then SIGKILL after 5 s."""
-    if proc is None or proc.poll() is not None:
-        return
-    proc.terminate()
-    try:
-        proc.wait(5.0)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
 
 
 def add_cli(sub) -> None:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from orchestrator.router import start_router, stop_router
+from orchestrator.distributed import start_router, stop_router
 from swarm_common.bus import BusConfig, BusError, free_port, open_session
 from swarm_common.security import Pki, SecurityError, access_control, agent_identity, grants, identities
 from swarm_common.wire import Clock, Command, Keys, PlanMsg, Sequencer, Setpoint, State, encode
