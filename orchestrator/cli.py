@@ -6,6 +6,7 @@ import argparse
 import json
 import signal
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 from agent import cli as agent_cli
@@ -40,9 +41,11 @@ def cmd_sim(args: argparse.Namespace) -> int:
     print(f"flying {scenario.swarm.n_agents} drones through {scenario.name} "
           f"({args.controller}, {args.mode}, seed {args.seed if args.seed is not None else scenario.seed})",
           file=sys.stderr)
-    outcome = run_inprocess(scenario, args.controller, args.mode, args.seed, args.runs, progress=not args.quiet,
-                            view=view_mode(args), web_port=args.web_port)
-    print(format_summary(outcome.summary, f"{scenario.name} / {args.controller} / {args.mode}"))
+    title = f"{scenario.name} / {args.controller} / {args.mode}"
+    with metrics_printed_if_unwritten(title):
+        outcome = run_inprocess(scenario, args.controller, args.mode, args.seed, args.runs, progress=not args.quiet,
+                                view=view_mode(args), web_port=args.web_port)
+    print(format_summary(outcome.summary, title))
     print(f"  wall time        {outcome.wall_time:.1f} s")
     print_run_record(outcome.run_dir)
     return 0
@@ -86,6 +89,20 @@ def cmd_scenario(args: argparse.Namespace) -> int:
     out = render_world(world, args.output or f"{scenario.name}-s{world.seed}.png")
     print(f"wrote {out}")
     return 0
+
+
+@contextmanager
+def metrics_printed_if_unwritten(title: str):
+    """A flight whose record cannot be written (full disk, no permission) still prints its metrics,
+    then the one error (``main`` prints it)."""
+    from swarm_common.metrics import format_summary
+    from swarm_common.runrecord import RecordNotWritten
+
+    try:
+        yield
+    except RecordNotWritten as exc:
+        print(format_summary(exc.summary, title))
+        raise
 
 
 def print_run_record(run_dir: Path | None) -> None:
@@ -133,11 +150,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.zenoh_config or args.connect or args.secure:
         bus = BusConfig(hub_port=free_port(), config_file=args.zenoh_config, connect=tuple(args.connect),
                         pki=args.pki if args.secure else None)
-    outcome = run_distributed(scenario, args.mode, args.controller, args.seed, lockstep=not args.realtime,
-                              runs_root=args.runs, faults=[Fault.parse(f) for f in args.fault], bus=bus,
-                              impair=args.impair, external=args.external, swarm_id=args.swarm_id,
-                              view=view_mode(args), web_port=args.web_port)
-    print(format_summary(outcome.summary, f"{scenario.name} / {args.controller} / {args.mode} (distributed)"))
+    title = f"{scenario.name} / {args.controller} / {args.mode} (distributed)"
+    with metrics_printed_if_unwritten(title):
+        outcome = run_distributed(scenario, args.mode, args.controller, args.seed, lockstep=not args.realtime,
+                                  runs_root=args.runs, faults=[Fault.parse(f) for f in args.fault], bus=bus,
+                                  impair=args.impair, external=args.external, swarm_id=args.swarm_id,
+                                  view=view_mode(args), web_port=args.web_port)
+    print(format_summary(outcome.summary, title))
     for event in outcome.events:
         print(f"  event t={event['t']:.1f} s  {event['source']}: {event['what']} {event['drone']}")
     print(f"  wall time        {outcome.wall_time:.1f} s")
@@ -152,11 +171,14 @@ def cmd_fly(args: argparse.Namespace) -> int:
 
     scenario = load_from_args(args)
     end_like_ctrl_c(also_sigint=False)
-    outcome = run_fly(args.crazyflies, scenario, args.seed, emulate=args.emulate, mocap_source=args.mocap,
-                      mocap_host=args.mocap_host, runs_root=args.runs, faults=[Fault.parse(f) for f in args.fault],
-                      hide_mocap=args.hide_mocap, emergency_at=args.emergency_at, bus=bus_from_args(args, "orchestrator"),
-                      swarm_id=args.swarm_id, view=view_mode(args), web_port=args.web_port)
-    print(format_summary(outcome.summary, f"{scenario.name} / fly{' (emulated)' if args.emulate else ''}"))
+    title = f"{scenario.name} / fly{' (emulated)' if args.emulate else ''}"
+    with metrics_printed_if_unwritten(title):
+        outcome = run_fly(args.crazyflies, scenario, args.seed, emulate=args.emulate, mocap_source=args.mocap,
+                          mocap_host=args.mocap_host, runs_root=args.runs, faults=[Fault.parse(f) for f in args.fault],
+                          hide_mocap=args.hide_mocap, emergency_at=args.emergency_at,
+                          bus=bus_from_args(args, "orchestrator"), swarm_id=args.swarm_id, view=view_mode(args),
+                          web_port=args.web_port)
+    print(format_summary(outcome.summary, title))
     for drone, phase in sorted(outcome.phases.items()):
         print(f"  {drone}: {phase}")
     print(f"  wall time        {outcome.wall_time:.1f} s")

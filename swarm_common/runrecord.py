@@ -96,14 +96,27 @@ def write_info(run_dir: Path, info: dict[str, Any]) -> None:
 def write_run(
     run_dir: Path, scenario: Scenario, obstacles: np.ndarray, traj: Trajectory, info: dict[str, Any]
 ) -> Summary:
-    """Write all four files of a run record and return its metric summary."""
-    run_dir.mkdir(parents=True, exist_ok=True)
-    write_trajectory(run_dir, traj)
-    (run_dir / "scenario.toml").write_text(scenario.to_toml())
+    """Write all four files of a run record and return its metric summary; ``RecordNotWritten``
+    (with the summary) when the folder cannot take them (a full disk, no permission)."""
     summary = summarize(traj.t, traj.pos, traj.vel, obstacles, MetricParams.from_scenario(scenario))
-    _replace(run_dir / "metrics.json", lambda tmp: tmp.write_text(to_json(summary.to_dict())))
-    write_info(run_dir, info)
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        write_trajectory(run_dir, traj)
+        (run_dir / "scenario.toml").write_text(scenario.to_toml())
+        _replace(run_dir / "metrics.json", lambda tmp: tmp.write_text(to_json(summary.to_dict())))
+        write_info(run_dir, info)
+    except OSError as exc:
+        raise RecordNotWritten(run_dir, exc, summary) from None
     return summary
+
+
+class RecordNotWritten(OSError):
+    """The run flew, but its record could not be written; ``summary`` holds its metrics."""
+
+    def __init__(self, run_dir: Path, cause: OSError, summary: Summary) -> None:
+        super().__init__(f"cannot write the run record in {run_dir}: {cause.strerror or cause} "
+                         "(the metrics above are the flight's, from memory)")
+        self.run_dir, self.summary = run_dir, summary
 
 
 def json_default(obj: Any) -> Any:

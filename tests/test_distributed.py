@@ -373,3 +373,41 @@ def _alive(pid: int) -> bool:
     except OSError:
         return False
     return state != "Z"
+
+
+@pytest.fixture
+def tiny_folder(tmp_path):
+    """A 64 KiB filesystem (tmpfs; needs root, which CI has): a runs folder that fills up."""
+    import os
+    import subprocess
+
+    if os.geteuid() != 0:
+        pytest.skip("mounting a tiny tmpfs needs root")
+    folder = tmp_path / "tiny"
+    folder.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(folder)]).returncode != 0:
+        pytest.skip("cannot mount a tmpfs here")
+    try:
+        (folder / "filler").write_bytes(b"x" * 60 * 1024)  # one page left
+        yield folder
+    finally:
+        subprocess.run(["umount", "-l", str(folder)], check=False)
+
+
+@pytest.mark.parametrize("command", ["sim", "run"])
+def test_a_full_runs_folder_is_one_clear_error_and_the_metrics_are_printed(tmp_path, env_with_repo, tiny_folder,
+                                                                          command):
+    import subprocess
+
+    from conftest import SWARM
+
+    (tmp_path / "short.toml").write_text(SHORT)
+    done = subprocess.run([*SWARM, command, "--scenario", "short.toml", "--seed", "1", "--view", "none",
+                           "--runs", str(tiny_folder)], cwd=tmp_path, env=env_with_repo, capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode == 2, done.stderr[-2000:]
+    assert "Traceback" not in done.stderr
+    errors = [line for line in done.stderr.splitlines() if "error:" in line]
+    assert len(errors) == 1 and "No space left on device" in errors[0] and str(tiny_folder) in errors[0], errors
+    if command == "sim":  # the flight is in memory: its metrics are printed all the same
+        assert "T   " in done.stdout and "(completed)" in done.stdout
