@@ -67,10 +67,16 @@ def new_run_dir(root: Path | str, scenario: str, controller: str, mode: str, see
 
 
 def _replace(path: Path, write) -> None:
-    """Write through a temporary file and rename it over ``path``: a reader (or a kill) never sees half a file."""
+    """Write through a temporary file, flushed to the disk, and rename it over ``path``: a reader,
+    a kill or a power cut never sees half a file."""
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}-{threading.get_ident()}")  # one per writer
     try:
         write(tmp)
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
