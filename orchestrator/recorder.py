@@ -122,10 +122,11 @@ class Recorder:
                 for d in last if last[d].tick > first[d].tick}
 
     def intake(self) -> dict[str, dict[str, int]]:
-        """Per controller, from its latest telemetry: states and plans taken in, and those that
-        reached it from beyond its communication range and were dropped."""
+        """Per controller, from its latest telemetry: states and plans taken in, those that reached
+        it from beyond its communication range and were dropped, and the bad messages it rejected."""
         _, last = self._first_and_last_telemetry()
-        return {d: {"received": m.received, "overheard": m.overheard} for d, m in sorted(last.items())}
+        return {d: {"received": m.received, "overheard": m.overheard, "bad_messages": m.bad_messages}
+                for d, m in sorted(last.items())}
 
     def loop_latency(self, dt: float) -> dict[str, float]:
         """State-to-setpoint latency through the bus (state stamp to setpoint arrival here).

@@ -411,3 +411,35 @@ def test_a_full_runs_folder_is_one_clear_error_and_the_metrics_are_printed(tmp_p
     assert len(errors) == 1 and "No space left on device" in errors[0] and str(tiny_folder) in errors[0], errors
     if command == "sim":  # the flight is in memory: its metrics are printed all the same
         assert "T   " in done.stdout and "(completed)" in done.stdout
+
+
+def test_fuzz_on_every_key_leaves_a_lockstep_run_bit_identical_and_is_counted(short, tmp_path):
+    """From an outside session, seeded random bytes and well-formed messages of the wrong kind on
+    every key of the wire contract, every 20 ms: the run is bit-identical to the clean one, every
+    process exits normally, and the recorder counted what reached its keys."""
+    import random
+
+    from swarm_common.wire import Clock, Command, Event, LinkStats, Pose, Setpoint, State, encode
+
+    clean = run_distributed(short, seed=1, runs_root=tmp_path / "clean", progress=False)
+    keys = Keys("fuzzed")
+    rng = random.Random(7)
+    on_every_key = [keys.state("cf1", "c0_2"), keys.plan("cf1"), keys.setpoint("cf2"), keys.telemetry("cf3"),
+                    keys.clock(), keys.cmd("all"), keys.cmd("cf1"), keys.event("sim"), keys.mocap("cf1"),
+                    keys.mocap_status(), keys.link("cf1")]
+    wrong_kind = {keys.state("cf1", "c0_2"): Setpoint(drone="cf1"), keys.plan("cf1"): State(drone="cf1"),
+                  keys.setpoint("cf2"): Clock(tick=1), keys.telemetry("cf3"): Command(target="cf3"),
+                  keys.clock(): Event(source="sim"), keys.cmd("all"): Pose(name="all"),
+                  keys.event("sim"): LinkStats(drone="cf1")}
+    messages = [(key, bytes(rng.getrandbits(8) for _ in range(rng.randrange(1, 80)))) for key in on_every_key]
+    messages += [(key, encode(msg)) for key, msg in wrong_kind.items()]
+    attacked = run_under_fire(short, tmp_path / "attacked", "fuzzed", messages, 0.02)
+    a, b = load_run(clean.run_dir), load_run(attacked.run_dir)
+    np.testing.assert_array_equal(a.trajectory.pos, b.trajectory.pos)
+    np.testing.assert_array_equal(a.trajectory.acc_cmd, b.trajectory.acc_cmd)
+    assert all(code == 0 for code in b.info["exit_codes"].values()), b.info["exit_codes"]
+    bad = b.info["bad_messages"]
+    for key in (keys.state("cf1", "c0_2"), keys.setpoint("cf2"), keys.telemetry("cf3"), keys.clock(),
+                keys.event("sim")):  # the recorder's keys: random bytes and the wrong kind, both counted
+        assert b.info["bad_reasons"][key] == {"malformed": bad[key]} and bad[key] >= 20, (key, bad.get(key))
+    assert all(agent["bad_messages"] >= 20 for agent in b.info["intake"].values()), b.info["intake"]
