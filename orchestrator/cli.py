@@ -9,26 +9,23 @@ import sys
 from contextlib import contextmanager
 from pathlib import Path
 
-from agent import cli as agent_cli
-from agent.factory import check_kind, is_plugin, load_plugin
-from mocap_bridge import cli as mocap_cli
-from orchestrator.experiments import cli as experiments_cli
-from orchestrator import router
-from orchestrator.view import rerun_view
-from radio_bridge import cli as radio_cli
-from simulator.emulator import cli as emulator_cli
-from simulator import cli as simulator_cli
+import importlib
+
 from swarm_common.cli import (
     add_bus_args, add_scenario_args, add_secure_args, bus_from_args, load_from_args,
 )
 from swarm_common.schema import ConfigError
 from swarm_common.world import WorldGenerationError
 
-# The processes' own subcommands, each registered by the package that owns the process.
-ROLE_CLIS = (agent_cli, simulator_cli, emulator_cli, mocap_cli, radio_cli)
+# The processes' own subcommands, each registered by the package that owns the process, and the
+# other modules that register subcommands. Imported when the parser is built: `swarm radio stop`
+# (the emergency stop) builds only its own, so that it acts without loading the rest.
+ROLE_CLIS = ("agent.cli", "simulator.cli", "simulator.emulator.cli", "mocap_bridge.cli", "radio_bridge.cli")
+OTHER_CLIS = ("orchestrator.router", "orchestrator.experiments.cli", "orchestrator.view.rerun_view")
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
+    from agent.factory import check_kind, is_plugin, load_plugin
     from orchestrator.inprocess import run_inprocess
     from swarm_common.metrics import format_summary
 
@@ -254,13 +251,26 @@ def build_parser() -> argparse.ArgumentParser:
     add_view_arg(p)
     p.set_defaults(func=cmd_fly)
 
-    for module in (*ROLE_CLIS, router, experiments_cli, rerun_view):
-        module.add_cli(sub)
+    for name in (*ROLE_CLIS, *OTHER_CLIS):
+        importlib.import_module(name).add_cli(sub)
+    return parser
+
+
+def radio_command_parser() -> argparse.ArgumentParser:
+    """``swarm radio <command>`` alone: the emergency stop must not wait for every other import."""
+    from radio_bridge import cli as radio_cli
+
+    parser = argparse.ArgumentParser(prog="swarm")
+    radio_cli.add_cli(parser.add_subparsers(dest="command", required=True))
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    from radio_bridge.cli import ACTIONS
+
+    argv = sys.argv[1:] if argv is None else argv
+    quick = len(argv) > 1 and argv[0] == "radio" and argv[1] in ACTIONS and argv[1] != "run"
+    args = (radio_command_parser() if quick else build_parser()).parse_args(argv)
     try:
         return args.func(args)
     except (ConfigError, WorldGenerationError, OSError, ValueError, TimeoutError, RuntimeError) as exc:

@@ -31,7 +31,7 @@ from swarm_common.bus import CONTROL, BusConfig, Impairment, PhysicalBounds, fre
 from swarm_common.metrics import Summary
 from swarm_common.runrecord import new_run_dir, write_info, write_run, write_trajectory
 from swarm_common.scenario import Scenario
-from swarm_common.security import Pki, identities
+from swarm_common.security import Pki, agent_identity, identities
 from swarm_common.wire import Command, Keys, Sequencer, encode
 from swarm_common.world import World, make_world
 
@@ -115,9 +115,10 @@ def run_distributed(
                          f"this swarm has {', '.join(drones)}")
     if external and mode != "decentralized":
         raise ValueError("external agents need --mode decentralized")
+    spawned = ["sim", "central"] if mode == "centralized" else ["sim", *(agent_identity(d) for d in drones
+                                                                         if d not in external)]
     run = open_bus_run(new_run_dir(runs_root, scenario.name, controller_label(controller), mode, world.seed),
-                       world, drones, bus,
-                       swarm_id, view, web_port)
+                       world, drones, bus, swarm_id, view, web_port, spawned=spawned)
     run_dir, logs, swarm_id, bus, keys = run.run_dir, run.logs, run.swarm_id, run.bus, run.keys
     session, recorder, children = run.session, run.recorder, run.children
     common = ["--scenario", str(run_dir / "scenario.toml"), "--swarm-id", swarm_id, *bus.args()]
@@ -134,7 +135,8 @@ def run_distributed(
     dt = scenario.mission.dt
     about = {"controller": controller, "mode": mode, "runtime": "distributed",
              "clock": "lockstep" if lockstep else "realtime", "seed": world.seed, "scenario": scenario.name,
-             "swarm_id": swarm_id, "faults": [f.__dict__ for f in faults or []], "impairment": impair}
+             "swarm_id": swarm_id, "faults": [f.__dict__ for f in faults or []], "impairment": impair,
+             "transport": run.transport()}
     checkpoint = Checkpoint(recorder, run_dir, dt, lambda: {**about, "events": list(recorder.events),
                                                             "bad_messages": dict(recorder.bad.counts),
                                                             "bad_reasons": recorder.bad.reasons()}).start()
@@ -191,7 +193,7 @@ def run_distributed(
         "solve_time_s": timing_stats(trajectory.extra["solve_time"]),
         "bad_messages": dict(recorder.bad.counts),
         "bad_reasons": recorder.bad.reasons(), "events": recorder.events,
-        "exit_codes": children.exit_codes(),
+        "exit_codes": run.exit_codes(),
     }
     if failure is not None:
         keep_partial_record(run_dir, trajectory, {**info, "status": f"ended early: {type(failure).__name__}"})
@@ -219,6 +221,17 @@ class BusRun:
     sink: object | None  # Rerun sink (orchestrator/view/rerun_view.py) or None
     router: subprocess.Popen | None = None  # secure mode: the run's own router, stopped last
 
+    def transport(self) -> dict:
+        """How the bus was secured, for run.json."""
+        if not self.bus.secure:
+            return {"secure": False}
+        return {"secure": True, "pki": str(Path(self.bus.pki).resolve()),
+                "router": "this run's" if self.router is not None else ", ".join(self.bus.connect) or "a config file's"}
+
+    def exit_codes(self) -> dict[str, int | None]:
+        """Each child's exit code, and the run's own router's."""
+        return {**self.children.exit_codes(), **({"router": self.router.returncode} if self.router else {})}
+
     def close(self) -> None:
         """Close the orchestrator's session, then stop the run's router (if it started one)."""
         try:
@@ -228,10 +241,12 @@ class BusRun:
 
 
 def open_bus_run(run_dir: Path, world: World, drones: list[str], bus: BusConfig | None, swarm_id: str | None,
-                 view: str = "none", web_port: int | None = None, wall_clock_events: bool = False) -> BusRun:
+                 view: str = "none", web_port: int | None = None, wall_clock_events: bool = False,
+                 spawned: list[str] = ()) -> BusRun:
     """Write the resolved world into ``run_dir``, open the hub session (loopback by default) and
     the recorder (logging to Rerun unless ``view`` is none). Children run in the repository, so
-    every path they are given is absolute."""
+    every path they are given is absolute. Secure: ``spawned`` are the identities of the processes
+    this run starts (their certificates must be there, with the orchestrator's and the router's)."""
     run_dir = run_dir.resolve()
     resolved = world.resolved_scenario()
     (run_dir / "scenario.toml").write_text(resolved.to_toml())
@@ -241,10 +256,14 @@ def open_bus_run(run_dir: Path, world: World, drones: list[str], bus: BusConfig 
     bus = bus or BusConfig(hub_port=free_port())
     router = None
     if bus.secure:  # every process a client of one router that checks certificates and access rules
-        created = Pki(Path(bus.pki)).ensure(identities(drones))
+        own_router = not (bus.config_file or bus.connect)
+        needed = ["orchestrator", *spawned, *(["router"] if own_router else [])]
+        # A router elsewhere has its CA: a missing folder here is a mistake, not a fresh start.
+        created = Pki(Path(bus.pki)).ensure(needed, identities(drones), create_ca=own_router)
         if created:
-            print(f"PKI {bus.pki}: created {', '.join(created)}", file=sys.stderr)
-        if not (bus.config_file or bus.connect):
+            new = " a new CA, and" if "ca" in created else ""
+            print(f"PKI {bus.pki}: created{new} {', '.join(c for c in created if c != 'ca')}", file=sys.stderr)
+        if own_router:
             router = start_router(str(Path(bus.pki).resolve()), swarm_id, drones, bus.hub_port, logs / "router.log")
         hub = bus.as_identity("orchestrator")
     else:

@@ -32,6 +32,7 @@ from swarm_common.bus import CONTROL, BadMessages, BusConfig, subscribe
 from swarm_common.metrics import Summary
 from swarm_common.runrecord import new_run_dir, write_run
 from swarm_common.scenario import Scenario
+from swarm_common.security import agent_identity
 from swarm_common.wire import Command, LinkStats, Sequencer, encode
 from swarm_common.world import make_world
 
@@ -119,8 +120,10 @@ def run_fly(
         raise ValueError(f"{scenario.name}: {len(positions)} start positions for {n} drones")
     scenario = scenario.with_overrides(swarm={"n_agents": n}, start={"positions": [list(p) for p in positions[:n]]})
     world = make_world(scenario, seed)
+    spawned = ["mocap", "radio", *(["emulator"] if emulate else []), *(agent_identity(d) for d in drones)]
     run = open_bus_run(new_run_dir(runs_root, scenario.name, "nmpc", "fly" + ("-emulated" if emulate else ""),
-                                   world.seed), world, drones, bus, swarm_id, view, web_port, wall_clock_events=True)
+                                   world.seed), world, drones, bus, swarm_id, view, web_port, wall_clock_events=True,
+                       spawned=spawned)
     run_dir, logs, swarm_id, keys = run.run_dir, run.logs, run.swarm_id, run.keys
     session, recorder, children = run.session, run.recorder, run.children
     shutil.copyfile(crazyflies, run_dir / "crazyflies.toml")
@@ -157,7 +160,7 @@ def run_fly(
     arrival, u_ref = scenario.arrival, np.asarray(scenario.mission.direction)
     token = session.liveliness().declare_token(keys.alive("orchestrator", "fly"))
     about = {"controller": "nmpc", "mode": "decentralized", "runtime": "fly", "emulated": emulate,
-             "seed": world.seed, "scenario": scenario.name, "swarm_id": swarm_id}
+             "seed": world.seed, "scenario": scenario.name, "swarm_id": swarm_id, "transport": run.transport()}
     checkpoint = Checkpoint(recorder, run_dir, scenario.mission.dt,
                             lambda: {**about, "events": list(recorder.events), "phases": dict(phases())},
                             hold_missing=True).start()
@@ -247,7 +250,7 @@ def run_fly(
         "links": {d: s.body() for d, s in links.items()}, "events": recorder.events,
         "bad_messages": dict(recorder.bad.counts),
         "bad_reasons": recorder.bad.reasons(), "faults": [f.__dict__ for f in faults or []],
-        "exit_codes": children.exit_codes(),
+        "exit_codes": run.exit_codes(),
     }
     if failure is not None:
         keep_partial_record(run_dir, trajectory, {**info, "status": f"ended early: {type(failure).__name__}"})

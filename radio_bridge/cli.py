@@ -76,44 +76,52 @@ def cmd_radio(args: argparse.Namespace) -> int:
 
 
 def send_command(bus, swarm_id: str, action: str, target: str, timeout: float) -> int:
-    """Publish the command until the bridge acknowledges it (its phase events) or the timeout."""
+    """Publish the command at once and again every 0.2 s until the bridge acknowledges it (its phase
+    events) for the target, or for every drone it drives (learnt from its link statistics), or the
+    timeout."""
     from swarm_common.bus import BadMessages, open_session, subscribe
-    from swarm_common.wire import Command, Event, Keys, Sequencer, encode
+    from swarm_common.wire import Command, Event, Keys, LinkStats, Sequencer, encode
 
     command, ack_phase = WIRE_COMMAND[action]
     keys = Keys(swarm_id)
     acked: dict[str, str] = {}
+    driven: set[str] = set()  # the drones the bridge drives, from its link statistics
     changed = threading.Condition()
 
     def on_event(msg: Event, key: str) -> None:
-        if msg.source == "radio" and msg.what.startswith(ack_phase) and (target in ("all", msg.drone)):
+        if msg.what.startswith(ack_phase) and (target in ("all", msg.drone)):
             with changed:
                 acked[msg.drone] = msg.what
                 changed.notify_all()
 
+    def on_link(msg: LinkStats, key: str) -> None:
+        with changed:
+            driven.add(msg.drone)
+
+    def done() -> bool:
+        return target in acked if target != "all" else bool(driven) and driven <= set(acked)
+
     session = open_session(bus)
     seq = Sequencer()
+    bad = BadMessages("radio-cli")
     try:
-        events = subscribe(session, keys.event("radio"), Event, on_event, BadMessages("radio-cli"))
-        bridge_seen = threading.Event()
-        bridges = session.liveliness().declare_subscriber(
-            keys.alive("radio", "bridge"), lambda sample: bridge_seen.set(), history=True)
-        if not bridge_seen.wait(1.0):  # routes take a moment to settle on a fresh session
-            print(f"swarm radio {action}: no radio bridge seen on swarm {swarm_id!r} yet; sending anyway",
-                  file=sys.stderr)
-        bridges.undeclare()
+        subs = [subscribe(session, keys.event("radio"), Event, on_event, bad),
+                subscribe(session, keys.link(), LinkStats, on_link, bad)]
         end = time.monotonic() + timeout
         with changed:
-            while time.monotonic() < end:
+            while True:
                 session.put(keys.cmd(target), encode(seq.stamp(Command(target=target, command=command))))
-                if changed.wait_for(lambda: target in acked, 0.2) and target != "all":
+                if changed.wait_for(done, min(0.2, max(0.0, end - time.monotonic()))) or time.monotonic() >= end:
                     break
-        events.undeclare()
+        for sub in subs:
+            sub.undeclare()
     finally:
         session.close()
     for drone, what in sorted(acked.items()):
         print(f"  {drone}: {what}")
     if not acked:
-        print(f"swarm radio {action}: no acknowledgement within {timeout:.0f} s", file=sys.stderr)
+        hint = ("" if bus.secure else "; a flight in secure mode needs --secure (and its --pki)")
+        print(f"swarm radio {action}: no acknowledgement within {timeout:.0f} s from a radio bridge on swarm "
+              f"{swarm_id!r} (hub port {bus.hub_port}){hint}", file=sys.stderr)
         return 1
     return 0

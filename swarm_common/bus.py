@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import heapq
 import json
+import math
 import logging
 import random
 import socket
@@ -70,6 +71,9 @@ class BusConfig:
                 raise BusError("secure bus: this process has no identity (a bug: BusConfig.as_identity)")
             from swarm_common.security import Pki
 
+            plain = [e for e in self.connect if not e.startswith("tls/")]
+            if plain:
+                raise BusError(f"--secure connects over TLS only: use tls/ endpoints, not {', '.join(plain)}")
             conf.insert_json5("mode", '"client"')
             conf.insert_json5("connect/endpoints", json.dumps(list(self.connect) or [f"tls/localhost:{self.hub_port}"]))
             conf.insert_json5("transport/link/protocols", '["tls"]')
@@ -127,9 +131,17 @@ def open_session(config: BusConfig) -> zenoh.Session:
     try:
         return zenoh.open(config.zenoh_config())
     except zenoh.ZError as exc:
-        hint = (f" (is another run using hub port {config.hub_port}? choose --hub-port)"
-                if config.is_hub and "in use" in str(exc) else "")
-        raise BusError(f"cannot open the Zenoh session{hint}: {str(exc).splitlines()[0][:200]}") from None
+        text = str(exc).splitlines()[0].split(" at /")[0][:200]
+        hint = ""
+        if config.is_hub and "in use" in text:
+            hint = f" (is another run using hub port {config.hub_port}? choose --hub-port)"
+        elif config.secure and "connect" in text:
+            where = ", ".join(config.connect) or f"tls/localhost:{config.hub_port}"
+            hint = (f" (is the secure router up at {where}? is {config.identity}'s certificate in {config.pki} "
+                    "from that router's CA?)")
+        elif any(e.startswith("tls/") for e in config.connect):
+            hint = " (a tls/ endpoint is a secure router: add --secure and --pki)"
+        raise BusError(f"cannot open the Zenoh session{hint}: {text}") from None
 
 
 def wait_matched(publishers, timeout: float) -> bool:
@@ -240,11 +252,13 @@ class PhysicalBounds:
 
     @classmethod
     def of_scenario(cls, scenario) -> "PhysicalBounds":
-        """Three times the scenario's limits (plus 1), and the region grown by what a drone at
-        ``v_max`` covers in the mission's duration (z: not below 1 m under the ground)."""
+        """Three times the scenario's limits (plus 1; speeds: or a fall from 1 m above ``z_max``, if
+        faster: a drone whose motors stopped), and the region grown by what a drone at ``v_max``
+        covers in the mission's duration (z: not below 1 m under the ground)."""
         limits, region = scenario.limits, scenario.region
         reach = limits.v_max * scenario.mission.duration + 5.0
-        return cls(speed=3 * limits.v_max + 1.0, acc=3 * limits.a_max + 1.0,
+        fall = math.sqrt(2 * 9.81 * (region.z_max + 1.0))
+        return cls(speed=max(3 * limits.v_max, fall) + 1.0, acc=3 * limits.a_max + 1.0,
                    lo=(-reach, -reach, -1.0), hi=(region.length + reach, region.width + reach, region.z_max + reach))
 
     @classmethod

@@ -125,8 +125,7 @@ class Pki:
 
         missing = [p for p in (self.ca, self.cert(identity), self.key(identity)) if not p.is_file()]
         if missing:
-            raise SecurityError(f"PKI {self.root}: missing {', '.join(p.name for p in missing)}; "
-                                f"create it with `swarm pki init --pki {self.root} ...`")
+            raise SecurityError(f"PKI {self.root}: missing {', '.join(p.name for p in missing)}; {self._remedy()}")
         try:
             ca = x509.load_pem_x509_certificate(self.ca.read_bytes())
             cert = x509.load_pem_x509_certificate(self.cert(identity).read_bytes())
@@ -203,15 +202,30 @@ class Pki:
             created.append(identity)
         return created
 
-    def ensure(self, names: list[str]) -> list[str]:
-        """``init`` where this folder can issue certificates (it holds the CA key), else check that
-        each of ``names`` is present; the names created."""
+    def _remedy(self) -> str:
         if (self.root / "ca.key").exists() or not self.ca.exists():
-            created = self.init(names)
-        else:
-            created = []
-        for name in names:
-            self.check(name)
+            return f"create them with `swarm pki init --pki {self.root} --agents N` (or --crazyflies FILE)"
+        return ("this folder has no ca.key: issue them with `swarm pki init` on the machine that holds it, "
+                "and copy them here")
+
+    def ensure(self, needed: list[str], fleet: list[str] | None = None, create_ca: bool = True) -> list[str]:
+        """Make sure the identities in ``needed`` are present and valid; the names created. Where
+        this folder can issue certificates (it holds the CA key), the missing ones of ``fleet``
+        (default: ``needed``) are issued first; a folder without any CA gets a new one only with
+        ``create_ca``. Every problem is reported at once."""
+        can_issue = (self.root / "ca.key").exists() or (create_ca and not self.ca.exists())
+        created = self.init(list(dict.fromkeys([*(fleet or []), *needed]))) if can_issue else []
+        problems = []
+        for name in needed:
+            try:
+                self.check(name)
+            except SecurityError as exc:
+                problems.append((name, str(exc)))
+        missing = [name for name, text in problems if "missing" in text]
+        if missing:
+            raise SecurityError(f"PKI {self.root}: no certificate or key for {', '.join(missing)}; {self._remedy()}")
+        if problems:
+            raise SecurityError("; ".join(text for _, text in problems))
         return created
 
     def tls(self, identity: str) -> dict:

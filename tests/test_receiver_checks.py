@@ -83,14 +83,17 @@ def test_physical_bounds_of_a_scenario():
     bounds = PhysicalBounds.of_scenario(sc)
     v, a = sc.limits.v_max, sc.limits.a_max
     assert bounds.violation(State(drone="cf1", pos=np.array([1.0, 2.0, 1.5]), vel=np.array([v, 0, 0]))) is None
-    assert "speed" in bounds.violation(State(drone="cf1", pos=np.zeros(3), vel=np.array([0, 0, -(3 * v + 1.5)])))
+    fall = np.sqrt(2 * 9.81 * (sc.region.z_max + 1))  # a drone whose motors stopped may fall this fast
+    assert bounds.speed == max(3 * v, fall) + 1
+    assert bounds.violation(State(drone="cf1", pos=np.zeros(3), vel=np.array([0, 0, -fall]))) is None
+    assert "speed" in bounds.violation(State(drone="cf1", pos=np.zeros(3), vel=np.array([0, 0, -(bounds.speed + 0.5)])))
     reach = v * sc.mission.duration + 5.0
     assert "outside" in bounds.violation(State(drone="cf1", pos=np.array([0.0, sc.region.width + reach + 1, 1.0])))
     assert "outside" in bounds.violation(State(drone="cf1", pos=np.array([0.0, 0.0, -1.5])))  # under the ground
     plan = np.zeros((21, 6))
     plan[:, 0] = np.linspace(0, 2, 21)
     assert bounds.violation(PlanMsg(drone="cf1", states=plan)) is None
-    plan[5, 4] = 3 * v + 2
+    plan[5, 4] = bounds.speed + 0.5
     assert "plan speed" in bounds.violation(PlanMsg(drone="cf1", states=plan))
     assert bounds.violation(Setpoint(drone="cf1", acc=np.array([a, 0, 0]))) is None
     assert "acceleration" in bounds.violation(Setpoint(drone="cf1", acc=np.array([0, 0, 3 * a + 1.5])))

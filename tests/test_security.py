@@ -68,8 +68,12 @@ def test_a_copied_pki_without_the_ca_key_checks_but_cannot_issue(pki, tmp_path):
     for src in (pki.ca, pki.cert("agent-cf1"), pki.key("agent-cf1")):
         (host.root / src.name).write_bytes(src.read_bytes())
     assert host.ensure(["agent-cf1"]) == []
-    with pytest.raises(SecurityError, match="missing agent-cf2"):
-        host.ensure(["agent-cf1", "agent-cf2"])
+    with pytest.raises(SecurityError, match="no certificate or key for agent-cf2, sim; this folder has no ca.key"):
+        host.ensure(["agent-cf1", "agent-cf2", "sim"])  # every missing one at once, and where to get them
+    empty = Pki(tmp_path / "typo")
+    with pytest.raises(SecurityError, match="no certificate or key for agent-cf1"):
+        empty.ensure(["agent-cf1"], create_ca=False)  # a router elsewhere: no new CA here
+    assert not empty.ca.exists()
 
 
 def test_expired_certificate_is_refused(pki, tmp_path, monkeypatch):
@@ -269,3 +273,17 @@ def test_pki_init_command_and_router_refusals(tmp_path, capsys):
     assert "--swarm-id" in capsys.readouterr().err
     assert main(["pki", "init", "--pki", str(tmp_path / "q")]) == 2
     assert "name the fleet" in capsys.readouterr().err
+
+
+def test_mistakes_with_secure_mode_get_hints(pki, router, capsys):
+    from orchestrator.cli import main
+
+    with pytest.raises(BusError, match="TLS only: use tls/ endpoints, not tcp/127.0.0.1:1"):
+        open_session(BusConfig(connect=("tcp/127.0.0.1:1",), pki=str(pki.root), identity="operator"))
+    with pytest.raises(BusError, match="add --secure and --pki"):
+        open_session(BusConfig(connect=(f"tls/127.0.0.1:{router}",)))  # a plain client at a secure router
+    with pytest.raises(BusError, match="is the secure router up at tls/127.0.0.1:1"):
+        open_session(BusConfig(connect=("tls/127.0.0.1:1",), pki=str(pki.root), identity="operator"))
+    # The emergency stop typed without --secure while a secure flight runs: it says what is missing.
+    assert main(["radio", "stop", "--swarm-id", SWARM, "--hub-port", str(free_port()), "--timeout", "0.3"]) == 1
+    assert "needs --secure" in capsys.readouterr().err
