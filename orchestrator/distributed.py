@@ -167,6 +167,7 @@ def run_distributed(
                         "record may have gaps)" if code == 0 else f"exited early (code {code})")
                 raise RuntimeError(f"simulator {what}; see {logs}/sim.log")
             children.sample_cpu()
+            run.check_router()
             if progress and time.perf_counter() - last_print > 1.0:
                 last_print = time.perf_counter()
                 print(f"\r  t = {t:5.1f} s  messages {recorder.messages}", end="", file=sys.stderr, flush=True)
@@ -227,6 +228,13 @@ class BusRun:
             return {"secure": False}
         return {"secure": True, "pki": str(Path(self.bus.pki).resolve()),
                 "router": "this run's" if self.router is not None else ", ".join(self.bus.connect) or "a config file's"}
+
+    def check_router(self) -> None:
+        """RuntimeError if the run's own router has died: nothing reaches anyone any more (the
+        drones' watchdogs take over: the simulator brakes, the radio bridge lands)."""
+        if self.router is not None and self.router.poll() is not None:
+            raise RuntimeError(f"the secure router exited (code {self.router.returncode}); "
+                               f"see {self.logs / 'router.log'}")
 
     def exit_codes(self) -> dict[str, int | None]:
         """Each child's exit code, and the run's own router's."""

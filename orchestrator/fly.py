@@ -151,6 +151,7 @@ def run_fly(
         end = time.perf_counter() + timeout
         while not recorder.wait_for(ok, 0.5):
             children.check()
+            run.check_router()
             if time.perf_counter() > end:
                 raise TimeoutError(f"{what} not reached after {timeout:.0f} s: phases {phases()}; logs in {logs}")
 
@@ -224,6 +225,7 @@ def run_fly(
                 if children.procs["radio"].poll() is not None:
                     raise RuntimeError(f"radio bridge exited (code {children.procs['radio'].returncode}); "
                                        f"see {logs}/radio.log")
+                run.check_router()
                 children.sample_cpu()
                 recorder.wait_change(0.1)  # react to the next state or event
             flight_wall, cpu = children.cpu_fractions()

@@ -1,5 +1,6 @@
 """Multi-process runs over real Zenoh sessions on loopback (a fresh hub port per test)."""
 
+import os
 import threading
 import time
 
@@ -302,14 +303,14 @@ def _children_of(pid: int) -> list[int]:
     return out
 
 
-def _start_run(tmp_path, env):
+def _start_run(tmp_path, env, extra: tuple[str, ...] = ()):
     import subprocess
 
     from conftest import SWARM
 
     (tmp_path / "short.toml").write_text(SHORT)
     proc = subprocess.Popen([*SWARM, "run", "--scenario", "short.toml", "--seed", "1", "--realtime", "--view",
-                             "none", "--runs", "records"], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
+                             "none", "--runs", "records", *extra], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     records = tmp_path / "records"
     deadline = time.monotonic() + 60
@@ -443,3 +444,21 @@ def test_fuzz_on_every_key_leaves_a_lockstep_run_bit_identical_and_is_counted(sh
                 keys.event("sim")):  # the recorder's keys: random bytes and the wrong kind, both counted
         assert b.info["bad_reasons"][key] == {"malformed": bad[key]} and bad[key] >= 20, (key, bad.get(key))
     assert all(agent["bad_messages"] >= 20 for agent in b.info["intake"].values()), b.info["intake"]
+
+
+def test_a_secure_run_whose_router_dies_ends_with_a_clear_error(tmp_path, env_with_repo):
+    """The router is every link of a secure run: killed mid-flight, the run ends at once with
+    the reason, no child is left running, and the record of what was flown is kept."""
+    import signal
+
+    proc, run_dir = _start_run(tmp_path, env_with_repo, ("--secure", "--pki", str(tmp_path / "pki")))
+    children = _children_of(proc.pid)
+    routers = [pid for pid in children if b"\0router\0" in open(f"/proc/{pid}/cmdline", "rb").read()]
+    assert len(routers) == 1 and len(children) == 5  # the router, the simulator bridge and three agents
+    os.kill(routers[0], signal.SIGKILL)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 2 and "the secure router exited (code -9)" in err, err[-2000:]
+    assert [pid for pid in children if _alive(pid)] == []
+    rec = load_run(run_dir)
+    assert rec.info["status"] == "ended early: RuntimeError" and len(rec.trajectory.t) >= 20
+    assert rec.info["transport"]["secure"] is True and rec.info["exit_codes"]["router"] == -9
