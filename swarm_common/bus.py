@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import heapq
 import json
-import math
 import logging
+import math
 import random
 import socket
 import threading
@@ -21,9 +21,8 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
-import zenoh
-
 import numpy as np
+import zenoh
 
 from swarm_common.wire import Keys, Message, PlanMsg, Setpoint, State, WireError, decode, key_mismatch
 
@@ -267,28 +266,30 @@ class PhysicalBounds:
         return cls(speed=3 * v_max + 1.0, acc=3 * a_max + 1.0)
 
     def _where(self, pos: np.ndarray) -> str | None:
-        if self.lo is not None and (np.any(pos < self.lo) or np.any(pos > self.hi)):
+        if self.lo is not None and not all(lo <= p <= hi for lo, p, hi in zip(self.lo, pos.tolist(), self.hi)):
             return f"position {np.round(pos, 2).tolist()} outside the reachable box"
         return None
 
     def violation(self, msg: Message) -> str | None:
         """Why ``msg`` is beyond what a drone can do, or None (kinds other than state, plan and
         setpoint always pass)."""
-        if isinstance(msg, State):
-            if float(np.linalg.norm(msg.vel)) > self.speed:
-                return f"speed {np.linalg.norm(msg.vel):.1f} m/s above {self.speed:.1f}"
+        if isinstance(msg, State):  # (per message, on the receiving thread: plain floats)
+            speed = math.hypot(*msg.vel.tolist())
+            if speed > self.speed:
+                return f"speed {speed:.1f} m/s above {self.speed:.1f}"
             return self._where(msg.pos)
         if isinstance(msg, PlanMsg):
-            speeds = np.linalg.norm(msg.states[:, 3:6], axis=1)
-            if speeds.max() > self.speed:
-                return f"plan speed {speeds.max():.1f} m/s above {self.speed:.1f}"
+            vel = msg.states[:, 3:6]
+            top = math.sqrt(float(np.einsum("ij,ij->i", vel, vel).max()))
+            if top > self.speed:
+                return f"plan speed {top:.1f} m/s above {self.speed:.1f}"
             for pos in (msg.states[0, :3], msg.states[-1, :3]):
                 why = self._where(pos)
                 if why:
                     return f"plan {why}"
             return None
-        if isinstance(msg, Setpoint) and float(np.linalg.norm(msg.acc)) > self.acc:
-            return f"acceleration {np.linalg.norm(msg.acc):.1f} m/s^2 above {self.acc:.1f}"
+        if isinstance(msg, Setpoint) and math.hypot(*msg.acc.tolist()) > self.acc:
+            return f"acceleration {math.hypot(*msg.acc.tolist()):.1f} m/s^2 above {self.acc:.1f}"
         return None
 
 
