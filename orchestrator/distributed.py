@@ -11,9 +11,10 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
+import shutil
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 import uuid
@@ -118,18 +119,19 @@ def run_distributed(
     spawned = ["sim", "central"] if mode == "centralized" else ["sim", *(agent_identity(d) for d in drones
                                                                          if d not in external)]
     run = open_bus_run(new_run_dir(runs_root, scenario.name, controller_label(controller), mode, world.seed),
-                       world, drones, bus, swarm_id, view, web_port, spawned=spawned)
+                       world, drones, bus, swarm_id, view, web_port, spawned=spawned,
+                       roles=["sim", "central"] if mode == "centralized" else ["sim"])
     run_dir, logs, swarm_id, bus, keys = run.run_dir, run.logs, run.swarm_id, run.bus, run.keys
     session, recorder, children = run.session, run.recorder, run.children
-    common = ["--scenario", str(run_dir / "scenario.toml"), "--swarm-id", swarm_id, *bus.args()]
+    common = ["--scenario", str(run_dir / "scenario.toml"), "--swarm-id", swarm_id]
     clock = ["--lockstep"] if lockstep else ["--realtime"]
-    commands: dict[str, list[str]] = {"sim": ["sim-bridge", *common, *clock]}
+    commands: dict[str, list[str]] = {"sim": ["sim-bridge", *common, *clock, *run.child_bus("sim")]}
     if mode == "centralized":
-        commands["central"] = ["central", *common, *clock]
+        commands["central"] = ["central", *common, *clock, *run.child_bus("central")]
     else:
         for d in (d for d in drones if d not in external):
             commands[d] = ["agent", "--drone", d, "--controller", controller, *common, *clock,
-                           *(["--impair", impair] if impair else [])]
+                           *(["--impair", impair] if impair else []), *run.child_bus(agent_identity(d))]
     seq = Sequencer()
     started = time.perf_counter()
     dt = scenario.mission.dt
@@ -221,6 +223,15 @@ class BusRun:
     children: "Children"
     sink: object | None  # Rerun sink (orchestrator/view/rerun_view.py) or None
     router: subprocess.Popen | None = None  # secure mode: the run's own router, stopped last
+    private: Path | None = None  # secure mode: each child's own PKI folder in here, removed at the end
+
+    def child_bus(self, identity: str) -> list[str]:
+        """The bus flags of the child that runs as ``identity``: secure, its own PKI folder (the
+        fleet CA's certificate and its own key only; never the CA key or another process's)."""
+        if self.private is None:
+            return self.bus.args()
+        own = Pki(Path(self.bus.pki)).export(identity, self.private / identity)
+        return BusConfig(hub_port=self.bus.hub_port, connect=self.bus.connect, pki=str(own.root)).args()
 
     def transport(self) -> dict:
         """How the bus was secured, for run.json."""
@@ -241,20 +252,24 @@ class BusRun:
         return {**self.children.exit_codes(), **({"router": self.router.returncode} if self.router else {})}
 
     def close(self) -> None:
-        """Close the orchestrator's session, then stop the run's router (if it started one)."""
+        """Close the orchestrator's session, then stop the run's router (if it started one) and
+        remove the children's PKI folders."""
         try:
             self.session.close()
         finally:
             stop_router(self.router)
+            if self.private is not None:
+                shutil.rmtree(self.private, ignore_errors=True)
 
 
 def open_bus_run(run_dir: Path, world: World, drones: list[str], bus: BusConfig | None, swarm_id: str | None,
                  view: str = "none", web_port: int | None = None, wall_clock_events: bool = False,
-                 spawned: list[str] = ()) -> BusRun:
+                 spawned: list[str] = (), roles: list[str] = ()) -> BusRun:
     """Write the resolved world into ``run_dir``, open the hub session (loopback by default) and
     the recorder (logging to Rerun unless ``view`` is none). Children run in the repository, so
     every path they are given is absolute. Secure: ``spawned`` are the identities of the processes
-    this run starts (their certificates must be there, with the orchestrator's and the router's)."""
+    this run starts (their certificates must be there, with the orchestrator's and the router's);
+    the run's own router lets in only the agents and ``roles`` (with the orchestrator's)."""
     run_dir = run_dir.resolve()
     resolved = world.resolved_scenario()
     (run_dir / "scenario.toml").write_text(resolved.to_toml())
@@ -262,7 +277,7 @@ def open_bus_run(run_dir: Path, world: World, drones: list[str], bus: BusConfig 
     logs.mkdir()
     swarm_id = swarm_id or uuid.uuid4().hex[:8]
     bus = bus or BusConfig(hub_port=free_port())
-    router = None
+    router = private = None
     if bus.secure:  # every process a client of one router that checks certificates and access rules
         own_router = not (bus.config_file or bus.connect)
         needed = ["orchestrator", *spawned, *(["router"] if own_router else [])]
@@ -271,8 +286,11 @@ def open_bus_run(run_dir: Path, world: World, drones: list[str], bus: BusConfig 
         if created:
             new = " a new CA, and" if "ca" in created else ""
             print(f"PKI {bus.pki}: created{new} {', '.join(c for c in created if c != 'ca')}", file=sys.stderr)
+        private = Path(tempfile.mkdtemp(prefix=f"swarm-{swarm_id}-pki-"))  # 0700
         if own_router:
-            router = start_router(str(Path(bus.pki).resolve()), swarm_id, drones, bus.hub_port, logs / "router.log")
+            router_pki = Pki(Path(bus.pki)).export("router", private / "router")
+            router = start_router(str(router_pki.root), swarm_id, drones, bus.hub_port, logs / "router.log",
+                                  ["orchestrator", *roles])
         hub = bus.as_identity("orchestrator")
     else:
         hub = BusConfig(hub_port=bus.hub_port, is_hub=not (bus.config_file or bus.connect),
@@ -283,22 +301,26 @@ def open_bus_run(run_dir: Path, world: World, drones: list[str], bus: BusConfig 
         session = open_session(hub)
     except BaseException:
         stop_router(router)
+        if private is not None:
+            shutil.rmtree(private, ignore_errors=True)
         raise
     recorder = Recorder(session, keys, drones, sink, world.scenario.mission.dt, wall_clock_events,
                         PhysicalBounds.of_scenario(world.scenario))
     children = Children(session, keys, logs)
     if router is not None:
         children.observe("router", router)
-    return BusRun(run_dir, resolved, logs, swarm_id, bus, keys, session, recorder, children, sink, router)
+    return BusRun(run_dir, resolved, logs, swarm_id, bus, keys, session, recorder, children, sink, router, private)
 
 
-def start_router(pki: str, swarm_id: str, drones: list[str], port: int, log: Path,
+def start_router(pki: str, swarm_id: str, drones: list[str], port: int, log: Path, roles: list[str] | None = None,
                  timeout: float = 20.0) -> subprocess.Popen:
     """A secure router for one run on ``tls/127.0.0.1:<port>`` as a child process (its output in
-    ``log``), returned once it accepts connections."""
+    ``log``), letting in the drones' agents and ``roles`` (default: every role), returned once its
+    session is open."""
     with open(log, "w") as log_file:
         proc = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "router", "--secure", "--pki", pki,
                                  "--swarm-id", swarm_id, "--drones", ",".join(drones),
+                                 *(["--roles", ",".join(roles)] if roles is not None else []),
                                  "--listen", f"tls/127.0.0.1:{port}"],
                                 env=_child_env(), stdout=log_file, stderr=subprocess.STDOUT, cwd=str(REPO),
                                 start_new_session=True)
@@ -306,11 +328,9 @@ def start_router(pki: str, swarm_id: str, drones: list[str], port: int, log: Pat
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             raise RuntimeError(f"the secure router exited (code {proc.returncode}):\n{log.read_text()[-2000:]}")
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-                return proc
-        except OSError:
-            time.sleep(0.05)
+        if "listening on" in log.read_text():  # printed once its session is open (not just any listener there)
+            return proc
+        time.sleep(0.05)
     stop_router(proc)
     raise TimeoutError(f"the secure router did not listen on port {port} within {timeout:.0f} s; see {log}")
 

@@ -123,7 +123,7 @@ def run_fly(
     spawned = ["mocap", "radio", *(["emulator"] if emulate else []), *(agent_identity(d) for d in drones)]
     run = open_bus_run(new_run_dir(runs_root, scenario.name, "nmpc", "fly" + ("-emulated" if emulate else ""),
                                    world.seed), world, drones, bus, swarm_id, view, web_port, wall_clock_events=True,
-                       spawned=spawned)
+                       spawned=spawned, roles=["operator", "mocap", "radio", *(["emulator"] if emulate else [])])
     run_dir, logs, swarm_id, keys = run.run_dir, run.logs, run.swarm_id, run.keys
     session, recorder, children = run.session, run.recorder, run.children
     shutil.copyfile(crazyflies, run_dir / "crazyflies.toml")
@@ -131,7 +131,7 @@ def run_fly(
     link_sub = subscribe(session, keys.link(), LinkStats, lambda msg, key: links.__setitem__(msg.drone, msg),
                          BadMessages("fly"), set(drones))
     phases = RadioPhases(recorder.events)
-    common = ["--swarm-id", swarm_id, *run.bus.args()]
+    common = ["--swarm-id", swarm_id]
     world_file = str(run_dir / "scenario.toml")
     wanted = {"mocap/bridge", "radio/bridge"} | {f"controller/{d}" for d in drones}
     seq = Sequencer()
@@ -172,6 +172,7 @@ def run_fly(
             if emulate:
                 children.spawn("emulator", ["emulator", "--crazyflies", str(crazyflies), "--scenario", world_file,
                                             "--record", str(run_dir / "emulator.jsonl"), *common,
+                                            *run.child_bus("emulator"),
                                             *[a for h in hide_mocap or [] for a in ("--hide-mocap", h)]])
                 wanted |= {f"emulator/{d}" for d in drones}
                 # cflib gets "connection refused" from a port not yet bound: the radio starts after.
@@ -181,10 +182,12 @@ def run_fly(
             children.spawn("mocap", ["mocap", "--source", "bus" if emulate else mocap_source, "--host", mocap_host,
                                      "--crazyflies", str(crazyflies), "--rate", "50",
                                      "--timeout", f"{flight.mocap_timeout / 2:g}",
-                                     "--dt", str(scenario.mission.dt), *common])
+                                     "--dt", str(scenario.mission.dt), *common, *run.child_bus("mocap")])
             for d in drones:
-                children.spawn(d, ["agent", "--drone", d, "--realtime", "--scenario", world_file, *common])
-            children.spawn("radio", ["radio", "--crazyflies", str(crazyflies), "--scenario", world_file, *common])
+                children.spawn(d, ["agent", "--drone", d, "--realtime", "--scenario", world_file, *common,
+                                   *run.child_bus(agent_identity(d))])
+            children.spawn("radio", ["radio", "--crazyflies", str(crazyflies), "--scenario", world_file, *common,
+                                     *run.child_bus("radio")])
             say(f"emergency stop from any terminal: swarm radio stop --swarm-id {swarm_id} {' '.join(run.bus.args())}")
             children.wait_alive(wanted, start_timeout)
             lost = [d for d, p in phases().items() if p == "lost"]

@@ -66,7 +66,7 @@ def cmd_router(args: argparse.Namespace) -> int:
     import zenoh
 
     from swarm_common.bus import router_config
-    from swarm_common.security import Pki, access_control
+    from swarm_common.security import ROLES, Pki, access_control
 
     setup_logging()
     stop = threading.Event()
@@ -82,8 +82,12 @@ def cmd_router(args: argparse.Namespace) -> int:
         if not args.swarm_id:
             raise ValueError("--secure needs --swarm-id: the access rules are the keys of one swarm")
         drones = fleet_drones(args)
+        roles = [r for r in args.roles.split(",") if r] if args.roles else None
+        unknown = sorted(set(roles or []) - set(ROLES))
+        if unknown:
+            raise ValueError(f"--roles: unknown {', '.join(unknown)}; the roles are {', '.join(ROLES)}")
         Pki(Path(args.pki)).check("router")
-        conf = router_config(listen, args.pki, access_control(args.swarm_id, drones))
+        conf = router_config(listen, args.pki, access_control(args.swarm_id, drones, roles))
     else:
         beyond = [e for e in listen if not loopback_endpoint(e)]
         if beyond:
@@ -126,6 +130,9 @@ def add_cli(sub) -> None:
                         "this machine only; for other machines e.g. tls/0.0.0.0:7447)")
     p.add_argument("--zenoh-config", default=None, help="a full Zenoh router config file instead")
     p.add_argument("--swarm-id", default=None, help="with --secure: the swarm whose keys the access rules cover")
+    p.add_argument("--roles", default=None,
+                   help="with --secure: the roles let in besides the agents, e.g. orchestrator,sim (default: all: "
+                        "orchestrator, operator, sim, mocap, emulator, radio, central)")
     add_fleet_args(p)
     add_secure_args(p)
     p.set_defaults(func=cmd_router)

@@ -61,6 +61,9 @@ class BusConfig:
         return replace(self, identity=identity)
 
     def zenoh_config(self) -> zenoh.Config:
+        if self.config_file and self.secure:
+            raise BusError("--secure and --zenoh-config do not combine: a config file would replace the TLS "
+                           "and access-control settings (docs/security.md)")
         if self.config_file:
             return zenoh.Config.from_file(self.config_file)
         conf = zenoh.Config()
@@ -207,11 +210,15 @@ WRONG_KEY = "wrong key"  # its drone, target, body or cell is not its key's
 FAR_AHEAD = "tick far ahead"  # TickOrder: implausibly far ahead of the newest tick
 HANDLER_ERROR = "handler error"  # the receiver failed on it (a bug, counted rather than fatal)
 IMPLAUSIBLE = "implausible"  # beyond what a drone of this scenario can do (PhysicalBounds)
+TOO_LARGE = "too large"  # a payload over MAX_PAYLOAD bytes: not even decoded
+OTHER_KEYS = "(other keys)"  # where BadMessages counts past its MAX_KEYS distinct keys
+MAX_PAYLOAD = 64 * 1024  # bytes: a plan of 1001 states is about 54 KB; nothing on the bus needs more
 
 
 class BadMessages:
     """Counts (and logs, rate-limited) messages dropped for breaking the contract: per key, and per
-    key and kind of rejection (``MALFORMED``, ``WRONG_KEY``, ``IMPLAUSIBLE``, ``FAR_AHEAD``, ``HANDLER_ERROR``)."""
+    key and kind of rejection (``TOO_LARGE``, ``MALFORMED``, ``WRONG_KEY``, ``IMPLAUSIBLE``, ``FAR_AHEAD``,
+    ``HANDLER_ERROR``)."""
 
     def __init__(self, owner: str) -> None:
         self.owner = owner
@@ -228,8 +235,12 @@ class BadMessages:
         with self.lock:
             return {key: dict(kinds) for key, kinds in self.by_reason.items()}
 
+    MAX_KEYS = 200  # distinct keys counted apart; a sender choosing keys cannot grow the record past it
+
     def add(self, key: str, reason: str, kind: str = MALFORMED) -> None:
         with self.lock:
+            if key not in self.counts and len(self.counts) >= self.MAX_KEYS:
+                key = OTHER_KEYS
             self.counts[key] += 1
             self.by_reason.setdefault(key, Counter())[kind] += 1
             n = self.counts[key]
@@ -464,6 +475,9 @@ def subscribe(
 
     def on_sample(sample: zenoh.Sample) -> None:
         key_str = str(sample.key_expr)
+        if len(sample.payload) > MAX_PAYLOAD:
+            bad.add(key_str, f"{len(sample.payload)} bytes, over {MAX_PAYLOAD}", TOO_LARGE)
+            return
         try:
             msg = decode(sample.payload.to_bytes(), kind, drones)
         except WireError as exc:

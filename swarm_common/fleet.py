@@ -86,7 +86,8 @@ class Drone:
 
     def validate(self, where: str) -> None:
         if not DRONE_ID.fullmatch(self.id):
-            raise ConfigError(f"{where}.id = {self.id!r}: letters, digits, - and _ only, starting with a letter")
+            raise ConfigError(f"{where}.id = {self.id!r}: ASCII letters, digits, - and _ only, starting with a "
+                              "letter, and not \"all\" (the command target of every drone)")
         if not _URI.match(self.uri):
             raise ConfigError(f"{where}.uri = {self.uri!r}: not a cflib URI (radio://0/80/2M/E7E7E7E701, "
                               "udp://127.0.0.1:19850, usb://0)")

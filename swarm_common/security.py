@@ -74,10 +74,12 @@ DELIVER = ["put", "declare_subscriber", "declare_liveliness_subscriber", "liveli
            "liveliness_query", "reply"]
 
 
-def access_control(swarm_id: str, drones: list[str]) -> dict:
+def access_control(swarm_id: str, drones: list[str], roles: list[str] | None = None) -> dict:
     """The router's Zenoh ``access_control`` section: deny by default; each identity may put (and
-    hold liveliness tokens) on its own keys only; all may subscribe to and receive the swarm's keys."""
+    hold liveliness tokens) on its own keys only; all may subscribe to and receive the swarm's keys.
+    ``roles``: only these roles (and the drones' agents) are let in at all (default: every role)."""
     keys = Keys(swarm_id)
+    admitted = set(ROLES if roles is None else roles) | {agent_identity(d) for d in drones}
     everything = [keys.all()]
     rules = [
         {"id": "read", "messages": READ, "flows": ["ingress"], "permission": "allow", "key_exprs": everything},
@@ -85,6 +87,8 @@ def access_control(swarm_id: str, drones: list[str]) -> dict:
     ]
     subjects, policies = [], []
     for name, grant in grants(keys, drones).items():
+        if name not in admitted:
+            continue
         own = []
         if grant.put:
             rules.append({"id": f"put-{name}", "messages": ["put"], "flows": ["ingress"], "permission": "allow",
@@ -184,8 +188,10 @@ class Pki:
             if not renew and self.cert(identity).exists() and self.key(identity).exists():
                 continue
             key = ec.generate_private_key(ec.SECP256R1())
-            hosts = (*ROUTER_HOSTS, *router_hosts) if identity == "router" else ()
-            sans = [x509.DNSName(identity), *(_san(h) for h in hosts)]
+            # Only the router serves: no other certificate can pose as it to a client, whatever the
+            # host name that client connects to.
+            router = identity == "router"
+            usage = [ExtendedKeyUsageOID.SERVER_AUTH] if router else [ExtendedKeyUsageOID.CLIENT_AUTH]
             cert = (x509.CertificateBuilder()
                     .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, identity)]))
                     .issuer_name(ca.subject).public_key(key.public_key())
@@ -193,10 +199,11 @@ class Pki:
                     .not_valid_before(now - datetime.timedelta(hours=1))
                     .not_valid_after(now + datetime.timedelta(days=LEAF_DAYS))
                     .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-                    .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH,
-                                                          ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
-                    .add_extension(x509.SubjectAlternativeName(sans), critical=False)
-                    .sign(ca_key, hashes.SHA256()))
+                    .add_extension(x509.ExtendedKeyUsage(usage), critical=False))
+            if router:
+                names = [_san(h) for h in dict.fromkeys((*ROUTER_HOSTS, *router_hosts))]
+                cert = cert.add_extension(x509.SubjectAlternativeName(names), critical=False)
+            cert = cert.sign(ca_key, hashes.SHA256())
             _write(self.key(identity), _key_pem(key))
             _write(self.cert(identity), _cert_pem(cert))
             created.append(identity)
@@ -227,6 +234,16 @@ class Pki:
         if problems:
             raise SecurityError("; ".join(text for _, text in problems))
         return created
+
+    def export(self, identity: str, dest: Path) -> "Pki":
+        """A folder of its own for one process: ``ca.pem`` and ``identity``'s certificate and key,
+        nothing else (no CA key, no other identity's key)."""
+        self.check(identity)
+        dest.mkdir(parents=True, exist_ok=True)
+        os.chmod(dest, 0o700)
+        for src in (self.ca, self.cert(identity), self.key(identity)):
+            _write(dest / src.name, src.read_bytes())
+        return Pki(dest)
 
     def tls(self, identity: str) -> dict:
         """Zenoh's ``transport/link/tls`` section for ``identity``: its key and certificate on both

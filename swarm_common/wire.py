@@ -19,7 +19,9 @@ import msgpack
 import numpy as np
 
 SCHEMA_VERSION = 3  # 2: states on cell keys, State.in_range, Telemetry.overheard / neighbours; 3: event/<source>
-DRONE_ID = re.compile(r"[A-Za-z][\w\-]*")  # a drone id is one key-expression chunk: cf1, drone-7
+# A drone id is one key-expression chunk of ASCII letters, digits, - and _: cf1, drone-7 ("all" is
+# the command target of every drone, never a drone).
+DRONE_ID = re.compile(r"(?!all$)[A-Za-z][A-Za-z0-9_\-]*")
 COMMANDS = ("takeoff", "start", "land", "stop", "emergency")
 
 

@@ -3,6 +3,7 @@
 import os
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -434,6 +435,7 @@ def test_fuzz_on_every_key_leaves_a_lockstep_run_bit_identical_and_is_counted(sh
                   keys.event("sim"): LinkStats(drone="cf1")}
     messages = [(key, bytes(rng.getrandbits(8) for _ in range(rng.randrange(1, 80)))) for key in on_every_key]
     messages += [(key, encode(msg)) for key, msg in wrong_kind.items()]
+    messages += [(keys.telemetry("cf1"), b"\x92" + b"\xc0" * 100_000)]  # 100 kB: not even decoded
     attacked = run_under_fire(short, tmp_path / "attacked", "fuzzed", messages, 0.02)
     a, b = load_run(clean.run_dir), load_run(attacked.run_dir)
     np.testing.assert_array_equal(a.trajectory.pos, b.trajectory.pos)
@@ -444,6 +446,7 @@ def test_fuzz_on_every_key_leaves_a_lockstep_run_bit_identical_and_is_counted(sh
                 keys.event("sim")):  # the recorder's keys: random bytes and the wrong kind, both counted
         assert b.info["bad_reasons"][key] == {"malformed": bad[key]} and bad[key] >= 20, (key, bad.get(key))
     assert all(agent["bad_messages"] >= 20 for agent in b.info["intake"].values()), b.info["intake"]
+    assert b.info["bad_reasons"][keys.telemetry("cf1")] == {"too large": bad[keys.telemetry("cf1")]}
 
 
 def test_a_secure_run_whose_router_dies_ends_with_a_clear_error(tmp_path, env_with_repo):
@@ -455,6 +458,15 @@ def test_a_secure_run_whose_router_dies_ends_with_a_clear_error(tmp_path, env_wi
     children = _children_of(proc.pid)
     routers = [pid for pid in children if b"\0router\0" in open(f"/proc/{pid}/cmdline", "rb").read()]
     assert len(routers) == 1 and len(children) == 5  # the router, the simulator bridge and three agents
+    folders = []
+    for pid in children:  # each child holds the fleet CA's certificate and its own key, nothing else
+        argv = open(f"/proc/{pid}/cmdline", "rb").read().decode().split("\0")
+        folder = Path(argv[argv.index("--pki") + 1])
+        identity = ("router" if "router" in argv else "sim" if "sim-bridge" in argv
+                    else f"agent-{argv[argv.index('--drone') + 1]}")
+        assert sorted(p.name for p in folder.iterdir()) == sorted(["ca.pem", f"{identity}.pem", f"{identity}.key"])
+        assert folder != tmp_path / "pki" and oct(folder.stat().st_mode & 0o777) == "0o700"
+        folders.append(folder)
     os.kill(routers[0], signal.SIGKILL)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 2 and "the secure router exited (code -9)" in err, err[-2000:]
@@ -462,3 +474,4 @@ def test_a_secure_run_whose_router_dies_ends_with_a_clear_error(tmp_path, env_wi
     rec = load_run(run_dir)
     assert rec.info["status"] == "ended early: RuntimeError" and len(rec.trajectory.t) >= 20
     assert rec.info["transport"]["secure"] is True and rec.info["exit_codes"]["router"] == -9
+    assert not any(folder.exists() for folder in folders)  # removed with the run

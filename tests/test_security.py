@@ -47,6 +47,10 @@ def test_pki_files_are_the_owners_and_name_their_identity(pki, tmp_path):
         assert stat.S_IMODE(path.stat().st_mode) == 0o600, path
     cert = x509.load_pem_x509_certificate(pki.cert("agent-cf2").read_bytes())
     assert cert.subject.rfc4514_string() == "CN=agent-cf2"
+    usage = x509.oid.ExtensionOID.EXTENDED_KEY_USAGE
+    assert list(cert.extensions.get_extension_for_oid(usage).value) == [x509.oid.ExtendedKeyUsageOID.CLIENT_AUTH]
+    router = x509.load_pem_x509_certificate(pki.cert("router").read_bytes())  # the only one that may serve
+    assert list(router.extensions.get_extension_for_oid(usage).value) == [x509.oid.ExtendedKeyUsageOID.SERVER_AUTH]
     for name in identities(DRONES):
         pki.check(name)
     assert pki.init(identities(DRONES)) == []  # nothing missing, nothing made again
@@ -98,6 +102,8 @@ def test_each_identity_owns_its_keys_only():
     acl = access_control(SWARM, DRONES)
     assert acl["default_permission"] == "deny"
     assert {s["id"] for s in acl["subjects"]} == set(identities(DRONES))
+    run_only = access_control(SWARM, DRONES, roles=["orchestrator", "sim"])  # what a decentralized run's router admits
+    assert {s["id"] for s in run_only["subjects"]} == {"orchestrator", "sim", *(agent_identity(d) for d in DRONES)}
     json.dumps(acl)  # what the router is given
 
 
