@@ -9,19 +9,12 @@ import sys
 from contextlib import contextmanager
 from pathlib import Path
 
-import importlib
-
 from swarm_common.cli import (
     add_bus_args, add_scenario_args, add_secure_args, bus_from_args, load_from_args,
 )
 from swarm_common.schema import ConfigError
 from swarm_common.world import WorldGenerationError
 
-# The processes' own subcommands, each registered by the package that owns the process, and the
-# other modules that register subcommands. Imported when the parser is built: `swarm radio stop`
-# (the emergency stop) builds only its own, so that it acts without loading the rest.
-ROLE_CLIS = ("agent.cli", "simulator.cli", "simulator.emulator.cli", "mocap_bridge.cli", "radio_bridge.cli")
-OTHER_CLIS = ("orchestrator.router", "orchestrator.experiments.cli", "orchestrator.view.rerun_view")
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -251,8 +244,20 @@ def build_parser() -> argparse.ArgumentParser:
     add_view_arg(p)
     p.set_defaults(func=cmd_fly)
 
-    for name in (*ROLE_CLIS, *OTHER_CLIS):
-        importlib.import_module(name).add_cli(sub)
+    # The processes' own subcommands, each registered by the package that owns the process, then
+    # the others. Imported here, not at the top: `swarm radio stop` (the emergency stop) builds
+    # only its own parser, so that it acts without loading the rest.
+    from agent import cli as agent_cli
+    from mocap_bridge import cli as mocap_cli
+    from orchestrator import router
+    from orchestrator.experiments import cli as experiments_cli
+    from orchestrator.view import rerun_view
+    from radio_bridge import cli as radio_cli
+    from simulator import cli as simulator_cli
+    from simulator.emulator import cli as emulator_cli
+
+    for module in (agent_cli, simulator_cli, emulator_cli, mocap_cli, radio_cli, router, experiments_cli, rerun_view):
+        module.add_cli(sub)
     return parser
 
 
