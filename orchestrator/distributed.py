@@ -287,19 +287,19 @@ def open_bus_run(run_dir: Path, world: World, drones: list[str], bus: BusConfig 
             new = " a new CA, and" if "ca" in created else ""
             print(f"PKI {bus.pki}: created{new} {', '.join(c for c in created if c != 'ca')}", file=sys.stderr)
         private = Path(tempfile.mkdtemp(prefix=f"swarm-{swarm_id}-pki-"))  # 0700
-        if own_router:
-            router_pki = Pki(Path(bus.pki)).export("router", private / "router")
-            router = start_router(str(router_pki.root), swarm_id, drones, bus.hub_port, logs / "router.log",
-                                  ["orchestrator", *roles])
         hub = bus.as_identity("orchestrator")
     else:
         hub = BusConfig(hub_port=bus.hub_port, is_hub=not (bus.config_file or bus.connect),
                         config_file=bus.config_file, connect=bus.connect)
     keys = Keys(swarm_id)
     try:
+        if bus.secure and not (bus.config_file or bus.connect):
+            router_pki = Pki(Path(bus.pki)).export("router", private / "router")
+            router = start_router(str(router_pki.root), swarm_id, drones, bus.hub_port, logs / "router.log",
+                                  ["orchestrator", *roles])
         sink = open_world_view(view, run_dir, resolved, world.obstacles, drones, web_port)
         session = open_session(hub)
-    except BaseException:
+    except BaseException:  # nothing of it left behind: the router stopped, the keys' copies removed
         stop_router(router)
         if private is not None:
             shutil.rmtree(private, ignore_errors=True)

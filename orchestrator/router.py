@@ -72,9 +72,13 @@ def cmd_router(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    if args.zenoh_config and (args.secure or args.listen):
+        raise ValueError("--zenoh-config replaces every other setting: it does not combine with --secure or "
+                         "--listen (docs/security.md)")
     listen = args.listen or [DEFAULT_SECURE_ENDPOINT if args.secure else DEFAULT_ROUTER_ENDPOINT]
     if args.zenoh_config:
         conf = zenoh.Config.from_file(args.zenoh_config)
+        listen = [f"what {args.zenoh_config} says"]
     elif args.secure:
         plain = [e for e in listen if not e.startswith("tls/")]
         if plain:

@@ -293,3 +293,12 @@ def test_mistakes_with_secure_mode_get_hints(pki, router, capsys):
     # The emergency stop typed without --secure while a secure flight runs: it says what is missing.
     assert main(["radio", "stop", "--swarm-id", SWARM, "--hub-port", str(free_port()), "--timeout", "0.3"]) == 1
     assert "needs --secure" in capsys.readouterr().err
+
+
+def test_router_refuses_a_config_file_beside_secure(tmp_path, capsys):
+    from orchestrator.cli import main
+
+    (tmp_path / "f.json5").write_text('{mode: "router"}')
+    assert main(["router", "--secure", "--swarm-id", "x", "--agents", "1", "--zenoh-config",
+                 str(tmp_path / "f.json5")]) == 2
+    assert "does not combine with --secure" in capsys.readouterr().err
