@@ -269,7 +269,8 @@ class PhysicalBounds:
         reach = limits.v_max * scenario.mission.duration + 5.0
         fall = math.sqrt(2 * 9.81 * (region.z_max + 1.0))
         return cls(speed=max(3 * limits.v_max, fall) + 1.0, acc=3 * limits.a_max + 1.0,
-                   lo=(-reach, -reach, -1.0), hi=(region.length + reach, region.width + reach, region.z_max + reach))
+                   lo=(region.x_min - reach, region.y_min - reach, -1.0),
+                   hi=(region.x_max + reach, region.y_max + reach, region.z_max + reach))
 
     @classmethod
     def of_limits(cls, v_max: float, a_max: float) -> "PhysicalBounds":

@@ -6,7 +6,8 @@ so a simulated run and a real flight are scored the same way.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
+from typing import Sequence
 
 import numpy as np
 
@@ -72,6 +73,7 @@ class Summary:
     min_agent_distance: float
     min_obstacle_clearance: float
     samples: int
+    lost: list[str] = field(default_factory=list)  # drones that lost their controller: not in T nor the flock metrics
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -154,7 +156,7 @@ def _scan(
         out["speed_mean"][k], out["speed_min"][k], out["speed_max"][k] = speed.mean(), speed.min(), speed.max()
         if m:
             axis = axis_distances(pos[k], obstacles)
-            obstacle_contact[k] = axis < obstacles[:, 2]
+            obstacle_contact[k] = axis < obstacles[:, 2] + params.drone_radius  # the body touches the surface
             out["obs_safety"][k] = 1 - np.count_nonzero(obstacle_contact[k]) / (n * m)
             out["obstacle_clearance"][k] = (axis - obstacles[:, 2]).min()
         else:
@@ -163,18 +165,34 @@ def _scan(
     return Series(t=t, **out), agent_contact, obstacle_contact, min_agent
 
 
+SAFETY_SERIES = ("agent_safety", "obs_safety")  # over every drone, lost ones too: they are still in the way
+
+
 def summarize(
-    t: np.ndarray, pos: np.ndarray, vel: np.ndarray, obstacles: np.ndarray, params: MetricParams
+    t: np.ndarray, pos: np.ndarray, vel: np.ndarray, obstacles: np.ndarray, params: MetricParams,
+    lost: Sequence[str] = (), drones: Sequence[str] = (),
 ) -> Summary:
-    """Mission time, collisions, and mean/std of each metric over [transient, T]."""
+    """Mission time, collisions, and mean/std of each metric over [transient, T].
+
+    ``lost`` (names among ``drones``, the trajectory's order) lost their controller during the run:
+    T and the flock metrics are over the others; collisions and safety over every drone."""
     s, agent_contact, obstacle_contact, min_agent = _scan(t, pos, vel, obstacles, params)
+    lost = [d for d in drones if d in set(lost)]
+    flock = s
+    if lost:
+        keep = [i for i, d in enumerate(drones) if d not in lost]
+        if not keep:
+            return _summary_without_flock(s, agent_contact, obstacle_contact, min_agent, lost)
+        pos, vel = pos[:, keep], vel[:, keep]
+        flock = _scan(t, pos, vel, obstacles, params)[0]
     T = mission_time(t, pos, params)
     end = T if np.isfinite(T) else t[-1]
     window = (t >= params.transient) & (t <= end)
     if not window.any():
         window = np.ones_like(t, dtype=bool)
-    mean = {name: float(np.nanmean(getattr(s, name)[window])) for name in SERIES}
-    std = {name: float(np.nanstd(getattr(s, name)[window])) for name in SERIES}
+    chosen = {name: getattr(s if name in SAFETY_SERIES else flock, name)[window] for name in SERIES}
+    mean = {name: float(np.nanmean(v)) for name, v in chosen.items()}
+    std = {name: float(np.nanstd(v)) for name, v in chosen.items()}
     return Summary(
         T=T,
         completed=bool(np.isfinite(T)),
@@ -185,13 +203,28 @@ def summarize(
         min_agent_distance=min_agent,
         min_obstacle_clearance=float(np.min(s.obstacle_clearance)),
         samples=int(window.sum()),
+        lost=lost,
     )
+
+
+def _summary_without_flock(s: Series, agent_contact: np.ndarray, obstacle_contact: np.ndarray, min_agent: float,
+                           lost: list[str]) -> Summary:
+    """Every drone lost its controller: no mission time, no flock; the safety record still holds."""
+    nan = float("nan")
+    return Summary(T=nan, completed=False,
+                   mean={name: float(np.nanmean(getattr(s, name))) if name in SAFETY_SERIES else nan for name in SERIES},
+                   std={name: float(np.nanstd(getattr(s, name))) if name in SAFETY_SERIES else nan for name in SERIES},
+                   agent_collisions=_episodes(agent_contact), obstacle_collisions=_episodes(obstacle_contact),
+                   min_agent_distance=min_agent, min_obstacle_clearance=float(np.min(s.obstacle_clearance)),
+                   samples=len(s.t), lost=lost)
 
 
 def format_summary(summary: Summary, title: str = "") -> str:
     """A plain-text table of one run's metrics."""
     lines = [title] if title else []
     status = "completed" if summary.completed else "NOT completed (cap reached)"
+    if summary.lost:
+        status += f"; over the drones still controlled, lost: {', '.join(summary.lost)}"
     lines.append(f"  T                {summary.T:8.2f} s   ({status})")
     for name in SERIES:
         lines.append(f"  {name:<16} {summary.mean[name]:8.3f} +- {summary.std[name]:.3f}")

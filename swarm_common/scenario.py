@@ -20,14 +20,19 @@ except ModuleNotFoundError:  # Python 3.10
 import tomli_w
 
 from swarm_common.schema import ConfigError, build, deep_merge, spec, to_plain
+from swarm_common.world import make_world
 
 REPO_SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 
 
 @dataclass(frozen=True)
 class Region:
-    """Flight region: x in [0, length] along the migration, y in [0, width], altitude band."""
+    """The forest region: x in [x_min, x_min + length] along the migration, y in [y_min, y_min + width],
+    and the altitude band. Put it where the lab's mocap frame has it; the start area may lie
+    upstream of it (smaller x), as the paper's start cube does."""
 
+    x_min: float = spec(0.0, lo=-10000.0, hi=10000.0, doc="m, the region's near edge")
+    y_min: float = spec(0.0, lo=-10000.0, hi=10000.0, doc="m, the region's right edge")
     length: float = spec(10.0, lo=0.5, hi=1000.0, doc="m, along x")
     width: float = spec(10.0, lo=0.5, hi=1000.0, doc="m, along y")
     z_min: float = spec(0.3, lo=0.0, hi=100.0)
@@ -36,6 +41,14 @@ class Region:
     def validate(self, where: str) -> None:
         if self.z_max <= self.z_min:
             raise ConfigError(f"{where}.z_max = {self.z_max}: must be above z_min = {self.z_min}")
+
+    @property
+    def x_max(self) -> float:
+        return self.x_min + self.length
+
+    @property
+    def y_max(self) -> float:
+        return self.y_min + self.width
 
 
 @dataclass(frozen=True)
@@ -56,8 +69,9 @@ class Obstacles:
     radius: float = spec(0.35, lo=0.01, hi=10.0, doc="r_obs, m")
     density: float = spec(0.06, lo=0.0, hi=2.0, doc="cylinders per m^2 of the region")
     min_gap: float = spec(0.5, lo=0.0, hi=20.0, doc="minimum surface-to-surface gap, m")
-    x_min: float = spec(1.0, doc="obstacle field starts here (keeps the start area free), m")
-    x_max: float | None = spec(None, doc="obstacle field ends here; default: region length")
+    x_min: float | None = spec(None, doc="obstacle field starts here, m; default: 1 m into the region "
+                                         "(keeps the start area free)")
+    x_max: float | None = spec(None, doc="obstacle field ends here, m; default: the region's far edge")
     seed: int | None = spec(None, lo=0, doc="world seed; default: the run seed")
     list: tuple[tuple[float, ...], ...] = spec([], doc="explicit cylinders [[x, y, r], ...]")
 
@@ -74,7 +88,8 @@ class Start:
     """Start area: random positions in a box (the paper's 1 m cube), or explicit positions."""
 
     kind: str = spec("box", choices=("box", "explicit"))
-    center: tuple[float, ...] = spec([-0.5, 5.0, 1.75], length=3, doc="m (code: 1 m cube at 1.75 m)")
+    center: tuple[float, ...] | None = spec(None, length=3, doc="m; default: 0.5 m before the region, "
+                                                                "mid-width, mid-band (code: 1 m cube at 1.75 m)")
     size: tuple[float, ...] = spec([1.0, 1.0, 1.0], length=3, lo=0.0, hi=100.0)
     min_separation: float = spec(0.3, lo=0.0, hi=10.0, doc="between start positions, m")
     positions: tuple[tuple[float, ...], ...] = spec([], doc="explicit [[x, y, z], ...]")
@@ -90,7 +105,8 @@ class Mission:
     u_ref: tuple[float, ...] = spec([1.0, 0.0, 0.0], length=3, doc="migration direction (normalised)")
     d_ref: float = spec(0.8, lo=0.05, hi=50.0, lo_open=True, doc="preferred inter-agent distance, m")
     v_ref: float = spec(0.5, lo=0.0, hi=20.0, lo_open=True, doc="preferred speed, m/s")
-    arrival: float | None = spec(None, doc="arrival plane p . u_ref = arrival; default: region length")
+    arrival: float | None = spec(None, doc="arrival plane p . u_ref = arrival, m; default: the region's far "
+                                           "edge (x_min + length)")
     dt: float = spec(0.1, lo=0.005, hi=1.0, doc="control period, s (code)")
     duration: float = spec(60.0, lo=0.1, hi=3600.0, doc="cap on the mission time, s")
     transient: float = spec(2.0, lo=0.0, hi=3600.0, doc="metrics ignore t < transient, s")
@@ -115,8 +131,16 @@ class Limits:
 
 @dataclass(frozen=True)
 class Safety:
-    d_agent: float = spec(0.2, lo=0.0, hi=10.0, doc="agent-agent, centre to centre, m (code: 2 r_coll)")
-    d_obs: float | None = spec(None, lo=0.0, hi=20.0, doc="agent to cylinder axis, m; default r_obs + r_coll")
+    """What the NMPC keeps beyond the bodies' contact: drones are spheres of ``drone_radius``, a
+    collision is contact of a body (two drones closer than 2 r, a drone's centre within r of a
+    cylinder's surface). The margin is the tracking error that a real drone may have without touching."""
+
+    margin: float = spec(0.05, lo=0.0, hi=5.0, doc="m beyond contact: drone-drone d_agent = 2 r + margin, "
+                                                   "drone-cylinder keep-out r_obs + r + margin")
+    obstacle_margin: float | None = spec(None, lo=0.0, hi=10.0, doc="m beyond contact with a cylinder; "
+                                                                    "default: margin (the paper's arena: 0.25)")
+    d_agent: float | None = spec(None, lo=0.0, hi=10.0, doc="drone-drone, centre to centre, m; "
+                                                            "default 2 r + margin")
 
 
 @dataclass(frozen=True)
@@ -154,7 +178,8 @@ class NmpcParams:
     solver: str = spec("fatrop", choices=("fatrop", "ipopt"))
     max_iter: int = spec(50, lo=1, hi=10000)
     tolerance: float = spec(1e-4, lo=1e-12, hi=1.0, doc="solver convergence tolerance (fatrop/IPOPT tol)")
-    time_budget: float = spec(0.08, lo=0.0, hi=10.0, lo_open=True, doc="solve deadline, s")
+    time_budget: float | None = spec(None, lo=0.0, hi=10.0, lo_open=True,
+                                     doc="solve deadline, s, at most dt; default 0.8 dt")
     plan_timeout: float = spec(0.5, lo=0.0, hi=60.0, doc="neighbour plan older than this is stale, s")
 
     def validate(self, where: str) -> None:
@@ -200,19 +225,64 @@ class Scenario:
                 f"start.positions: {len(self.start.positions)} positions for swarm.n_agents = "
                 f"{self.swarm.n_agents}"
             )
-        if self.obstacles.x_max is not None and self.obstacles.x_max <= self.obstacles.x_min:
-            raise ConfigError(f"obstacles.x_max = {self.obstacles.x_max}: must exceed x_min")
+        field_x_min, field_x_max = self.obstacle_field_x
+        if field_x_max <= field_x_min:
+            raise ConfigError(f"obstacles.x_max = {field_x_max}: must exceed x_min = {field_x_min}")
+        if self.nmpc.time_budget is not None and self.nmpc.time_budget > self.mission.dt:
+            raise ConfigError(f"nmpc.time_budget = {self.nmpc.time_budget}: must be at most mission.dt = "
+                              f"{self.mission.dt} (a later solve is a late setpoint)")
+        body = 2 * self.swarm.drone_radius
+        if self.safety.d_agent is not None and self.safety.d_agent < body:
+            raise ConfigError(f"safety.d_agent = {self.safety.d_agent}: must be at least 2 swarm.drone_radius = "
+                              f"{body:g} (closer, the bodies touch)")
+        if self.start.kind == "box":
+            centre, size = self.start_center, self.start.size
+            low, high = centre[2] - size[2] / 2, centre[2] + size[2] / 2
+            if low < self.region.z_min or high > self.region.z_max:
+                raise ConfigError(f"start: the box spans z {low:g} to {high:g} m, outside region z_min = "
+                                  f"{self.region.z_min:g} to z_max = {self.region.z_max:g}")
+            y_low, y_high = centre[1] - size[1] / 2, centre[1] + size[1] / 2
+            if y_low < self.region.y_min or y_high > self.region.y_max:
+                raise ConfigError(f"start: the box spans y {y_low:g} to {y_high:g} m, outside the region's "
+                                  f"{self.region.y_min:g} to {self.region.y_max:g}")
 
     @property
     def arrival(self) -> float:
-        return self.region.length if self.mission.arrival is None else self.mission.arrival
+        return self.region.x_max if self.mission.arrival is None else self.mission.arrival
 
     @property
-    def d_obs(self) -> float:
-        """Safety distance from a cylinder axis: obstacle radius plus drone radius by default."""
-        if self.safety.d_obs is not None:
-            return self.safety.d_obs
-        return self.obstacles.radius + self.swarm.drone_radius
+    def obstacle_field_x(self) -> tuple[float, float]:
+        """Where generated cylinders go along x: (x_min, x_max), m."""
+        obstacles, region = self.obstacles, self.region
+        low = region.x_min + 1.0 if obstacles.x_min is None else obstacles.x_min
+        return low, region.x_max if obstacles.x_max is None else obstacles.x_max
+
+    @property
+    def start_center(self) -> tuple[float, float, float]:
+        """The start box's centre: as written, or 0.5 m before the region, mid-width, mid-band."""
+        if self.start.center is not None:
+            return tuple(self.start.center)  # type: ignore[return-value]
+        region = self.region
+        return (region.x_min - 0.5, region.y_min + region.width / 2, (region.z_min + region.z_max) / 2)
+
+    @property
+    def d_agent(self) -> float:
+        """Drone-drone safety distance, centre to centre: 2 r + margin unless set."""
+        if self.safety.d_agent is not None:
+            return self.safety.d_agent
+        return 2 * self.swarm.drone_radius + self.safety.margin
+
+    @property
+    def obstacle_clearance(self) -> float:
+        """How far a drone's centre keeps from a cylinder's surface: r + the obstacle margin. The
+        keep-out distance from a cylinder's axis is its own radius plus this."""
+        margin = self.safety.margin if self.safety.obstacle_margin is None else self.safety.obstacle_margin
+        return self.swarm.drone_radius + margin
+
+    @property
+    def time_budget(self) -> float:
+        """The solve deadline, s: as set, or 0.8 dt."""
+        return 0.8 * self.mission.dt if self.nmpc.time_budget is None else self.nmpc.time_budget
 
     def to_toml(self) -> str:
         return tomli_w.dumps(to_plain(self))
@@ -263,14 +333,19 @@ def load_scenario(
         data = deep_merge(data, _read_toml(overlay_path))
     data.setdefault("name", path.stem)
     try:
-        return build(Scenario, data)
+        scenario = build(Scenario, data)
+        make_world(scenario)  # geometry as written: cylinders, starts, arrival (with its own seed)
+        return scenario
     except ConfigError as exc:
-        raise ConfigError(f"{path}: {exc}") from None
+        where = ", ".join(str(p) for p in [path, *(overlays or [])])
+        raise ConfigError(f"{where}: {exc}") from None
 
 
 def scenario_from_toml(text: str, origin: str = "<string>") -> Scenario:
     try:
-        return build(Scenario, tomllib.loads(text))
+        scenario = build(Scenario, tomllib.loads(text))
+        make_world(scenario)
+        return scenario
     except (ConfigError, tomllib.TOMLDecodeError) as exc:
         raise ConfigError(f"{origin}: {exc}") from None
 

@@ -59,9 +59,19 @@ def test_known_collision_counts():
     assert s.obstacle_collisions == 1
     per_step = series(t, pos, vel, cylinder, PARAMS)
     assert per_step.agent_safety[2] == pytest.approx(1 - 1 / 3)
-    inside = np.hypot(pos[:, 2, 0] - cylinder[0, 0], pos[:, 2, 1] - cylinder[0, 1]) < 0.35
+    inside = np.hypot(pos[:, 2, 0] - cylinder[0, 0], pos[:, 2, 1] - cylinder[0, 1]) < 0.35 + 0.1
     np.testing.assert_allclose(per_step.obs_safety, 1 - inside / 3)
     assert s.min_agent_distance == pytest.approx(0.05)
+
+
+@pytest.mark.parametrize("gap, contact", [(0.07, True), (0.099, True), (0.101, False), (0.2, False)])
+def test_an_obstacle_collision_is_the_body_touching_the_surface(gap, contact):
+    """The drone is a sphere of drone_radius (0.1): closer than that to a cylinder's surface, it touches."""
+    t, pos, vel = line_formation(1.0, steps=3, n=2)
+    cylinder = np.array([[pos[1, 0, 0], pos[1, 0, 1] - 0.5 - gap, 0.5]])  # drone 0 passes gap from its surface
+    s = summarize(t, pos, vel, cylinder, PARAMS)
+    assert s.obstacle_collisions == int(contact)
+    assert s.min_obstacle_clearance == pytest.approx(gap)
 
 
 def test_mission_time_is_when_the_last_drone_crosses():

@@ -7,7 +7,7 @@ from agent.controller import (
     STATUS_FALLBACK_BRAKE, STATUS_FALLBACK_PLAN, STATUS_OK, STATUS_SUBOPTIMAL, Neighbour, Observation,
 )
 from agent.nmpc.local import LocalNmpcController
-from orchestrator.inprocess import run_inprocess
+from orchestrator.inprocess import make_policy, run_inprocess
 from simulator.flight import DecentralizedPolicy, fly
 from swarm_common.scenario import scenario_from_toml
 from swarm_common.world import make_world
@@ -39,7 +39,7 @@ def test_two_drones_head_on_never_violate_separation(offset):
     policy = DecentralizedPolicy([LocalNmpcController(forward), LocalNmpcController(backward)], world)
     traj = fly(world, policy).trajectory
     dist = np.linalg.norm(traj.pos[:, 0] - traj.pos[:, 1], axis=1)
-    assert dist.min() >= forward.safety.d_agent
+    assert dist.min() >= forward.d_agent - 1e-3
     assert traj.pos[-1, 0, 0] > traj.pos[-1, 1, 0] + 1.0  # they really passed each other
     assert (traj.extra["status"] == STATUS_OK).all()
 
@@ -56,24 +56,43 @@ def test_drone_dodges_a_non_cooperative_intruder():
         pos, vel = pos + 0.1 * vel + 0.005 * cmd.acc, vel + 0.1 * cmd.acc
         intruder = intruder + 0.1 * intruder_vel
         dmin = min(dmin, np.linalg.norm(pos - intruder))
-    assert dmin >= sc.safety.d_agent
+    assert dmin >= sc.d_agent - 1e-3
     assert pos[0] > intruder[0]
 
 
-def test_drone_aimed_at_a_cylinder_goes_around_it():
-    sc = scenario_from_toml(OPEN_SPACE.format(duration=30.0).replace('kind = "none"', '''kind = "explicit"
-list = [[3.0, 5.0, 0.35]]''') + """
+def one_drone_towards(cylinders: list[list[float]], duration: float):
+    """One drone from (0, 5, 1.5) along x, past explicit cylinders [x, y, r]."""
+    return scenario_from_toml(OPEN_SPACE.format(duration=duration).replace('kind = "none"', f'''kind = "explicit"
+list = {cylinders}''') + """
 [swarm]
 n_agents = 1
 [start]
 kind = "explicit"
 positions = [[0.0, 5.0, 1.5]]
 """)
+
+
+def test_drone_aimed_at_a_cylinder_goes_around_it():
+    sc = one_drone_towards([[3.0, 5.0, 0.35]], 30.0)
     world = make_world(sc)
     traj = fly(world, DecentralizedPolicy([LocalNmpcController(sc)], world)).trajectory
     axis = np.hypot(traj.pos[:, 0, 0] - 3.0, traj.pos[:, 0, 1] - 5.0)
-    assert axis.min() >= sc.d_obs - 1e-3
+    assert axis.min() >= 0.35 + sc.obstacle_clearance - 1e-3
     assert traj.pos[-1, 0, 0] >= sc.arrival
+
+
+@pytest.mark.parametrize("mode", ["decentralized", "centralized"])
+def test_each_cylinder_keeps_its_own_radius(mode):
+    """A small and a large cylinder in line: the drone keeps each one's own radius + r + margin
+    from its axis (a single obstacles.radius for all would run it into the large one)."""
+    sc = one_drone_towards([[2.5, 5.0, 0.15], [6.0, 5.05, 1.0]], 40.0)
+    world = make_world(sc)
+    pos = fly(world, make_policy(world, "nmpc", mode)).trajectory.pos[:, 0]
+    for x, y, r in ((2.5, 5.0, 0.15), (6.0, 5.05, 1.0)):
+        axis = np.hypot(pos[:, 0] - x, pos[:, 1] - y)
+        assert axis.min() >= r + sc.obstacle_clearance - 1e-3
+        assert axis.min() <= r + sc.obstacle_clearance + 0.3  # it went close: the constraint bit
+    assert pos[-1, 0] >= sc.arrival
 
 
 def test_drone_at_rest_leaves_forwards():
@@ -151,3 +170,29 @@ def test_both_modes_finish_forest_a_without_collision(forest_a, mode):
     assert s.completed
     assert s.agent_collisions == 0 and s.obstacle_collisions == 0
     assert s.mean["order"] > 0.97 and s.mean["E_v"] < 0.03
+
+
+def test_a_flight_in_an_offset_region_keeps_to_its_frame():
+    """A lab whose mocap origin is elsewhere: region, cylinders and starts at negative coordinates."""
+    sc = scenario_from_toml("""
+[region]
+x_min = -12.0
+y_min = -3.0
+length = 4.0
+width = 4.0
+[swarm]
+n_agents = 3
+[obstacles]
+kind = "explicit"
+list = [[-10.0, -1.2, 0.3], [-9.2, -0.2, 0.5]]
+[start]
+center = [-12.5, -1.0, 1.5]
+[mission]
+duration = 30.0
+""")
+    world = make_world(sc, seed=1)
+    out = fly(world, make_policy(world, "nmpc", "decentralized"))
+    pos = out.trajectory.pos
+    assert out.completed and (pos[-1, :, 0] >= -8.0).all()  # the arrival plane: the region's far edge
+    axis = np.hypot(pos[:, :, None, 0] - world.obstacles[:, 0], pos[:, :, None, 1] - world.obstacles[:, 1])
+    assert (axis >= world.obstacles[:, 2] + sc.obstacle_clearance - 1e-3).all()

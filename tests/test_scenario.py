@@ -1,5 +1,6 @@
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from swarm_common.scenario import list_scenarios, load_scenario, scenario_from_toml
@@ -14,8 +15,10 @@ def test_every_shipped_scenario_loads():
         assert required in names
     densities = {n: load_scenario(n).obstacles.density for n in ("forest-a", "forest-b", "forest-c")}
     assert densities == {"forest-a": 0.06, "forest-b": 0.12, "forest-c": 0.20}
-    assert load_scenario("arena").d_obs == 0.65
-    assert load_scenario("forest-c").d_obs == pytest.approx(0.45)
+    arena, forest = load_scenario("arena"), load_scenario("forest-c")
+    assert arena.obstacles.radius + arena.obstacle_clearance == pytest.approx(0.65)  # the paper's arena
+    assert forest.obstacles.radius + forest.obstacle_clearance == pytest.approx(0.35 + 0.1 + 0.05)
+    assert forest.d_agent == pytest.approx(0.25) and arena.d_agent == pytest.approx(0.25)
 
 
 def write_variant(tmp_path, old: str, new: str) -> Path:
@@ -74,3 +77,68 @@ def test_overlay_merges_onto_scenario(tmp_path):
     overlay.write_text("[mission]\nv_ref = 1.0\n[pf]\np_rep = 0.5\n")
     sc = load_scenario("forest-a", [overlay])
     assert sc.mission.v_ref == 1.0 and sc.pf.p_rep == 0.5 and sc.mission.d_ref == 0.8
+
+
+ARENA = Path(__file__).resolve().parent.parent / "scenarios" / "arena.toml"
+
+
+@pytest.mark.parametrize(
+    "old, new, expected",
+    [
+        ("[1.5, 1.4, 0.30],", "[1.5, 9.4, 0.30],", r"obstacles\.list\[0\] = \[1\.5, 9\.4, 0\.3\]: its axis lies outside the region"),
+        ("[-0.8, 1.6, 1.0],", "[-0.8, 1.6, 5.0],", r"start\.positions\[0\] = \[-0\.8, 1\.6, 5\]: z outside the region's band"),
+        ("[-0.8, 1.6, 1.0],", "[-0.8, -1.0, 1.0],", r"start\.positions\[0\] = \[-0\.8, -1, 1\]: y outside"),
+        ("[-0.8, 1.6, 1.0],", "[1.5, 1.5, 1.0],", r"start\.positions\[0\] = \[1\.5, 1\.5, 1\]: 0\.100 m from the axis of "
+                                                  r"cylinder 0 .*inside its keep-out distance 0\.650 m"),
+        ("[-0.8, 2.4, 1.0],", "[-0.8, 1.6, 1.0],", r"start\.positions\[1\] = \[-0\.8, 1\.6, 1\]: 0\.000 m from "
+                                                   r"start\.positions\[0\].*closer than d_agent = 0\.25"),
+        ("[-0.8, 1.6, 1.0],", "[6.0, 1.6, 1.0],", r"start\.positions\[0\] = \[6, 1\.6, 1\]: already at or beyond the arrival"),
+        ("duration = 40.0", "duration = 40.0\n[nmpc]\ntime_budget = 0.12",
+         r"nmpc\.time_budget = 0\.12: must be at most mission\.dt = 0\.1"),
+        ("obstacle_margin = 0.25", "d_agent = 0.15", r"safety\.d_agent = 0\.15: must be at least 2 swarm\.drone_radius"),
+        ("obstacle_margin = 0.25", "d_obs = 0.65", r"safety: unknown key\(s\) d_obs; allowed: d_agent, margin, obstacle_margin"),
+    ],
+)
+def test_geometry_that_cannot_fly_is_refused_naming_file_field_and_rule(tmp_path, old, new, expected):
+    text = ARENA.read_text()
+    assert old in text
+    path = tmp_path / "arena-bad.toml"
+    path.write_text(text.replace(old, new, 1))
+    with pytest.raises(ConfigError, match=expected) as info:
+        load_scenario(path)
+    assert str(path) in str(info.value)
+    assert "np.float64" not in str(info.value)
+
+
+def test_start_box_outside_the_band_and_a_crowded_box_are_refused():
+    with pytest.raises(ConfigError, match=r"start: the box spans z 9\.5 to 10\.5 m, outside region z_min"):
+        scenario_from_toml("[start]\ncenter = [-0.5, 5.0, 10.0]\n")
+    with pytest.raises(ConfigError, match=r"cannot place 200 drones 0\.3 m apart .* in a start box of size "
+                                          r"\[1\.0, 1\.0, 1\.0\]") as info:
+        scenario_from_toml("[swarm]\nn_agents = 200\n", origin="crowd.toml")
+    assert "crowd.toml" in str(info.value) and "np.float64" not in str(info.value)
+
+
+def test_a_generated_start_box_in_the_forest_keeps_clear_of_every_cylinder():
+    from swarm_common.world import make_world
+
+    sc = scenario_from_toml("[start]\ncenter = [5.0, 5.0, 1.5]\nsize = [3.0, 3.0, 1.0]\n"
+                            "[obstacles]\ndensity = 0.2\nx_min = 0.0\n")
+    world = make_world(sc, seed=4)
+    axis = np.hypot(world.start[:, None, 0] - world.obstacles[None, :, 0],
+                    world.start[:, None, 1] - world.obstacles[None, :, 1])
+    assert (axis >= world.obstacles[:, 2] + sc.obstacle_clearance).all()
+    assert ((np.abs(world.start[:, :2] - 5.0) <= 1.5).all())  # still in the box
+
+
+def test_an_offset_region_places_the_forest_start_and_arrival_in_its_frame():
+    from swarm_common.world import make_world
+
+    sc = scenario_from_toml("[region]\nx_min = -12.0\ny_min = -3.0\nlength = 8.0\nwidth = 6.0\n"
+                            "[obstacles]\ndensity = 0.1\n")
+    world = make_world(sc, seed=2)
+    assert sc.arrival == -4.0 and sc.obstacle_field_x == (-11.0, -4.0)
+    assert (world.obstacles[:, 0] >= -11.0).all() and (world.obstacles[:, 0] <= -4.0).all()
+    assert (world.obstacles[:, 1] >= -3.0).all() and (world.obstacles[:, 1] <= 3.0).all()
+    assert np.allclose(sc.start_center, (-12.5, 0.0, 1.65))
+    assert (np.abs(world.start[:, 1]) <= 0.5).all() and (world.start[:, 0] <= -12.0).all()

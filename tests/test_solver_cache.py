@@ -14,8 +14,8 @@ shape = ProblemShape(agents=1, external=1, horizon=4, control_horizon=4, obstacl
 solver = make_solver(shape, SolverSettings("fatrop", 30), compile=True)
 lay = solver.problem.layout
 p = lay.pack(x0=[0, 0, 1, 0.5, 0, 0], ext_pos=np.tile([2.0, 0.0, 1.0], 4), ext_active=[1.0],
-             sep_w=[0, 1.0], obs=[3.0, 0.5, 1.0],
-             scalars=[0.8, 0.5, 1, 0, 0, 5, 5, 0.4, 0.05, 0.2, 0.45, 1000, 100])
+             sep_w=[0, 1.0], obs=[3.0, 0.5, 0.45, 1.0],
+             scalars=[0.8, 0.5, 1, 0, 0, 5, 5, 0.4, 0.05, 0.2, 1000, 100])
 lbx = np.full(solver.problem.n_w, -np.inf); ubx = -lbx
 res = solver.solve(np.zeros(solver.problem.n_w), p, lbx, ubx)
 print(repr(res.w.round(9).tolist()), res.success)

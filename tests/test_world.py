@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 
 from swarm_common.scenario import load_scenario, scenario_from_toml
-from swarm_common.world import WorldGenerationError, make_world
+from swarm_common.schema import ConfigError
+from swarm_common.world import make_world
 
 
 @pytest.mark.parametrize("name, density", [("forest-a", 0.06), ("forest-b", 0.12), ("forest-c", 0.20)])
@@ -15,7 +16,7 @@ def test_density_spacing_and_reproducibility(name, density):
     gaps = np.hypot(*(centres[:, None] - centres[None]).transpose(2, 0, 1)) - 2 * sc.obstacles.radius
     np.fill_diagonal(gaps, np.inf)
     assert gaps.min() >= sc.obstacles.min_gap - 1e-12
-    assert (centres[:, 0] >= sc.obstacles.x_min).all() and (centres[:, 0] <= sc.region.length).all()
+    assert (centres[:, 0] >= sc.obstacle_field_x[0]).all() and (centres[:, 0] <= sc.region.x_max).all()
     again = make_world(sc, seed=7)
     np.testing.assert_array_equal(world.obstacles, again.obstacles)
     np.testing.assert_array_equal(world.start, again.start)
@@ -26,7 +27,7 @@ def test_density_spacing_and_reproducibility(name, density):
 def test_start_positions_are_in_box_and_separated():
     sc = load_scenario("forest-c")
     world = make_world(sc, seed=3)
-    centre, half = np.array(sc.start.center), np.array(sc.start.size) / 2
+    centre, half = np.array(sc.start_center), np.array(sc.start.size) / 2
     assert np.all(np.abs(world.start - centre) <= half)
     d = np.linalg.norm(world.start[:, None] - world.start[None], axis=-1) + np.eye(len(world.start)) * 9
     assert d.min() >= sc.start.min_separation
@@ -42,6 +43,5 @@ def test_resolved_scenario_reproduces_the_world():
 
 
 def test_impossible_density_is_a_clear_error():
-    sc = scenario_from_toml("[obstacles]\ndensity = 1.5\nmin_gap = 1.0\n")
-    with pytest.raises(WorldGenerationError, match="lower the density or min_gap"):
-        make_world(sc)
+    with pytest.raises(ConfigError, match="lower the density or min_gap"):
+        scenario_from_toml("[obstacles]\ndensity = 1.5\nmin_gap = 1.0\n")

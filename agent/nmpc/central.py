@@ -29,6 +29,7 @@ class CentralizedSolver:
         self.k = scenario.swarm.neighbours
         self.w_sep = scenario.nmpc.w_sep
         self.sensing_radius = scenario.nmpc.sensing_radius
+        self.clearance = scenario.obstacle_clearance
 
     def parameters(self, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
         n = self.shape.agents
@@ -37,7 +38,8 @@ class CentralizedSolver:
             nbr = nearest_neighbours(pairwise_distances(pos), self.k)
             for i in range(n):
                 sep_w[i, nbr[i]] = self.w_sep / nbr.shape[1]
-        slots = np.stack([obstacle_slots(p, self.obstacles, self.sensing_radius, self.shape.obstacle_slots)
+        slots = np.stack([obstacle_slots(p, self.obstacles, self.sensing_radius, self.shape.obstacle_slots,
+                                         self.clearance)
                           for p in pos])
         return self.core.problem.layout.pack(
             x0=np.hstack([pos, vel]), sep_w=sep_w, obs=slots, scalars=self.core.scalars,

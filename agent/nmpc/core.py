@@ -16,7 +16,7 @@ import numpy as np
 from agent.controller import (
     STATUS_FALLBACK_BRAKE, STATUS_FALLBACK_PLAN, STATUS_OK, STATUS_SUBOPTIMAL, ControlOutput, Plan, SolveStats,
 )
-from agent.nmpc.problem import SCALARS, ProblemShape
+from agent.nmpc.problem import OBSTACLE_SLOT, SCALARS, ProblemShape
 from agent.nmpc.solver import NlpSolver, SolveResult, SolverSettings, make_solver
 from swarm_common.dynamics import braking_acceleration, rollout
 from swarm_common.geometry import nearest_obstacles
@@ -32,7 +32,7 @@ def scalar_params(scenario: Scenario) -> np.ndarray:
         "d_ref": mission.d_ref, "v_ref": mission.v_ref,
         "u_ref_x": mission.direction[0], "u_ref_y": mission.direction[1], "u_ref_z": mission.direction[2],
         "w_nav": prm.w_nav, "w_dir": prm.w_dir, "w_u": prm.w_u, "speed_eps": prm.speed_eps,
-        "d_agent": scenario.safety.d_agent, "d_obs": scenario.d_obs,
+        "d_agent": scenario.d_agent,
         "slack_l1": prm.slack_l1, "slack_l2": prm.slack_l2,
     }
     return np.array([values[name] for name in SCALARS])
@@ -44,12 +44,15 @@ def solver_settings(scenario: Scenario, kind: str | None = None) -> SolverSettin
     return SolverSettings(kind or prm.solver, prm.max_iter, prm.tolerance)
 
 
-def obstacle_slots(pos: np.ndarray, obstacles: np.ndarray, radius: float, slots: int) -> np.ndarray:
-    """(slots, 3) rows (cx, cy, active) of the nearest cylinders within ``radius``; rest inactive."""
-    out = np.zeros((slots, 3))
+def obstacle_slots(pos: np.ndarray, obstacles: np.ndarray, radius: float, slots: int,
+                   clearance: float) -> np.ndarray:
+    """(slots, 4) rows (cx, cy, keep_out, active) of the nearest cylinders whose surface lies
+    within ``radius``; keep_out = the cylinder's own radius + ``clearance``; the rest inactive."""
+    out = np.zeros((slots, OBSTACLE_SLOT))
     near = nearest_obstacles(pos, obstacles, radius, slots)
     out[: len(near), :2] = near[:, :2]
-    out[: len(near), 2] = 1.0
+    out[: len(near), 2] = near[:, 2] + clearance
+    out[: len(near), 3] = 1.0
     return out
 
 
@@ -66,7 +69,6 @@ class NmpcCore:
 
     def __init__(self, scenario: Scenario, shape: ProblemShape, kind: str | None = None,
                  compile: bool | None = None, enforce_deadline: bool = False) -> None:
-        prm = scenario.nmpc
         self.scenario = scenario
         self.shape = shape
         self.solver: NlpSolver = make_solver(shape, solver_settings(scenario, kind), compile)
@@ -76,7 +78,7 @@ class NmpcCore:
         self.a_max = scenario.limits.a_max
         self.a_box = scenario.limits.a_max / math.sqrt(3)
         self.v_box = scenario.limits.v_max / math.sqrt(3)
-        self.budget = prm.time_budget
+        self.budget = scenario.time_budget
         # Only a wall-clock run rejects late solves; on a simulated clock (lockstep, in-process)
         # a late solve is applied and shows in the solve-time telemetry, so runs stay reproducible.
         self.enforce_deadline = enforce_deadline
@@ -90,6 +92,11 @@ class NmpcCore:
         self._u_all = np.concatenate(self.problem.u_index)  # every input, stage by stage
         self._s_all = np.concatenate(self.problem.s_index[1:])  # every slack, stages 1..P
         self._stage_steps = self.dt * self.a_box * np.arange(1, shape.horizon + 1)[:, None]
+
+    def reset(self) -> None:
+        """Forget what is carried between steps (warm start, fallback plans): the next solve starts cold."""
+        self.w_prev = None
+        self.fallback = [AgentPlanState() for _ in range(self.shape.agents)]
 
     # --- bounds and warm start -------------------------------------------------------------
     def _base_bounds(self) -> tuple[np.ndarray, np.ndarray]:

@@ -6,7 +6,7 @@ import numpy as np
 
 from agent.controller import ControlOutput, Observation
 from agent.nmpc.core import NmpcCore, obstacle_slots
-from agent.nmpc.problem import ProblemShape
+from agent.nmpc.problem import OBSTACLE_SLOT, ProblemShape
 from swarm_common.scenario import Scenario
 
 
@@ -31,9 +31,13 @@ class LocalNmpcController:
         self.k = scenario.swarm.neighbours
         self.w_sep = scenario.nmpc.w_sep
         self.sensing_radius = scenario.nmpc.sensing_radius
-        self.d_agent = scenario.safety.d_agent
-        self.d_obs = scenario.d_obs
+        self.d_agent = scenario.d_agent
+        self.clearance = scenario.obstacle_clearance
         self.u_ref = scenario.mission.direction
+
+    def reset(self) -> None:
+        """The next step starts cold (the agent was written off by the simulator and comes back)."""
+        self.core.reset()
 
     def parameters(self, obs: Observation) -> np.ndarray:
         P, k = self.shape.horizon, self.k
@@ -50,7 +54,7 @@ class LocalNmpcController:
         if flockmates.any():
             sep_w[1:] = self.w_sep * flockmates / flockmates.sum()
         ext_pos[:, active == 0] = obs.pos + 1e3  # far away: inactive slots stay harmless
-        slots = obstacle_slots(obs.pos, obs.obstacles, self.sensing_radius, self.shape.obstacle_slots)
+        slots = obstacle_slots(obs.pos, obs.obstacles, self.sensing_radius, self.shape.obstacle_slots, self.clearance)
         return self.core.problem.layout.pack(
             x0=np.concatenate([obs.pos, obs.vel]), ext_pos=ext_pos, ext_active=active, sep_w=sep_w,
             obs=slots, scalars=self.core.scalars,
@@ -72,8 +76,8 @@ class LocalNmpcController:
         heading = heading / np.linalg.norm(heading)
         right = np.array([heading[1], -heading[0]])
         active = params[layout.slices["ext_active"]] > 0
-        slots = params[layout.slices["obs"]].reshape(-1, 3)
-        cylinders = slots[slots[:, 2] > 0, :2]
+        slots = params[layout.slices["obs"]].reshape(-1, OBSTACLE_SLOT)
+        cylinders, keep_out = slots[slots[:, 3] > 0, :2], slots[slots[:, 3] > 0, 2]
         if not active.any() and not len(cylinders):
             return w0
         guess_idx = self.core.pos_index[1:, 0]  # (P, 3): own predicted positions, stages 1..P
@@ -81,7 +85,7 @@ class LocalNmpcController:
         ext = params[layout.slices["ext_pos"]].reshape(P, k, 3)[:, active]  # (P, K', 3)
         near_in_z = np.abs(guess[:, None, 2] - ext[:, :, 2]) < self.d_agent
         centres = np.concatenate([np.broadcast_to(cylinders, (P, len(cylinders), 2)), ext[:, :, :2]], axis=1)
-        clearance = np.concatenate([np.full((P, len(cylinders)), self.d_obs + 0.1),
+        clearance = np.concatenate([np.broadcast_to(keep_out + 0.1, (P, len(cylinders))),
                                     np.where(near_in_z, self.d_agent + 0.15, 0.0)], axis=1)
         gap = guess[:, None, :2] - centres  # (P, C, 2)
         dist = np.linalg.norm(gap, axis=-1)

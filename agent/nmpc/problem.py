@@ -25,7 +25,8 @@ from agent.nmpc import terms
 from swarm_common.dynamics import double_integrator
 
 SCALARS = ("d_ref", "v_ref", "u_ref_x", "u_ref_y", "u_ref_z", "w_nav", "w_dir", "w_u", "speed_eps",
-           "d_agent", "d_obs", "slack_l1", "slack_l2")
+           "d_agent", "slack_l1", "slack_l2")
+OBSTACLE_SLOT = 4  # numbers per obstacle slot: (cx, cy, keep-out distance from the axis, active)
 
 
 @dataclass(frozen=True)
@@ -66,7 +67,7 @@ class ParamLayout:
             "ext_pos": p * e * 3,  # predicted positions of external neighbours, stages 1..P
             "ext_active": e,
             "sep_w": n * (n + e),  # w_sep / |N_i| for (i, other); others = [agents, externals]
-            "obs": n * m * 3,  # (cx, cy, active) per drone and slot
+            "obs": n * m * OBSTACLE_SLOT,  # (cx, cy, keep_out, active) per drone and slot
             "scalars": len(SCALARS),
         }
         self.slices: dict[str, slice] = {}
@@ -137,7 +138,7 @@ def build_problem(shape: ProblemShape) -> Problem:
     u_ref = ca.vertcat(sc["u_ref_x"], sc["u_ref_y"], sc["u_ref_z"])
     ext_pos = ca.reshape(blk["ext_pos"], 3 * e, P) if e else None  # column l-1: stage l
     sep_w = ca.reshape(blk["sep_w"], n + e, n)  # column i: weights of drone i
-    obs = ca.reshape(blk["obs"], 3, n * M)
+    obs = ca.reshape(blk["obs"], OBSTACLE_SLOT, n * M)
 
     def positions(x: ca.SX) -> list[ca.SX]:
         return [x[per * i : per * i + 3] for i in range(n)]
@@ -167,7 +168,7 @@ def build_problem(shape: ProblemShape) -> Problem:
                 rows.append(terms.agent_clearance(own[i], p_j, sc["d_agent"], blk["ext_active"][j]) + s[i])
             for m in range(M):
                 slot = obs[:, i * M + m]
-                rows.append(terms.obstacle_clearance(own[i], slot[:2], sc["d_obs"], slot[2]) + s[i])
+                rows.append(terms.obstacle_clearance(own[i], slot[:2], slot[2], slot[3]) + s[i])
         return rows
 
     w, g, equality = [], [], []

@@ -46,7 +46,8 @@ def agent_clearance(p_i: ca.SX, p_j: ca.SX, d_safe: ca.SX, active: ca.SX | float
 
 
 def obstacle_clearance(p: ca.SX, centre_xy: ca.SX, d_safe: ca.SX, active: ca.SX) -> ca.SX:
-    """Eq. 16 as a residual >= 0: horizontal ||p_xy - c||^2 - d_obs^2 (1 for empty slots)."""
+    """Eq. 16 as a residual >= 0: horizontal ||p_xy - c||^2 - d_safe^2 (1 for empty slots); d_safe is
+    this cylinder's keep-out distance from its axis (its radius + drone radius + margin)."""
     diff = p[:2] - centre_xy
     return active * (ca.dot(diff, diff) - d_safe**2) + (1 - active)
 

@@ -16,10 +16,12 @@ from swarm_common.world import World  # noqa: E402
 def draw_world(ax, world: World, trajectories: np.ndarray | None = None) -> None:
     """Cylinders, safety rings, region, start and arrival plane; trajectories (T, N, 3) on top."""
     sc = world.scenario
-    ax.add_patch(plt.Rectangle((0, 0), sc.region.length, sc.region.width, fill=False, ls="--", color="0.5"))
+    region = sc.region
+    ax.add_patch(plt.Rectangle((region.x_min, region.y_min), region.length, region.width, fill=False, ls="--",
+                               color="0.5"))
     for x, y, r in world.obstacles:
         ax.add_patch(plt.Circle((x, y), r, color="0.35"))
-        ax.add_patch(plt.Circle((x, y), sc.d_obs, fill=False, color="0.6", lw=0.5, ls=":"))
+        ax.add_patch(plt.Circle((x, y), r + sc.obstacle_clearance, fill=False, color="0.6", lw=0.5, ls=":"))
     ax.axvline(sc.arrival, color="tab:orange", lw=2, label="arrival plane")
     ax.scatter(world.start[:, 0], world.start[:, 1], marker="o", color="tab:red", s=18, label="start", zorder=3)
     if trajectories is not None:
@@ -28,8 +30,8 @@ def draw_world(ax, world: World, trajectories: np.ndarray | None = None) -> None
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    ax.set_xlim(min(-1.5, world.start[:, 0].min() - 0.5), max(sc.region.length, sc.arrival) + 0.5)
-    ax.set_ylim(-0.5, sc.region.width + 0.5)
+    ax.set_xlim(min(region.x_min - 1.5, world.start[:, 0].min() - 0.5), max(region.x_max, sc.arrival) + 0.5)
+    ax.set_ylim(min(region.y_min, world.start[:, 1].min()) - 0.5, max(region.y_max, world.start[:, 1].max()) + 0.5)
 
 
 def render_world(world: World, out: Path | str, trajectories: np.ndarray | None = None) -> Path:

@@ -26,6 +26,7 @@ from urllib.parse import quote
 import numpy as np
 
 from swarm_common.bus import free_port
+from swarm_common.cli import port_number
 from swarm_common.metrics import MetricParams, series
 
 if TYPE_CHECKING:
@@ -68,7 +69,7 @@ def add_view_arg(parser: argparse.ArgumentParser, choices: Sequence[str] = VIEW_
         help="Rerun view: live (native viewer), web (browser viewer on localhost), file (run.rrd only)"
              + (", none" if "none" in choices else "") + "; default: live with a display, file without",
     )
-    parser.add_argument("--web-port", type=int, default=None, help="--view web: HTTP port (default: a free one)")
+    parser.add_argument("--web-port", type=port_number, default=None, help="--view web: HTTP port (default: a free one)")
 
 
 def view_blueprint() -> rrb.Blueprint:
@@ -188,7 +189,7 @@ class RerunSink:
                 self._drone(name)
             rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
             rec.log("world/region", rr.Boxes3D(
-                mins=[[0.0, 0.0, region.z_min]], sizes=[[region.length, region.width, height]],
+                mins=[[region.x_min, region.y_min, region.z_min]], sizes=[[region.length, region.width, height]],
                 colors=[(150, 150, 150)], fill_mode="majorwireframe",
             ), static=True)
             if len(obstacles):
@@ -393,7 +394,7 @@ def _arrival_rectangle(scenario: Scenario) -> np.ndarray:
     region = scenario.region
     u = np.asarray(scenario.mission.direction, dtype=float)
     extent = np.array([region.length, region.width, region.z_max - region.z_min])
-    centre = np.array([0.0, 0.0, region.z_min]) + extent / 2
+    centre = np.array([region.x_min, region.y_min, region.z_min]) + extent / 2
     centre = centre + (scenario.arrival - centre @ u) * u
     e1 = np.cross([0.0, 0.0, 1.0], u)
     e1 = e1 / np.linalg.norm(e1) if np.linalg.norm(e1) > 1e-9 else np.array([1.0, 0.0, 0.0])
