@@ -100,6 +100,9 @@ class ControlOutput:
 
 
 class Controller(Protocol):
-    """One drone's brain: an observation in, a command out."""
+    """One drone's brain: an observation in, a command out. A controller that carries state
+    between steps (a warm start) may also have ``reset()``: the agent calls it when it comes back
+    after the simulator wrote it off (a frozen process), so that what it does next does not
+    depend on what it computed while catching up."""
 
     def compute(self, obs: Observation) -> ControlOutput: ...

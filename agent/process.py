@@ -111,6 +111,7 @@ class AgentProcess:
         self.states: dict[str, State] = {}
         self.plans: dict[str, dict[int, PlanMsg]] = {}  # drone -> tick -> plan (last few ticks)
         self.gone: set[str] = set()  # controllers whose liveliness token went away
+        self.written_off_now: set[str] = set()  # lockstep: the drones the simulator's latest clock names lost
         self.ticks: queue.Queue[int | None] = queue.Queue()
         self.stopped = False
         self.bad = BadMessages(f"agent {drone}")
@@ -155,6 +156,8 @@ class AgentProcess:
                             ("telemetry", self.keys.telemetry))}
         self.sent: dict[int, list[tuple[str, bytes]]] = {}  # lockstep: the last two ticks' messages, encoded
         self.stepped = -1  # the newest tick computed
+        self.written_off = False  # the simulator's clock names this drone lost (a frozen agent)
+        self.readmitted = -1  # the first tick, after being written off, whose clock no longer names it
         # Ready once the simulator's and recorder's subscriptions have reached this session (if any
         # run within a few seconds): the first setpoint and telemetry then reach them.
         wait_matched([self.publishers["setpoint"], self.publishers["telemetry"]], ready_wait)
@@ -213,8 +216,28 @@ class AgentProcess:
     def _on_clock(self, msg: Clock, key: str) -> None:
         if msg.done:
             self.stop()
-        elif self.lockstep:
+            return
+        with self.cond:
+            self.written_off_now = set(msg.lost) - {self.drone}
+            if self.drone in msg.lost:
+                self.written_off, self.readmitted = True, -1
+            elif self.written_off and self.readmitted < 0:
+                self.readmitted = msg.tick
+        if self.lockstep:
             self.ticks.put(msg.tick)
+
+    def _gone(self, d: str) -> bool:
+        """``d``'s controller is gone: its token went away, or (lockstep) the simulator wrote it off
+        (a frozen agent keeps its token a while; nobody waits for its plans, it is an obstacle)."""
+        return d in self.gone or (self.lockstep and d in self.written_off_now)
+
+    def _comes_back(self, tick: int) -> bool:
+        """True once, at the first step after the simulator wrote this drone off and took it back."""
+        with self.cond:
+            if self.written_off and 0 <= self.readmitted <= tick:
+                self.written_off, self.readmitted = False, -1
+                return True
+        return False
 
     def _on_cmd(self, msg: Command, key: str) -> None:
         if msg.target not in ("all", self.drone):
@@ -308,13 +331,13 @@ class AgentProcess:
             chosen = self._chosen_neighbours(own)
             if self.lockstep and tick > 0:
                 def plans_in() -> bool:
-                    return all(d in self.gone or tick - 1 in self.plans.get(d, {}) for d in chosen)
+                    return all(self._gone(d) or tick - 1 in self.plans.get(d, {}) for d in chosen)
                 self.cond.wait_for(lambda: self.stopped or plans_in(), max(0.0, end - time.perf_counter()))
             heard = []
             for d in [d for d in chosen if d in self.states]:  # (one may have gone out of range meanwhile)
                 st, pm = self.states[d], self._plan_for(d, tick)
                 plan = Plan(pm.t0, pm.dt, pm.states) if pm is not None else None
-                heard.append(Heard(d, st.t, st.pos, st.vel, plan, alive=d not in self.gone))
+                heard.append(Heard(d, st.t, st.pos, st.vel, plan, alive=not self._gone(d)))
         obs, stale = build_observation(own.t, own.pos, own.vel, heard, self.obstacles, self.plan_timeout,
                                        first_step=tick == 0)
         self.stale_count += stale
@@ -333,6 +356,8 @@ class AgentProcess:
         obs = self.observation(tick)
         if obs is None:
             return False
+        if self._comes_back(tick) and hasattr(self.controller, "reset"):
+            self.controller.reset()  # what it computed while catching up does not steer what comes next
         cmd = self.controller.compute(obs)
         counters = dict(bad_messages=self.bad.total, stale_neighbours=self.stale_count, received=self.received,
                         overheard=self.overheard, neighbours=self.neighbours_used)

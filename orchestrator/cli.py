@@ -10,7 +10,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from swarm_common.cli import (
-    add_bus_args, add_scenario_args, add_secure_args, bus_from_args, load_from_args,
+    add_bus_args, add_scenario_args, add_secure_args, at_least, bus_from_args, load_from_args, positive_seconds,
 )
 from swarm_common.schema import ConfigError
 from swarm_common.world import WorldGenerationError
@@ -23,7 +23,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from swarm_common.metrics import format_summary
 
     scenario = load_from_args(args)
-    if args.agents:
+    if args.agents is not None:
         scenario = scenario.with_overrides(swarm={"n_agents": args.agents})
     check_kind(args.controller)
     if is_plugin(args.controller):
@@ -133,7 +133,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from swarm_common.metrics import format_summary
 
     scenario = load_from_args(args)
-    if args.agents:
+    if args.agents is not None:
         scenario = scenario.with_overrides(swarm={"n_agents": args.agents})
     end_like_ctrl_c(also_sigint=True)
     bus = None
@@ -187,7 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", default="nmpc", metavar="pf|nmpc|MODULE:FACTORY|FILE.py:FACTORY",
                    help="pf, nmpc (default), or a plug-in controller (examples/custom_controller.py)")
     p.add_argument("--mode", choices=("decentralized", "centralized"), default="decentralized")
-    p.add_argument("--agents", type=int, default=None, help="override swarm.n_agents")
+    p.add_argument("--agents", type=at_least(1), default=None, help="override swarm.n_agents")
     p.add_argument("--runs", default="runs", help="folder for run records (default: runs)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     add_view_arg(p)
@@ -201,7 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("scenario", help="list, show or render scenarios")
     p.add_argument("action", choices=("list", "show", "render"))
     p.add_argument("name", nargs="?", help="scenario name or TOML path")
-    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--seed", type=at_least(0), default=None, help="world seed (default: the scenario's)")
     p.add_argument("--overlay", action="append", default=[])
     p.add_argument("--resolved", action="store_true", help="show: print the resolved world as TOML")
     p.add_argument("-o", "--output", help="render: output PNG path")
@@ -216,9 +216,11 @@ def build_parser() -> argparse.ArgumentParser:
     clock = p.add_mutually_exclusive_group()
     clock.add_argument("--lockstep", action="store_true", default=True, help="reproducible clock (default)")
     clock.add_argument("--realtime", action="store_true", help="wall clock, agents asynchronous")
-    p.add_argument("--agents", type=int, default=None, help="override swarm.n_agents")
+    p.add_argument("--agents", type=at_least(1), default=None, help="override swarm.n_agents")
     p.add_argument("--runs", default="runs")
-    p.add_argument("--fault", action="append", default=[], help="inject kill:cf2@3.0 or freeze:cf2@3.0")
+    p.add_argument("--fault", action="append", default=[], metavar="ACTION:DRONE@SECONDS[+SECONDS]",
+                   help="inject kill:cf2@3.0, freeze:cf2@3.0 or freeze:cf2@5+3 (resumes 3 s later); lockstep: at "
+                        "that exact tick (repeatable)")
     p.add_argument("--impair", default=None, help="lossy neighbour links for every agent, e.g. drop=0.2,delayed=0.3,delay=0.1")
     p.add_argument("--external", action="append", default=[],
                    help="a drone whose agent runs elsewhere (another machine): not spawned, waited for")
@@ -237,9 +239,10 @@ def build_parser() -> argparse.ArgumentParser:
                                                          "(with --emulate: the emulator)")
     p.add_argument("--mocap-host", default="localhost", help="mocap server address")
     p.add_argument("--runs", default="runs")
-    p.add_argument("--fault", action="append", default=[], help="test: kill:cf2@3.0 or freeze:cf2@3.0 (after hand-over)")
+    p.add_argument("--fault", action="append", default=[], metavar="ACTION:DRONE@SECONDS[+SECONDS]",
+                   help="test: kill:cf2@3.0, freeze:cf2@3.0 or freeze:cf2@5+3 (s after hand-over)")
     p.add_argument("--hide-mocap", action="append", default=[], help="test (--emulate): cf2@3.0 hides that body")
-    p.add_argument("--emergency-at", type=float, default=None, help="test: emergency stop at t s after hand-over")
+    p.add_argument("--emergency-at", type=positive_seconds, default=None, help="test: emergency stop at t s after hand-over")
     add_bus_args(p)  # fixed defaults, so that `swarm radio stop` from another terminal reaches this flight
     add_view_arg(p)
     p.set_defaults(func=cmd_fly)

@@ -3,12 +3,15 @@ record the bus, stop everything cleanly, write the run record and print the metr
 
 The orchestrator's own session is the loopback hub every child connects to. Children are
 separate programs (``python -m orchestrator.cli ...``), each opening its own Zenoh session.
-Faults can be injected for tests and demos: ``kill:cf2@3.0`` (SIGKILL at t = 3 s) and
-``freeze:cf2@3.0`` (SIGSTOP: the process lives on but stops answering).
+Faults can be injected for tests and demos: ``kill:cf2@3.0`` (SIGKILL at t = 3 s),
+``freeze:cf2@3.0`` (SIGSTOP: the process lives on but stops answering) and ``freeze:cf2@3+1.5``
+(SIGCONT 1.5 s later). In lockstep a fault lands at an exact tick: the simulator holds there
+(``--hold-at``) until the orchestrator has injected it, so a faulted run reproduces.
 """
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import shutil
@@ -34,6 +37,7 @@ from swarm_common.runrecord import new_run_dir, write_info, write_run, write_tra
 from swarm_common.scenario import Scenario
 from swarm_common.security import Pki, agent_identity, identities
 from swarm_common.wire import Command, Keys, Sequencer, encode
+from simulator.bridge import STALE_MISSES
 from swarm_common.world import World, make_world
 
 REPO = Path(__file__).resolve().parent.parent
@@ -44,18 +48,85 @@ class Fault:
     action: str  # "kill" or "freeze"
     drone: str
     at: float
+    duration: float | None = None  # freeze: resume (SIGCONT) this many s later; None: never
 
     @classmethod
     def parse(cls, text: str) -> "Fault":
+        """``kill:cf2@3.0``, ``freeze:cf2@3.0`` or ``freeze:cf2@3.0+1.5``."""
+        usage = "expected ACTION:DRONE@SECONDS[+SECONDS], e.g. kill:cf2@3.0 or freeze:cf2@5+3"
         try:
             action, rest = text.split(":", 1)
-            drone, at = rest.split("@", 1)
-            fault = cls(action, drone, float(at))
+            drone, when = rest.split("@", 1)
+            at, _, duration = when.partition("+")
+            fault = cls(action, drone, float(at), float(duration) if duration else None)
         except ValueError:
-            raise ValueError(f"fault {text!r}: expected ACTION:DRONE@SECONDS, e.g. kill:cf2@3.0") from None
+            raise ValueError(f"fault {text!r}: {usage}") from None
         if fault.action not in ("kill", "freeze"):
             raise ValueError(f"fault {text!r}: action must be kill or freeze")
+        if not math.isfinite(fault.at) or fault.at < 0:
+            raise ValueError(f"fault {text!r}: the time must be a number of seconds >= 0")
+        if fault.duration is not None and (fault.action != "freeze" or not math.isfinite(fault.duration)
+                                           or fault.duration <= 0):
+            raise ValueError(f"fault {text!r}: only a freeze has a duration (+SECONDS), and it must be > 0")
         return fault
+
+    def text(self) -> str:
+        return f"{self.action}:{self.drone}@{self.at:g}" + (f"+{self.duration:g}" if self.duration else "")
+
+
+@dataclass(frozen=True)
+class FaultStep:
+    """One signal of a fault plan: kill, freeze or thaw (a freeze's end) ``drone`` at ``t`` (s)."""
+
+    t: float
+    action: str
+    drone: str
+
+
+class FaultPlan:
+    """Faults as timed signals. In lockstep each lands on a tick (the first at or after its time),
+    where the simulator holds; in real time, when the flight's clock passes it."""
+
+    def __init__(self, faults: list[Fault], dt: float, lockstep: bool) -> None:
+        self.dt, self.lockstep = dt, lockstep
+        steps = []
+        for f in faults:
+            steps.append(FaultStep(self._snap(f.at), f.action, f.drone))
+            if f.duration is not None:
+                steps.append(FaultStep(self._snap(f.at + f.duration), "thaw", f.drone))
+        self.pending = sorted(steps, key=lambda s: (s.t, s.action != "thaw"))  # a thaw first, then new faults
+
+    def _snap(self, t: float) -> float:
+        return math.ceil(t / self.dt - 1e-9) * self.dt if self.lockstep else t
+
+    def hold_ticks(self) -> set[int]:
+        """Lockstep: the ticks at which the simulator must hold."""
+        return {round(s.t / self.dt) for s in self.pending} if self.lockstep else set()
+
+    def due(self, t: float) -> list[FaultStep]:
+        """The steps at or before ``t`` (s), taken off the plan."""
+        out = [s for s in self.pending if s.t <= t + 1e-9]
+        self.pending = self.pending[len(out):]
+        return out
+
+
+def check_faults(faults: list[Fault], drones: list[str], ours: set[str], scenario: Scenario, lockstep: bool) -> None:
+    """ValueError, before anything starts, for a fault this run cannot inject: an unknown drone, one
+    whose agent is not this run's process, a time past the mission, a lockstep freeze too short to be
+    told from a late setpoint."""
+    dt, cap = scenario.mission.dt, scenario.mission.duration
+    for f in faults:
+        if f.drone not in drones:
+            raise ValueError(f"fault {f.text()!r}: no drone {f.drone!r} in this swarm ({', '.join(drones)})")
+        if f.drone not in ours:
+            raise ValueError(f"fault {f.text()!r}: {f.drone}'s agent is not a process of this run "
+                             "(an external agent, or --mode centralized)")
+        if f.at >= cap:
+            raise ValueError(f"fault {f.text()!r}: at {f.at:g} s, after the mission's cap of {cap:g} s")
+        shortest = (STALE_MISSES + 1) * dt
+        if lockstep and f.duration is not None and f.duration < shortest - 1e-9:
+            raise ValueError(f"fault {f.text()!r}: in lockstep a freeze must last at least {shortest:g} s "
+                             f"({STALE_MISSES + 1} control periods); shorter, it is a late setpoint")
 
 
 @dataclass
@@ -116,6 +187,9 @@ def run_distributed(
                          f"this swarm has {', '.join(drones)}")
     if external and mode != "decentralized":
         raise ValueError("external agents need --mode decentralized")
+    faults = list(faults or [])
+    check_faults(faults, drones, set() if mode == "centralized" else set(drones) - set(external), scenario, lockstep)
+    fault_plan = FaultPlan(faults, scenario.mission.dt, lockstep)
     spawned = ["sim", "central"] if mode == "centralized" else ["sim", *(agent_identity(d) for d in drones
                                                                          if d not in external)]
     run = open_bus_run(new_run_dir(runs_root, scenario.name, controller_label(controller), mode, world.seed),
@@ -125,7 +199,8 @@ def run_distributed(
     session, recorder, children = run.session, run.recorder, run.children
     common = ["--scenario", str(run_dir / "scenario.toml"), "--swarm-id", swarm_id]
     clock = ["--lockstep"] if lockstep else ["--realtime"]
-    commands: dict[str, list[str]] = {"sim": ["sim-bridge", *common, *clock, *run.child_bus("sim")]}
+    holds = [arg for tick in sorted(fault_plan.hold_ticks()) for arg in ("--hold-at", str(tick))]
+    commands: dict[str, list[str]] = {"sim": ["sim-bridge", *common, *clock, *holds, *run.child_bus("sim")]}
     if mode == "centralized":
         commands["central"] = ["central", *common, *clock, *run.child_bus("central")]
     else:
@@ -137,7 +212,7 @@ def run_distributed(
     dt = scenario.mission.dt
     about = {"controller": controller, "mode": mode, "runtime": "distributed",
              "clock": "lockstep" if lockstep else "realtime", "seed": world.seed, "scenario": scenario.name,
-             "swarm_id": swarm_id, "faults": [f.__dict__ for f in faults or []], "impairment": impair,
+             "swarm_id": swarm_id, "faults": [f.__dict__ for f in faults], "impairment": impair,
              "transport": run.transport()}
     checkpoint = Checkpoint(recorder, run_dir, dt, lambda: {**about, "events": list(recorder.events),
                                                             "bad_messages": dict(recorder.bad.counts),
@@ -157,12 +232,20 @@ def run_distributed(
             print(f"{len(children.procs)} processes up in {startup:.1f} s; flying", file=sys.stderr)
         session.put(keys.cmd("all"), encode(seq.stamp(Command(target="all", command="start"))), **CONTROL)
         children.start_cpu_clock()
-        pending = sorted(faults or [], key=lambda f: f.at)
         last_print = 0.0
+        holds_seen = 0
         while not recorder.done.wait(0.05):
             t = recorder.last_tick * dt
-            while pending and t >= pending[0].at:
-                recorder.events.append(children.inject(pending.pop(0), t))
+            if lockstep:  # the simulator waits at each fault's tick: inject there, then let it go on
+                for hold_t in recorder.holds()[holds_seen:]:
+                    holds_seen += 1
+                    for step in fault_plan.due(hold_t):
+                        recorder.add_event(children.inject(step, hold_t, recorder))
+                    session.put(keys.cmd("all"), encode(seq.stamp(Command(target="all", command="resume"))),
+                                **CONTROL)
+            else:
+                for step in fault_plan.due(t):
+                    recorder.add_event(children.inject(step, t))
             if children.procs["sim"].poll() is not None and not recorder.done.wait(2.0):
                 code = children.procs["sim"].returncode
                 what = ("finished, but its end-of-run clock never reached the recorder (traffic lost: the "
@@ -196,7 +279,7 @@ def run_distributed(
         "solve_time_s": timing_stats(trajectory.extra["solve_time"]),
         "bad_messages": dict(recorder.bad.counts),
         "bad_reasons": recorder.bad.reasons(), "events": recorder.events,
-        "exit_codes": run.exit_codes(),
+        "exit_codes": run.exit_codes(), "lost_drones": recorder.lost,
     }
     if failure is not None:
         keep_partial_record(run_dir, trajectory, {**info, "status": f"ended early: {type(failure).__name__}"})
@@ -357,6 +440,18 @@ def keep_partial_record(run_dir: Path, trajectory, info: dict) -> None:
         print(f"cannot write the run record in {run_dir}: {exc.strerror or exc}", file=sys.stderr)
 
 
+def _wait_stopped(pid: int, timeout: float) -> None:
+    """Until the process is in the stopped state (Linux /proc: ``T``), or ``timeout`` s."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        try:
+            if Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] in ("T", "t"):
+                return
+        except (OSError, IndexError):
+            return
+        time.sleep(0.005)
+
+
 def _rss_mb(pid: int) -> float:
     """Resident memory of a live process (Linux /proc), MB; 0 where unavailable."""
     try:
@@ -383,6 +478,7 @@ class Children:
 
     def __init__(self, session: zenoh.Session, keys: Keys, logs: Path) -> None:
         self.logs = logs
+        self.session, self.keys, self.seq = session, keys, Sequencer()
         self.procs: dict[str, subprocess.Popen] = {}
         self.alive: set[str] = set()  # "<role>/<name>" of every live token
         self.changed = threading.Condition()
@@ -435,13 +531,32 @@ class Children:
                 tail = (self.logs / f"{name}.log").read_text()[-2000:]
                 raise RuntimeError(f"{name} exited (code {proc.returncode}):\n{tail}")
 
-    def inject(self, fault: Fault, t: float) -> dict:
-        """SIGKILL or SIGSTOP a drone's process; returns the event for the record."""
-        proc = self.procs.get(fault.drone)
-        if proc is None:
-            raise ValueError(f"fault {fault}: no process for {fault.drone!r}")
-        proc.send_signal(signal.SIGKILL if fault.action == "kill" else signal.SIGSTOP)
-        return {"t": t, "source": "orchestrator", "what": f"fault-{fault.action}", "drone": fault.drone}
+    def inject(self, step: FaultStep, t: float, recorder: Recorder | None = None, settle: float = 15.0) -> dict:
+        """SIGKILL, SIGSTOP or SIGCONT (thaw) a drone's process; returns the event for the record.
+
+        With ``recorder`` (lockstep, the simulator holding) it waits until the fault has taken hold:
+        a killed agent's exit and the simulator's ``controller-lost``, a frozen one stopped; a thawed
+        one is taken back (resume to the drone), so the simulator waits for it again."""
+        proc = self.procs[step.drone]
+        if step.action == "kill":
+            proc.kill()
+            if recorder is not None:
+                proc.wait(settle)
+                recorder.wait_event("sim", "controller-lost", step.drone, settle)
+        elif step.action == "freeze":
+            proc.send_signal(signal.SIGSTOP)
+            if recorder is not None:
+                _wait_stopped(proc.pid, settle)
+        else:
+            proc.send_signal(signal.SIGCONT)
+            if recorder is not None:
+                self.resume_drone(step.drone)
+        return {"t": t, "source": "orchestrator", "what": f"fault-{step.action}", "drone": step.drone}
+
+    def resume_drone(self, drone: str) -> None:
+        """Tell the simulator to take ``drone``'s controller back (wait for its setpoints again)."""
+        self.session.put(self.keys.cmd(drone), encode(self.seq.stamp(Command(target=drone, command="resume"))),
+                         **CONTROL)
 
     def observe(self, name: str, proc: subprocess.Popen) -> None:
         """Measure ``proc``'s CPU and memory with the children's (it is started and stopped elsewhere)."""

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from orchestrator.distributed import Fault, keep_partial_record, open_bus_run
+from orchestrator.distributed import Fault, FaultPlan, check_faults, keep_partial_record, open_bus_run
 from orchestrator.recorder import Checkpoint, Recorder
 from orchestrator.view.rerun_view import finish_view
 from radio_bridge.phases import LANDING_GRACE, PHASES
@@ -120,6 +120,7 @@ def run_fly(
         raise ValueError(f"{scenario.name}: {len(positions)} start positions for {n} drones")
     scenario = scenario.with_overrides(swarm={"n_agents": n}, start={"positions": [list(p) for p in positions[:n]]})
     world = make_world(scenario, seed)
+    check_faults(list(faults or []), drones, set(drones), scenario, lockstep=False)
     spawned = ["mocap", "radio", *(["emulator"] if emulate else []), *(agent_identity(d) for d in drones)]
     run = open_bus_run(new_run_dir(runs_root, scenario.name, "nmpc", "fly" + ("-emulated" if emulate else ""),
                                    world.seed), world, drones, bus, swarm_id, view, web_port, wall_clock_events=True,
@@ -203,14 +204,14 @@ def run_fly(
             command("all", "start")
             children.start_cpu_clock()
             t0 = time.perf_counter()
-            pending = sorted(faults or [], key=lambda f: f.at)
+            fault_plan = FaultPlan(list(faults or []), scenario.mission.dt, lockstep=False)
             told_to_land: set[str] = set()
             pads: dict[str, list[float]] = {}
             cap = scenario.mission.duration
             while not all(phases().get(d) in GROUNDED for d in drones):
                 t = time.perf_counter() - t0
-                while pending and t >= pending[0].at:
-                    recorder.events.append(children.inject(pending.pop(0), t))
+                for step in fault_plan.due(t):
+                    recorder.add_event(children.inject(step, t))
                 if emergency_at is not None and t >= emergency_at:
                     command("all", "emergency")
                     emergency_at = None

@@ -45,6 +45,7 @@ class Recorder:
         self.latest: dict[str, State] = {}
         self.messages = 0
         self.last_tick = -1
+        self.lost: list[str] = []  # from the simulator's last clock: drones that ended without a controller
         self.bad = BadMessages("recorder")
         known = set(drones)
         # Its handlers wait on the lock a checkpoint holds while it copies the record: on threads of
@@ -56,7 +57,7 @@ class Recorder:
             subscribe(session, keys.state(), State, self._on_state, self.bad, known, **ticked),
             subscribe(session, keys.setpoint(), Setpoint, self._on_setpoint, self.bad, known, **ticked),
             subscribe(session, keys.telemetry(), Telemetry, self._on_telemetry, self.bad, known, **ticked),
-            subscribe(session, keys.clock(), Clock, self._on_clock, self.bad, **ticked),
+            subscribe(session, keys.clock(), Clock, self._on_clock, self.bad, known, **ticked),
             subscribe(session, keys.event(), Event, self._on_event, self.bad, **own),
         ]
         if sink is not None:
@@ -154,6 +155,8 @@ class Recorder:
     def _on_clock(self, msg: Clock, key: str) -> None:
         with self.lock:
             self.last_tick = max(self.last_tick, msg.tick)
+            if msg.done:
+                self.lost = list(msg.lost)
         if msg.done:
             self.done.set()
 
@@ -161,10 +164,32 @@ class Recorder:
         with self.lock:
             if self.events_on_state_clock and self.state_clock_origin is not None:
                 msg.t = msg.stamp - self.state_clock_origin
-            self.events.append({"t": msg.t, "source": msg.source, "what": msg.what, "drone": msg.drone})
+            event = {"t": msg.t, "source": msg.source, "what": msg.what, "drone": msg.drone}
+            if event in self.events[-20:]:
+                return  # sent again (the simulator repeats a hold until it is answered)
+            self.events.append(event)
             self.changed.notify_all()
         if self.sink is not None:
             self.sink.event(msg.t, msg.source, msg.what, msg.drone)
+
+    def add_event(self, event: dict) -> None:
+        """Record an event of this process (a fault it injected)."""
+        with self.lock:
+            self.events.append(event)
+            self.changed.notify_all()
+
+    def holds(self) -> list[float]:
+        """Times of the simulator's holds (lockstep ticks waiting for the orchestrator), in order."""
+        with self.lock:
+            return [e["t"] for e in self.events if e["source"] == "sim" and e["what"] == "hold"]
+
+    def wait_event(self, source: str, what: str, drone: str, timeout: float) -> bool:
+        """Until an event (source, what, drone) is recorded, or ``timeout`` s; True if it was."""
+        def seen() -> bool:
+            return any(e["source"] == source and e["what"] == what and e["drone"] == drone for e in self.events)
+
+        with self.changed:
+            return self.changed.wait_for(seen, timeout)
 
     def trajectory(self, dt: float, hold_missing: bool = False) -> Trajectory:
         """Arrays over the ticks at which every drone's state was received.

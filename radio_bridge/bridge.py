@@ -171,7 +171,10 @@ class RadioBridge:
             self.request_stop()
 
     def _on_cmd(self, msg: Command, key: str) -> None:
-        """Commands are queued to each drone's thread; emergency stops go out at once."""
+        """Commands are queued to each drone's thread; emergency stops go out at once. ``resume``
+        is the simulator's (a held lockstep tick), not a drone's."""
+        if msg.command == "resume":
+            return
         if msg.target == "all":
             targets = list(self.flights.values())
         elif msg.target in self.flights:

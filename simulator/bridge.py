@@ -4,7 +4,8 @@ Owns the physics of every drone, publishes their states, applies the setpoints i
 Lockstep clock: publish tick k (states, then the clock), wait for the setpoint of tick k from
 every live controller, or a deadline, then step; reproducible whatever the scheduling.
 Real-time clock: step every dt of wall time with the latest fresh setpoint of each drone.
-A drone without a live controller or a fresh setpoint brakes and hovers.
+A drone without a fresh setpoint brakes; without a live controller it hovers, then lands
+(``simulator/failsafe.py``). The flight ends when every drone not landed by the failsafe has crossed.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import numpy as np
 import zenoh
 
 from swarm_common.wire import drone_ids
+from simulator.failsafe import Failsafe
 from simulator.physics import SwarmPhysics
 from swarm_common.bus import BadMessages, BusConfig, PhysicalBounds, StatePublishers, TickOrder, open_session, subscribe
 from swarm_common.dynamics import braking_acceleration
@@ -24,15 +26,19 @@ from swarm_common.wire import Clock, Command, Event, Keys, Sequencer, Setpoint, 
 from swarm_common.world import World
 
 log = logging.getLogger("swarm.sim")
+STALE_MISSES = 3  # setpoints missed in a row: the drone's controller is written off (it hovers)
 
 
 class SimBridge:
     def __init__(self, world: World, bus: BusConfig, swarm_id: str, lockstep: bool = True,
-                 deadline: float | None = None, stale_misses: int = 3, autostart: bool = False,
-                 repeat: float = 0.25) -> None:
+                 deadline: float | None = None, stale_misses: int = STALE_MISSES, autostart: bool = False,
+                 repeat: float = 0.25, holds: set[int] | frozenset[int] = frozenset(),
+                 hold_timeout: float = 120.0) -> None:
         """``deadline``: lockstep, s to wait for a tick's setpoints before braking the late drones;
         default 2 s, or 0.1 s per drone when that is longer (5 s at 50: every agent of a large swarm
-        shares a laptop's cores, and a missed deadline makes the run depend on the scheduling)."""
+        shares a laptop's cores, and a missed deadline makes the run depend on the scheduling).
+        ``holds``: lockstep ticks at which to stop, before their states go out, until a ``resume``
+        command (the orchestrator injects a fault there: at an exact tick, so the run reproduces)."""
         self.world = world
         self.scenario = world.scenario
         self.ids = drone_ids(self.scenario.swarm.n_agents)
@@ -52,6 +58,9 @@ class SimBridge:
         self.stopped = False
         self.finished = False
         self.physics_time = 0.0
+        self.holds, self.hold_timeout = set(holds) if lockstep else set(), hold_timeout
+        self.resumes = 0  # resume commands received; hold number k ends when there are more than k
+        self.failsafe = Failsafe(self.ids, self.scenario.limits.a_max, self.dt)
         self.bad = BadMessages("sim-bridge")
         self.seq = Sequencer()
         self.session = open_session(bus)
@@ -72,7 +81,17 @@ class SimBridge:
             self.cond.notify_all()
 
     def _on_cmd(self, msg: Command, key: str) -> None:
-        """start / stop the whole simulation: only commands to ``all`` (one drone's stop is not the run's)."""
+        """start / stop the whole simulation: only commands to ``all`` (one drone's stop is not the
+        run's). ``resume`` to all ends a hold; to one drone it takes that drone's controller back
+        (it is waited for again), and the hold goes on until the resume to all that follows."""
+        if msg.command == "resume":
+            with self.cond:
+                if msg.target == "all":
+                    self.resumes += 1
+                elif msg.target in self.misses:
+                    self.misses[msg.target] = 0
+                self.cond.notify_all()
+            return
         if msg.target != "all":
             return
         with self.cond:
@@ -116,15 +135,30 @@ class SimBridge:
             msg = State(drone=d, tick=tick, t=t, pos=self.physics.pos[i].copy(), vel=self.physics.vel[i].copy(),
                         in_range=heard)
             self.state_pubs.put(msg, encode(self.seq.stamp(msg)))  # on its cell's key
-        self.clock_pub.put(encode(self.seq.stamp(Clock(tick=tick, t=t, done=done))))
+        self.clock_pub.put(encode(self.seq.stamp(self._clock(tick, done))))
+
+    def _clock(self, tick: int, done: bool) -> Clock:
+        """The clock of ``tick``, naming the drones written off (the last one: those that ended so)."""
+        return Clock(tick=tick, t=tick * self.dt, done=done, lost=self.lost())
+
+    def lost(self) -> list[str]:
+        """Drones written off: landed (or landing) by the failsafe, or without a live controller whose
+        setpoints come in (a drone taken back by a resume command is not, from that tick on)."""
+        held = set(self.failsafe.ever_lost()) | {d for d, ok in self.controlled().items() if not ok}
+        return [d for d in self.ids if d in held]
 
     def _waiting_for(self, tick: int) -> list[str]:
         return [d for d in self.ids if d in self.controllers and self.misses[d] < self.stale_misses
                 and (d not in self.setpoints or self.setpoints[d].tick < tick)]
 
+    def controlled(self) -> dict[str, bool]:
+        """Per drone: its controller is alive and its setpoints are not stale."""
+        return {d: d in self.controllers and self.misses[d] < self.stale_misses for d in self.ids}
+
     def commands(self, tick: int) -> tuple[np.ndarray, list[tuple[str, str]]]:
-        """Accelerations for tick k (the drone's setpoint, or braking without a fresh one), and
-        the events (what, drone) to publish once the lock is released."""
+        """Accelerations for tick k (the drone's setpoint, or braking without a fresh one; the
+        failsafe's landing once it lands a drone), and the events (what, drone) to publish once
+        the lock is released."""
         brake = braking_acceleration(self.physics.vel, self.scenario.limits.a_max, self.dt)
         acc = brake.copy()
         events: list[tuple[str, str]] = []
@@ -134,13 +168,17 @@ class SimBridge:
             fresh = sp is not None and (sp.tick == tick if self.lockstep else now - sp.stamp < 3 * self.dt)
             if fresh and d in self.controllers:
                 acc[i] = sp.acc
-                if self.misses[d] >= self.stale_misses:
-                    events.append(("controller-recovered", d))
                 self.misses[d] = 0
             elif d in self.controllers:
                 self.misses[d] += 1
                 if self.misses[d] == self.stale_misses:
                     events.append(("controller-stale", d))
+        for event in self.failsafe.update(tick * self.dt, self.controlled(), self.physics.pos, self.index):
+            what, drone = event.split(":", 1)
+            events.append((what, drone))
+        for d, i in self.index.items():
+            if self.failsafe.overrides(d):
+                acc[i] = self.failsafe.acceleration(d, self.physics.pos[i], self.physics.vel[i])
         return acc, events
 
     def _await_setpoints(self, tick: int) -> None:
@@ -164,6 +202,17 @@ class SimBridge:
             self.publish(tick)
         for drone in late:  # the run now depends on the scheduling: the record says where
             self._event("deadline-missed", drone)
+
+    def _hold(self, tick: int, number: int) -> None:
+        """Lockstep: stop before tick ``tick`` until resume command number ``number`` (a ``hold``
+        event, repeated each second, tells the orchestrator that the swarm waits for it)."""
+        end = time.perf_counter() + self.hold_timeout
+        while time.perf_counter() < end:
+            self._event("hold")
+            with self.cond:
+                if self.cond.wait_for(lambda: self.stopped or self.resumes > number, 1.0):
+                    return
+        log.warning("hold at tick %d: no resume command within %.0f s; going on", tick, self.hold_timeout)
 
     def wait_start(self, timeout: float) -> bool:
         with self.cond:
@@ -193,8 +242,12 @@ class SimBridge:
         for tick in range(max_ticks + 1):
             self.physics_time = tick * self.dt
             crossed |= self.physics.pos @ u_ref >= self.scenario.arrival
-            if crossed.all() or tick == max_ticks or self.stopped:
+            with self.cond:  # landed (or landing) by the failsafe: a hovering drone may still come back
+                down = np.array([d in self.failsafe.ever_lost() for d in self.ids])
+            if (crossed | down).all() or tick == max_ticks or self.stopped:
                 break
+            if tick in self.holds:
+                self._hold(tick, sum(1 for k in self.holds if k < tick))
             self.publish(tick)
             if self.lockstep:
                 self._await_setpoints(tick)
@@ -217,7 +270,9 @@ class SimBridge:
                     break
             if time.perf_counter() >= end:
                 break
-            self.clock_pub.put(encode(self.seq.stamp(Clock(tick=tick, t=tick * self.dt, done=True))))
+            with self.cond:
+                last = self._clock(tick, done=True)
+            self.clock_pub.put(encode(self.seq.stamp(last)))
         return 0
 
     def close(self) -> None:

@@ -17,12 +17,46 @@ if TYPE_CHECKING:
     from swarm_common.bus import BusConfig
 
 
+def at_least(low: int):
+    """An argparse type: a whole number >= ``low``, refused with the rule otherwise."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"{value}: must be at least {low}")
+        return value
+
+    parse.__name__ = f"whole number >= {low}"
+    return parse
+
+
+def port_number(text: str) -> int:
+    """An argparse type: a TCP/UDP port, 1 to 65535."""
+    value = at_least(1)(text)
+    if value > 65535:
+        raise argparse.ArgumentTypeError(f"{value}: a port is 1 to 65535")
+    return value
+
+
+def positive_seconds(text: str) -> float:
+    """An argparse type: a finite number of seconds > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (value > 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"{text}: must be a number of seconds > 0")
+    return value
+
+
 def add_scenario_args(p: argparse.ArgumentParser, seed: bool = True) -> None:
     """``--scenario``, ``--overlay`` and (optionally) ``--seed``."""
     p.add_argument("--scenario", "-s", default="forest-b", help="scenario name or TOML path")
     p.add_argument("--overlay", action="append", default=[], help="TOML overlay merged onto it")
     if seed:
-        p.add_argument("--seed", type=int, default=None, help="run seed (world and start)")
+        p.add_argument("--seed", type=at_least(0), default=None, help="run seed (world and start)")
 
 
 def load_from_args(args: argparse.Namespace) -> Scenario:
@@ -34,7 +68,7 @@ def add_bus_args(p: argparse.ArgumentParser, swarm_id: bool = True) -> None:
     """How a process reaches the bus: swarm id, loopback hub port, Zenoh config or endpoints."""
     if swarm_id:
         p.add_argument("--swarm-id", default="default", help="key prefix swarm/<id>/...")
-    p.add_argument("--hub-port", type=int, default=7450, help="loopback hub port (default 7450)")
+    p.add_argument("--hub-port", type=port_number, default=7450, help="loopback hub port (default 7450)")
     p.add_argument("--zenoh-config", default=None, help="Zenoh config file (e.g. to reach routers)")
     p.add_argument("--connect", action="append", default=[], help="Zenoh endpoint, e.g. tcp/10.0.0.2:7447")
     add_secure_args(p)

@@ -91,6 +91,12 @@ class Drone:
         if not _URI.match(self.uri):
             raise ConfigError(f"{where}.uri = {self.uri!r}: not a cflib URI (radio://0/80/2M/E7E7E7E701, "
                               "udp://127.0.0.1:19850, usb://0)")
+        if self.uri.startswith("radio://") and not 0 <= int(self.uri.split("/")[3]) <= 125:
+            raise ConfigError(f"{where}.uri = {self.uri!r}: radio channel {int(self.uri.split('/')[3])} out of "
+                              "range, allowed 0 to 125")
+        if self.uri.startswith(("udp://", "tcp://")) and not 1 <= int(self.uri.rsplit(":", 1)[1]) <= 65535:
+            raise ConfigError(f"{where}.uri = {self.uri!r}: port {int(self.uri.rsplit(':', 1)[1])} out of range, "
+                              "allowed 1 to 65535")
 
     @property
     def rigid_body(self) -> str:

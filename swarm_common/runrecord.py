@@ -15,6 +15,7 @@ import os
 import platform
 import threading
 import time
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,6 +24,7 @@ import numpy as np
 
 from swarm_common.metrics import MetricParams, Summary, summarize
 from swarm_common.scenario import Scenario, scenario_from_toml
+from swarm_common.wire import drone_ids
 
 REQUIRED_ARRAYS = ("t", "pos", "vel", "acc_cmd")
 
@@ -104,7 +106,8 @@ def write_run(
 ) -> Summary:
     """Write all four files of a run record and return its metric summary; ``RecordNotWritten``
     (with the summary) when the folder cannot take them (a full disk, no permission)."""
-    summary = summarize(traj.t, traj.pos, traj.vel, obstacles, MetricParams.from_scenario(scenario))
+    summary = summarize(traj.t, traj.pos, traj.vel, obstacles, MetricParams.from_scenario(scenario),
+                        lost=info.get("lost_drones", ()), drones=drone_ids(scenario.swarm.n_agents))
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
         write_trajectory(run_dir, traj)
@@ -168,17 +171,26 @@ def load_run(run_dir: Path | str) -> RunRecord:
     for path in (npz_path, toml_path):
         if not path.is_file():
             raise FileNotFoundError(f"{path}: missing; is {run_dir} a run record?")
-    with np.load(npz_path) as data:
-        missing = [name for name in REQUIRED_ARRAYS if name not in data]
-        if missing:
-            raise ValueError(f"{npz_path}: missing array(s) {', '.join(missing)}")
-        arrays = {name: data[name] for name in data.files}
+    try:
+        with np.load(npz_path) as data:
+            missing = [name for name in REQUIRED_ARRAYS if name not in data]
+            if missing:
+                raise ValueError(f"{npz_path}: missing array(s) {', '.join(missing)}")
+            arrays = {name: data[name] for name in data.files}
+    except (OSError, EOFError, zipfile.BadZipFile, ValueError) as exc:
+        if str(npz_path) in str(exc):
+            raise
+        raise ValueError(f"{npz_path}: not a readable trajectory file (truncated or corrupt: "
+                         f"{type(exc).__name__})") from None
     traj = Trajectory(**{k: arrays.pop(k) for k in REQUIRED_ARRAYS}, extra=arrays)
     traj.validate(str(npz_path))
     scenario = scenario_from_toml(toml_path.read_text(), str(toml_path))
     obstacles = np.array(scenario.obstacles.list, dtype=float).reshape(-1, 3)
     info_path = run_dir / "run.json"
-    info = json.loads(info_path.read_text()) if info_path.is_file() else {}
+    try:
+        info = json.loads(info_path.read_text()) if info_path.is_file() else {}
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{info_path}: not valid JSON ({exc})") from None
     return RunRecord(run_dir, scenario, obstacles, traj, info)
 
 
@@ -186,4 +198,5 @@ def recompute_metrics(run_dir: Path | str) -> Summary:
     """Metrics of a recorded run from its files alone."""
     rec = load_run(run_dir)
     t = rec.trajectory
-    return summarize(t.t, t.pos, t.vel, rec.obstacles, MetricParams.from_scenario(rec.scenario))
+    return summarize(t.t, t.pos, t.vel, rec.obstacles, MetricParams.from_scenario(rec.scenario),
+                     lost=rec.info.get("lost_drones", ()), drones=drone_ids(rec.scenario.swarm.n_agents))

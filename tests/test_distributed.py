@@ -10,7 +10,7 @@ import pytest
 
 from orchestrator.distributed import Fault, free_port, run_distributed
 from swarm_common.bus import BusConfig, open_session
-from swarm_common.runrecord import load_run
+from swarm_common.runrecord import load_run, recompute_metrics
 from swarm_common.scenario import scenario_from_toml
 from swarm_common.wire import Keys
 
@@ -76,9 +76,9 @@ def test_lockstep_run_reaches_the_plane_and_is_reproducible(short, tmp_path, mod
     np.testing.assert_array_equal(load_run(second.run_dir).trajectory.pos, rec.trajectory.pos)
 
 
-def test_killed_agent_hovers_and_the_others_fly_on(short, tmp_path):
-    out = run_distributed(short.with_overrides(mission={"duration": 12.0}), seed=1, runs_root=tmp_path,
-                          faults=[Fault("kill", "cf2", 2.0)], progress=False, view="file")
+def test_killed_agent_hovers_lands_and_the_others_fly_on(short, tmp_path):
+    out = run_distributed(short, seed=1, runs_root=tmp_path, faults=[Fault("kill", "cf2", 2.0)], progress=False,
+                          view="file")
     rec = load_run(out.run_dir)
     # The recorder logged the bus to Rerun: world, every drone, the plans agents broadcast, events.
     from rerun.chunk import RrdReader
@@ -86,13 +86,40 @@ def test_killed_agent_hovers_and_the_others_fly_on(short, tmp_path):
     entities = {chunk.entity_path for chunk in RrdReader(out.run_dir / "run.rrd").stream().to_chunks()}
     assert {"/world/obstacles", "/drones/cf1", "/drones/cf1/trail", "/drones/cf3/plan", "/metrics/order",
             "/solve_time/cf1", "/events"} <= entities
-    whats = {(e["what"], e["drone"]) for e in rec.info["events"]}
-    assert ("fault-kill", "cf2") in whats and ("controller-lost", "cf2") in whats
+    first = {}
+    for e in rec.info["events"]:
+        first.setdefault((e["what"], e["drone"]), e["t"])
+    # At the exact tick: the simulator held at t = 2.0 until the kill had taken hold.
+    assert first[("fault-kill", "cf2")] == first[("controller-lost", "cf2")] == first[("hovering", "cf2")] == 2.0
+    assert first[("landing", "cf2")] == pytest.approx(2.0 + 3.0)  # the crazyflies file's hover_timeout
     t, vel, pos = rec.trajectory.t, rec.trajectory.vel, rec.trajectory.pos
-    late = t > 4.0
-    assert np.linalg.norm(vel[late, 1], axis=1).max() < 0.05  # braked, hovering
+    hovering = (t > 3.0) & (t < 5.0)
+    assert np.linalg.norm(vel[hovering, 1], axis=1).max() < 0.05  # braked, hovering
+    assert pos[-1, 1, 2] < 0.05 and first[("landed", "cf2")] <= t[-1]  # then down on the ground
     assert (pos[:, [0, 2], 0].max(axis=0) >= rec.scenario.arrival).all()  # the others made it
+    # The run ended when the drones still controlled had crossed, and is scored over them.
+    assert rec.info["lost_drones"] == ["cf2"] and out.summary.lost == ["cf2"]
+    assert out.summary.completed and out.summary.T == pytest.approx(t[-1])
+    assert out.summary.mean["E_d"] < 0.5 and out.summary.mean["order"] > 0.9
     assert out.summary.agent_collisions == 0 and out.summary.obstacle_collisions == 0
+    again = recompute_metrics(out.run_dir)  # swarm metrics reads the lost drones from run.json
+    assert again.lost == ["cf2"] and again.T == out.summary.T
+
+
+def test_faults_at_exact_ticks_reproduce_and_a_thawed_agent_flies_on(short, tmp_path):
+    """freeze:cf3@2+1.5 and kill:cf1@4 in lockstep: the same trajectory twice, bit for bit; cf3 comes
+    back before its hover timeout and is not lost."""
+    faults = [Fault.parse("freeze:cf3@2+1.5"), Fault.parse("kill:cf1@4")]
+    first = run_distributed(short, seed=1, runs_root=tmp_path / "a", faults=faults, progress=False)
+    second = run_distributed(short, seed=1, runs_root=tmp_path / "b", faults=faults, progress=False)
+    one, two = load_run(first.run_dir), load_run(second.run_dir)
+    np.testing.assert_array_equal(one.trajectory.pos, two.trajectory.pos)
+    whats = [(e["what"], e["drone"], e["t"]) for e in one.info["events"] if e["what"] != "deadline-missed"]
+    assert whats == [(e["what"], e["drone"], e["t"]) for e in two.info["events"] if e["what"] != "deadline-missed"]
+    assert ("fault-thaw", "cf3", 3.5) in whats and ("controller-recovered", "cf3", 3.5) in whats
+    assert ("controller-stale", "cf3", pytest.approx(2.2)) in whats
+    assert first.summary.lost == ["cf1"] and first.summary.completed
+    assert one.trajectory.pos[:, 2, 0].max() >= one.scenario.arrival  # the thawed one crossed too
 
 
 def test_frozen_agent_is_judged_stale_by_time(short, tmp_path):

@@ -41,6 +41,9 @@ def test_shipped_files_and_a_good_file_load(tmp_path):
 
 @pytest.mark.parametrize("change, message", [
     (('uri = "udp://127.0.0.1:19851"', 'uri = "radio://0/80/3M"'), "not a cflib URI"),
+    (('uri = "radio://0/80/2M/E7E7E7E701"', 'uri = "radio://0/300/2M/E7E7E7E701"'),
+     "radio channel 300 out of range, allowed 0 to 125"),
+    (('uri = "udp://127.0.0.1:19851"', 'uri = "udp://127.0.0.1:99999"'), "port 99999 out of range"),
     (('id = "cf2"', 'id = "cf1"'), "duplicate"),
     (("takeoff_height = 1.0", "takeoff_height = 9.0"), "out of range"),
     (("takeoff_height = 1.0", "takeoff_height = 1.0\nz_max = 0.5"), "takeoff_height"),

@@ -22,8 +22,7 @@ from orchestrator.experiments.runner import (
 )
 from orchestrator.experiments.sets import SETS, ExperimentSet
 from orchestrator.experiments.sweep import MODELS
-from swarm_common.cli import add_secure_args
-from swarm_common.cli import add_scenario_args, load_from_args
+from swarm_common.cli import add_scenario_args, add_secure_args, at_least, load_from_args, positive_seconds
 
 def run_experiment(
     exp: ExperimentSet,
@@ -107,7 +106,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from orchestrator.experiments.compare import run_compare
 
     scenario = load_from_args(args)
-    if args.agents:
+    if args.agents is not None:
         scenario = scenario.with_overrides(swarm={"n_agents": args.agents})
     run_compare(scenario, args.seeds, args.first_seed, not args.realtime, args.runs, args.json)
     return 0
@@ -139,8 +138,8 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("experiment", help="the paper's experiments (density, scalability, compare) as a report")
     p.add_argument("set", choices=tuple(SETS), help="density: forests A/B/C; scalability: dref-*/vref-*; "
                    "compare: PF vs NMPC on one scenario")
-    p.add_argument("--seeds", type=int, default=10, help="seeds 0..N-1 per case and model (default 10)")
-    p.add_argument("--workers", type=int, default=os.cpu_count(), help="parallel runs (default: all cores)")
+    p.add_argument("--seeds", type=at_least(1), default=10, help="seeds 0..N-1 per case and model (default 10)")
+    p.add_argument("--workers", type=at_least(1), default=os.cpu_count(), help="parallel runs (default: all cores)")
     p.add_argument("--out", default=None, help="report folder (default reports/<set>)")
     p.add_argument("--runs", default=None, help="run records folder (default <out>/runs)")
     p.add_argument("--scenario", default=None, help="compare: the scenario (default forest-c)")
@@ -150,18 +149,18 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("tune-pf", help="tune the PF parameters with CMA-ES on random forests")
     add_scenario_args(p, seed=False)
-    p.add_argument("--generations", type=int, default=8)
-    p.add_argument("--population", type=int, default=10)
-    p.add_argument("--seeds", type=int, default=2, help="random forests per evaluation")
-    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--generations", type=at_least(1), default=8, help="CMA-ES generations (default 8)")
+    p.add_argument("--population", type=at_least(2), default=10, help="candidates per generation (default 10)")
+    p.add_argument("--seeds", type=at_least(1), default=2, help="random forests per evaluation (default 2)")
+    p.add_argument("--workers", type=at_least(1), default=2, help="parallel flights (default 2)")
     p.add_argument("--state", default="runs/tune-pf-state.pkl", help="resumable optimiser state")
     p.add_argument("--output", default="runs/pf-tuned.toml", help="tuned parameters as an overlay")
     p.set_defaults(func=cmd_tune_pf)
     p = sub.add_parser("compare", help="decentralized vs centralized NMPC over Zenoh on the same worlds")
     add_scenario_args(p, seed=False)
-    p.add_argument("--seeds", type=int, default=5)
-    p.add_argument("--first-seed", type=int, default=0)
-    p.add_argument("--agents", type=int, default=None, help="override swarm.n_agents")
+    p.add_argument("--seeds", type=at_least(1), default=5, help="worlds flown, each by both modes (default 5)")
+    p.add_argument("--first-seed", type=at_least(0), default=0, help="seeds first-seed.. (default 0)")
+    p.add_argument("--agents", type=at_least(1), default=None, help="override swarm.n_agents")
     p.add_argument("--realtime", action="store_true", help="wall clock instead of lockstep")
     p.add_argument("--runs", default="runs")
     p.add_argument("--json", default=None, help="also write the rows to this JSON file")
@@ -169,7 +168,7 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("sweep", help="seeds x scenarios x models in-process, as one table")
     p.add_argument("--scenarios", nargs="+", default=["forest-a", "forest-b", "forest-c"])
-    p.add_argument("--seeds", type=int, default=10)
+    p.add_argument("--seeds", type=at_least(1), default=10, help="seeds 0..N-1 per scenario and model (default 10)")
     p.add_argument("--models", nargs="+", default=["pf", "nmpc-decentralized", "nmpc-centralized"],
                    choices=("pf", "nmpc-decentralized", "nmpc-centralized"))
     p.add_argument("--json", default=None)
@@ -177,16 +176,16 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("bench", help="benchmarks: `swarm bench solver`, `swarm bench loop`")
     p.add_argument("what", choices=("solver", "loop"))
-    p.add_argument("--agents", type=int, nargs="+", default=[5, 10, 20],
+    p.add_argument("--agents", type=at_least(1), nargs="+", default=[5, 10, 20],
                    help="loop only: agent counts (default: 5 10 20)")
-    p.add_argument("--duration", type=float, default=15.0, help="loop only: seconds flown per agent count (default 15)")
+    p.add_argument("--duration", type=positive_seconds, default=15.0, help="loop only: seconds flown per agent count (default 15)")
     p.add_argument("--scenario", default=None,
                    help="solver: the forest flown (default forest-c); loop: the swarm scaled to each agent count "
                         "(default swarm-50: a 1.5 m communication range, the start box widened with N)")
-    p.add_argument("--seed", type=int, default=3, help="world and start seed (default 3)")
+    p.add_argument("--seed", type=at_least(0), default=3, help="world and start seed (default 3)")
     p.add_argument("--case", action="append", default=[],
                    help='solver only: only this case, e.g. "local P=20" or "central N=5 P=20" (repeatable)')
-    p.add_argument("--max-steps", type=int, default=None, help="solver only: cap each flight at this many steps")
+    p.add_argument("--max-steps", type=at_least(1), default=None, help="solver only: cap each flight at this many steps")
     p.add_argument("--compile", choices=("on", "off"), default=None,
                    help="solver only: JIT-compile the solvers (default: local on, centralized off)")
     p.add_argument("--json", default=None, help="also write the measured numbers to this JSON file")

@@ -1,0 +1,67 @@
+"""Every CLI value that cannot work is refused with the rule, before anything starts (in-process:
+``main`` returns 2 or argparse exits 2; a run that started would take seconds and write a folder)."""
+
+import numpy as np
+import pytest
+
+from orchestrator.cli import main
+
+
+@pytest.mark.parametrize("argv, expected", [
+    (["run", "--agents", "0"], "argument --agents: 0: must be at least 1"),
+    (["sim", "--agents", "-3"], "argument --agents: -3: must be at least 1"),
+    (["run", "--web-port", "99999"], "argument --web-port: 99999: a port is 1 to 65535"),
+    (["sim-bridge", "--hub-port", "0"], "argument --hub-port: 0: must be at least 1"),
+    (["compare", "--seeds", "0"], "argument --seeds: 0: must be at least 1"),
+    (["sweep", "--seeds", "0"], "argument --seeds: 0: must be at least 1"),
+    (["experiment", "density", "--workers", "0"], "argument --workers: 0: must be at least 1"),
+    (["tune-pf", "--population", "1"], "argument --population: 1: must be at least 2"),
+    (["bench", "loop", "--duration", "nan"], "argument --duration: nan: must be a number of seconds > 0"),
+    (["run", "--seed", "-1"], "argument --seed: -1: must be at least 0"),
+])
+def test_argument_values_are_refused_by_the_parser(capsys, argv, expected):
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    assert info.value.code == 2
+    assert expected in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("fault, expected", [
+    ("kill:cf2@-1", "the time must be a number of seconds >= 0"),
+    ("kill:cf9@3", "no drone 'cf9' in this swarm (cf1, cf2, cf3, cf4, cf5)"),
+    ("kill:cf2@3+1", "only a freeze has a duration"),
+    ("freeze:cf2@3+0.1", "in lockstep a freeze must last at least 0.4 s"),
+    ("freeze:cf2@3+nan", "only a freeze has a duration (+SECONDS), and it must be > 0"),
+    ("kill:cf2@61", "after the mission's cap of 60 s"),
+    ("stop:cf2@3", "action must be kill or freeze"),
+    ("kill-cf2-3", "expected ACTION:DRONE@SECONDS[+SECONDS]"),
+])
+def test_faults_that_cannot_be_injected_are_refused_before_anything_starts(capsys, tmp_path, fault, expected):
+    assert main(["run", "--fault", fault, "--runs", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert expected in err and "Fault(" not in err
+    assert not any(tmp_path.iterdir())  # no run folder: nothing started
+
+
+def test_too_many_drones_for_the_start_box_names_the_scenario_without_numpy_reprs(capsys, tmp_path):
+    assert main(["sim", "--agents", "200", "--runs", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "scenario 'forest-b': cannot place 200 drones" in err and "np.float64" not in err
+
+
+def test_a_corrupt_trajectory_is_named_with_its_file(capsys, tmp_path):
+    from swarm_common.runrecord import Trajectory, write_run
+    from swarm_common.scenario import load_scenario
+    from swarm_common.world import make_world
+
+    world = make_world(load_scenario("forest-a"))
+    steps = np.zeros((3, 5, 3))
+    traj = Trajectory(t=np.arange(3) * 0.1, pos=steps + world.start, vel=steps, acc_cmd=steps, extra={})
+    run = tmp_path / "run"
+    write_run(run, world.resolved_scenario(), world.obstacles, traj, {})
+    assert main(["metrics", str(run)]) == 0
+    capsys.readouterr()
+    (run / "trajectory.npz").write_bytes((run / "trajectory.npz").read_bytes()[:100])  # cut short
+    assert main(["metrics", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert f"{run / 'trajectory.npz'}: not a readable trajectory file" in err and "pickle" not in err
