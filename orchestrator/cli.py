@@ -22,9 +22,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from orchestrator.inprocess import run_inprocess
     from swarm_common.metrics import format_summary
 
-    scenario = load_from_args(args)
-    if args.agents is not None:
-        scenario = scenario.with_overrides(swarm={"n_agents": args.agents})
+    scenario = load_from_args(args)  # with --agents applied
     check_kind(args.controller)
     if is_plugin(args.controller):
         load_plugin(args.controller)  # a plug-in that cannot load is refused before anything flies
@@ -132,9 +130,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from swarm_common.bus import BusConfig, free_port
     from swarm_common.metrics import format_summary
 
-    scenario = load_from_args(args)
-    if args.agents is not None:
-        scenario = scenario.with_overrides(swarm={"n_agents": args.agents})
+    scenario = load_from_args(args)  # with --agents applied
     end_like_ctrl_c(also_sigint=True)
     bus = None
     if args.zenoh_config or args.connect or args.secure:

@@ -37,7 +37,6 @@ from swarm_common.runrecord import new_run_dir, write_info, write_run, write_tra
 from swarm_common.scenario import Scenario
 from swarm_common.security import Pki, agent_identity, identities
 from swarm_common.wire import Command, Keys, Sequencer, encode
-from simulator.bridge import STALE_MISSES
 from swarm_common.world import World, make_world
 
 REPO = Path(__file__).resolve().parent.parent
@@ -65,9 +64,10 @@ class Fault:
             raise ValueError(f"fault {text!r}: action must be kill or freeze")
         if not math.isfinite(fault.at) or fault.at < 0:
             raise ValueError(f"fault {text!r}: the time must be a number of seconds >= 0")
-        if fault.duration is not None and (fault.action != "freeze" or not math.isfinite(fault.duration)
-                                           or fault.duration <= 0):
-            raise ValueError(f"fault {text!r}: only a freeze has a duration (+SECONDS), and it must be > 0")
+        if fault.duration is not None and fault.action != "freeze":
+            raise ValueError(f"fault {text!r}: only a freeze has a duration (+SECONDS); a kill is for good")
+        if fault.duration is not None and not (math.isfinite(fault.duration) and fault.duration > 0):
+            raise ValueError(f"fault {text!r}: the freeze's duration must be a number of seconds > 0")
         return fault
 
     def text(self) -> str:
@@ -110,11 +110,16 @@ class FaultPlan:
         return out
 
 
-def check_faults(faults: list[Fault], drones: list[str], ours: set[str], scenario: Scenario, lockstep: bool) -> None:
+def check_faults(faults: list[Fault], drones: list[str], ours: set[str], scenario: Scenario) -> None:
     """ValueError, before anything starts, for a fault this run cannot inject: an unknown drone, one
-    whose agent is not this run's process, a time past the mission, a lockstep freeze too short to be
-    told from a late setpoint."""
-    dt, cap = scenario.mission.dt, scenario.mission.duration
+    whose agent is not this run's process, a time past the mission, a fault after its drone's kill."""
+    cap = scenario.mission.duration
+    killed = {}
+    for f in sorted(faults, key=lambda f: f.at):
+        if f.drone in killed:
+            raise ValueError(f"fault {f.text()!r}: {f.drone} is killed at {killed[f.drone]:g} s already")
+        if f.action == "kill":
+            killed[f.drone] = f.at
     for f in faults:
         if f.drone not in drones:
             raise ValueError(f"fault {f.text()!r}: no drone {f.drone!r} in this swarm ({', '.join(drones)})")
@@ -123,10 +128,6 @@ def check_faults(faults: list[Fault], drones: list[str], ours: set[str], scenari
                              "(an external agent, or --mode centralized)")
         if f.at >= cap:
             raise ValueError(f"fault {f.text()!r}: at {f.at:g} s, after the mission's cap of {cap:g} s")
-        shortest = (STALE_MISSES + 1) * dt
-        if lockstep and f.duration is not None and f.duration < shortest - 1e-9:
-            raise ValueError(f"fault {f.text()!r}: in lockstep a freeze must last at least {shortest:g} s "
-                             f"({STALE_MISSES + 1} control periods); shorter, it is a late setpoint")
 
 
 @dataclass
@@ -188,7 +189,7 @@ def run_distributed(
     if external and mode != "decentralized":
         raise ValueError("external agents need --mode decentralized")
     faults = list(faults or [])
-    check_faults(faults, drones, set() if mode == "centralized" else set(drones) - set(external), scenario, lockstep)
+    check_faults(faults, drones, set() if mode == "centralized" else set(drones) - set(external), scenario)
     fault_plan = FaultPlan(faults, scenario.mission.dt, lockstep)
     spawned = ["sim", "central"] if mode == "centralized" else ["sim", *(agent_identity(d) for d in drones
                                                                          if d not in external)]
@@ -233,16 +234,20 @@ def run_distributed(
         session.put(keys.cmd("all"), encode(seq.stamp(Command(target="all", command="start"))), **CONTROL)
         children.start_cpu_clock()
         last_print = 0.0
-        holds_seen = 0
+        holds_seen, planned_holds = 0, fault_plan.hold_ticks()
         while not recorder.done.wait(0.05):
             t = recorder.last_tick * dt
             if lockstep:  # the simulator waits at each fault's tick: inject there, then let it go on
                 for hold_t in recorder.holds()[holds_seen:]:
                     holds_seen += 1
+                    tick = round(hold_t / dt)
+                    if tick not in planned_holds:
+                        continue  # not a hold of this run's (a forged event): nothing to answer
+                    planned_holds.discard(tick)
                     for step in fault_plan.due(hold_t):
                         recorder.add_event(children.inject(step, hold_t, recorder))
-                    session.put(keys.cmd("all"), encode(seq.stamp(Command(target="all", command="resume"))),
-                                **CONTROL)
+                    session.put(keys.cmd("all"), encode(seq.stamp(Command(target="all", command="resume",
+                                                                          tick=tick))), **CONTROL)
             else:
                 for step in fault_plan.due(t):
                     recorder.add_event(children.inject(step, t))
@@ -272,7 +277,7 @@ def run_distributed(
     wall = time.perf_counter() - started
     info = {
         **about, "wall_time_s": wall, "flight_wall_time_s": flight_wall,
-        "messages_recorded": recorder.messages, "messages_per_second": recorder.messages / max(flight_wall, 1e-9),
+        "messages_recorded": recorder.messages, "messages_per_second": recorder.messages / flight_wall if flight_wall > 0 else None,
         "startup_s": startup, "loop_latency": recorder.loop_latency(dt), "cpu_fraction": cpu,
         "rss_mb": children.rss_mb, "received_per_second": recorder.received_per_second(),
         "intake": recorder.intake(),
@@ -535,8 +540,10 @@ class Children:
         """SIGKILL, SIGSTOP or SIGCONT (thaw) a drone's process; returns the event for the record.
 
         With ``recorder`` (lockstep, the simulator holding) it waits until the fault has taken hold:
-        a killed agent's exit and the simulator's ``controller-lost``, a frozen one stopped; a thawed
-        one is taken back (resume to the drone), so the simulator waits for it again."""
+        a killed agent's exit and the simulator's ``controller-lost``; a frozen one stopped, then
+        written off at once (``writeoff``: the simulator does not spend three deadlines of wall time
+        finding out, which would run into Zenoh's lease); a thawed one's token back where it had
+        gone, then taken back (``resume`` to the drone), so the simulator waits for it again."""
         proc = self.procs[step.drone]
         if step.action == "kill":
             proc.kill()
@@ -547,15 +554,20 @@ class Children:
             proc.send_signal(signal.SIGSTOP)
             if recorder is not None:
                 _wait_stopped(proc.pid, settle)
+                self.command(step.drone, "writeoff")
+                recorder.wait_event("sim", "controller-stale", step.drone, settle)
         else:
             proc.send_signal(signal.SIGCONT)
             if recorder is not None:
-                self.resume_drone(step.drone)
+                if recorder.count_events("sim", "controller-lost", step.drone) > \
+                        recorder.count_events("sim", "controller-back", step.drone):
+                    recorder.wait_event("sim", "controller-back", step.drone, settle)
+                self.command(step.drone, "resume")
         return {"t": t, "source": "orchestrator", "what": f"fault-{step.action}", "drone": step.drone}
 
-    def resume_drone(self, drone: str) -> None:
-        """Tell the simulator to take ``drone``'s controller back (wait for its setpoints again)."""
-        self.session.put(self.keys.cmd(drone), encode(self.seq.stamp(Command(target=drone, command="resume"))),
+    def command(self, drone: str, command: str) -> None:
+        """A command to the simulator about ``drone``: ``writeoff`` (frozen by us) or ``resume`` (thawed)."""
+        self.session.put(self.keys.cmd(drone), encode(self.seq.stamp(Command(target=drone, command=command))),
                          **CONTROL)
 
     def observe(self, name: str, proc: subprocess.Popen) -> None:

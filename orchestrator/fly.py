@@ -120,7 +120,7 @@ def run_fly(
         raise ValueError(f"{scenario.name}: {len(positions)} start positions for {n} drones")
     scenario = scenario.with_overrides(swarm={"n_agents": n}, start={"positions": [list(p) for p in positions[:n]]})
     world = make_world(scenario, seed)
-    check_faults(list(faults or []), drones, set(drones), scenario, lockstep=False)
+    check_faults(list(faults or []), drones, set(drones), scenario)
     spawned = ["mocap", "radio", *(["emulator"] if emulate else []), *(agent_identity(d) for d in drones)]
     run = open_bus_run(new_run_dir(runs_root, scenario.name, "nmpc", "fly" + ("-emulated" if emulate else ""),
                                    world.seed), world, drones, bus, swarm_id, view, web_port, wall_clock_events=True,

@@ -46,6 +46,8 @@ class Recorder:
         self.messages = 0
         self.last_tick = -1
         self.lost: list[str] = []  # from the simulator's last clock: drones that ended without a controller
+        self.held: list[float] = []  # times of the simulator's holds (lockstep faults), in order
+        self.written_off: dict[int, frozenset[str]] = {}  # tick -> the drones its clock named lost
         self.bad = BadMessages("recorder")
         known = set(drones)
         # Its handlers wait on the lock a checkpoint holds while it copies the record: on threads of
@@ -65,6 +67,8 @@ class Recorder:
 
     def _on_telemetry(self, msg: Telemetry, key: str) -> None:
         with self.lock:
+            if msg.drone in self.written_off.get(msg.tick, ()):
+                return  # computed late (a thawed agent catching up): not what flew
             self.telemetry[msg.tick][msg.drone] = msg
             self.messages += 1
         if self.sink is not None:
@@ -101,6 +105,8 @@ class Recorder:
     def _on_setpoint(self, msg: Setpoint, key: str) -> None:
         arrival = time.time()
         with self.lock:
+            if msg.drone in self.written_off.get(msg.tick, ()):
+                return  # the simulator had written this drone off at that tick: not applied
             self.setpoints[msg.tick][msg.drone] = msg
             self.setpoint_arrival.setdefault((msg.tick, msg.drone), arrival)
             self.messages += 1
@@ -155,8 +161,10 @@ class Recorder:
     def _on_clock(self, msg: Clock, key: str) -> None:
         with self.lock:
             self.last_tick = max(self.last_tick, msg.tick)
-            if msg.done:
+            if msg.done and not self.done.is_set():  # the first end-of-run clock (its repeats say the same)
                 self.lost = list(msg.lost)
+            elif msg.lost:
+                self.written_off[msg.tick] = frozenset(msg.lost)
         if msg.done:
             self.done.set()
 
@@ -165,8 +173,10 @@ class Recorder:
             if self.events_on_state_clock and self.state_clock_origin is not None:
                 msg.t = msg.stamp - self.state_clock_origin
             event = {"t": msg.t, "source": msg.source, "what": msg.what, "drone": msg.drone}
-            if event in self.events[-20:]:
-                return  # sent again (the simulator repeats a hold until it is answered)
+            if msg.what == "hold" and msg.source == "sim":  # repeated each second until answered: once per tick
+                if msg.t in self.held:
+                    return
+                self.held.append(msg.t)
             self.events.append(event)
             self.changed.notify_all()
         if self.sink is not None:
@@ -179,9 +189,13 @@ class Recorder:
             self.changed.notify_all()
 
     def holds(self) -> list[float]:
-        """Times of the simulator's holds (lockstep ticks waiting for the orchestrator), in order."""
+        """Times of the simulator's holds (lockstep ticks waiting for the orchestrator), each once, in order."""
         with self.lock:
-            return [e["t"] for e in self.events if e["source"] == "sim" and e["what"] == "hold"]
+            return list(self.held)
+
+    def count_events(self, source: str, what: str, drone: str) -> int:
+        with self.lock:
+            return sum(e["source"] == source and e["what"] == what and e["drone"] == drone for e in self.events)
 
     def wait_event(self, source: str, what: str, drone: str, timeout: float) -> bool:
         """Until an event (source, what, drone) is recorded, or ``timeout`` s; True if it was."""

@@ -29,7 +29,7 @@ from radio_bridge.link import CrazyflieLink, LinkError
 from radio_bridge.phases import FINAL, Action, DronePhases, Inputs, Received
 from swarm_common.fleet import Crazyflies, Drone
 from swarm_common.bus import BadMessages, BusConfig, TickOrder, open_session, subscribe
-from swarm_common.wire import Command, Event, Keys, LinkStats, Sequencer, Setpoint, State, encode
+from swarm_common.wire import SIM_COMMANDS, Command, Event, Keys, LinkStats, Sequencer, Setpoint, State, encode
 
 log = logging.getLogger("swarm.radio")
 # The shortest control period a fleet flies, s: bounds how far ahead a state's or setpoint's tick may be.
@@ -172,8 +172,8 @@ class RadioBridge:
 
     def _on_cmd(self, msg: Command, key: str) -> None:
         """Commands are queued to each drone's thread; emergency stops go out at once. ``resume``
-        is the simulator's (a held lockstep tick), not a drone's."""
-        if msg.command == "resume":
+        and ``writeoff`` are the simulator's (lockstep holds), not a drone's."""
+        if msg.command in SIM_COMMANDS:
             return
         if msg.target == "all":
             targets = list(self.flights.values())

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 
 import numpy as np
 
@@ -56,16 +57,33 @@ class CrazyflieLink:
     def _on_quality(self, value: float) -> None:
         self.link_quality = float(value)
 
-    def connect(self, timeout: float) -> None:
-        """Open the link and wait until cflib has the TOCs (fully connected); LinkError if not."""
-        try:
-            self.cf.open_link(self.uri)
-        except Exception as exc:  # cflib raises several types for a bad URI or a missing radio
-            raise LinkError(f"{self.drone} ({self.uri}): {exc}") from None
-        if not self.connected.wait(timeout) or self.lost.is_set():
-            self.close()
-            raise LinkError(f"{self.drone} ({self.uri}): not connected after {timeout:.0f} s"
-                            + (f": {self.error}" if self.error else ""))
+    def connect(self, timeout: float, retry_every: float = 0.25) -> None:
+        """Open the link and wait until cflib has the TOCs (fully connected); LinkError if not
+        within ``timeout`` s. A link that fails early (a drone still booting, an emulator not yet
+        listening: "connection refused") is opened again every ``retry_every`` s until then."""
+        deadline = time.monotonic() + timeout
+        attempts = 0
+        while True:
+            attempts += 1
+            self.lost.clear()
+            try:
+                self.cf.open_link(self.uri)
+            except Exception as exc:  # cflib raises several types for a bad URI or a missing radio
+                raise LinkError(f"{self.drone} ({self.uri}): {exc}") from None
+            while not self.connected.is_set() and not self.lost.is_set() and time.monotonic() < deadline:
+                self.connected.wait(min(0.05, max(0.0, deadline - time.monotonic())))
+            if self.connected.is_set() and not self.lost.is_set():
+                if attempts > 1:
+                    log.info("%s: connected at attempt %d", self.drone, attempts)
+                return
+            if not self.lost.is_set() or time.monotonic() + retry_every >= deadline:
+                self.close()  # (a failed link cflib has closed already; this joins its reader: ~1 s)
+            if time.monotonic() + retry_every >= deadline:
+                raise LinkError(f"{self.drone} ({self.uri}): not connected after {timeout:.0f} s"
+                                f" ({attempts} attempt{'s' if attempts > 1 else ''})"
+                                + (f": {self.error}" if self.error else ""))
+            log.info("%s: link failed (%s); trying again", self.drone, self.error or "no answer")
+            time.sleep(retry_every)
 
     def configure(self) -> None:
         """Kalman estimator and high-level commander; then arm. LinkError (link closed) if refused."""

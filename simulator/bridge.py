@@ -53,13 +53,15 @@ class SimBridge:
         self.cond = threading.Condition()
         self.setpoints: dict[str, Setpoint] = {}
         self.controllers: set[str] = set()
+        self.gone: set[str] = set()  # controllers whose token went away
         self.misses = {d: 0 for d in self.ids}
         self.started = autostart
         self.stopped = False
         self.finished = False
         self.physics_time = 0.0
         self.holds, self.hold_timeout = set(holds) if lockstep else set(), hold_timeout
-        self.resumes = 0  # resume commands received; hold number k ends when there are more than k
+        self.resumed: set[int] = set()  # the held ticks a resume command has ended
+        self.final_lost: list[str] | None = None  # fixed when the flight ends (or at the stop command)
         self.failsafe = Failsafe(self.ids, self.scenario.limits.a_max, self.dt)
         self.bad = BadMessages("sim-bridge")
         self.seq = Sequencer()
@@ -82,15 +84,22 @@ class SimBridge:
 
     def _on_cmd(self, msg: Command, key: str) -> None:
         """start / stop the whole simulation: only commands to ``all`` (one drone's stop is not the
-        run's). ``resume`` to all ends a hold; to one drone it takes that drone's controller back
-        (it is waited for again), and the hold goes on until the resume to all that follows."""
-        if msg.command == "resume":
+        run's). The orchestrator's fault holds: ``resume`` to all ends the hold of ``msg.tick``; to
+        one drone it takes that drone's controller back (waited for again); ``writeoff`` to one drone
+        writes it off now (the harness froze it: no three deadlines of waiting for it)."""
+        if msg.command in ("resume", "writeoff"):
+            events = []
             with self.cond:
-                if msg.target == "all":
-                    self.resumes += 1
-                elif msg.target in self.misses:
+                if msg.target == "all" and msg.command == "resume":
+                    self.resumed.add(msg.tick)
+                elif msg.target in self.misses and msg.command == "resume":
                     self.misses[msg.target] = 0
+                elif msg.target in self.misses and self.misses[msg.target] < self.stale_misses:
+                    self.misses[msg.target] = self.stale_misses
+                    events.append(("controller-stale", msg.target))
                 self.cond.notify_all()
+            for what, drone in events:
+                self._event(what, drone)
             return
         if msg.target != "all":
             return
@@ -98,6 +107,8 @@ class SimBridge:
             if msg.command == "start":
                 self.started = True
             elif msg.command in ("stop", "emergency", "land"):
+                if self.final_lost is None:  # the controllers that end because of the stop are not lost
+                    self.final_lost = self.lost()
                 self.stopped = True
             self.cond.notify_all()
 
@@ -105,13 +116,18 @@ class SimBridge:
         drone = str(sample.key_expr).rsplit("/", 1)[-1]
         with self.cond:
             lost = sample.kind != zenoh.SampleKind.PUT and not self.finished
+            back = sample.kind == zenoh.SampleKind.PUT and drone in self.gone
             if sample.kind == zenoh.SampleKind.PUT:
                 self.controllers.add(drone)
+                self.gone.discard(drone)
             else:
                 self.controllers.discard(drone)
+                self.gone.add(drone)
             self.cond.notify_all()
         if lost:
             self._event("controller-lost", drone)
+        if back:  # its token again (a frozen agent whose session was closed, reconnected)
+            self._event("controller-back", drone)
 
     def _event(self, what: str, drone: str = "") -> None:
         t = self.physics_time
@@ -138,12 +154,15 @@ class SimBridge:
         self.clock_pub.put(encode(self.seq.stamp(self._clock(tick, done))))
 
     def _clock(self, tick: int, done: bool) -> Clock:
-        """The clock of ``tick``, naming the drones written off (the last one: those that ended so)."""
-        return Clock(tick=tick, t=tick * self.dt, done=done, lost=self.lost())
+        """The clock of ``tick``, naming the drones written off; the last one (every repeat of it)
+        names those that ended the flight so, as fixed when it ended."""
+        lost = self.final_lost if done and self.final_lost is not None else self.lost()
+        return Clock(tick=tick, t=tick * self.dt, done=done, lost=list(lost))
 
     def lost(self) -> list[str]:
         """Drones written off: landed (or landing) by the failsafe, or without a live controller whose
-        setpoints come in (a drone taken back by a resume command is not, from that tick on)."""
+        setpoints come in (a drone taken back by a resume command is not, from that tick on). After
+        the flight, ``final_lost``."""
         held = set(self.failsafe.ever_lost()) | {d for d, ok in self.controlled().items() if not ok}
         return [d for d in self.ids if d in held]
 
@@ -203,14 +222,14 @@ class SimBridge:
         for drone in late:  # the run now depends on the scheduling: the record says where
             self._event("deadline-missed", drone)
 
-    def _hold(self, tick: int, number: int) -> None:
-        """Lockstep: stop before tick ``tick`` until resume command number ``number`` (a ``hold``
+    def _hold(self, tick: int) -> None:
+        """Lockstep: stop before tick ``tick`` until the resume command of that tick (a ``hold``
         event, repeated each second, tells the orchestrator that the swarm waits for it)."""
         end = time.perf_counter() + self.hold_timeout
         while time.perf_counter() < end:
             self._event("hold")
             with self.cond:
-                if self.cond.wait_for(lambda: self.stopped or self.resumes > number, 1.0):
+                if self.cond.wait_for(lambda: self.stopped or tick in self.resumed, 1.0):
                     return
         log.warning("hold at tick %d: no resume command within %.0f s; going on", tick, self.hold_timeout)
 
@@ -247,7 +266,7 @@ class SimBridge:
             if (crossed | down).all() or tick == max_ticks or self.stopped:
                 break
             if tick in self.holds:
-                self._hold(tick, sum(1 for k in self.holds if k < tick))
+                self._hold(tick)
             self.publish(tick)
             if self.lockstep:
                 self._await_setpoints(tick)
@@ -259,7 +278,11 @@ class SimBridge:
                 next_wall += self.dt
                 time.sleep(max(0.0, next_wall - time.perf_counter()))
             self.physics.step(acc)
-        self.finished = True
+        with self.cond:
+            self.finished = True
+            if self.final_lost is None:  # a drone that crossed and then lost its controller made it
+                made_it = {d for d, c in zip(self.ids, crossed) if c}
+                self.final_lost = [d for d in self.lost() if d in self.failsafe.ever_lost() or d not in made_it]
         self.publish(tick, done=True)
         # The orchestrator answers "done" with "stop" (then the last samples are out); "done" goes
         # again every `repeat` s meanwhile: a congested link that drops it delays the end, no more.

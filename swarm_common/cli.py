@@ -12,6 +12,8 @@ import logging
 from typing import TYPE_CHECKING, Protocol
 
 from swarm_common.scenario import Scenario, load_scenario
+from swarm_common.schema import ConfigError
+from swarm_common.world import make_world
 
 if TYPE_CHECKING:
     from swarm_common.bus import BusConfig
@@ -60,8 +62,19 @@ def add_scenario_args(p: argparse.ArgumentParser, seed: bool = True) -> None:
 
 
 def load_from_args(args: argparse.Namespace) -> Scenario:
-    """The scenario named by ``--scenario`` with its ``--overlay`` files merged on."""
-    return load_scenario(args.scenario, args.overlay)
+    """The scenario named by ``--scenario`` with its ``--overlay`` files merged on, and (where the
+    command has them) ``--agents`` applied and the world of ``--seed`` checked, before anything starts."""
+    scenario = load_scenario(args.scenario, args.overlay)
+    agents, seed = getattr(args, "agents", None), getattr(args, "seed", None)
+    if isinstance(agents, int):
+        try:
+            scenario = scenario.with_overrides(swarm={"n_agents": agents})
+            make_world(scenario, seed)
+        except ConfigError as exc:
+            raise ConfigError(f"--agents {agents} with {args.scenario}: {exc}") from None
+    elif seed is not None and isinstance(seed, int):
+        make_world(scenario, seed)  # the run's own world: its errors before anything starts
+    return scenario
 
 
 def add_bus_args(p: argparse.ArgumentParser, swarm_id: bool = True) -> None:

@@ -6,6 +6,7 @@ so a simulated run and a real flight are scored the same way.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import asdict, dataclass, field
 from typing import Sequence
 
@@ -182,7 +183,7 @@ def summarize(
     if lost:
         keep = [i for i, d in enumerate(drones) if d not in lost]
         if not keep:
-            return _summary_without_flock(s, agent_contact, obstacle_contact, min_agent, lost)
+            return _summary_without_flock(s, agent_contact, obstacle_contact, min_agent, lost, params.transient)
         pos, vel = pos[:, keep], vel[:, keep]
         flock = _scan(t, pos, vel, obstacles, params)[0]
     T = mission_time(t, pos, params)
@@ -191,8 +192,7 @@ def summarize(
     if not window.any():
         window = np.ones_like(t, dtype=bool)
     chosen = {name: getattr(s if name in SAFETY_SERIES else flock, name)[window] for name in SERIES}
-    mean = {name: float(np.nanmean(v)) for name, v in chosen.items()}
-    std = {name: float(np.nanstd(v)) for name, v in chosen.items()}
+    mean, std = _mean_std(chosen)
     return Summary(
         T=T,
         completed=bool(np.isfinite(T)),
@@ -207,22 +207,31 @@ def summarize(
     )
 
 
+def _mean_std(values: dict[str, np.ndarray]) -> tuple[dict[str, float], dict[str, float]]:
+    """Mean and std of each series, ignoring NaN (a series that is all NaN, e.g. E_d of one drone: NaN)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return ({name: float(np.nanmean(v)) for name, v in values.items()},
+                {name: float(np.nanstd(v)) for name, v in values.items()})
+
+
 def _summary_without_flock(s: Series, agent_contact: np.ndarray, obstacle_contact: np.ndarray, min_agent: float,
-                           lost: list[str]) -> Summary:
+                           lost: list[str], transient: float) -> Summary:
     """Every drone lost its controller: no mission time, no flock; the safety record still holds."""
     nan = float("nan")
-    return Summary(T=nan, completed=False,
-                   mean={name: float(np.nanmean(getattr(s, name))) if name in SAFETY_SERIES else nan for name in SERIES},
-                   std={name: float(np.nanstd(getattr(s, name))) if name in SAFETY_SERIES else nan for name in SERIES},
+    window = s.t >= transient if (s.t >= transient).any() else np.ones_like(s.t, dtype=bool)
+    mean, std = _mean_std({name: getattr(s, name)[window] for name in SAFETY_SERIES})
+    return Summary(T=nan, completed=False, mean={name: mean.get(name, nan) for name in SERIES},
+                   std={name: std.get(name, nan) for name in SERIES},
                    agent_collisions=_episodes(agent_contact), obstacle_collisions=_episodes(obstacle_contact),
                    min_agent_distance=min_agent, min_obstacle_clearance=float(np.min(s.obstacle_clearance)),
-                   samples=len(s.t), lost=lost)
+                   samples=int(window.sum()), lost=lost)
 
 
 def format_summary(summary: Summary, title: str = "") -> str:
     """A plain-text table of one run's metrics."""
     lines = [title] if title else []
-    status = "completed" if summary.completed else "NOT completed (cap reached)"
+    status = "completed" if summary.completed else "NOT completed (the time cap, or the run ended early)"
     if summary.lost:
         status += f"; over the drones still controlled, lost: {', '.join(summary.lost)}"
     lines.append(f"  T                {summary.T:8.2f} s   ({status})")

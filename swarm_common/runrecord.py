@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from swarm_common.metrics import MetricParams, Summary, summarize
-from swarm_common.scenario import Scenario, scenario_from_toml
+from swarm_common.scenario import Scenario, scenario_of_record
 from swarm_common.wire import drone_ids
 
 REQUIRED_ARRAYS = ("t", "pos", "vel", "acc_cmd")
@@ -184,7 +184,7 @@ def load_run(run_dir: Path | str) -> RunRecord:
                          f"{type(exc).__name__})") from None
     traj = Trajectory(**{k: arrays.pop(k) for k in REQUIRED_ARRAYS}, extra=arrays)
     traj.validate(str(npz_path))
-    scenario = scenario_from_toml(toml_path.read_text(), str(toml_path))
+    scenario = scenario_of_record(toml_path.read_text(), str(toml_path))
     obstacles = np.array(scenario.obstacles.list, dtype=float).reshape(-1, 3)
     info_path = run_dir / "run.json"
     try:

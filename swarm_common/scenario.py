@@ -225,9 +225,12 @@ class Scenario:
                 f"start.positions: {len(self.start.positions)} positions for swarm.n_agents = "
                 f"{self.swarm.n_agents}"
             )
-        field_x_min, field_x_max = self.obstacle_field_x
-        if field_x_max <= field_x_min:
-            raise ConfigError(f"obstacles.x_max = {field_x_max}: must exceed x_min = {field_x_min}")
+        if self.obstacles.kind == "generated":  # where cylinders are thrown: inside the region, whatever the seed
+            (low, high), region = self.obstacle_field_x, self.region
+            if not region.x_min <= low < high <= region.x_max:
+                raise ConfigError(f"obstacles: the field x_min = {low:g} to x_max = {high:g} (defaults: 1 m into the "
+                                  f"region to its far edge) must be a non-empty part of the region's x "
+                                  f"{region.x_min:g} to {region.x_max:g}")
         if self.nmpc.time_budget is not None and self.nmpc.time_budget > self.mission.dt:
             raise ConfigError(f"nmpc.time_budget = {self.nmpc.time_budget}: must be at most mission.dt = "
                               f"{self.mission.dt} (a later solve is a late setpoint)")
@@ -293,6 +296,40 @@ class Scenario:
         return build(Scenario, merged)
 
 
+RENAMED = {  # (table, old key): how to say it now
+    ("safety", "d_obs"): "replaced by safety.obstacle_margin, the margin beyond contact: the keep-out from a "
+                         "cylinder's axis is its own radius + swarm.drone_radius + obstacle_margin (d_obs 0.65 "
+                         "with r_obs 0.30 and drone_radius 0.10 is obstacle_margin = 0.25)",
+}
+
+
+def _build_checked(data: Mapping[str, Any]) -> Scenario:
+    """The scenario of a TOML tree, its world checked; renamed fields get a pointer to the new ones."""
+    for (table, key), hint in RENAMED.items():
+        if isinstance(data.get(table), Mapping) and key in data[table]:
+            raise ConfigError(f"{table}.{key}: {hint}")
+    scenario = build(Scenario, data)
+    make_world(scenario)  # geometry as written: cylinders, starts, arrival (with its own seed)
+    return scenario
+
+
+def scenario_of_record(text: str, origin: str) -> Scenario:
+    """A run record's resolved scenario, as it flew: read without the world checks (a record is
+    history, not a plan), and older records translated (``safety.d_obs`` -> ``obstacle_margin``)."""
+    try:
+        data = tomllib.loads(text)
+        safety = data.setdefault("safety", {})
+        if isinstance(safety, dict) and "margin" not in safety:  # written before the margin: it flew with none
+            safety["margin"] = 0.0
+            if "d_obs" in safety:
+                obstacles, swarm = data.get("obstacles", {}), data.get("swarm", {})
+                radius, body = obstacles.get("radius", 0.35), swarm.get("drone_radius", 0.1)
+                safety["obstacle_margin"] = max(0.0, safety.pop("d_obs") - radius - body)
+        return build(Scenario, data)
+    except (ConfigError, tomllib.TOMLDecodeError, TypeError) as exc:
+        raise ConfigError(f"{origin}: {exc}") from None
+
+
 def scenario_path(name_or_path: str | os.PathLike[str]) -> Path:
     """Resolve a scenario name (``forest-c``) or a path to its TOML file."""
     path = Path(name_or_path)
@@ -333,9 +370,7 @@ def load_scenario(
         data = deep_merge(data, _read_toml(overlay_path))
     data.setdefault("name", path.stem)
     try:
-        scenario = build(Scenario, data)
-        make_world(scenario)  # geometry as written: cylinders, starts, arrival (with its own seed)
-        return scenario
+        return _build_checked(data)
     except ConfigError as exc:
         where = ", ".join(str(p) for p in [path, *(overlays or [])])
         raise ConfigError(f"{where}: {exc}") from None
@@ -343,9 +378,7 @@ def load_scenario(
 
 def scenario_from_toml(text: str, origin: str = "<string>") -> Scenario:
     try:
-        scenario = build(Scenario, tomllib.loads(text))
-        make_world(scenario)
-        return scenario
+        return _build_checked(tomllib.loads(text))
     except (ConfigError, tomllib.TOMLDecodeError) as exc:
         raise ConfigError(f"{origin}: {exc}") from None
 

@@ -18,11 +18,13 @@ from typing import Any, ClassVar, Container
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 4  # 2: states on cell keys, State.in_range, Telemetry.overheard / neighbours; 3: event/<source>; 4: Clock.lost
+SCHEMA_VERSION = 4  # 2: states on cell keys, State.in_range, Telemetry.overheard / neighbours; 3: event/<source>;
+# 4: Clock.lost, Command.tick, the commands resume and writeoff
 # A drone id is one key-expression chunk of ASCII letters, digits, - and _: cf1, drone-7 ("all" is
 # the command target of every drone, never a drone).
 DRONE_ID = re.compile(r"(?!all$)[A-Za-z][A-Za-z0-9_\-]*")
-COMMANDS = ("takeoff", "start", "land", "stop", "emergency", "resume")  # resume: the simulator's lockstep holds
+SIM_COMMANDS = ("resume", "writeoff")  # the simulator's, for the lockstep holds of injected faults
+COMMANDS = ("takeoff", "start", "land", "stop", "emergency", *SIM_COMMANDS)
 
 
 def drone_ids(n: int) -> list[str]:
@@ -274,6 +276,7 @@ class Command(Message):
     target: str = "all"
     command: str = "stop"
     pos: list = field(default_factory=list)  # land: the pad [x, y] to land on; empty: where it is
+    tick: int = 0  # resume to all: the held tick it ends
 
     def check(self) -> None:
         if self.command not in COMMANDS:

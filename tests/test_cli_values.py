@@ -29,9 +29,9 @@ def test_argument_values_are_refused_by_the_parser(capsys, argv, expected):
 @pytest.mark.parametrize("fault, expected", [
     ("kill:cf2@-1", "the time must be a number of seconds >= 0"),
     ("kill:cf9@3", "no drone 'cf9' in this swarm (cf1, cf2, cf3, cf4, cf5)"),
-    ("kill:cf2@3+1", "only a freeze has a duration"),
-    ("freeze:cf2@3+0.1", "in lockstep a freeze must last at least 0.4 s"),
-    ("freeze:cf2@3+nan", "only a freeze has a duration (+SECONDS), and it must be > 0"),
+    ("kill:cf2@3+1", "only a freeze has a duration (+SECONDS); a kill is for good"),
+    ("freeze:cf2@3+nan", "the freeze's duration must be a number of seconds > 0"),
+    ("freeze:cf2@3+-1", "the freeze's duration must be a number of seconds > 0"),
     ("kill:cf2@61", "after the mission's cap of 60 s"),
     ("stop:cf2@3", "action must be kill or freeze"),
     ("kill-cf2-3", "expected ACTION:DRONE@SECONDS[+SECONDS]"),
@@ -43,10 +43,18 @@ def test_faults_that_cannot_be_injected_are_refused_before_anything_starts(capsy
     assert not any(tmp_path.iterdir())  # no run folder: nothing started
 
 
-def test_too_many_drones_for_the_start_box_names_the_scenario_without_numpy_reprs(capsys, tmp_path):
+def test_a_fault_after_a_kill_of_the_same_drone_is_refused(capsys, tmp_path):
+    assert main(["run", "--fault", "kill:cf2@2", "--fault", "freeze:cf2@3", "--runs", str(tmp_path)]) == 2
+    assert "fault 'freeze:cf2@3': cf2 is killed at 2 s already" in capsys.readouterr().err
+
+
+def test_too_many_drones_for_the_start_box_names_the_flag_and_scenario_without_numpy_reprs(capsys, tmp_path):
     assert main(["sim", "--agents", "200", "--runs", str(tmp_path)]) == 2
-    err = capsys.readouterr().err
-    assert "scenario 'forest-b': cannot place 200 drones" in err and "np.float64" not in err
+    captured = capsys.readouterr()
+    assert "--agents 200 with forest-b: scenario 'forest-b': cannot place 200 drones" in captured.err
+    assert "np.float64" not in captured.err and "flying" not in captured.err  # refused before it says it flies
+    assert main(["sim", "--scenario", "arena", "--agents", "6", "--runs", str(tmp_path)]) == 2
+    assert "--agents 6 with arena: start.positions: 5 positions for swarm.n_agents = 6" in capsys.readouterr().err
 
 
 def test_a_corrupt_trajectory_is_named_with_its_file(capsys, tmp_path):

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import children_of
 from orchestrator.distributed import Fault, free_port, run_distributed
 from swarm_common.bus import BusConfig, open_session
 from swarm_common.runrecord import load_run, recompute_metrics
@@ -113,18 +114,23 @@ def test_faults_at_exact_ticks_reproduce_and_a_thawed_agent_flies_on(short, tmp_
     first = run_distributed(short, seed=1, runs_root=tmp_path / "a", faults=faults, progress=False)
     second = run_distributed(short, seed=1, runs_root=tmp_path / "b", faults=faults, progress=False)
     one, two = load_run(first.run_dir), load_run(second.run_dir)
-    np.testing.assert_array_equal(one.trajectory.pos, two.trajectory.pos)
-    whats = [(e["what"], e["drone"], e["t"]) for e in one.info["events"] if e["what"] != "deadline-missed"]
-    assert whats == [(e["what"], e["drone"], e["t"]) for e in two.info["events"] if e["what"] != "deadline-missed"]
+    for name in ("pos", "vel", "acc_cmd"):
+        np.testing.assert_array_equal(getattr(one.trajectory, name), getattr(two.trajectory, name))
+    for name in ("status", "iterations", "violation"):  # (solve times are wall clock)
+        np.testing.assert_array_equal(one.trajectory.extra[name], two.trajectory.extra[name])
+    whats = [(e["what"], e["drone"], e["t"]) for e in one.info["events"]]
+    assert whats == [(e["what"], e["drone"], e["t"]) for e in two.info["events"]]  # no deadline missed either
     assert ("fault-thaw", "cf3", 3.5) in whats and ("controller-recovered", "cf3", 3.5) in whats
-    assert ("controller-stale", "cf3", pytest.approx(2.2)) in whats
+    assert ("controller-stale", "cf3", 2.0) in whats and ("hovering", "cf3", 2.0) in whats  # written off at once
     assert first.summary.lost == ["cf1"] and first.summary.completed
     assert one.trajectory.pos[:, 2, 0].max() >= one.scenario.arrival  # the thawed one crossed too
 
 
 def test_frozen_agent_is_judged_stale_by_time(short, tmp_path):
+    """Real time: the simulator finds a frozen agent out by its missing setpoints (3 control periods),
+    long before its liveliness lease would say so; then its drone hovers and lands."""
     out = run_distributed(short.with_overrides(mission={"duration": 12.0}), seed=1, runs_root=tmp_path,
-                          faults=[Fault("freeze", "cf3", 2.0)], progress=False)
+                          faults=[Fault("freeze", "cf3", 2.0)], progress=False, lockstep=False)
     rec = load_run(out.run_dir)
     first = {}
     for e in rec.info["events"]:
@@ -132,6 +138,8 @@ def test_frozen_agent_is_judged_stale_by_time(short, tmp_path):
     # Its liveliness lease may expire later; the timestamps catch it well before that.
     assert first[("controller-stale", "cf3")] < first.get(("controller-lost", "cf3"), np.inf)
     assert first[("controller-stale", "cf3")] <= 2.0 + 1.0
+    assert first[("landing", "cf3")] - first[("hovering", "cf3")] == pytest.approx(3.0, abs=0.11)
+    assert out.summary.lost == ["cf3"]
     assert (rec.trajectory.pos[:, [0, 1], 0].max(axis=0) >= rec.scenario.arrival).all()
     assert out.summary.agent_collisions == 0 and out.summary.obstacle_collisions == 0
 
@@ -316,21 +324,6 @@ def test_one_drones_stop_stops_that_drone_not_the_run(short, tmp_path):
     assert x[-1, 2] < rec.scenario.arrival  # cf3 hovers where it was stopped
 
 
-def _children_of(pid: int) -> list[int]:
-    """PIDs whose parent is ``pid`` (Linux /proc)."""
-    from pathlib import Path
-
-    out = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[1]) == pid:
-            out.append(int(stat.parent.name))
-    return out
-
-
 def _start_run(tmp_path, env, extra: tuple[str, ...] = ()):
     import subprocess
 
@@ -360,7 +353,7 @@ def test_sigkill_mid_flight_leaves_a_readable_partial_record(tmp_path, env_with_
     from swarm_common.runrecord import recompute_metrics
 
     proc, run_dir = _start_run(tmp_path, env_with_repo)
-    children = _children_of(proc.pid)
+    children = children_of(proc.pid)
     try:
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
@@ -381,7 +374,7 @@ def test_sigterm_stops_every_child_and_writes_the_record(tmp_path, env_with_repo
     import signal
 
     proc, run_dir = _start_run(tmp_path, env_with_repo)
-    children = _children_of(proc.pid)
+    children = children_of(proc.pid)
     assert len(children) == 4  # simulator bridge and three agents
     proc.send_signal(signal.SIGTERM)
     proc.send_signal(signal.SIGTERM)  # a second one must not cut the clean-up short
@@ -482,7 +475,7 @@ def test_a_secure_run_whose_router_dies_ends_with_a_clear_error(tmp_path, env_wi
     import signal
 
     proc, run_dir = _start_run(tmp_path, env_with_repo, ("--secure", "--pki", str(tmp_path / "pki")))
-    children = _children_of(proc.pid)
+    children = children_of(proc.pid)
     routers = [pid for pid in children if b"\0router\0" in open(f"/proc/{pid}/cmdline", "rb").read()]
     assert len(routers) == 1 and len(children) == 5  # the router, the simulator bridge and three agents
     folders = []

@@ -530,3 +530,41 @@ def test_sigterm_closes_sockets_session_and_record(bus, tmp_path):
     assert entries[0]["drones"][0]["start"] == pytest.approx([start[0], start[1]])
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         sock.bind(("127.0.0.1", udp_port))  # the port was released
+
+
+def test_a_link_opened_before_the_emulator_listens_is_retried_until_it_does(bus, tmp_path):
+    """The start-up race of `swarm fly`: the radio bridge may open its links before the emulator
+    (or a drone still booting) answers; cflib then fails the link at once ("connection refused"),
+    and the link is opened again until its connect timeout."""
+    from radio_bridge.link import CrazyflieLink, LinkError
+
+    session, hub_port = bus
+    cflib.crtp.init_drivers()
+    (udp_port,) = free_udp_ports(1)
+    with pytest.raises(LinkError, match=r"not connected after 1 s \([2-9]\d* attempts\)"):
+        CrazyflieLink("cf1", f"udp://127.0.0.1:{udp_port}").connect(1.0)  # nobody listens: fails, retried
+    link = CrazyflieLink("cf1", f"udp://127.0.0.1:{udp_port}")
+    outcome: dict[str, Any] = {}
+
+    def open_it() -> None:
+        try:
+            link.connect(40.0)
+            outcome["ok"] = True
+        except LinkError as exc:
+            outcome["error"] = str(exc)
+
+    opener = threading.Thread(target=open_it, daemon=True)
+    opener.start()
+    time.sleep(0.5)  # the link has failed at least once by now
+    keys = Keys(f"late{uuid.uuid4().hex[:6]}")
+    toml = write_crazyflies(tmp_path / "crazyflies.toml", {"cf1": udp_port})
+    proc = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "emulator", "--crazyflies", str(toml),
+                             "--swarm-id", keys.root.split("/", 1)[1], "--hub-port", str(hub_port)],
+                            env=_child_env(), cwd=str(REPO), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        opener.join(45.0)
+        assert outcome == {"ok": True}
+        assert link.connected.is_set() and not link.lost.is_set()
+    finally:
+        link.close()
+        stop_process(proc)

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from orchestrator.distributed import Fault
+from conftest import children_of, end_processes
 from orchestrator.fly import run_fly
 from swarm_common.fleet import Flight
 from simulator.emulator.record import load_record
@@ -189,6 +190,7 @@ def test_a_killed_orchestrator_lands_every_drone(crazyflies, forest, tmp_path):
     from swarm_common.wire import Keys, State
 
     port, swarm_id = free_port(), f"orphan-{free_port()}"
+    orphans: list[int] = []
     world = tmp_path / "forest.toml"
     world.write_text(forest.to_toml())
     fly = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "fly", "--crazyflies", str(crazyflies),
@@ -210,6 +212,8 @@ def test_a_killed_orchestrator_lands_every_drone(crazyflies, forest, tmp_path):
         with changed:
             assert changed.wait_for(lambda: len(airborne) == 3, 90), airborne
         sub.undeclare()
+        orphans = children_of(fly.pid)  # its processes (own sessions): stopped by PID at the end
+        assert len(orphans) >= 5, orphans  # mocap, radio, emulator and the agents
         fly.send_signal(signal.SIGKILL)
         fly.wait(10)
         record_path = next(tmp_path.glob("*/emulator.jsonl"))
@@ -225,8 +229,9 @@ def test_a_killed_orchestrator_lands_every_drone(crazyflies, forest, tmp_path):
     finally:
         session.close()
         if fly.poll() is None:
+            orphans = orphans or children_of(fly.pid)
             fly.kill()
-        end_orphans(f"--swarm-id {swarm_id} ")
+        end_processes(orphans)
 
 
 def wait_for_listener(port: int, timeout: float) -> None:
@@ -243,17 +248,3 @@ def wait_for_listener(port: int, timeout: float) -> None:
             if time.monotonic() > deadline:
                 raise
             time.sleep(0.1)
-
-
-def end_orphans(pattern: str, grace: float = 5.0) -> None:
-    """SIGTERM every process whose command line holds ``pattern``, SIGKILL what is left after ``grace``."""
-    import subprocess
-    import time
-
-    subprocess.run(["pkill", "-TERM", "-f", "--", pattern], check=False)
-    deadline = time.monotonic() + grace
-    while subprocess.run(["pgrep", "-f", "--", pattern], capture_output=True).returncode == 0:
-        if time.monotonic() > deadline:
-            subprocess.run(["pkill", "-KILL", "-f", "--", pattern], check=False)
-            break
-        time.sleep(0.1)

@@ -1,5 +1,7 @@
 """Hand-computed cases for the paper's metrics."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -82,3 +84,22 @@ def test_mission_time_is_when_the_last_drone_crosses():
     assert mission_time(t, pos, PARAMS) == pytest.approx(1.5)
     pos[:, 1, 0] = 0
     assert np.isnan(mission_time(t, pos, PARAMS))
+
+
+def test_lost_drones_leave_t_and_the_flock_metrics_but_not_the_safety_record():
+    t, pos, vel = line_formation(1.0, steps=30, n=3)
+    pos[:, 2] = pos[0, 2]  # drone 2 stays behind (its controller was lost)...
+    vel[:, 2] = 0.0
+    pos[10:12, 2, :] = pos[10:12, 1, :] + [0.05, 0.0, 0.0]  # ...and a flying drone grazes it once
+    params = MetricParams(d_ref=1.0, v_ref=0.5, u_ref=(1.0, 0.0, 0.0), arrival=1.0, neighbours=3,
+                          drone_radius=0.1, transient=0.0)
+    drones = ["cf1", "cf2", "cf3"]
+    all_in = summarize(t, pos, vel, np.zeros((0, 3)), params, drones=drones)
+    assert not all_in.completed and all_in.lost == []  # the drone left behind never arrives
+    scored = summarize(t, pos, vel, np.zeros((0, 3)), params, lost=["cf3", "cf9"], drones=drones)
+    assert scored.completed and scored.T == pytest.approx(2.0) and scored.lost == ["cf3"]
+    assert scored.mean["E_v"] == pytest.approx(0.0) and scored.mean["order"] == pytest.approx(1.0)
+    assert scored.agent_collisions == 1 and scored.mean["agent_safety"] < 1.0  # it still counts as in the way
+    nobody = summarize(t, pos, vel, np.zeros((0, 3)), params, lost=drones, drones=drones)
+    assert not nobody.completed and math.isnan(nobody.T) and math.isnan(nobody.mean["order"])
+    assert nobody.agent_collisions == 1

@@ -43,3 +43,15 @@ def test_json_safe_turns_every_non_finite_number_into_null():
     assert json_safe(value) == {"a": None, "b": [1.0, None, None], "c": [None, 2.0],
                                 "d": {"e": 3, "f": [None]}, "g": "nan"}
     assert strict(to_json(value))["c"] == [None, 2.0]
+
+
+def test_a_record_written_before_the_safety_margin_still_loads_as_it_flew(tmp_path):
+    """Old records carry safety.d_obs and no margin; they are history: read, translated, not re-checked."""
+    from swarm_common.scenario import scenario_of_record
+
+    old = scenario_of_record('[obstacles]\nradius = 0.30\n[safety]\nd_agent = 0.2\nd_obs = 0.65\n', "old.toml")
+    assert old.safety.margin == 0.0 and old.d_agent == 0.2
+    assert old.obstacles.radius + old.obstacle_clearance == pytest.approx(0.65)
+    inside = scenario_of_record('[start]\nkind = "explicit"\npositions = [[0.0, 5.0, 1.5], [0.0, 5.0, 1.5], '
+                                '[1.0, 5.0, 1.5], [2.0, 5.0, 1.5], [3.0, 5.0, 1.5]]\n[safety]\nd_agent = 0.2\n', "x")
+    assert inside.safety.margin == 0.0  # two drones at one point: refused as a plan, read as a record

@@ -96,7 +96,7 @@ ARENA = Path(__file__).resolve().parent.parent / "scenarios" / "arena.toml"
         ("duration = 40.0", "duration = 40.0\n[nmpc]\ntime_budget = 0.12",
          r"nmpc\.time_budget = 0\.12: must be at most mission\.dt = 0\.1"),
         ("obstacle_margin = 0.25", "d_agent = 0.15", r"safety\.d_agent = 0\.15: must be at least 2 swarm\.drone_radius"),
-        ("obstacle_margin = 0.25", "d_obs = 0.65", r"safety: unknown key\(s\) d_obs; allowed: d_agent, margin, obstacle_margin"),
+        ("obstacle_margin = 0.25", "d_obs = 0.65", r"safety\.d_obs: replaced by safety\.obstacle_margin"),
     ],
 )
 def test_geometry_that_cannot_fly_is_refused_naming_file_field_and_rule(tmp_path, old, new, expected):
@@ -142,3 +142,17 @@ def test_an_offset_region_places_the_forest_start_and_arrival_in_its_frame():
     assert (world.obstacles[:, 1] >= -3.0).all() and (world.obstacles[:, 1] <= 3.0).all()
     assert np.allclose(sc.start_center, (-12.5, 0.0, 1.65))
     assert (np.abs(world.start[:, 1]) <= 0.5).all() and (world.start[:, 0] <= -12.0).all()
+
+
+def test_an_obstacle_field_outside_the_region_is_refused_whatever_the_seed():
+    with pytest.raises(ConfigError, match=r"obstacles: the field x_min = -0\.5 to x_max = 10 .* must be a non-empty "
+                                          r"part of the region's x 0 to 10"):
+        scenario_from_toml("[obstacles]\nx_min = -0.5\n")
+    with pytest.raises(ConfigError, match=r"x_max = 12"):
+        scenario_from_toml("[obstacles]\nx_max = 12.0\n")
+
+
+def test_a_short_region_without_generated_cylinders_loads():
+    sc = scenario_from_toml('[region]\nlength = 0.8\n[obstacles]\nkind = "none"\n[start]\nsize = [0.5, 0.5, 0.5]\n'
+                            "min_separation = 0.25\n[swarm]\nn_agents = 3\n")
+    assert sc.arrival == 0.8

@@ -58,8 +58,10 @@ def _options(problem: Problem, settings: SolverSettings, compile: bool) -> dict:
     else:
         opts.update(ipopt={"print_level": 0, "sb": "yes", "warm_start_init_point": "yes", **common})
     if compile:
+        scratch = cache_dir() / "build"  # the compiler's temporary files: here, not in the user's folder
+        scratch.mkdir(parents=True, exist_ok=True)
         opts.update(jit=True, compiler="shell", jit_serialize="embed", jit_temp_suffix=True,
-                    jit_options={"flags": ["-O1"], "verbose": False})
+                    jit_options={"flags": ["-O1"], "verbose": False, "directory": f"{scratch}{os.sep}"})
     return opts
 
 

@@ -105,9 +105,7 @@ def cmd_tune_pf(args: argparse.Namespace) -> int:
 def cmd_compare(args: argparse.Namespace) -> int:
     from orchestrator.experiments.compare import run_compare
 
-    scenario = load_from_args(args)
-    if args.agents is not None:
-        scenario = scenario.with_overrides(swarm={"n_agents": args.agents})
+    scenario = load_from_args(args)  # with --agents applied
     run_compare(scenario, args.seeds, args.first_seed, not args.realtime, args.runs, args.json)
     return 0
 
