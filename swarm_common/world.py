@@ -96,15 +96,21 @@ def generate_start(scenario: Scenario, obstacles: np.ndarray, seed: int) -> np.n
     centre, size = np.array(scenario.start_center), np.array(start.size)
     separation = max(start.min_separation, scenario.d_agent)
     reach = keep_out(scenario, obstacles)
-    points: list[np.ndarray] = []
-    for _ in range(100000):
+    points = np.zeros((n_agents, 3))
+    placed = 0
+    # Spheres of diameter `separation` around the starts, in the box grown by their radius, packed
+    # at most as densely as spheres can be (0.74): beyond that no draw can succeed.
+    grown = np.prod(np.asarray(size) + separation)
+    feasible = n_agents * np.pi / 6 * separation**3 <= 0.74 * grown
+    for _ in range(100000 if feasible else 0):
         candidate = centre + (rng.random(3) - 0.5) * size
         if len(obstacles) and (np.hypot(*(obstacles[:, :2] - candidate[:2]).T) < reach).any():
             continue
-        if all(np.linalg.norm(candidate - p) >= separation for p in points):
-            points.append(candidate)
-            if len(points) == n_agents:
-                return np.array(points)
+        if placed == 0 or np.min(np.linalg.norm(points[:placed] - candidate, axis=1)) >= separation:
+            points[placed] = candidate
+            placed += 1
+            if placed == n_agents:
+                return points
     raise WorldGenerationError(
         f"scenario {scenario.name!r}: cannot place {n_agents} drones {separation:g} m apart (and clear of "
         f"the cylinders) in a start box of size {[float(v) for v in size]}; enlarge start.size, move "

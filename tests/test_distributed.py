@@ -15,6 +15,8 @@ from swarm_common.runrecord import load_run, recompute_metrics
 from swarm_common.scenario import scenario_from_toml
 from swarm_common.wire import Keys
 
+pytestmark = pytest.mark.slow  # processes or closed-loop flights: `make test-fast` skips them
+
 SHORT = """
 name = "short"
 [region]

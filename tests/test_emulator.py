@@ -37,6 +37,8 @@ from simulator.emulator.record import load_record
 from swarm_common.bus import BusConfig, free_udp_ports, open_session
 from swarm_common.wire import Keys, Pose, decode
 
+pytestmark = pytest.mark.slow  # processes or closed-loop flights: `make test-fast` skips them
+
 DRONES = ("cf1", "cf2", "cf3", "cf4", "cf5", "cf6")
 STARTS = {d: (1.0 * i, -0.5) for i, d in enumerate(DRONES)}
 HIDE_AFTER = 1.0  # s, cf3's mocap disappears this long after its take-off

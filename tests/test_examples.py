@@ -12,6 +12,8 @@ import pytest
 from conftest import REPO, SWARM
 from swarm_common.runrecord import load_run
 
+pytestmark = pytest.mark.slow  # processes or closed-loop flights: `make test-fast` skips them
+
 EXAMPLES = REPO / "examples"
 SHORT = ["--scenario", "forest-a", "--seed", "1", "--view", "none", "--quiet"]
 

@@ -21,6 +21,8 @@ from orchestrator.experiments.sweep import MODELS, summary_row
 from swarm_common.metrics import SERIES, Summary
 from swarm_common.scenario import Scenario, load_scenario
 
+pytestmark = pytest.mark.slow  # processes or closed-loop flights: `make test-fast` skips them
+
 SEEDS = 2
 MODELS_UNDER_TEST = ("pf", "nmpc-centralized", "nmpc-decentralized")
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

@@ -21,6 +21,8 @@ from swarm_common.bus import free_udp_ports
 from swarm_common.runrecord import load_run
 from swarm_common.scenario import scenario_from_toml
 
+pytestmark = pytest.mark.slow  # processes or closed-loop flights: `make test-fast` skips them
+
 SMALL_FOREST = """
 name = "small-forest"
 [region]

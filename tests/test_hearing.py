@@ -13,6 +13,8 @@ from swarm_common.runrecord import load_run
 from swarm_common.scenario import scenario_from_toml
 from swarm_common.wire import CELL_SIZE, Keys, State, cell_of, cells_within, drone_ids, key_mismatch
 
+pytestmark = pytest.mark.slow  # processes or closed-loop flights: `make test-fast` skips them
+
 WIDE = """
 name = "wide"
 [region]

@@ -21,6 +21,8 @@ from swarm_common.bus import BusConfig, open_session
 from swarm_common.schema import ConfigError, build
 from swarm_common.wire import Event, Keys, MocapStatus, Pose, Sequencer, State, WireError, decode, encode
 
+pytestmark = pytest.mark.slow  # processes or closed-loop flights: `make test-fast` skips them
+
 REPO = Path(__file__).resolve().parent.parent
 CFG = FilterConfig(cutoff_hz=2.0, max_speed=5.0, reinit_after=3, timeout=0.3)
 U = np.array([0.5, -0.2, 0.1])  # m/s

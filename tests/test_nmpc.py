@@ -12,6 +12,8 @@ from simulator.flight import DecentralizedPolicy, fly
 from swarm_common.scenario import scenario_from_toml
 from swarm_common.world import make_world
 
+pytestmark = pytest.mark.slow  # processes or closed-loop flights: `make test-fast` skips them
+
 OPEN_SPACE = """
 [obstacles]
 kind = "none"

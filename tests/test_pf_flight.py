@@ -11,6 +11,8 @@ from conftest import SWARM
 from orchestrator.inprocess import run_inprocess
 from swarm_common.runrecord import load_run, recompute_metrics
 
+pytestmark = pytest.mark.slow  # processes or closed-loop flights: `make test-fast` skips them
+
 
 def test_braking_curve_pieces():
     a, p = 1.0, 2.0

@@ -15,6 +15,8 @@ from orchestrator.inprocess import run_inprocess
 from swarm_common.metrics import Summary
 from swarm_common.runrecord import json_safe, to_json
 
+pytestmark = pytest.mark.slow  # processes or closed-loop flights: `make test-fast` skips them
+
 
 def strict(text: str):
     def refuse(name: str):

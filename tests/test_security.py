@@ -107,6 +107,7 @@ def test_each_identity_owns_its_keys_only():
     json.dumps(acl)  # what the router is given
 
 
+@pytest.mark.slow
 def test_no_certificate_or_a_foreign_one_cannot_connect(pki, router, tmp_path):
     conf = zenoh.Config()
     conf.insert_json5("mode", '"client"')
@@ -155,6 +156,7 @@ class Observer:
         self.session.close()
 
 
+@pytest.mark.slow
 def test_only_the_owner_may_put_on_its_keys(pki, router):
     """Forgeries from fleet members on keys their role does not own never reach anyone; each
     sender's own put, made after its forgeries on the same link, does (so the forgeries were dropped,
@@ -189,6 +191,7 @@ def test_only_the_owner_may_put_on_its_keys(pki, router):
         observer.close()
 
 
+@pytest.mark.slow
 def test_liveliness_tokens_only_for_ones_own_role(pki, router):
     """A token for another drone's controller (or another role) never appears; the forger's own
     token, declared afterwards on the same link, does."""
@@ -207,6 +210,7 @@ def test_liveliness_tokens_only_for_ones_own_role(pki, router):
         observer.close()
 
 
+@pytest.mark.slow
 def test_secure_run_under_attack_flies_as_the_plain_run(short_scenario, pki, tmp_path):
     """A lockstep run in secure mode, while a process holding cf2's agent certificate forges cf1's
     setpoints, plans and state, the clock's end and stop commands: the trajectory is the plain run's."""
@@ -281,6 +285,7 @@ def test_pki_init_command_and_router_refusals(tmp_path, capsys):
     assert "name the fleet" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_mistakes_with_secure_mode_get_hints(pki, router, capsys):
     from orchestrator.cli import main
 

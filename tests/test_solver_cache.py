@@ -3,8 +3,12 @@
 import subprocess
 import sys
 
+import pytest
+
 from agent.nmpc.problem import ProblemShape
 from agent.nmpc.solver import SolverSettings, cache_dir, formulation_key
+
+pytestmark = pytest.mark.slow  # processes or closed-loop flights: `make test-fast` skips them
 
 SCRIPT = """
 import sys, numpy as np

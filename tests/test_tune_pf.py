@@ -1,5 +1,9 @@
+import pytest
+
 from swarm_common.scenario import load_scenario
 from orchestrator.experiments.tune_pf import tune_pf
+
+pytestmark = pytest.mark.slow  # processes or closed-loop flights: `make test-fast` skips them
 
 
 def test_tune_pf_writes_a_loadable_overlay_and_resumes(tmp_path, capsys):

@@ -22,6 +22,8 @@ from orchestrator.view.rerun_view import RRD_NAME, TIMELINE, free_port, log_traj
 from swarm_common.runrecord import load_run
 from swarm_common.scenario import scenario_from_toml
 
+pytestmark = pytest.mark.slow  # processes or closed-loop flights: `make test-fast` skips them
+
 # Long enough (> 10 s of flight) for the 100-point trails to wrap, with a few cylinders.
 SCENARIO = """
 name = "view"
