@@ -31,6 +31,9 @@ EMULATOR_BASE_PORT = 19850  # cflib's udp:// convention: drone n answers on 1985
 _URI = re.compile(r"^(radio://\d+/\d+/(250K|1M|2M)(/[0-9A-Fa-f]{10})?|(udp|tcp)://[\w.\-]+:\d+|usb://\d+|debug://.*)$")
 
 
+GEOFENCE_CEILING = 0.5  # m above z_max: with a geofence, a drone this high lands
+
+
 @dataclass(frozen=True)
 class Flight:
     """Flight settings shared by every drone (times in s, distances in m, rates in Hz)."""
@@ -54,7 +57,8 @@ class Flight:
     a_max: float = spec(3.0, lo=0.1, hi=20.0, doc="setpoint acceleration limit, m/s^2")
     z_min: float = spec(0.2, lo=0.0, hi=10.0, doc="setpoints are clipped into [z_min, z_max], m")
     z_max: float = spec(2.5, lo=0.1, hi=10.0)
-    geofence: tuple[float, ...] = spec([], doc="[x_min, x_max, y_min, y_max], m: a drone outside lands; [] none")
+    geofence: tuple[float, ...] = spec([], doc="[x_min, x_max, y_min, y_max], m: a drone outside (or more than "
+                                               "0.5 m above z_max) lands; [] none")
 
     def validate(self, where: str) -> None:
         if self.geofence and (len(self.geofence) != 4 or self.geofence[0] >= self.geofence[1]
@@ -71,11 +75,13 @@ class Flight:
                               f"[z_min, z_max] = [{self.z_min}, {self.z_max}]")
 
     def outside_geofence(self, pos) -> bool:
-        """True for a position (x, y, ...) outside the geofence (never without one)."""
+        """True for a position (x, y[, z]) outside the geofence, or more than ``GEOFENCE_CEILING`` above
+        ``z_max`` (setpoints never ask for that: the drone is not following them); never without one."""
         if not self.geofence:
             return False
         x_min, x_max, y_min, y_max = self.geofence
-        return not (x_min <= pos[0] <= x_max and y_min <= pos[1] <= y_max)
+        too_high = len(pos) > 2 and pos[2] > self.z_max + GEOFENCE_CEILING
+        return too_high or not (x_min <= pos[0] <= x_max and y_min <= pos[1] <= y_max)
 
 
 @dataclass(frozen=True)

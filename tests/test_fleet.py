@@ -36,6 +36,10 @@ def test_shipped_files_and_a_good_file_load(tmp_path):
     assert [d.udp_port for d in emulator_crazyflies(3).drone] == [19850, 19851, 19852]
     fenced = Flight(geofence=(0.0, 5.0, 0.0, 4.0))
     assert not fenced.outside_geofence((2.0, 2.0, 1.0)) and fenced.outside_geofence((5.1, 2.0, 1.0))
+    for outside in ((-0.1, 2.0, 1.0), (5.1, 2.0, 1.0), (2.0, -0.1, 1.0), (2.0, 4.1, 1.0), (2.0, 2.0, 3.01)):
+        assert fenced.outside_geofence(outside), outside  # every side, and above z_max (2.5) + 0.5 m
+    for inside in ((0.0, 0.0, 1.0), (5.0, 4.0, 1.0), (2.0, 2.0, 2.99), (2.0, 2.0, 0.0)):
+        assert not fenced.outside_geofence(inside), inside
     assert not Flight().outside_geofence((1e3, -1e3, 1.0))
 
 

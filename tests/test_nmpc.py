@@ -198,3 +198,25 @@ duration = 30.0
     assert out.completed and (pos[-1, :, 0] >= -8.0).all()  # the arrival plane: the region's far edge
     axis = np.hypot(pos[:, :, None, 0] - world.obstacles[:, 0], pos[:, :, None, 1] - world.obstacles[:, 1])
     assert (axis >= world.obstacles[:, 2] + sc.obstacle_clearance - 1e-3).all()
+
+
+@pytest.mark.parametrize("bad", ["pos", "vel"])
+def test_a_warm_controller_brakes_on_a_non_finite_own_state(bad):
+    """After steps that leave a warm start and a fallback plan, a NaN state is braked on, not
+    answered with the old plan."""
+    sc = scenario_from_toml(OPEN_SPACE.format(duration=5.0))
+    ctrl = LocalNmpcController(sc)
+    pos, vel = np.array([0.0, 5.0, 1.5]), np.array([0.5, 0.0, 0.0])
+    for k in range(3):
+        out = ctrl.compute(Observation(k * 0.1, pos, vel, [], np.zeros((0, 3))))
+        assert out.stats.status in (STATUS_OK, STATUS_SUBOPTIMAL)
+        pos, vel = pos + 0.1 * vel, vel + 0.1 * out.acc
+    assert ctrl.core.w_prev is not None  # warm
+    nan_pos = np.full(3, np.nan) if bad == "pos" else pos
+    nan_vel = np.full(3, np.nan) if bad == "vel" else vel
+    out = ctrl.compute(Observation(0.3, nan_pos, nan_vel, [], np.zeros((0, 3))))
+    assert out.stats.status == STATUS_FALLBACK_BRAKE and np.isfinite(out.acc).all()
+    if bad == "pos":
+        assert out.acc[0] < -0.1  # against its forward velocity
+    else:
+        np.testing.assert_array_equal(out.acc, np.zeros(3))  # no velocity to trust: no push
