@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test test-fast bench clean
+.PHONY: setup demo test test-fast mutation bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -23,8 +23,13 @@ test: $(STAMP)
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -q -m "not slow"
 
+mutation: $(STAMP)  # resumable: run it again to go on; docs/testing.md
+	$(BIN)/pip install --quiet 'mutmut==3.10.0'
+	$(BIN)/mutmut run
+	$(BIN)/python .ci/mutation-score
+
 bench: $(STAMP)
 	$(BIN)/swarm bench solver
 
 clean:
-	rm -rf $(VENV) build *.egg-info .pytest_cache
+	rm -rf $(VENV) build *.egg-info .pytest_cache mutants

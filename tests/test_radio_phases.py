@@ -339,3 +339,39 @@ def test_a_blocked_link_call_does_not_shorten_the_phase_it_starts():
     pilot.command("land")
     landed = pilot.run_until("landed")  # the mocap never sees it down: motors off after the grace time
     assert landed - returned["land"] == within_a_tick(FLIGHT.land_duration + LANDING_GRACE)
+
+
+# --- the setpoint integrator (radio_bridge/setpoints.py) ---------------------------------------
+
+def test_an_anchored_reference_holds_still_until_commanded():
+    from radio_bridge.setpoints import SetpointIntegrator
+
+    integ = SetpointIntegrator(Flight())
+    integ.anchor(np.array([1.0, 2.0, 1.0]), np.zeros(3))
+    ref = integ.step(0.05)
+    np.testing.assert_array_equal(ref.pos, [1.0, 2.0, 1.0])
+    np.testing.assert_array_equal(ref.acc, np.zeros(3))
+    assert ref.vel.shape == (3,)
+
+
+def test_at_the_speed_limit_the_streamed_acceleration_is_what_the_limit_leaves():
+    from radio_bridge.setpoints import SetpointIntegrator
+
+    flight = Flight()
+    integ = SetpointIntegrator(flight)
+    integ.anchor(np.array([0.0, 0.0, 1.0]), np.array([flight.v_max, 0.0, 0.0]))
+    integ.command(np.array([2.0, 0.0, 0.0]))  # along the velocity, already at v_max
+    ref = integ.step(0.05)
+    assert np.linalg.norm(ref.vel) == pytest.approx(flight.v_max)
+    np.testing.assert_allclose(ref.acc, np.zeros(3), atol=1e-12)  # no feed-forward the drone cannot follow
+
+
+def test_at_an_altitude_bound_nothing_pushes_further():
+    from radio_bridge.setpoints import SetpointIntegrator
+
+    flight = Flight()
+    integ = SetpointIntegrator(flight)
+    integ.anchor(np.array([0.0, 0.0, flight.z_max]), np.array([0.0, 0.0, 0.5]))
+    integ.command(np.array([0.0, 0.0, 1.0]))
+    ref = integ.step(0.05)
+    assert ref.pos[2] == flight.z_max and ref.vel[2] == 0.0 and ref.acc[2] == 0.0
