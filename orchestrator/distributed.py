@@ -262,6 +262,9 @@ def run_distributed(
                 last_print = time.perf_counter()
                 print(f"\r  t = {t:5.1f} s  messages {recorder.messages}", end="", file=sys.stderr, flush=True)
         flight_wall, cpu = children.cpu_fractions()
+        if not recorder.wait_last_states(10.0):
+            print(f"the last states (tick {recorder.done_tick}) did not all reach the recorder within 10 s; "
+                  "the record ends earlier", file=sys.stderr)
         if progress:
             print(file=sys.stderr)
     except BaseException as exc:  # Ctrl-C, SIGTERM, SIGHUP, a child that died: stop, keep the record, re-raise

@@ -46,6 +46,7 @@ class Recorder:
         self.messages = 0
         self.last_tick = -1
         self.lost: list[str] = []  # from the simulator's last clock: drones that ended without a controller
+        self.done_tick: int | None = None  # the tick of the simulator's end-of-run clock
         self.held: list[float] = []  # times of the simulator's holds (lockstep faults), in order
         self.written_off: dict[int, frozenset[str]] = {}  # tick -> the drones its clock named lost
         self.bad = BadMessages("recorder")
@@ -87,6 +88,13 @@ class Recorder:
             self.changed.notify_all()
         if self.sink is not None and first_of_tick:  # one state per drone and control step, as simulated
             self.sink.state(msg.drone, msg.t, msg.pos, msg.vel)
+
+    def wait_last_states(self, timeout: float) -> bool:
+        """After the end-of-run clock: until every drone's state of its tick is in (the handlers run
+        on threads of their own, and a loaded machine, or a Rerun sink, can leave them behind the
+        clock), or ``timeout`` s. True if they are."""
+        return self.wait_for(lambda: self.done_tick is not None
+                             and len(self.states.get(self.done_tick, {})) == len(self.drones), timeout)
 
     def latest_state(self, drone: str) -> State | None:
         with self.lock:
@@ -163,6 +171,7 @@ class Recorder:
             self.last_tick = max(self.last_tick, msg.tick)
             if msg.done and not self.done.is_set():  # the first end-of-run clock (its repeats say the same)
                 self.lost = list(msg.lost)
+                self.done_tick = msg.tick
             elif msg.lost:
                 self.written_off[msg.tick] = frozenset(msg.lost)
         if msg.done:

@@ -54,3 +54,34 @@ def test_faults_land_on_the_first_tick_at_or_after_their_time_a_thaw_before_new_
     realtime = FaultPlan([Fault.parse("freeze:cf2@0.25+1.0")], DT, lockstep=False)
     assert realtime.hold_ticks() == set() and realtime.due(0.2) == []
     assert [s.action for s in realtime.due(0.25)] == ["freeze"] and [s.action for s in realtime.due(1.3)] == ["thaw"]
+
+
+def test_the_recorder_files_the_lost_list_once_drops_late_setpoints_and_waits_for_the_last_states():
+    """What the orchestrator's recorder believes at the end of a run (a real session, messages fed
+    to its handlers directly)."""
+    import threading
+
+    from orchestrator.recorder import Recorder
+    from swarm_common.bus import BusConfig, free_port, open_session
+    from swarm_common.wire import Clock, Keys, Setpoint, State
+
+    session = open_session(BusConfig(hub_port=free_port(), is_hub=True))
+    try:
+        rec = Recorder(session, Keys("rec-test"), ["cf1", "cf2"], None, DT)
+        rec._on_clock(Clock(tick=3, t=0.3, lost=["cf2"]), "k")  # cf2 written off at tick 3
+        rec._on_setpoint(Setpoint(drone="cf2", tick=3, t=0.3, acc=np.ones(3)), "k")  # computed late
+        rec._on_setpoint(Setpoint(drone="cf1", tick=3, t=0.3, acc=np.ones(3)), "k")
+        assert set(rec.setpoints[3]) == {"cf1"}
+        rec._on_clock(Clock(tick=9, t=0.9, done=True, lost=["cf2"]), "k")
+        rec._on_clock(Clock(tick=9, t=0.9, done=True, lost=["cf1", "cf2"]), "k")  # a repeat after the agents left
+        assert rec.lost == ["cf2"] and rec.done_tick == 9
+        assert not rec.wait_last_states(0.05)
+
+        def late_states():
+            for d in ("cf1", "cf2"):
+                rec._on_state(State(drone=d, tick=9, t=0.9, pos=np.zeros(3), vel=np.zeros(3)), "k")
+
+        threading.Timer(0.2, late_states).start()
+        assert rec.wait_last_states(5.0)
+    finally:
+        session.close()
