@@ -38,6 +38,7 @@ class CrazyflieLink:
         self.connected = threading.Event()
         self.lost = threading.Event()
         self.error = ""
+        self.attempts = 0  # links opened by the last connect()
         self.sent = 0
         self.latency_ms = -1.0
         self.link_quality = -1.0
@@ -62,9 +63,9 @@ class CrazyflieLink:
         within ``timeout`` s. A link that fails early (a drone still booting, an emulator not yet
         listening: "connection refused") is opened again every ``retry_every`` s until then."""
         deadline = time.monotonic() + timeout
-        attempts = 0
+        self.attempts = attempts = 0
         while True:
-            attempts += 1
+            self.attempts = attempts = attempts + 1
             self.lost.clear()
             try:
                 self.cf.open_link(self.uri)

@@ -557,7 +557,7 @@ def test_a_link_opened_before_the_emulator_listens_is_retried_until_it_does(bus,
 
     opener = threading.Thread(target=open_it, daemon=True)
     opener.start()
-    time.sleep(0.5)  # the link has failed at least once by now
+    wait_until(lambda: link.attempts >= 2, 10.0, "the link refused and opened again")
     keys = Keys(f"late{uuid.uuid4().hex[:6]}")
     toml = write_crazyflies(tmp_path / "crazyflies.toml", {"cf1": udp_port})
     proc = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "emulator", "--crazyflies", str(toml),
@@ -566,7 +566,7 @@ def test_a_link_opened_before_the_emulator_listens_is_retried_until_it_does(bus,
     try:
         opener.join(45.0)
         assert outcome == {"ok": True}
-        assert link.connected.is_set() and not link.lost.is_set()
+        assert link.connected.is_set() and not link.lost.is_set() and link.attempts >= 2
     finally:
         link.close()
         stop_process(proc)
