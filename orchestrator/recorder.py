@@ -48,7 +48,7 @@ class Recorder:
         self.lost: list[str] = []  # from the simulator's last clock: drones that ended without a controller
         self.done_tick: int | None = None  # the tick of the simulator's end-of-run clock
         self.held: list[float] = []  # times of the simulator's holds (lockstep faults), in order
-        self.written_off: dict[int, frozenset[str]] = {}  # tick -> the drones its clock named lost
+        self.unapplied: dict[int, frozenset[str]] = {}  # tick -> drones whose setpoint the simulator did not apply
         self.bad = BadMessages("recorder")
         known = set(drones)
         # Its handlers wait on the lock a checkpoint holds while it copies the record: on threads of
@@ -68,8 +68,6 @@ class Recorder:
 
     def _on_telemetry(self, msg: Telemetry, key: str) -> None:
         with self.lock:
-            if msg.drone in self.written_off.get(msg.tick, ()):
-                return  # computed late (a thawed agent catching up): not what flew
             self.telemetry[msg.tick][msg.drone] = msg
             self.messages += 1
         if self.sink is not None:
@@ -113,8 +111,6 @@ class Recorder:
     def _on_setpoint(self, msg: Setpoint, key: str) -> None:
         arrival = time.time()
         with self.lock:
-            if msg.drone in self.written_off.get(msg.tick, ()):
-                return  # the simulator had written this drone off at that tick: not applied
             self.setpoints[msg.tick][msg.drone] = msg
             self.setpoint_arrival.setdefault((msg.tick, msg.drone), arrival)
             self.messages += 1
@@ -172,8 +168,8 @@ class Recorder:
             if msg.done and not self.done.is_set():  # the first end-of-run clock (its repeats say the same)
                 self.lost = list(msg.lost)
                 self.done_tick = msg.tick
-            elif msg.lost:
-                self.written_off[msg.tick] = frozenset(msg.lost)
+            if msg.unapplied and msg.tick > 0:
+                self.unapplied[msg.tick - 1] = frozenset(msg.unapplied)
         if msg.done:
             self.done.set()
 
@@ -242,6 +238,8 @@ class Recorder:
                     st = row[d]
                     pos[r, i], vel[r, i] = st.pos, st.vel
                     seen[r, i] = st.tick == k
+                    if d in self.unapplied.get(k, ()):
+                        continue  # braked (late, lost, written off): what it sent did not fly
                     if d in self.setpoints.get(k, {}):
                         acc[r, i] = self.setpoints[k][d].acc
                     tm = self.telemetry.get(k, {}).get(d)

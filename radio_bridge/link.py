@@ -67,10 +67,14 @@ class CrazyflieLink:
         while True:
             self.attempts = attempts = attempts + 1
             self.lost.clear()
+            self.connected.clear()
+            self.error = ""
             try:
                 self.cf.open_link(self.uri)
             except Exception as exc:  # cflib raises several types for a bad URI or a missing radio
                 raise LinkError(f"{self.drone} ({self.uri}): {exc}") from None
+            if self.lost.is_set() and self.cf.link is None:  # failed inside open_link: no driver, no radio
+                raise LinkError(f"{self.drone} ({self.uri}): {self.error or 'no link'}")
             while not self.connected.is_set() and not self.lost.is_set() and time.monotonic() < deadline:
                 self.connected.wait(min(0.05, max(0.0, deadline - time.monotonic())))
             if self.connected.is_set() and not self.lost.is_set():

@@ -62,6 +62,7 @@ class SimBridge:
         self.holds, self.hold_timeout = set(holds) if lockstep else set(), hold_timeout
         self.resumed: set[int] = set()  # the held ticks a resume command has ended
         self.final_lost: list[str] | None = None  # fixed when the flight ends (or at the stop command)
+        self.unapplied: list[str] = []  # the drones whose setpoint of the last tick stepped was not applied
         self.failsafe = Failsafe(self.ids, self.scenario.limits.a_max, self.dt)
         self.bad = BadMessages("sim-bridge")
         self.seq = Sequencer()
@@ -157,7 +158,7 @@ class SimBridge:
         """The clock of ``tick``, naming the drones written off; the last one (every repeat of it)
         names those that ended the flight so, as fixed when it ended."""
         lost = self.final_lost if done and self.final_lost is not None else self.lost()
-        return Clock(tick=tick, t=tick * self.dt, done=done, lost=list(lost))
+        return Clock(tick=tick, t=tick * self.dt, done=done, lost=list(lost), unapplied=list(self.unapplied))
 
     def lost(self) -> list[str]:
         """Drones written off: landed (or landing) by the failsafe, or without a live controller whose
@@ -195,9 +196,14 @@ class SimBridge:
         for event in self.failsafe.update(tick * self.dt, self.controlled(), self.physics.pos, self.index):
             what, drone = event.split(":", 1)
             events.append((what, drone))
+        applied = set()
         for d, i in self.index.items():
+            sp = self.setpoints.get(d)
             if self.failsafe.overrides(d):
                 acc[i] = self.failsafe.acceleration(d, self.physics.pos[i], self.physics.vel[i])
+            elif self.misses[d] == 0 and d in self.controllers and sp is not None:
+                applied.add(d)
+        self.unapplied = [d for d in self.ids if d not in applied]
         return acc, events
 
     def _await_setpoints(self, tick: int) -> None:

@@ -19,7 +19,7 @@ import msgpack
 import numpy as np
 
 SCHEMA_VERSION = 4  # 2: states on cell keys, State.in_range, Telemetry.overheard / neighbours; 3: event/<source>;
-# 4: Clock.lost, Command.tick, the commands resume and writeoff
+# 4: Clock.lost and unapplied, Command.tick, the commands resume and writeoff
 # A drone id is one key-expression chunk of ASCII letters, digits, - and _: cf1, drone-7 ("all" is
 # the command target of every drone, never a drone).
 DRONE_ID = re.compile(r"(?!all$)[A-Za-z][A-Za-z0-9_\-]*")
@@ -260,13 +260,16 @@ class Clock(Message):
     tick: int = 0
     t: float = 0.0
     done: bool = False
-    lost: list = field(default_factory=list)  # done: the drones that ended without a controller
+    lost: list = field(default_factory=list)  # the drones written off (done: those that ended so)
+    unapplied: list = field(default_factory=list)  # the drones whose setpoint of tick - 1 was not applied
 
     def check(self) -> None:
         self.t = _finite(self.t, "t")
-        if not isinstance(self.lost, list) or len(self.lost) > MAX_LIST \
-                or not all(isinstance(d, str) and DRONE_ID.fullmatch(d) and len(d) <= 64 for d in self.lost):
-            raise WireError("clock.lost: expected a list of drone ids")
+        for name in ("lost", "unapplied"):
+            names = getattr(self, name)
+            if not isinstance(names, list) or len(names) > MAX_LIST \
+                    or not all(isinstance(d, str) and DRONE_ID.fullmatch(d) and len(d) <= 64 for d in names):
+                raise WireError(f"clock.{name}: expected a list of drone ids")
 
 
 @dataclass
@@ -430,7 +433,7 @@ def _decode(payload: bytes, expect: type[Message] | None, drones: Container[str]
         raise WireError(f"unknown drone id {drone!r}")
     if drones is not None and any(d not in drones for d in getattr(msg, "in_range", ())):
         raise WireError("state.in_range: an unknown drone id")
-    if drones is not None and isinstance(msg, Clock) and any(d not in drones for d in msg.lost):
+    if drones is not None and isinstance(msg, Clock) and any(d not in drones for d in msg.lost + msg.unapplied):
         raise WireError("clock.lost: an unknown drone id")
     return msg
 

@@ -56,7 +56,7 @@ def test_faults_land_on_the_first_tick_at_or_after_their_time_a_thaw_before_new_
     assert [s.action for s in realtime.due(0.25)] == ["freeze"] and [s.action for s in realtime.due(1.3)] == ["thaw"]
 
 
-def test_the_recorder_files_the_lost_list_once_drops_late_setpoints_and_waits_for_the_last_states():
+def test_the_recorder_files_the_lost_list_once_keeps_only_applied_setpoints_and_waits_for_the_last_states():
     """What the orchestrator's recorder believes at the end of a run (a real session, messages fed
     to its handlers directly)."""
     import threading
@@ -68,10 +68,11 @@ def test_the_recorder_files_the_lost_list_once_drops_late_setpoints_and_waits_fo
     session = open_session(BusConfig(hub_port=free_port(), is_hub=True))
     try:
         rec = Recorder(session, Keys("rec-test"), ["cf1", "cf2"], None, DT)
-        rec._on_clock(Clock(tick=3, t=0.3, lost=["cf2"]), "k")  # cf2 written off at tick 3
-        rec._on_setpoint(Setpoint(drone="cf2", tick=3, t=0.3, acc=np.ones(3)), "k")  # computed late
-        rec._on_setpoint(Setpoint(drone="cf1", tick=3, t=0.3, acc=np.ones(3)), "k")
-        assert set(rec.setpoints[3]) == {"cf1"}
+        for d in ("cf1", "cf2"):
+            rec._on_state(State(drone=d, tick=3, t=0.3, pos=np.zeros(3), vel=np.zeros(3)), "k")
+            rec._on_setpoint(Setpoint(drone=d, tick=3, t=0.3, acc=np.ones(3)), "k")
+        rec._on_clock(Clock(tick=4, t=0.4, unapplied=["cf2"]), "k")  # the simulator braked cf2 at tick 3
+        np.testing.assert_array_equal(rec.trajectory(DT).acc_cmd[0], [[1.0, 1.0, 1.0], [0.0, 0.0, 0.0]])
         rec._on_clock(Clock(tick=9, t=0.9, done=True, lost=["cf2"]), "k")
         rec._on_clock(Clock(tick=9, t=0.9, done=True, lost=["cf1", "cf2"]), "k")  # a repeat after the agents left
         assert rec.lost == ["cf2"] and rec.done_tick == 9

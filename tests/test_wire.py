@@ -19,7 +19,7 @@ GOOD = [
     PlanMsg(drone="cf2", tick=3, t0=0.3, dt=0.1, states=np.arange(126, dtype=float).reshape(21, 6)),
     Setpoint(drone="cf3", tick=3, t=0.3, acc=np.array([0.1, -0.2, 0.0])),
     Telemetry(drone="cf1", tick=3, solve_time=0.002, iterations=12, status=0, violation=0.0),
-    Clock(tick=4, t=0.4, done=False, lost=["cf2"]),
+    Clock(tick=4, t=0.4, done=False, lost=["cf2"], unapplied=["cf2", "cf3"]),
     Command(target="cf2", command="land", pos=[1.0, 2.0]),
     Event(source="sim", what="controller-lost", drone="cf2", t=1.0),
     Pose(name="body1", frame=10, t=0.1, pos=np.array([0.0, 0.0, 0.1])),
@@ -83,6 +83,7 @@ def tampered(which: str, **changes) -> bytes:
     (tampered("clock", lost="cf2"), "clock.lost: wrong type str"),
     (tampered("clock", lost=["all"]), "clock.lost: expected a list of drone ids"),
     (tampered("clock", lost=["cf9"]), "clock.lost: an unknown drone id"),
+    (tampered("clock", unapplied=[3]), "clock.unapplied: expected a list of drone ids"),
 ])
 def test_each_rejection_is_a_wire_error_with_its_reason(payload, reason):
     with pytest.raises(WireError) as err:
