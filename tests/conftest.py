@@ -16,40 +16,42 @@ REPO = Path(__file__).resolve().parent.parent
 SWARM = [sys.executable, "-m", "orchestrator.cli"]
 
 
-def children_of(pid: int) -> list[int]:
-    """The PIDs whose parent is ``pid`` (Linux /proc), read while that parent still lives."""
+def _stat(pid: int) -> list[str] | None:
+    """The fields of /proc/<pid>/stat after the command name (state, ppid, ...), or None."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+
+
+def children_of(pid: int) -> list[tuple[int, str]]:
+    """(PID, start time) of the processes whose parent is ``pid`` (Linux /proc), read while that
+    parent still lives; the start time tells a reused PID from the process seen here."""
     out = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[1]) == pid:
-            out.append(int(stat.parent.name))
+    for entry in Path("/proc").glob("[0-9]*"):
+        fields = _stat(int(entry.name))
+        if fields is not None and int(fields[1]) == pid:
+            out.append((int(entry.name), fields[19]))
     return out
 
 
-def end_processes(pids: list[int], grace: float = 5.0) -> None:
-    """SIGTERM these processes (only these: by PID), SIGKILL those left after ``grace``."""
-    def alive(pid: int) -> bool:
-        try:
-            os.kill(pid, 0)
-            with open(f"/proc/{pid}/stat") as stat:
-                return stat.read().rsplit(")", 1)[1].split()[0] != "Z"  # a zombie has ended
-        except (ProcessLookupError, FileNotFoundError):
-            return False
+def end_processes(procs: list[tuple[int, str]], grace: float = 5.0) -> None:
+    """SIGTERM these processes (only these: by PID and start time), SIGKILL those left after ``grace``."""
+    def alive(proc: tuple[int, str]) -> bool:
+        fields = _stat(proc[0])
+        return fields is not None and fields[19] == proc[1] and fields[0] != "Z"  # a zombie has ended
 
     def send(sig: int) -> None:
-        for pid in pids:
-            if alive(pid):
+        for proc in procs:
+            if alive(proc):
                 try:
-                    os.kill(pid, sig)
-                except ProcessLookupError:  # ended meanwhile
+                    os.kill(proc[0], sig)
+                except (ProcessLookupError, PermissionError):  # ended meanwhile
                     pass
 
     send(signal.SIGTERM)
     deadline = time.monotonic() + grace
-    while any(alive(p) for p in pids) and time.monotonic() < deadline:
+    while any(alive(p) for p in procs) and time.monotonic() < deadline:
         time.sleep(0.1)
     send(signal.SIGKILL)
 

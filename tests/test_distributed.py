@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import children_of
+from conftest import children_of, end_processes
 from orchestrator.distributed import Fault, free_port, run_distributed
 from swarm_common.bus import BusConfig, open_session
 from swarm_common.runrecord import load_run, recompute_metrics
@@ -349,7 +349,6 @@ def _start_run(tmp_path, env, extra: tuple[str, ...] = ()):
 
 
 def test_sigkill_mid_flight_leaves_a_readable_partial_record(tmp_path, env_with_repo):
-    import os
     import signal
 
     from swarm_common.runrecord import recompute_metrics
@@ -360,11 +359,7 @@ def test_sigkill_mid_flight_leaves_a_readable_partial_record(tmp_path, env_with_
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
     finally:
-        for pid in children:  # orphans of the killed orchestrator: stopped by PID
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+        end_processes(children, grace=0.0)  # orphans of the killed orchestrator: stopped by PID
     rec = load_run(run_dir)
     assert rec.info["status"] == "flying (partial record)" and rec.info["controller"] == "nmpc"
     assert len(rec.trajectory.t) >= 20 and np.isfinite(rec.trajectory.pos).all()
@@ -376,7 +371,7 @@ def test_sigterm_stops_every_child_and_writes_the_record(tmp_path, env_with_repo
     import signal
 
     proc, run_dir = _start_run(tmp_path, env_with_repo)
-    children = children_of(proc.pid)
+    children = [pid for pid, _ in children_of(proc.pid)]
     assert len(children) == 4  # simulator bridge and three agents
     proc.send_signal(signal.SIGTERM)
     proc.send_signal(signal.SIGTERM)  # a second one must not cut the clean-up short
@@ -477,7 +472,7 @@ def test_a_secure_run_whose_router_dies_ends_with_a_clear_error(tmp_path, env_wi
     import signal
 
     proc, run_dir = _start_run(tmp_path, env_with_repo, ("--secure", "--pki", str(tmp_path / "pki")))
-    children = children_of(proc.pid)
+    children = [pid for pid, _ in children_of(proc.pid)]
     routers = [pid for pid in children if b"\0router\0" in open(f"/proc/{pid}/cmdline", "rb").read()]
     assert len(routers) == 1 and len(children) == 5  # the router, the simulator bridge and three agents
     folders = []

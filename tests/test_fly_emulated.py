@@ -192,7 +192,7 @@ def test_a_killed_orchestrator_lands_every_drone(crazyflies, forest, tmp_path):
     from swarm_common.wire import Keys, State
 
     port, swarm_id = free_port(), f"orphan-{free_port()}"
-    orphans: list[int] = []
+    orphans: list[tuple[int, str]] = []
     world = tmp_path / "forest.toml"
     world.write_text(forest.to_toml())
     fly = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "fly", "--crazyflies", str(crazyflies),
