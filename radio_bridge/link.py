@@ -21,6 +21,7 @@ FLIGHT_PARAMS = (
     ("commander.enHighLevel", "1"),  # high-level commander for take-off and landing
 )
 IDENTITY_QUAT = (0.0, 0.0, 0.0, 1.0)  # the swarm flies yaw-fixed
+NO_DRIVER = "No driver found"  # cflib's connection_failed message when no driver takes the URI
 
 
 class LinkError(RuntimeError):
@@ -61,7 +62,8 @@ class CrazyflieLink:
     def connect(self, timeout: float, retry_every: float = 0.25) -> None:
         """Open the link and wait until cflib has the TOCs (fully connected); LinkError if not
         within ``timeout`` s. A link that fails early (a drone still booting, an emulator not yet
-        listening: "connection refused") is opened again every ``retry_every`` s until then."""
+        listening: "connection refused"; a Crazyradio plugged in late) is opened again every
+        ``retry_every`` s until then; a URI that no cflib driver takes fails at once."""
         deadline = time.monotonic() + timeout
         self.attempts = attempts = 0
         while True:
@@ -73,8 +75,8 @@ class CrazyflieLink:
                 self.cf.open_link(self.uri)
             except Exception as exc:  # cflib raises several types for a bad URI or a missing radio
                 raise LinkError(f"{self.drone} ({self.uri}): {exc}") from None
-            if self.lost.is_set() and self.cf.link is None:  # failed inside open_link: no driver, no radio
-                raise LinkError(f"{self.drone} ({self.uri}): {self.error or 'no link'}")
+            if self.lost.is_set() and NO_DRIVER in self.error:  # a URI no driver takes: trying again cannot help
+                raise LinkError(f"{self.drone} ({self.uri}): {self.error}")
             while not self.connected.is_set() and not self.lost.is_set() and time.monotonic() < deadline:
                 self.connected.wait(min(0.05, max(0.0, deadline - time.monotonic())))
             if self.connected.is_set() and not self.lost.is_set():
