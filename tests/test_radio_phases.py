@@ -305,6 +305,22 @@ def test_a_lost_link_ends_every_decision_for_that_drone():
     count = len(pilot.log)
     pilot.run(1.0)
     assert len(pilot.log) == count
+    pilot.link_lost = None  # the link's error is not repeated: the drone still gets nothing, ever
+    pilot.run(1.0)
+    assert len(pilot.log) == count and pilot.phases.phase == "lost"
+
+
+def test_each_new_mocap_sample_goes_to_the_estimator_once_and_a_repeated_one_not():
+    pilot = Pilot()
+    pilot.pos = np.array([0.5, -0.2, 0.0])
+    pilot.run(10 * PERIOD)
+    sent = [a.args for _, a in pilot.log if a.name == "send_position"]
+    assert len(sent) == 10 and all(np.array_equal(args[0], [0.5, -0.2, 0.0]) for args in sent)
+    pilot.mocap_on = False  # the same sample again (no new one from the mocap)
+    before = len(pilot.log)
+    pilot.t = round(pilot.t + PERIOD, 9)
+    pilot.record(pilot.phases.update(pilot.inputs()))
+    assert not any(a.name == "send_position" for _, a in pilot.log[before:])
 
 
 def test_emergency_stop_needs_a_link_and_then_ends_every_decision():
