@@ -13,7 +13,6 @@ from swarm_common.cli import (
     add_bus_args, add_scenario_args, add_secure_args, at_least, bus_from_args, load_from_args, positive_seconds,
 )
 from swarm_common.schema import ConfigError
-from swarm_common.world import WorldGenerationError
 
 
 
@@ -277,7 +276,7 @@ def main(argv: list[str] | None = None) -> int:
     args = (radio_command_parser() if quick else build_parser()).parse_args(argv)
     try:
         return args.func(args)
-    except (ConfigError, WorldGenerationError, OSError, ValueError, TimeoutError, RuntimeError) as exc:
+    except (ConfigError, OSError, ValueError, TimeoutError, RuntimeError) as exc:  # world errors are ConfigErrors
         # RuntimeError covers swarm_common.bus.BusError (a Zenoh session that cannot open)
         print(f"swarm {args.command}: error: {exc}", file=sys.stderr)
         return 2
