@@ -112,6 +112,7 @@ class AgentProcess:
         self.plans: dict[str, dict[int, PlanMsg]] = {}  # drone -> tick -> plan (last few ticks)
         self.gone: set[str] = set()  # controllers whose liveliness token went away
         self.written_off_now: set[str] = set()  # lockstep: the drones the simulator's latest clock names lost
+        self.lost_at: dict[int, frozenset[str]] = {}  # lockstep: tick -> the drones its clock named lost
         self.ticks: queue.Queue[int | None] = queue.Queue()
         self.stopped = False
         self.bad = BadMessages(f"agent {drone}")
@@ -208,9 +209,10 @@ class AgentProcess:
             self.cond.notify_all()
 
     def _plan_for(self, drone: str, tick: int) -> PlanMsg | None:
-        """Lockstep: the neighbour's plan of tick-1 exactly; real time: its newest plan."""
+        """Lockstep: the neighbour's plan of tick-1 exactly (none if it was written off then: a thawed
+        agent's catching up); real time: its newest plan."""
         history = self.plans.get(drone, {})
-        usable = [t for t in history if not self.lockstep or t <= tick - 1]
+        usable = [t for t in history if not self.lockstep or (t <= tick - 1 and drone not in self.lost_at.get(t, ()))]
         return history[max(usable)] if usable else None
 
     def _on_clock(self, msg: Clock, key: str) -> None:
@@ -219,6 +221,10 @@ class AgentProcess:
             return
         with self.cond:
             self.written_off_now = set(msg.lost) - {self.drone}
+            if self.lockstep:  # what each drone's plan of this tick is worth: nothing, from a written-off one
+                self.lost_at[msg.tick] = frozenset(msg.lost)
+                for old in [t for t in self.lost_at if t < msg.tick - 3]:
+                    del self.lost_at[old]
             if self.drone in msg.lost:
                 self.written_off, self.readmitted = True, -1
             elif self.written_off and self.readmitted < 0:
@@ -331,7 +337,8 @@ class AgentProcess:
             chosen = self._chosen_neighbours(own)
             if self.lockstep and tick > 0:
                 def plans_in() -> bool:
-                    return all(self._gone(d) or tick - 1 in self.plans.get(d, {}) for d in chosen)
+                    return all(self._gone(d) or d in self.lost_at.get(tick - 1, ()) or tick - 1 in self.plans.get(d, {})
+                               for d in chosen)
                 self.cond.wait_for(lambda: self.stopped or plans_in(), max(0.0, end - time.perf_counter()))
             heard = []
             for d in [d for d in chosen if d in self.states]:  # (one may have gone out of range meanwhile)
