@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test test-fast mutation bench clean
+.PHONY: setup demo test test-fast mutation bench multi-host-figures clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -30,6 +30,9 @@ mutation: $(STAMP)  # resumable: run it again to go on; docs/testing.md
 
 bench: $(STAMP)
 	$(BIN)/swarm bench solver
+
+multi-host-figures: $(STAMP)  # as root: network namespaces; docs/multi-machine.md
+	$(BIN)/python tests/multi_host_figures.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache mutants

@@ -12,8 +12,11 @@ import threading
 import numpy as np
 
 from agent.nmpc.central import CentralizedSolver
-from swarm_common.bus import BadMessages, BusConfig, PhysicalBounds, TickOrder, open_session, subscribe, wait_matched
 from agent.process import command_messages
+from swarm_common.bus import (
+    TRAFFIC, BadMessages, BusConfig, PhysicalBounds, TickOrder, open_session, subscribe, wait_matched,
+)
+from swarm_common.clock import host_name
 from swarm_common.wire import Clock, Command, Keys, Sequencer, State, encode
 from swarm_common.world import World
 
@@ -30,6 +33,7 @@ class CentralProcess:
         self.ticks: queue.Queue[int | None] = queue.Queue()
         self.bad = BadMessages("central")
         self.seq = Sequencer()
+        self.host = host_name()
         self.session = open_session(bus)
         order = TickOrder(world.scenario.mission.dt)  # newest first; forged far-future ticks dropped
         self._subs = [
@@ -75,11 +79,13 @@ class CentralProcess:
         t = snapshot[0].t
         pos = np.array([s.pos for s in snapshot])
         vel = np.array([s.vel for s in snapshot])
+        counters = dict(bad_messages=self.bad.total, host=self.host, **TRAFFIC.counters())
         self.sent = [((msg.kind, drone), encode(self.seq.stamp(msg)))
                      for drone, cmd in zip(self.drones, self.solver.solve(t, pos, vel))
-                     for msg in command_messages(drone, tick, t, cmd, bad_messages=self.bad.total)]
+                     for msg in command_messages(drone, tick, t, cmd, **counters)]
         for key, payload in self.sent:
             self.publishers[key].put(payload)
+            TRAFFIC.put_out(len(payload))
         self.stepped = tick
 
     def run(self) -> int:

@@ -24,9 +24,10 @@ import zenoh
 from agent.controller import ControlOutput, Controller, Observation, Plan
 from agent.observation import Heard, build_observation, choose_neighbours
 from swarm_common.bus import (
-    BadMessages, BusConfig, ImpairedLink, Impairment, PhysicalBounds, TickOrder, open_session, subscribe,
+    TRAFFIC, BadMessages, BusConfig, ImpairedLink, Impairment, PhysicalBounds, TickOrder, open_session, subscribe,
     wait_matched,
 )
+from swarm_common.clock import host_name
 from swarm_common.scenario import Scenario
 from swarm_common.wire import (
     CELL_SIZE, Clock, Command, Keys, Message, PlanMsg, Sequencer, Setpoint, State, Telemetry, cells_within, encode,
@@ -36,7 +37,7 @@ log = logging.getLogger("swarm.agent")
 MAX_CELLS = 400  # a range needing more cells than this subscribes to every state (one subscription)
 
 
-def command_messages(drone: str, tick: int, t: float, cmd: ControlOutput, **counters: int) -> list[Message]:
+def command_messages(drone: str, tick: int, t: float, cmd: ControlOutput, **counters: int | str) -> list[Message]:
     """What a controller publishes per drone and step: setpoint, plan (if any), telemetry
     (``counters``: its other fields, such as bad_messages, received, neighbours)."""
     out: list[Message] = [Setpoint(drone=drone, tick=tick, t=t, acc=cmd.acc)]
@@ -121,6 +122,7 @@ class AgentProcess:
         self.received = 0  # states and plans taken in (the traffic this agent's cost depends on)
         self.overheard = 0  # states and plans delivered from beyond the range (cells are square): dropped
         self.neighbours_used = 0
+        self.host = host_name()
         self.last_tick = -1
         self.hearing = hearing
         self.known = set(self.drones)
@@ -367,11 +369,13 @@ class AgentProcess:
             self.controller.reset()  # what it computed while catching up does not steer what comes next
         cmd = self.controller.compute(obs)
         counters = dict(bad_messages=self.bad.total, stale_neighbours=self.stale_count, received=self.received,
-                        overheard=self.overheard, neighbours=self.neighbours_used)
+                        overheard=self.overheard, neighbours=self.neighbours_used, host=self.host,
+                        **TRAFFIC.counters())
         out = [(msg.kind, encode(self.seq.stamp(msg))) for msg in
                command_messages(self.drone, tick, obs.t, cmd, **counters)]
         for kind, payload in out:
             self.publishers[kind].put(payload)
+            TRAFFIC.put_out(len(payload))
         if self.hearing is not None:  # after publishing: off this step's latency
             self._follow(obs.pos)
         self.stepped = tick

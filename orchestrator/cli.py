@@ -12,6 +12,7 @@ from pathlib import Path
 from swarm_common.cli import (
     add_bus_args, add_scenario_args, add_secure_args, at_least, bus_from_args, load_from_args, positive_seconds,
 )
+from swarm_common.clock import clock_offset
 from swarm_common.schema import ConfigError
 
 
@@ -40,13 +41,17 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 def cmd_metrics(args: argparse.Namespace) -> int:
     from swarm_common.metrics import format_summary
-    from swarm_common.runrecord import recompute_metrics
+    from orchestrator.recorder import hosts_table
+    from swarm_common.runrecord import load_run, recompute_metrics
 
     summary = recompute_metrics(args.run)
     if args.json:
         print(json.dumps(summary.to_dict(), indent=2))
     else:
         print(format_summary(summary, str(args.run)))
+        hosts = hosts_table(load_run(args.run).info)
+        if hosts:
+            print(hosts)
     return 0
 
 
@@ -126,6 +131,8 @@ def end_like_ctrl_c(also_sigint: bool) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from orchestrator.distributed import Fault, run_distributed
+    from orchestrator.recorder import hosts_table
+    from swarm_common.runrecord import load_run
     from swarm_common.bus import BusConfig, free_port
     from swarm_common.metrics import format_summary
 
@@ -145,6 +152,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     for event in outcome.events:
         print(f"  event t={event['t']:.1f} s  {event['source']}: {event['what']} {event['drone']}")
     print(f"  wall time        {outcome.wall_time:.1f} s")
+    hosts = hosts_table(load_run(outcome.run_dir).info)
+    if hosts:
+        print(hosts)
     print_run_record(outcome.run_dir)
     return 0
 
@@ -275,6 +285,7 @@ def main(argv: list[str] | None = None) -> int:
     quick = len(argv) > 1 and argv[0] == "radio" and argv[1] in ACTIONS and argv[1] != "run"
     args = (radio_command_parser() if quick else build_parser()).parse_args(argv)
     try:
+        clock_offset()  # a bad SWARM_CLOCK_OFFSET is refused before anything starts
         return args.func(args)
     except (ConfigError, OSError, ValueError, TimeoutError, RuntimeError) as exc:  # world errors are ConfigErrors
         # RuntimeError covers swarm_common.bus.BusError (a Zenoh session that cannot open)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import defaultdict
+from collections import Counter, defaultdict
 from pathlib import Path
 from typing import Callable
 
@@ -17,6 +17,7 @@ import numpy as np
 import zenoh
 
 from swarm_common.bus import BadMessages, PhysicalBounds, TickOrder, subscribe
+from swarm_common.clock import host_name, wall_time
 from swarm_common.runrecord import Trajectory, write_info, write_trajectory
 from swarm_common.wire import Clock, Event, Keys, PlanMsg, Setpoint, State, Telemetry
 
@@ -27,12 +28,21 @@ class Recorder:
     def __init__(self, session: zenoh.Session, keys: Keys, drones: list[str], sink=None, dt: float = 0.1,
                  events_on_state_clock: bool = False, bounds: PhysicalBounds | None = None) -> None:
         """``events_on_state_clock`` (real flights, where every process has a clock of its own):
-        an event's time is re-read from its wall-clock stamp onto the states' clock. ``bounds``:
-        states and setpoints beyond what a drone can do are not recorded (counted as bad)."""
+        an event's time is its arrival here put on the states' clock (never its sender's stamp: the
+        sender's host clock may be off). ``bounds``: states and setpoints beyond what a drone can
+        do are not recorded (counted as bad)."""
         self.drones = drones
         self.sink, self.dt = sink, dt
         self.events_on_state_clock = events_on_state_clock
-        self.state_clock_origin: float | None = None  # wall-clock stamp of the states' t = 0
+        self.host = host_name()
+        # This host's wall clock at the states' t = 0: the lower envelope of (arrival - t) over the
+        # states, so the state that came fastest fixes it (within its transit time).
+        self.state_clock_origin: float | None = None
+        # Lower envelopes of (arrival here - sender's stamp): the sender's clock behind this one's,
+        # plus the fastest transit (docs/multi-machine.md "Clocks"). States: their sender's (the
+        # simulator or the mocap bridge); setpoints: per drone, its controller's.
+        self.state_lag: float | None = None
+        self.setpoint_lag: dict[str, float] = {}
         self.index = {d: i for i, d in enumerate(drones)}
         self.lock = threading.Lock()
         self.changed = threading.Condition(self.lock)  # notified on every state and event
@@ -77,9 +87,10 @@ class Recorder:
         self.sink.plan(msg.drone, msg.t0, msg.dt, msg.states)
 
     def _on_state(self, msg: State, key: str) -> None:
+        arrival = wall_time()
         with self.lock:
-            if self.state_clock_origin is None:
-                self.state_clock_origin = msg.stamp - msg.t
+            self.state_clock_origin = _lower(self.state_clock_origin, arrival - msg.t)
+            self.state_lag = _lower(self.state_lag, arrival - msg.stamp)
             first_of_tick = self.states[msg.tick].setdefault(msg.drone, msg) is msg  # what agents act on
             self.latest[msg.drone] = msg
             self.messages += 1
@@ -109,8 +120,9 @@ class Recorder:
             self.changed.wait(timeout)
 
     def _on_setpoint(self, msg: Setpoint, key: str) -> None:
-        arrival = time.time()
+        arrival = wall_time()
         with self.lock:
+            self.setpoint_lag[msg.drone] = _lower(self.setpoint_lag.get(msg.drone), arrival - msg.stamp)
             self.setpoints[msg.tick][msg.drone] = msg
             self.setpoint_arrival.setdefault((msg.tick, msg.drone), arrival)
             self.messages += 1
@@ -139,28 +151,79 @@ class Recorder:
         return {d: {"received": m.received, "overheard": m.overheard, "bad_messages": m.bad_messages}
                 for d, m in sorted(last.items())}
 
-    def loop_latency(self, dt: float) -> dict[str, float]:
-        """State-to-setpoint latency through the bus (state stamp to setpoint arrival here).
+    def controller_hosts(self) -> dict[str, str]:
+        """Per drone, the host its controller said it runs on (its latest telemetry)."""
+        _, last = self._first_and_last_telemetry()
+        return {d: m.host for d, m in sorted(last.items()) if m.host}
+
+    def loop_latency(self, dt: float) -> dict:
+        """State-to-setpoint latency through the bus (state stamp to setpoint arrival here), over
+        every drone and per controller host (``by_host``; ``local``: the host of this recorder).
 
         A control step misses its deadline when its setpoint never came or came later than dt
-        after the state (by then the next state is out). Same-machine clocks only.
+        after the state (by then the next state is out). Both ends are this host's clock: the
+        states' sender (the simulator, or the mocap bridge) runs beside the recorder, and the
+        controllers' clocks never enter (``state_sender_ahead_ms`` checks the first).
         """
+        hosts = self.controller_hosts()
         with self.lock:
             ticks = sorted(self.states)[:-1]  # the last tick is the end of the run
-            latencies, missed, expected = [], 0, 0
+            latencies: dict[str, list[float]] = defaultdict(list)
+            missed: Counter = Counter()
+            expected: Counter = Counter()
             for k in ticks:
                 for d, st in self.states[k].items():
-                    expected += 1
+                    host = hosts.get(d, "")
+                    expected[host] += 1
                     arrival = self.setpoint_arrival.get((k, d))
                     if arrival is None or arrival - st.stamp > dt:
-                        missed += 1
+                        missed[host] += 1
                     if arrival is not None:
-                        latencies.append(arrival - st.stamp)
-        if not latencies:
-            return {"steps": expected, "missed": missed}
-        lat = np.array(latencies)
-        return {"steps": expected, "missed": missed, "median_ms": float(np.median(lat) * 1e3),
-                "p99_ms": float(np.percentile(lat, 99) * 1e3), "max_ms": float(lat.max() * 1e3)}
+                        latencies[host].append(arrival - st.stamp)
+            lag = self.state_lag
+        out = _latency_figures(sum(expected.values()), sum(missed.values()), [x for v in latencies.values() for x in v])
+        out["clock"] = "state stamps and setpoint arrivals both on the recorder's host"
+        out["state_sender_ahead_ms"] = None if lag is None else -lag * 1e3
+        if hosts:
+            out["by_host"] = {h or "unknown": {**_latency_figures(expected[h], missed[h], latencies[h]),
+                                               "local": h == self.host}
+                              for h in sorted(expected)}
+        return out
+
+    def clock_offsets(self) -> dict:
+        """Per controller host: how far its wall clock is ahead of this host's (ms), estimated from
+        the traffic as minus the lower envelope of (setpoint arrival here - its stamp) over that
+        host's controllers. The estimate is low by the fastest transit (well under a millisecond
+        on a LAN); the states' sender is reported alongside."""
+        hosts = self.controller_hosts()
+        with self.lock:
+            lags = dict(self.setpoint_lag)
+            state_lag = self.state_lag
+        per_host: dict[str, float] = {}
+        for d, lag in lags.items():
+            host = hosts.get(d, "unknown")
+            per_host[host] = min(per_host.get(host, lag), lag)
+        return {"method": "minus the lower envelope of (arrival at the recorder - sender's stamp)",
+                "recorder_host": self.host,
+                "state_sender_ahead_ms": None if state_lag is None else -state_lag * 1e3,
+                "controller_hosts_ahead_ms": {h: -lag * 1e3 for h, lag in sorted(per_host.items())}}
+
+    def traffic_per_host(self) -> dict[str, dict]:
+        """Per controller host, from its controllers' telemetry over the flight: drones, and the
+        messages and payload bytes they took in and put out per second (summed over the host)."""
+        first, last = self._first_and_last_telemetry()
+        out: dict[str, dict] = {}
+        for d in sorted(last):
+            a, b = first[d], last[d]
+            seconds = (b.tick - a.tick) * self.dt
+            if seconds <= 0:
+                continue
+            row = out.setdefault(b.host or "unknown", {"drones": [], "messages_in_per_s": 0.0, "bytes_in_per_s": 0.0,
+                                                      "messages_out_per_s": 0.0, "bytes_out_per_s": 0.0})
+            row["drones"].append(d)
+            for name in ("messages_in", "bytes_in", "messages_out", "bytes_out"):
+                row[f"{name}_per_s"] += (getattr(b, name) - getattr(a, name)) / seconds
+        return out
 
     def _on_clock(self, msg: Clock, key: str) -> None:
         with self.lock:
@@ -174,9 +237,10 @@ class Recorder:
             self.done.set()
 
     def _on_event(self, msg: Event, key: str) -> None:
+        arrival = wall_time()
         with self.lock:
             if self.events_on_state_clock and self.state_clock_origin is not None:
-                msg.t = msg.stamp - self.state_clock_origin
+                msg.t = arrival - self.state_clock_origin
             event = {"t": msg.t, "source": msg.source, "what": msg.what, "drone": msg.drone}
             if msg.what == "hold" and msg.source == "sim":  # repeated each second until answered: once per tick
                 if msg.t in self.held:
@@ -252,6 +316,45 @@ class Recorder:
         if hold_missing:
             extra["seen"] = seen
         return Trajectory(t=np.array([k for k, _ in rows]) * dt, pos=pos, vel=vel, acc_cmd=acc, extra=extra)
+
+
+def hosts_table(info: dict) -> str | None:
+    """Per controller host, from a run record's ``run.json``: its drones, state-to-setpoint
+    latency, missed steps, clock offset and traffic; None for a run whose controllers shared one host."""
+    traffic = info.get("traffic_per_host") or {}
+    if len(traffic) < 2:
+        return None
+    latency = (info.get("loop_latency") or {}).get("by_host", {})
+    ahead = (info.get("clock_offsets") or {}).get("controller_hosts_ahead_ms", {})
+
+    def ms(value) -> str:
+        return "-" if value is None else f"{value:.1f}"
+
+    lines = ["  per host (controllers; latency from the state's stamp to the setpoint's arrival at the recorder)",
+             f"  {'host':<14} {'drones':<14} {'latency median/p99 ms':>22} {'missed':>12} {'clock ahead ms':>15} "
+             f"{'msg in/out per s':>17} {'kB in/out per s':>16}"]
+    for host, row in sorted(traffic.items()):
+        lat = latency.get(host, {})
+        where = " (here)" if lat.get("local") else ""
+        lines.append(f"  {host + where:<14} {','.join(row['drones']):<14} "
+                     f"{ms(lat.get('median_ms')) + ' / ' + ms(lat.get('p99_ms')):>22} "
+                     f"{str(lat.get('missed', '-')) + ' / ' + str(lat.get('steps', '-')):>12} {ms(ahead.get(host)):>15} "
+                     f"{row['messages_in_per_s']:>8.0f} / {row['messages_out_per_s']:<6.0f} "
+                     f"{row['bytes_in_per_s'] / 1e3:>7.1f} / {row['bytes_out_per_s'] / 1e3:<6.1f}")
+    return "\n".join(lines)
+
+
+def _lower(current: float | None, value: float) -> float:
+    return value if current is None or value < current else current
+
+
+def _latency_figures(steps: int, missed: int, latencies: list[float]) -> dict:
+    """steps, missed and, with any latency, its median, p99 and max in ms."""
+    if not latencies:
+        return {"steps": steps, "missed": missed}
+    lat = np.array(latencies)
+    return {"steps": steps, "missed": missed, "median_ms": float(np.median(lat) * 1e3),
+            "p99_ms": float(np.percentile(lat, 99) * 1e3), "max_ms": float(lat.max() * 1e3)}
 
 
 class Checkpoint:

@@ -72,9 +72,12 @@ def cmd_router(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    if args.zenoh_config and (args.secure or args.listen):
-        raise ValueError("--zenoh-config replaces every other setting: it does not combine with --secure or "
-                         "--listen (docs/security.md)")
+    if args.zenoh_config and (args.secure or args.listen or args.connect):
+        raise ValueError("--zenoh-config replaces every other setting: it does not combine with --secure, "
+                         "--listen or --connect (docs/security.md)")
+    if args.secure and args.connect:
+        raise ValueError("--secure runs one router that every process connects to (docs/security.md): "
+                         "--connect to another router does not combine with it")
     listen = args.listen or [DEFAULT_SECURE_ENDPOINT if args.secure else DEFAULT_ROUTER_ENDPOINT]
     if args.zenoh_config:
         conf = zenoh.Config.from_file(args.zenoh_config)
@@ -97,14 +100,15 @@ def cmd_router(args: argparse.Namespace) -> int:
         if beyond:
             print(f"swarm router: warning: listening on {', '.join(beyond)} without --secure: anyone on that "
                   "network can reach the bus, and through it the drones (docs/security.md)", file=sys.stderr)
-        conf = router_config(listen)
+        conf = router_config(listen, connect=args.connect)
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:
         raise RuntimeError(f"cannot start the router on {', '.join(listen)}: {str(exc).splitlines()[0][:200]}") from None
     mode = (f"secure (mTLS, access control for swarm {args.swarm_id!r}: {len(drones)} drones)"
             if args.secure and not args.zenoh_config else "plain")
-    print(f"zenoh router {session.info.zid()} listening on {', '.join(listen)}, {mode}; "
+    joined = f", joined to {', '.join(args.connect)}" if args.connect else ""
+    print(f"zenoh router {session.info.zid()} listening on {', '.join(listen)}{joined}, {mode}; "
           "processes join with --connect <endpoint>; Ctrl-C stops", flush=True)
     try:
         stop.wait()
@@ -132,6 +136,9 @@ def add_cli(sub) -> None:
     p.add_argument("--listen", action="append", default=[],
                    help=f"endpoint (default {DEFAULT_ROUTER_ENDPOINT}, or {DEFAULT_SECURE_ENDPOINT} with --secure: "
                         "this machine only; for other machines e.g. tls/0.0.0.0:7447)")
+    p.add_argument("--connect", action="append", default=[],
+                   help="another machine's router to join, e.g. tcp/10.0.0.1:7447 (a router per host, "
+                        "docs/multi-machine.md); repeatable; not with --secure")
     p.add_argument("--zenoh-config", default=None, help="a full Zenoh router config file instead")
     p.add_argument("--swarm-id", default=None, help="with --secure: the swarm whose keys the access rules cover")
     p.add_argument("--roles", default=None,

@@ -26,6 +26,9 @@ from swarm_common.wire import Clock, Command, Event, Keys, Sequencer, Setpoint, 
 from swarm_common.world import World
 
 log = logging.getLogger("swarm.sim")
+# Real time: a setpoint answers the state of its tick and steers for FRESH_TICKS control periods
+# after that state, judged by ticks, so no two hosts' wall clocks are ever compared.
+FRESH_TICKS = 3
 STALE_MISSES = 3  # setpoints missed in a row: the drone's controller is written off (it hovers)
 
 
@@ -182,10 +185,9 @@ class SimBridge:
         brake = braking_acceleration(self.physics.vel, self.scenario.limits.a_max, self.dt)
         acc = brake.copy()
         events: list[tuple[str, str]] = []
-        now = time.time()
         for d, i in self.index.items():
             sp = self.setpoints.get(d)
-            fresh = sp is not None and (sp.tick == tick if self.lockstep else now - sp.stamp < 3 * self.dt)
+            fresh = sp is not None and (sp.tick == tick if self.lockstep else 0 <= tick - sp.tick <= FRESH_TICKS)
             if fresh and d in self.controllers:
                 acc[i] = sp.acc
                 self.misses[d] = 0

@@ -187,12 +187,16 @@ class StatePublishers:
             pub.put(payload)
 
 
-def router_config(listen: list[str], pki: str | None = None, access_control: dict | None = None) -> zenoh.Config:
-    """A Zenoh router listening on ``listen`` endpoints (no multicast scouting); with ``pki``, on
-    mutually authenticated TLS only, as identity ``router``, enforcing ``access_control``."""
+def router_config(listen: list[str], pki: str | None = None, access_control: dict | None = None,
+                  connect: list[str] | None = None) -> zenoh.Config:
+    """A Zenoh router listening on ``listen`` endpoints (no multicast scouting), joined to the
+    routers at ``connect`` (a router per host); with ``pki``, on mutually authenticated TLS only,
+    as identity ``router``, enforcing ``access_control``."""
     conf = zenoh.Config()
     conf.insert_json5("mode", '"router"')
     conf.insert_json5("listen/endpoints", json.dumps(listen))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
     conf.insert_json5("scouting/multicast/enabled", "false")
     if pki is not None:
         from swarm_common.security import Pki
@@ -213,6 +217,34 @@ IMPLAUSIBLE = "implausible"  # beyond what a drone of this scenario can do (Phys
 TOO_LARGE = "too large"  # a payload over MAX_PAYLOAD bytes: not even decoded
 OTHER_KEYS = "(other keys)"  # where BadMessages counts past its MAX_KEYS distinct keys
 MAX_PAYLOAD = 64 * 1024  # bytes: a plan of 1001 states is about 54 KB; nothing on the bus needs more
+
+
+class Traffic:
+    """What this process took in from its decoding subscriptions and what it counted out: messages
+    and payload bytes each way (per-host figures in the run record, docs/multi-machine.md)."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.messages_in = self.bytes_in = self.messages_out = self.bytes_out = 0
+
+    def took_in(self, size: int) -> None:
+        with self.lock:
+            self.messages_in += 1
+            self.bytes_in += size
+
+    def put_out(self, size: int) -> None:
+        with self.lock:
+            self.messages_out += 1
+            self.bytes_out += size
+
+    def counters(self) -> dict[str, int]:
+        """messages_in, bytes_in, messages_out, bytes_out so far (the Telemetry fields)."""
+        with self.lock:
+            return dict(messages_in=self.messages_in, bytes_in=self.bytes_in, messages_out=self.messages_out,
+                        bytes_out=self.bytes_out)
+
+
+TRAFFIC = Traffic()  # this process's: every subscription made with ``subscribe`` counts into it
 
 
 class BadMessages:
@@ -476,6 +508,7 @@ def subscribe(
 
     def on_sample(sample: zenoh.Sample) -> None:
         key_str = str(sample.key_expr)
+        TRAFFIC.took_in(len(sample.payload))
         if len(sample.payload) > MAX_PAYLOAD:
             bad.add(key_str, f"{len(sample.payload)} bytes, over {MAX_PAYLOAD}", TOO_LARGE)
             return

@@ -10,7 +10,6 @@ from __future__ import annotations
 import math
 import reprlib
 import re
-import time
 import typing
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar, Container
@@ -18,8 +17,11 @@ from typing import Any, ClassVar, Container
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 4  # 2: states on cell keys, State.in_range, Telemetry.overheard / neighbours; 3: event/<source>;
-# 4: Clock.lost and unapplied, Command.tick, the commands resume and writeoff
+from swarm_common.clock import wall_time
+
+SCHEMA_VERSION = 5  # 2: states on cell keys, State.in_range, Telemetry.overheard / neighbours; 3: event/<source>;
+# 4: Clock.lost and unapplied, Command.tick, the commands resume and writeoff; 5: Telemetry.host and its
+# traffic counters (messages_in, bytes_in, messages_out, bytes_out)
 # A drone id is one key-expression chunk of ASCII letters, digits, - and _: cf1, drone-7 ("all" is
 # the command target of every drone, never a drone).
 DRONE_ID = re.compile(r"(?!all$)[A-Za-z][A-Za-z0-9_\-]*")
@@ -246,6 +248,11 @@ class Telemetry(Message):
     received: int = 0  # states and plans this controller has taken in since it started
     overheard: int = 0  # states and plans that reached it from beyond its communication range (dropped)
     neighbours: int = 0  # neighbours in this step's observation
+    host: str = ""  # the controller's host name (per-host figures in the run record; never trusted for more)
+    messages_in: int = 0  # every sample its subscriptions delivered since it started (bad ones too)
+    bytes_in: int = 0  # their payload bytes
+    messages_out: int = 0  # setpoints, plans and telemetry it put since it started (before this one)
+    bytes_out: int = 0  # their payload bytes
 
     def check(self) -> None:
         self.solve_time = _finite(self.solve_time, "solve_time")
@@ -446,5 +453,5 @@ class Sequencer:
 
     def stamp(self, msg: Message) -> Message:
         self.seq += 1
-        msg.seq, msg.stamp = self.seq, time.time()
+        msg.seq, msg.stamp = self.seq, wall_time()
         return msg

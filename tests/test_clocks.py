@@ -1,0 +1,130 @@
+"""Hosts whose wall clocks disagree: the test offset, the recorder's estimates, events placed by
+arrival, per-host figures (the flights across hosts are in test_multi_host.py)."""
+
+from __future__ import annotations
+
+import subprocess
+
+import numpy as np
+import pytest
+
+import swarm_common.clock as clock
+from conftest import REPO, SWARM
+from orchestrator.distributed import _child_env, free_port
+from orchestrator.recorder import Recorder
+from swarm_common.bus import BusConfig, Traffic, open_session, router_config
+from swarm_common.wire import Event, Keys, Setpoint, State, Telemetry
+
+
+@pytest.fixture
+def offset(monkeypatch):
+    """Set this process's test clock offset (s)."""
+    def set_to(value: str | None) -> None:
+        if value is None:
+            monkeypatch.delenv(clock.CLOCK_OFFSET_ENV, raising=False)
+        else:
+            monkeypatch.setenv(clock.CLOCK_OFFSET_ENV, value)
+        monkeypatch.setattr(clock, "_offset", None)
+
+    yield set_to
+    monkeypatch.setattr(clock, "_offset", None)
+
+
+def test_the_offset_shifts_the_wall_clock_and_bad_values_are_refused(offset):
+    import time
+
+    offset("0.7")
+    assert clock.wall_time() - time.time() == pytest.approx(0.7, abs=0.01)
+    offset("-0.4")
+    assert clock.wall_time() - time.time() == pytest.approx(-0.4, abs=0.01)
+    offset(None)
+    assert clock.clock_offset() == 0.0
+    for bad in ("soon", "nan", "inf", "1e6"):
+        offset(bad)
+        with pytest.raises(ValueError, match=clock.CLOCK_OFFSET_ENV):
+            clock.clock_offset()
+
+
+def test_swarm_refuses_a_bad_offset_before_anything_starts():
+    env = {**_child_env(), clock.CLOCK_OFFSET_ENV: "tomorrow"}
+    done = subprocess.run([*SWARM, "scenario", "list"], env=env, cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2
+    assert "SWARM_CLOCK_OFFSET='tomorrow' is not a number of seconds" in done.stderr
+    assert "Traceback" not in done.stderr
+
+
+@pytest.fixture
+def recorder():
+    session = open_session(BusConfig(hub_port=free_port(), is_hub=True))
+    rec = Recorder(session, Keys("clocks"), ["cf1", "cf2"], dt=0.1, events_on_state_clock=True)
+    yield rec
+    session.close()
+
+
+def state(drone: str, tick: int, stamp: float) -> State:
+    return State(drone=drone, tick=tick, t=tick * 0.1, pos=np.zeros(3), vel=np.zeros(3), stamp=stamp)
+
+
+def test_events_are_placed_by_their_arrival_and_offsets_come_from_the_traffic(recorder):
+    """The states' sender runs 0.7 s ahead of the recorder; cf2's controller 5 s behind. An event
+    from that controller's host lands at the flight time of its arrival, not 5 s off."""
+    now = clock.wall_time()
+    recorder._on_state(state("cf1", 20, now + 0.7), "k")
+    recorder._on_setpoint(Setpoint(drone="cf1", tick=20, t=2.0, acc=np.zeros(3), stamp=now + 0.01), "k")
+    recorder._on_setpoint(Setpoint(drone="cf2", tick=20, t=2.0, acc=np.zeros(3), stamp=now - 5.0), "k")
+    recorder._on_event(Event(source="radio", what="hovering", drone="cf2", t=123.0, stamp=now - 5.0), "k")
+    (event,) = recorder.events
+    assert event["t"] == pytest.approx(2.0, abs=0.1)  # by stamps it would be -3.7 s
+    recorder._on_telemetry(Telemetry(drone="cf1", tick=20, host="ground"), "k")
+    recorder._on_telemetry(Telemetry(drone="cf2", tick=20, host="companion"), "k")
+    offsets = recorder.clock_offsets()
+    assert offsets["state_sender_ahead_ms"] == pytest.approx(700.0, abs=100)
+    ahead = offsets["controller_hosts_ahead_ms"]
+    assert ahead["ground"] == pytest.approx(0.0, abs=100)
+    assert ahead["companion"] == pytest.approx(-5000.0, abs=100)
+
+
+def test_a_faster_state_lowers_the_estimates_and_one_slow_state_does_not_raise_them(recorder):
+    now = clock.wall_time()
+    recorder._on_state(state("cf1", 1, now - 0.3), "k")  # waited 0.3 s somewhere
+    recorder._on_state(state("cf1", 2, now), "k")
+    recorder._on_state(state("cf1", 3, now - 0.5), "k")
+    assert recorder.clock_offsets()["state_sender_ahead_ms"] == pytest.approx(0.0, abs=100)
+    # Arriving at once, the newest (t = 0.3 s) came fastest from the simulation's clock: it fixes t = 0
+    assert recorder.state_clock_origin == pytest.approx(now - 0.3, abs=0.05)
+
+
+def test_traffic_and_latency_per_controller_host(recorder):
+    now = clock.wall_time()
+    for tick in range(11):
+        for drone, host, lag in (("cf1", "ground", 0.01), ("cf2", "companion", 0.03)):
+            recorder._on_state(state(drone, tick, now + tick * 0.1), "k")
+            recorder.setpoint_arrival[(tick, drone)] = now + tick * 0.1 + lag
+            recorder._on_telemetry(Telemetry(drone=drone, tick=tick, host=host, messages_in=20 * tick,
+                                             bytes_in=1000 * tick, messages_out=3 * tick, bytes_out=900 * tick), "k")
+    traffic = recorder.traffic_per_host()
+    assert traffic["ground"]["drones"] == ["cf1"] and traffic["companion"]["drones"] == ["cf2"]
+    assert traffic["ground"]["messages_in_per_s"] == pytest.approx(200.0)
+    assert traffic["companion"]["bytes_out_per_s"] == pytest.approx(9000.0)
+    latency = recorder.loop_latency(0.1)
+    assert latency["by_host"]["ground"]["median_ms"] == pytest.approx(10.0, abs=1)
+    assert latency["by_host"]["companion"]["median_ms"] == pytest.approx(30.0, abs=1)
+    assert latency["by_host"]["ground"]["steps"] == 10  # the last tick is the end of the run
+    assert latency["median_ms"] == pytest.approx(20.0, abs=11)
+
+
+def test_traffic_counts_each_way():
+    traffic = Traffic()
+    traffic.took_in(100)
+    traffic.took_in(20)
+    traffic.put_out(7)
+    assert traffic.counters() == {"messages_in": 2, "bytes_in": 120, "messages_out": 1, "bytes_out": 7}
+
+
+def test_a_router_joins_other_routers_but_not_in_secure_mode(capsys):
+    from orchestrator.cli import main
+
+    conf = router_config(["tcp/127.0.0.1:7447"], connect=["tcp/10.0.0.1:7447"])
+    assert '"tcp/10.0.0.1:7447"' in conf.get_json("connect/endpoints")
+    assert main(["router", "--secure", "--connect", "tcp/10.0.0.1:7447", "--swarm-id", "x", "--agents", "2"]) == 2
+    assert "--connect to another router does not combine with it" in capsys.readouterr().err

@@ -1,0 +1,118 @@
+"""The swarm across hosts: three network namespaces on a bridge, a Zenoh router on each, the
+simulator and orchestrator on one, the agents split over the others (docs/multi-machine.md).
+
+Host ``a`` runs its router, ``swarm run`` (simulator, recorder, agent cf1); hosts ``b`` and ``c``
+run a router joined to ``a``'s and the agent of cf2 (cf3), a client of its own host's router.
+Needs root (CI has it); elsewhere the tests skip with the reason.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import REPO
+from netns import SWARM, Hosts, fly_on_hosts, host_env, usable
+from swarm_common.runrecord import load_run
+from swarm_common.scenario import scenario_from_toml
+from swarm_common.world import make_world
+from test_distributed import SHORT, crossed_all
+
+WHY_NOT = usable()
+pytestmark = [pytest.mark.slow, pytest.mark.skipif(WHY_NOT is not None, reason=WHY_NOT or "")]
+
+
+@pytest.fixture
+def world(tmp_path) -> Path:
+    path = tmp_path / "world.toml"
+    path.write_text(make_world(scenario_from_toml(SHORT), 1).resolved_scenario().to_toml())
+    return path
+
+
+@pytest.mark.parametrize("secure", [False, True], ids=["router-per-host", "secure"])
+def test_lockstep_across_three_hosts_is_bit_identical_to_one_host(world, tmp_path, secure):
+    alone = subprocess.run([*SWARM, "run", "--scenario", str(world), "--seed", "1", "--view", "none", "--runs",
+                            str(tmp_path / "alone")], env=host_env(), cwd=REPO, capture_output=True, text=True,
+                           timeout=300)
+    assert alone.returncode == 0, alone.stderr[-2000:]
+    (alone_dir,) = (tmp_path / "alone").iterdir()
+    with Hosts(["a", "b", "c"]) as hosts:
+        run_dir, agents = fly_on_hosts(hosts, world, tmp_path, realtime=False, secure=secure)
+        for drone, proc in agents.items():
+            assert proc.wait(20) == 0, f"{drone}'s agent did not end with the run's stop"
+    one, many = load_run(alone_dir), load_run(run_dir)
+    np.testing.assert_array_equal(many.trajectory.pos, one.trajectory.pos)
+    np.testing.assert_array_equal(many.trajectory.acc_cmd, one.trajectory.acc_cmd)
+    done, _ = crossed_all(run_dir)
+    assert done
+    info = many.info
+    assert sorted(info["traffic_per_host"]) == ["a", "b", "c"]
+    assert {h: row["drones"] for h, row in info["traffic_per_host"].items()} == {"a": ["cf1"], "b": ["cf2"],
+                                                                                  "c": ["cf3"]}
+    by_host = info["loop_latency"]["by_host"]
+    assert {h: row["local"] for h, row in by_host.items()} == {"a": True, "b": False, "c": False}
+    assert all(row["steps"] == len(many.trajectory.t) - 1 for row in by_host.values())
+    printed = (tmp_path / "orchestrator.log").read_text()
+    assert many.info["transport"]["secure"] is secure
+    assert "per host" in printed and all(f"\n  {h}" in printed for h in ("a (here)", "b ", "c "))
+
+
+def test_realtime_across_hosts_whose_clocks_disagree(world, tmp_path):
+    """Host a's clock 0.7 s ahead, b's 0.4 s behind, c's right. No drone is judged stale for it;
+    the agent on b, frozen mid-flight, is judged stale within the bound of one host (1 s); the
+    others fly on and cross. The recorder's estimates of the offsets come out of the traffic."""
+    offsets = {"a": 0.7, "b": -0.4, "c": 0.0}
+    frozen = {}
+
+    def freeze_cf2_in_flight(runs: Path, agents: dict[str, subprocess.Popen]) -> None:
+        def flying_for(seconds: float) -> bool:
+            try:
+                (run_dir,) = runs.iterdir()
+                return len(np.load(run_dir / "trajectory.npz")["t"]) * 0.1 >= seconds
+            except (OSError, ValueError, KeyError):
+                return False  # not yet there, or being replaced this instant
+
+        wait_until(lambda: flying_for(2.0), 120, "the flight's checkpoint to reach 2 s")
+        os.kill(agents["cf2"].pid, signal.SIGSTOP)
+        frozen["at"] = True
+
+    with Hosts(["a", "b", "c"]) as hosts:
+        run_dir, agents = fly_on_hosts(hosts, world, tmp_path, realtime=True, offsets=offsets,
+                                       while_flying=freeze_cf2_in_flight)
+        assert agents["cf3"].wait(20) == 0
+    assert frozen
+    rec = load_run(run_dir)
+    info = rec.info
+    stale = [e for e in info["events"] if e["what"] == "controller-stale"]
+    assert [e["drone"] for e in stale] == ["cf2"], stale  # nobody else, whatever the clocks
+    answered = np.flatnonzero(rec.trajectory.extra["status"][:, 1] >= 0)  # cf2's column: ticks it solved
+    last_answer = rec.trajectory.t[answered[-1]]
+    assert last_answer >= 1.9
+    assert 0.3 <= stale[0]["t"] - last_answer <= 1.0  # not before its setpoints aged, and no later than alone
+    assert info["lost_drones"] == ["cf2"]
+    others = [0, 2]  # cf1, cf3
+    assert (rec.trajectory.pos[:, others, 0].max(axis=0) >= rec.scenario.arrival).all()
+    summary = json.loads((run_dir / "metrics.json").read_text())
+    assert summary["agent_collisions"] == 0 and summary["obstacle_collisions"] == 0
+    ahead = info["clock_offsets"]["controller_hosts_ahead_ms"]
+    assert ahead["a"] == pytest.approx(0.0, abs=50)
+    assert ahead["b"] == pytest.approx(-1100.0, abs=50)  # b's clock -0.4 s against the recorder's +0.7 s
+    assert ahead["c"] == pytest.approx(-700.0, abs=50)
+    assert info["clock_offsets"]["state_sender_ahead_ms"] == pytest.approx(0.0, abs=50)
+
+
+def wait_until(predicate, timeout: float, what: str) -> None:
+    import time
+
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"no {what} within {timeout:.0f} s")
