@@ -3,10 +3,70 @@
 from __future__ import annotations
 
 import argparse
+import signal
+import subprocess
+import sys
 
 from swarm_common.cli import (
     add_bus_args, add_scenario_args, bus_from_args, load_from_args, run_process, setup_logging,
 )
+
+
+def drones_named(values: list[str], fleet: list[str]) -> list[str]:
+    """The drones of ``--drone cf2 --drone cf4`` or ``--drone cf2,cf4``, each in ``fleet`` and once."""
+    named = [d for v in values for d in v.split(",") if d]
+    unknown = [d for d in named if d not in fleet]
+    if unknown or not named:
+        raise ValueError(f"--drone {','.join(unknown) or '(none)'}: this swarm's drones are {', '.join(fleet)}")
+    twice = sorted({d for d in named if named.count(d) > 1})
+    if twice:
+        raise ValueError(f"--drone {', '.join(twice)} named twice: one agent per drone")
+    return named
+
+
+def without_drone_args(argv: list[str]) -> list[str]:
+    """``argv`` (after the subcommand) without its ``--drone`` options."""
+    out, skip = [], False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg == "--drone":
+            skip = True
+        elif not arg.startswith("--drone="):
+            out.append(arg)
+    return out
+
+
+def run_agents(drones: list[str], argv: list[str]) -> int:
+    """One ``swarm agent`` process per drone (this host's share of the swarm, docs/multi-machine.md),
+    until all have ended; SIGTERM or SIGHUP here is passed on to each (Ctrl-C reaches them from
+    the terminal). The worst exit code wins."""
+    rest = without_drone_args(argv)
+    children = {d: subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "agent", "--drone", d, *rest])
+                for d in drones}
+    print(f"swarm agent: {len(children)} agents, one process each: "
+          + ", ".join(f"{d} (pid {p.pid})" for d, p in children.items()), file=sys.stderr, flush=True)
+
+    def pass_on(signum: int, frame) -> None:
+        for proc in children.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, pass_on)
+    codes = {}
+    for d, proc in children.items():
+        while True:
+            try:
+                codes[d] = proc.wait()
+                break
+            except KeyboardInterrupt:  # Ctrl-C reached the children too: wait for them to end
+                continue
+    failed = {d: c for d, c in codes.items() if c != 0}
+    if failed:
+        print("swarm agent: ended with errors: " + ", ".join(f"{d} (exit {c})" for d, c in failed.items()),
+              file=sys.stderr)
+    return max(codes.values(), key=abs)
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
@@ -20,6 +80,10 @@ def cmd_agent(args: argparse.Namespace) -> int:
     setup_logging()
     world = make_world(load_from_args(args))
     sc = world.scenario
+    named = drones_named(args.drone, drone_ids(sc.swarm.n_agents))
+    if len(named) > 1:
+        return run_agents(named, args.argv)
+    args.drone = named[0]
     controller = make_controller(args.controller, sc, realtime=args.realtime)
     drones = drone_ids(sc.swarm.n_agents)
     impairment = None
@@ -52,7 +116,8 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     """Register ``swarm agent`` and ``swarm central``."""
     p = sub.add_parser("agent", help="one drone's agent process")
     add_scenario_args(p, seed=False)
-    p.add_argument("--drone", required=True, help="drone id, e.g. cf3")
+    p.add_argument("--drone", required=True, action="append",
+                   help="drone id, e.g. cf3; several (cf2,cf4 or repeated): one agent process each")
     p.add_argument("--controller", default="nmpc", metavar="pf|nmpc|MODULE:FACTORY|FILE.py:FACTORY",
                    help="pf, nmpc (default), or a plug-in controller (examples/custom_controller.py)")
     p.add_argument("--lockstep", action="store_true", default=True)

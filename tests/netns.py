@@ -150,7 +150,8 @@ def fly_on_hosts(hosts: Hosts, world: Path, out: Path, realtime: bool, offsets: 
     on ``a`` with the others ``--external``. ``secure``: one router on ``a``, mTLS with access
     control, every process its client. ``agent_host``: drone -> host (default ``AGENT_HOST``);
     ``offsets``: host -> clock offset (s); ``while_flying(runs_root, agents)`` runs once
-    everything is started. Returns the run folder and the outside agents' processes."""
+    everything is started. Returns the run folder and, per host but ``a``, its `swarm agent`
+    command (``--drone`` with that host's drones: one process per drone)."""
     offsets, agent_host = offsets or {}, agent_host or AGENT_HOST
     hub = f"{'tls' if secure else 'tcp'}/{hosts.address['a']}:{PORT}"
     local = f"tcp/127.0.0.1:{PORT}"
@@ -167,15 +168,16 @@ def fly_on_hosts(hosts: Hosts, world: Path, out: Path, realtime: bool, offsets: 
                            host_env(offsets.get(host, 0.0)))
         wait_for_text(log, "listening on", 30, proc)
     timing = ["--realtime"] if realtime else []
-    agents = {}
-    for drone, host in agent_host.items():
-        if host == "a":
+    agents = {}  # host -> its one `swarm agent` command (one process per drone under it)
+    for host in hosts.names[1:]:
+        owned = ",".join(d for d, h in agent_host.items() if h == host)
+        if not owned:
             continue
-        agents[drone] = hosts.start(host, [*SWARM, "agent", "--drone", drone, "--scenario", str(world), "--swarm-id",
-                                           SWARM_ID, "--connect", hub if secure else local, *pki, *timing],
-                                    out / f"agent-{drone}.log", host_env(offsets.get(host, 0.0)))
+        agents[host] = hosts.start(host, [*SWARM, "agent", "--drone", owned, "--scenario", str(world), "--swarm-id",
+                                          SWARM_ID, "--connect", hub if secure else local, *pki, *timing],
+                                   out / f"agents-{host}.log", host_env(offsets.get(host, 0.0)))
     runs = out / "runs"
-    external = [a for d in agents for a in ("--external", d)]
+    external = [a for d, h in agent_host.items() if h != "a" for a in ("--external", d)]
     orchestrator = hosts.start("a", [*SWARM, "run", "--scenario", str(world), "--seed", str(seed), "--swarm-id",
                                      SWARM_ID, "--connect", hub, *pki, *external, *timing, "--view", "none", "--runs",
                                      str(runs)],

@@ -73,3 +73,19 @@ def test_a_corrupt_trajectory_is_named_with_its_file(capsys, tmp_path):
     assert main(["metrics", str(run)]) == 2
     err = capsys.readouterr().err
     assert f"{run / 'trajectory.npz'}: not a readable trajectory file" in err and "pickle" not in err
+
+
+def test_swarm_agent_names_one_drone_or_several():
+    from agent.cli import drones_named, without_drone_args
+
+    fleet = ["cf1", "cf2", "cf3", "cf4"]
+    assert drones_named(["cf2"], fleet) == ["cf2"]
+    assert drones_named(["cf2,cf4", "cf1"], fleet) == ["cf2", "cf4", "cf1"]
+    with pytest.raises(ValueError, match="--drone cf9: this swarm's drones are cf1, cf2, cf3, cf4"):
+        drones_named(["cf2,cf9"], fleet)
+    with pytest.raises(ValueError, match="cf2 named twice"):
+        drones_named(["cf2", "cf2,cf3"], fleet)
+    with pytest.raises(ValueError, match=r"\(none\)"):
+        drones_named([","], fleet)
+    argv = ["--drone", "cf2,cf4", "--scenario", "w.toml", "--drone=cf1", "--realtime"]
+    assert without_drone_args(argv) == ["--scenario", "w.toml", "--realtime"]

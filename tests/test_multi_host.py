@@ -43,24 +43,25 @@ def test_lockstep_across_three_hosts_is_bit_identical_to_one_host(world, tmp_pat
     assert alone.returncode == 0, alone.stderr[-2000:]
     (alone_dir,) = (tmp_path / "alone").iterdir()
     with Hosts(["a", "b", "c"]) as hosts:
-        run_dir, agents = fly_on_hosts(hosts, world, tmp_path, realtime=False, secure=secure)
-        for drone, proc in agents.items():
-            assert proc.wait(20) == 0, f"{drone}'s agent did not end with the run's stop"
+        # Secure: b runs cf2's and cf3's agents from one command (a process each under it).
+        layout = {"cf1": "a", "cf2": "b", "cf3": "b"} if secure else None
+        run_dir, agents = fly_on_hosts(hosts, world, tmp_path, realtime=False, secure=secure, agent_host=layout)
+        for host, proc in agents.items():
+            assert proc.wait(20) == 0, f"the agent on {host} did not end with the run's stop"
     one, many = load_run(alone_dir), load_run(run_dir)
     np.testing.assert_array_equal(many.trajectory.pos, one.trajectory.pos)
     np.testing.assert_array_equal(many.trajectory.acc_cmd, one.trajectory.acc_cmd)
     done, _ = crossed_all(run_dir)
     assert done
     info = many.info
-    assert sorted(info["traffic_per_host"]) == ["a", "b", "c"]
-    assert {h: row["drones"] for h, row in info["traffic_per_host"].items()} == {"a": ["cf1"], "b": ["cf2"],
-                                                                                  "c": ["cf3"]}
+    owned = {"a": ["cf1"], "b": ["cf2", "cf3"]} if secure else {"a": ["cf1"], "b": ["cf2"], "c": ["cf3"]}
+    assert {h: row["drones"] for h, row in info["traffic_per_host"].items()} == owned
     by_host = info["loop_latency"]["by_host"]
-    assert {h: row["local"] for h, row in by_host.items()} == {"a": True, "b": False, "c": False}
-    assert all(row["steps"] == len(many.trajectory.t) - 1 for row in by_host.values())
+    assert {h: row["local"] for h, row in by_host.items()} == {h: h == "a" for h in owned}
+    assert all(row["steps"] == len(owned[h]) * (len(many.trajectory.t) - 1) for h, row in by_host.items())
     printed = (tmp_path / "orchestrator.log").read_text()
     assert many.info["transport"]["secure"] is secure
-    assert "per host" in printed and all(f"\n  {h}" in printed for h in ("a (here)", "b ", "c "))
+    assert "per host" in printed and all(f"\n  {h}" in printed for h in ("a (here)", *(f"{h} " for h in owned)))
 
 
 def test_realtime_across_hosts_whose_clocks_disagree(world, tmp_path):
@@ -79,13 +80,13 @@ def test_realtime_across_hosts_whose_clocks_disagree(world, tmp_path):
                 return False  # not yet there, or being replaced this instant
 
         wait_until(lambda: flying_for(2.0), 120, "the flight's checkpoint to reach 2 s")
-        os.kill(agents["cf2"].pid, signal.SIGSTOP)
+        os.kill(agents["b"].pid, signal.SIGSTOP)  # cf2's agent: b's only one, so the command is that process
         frozen["at"] = True
 
     with Hosts(["a", "b", "c"]) as hosts:
         run_dir, agents = fly_on_hosts(hosts, world, tmp_path, realtime=True, offsets=offsets,
                                        while_flying=freeze_cf2_in_flight)
-        assert agents["cf3"].wait(20) == 0
+        assert agents["c"].wait(20) == 0
     assert frozen
     rec = load_run(run_dir)
     info = rec.info
