@@ -3,6 +3,8 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# The optional crazyflow plant (pip extra "physics"): make test installs it, make demo does not.
+PHYSICS := $(VENV)/.installed-physics
 
 .PHONY: setup demo test test-fast mutation bench multi-host-figures clean
 
@@ -12,12 +14,16 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
+$(PHYSICS): $(STAMP)
+	$(BIN)/pip install --quiet -e '.[dev,physics]'
+	touch $(PHYSICS)
+
 setup: $(STAMP)
 
 demo: $(STAMP)
 	$(BIN)/swarm run --scenario forest-b --controller nmpc --mode decentralized --seed 3
 
-test: $(STAMP)
+test: $(PHYSICS)
 	$(BIN)/python -m pytest -q
 
 test-fast: $(STAMP)

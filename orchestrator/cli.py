@@ -172,7 +172,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
                           mocap_host=args.mocap_host, runs_root=args.runs, faults=[Fault.parse(f) for f in args.fault],
                           hide_mocap=args.hide_mocap, emergency_at=args.emergency_at,
                           bus=bus_from_args(args, "orchestrator"), swarm_id=args.swarm_id, view=view_mode(args),
-                          web_port=args.web_port)
+                          web_port=args.web_port, physics=args.physics)
     print(format_summary(outcome.summary, title))
     for drone, phase in sorted(outcome.phases.items()):
         print(f"  {drone}: {phase}")
@@ -183,6 +183,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from orchestrator.view.rerun_view import add_view_arg
+    from simulator.emulator.plants import PHYSICS
 
     parser = argparse.ArgumentParser(prog="swarm", description="Predictive Swarm: NMPC aerial swarms.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -248,6 +249,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="test: kill:cf2@3.0, freeze:cf2@3.0 or freeze:cf2@5+3 (s after hand-over)")
     p.add_argument("--hide-mocap", action="append", default=[], help="test (--emulate): cf2@3.0 hides that body")
     p.add_argument("--emergency-at", type=positive_seconds, default=None, help="test: emergency stop at t s after hand-over")
+    p.add_argument("--physics", choices=PHYSICS, default="point-mass",
+                   help="with --emulate: what flies under the emulated firmware, point-mass (default) or crazyflow "
+                        "(a Crazyflie 2.x model under the Mellinger controller; pip install -e '.[physics]')")
     add_bus_args(p)  # fixed defaults, so that `swarm radio stop` from another terminal reaches this flight
     add_view_arg(p)
     p.set_defaults(func=cmd_fly)

@@ -101,9 +101,11 @@ def run_fly(
     swarm_id: str | None = None,
     view: str = "none",
     web_port: int | None = None,
+    physics: str = "point-mass",
 ) -> FlyOutcome:
     """Fly the drones of ``crazyflies`` through ``scenario``; ``emulate`` starts the emulator too.
 
+    ``physics`` (with ``emulate``): what flies under the emulated firmware (point-mass, crazyflow).
     Test hooks: ``faults`` (kill/freeze an agent at t s after hand-over), ``hide_mocap``
     (``cf2@3.0``: the emulator stops showing that body 3 s after its take-off), ``emergency_at``.
     """
@@ -114,6 +116,8 @@ def run_fly(
         raise ValueError(f"{crazyflies}: drone ids must be {', '.join(drones)} in order (got {', '.join(config.ids)})")
     if hide_mocap and not emulate:
         raise ValueError("hiding a mocap body is an emulator fault: add --emulate")
+    if physics != "point-mass" and not emulate:
+        raise ValueError(f"--physics {physics} is the emulator's plant: add --emulate")
     n = len(drones)
     positions = scenario.start.positions
     if scenario.start.kind == "explicit" and len(positions) < n:
@@ -162,6 +166,7 @@ def run_fly(
     arrival, u_ref = scenario.arrival, np.asarray(scenario.mission.direction)
     token = session.liveliness().declare_token(keys.alive("orchestrator", "fly"))
     about = {"controller": "nmpc", "mode": "decentralized", "runtime": "fly", "emulated": emulate,
+             **({"physics": physics} if emulate else {}),
              "seed": world.seed, "scenario": scenario.name, "swarm_id": swarm_id, "transport": run.transport()}
     checkpoint = Checkpoint(recorder, run_dir, scenario.mission.dt,
                             lambda: {**about, "events": list(recorder.events), "phases": dict(phases())},
@@ -173,7 +178,7 @@ def run_fly(
             if emulate:
                 children.spawn("emulator", ["emulator", "--crazyflies", str(crazyflies), "--scenario", world_file,
                                             "--record", str(run_dir / "emulator.jsonl"), *common,
-                                            *run.child_bus("emulator"),
+                                            *run.child_bus("emulator"), "--physics", physics,
                                             *[a for h in hide_mocap or [] for a in ("--hide-mocap", h)]])
                 wanted |= {f"emulator/{d}" for d in drones}
                 # cflib gets "connection refused" from a port not yet bound: the radio starts after.

@@ -77,8 +77,9 @@ def final_state(entries, drone):
     return by_drone(entries, "state", drone)[-1]
 
 
-def test_three_drones_take_off_cross_the_forest_and_land_past_the_plane(crazyflies, forest, tmp_path):
-    out = run_fly(crazyflies, forest, emulate=True, runs_root=tmp_path, progress=False)
+@pytest.mark.parametrize("physics", ["point-mass", "crazyflow"])
+def test_three_drones_take_off_cross_the_forest_and_land_past_the_plane(crazyflies, forest, tmp_path, physics):
+    out = run_fly(crazyflies, forest, emulate=True, runs_root=tmp_path, progress=False, physics=physics)
     record = load_record(out.run_dir / "emulator.jsonl")
     rec = load_run(out.run_dir)
     limits = Flight()  # the test file keeps the default limits
@@ -97,6 +98,7 @@ def test_three_drones_take_off_cross_the_forest_and_land_past_the_plane(crazyfli
         assert limits.z_min - quantum <= z.min() and z.max() <= limits.z_max + quantum
     assert out.summary.agent_collisions == 0 and out.summary.obstacle_collisions == 0
     assert rec.info["runtime"] == "fly" and all(link["sent"] > 0 for link in rec.info["links"].values())
+    assert rec.info["physics"] == physics and record[0]["physics"] == physics
 
 
 def test_a_killed_agent_hovers_then_lands_and_a_drone_without_mocap_lands(crazyflies, forest, tmp_path):

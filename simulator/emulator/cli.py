@@ -13,6 +13,7 @@ from simulator.emulator.config import (
     DEFAULT_PROTOCOL, PROTOCOL_RANGE, EmulatorConfig, build_config, parse_hide_mocap, parse_protocol_versions,
 )
 from simulator.emulator.emulator import Emulator
+from simulator.emulator.plants import CRAZYFLOW_DRONES, DEFAULT_CRAZYFLOW_DRONE, PHYSICS
 from swarm_common.schema import ConfigError
 from swarm_common.cli import add_bus_args, add_scenario_args, bus_from_args, load_from_args, setup_logging
 
@@ -47,7 +48,7 @@ def config_from_args(args: argparse.Namespace) -> EmulatorConfig:
     return build_config(args.crazyflies, starts, swarm_id=args.swarm_id, bus=bus_from_args(args, "emulator"),
                         record=Path(args.record) if args.record else None,
                         hide_mocap=parse_hide_mocap(args.hide_mocap, {d.id: d.rigid_body for d in fleet.drone}),
-                        mocap_rate=args.mocap_rate,
+                        mocap_rate=args.mocap_rate, physics=args.physics, crazyflow_drone=args.crazyflow_drone,
                         protocol_versions=parse_protocol_versions(args.protocol_version, ids))
 
 
@@ -92,4 +93,14 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--protocol-version", action="append", default=[], metavar="N|DRONE=N",
                    help=f"CRTP protocol version reported ({PROTOCOL_RANGE[0]}..{PROTOCOL_RANGE[1]}, "
                         f"default {DEFAULT_PROTOCOL}); DRONE=N for one drone")
+    add_physics_args(p)
     p.set_defaults(func=cmd_emulator)
+
+
+def add_physics_args(p: argparse.ArgumentParser) -> None:
+    """``--physics`` and ``--crazyflow-drone`` (swarm emulator, swarm fly --emulate)."""
+    p.add_argument("--physics", choices=PHYSICS, default="point-mass",
+                   help="what flies under the emulated firmware: point-mass (default, light) or crazyflow "
+                        "(a Crazyflie 2.x model under the Mellinger controller; pip install -e '.[physics]')")
+    p.add_argument("--crazyflow-drone", choices=CRAZYFLOW_DRONES, default=DEFAULT_CRAZYFLOW_DRONE,
+                   help=f"with --physics crazyflow: the drone model (default {DEFAULT_CRAZYFLOW_DRONE})")

@@ -37,6 +37,8 @@ class EmulatorConfig:
     physics_rate: float = 100.0
     state_rate: float = 10.0
     mocap_frame: str = "world"
+    physics: str = "point-mass"  # plants.PHYSICS: what flies under the emulated firmware
+    crazyflow_drone: str = "cf2x_L250"  # with physics crazyflow: its drone model (plants.CRAZYFLOW_DRONES)
 
 
 def parse_hide_mocap(items: list[str], bodies: dict[str, str]) -> dict[str, float]:

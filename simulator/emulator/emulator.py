@@ -1,4 +1,5 @@
-"""The emulator process: every drone's UDP socket, the ~100 Hz flight loop, mocap poses on the bus, the record."""
+"""The emulator process: every drone's UDP socket, the ~100 Hz flight loop (its plant: point mass or
+crazyflow, ``plants.py``), mocap poses on the bus, the record."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import numpy as np
 
 from simulator.emulator.config import EmulatorConfig
 from simulator.emulator.firmware import DroneModel
+from simulator.emulator.plants import make_plant
 from simulator.emulator.record import FlightRecord
 from simulator.emulator.service import EmulatedCrazyflie
 from swarm_common.bus import open_session
@@ -54,6 +56,11 @@ class Emulator:
                 model = DroneModel(spec, self._emitter(spec.id))
                 self.drones[spec.id] = EmulatedCrazyflie(spec, sock, model, self._write)
                 self.selector.register(sock, selectors.EVENT_READ, self.drones[spec.id])
+            if config.physics != "point-mass":
+                log.info("building the %s plant (%s) for %d drones", config.physics, config.crazyflow_drone,
+                         len(config.drones))
+            self.plant = make_plant(config.physics, [s.start for s in config.drones], config.crazyflow_drone)
+            self.models = [c.model for c in self.drones.values()]
         except Exception:
             self.close()
             raise
@@ -85,6 +92,9 @@ class Emulator:
             self.publishers[spec.id] = self.session.declare_publisher(self.keys.mocap(spec.body))
         self.record.write({"t": 0.0, "event": "start", "swarm_id": self.config.swarm_id,
                            "mocap_rate": self.config.mocap_rate, "hide_mocap": self.config.hide_mocap,
+                           "physics": self.config.physics,
+                           **({"crazyflow_drone": self.config.crazyflow_drone}
+                              if self.config.physics == "crazyflow" else {}),
                            "drones": [{"id": s.id, "body": s.body, "uri": f"udp://{s.host}:{s.port}",
                                        "start": list(s.start), "protocol_version": s.protocol_version}
                                       for s in self.config.drones]})
@@ -125,8 +135,8 @@ class Emulator:
             with self.lock:
                 dt = min(t - last, 0.05)
                 last = t
+                self.plant.advance(self.models, t, dt)
                 for drone in self.drones.values():
-                    drone.model.step(t, dt)
                     drone.emit_log_data(t)
                 self._hide_due_bodies(t)  # under the lock, as the UDP thread's phases are
                 poses = {d: (c.spec.body, c.model.pos.copy()) for d, c in self.drones.items() if d not in self.hidden}

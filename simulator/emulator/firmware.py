@@ -353,16 +353,16 @@ class DroneModel:
         was_airborne = self.airborne
         if self.motors and ref is not None:
             acc = tracking_acceleration(ref, self.pos, self.vel)
-            if ref.yaw is not None:
-                self.yaw = ref.yaw
-            else:
-                self.yaw += ref.yawrate * dt
+            self.yaw = ref.yaw if ref.yaw is not None else self.yaw + ref.yawrate * dt
             self.flight_time += dt
         else:
             acc = np.array([0.0, 0.0, -G])
-        self.acc = acc
-        self.vel = self.vel + acc * dt
-        self.pos = self.pos + self.vel * dt
+        vel = self.vel + acc * dt
+        self.settle(self.pos + vel * dt, vel, acc, was_airborne)
+
+    def settle(self, pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, was_airborne: bool) -> None:
+        """Take the state a plant flew to: clamped at the ground, where it rests unless it climbs."""
+        self.acc, self.vel, self.pos = acc, vel, pos
         if self.pos[2] <= 0.0:
             self.pos[2] = 0.0
             self.vel[2] = max(0.0, self.vel[2])
