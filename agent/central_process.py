@@ -69,6 +69,7 @@ class CentralProcess:
             if tick == self.stepped:
                 for key, payload in self.sent:
                     self.publishers[key].put(payload)
+                    TRAFFIC.put_out(len(payload))
             return
         with self.cond:
             ready = self.cond.wait_for(lambda: all(d in self.states and self.states[d].tick >= tick
@@ -79,10 +80,13 @@ class CentralProcess:
         t = snapshot[0].t
         pos = np.array([s.pos for s in snapshot])
         vel = np.array([s.vel for s in snapshot])
-        counters = dict(bad_messages=self.bad.total, host=self.host, **TRAFFIC.counters())
+        # One process for every drone: its traffic rides on the first drone's telemetry only, so
+        # that per-host sums count it once.
+        traffic = TRAFFIC.counters()
         self.sent = [((msg.kind, drone), encode(self.seq.stamp(msg)))
-                     for drone, cmd in zip(self.drones, self.solver.solve(t, pos, vel))
-                     for msg in command_messages(drone, tick, t, cmd, **counters)]
+                     for i, (drone, cmd) in enumerate(zip(self.drones, self.solver.solve(t, pos, vel)))
+                     for msg in command_messages(drone, tick, t, cmd, bad_messages=self.bad.total, host=self.host,
+                                                 **(traffic if i == 0 else {}))]
         for key, payload in self.sent:
             self.publishers[key].put(payload)
             TRAFFIC.put_out(len(payload))

@@ -6,6 +6,7 @@ import argparse
 import signal
 import subprocess
 import sys
+import time
 
 from swarm_common.cli import (
     add_bus_args, add_scenario_args, bus_from_args, load_from_args, run_process, setup_logging,
@@ -37,36 +38,61 @@ def without_drone_args(argv: list[str]) -> list[str]:
     return out
 
 
+INTERRUPTED = 130  # swarm's exit code after Ctrl-C (or SIGTERM to an agent)
+
+
+def _interrupt(signum: int, frame) -> None:
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
+def _die_with_parent() -> None:
+    """In a child, before exec: SIGTERM when the parent dies (Linux), so none is orphaned."""
+    import ctypes
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 def run_agents(drones: list[str], argv: list[str]) -> int:
     """One ``swarm agent`` process per drone (this host's share of the swarm, docs/multi-machine.md),
-    until all have ended; SIGTERM or SIGHUP here is passed on to each (Ctrl-C reaches them from
-    the terminal). The worst exit code wins."""
+    until all have ended. SIGTERM, SIGHUP or SIGINT here is passed on to each; a child that ends
+    with an error is reported at once, the others go on; each dies with this process. The worst
+    exit code wins (a signal's as 128 + its number)."""
     rest = without_drone_args(argv)
-    children = {d: subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "agent", "--drone", d, *rest])
-                for d in drones}
-    print(f"swarm agent: {len(children)} agents, one process each: "
-          + ", ".join(f"{d} (pid {p.pid})" for d, p in children.items()), file=sys.stderr, flush=True)
+    children: dict[str, subprocess.Popen] = {}
+    stopping = []
 
     def pass_on(signum: int, frame) -> None:
+        stopping.append(signum)
         for proc in children.values():
             if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
+                proc.send_signal(signal.SIGTERM if signum != signal.SIGINT else signal.SIGINT)
 
-    for sig in (signal.SIGTERM, signal.SIGHUP):
+    for sig in (signal.SIGTERM, signal.SIGHUP, signal.SIGINT):
         signal.signal(sig, pass_on)
-    codes = {}
-    for d, proc in children.items():
-        while True:
-            try:
-                codes[d] = proc.wait()
-                break
-            except KeyboardInterrupt:  # Ctrl-C reached the children too: wait for them to end
-                continue
+    for d in drones:
+        children[d] = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "agent", "--drone", d, *rest],
+                                       preexec_fn=_die_with_parent)
+    print(f"swarm agent: {len(children)} agents, one process each: "
+          + ", ".join(f"{d} (pid {p.pid})" for d, p in children.items()), file=sys.stderr, flush=True)
+    codes: dict[str, int] = {}
+    while len(codes) < len(children):
+        for d, proc in children.items():
+            if d not in codes and proc.poll() is not None:
+                codes[d] = proc.returncode if proc.returncode >= 0 else 128 - proc.returncode
+                if stopping and codes[d] in (INTERRUPTED, 128 + signal.SIGTERM):
+                    codes[d] = 0  # stopped as asked
+                if codes[d] != 0 and len(codes) < len(children):
+                    print(f"swarm agent: {d}'s agent ended (exit {codes[d]}); the others go on", file=sys.stderr,
+                          flush=True)
+        time.sleep(0.2)
     failed = {d: c for d, c in codes.items() if c != 0}
     if failed:
         print("swarm agent: ended with errors: " + ", ".join(f"{d} (exit {c})" for d, c in failed.items()),
               file=sys.stderr)
-    return max(codes.values(), key=abs)
+    return max(codes.values())
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
@@ -84,6 +110,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     if len(named) > 1:
         return run_agents(named, args.argv)
     args.drone = named[0]
+    signal.signal(signal.SIGTERM, _interrupt)  # closes the session and token on the way out (exit 130)
     controller = make_controller(args.controller, sc, realtime=args.realtime)
     drones = drone_ids(sc.swarm.n_agents)
     impairment = None
@@ -114,7 +141,8 @@ def cmd_central(args: argparse.Namespace) -> int:
 
 def add_cli(sub: argparse._SubParsersAction) -> None:
     """Register ``swarm agent`` and ``swarm central``."""
-    p = sub.add_parser("agent", help="one drone's agent process")
+    # No abbreviated options: several drones' agents are started with this command's own arguments.
+    p = sub.add_parser("agent", help="one drone's agent process (or one each for several drones)", allow_abbrev=False)
     add_scenario_args(p, seed=False)
     p.add_argument("--drone", required=True, action="append",
                    help="drone id, e.g. cf3; several (cf2,cf4 or repeated): one agent process each")

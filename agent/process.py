@@ -361,6 +361,7 @@ class AgentProcess:
                 previous_plan = [(kind, payload) for kind, payload in self.sent.get(tick - 1, []) if kind == "plan"]
                 for kind, payload in previous_plan + self.sent.get(tick, []):
                     self.publishers[kind].put(payload)
+                    TRAFFIC.put_out(len(payload))
             return True
         obs = self.observation(tick)
         if obs is None:

@@ -7,6 +7,7 @@ arrives, so simulated, centralized and real flights look the same and no agent n
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections import Counter, defaultdict
@@ -16,7 +17,7 @@ from typing import Callable
 import numpy as np
 import zenoh
 
-from swarm_common.bus import BadMessages, PhysicalBounds, TickOrder, subscribe
+from swarm_common.bus import TRAFFIC_FIELDS, BadMessages, PhysicalBounds, TickOrder, counter_step, subscribe
 from swarm_common.clock import host_name, wall_time
 from swarm_common.runrecord import Trajectory, write_info, write_trajectory
 from swarm_common.wire import Clock, Event, Keys, PlanMsg, Setpoint, State, Telemetry
@@ -38,11 +39,16 @@ class Recorder:
         # This host's wall clock at the states' t = 0: the lower envelope of (arrival - t) over the
         # states, so the state that came fastest fixes it (within its transit time).
         self.state_clock_origin: float | None = None
-        # Lower envelopes of (arrival here - sender's stamp): the sender's clock behind this one's,
-        # plus the fastest transit (docs/multi-machine.md "Clocks"). States: their sender's (the
-        # simulator or the mocap bridge); setpoints: per drone, its controller's.
-        self.state_lag: float | None = None
-        self.setpoint_lag: dict[str, float] = {}
+        # (arrival here - sender's stamp): the sender's clock behind this one's, plus the transit
+        # (docs/multi-machine.md "Clocks"). States: their sender's (the simulator or the mocap
+        # bridge); setpoints: per drone, its controller's.
+        self.state_lag = LagEstimate()
+        self.setpoint_lag: dict[str, LagEstimate] = defaultdict(LagEstimate)
+        # Per controller: its traffic counters added up over the flight (they wrap on the wire),
+        # the latest (tick, counters) and the ticks they span.
+        self.traffic_total: dict[str, list[int]] = {}
+        self.traffic_last: dict[str, tuple[int, tuple[int, ...]]] = {}
+        self.traffic_first_tick: dict[str, int] = {}
         self.index = {d: i for i, d in enumerate(drones)}
         self.lock = threading.Lock()
         self.changed = threading.Condition(self.lock)  # notified on every state and event
@@ -80,6 +86,17 @@ class Recorder:
         with self.lock:
             self.telemetry[msg.tick][msg.drone] = msg
             self.messages += 1
+            counters = tuple(getattr(msg, name) for name in TRAFFIC_FIELDS)
+            last = self.traffic_last.get(msg.drone)
+            if last is None:
+                self.traffic_total[msg.drone] = [0] * len(counters)
+                self.traffic_first_tick[msg.drone] = msg.tick
+            elif msg.tick > last[0]:
+                total = self.traffic_total[msg.drone]
+                for i, (before, now) in enumerate(zip(last[1], counters)):
+                    total[i] += counter_step(before, now)
+            if last is None or msg.tick > last[0]:
+                self.traffic_last[msg.drone] = (msg.tick, counters)
         if self.sink is not None:
             self.sink.telemetry(msg.drone, msg.tick * self.dt, msg.solve_time, msg.status, msg.violation)
 
@@ -90,7 +107,7 @@ class Recorder:
         arrival = wall_time()
         with self.lock:
             self.state_clock_origin = _lower(self.state_clock_origin, arrival - msg.t)
-            self.state_lag = _lower(self.state_lag, arrival - msg.stamp)
+            self.state_lag.add(arrival, arrival - msg.stamp)
             first_of_tick = self.states[msg.tick].setdefault(msg.drone, msg) is msg  # what agents act on
             self.latest[msg.drone] = msg
             self.messages += 1
@@ -122,7 +139,7 @@ class Recorder:
     def _on_setpoint(self, msg: Setpoint, key: str) -> None:
         arrival = wall_time()
         with self.lock:
-            self.setpoint_lag[msg.drone] = _lower(self.setpoint_lag.get(msg.drone), arrival - msg.stamp)
+            self.setpoint_lag[msg.drone].add(arrival, arrival - msg.stamp)
             self.setpoints[msg.tick][msg.drone] = msg
             self.setpoint_arrival.setdefault((msg.tick, msg.drone), arrival)
             self.messages += 1
@@ -180,7 +197,7 @@ class Recorder:
                         missed[host] += 1
                     if arrival is not None:
                         latencies[host].append(arrival - st.stamp)
-            lag = self.state_lag
+            lag = self.state_lag.value()
         out = _latency_figures(sum(expected.values()), sum(missed.values()), [x for v in latencies.values() for x in v])
         out["clock"] = "state stamps and setpoint arrivals both on the recorder's host"
         out["state_sender_ahead_ms"] = None if lag is None else -lag * 1e3
@@ -193,17 +210,19 @@ class Recorder:
     def clock_offsets(self) -> dict:
         """Per controller host: how far its wall clock is ahead of this host's (ms), estimated from
         the traffic as minus the lower envelope of (setpoint arrival here - its stamp) over that
-        host's controllers. The estimate is low by the fastest transit (well under a millisecond
-        on a LAN); the states' sender is reported alongside."""
+        host's controllers (``LagEstimate``). The estimate is low by the fastest transit (well
+        under a millisecond on a LAN); the states' sender is reported alongside."""
         hosts = self.controller_hosts()
         with self.lock:
-            lags = dict(self.setpoint_lag)
-            state_lag = self.state_lag
+            lags = {d: est.value() for d, est in self.setpoint_lag.items()}
+            state_lag = self.state_lag.value()
         per_host: dict[str, float] = {}
         for d, lag in lags.items():
+            if lag is None:
+                continue
             host = hosts.get(d, "unknown")
             per_host[host] = min(per_host.get(host, lag), lag)
-        return {"method": "minus the lower envelope of (arrival at the recorder - sender's stamp)",
+        return {"method": "minus the median over seconds of the lowest (arrival at the recorder - sender's stamp)",
                 "recorder_host": self.host,
                 "state_sender_ahead_ms": None if state_lag is None else -state_lag * 1e3,
                 "controller_hosts_ahead_ms": {h: -lag * 1e3 for h, lag in sorted(per_host.items())}}
@@ -211,18 +230,18 @@ class Recorder:
     def traffic_per_host(self) -> dict[str, dict]:
         """Per controller host, from its controllers' telemetry over the flight: drones, and the
         messages and payload bytes they took in and put out per second (summed over the host)."""
-        first, last = self._first_and_last_telemetry()
+        hosts = self.controller_hosts()
+        with self.lock:
+            spans = {d: (last[0] - self.traffic_first_tick[d]) * self.dt for d, last in self.traffic_last.items()}
+            totals = {d: list(t) for d, t in self.traffic_total.items()}
         out: dict[str, dict] = {}
-        for d in sorted(last):
-            a, b = first[d], last[d]
-            seconds = (b.tick - a.tick) * self.dt
-            if seconds <= 0:
+        for d in sorted(spans):
+            if spans[d] <= 0:
                 continue
-            row = out.setdefault(b.host or "unknown", {"drones": [], "messages_in_per_s": 0.0, "bytes_in_per_s": 0.0,
-                                                      "messages_out_per_s": 0.0, "bytes_out_per_s": 0.0})
+            row = out.setdefault(hosts.get(d, "unknown"), {"drones": [], **{f"{n}_per_s": 0.0 for n in TRAFFIC_FIELDS}})
             row["drones"].append(d)
-            for name in ("messages_in", "bytes_in", "messages_out", "bytes_out"):
-                row[f"{name}_per_s"] += (getattr(b, name) - getattr(a, name)) / seconds
+            for name, total in zip(TRAFFIC_FIELDS, totals[d]):
+                row[f"{name}_per_s"] += total / spans[d]
         return out
 
     def _on_clock(self, msg: Clock, key: str) -> None:
@@ -320,32 +339,62 @@ class Recorder:
 
 def hosts_table(info: dict) -> str | None:
     """Per controller host, from a run record's ``run.json``: its drones, state-to-setpoint
-    latency, missed steps, clock offset and traffic; None for a run whose controllers shared one host."""
-    traffic = info.get("traffic_per_host") or {}
+    latency, missed steps, clock offset and traffic; None for a run whose controllers shared one
+    host (or a record without these figures). Whatever a hand-edited record holds, no exception."""
+    def table(value) -> dict:
+        return value if isinstance(value, dict) else {}
+
+    def number(value, fmt: str, scale: float = 1.0) -> str:
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        return format(value * scale, fmt) if ok else "-"
+
+    traffic = table(info.get("traffic_per_host"))
     if len(traffic) < 2:
         return None
-    latency = (info.get("loop_latency") or {}).get("by_host", {})
-    ahead = (info.get("clock_offsets") or {}).get("controller_hosts_ahead_ms", {})
-
-    def ms(value) -> str:
-        return "-" if value is None else f"{value:.1f}"
-
+    latency = table(table(info.get("loop_latency")).get("by_host"))
+    ahead = table(table(info.get("clock_offsets")).get("controller_hosts_ahead_ms"))
     lines = ["  per host (controllers; latency from the state's stamp to the setpoint's arrival at the recorder)",
              f"  {'host':<14} {'drones':<14} {'latency median/p99 ms':>22} {'missed':>12} {'clock ahead ms':>15} "
              f"{'msg in/out per s':>17} {'kB in/out per s':>16}"]
     for host, row in sorted(traffic.items()):
-        lat = latency.get(host, {})
-        where = " (here)" if lat.get("local") else ""
-        lines.append(f"  {host + where:<14} {','.join(row['drones']):<14} "
-                     f"{ms(lat.get('median_ms')) + ' / ' + ms(lat.get('p99_ms')):>22} "
-                     f"{str(lat.get('missed', '-')) + ' / ' + str(lat.get('steps', '-')):>12} {ms(ahead.get(host)):>15} "
-                     f"{row['messages_in_per_s']:>8.0f} / {row['messages_out_per_s']:<6.0f} "
-                     f"{row['bytes_in_per_s'] / 1e3:>7.1f} / {row['bytes_out_per_s'] / 1e3:<6.1f}")
+        row, lat = table(row), table(latency.get(host))
+        drones = row.get("drones") if isinstance(row.get("drones"), list) else []
+        where = " (here)" if lat.get("local") is True else ""
+        missed = f"{number(lat.get('missed'), '.0f')} / {number(lat.get('steps'), '.0f')}"
+        lines.append(f"  {str(host) + where:<14} {','.join(map(str, drones)):<14} "
+                     f"{number(lat.get('median_ms'), '.1f') + ' / ' + number(lat.get('p99_ms'), '.1f'):>22} "
+                     f"{missed:>12} {number(ahead.get(host), '.1f'):>15} "
+                     f"{number(row.get('messages_in_per_s'), '>8.0f')} / {number(row.get('messages_out_per_s'), '<6.0f')} "
+                     f"{number(row.get('bytes_in_per_s'), '>7.1f', 1e-3)} / {number(row.get('bytes_out_per_s'), '<6.1f', 1e-3)}")
     return "\n".join(lines)
 
 
 def _lower(current: float | None, value: float) -> float:
     return value if current is None or value < current else current
+
+
+class LagEstimate:
+    """A sender's (arrival - stamp), robustly: the lowest in each second of arrivals (the fastest
+    transit that second), and the median of those. One stamp far off (a garbled or forged one)
+    moves one second's minimum, not the estimate; a sender's clock that is really off moves them all."""
+
+    def __init__(self, window: float = 1.0) -> None:
+        self.window = window
+        self.minima: list[float] = []
+        self.current: tuple[int, float] | None = None  # (window index, its minimum so far)
+
+    def add(self, arrival: float, lag: float) -> None:
+        index = int(arrival // self.window)
+        if self.current is None or index != self.current[0]:
+            if self.current is not None:
+                self.minima.append(self.current[1])
+            self.current = (index, lag)
+        elif lag < self.current[1]:
+            self.current = (index, lag)
+
+    def value(self) -> float | None:
+        values = self.minima + ([self.current[1]] if self.current is not None else [])
+        return float(np.median(values)) if values else None
 
 
 def _latency_figures(steps: int, missed: int, latencies: list[float]) -> dict:

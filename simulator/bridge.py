@@ -62,6 +62,7 @@ class SimBridge:
         self.stopped = False
         self.finished = False
         self.physics_time = 0.0
+        self.published_tick = -1  # the newest tick whose states are out: no setpoint can answer a later one
         self.holds, self.hold_timeout = set(holds) if lockstep else set(), hold_timeout
         self.resumed: set[int] = set()  # the held ticks a resume command has ended
         self.final_lost: list[str] | None = None  # fixed when the flight ends (or at the stop command)
@@ -72,7 +73,8 @@ class SimBridge:
         self.session = open_session(bus)
         self._subs = [
             subscribe(self.session, self.keys.setpoint(), Setpoint, self._on_setpoint, self.bad, set(self.ids),
-                      order=TickOrder(self.dt), bounds=PhysicalBounds.of_scenario(self.scenario)),
+                      order=TickOrder(self.dt, ceiling=lambda: self.published_tick),
+                      bounds=PhysicalBounds.of_scenario(self.scenario)),
             subscribe(self.session, self.keys.cmd("**"), Command, self._on_cmd, self.bad),
             self.session.liveliness().declare_subscriber(self.keys.alive("controller"), self._on_alive, history=True),
         ]
@@ -151,6 +153,7 @@ class SimBridge:
 
     def publish(self, tick: int, done: bool = False) -> None:
         t = tick * self.dt
+        self.published_tick = max(self.published_tick, tick)  # before the states: answers may come at once
         for (d, i), heard in zip(self.index.items(), self.in_range()):
             msg = State(drone=d, tick=tick, t=t, pos=self.physics.pos[i].copy(), vel=self.physics.vel[i].copy(),
                         in_range=heard)

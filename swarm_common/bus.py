@@ -24,7 +24,7 @@ from typing import Callable
 import numpy as np
 import zenoh
 
-from swarm_common.wire import Keys, Message, PlanMsg, Setpoint, State, WireError, decode, key_mismatch
+from swarm_common.wire import MAX_INT, Keys, Message, PlanMsg, Setpoint, State, WireError, decode, key_mismatch
 
 log = logging.getLogger("swarm.bus")
 DEFAULT_PORT = 7450
@@ -219,6 +219,18 @@ OTHER_KEYS = "(other keys)"  # where BadMessages counts past its MAX_KEYS distin
 MAX_PAYLOAD = 64 * 1024  # bytes: a plan of 1001 states is about 54 KB; nothing on the bus needs more
 
 
+TRAFFIC_FIELDS = ("messages_in", "bytes_in", "messages_out", "bytes_out")
+COUNTER_WRAP = MAX_INT + 1  # traffic counters on the wire count modulo this
+
+
+def counter_step(previous: int, current: int) -> int:
+    """How far a wrapping counter went from ``previous`` to ``current``: across one wrap, or, when
+    it went back by less than half the range, from 0 (its sender restarted)."""
+    if current >= previous:
+        return current - previous
+    return current + COUNTER_WRAP - previous if previous - current > COUNTER_WRAP // 2 else current
+
+
 class Traffic:
     """What this process took in from its decoding subscriptions and what it counted out: messages
     and payload bytes each way (per-host figures in the run record, docs/multi-machine.md)."""
@@ -238,10 +250,11 @@ class Traffic:
             self.bytes_out += size
 
     def counters(self) -> dict[str, int]:
-        """messages_in, bytes_in, messages_out, bytes_out so far (the Telemetry fields)."""
+        """messages_in, bytes_in, messages_out, bytes_out so far (the Telemetry fields), each
+        wrapping at 2^31 as the wire's integers must (receivers add up the differences)."""
         with self.lock:
-            return dict(messages_in=self.messages_in, bytes_in=self.bytes_in, messages_out=self.messages_out,
-                        bytes_out=self.bytes_out)
+            values = (self.messages_in, self.bytes_in, self.messages_out, self.bytes_out)
+        return dict(zip(TRAFFIC_FIELDS, (v % COUNTER_WRAP for v in values)))
 
 
 TRAFFIC = Traffic()  # this process's: every subscription made with ``subscribe`` counts into it
@@ -291,6 +304,7 @@ class PhysicalBounds:
     acc: float
     lo: tuple[float, float, float] | None = None
     hi: tuple[float, float, float] | None = None
+    dt: float | None = None  # the control period: a state's t lies within one period of tick x dt
 
     @classmethod
     def of_scenario(cls, scenario) -> "PhysicalBounds":
@@ -302,7 +316,7 @@ class PhysicalBounds:
         fall = math.sqrt(2 * 9.81 * (region.z_max + 1.0))
         return cls(speed=max(3 * limits.v_max, fall) + 1.0, acc=3 * limits.a_max + 1.0,
                    lo=(region.x_min - reach, region.y_min - reach, -1.0),
-                   hi=(region.x_max + reach, region.y_max + reach, region.z_max + reach))
+                   hi=(region.x_max + reach, region.y_max + reach, region.z_max + reach), dt=scenario.mission.dt)
 
     @classmethod
     def of_limits(cls, v_max: float, a_max: float) -> "PhysicalBounds":
@@ -318,6 +332,8 @@ class PhysicalBounds:
         """Why ``msg`` is beyond what a drone can do, or None (kinds other than state, plan and
         setpoint always pass)."""
         if isinstance(msg, State):  # (per message, on the receiving thread: plain floats)
+            if self.dt is not None and abs(msg.t - msg.tick * self.dt) > self.dt:
+                return f"t {msg.t:.3g} s is not tick {msg.tick} x dt {self.dt:g} s"
             speed = math.hypot(*msg.vel.tolist())
             if speed > self.speed:
                 return f"speed {speed:.1f} m/s above {self.speed:.1f}"
@@ -352,8 +368,11 @@ class TickOrder:
     """
 
     def __init__(self, dt: float, keep_old: bool = False, slack: int = 20, confirm: int = 5,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, ceiling: Callable[[], int] | None = None) -> None:
+        """``ceiling``: for the receiver that makes the ticks (the simulator), the newest tick that
+        exists; one beyond it is forged, refused as "far" and never adopted."""
         self.dt, self.keep_old, self.slack, self.confirm, self.clock = dt, keep_old, slack, confirm, clock
+        self.ceiling = ceiling
         self.newest: dict[str, int] = {}  # stream -> its newest tick accepted
         self.front = (0, clock())  # the newest tick accepted on any stream, and when
         self.rival: dict[tuple[str, str], tuple[int, int]] = {}  # (stream, verdict) -> (last, advances in a row)
@@ -364,6 +383,10 @@ class TickOrder:
     def admit(self, stream: str, tick: int) -> str:
         """"new" (adopted), "same", or "old" / "far" (refused)."""
         now = self.clock()
+        if self.ceiling is not None and tick > self.ceiling():
+            with self.lock:
+                self.far += 1
+            return "far"
         with self.lock:
             newest = self.newest.get(stream)
             if newest == tick:
@@ -530,7 +553,8 @@ def subscribe(
             stream = f"{msg.kind}/{getattr(msg, 'drone', '')}"
             verdict = order.admit(stream, msg.tick)
             if verdict == "far":
-                bad.add(key_str, f"{msg.kind} tick {msg.tick} far ahead of the newest ({order.front[0]})", FAR_AHEAD)
+                newest = order.ceiling() if order.ceiling is not None else order.front[0]
+                bad.add(key_str, f"{msg.kind} tick {msg.tick} far ahead of the newest ({newest})", FAR_AHEAD)
                 return
             if verdict == "old" and not order.keep_old:
                 return

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import socket
 import time
 
@@ -49,6 +50,12 @@ def wall_time() -> float:
     return time.time() + clock_offset()
 
 
+# A host name on the wire: letters, digits, '.', '_' and '-', starting with a letter or digit.
+HOST_NAME = re.compile(rf"[A-Za-z0-9][A-Za-z0-9._\-]{{0,{MAX_HOST_NAME - 1}}}")
+
+
 def host_name() -> str:
-    """This host's name as processes report it (telemetry), at most ``MAX_HOST_NAME`` characters."""
-    return (socket.gethostname() or "unknown")[:MAX_HOST_NAME]
+    """This host's name as processes report it (telemetry): ``HOST_NAME``'s characters only (others
+    become '-'), at most ``MAX_HOST_NAME`` of them. Hosts are told apart by it: give each its own."""
+    name = re.sub(r"[^A-Za-z0-9._\-]", "-", socket.gethostname())[:MAX_HOST_NAME].lstrip("._-")
+    return name if HOST_NAME.fullmatch(name) else "unknown"

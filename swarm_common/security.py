@@ -21,6 +21,7 @@ DEFAULT_PKI = Path(os.environ.get("SWARM_PKI_DIR") or Path.home() / ".config" / 
 CA_NAME = "swarm-ca"
 LEAF_DAYS = 365
 CA_DAYS = 3650
+BACKDATE = datetime.timedelta(days=1)  # certificates hold on hosts whose clocks are up to a day behind the CA's
 # The processes' identities besides the agents: each role's certificate common name.
 ROLES = ("router", "orchestrator", "operator", "sim", "mocap", "emulator", "radio", "central")
 ROUTER_HOSTS = ("localhost", "127.0.0.1", "::1")  # names the router's certificate always holds
@@ -142,8 +143,12 @@ class Pki:
             raise SecurityError(f"{self.cert(identity)} was not issued by {self.ca} (another fleet's CA?); "
                                 "issue it again with `swarm pki init --renew`") from None
         if not cert.not_valid_before_utc <= now <= cert.not_valid_after_utc:
-            raise SecurityError(f"{self.cert(identity)} is not valid now (valid {cert.not_valid_before_utc:%Y-%m-%d} "
-                                f"to {cert.not_valid_after_utc:%Y-%m-%d}); renew it with `swarm pki init --renew`")
+            early = now < cert.not_valid_before_utc
+            raise SecurityError(
+                f"{self.cert(identity)} is not valid now: valid {cert.not_valid_before_utc:%Y-%m-%d %H:%M} to "
+                f"{cert.not_valid_after_utc:%Y-%m-%d %H:%M} UTC, and this host's clock says {now:%Y-%m-%d %H:%M} UTC; "
+                + ("this host's clock is behind the CA host's by more than a day: set it right (NTP)"
+                   if early else "renew it with `swarm pki init --renew`"))
         if _common_name(cert) != identity:
             raise SecurityError(f"{self.cert(identity)} names {_common_name(cert)!r}, not {identity!r}")
 
@@ -169,7 +174,7 @@ class Pki:
             name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, CA_NAME)])
             ca = (x509.CertificateBuilder().subject_name(name).issuer_name(name).public_key(ca_key.public_key())
                   .serial_number(x509.random_serial_number())
-                  .not_valid_before(now - datetime.timedelta(hours=1))
+                  .not_valid_before(now - BACKDATE)
                   .not_valid_after(now + datetime.timedelta(days=CA_DAYS))
                   .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
                   .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
@@ -196,7 +201,7 @@ class Pki:
                     .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, identity)]))
                     .issuer_name(ca.subject).public_key(key.public_key())
                     .serial_number(x509.random_serial_number())
-                    .not_valid_before(now - datetime.timedelta(hours=1))
+                    .not_valid_before(now - BACKDATE)
                     .not_valid_after(now + datetime.timedelta(days=LEAF_DAYS))
                     .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
                     .add_extension(x509.ExtendedKeyUsage(usage), critical=False))

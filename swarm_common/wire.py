@@ -17,7 +17,7 @@ from typing import Any, ClassVar, Container
 import msgpack
 import numpy as np
 
-from swarm_common.clock import wall_time
+from swarm_common.clock import HOST_NAME, MAX_HOST_NAME, wall_time
 
 SCHEMA_VERSION = 5  # 2: states on cell keys, State.in_range, Telemetry.overheard / neighbours; 3: event/<source>;
 # 4: Clock.lost and unapplied, Command.tick, the commands resume and writeoff; 5: Telemetry.host and its
@@ -257,6 +257,9 @@ class Telemetry(Message):
     def check(self) -> None:
         self.solve_time = _finite(self.solve_time, "solve_time")
         self.violation = _finite(self.violation, "violation")
+        if self.host and not HOST_NAME.fullmatch(self.host):
+            raise WireError(f"telemetry.host {_short(self.host)}: a host name is letters, digits, '.', '_' and '-', "
+                            f"at most {MAX_HOST_NAME}")
         if not 0 <= self.status <= MAX_STATUS:
             raise WireError(f"telemetry.status {self.status}: solve status codes are 0..{MAX_STATUS}")
 

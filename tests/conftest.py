@@ -70,3 +70,13 @@ def env_with_repo() -> dict[str, str]:
 
 # Tests build NMPC solvers uncompiled (0.05 s each) unless a test asks for compilation.
 os.environ.setdefault("SWARM_NMPC_COMPILE", "0")
+
+
+def _sigterm_is_ctrl_c(signum: int, frame) -> None:
+    raise KeyboardInterrupt("SIGTERM")
+
+
+def pytest_configure(config) -> None:
+    """SIGTERM to the test run (a CI timeout, `kill`) unwinds like Ctrl-C, so that every test's
+    clean-up (processes, network namespaces) still runs."""
+    signal.signal(signal.SIGTERM, _sigterm_is_ctrl_c)

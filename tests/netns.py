@@ -11,7 +11,9 @@ namespaces, which takes their links with them. Needs root and iproute2.
 from __future__ import annotations
 
 import os
+import re
 import shlex
+import signal
 import shutil
 import subprocess
 import sys
@@ -41,9 +43,27 @@ def _ip(*args: str) -> None:
         raise RuntimeError(f"ip {' '.join(args)}: {done.stderr.strip()}")
 
 
+def sweep_leftovers() -> None:
+    """Namespaces an earlier test process left behind (``ps<pid>-*`` whose pid is gone): their
+    processes ended, then the namespaces deleted."""
+    done = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True)
+    for line in done.stdout.splitlines():
+        name = line.split()[0] if line.split() else ""
+        match = re.fullmatch(r"ps(\d+)-\w+", name)
+        if match and not Path(f"/proc/{match.group(1)}").exists():
+            pids = subprocess.run(["ip", "netns", "pids", name], capture_output=True, text=True).stdout.split()
+            for pid in pids:
+                try:
+                    os.kill(int(pid), signal.SIGKILL)
+                except (ProcessLookupError, ValueError):
+                    pass
+            subprocess.run(["ip", "netns", "del", name], capture_output=True)
+
+
 class Hosts:
     def __init__(self, names: list[str]) -> None:
-        tag = f"ps{os.getpid() % 100000}"
+        sweep_leftovers()
+        tag = f"ps{os.getpid()}"
         self.names = names
         self.ns = {name: f"{tag}-{name}" for name in names}
         self.switch = f"{tag}-sw"
@@ -89,20 +109,34 @@ class Hosts:
         return out
 
     def close(self) -> None:
-        """End every process in the namespaces, then delete them (and with them their links)."""
-        for _ in range(3):  # a process may spawn children while it is being stopped
-            pids = self.pids()
-            if not pids:
-                break
-            end_processes([(pid, (_stat(pid) or [""] * 20)[19]) for pid in pids], grace=5.0)
-        for proc in self.procs:
-            try:
-                proc.wait(1)
-            except subprocess.TimeoutExpired:
-                pass
-        for ns in reversed(self.made):
-            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
-        self.made.clear()
+        """End every process in the namespaces, then delete them (and with them their links).
+        Ctrl-C and SIGTERM wait until it is done; a process that survives is an error."""
+        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+        try:
+            for _ in range(3):  # a process may spawn children while it is being stopped
+                pids = self.pids()
+                if not pids:
+                    break
+                procs = [(pid, (_stat(pid) or [""] * 20)[19]) for pid in pids]
+                for pid, _ in procs:  # a stopped (frozen) process takes SIGTERM only once continued
+                    try:
+                        os.kill(pid, signal.SIGCONT)
+                    except ProcessLookupError:
+                        pass
+                end_processes(procs, grace=5.0)
+            for proc in self.procs:
+                try:
+                    proc.wait(1)
+                except subprocess.TimeoutExpired:
+                    pass
+            survivors = self.pids()
+            for ns in reversed(self.made):
+                subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+            self.made.clear()
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+        if survivors:
+            raise RuntimeError(f"processes {survivors} survived the hosts' clean-up")
 
     def __enter__(self) -> "Hosts":
         return self

@@ -12,7 +12,7 @@ import swarm_common.clock as clock
 from conftest import REPO, SWARM
 from orchestrator.distributed import _child_env, free_port
 from orchestrator.recorder import Recorder
-from swarm_common.bus import BusConfig, Traffic, open_session, router_config
+from swarm_common.bus import COUNTER_WRAP, BusConfig, Traffic, counter_step, open_session, router_config
 from swarm_common.wire import Event, Keys, Setpoint, State, Telemetry
 
 
@@ -113,12 +113,45 @@ def test_traffic_and_latency_per_controller_host(recorder):
     assert latency["median_ms"] == pytest.approx(20.0, abs=11)
 
 
-def test_traffic_counts_each_way():
+def test_traffic_counts_each_way_and_wraps_as_the_wire_needs():
     traffic = Traffic()
     traffic.took_in(100)
     traffic.took_in(20)
     traffic.put_out(7)
     assert traffic.counters() == {"messages_in": 2, "bytes_in": 120, "messages_out": 1, "bytes_out": 7}
+    traffic.bytes_in = COUNTER_WRAP + 5
+    assert traffic.counters()["bytes_in"] == 5
+    assert counter_step(COUNTER_WRAP - 10, 5) == 15  # across the wrap
+    assert counter_step(1000, 40) == 40  # gone back a little: its sender restarted from 0
+    assert counter_step(40, 1000) == 960
+
+
+def test_wrapping_and_restarting_counters_add_up_over_the_flight(recorder):
+    """Counters past 2^31 wrap on the wire; an agent that restarts begins again from 0: the rates
+    stay the traffic that flowed, never negative."""
+    for tick, bytes_in in ((0, COUNTER_WRAP - 1000), (10, 500), (20, 300), (30, 1300)):  # wrap, then restart
+        recorder._on_telemetry(Telemetry(drone="cf1", tick=tick, host="ground", bytes_in=bytes_in), "k")
+    recorder._on_telemetry(Telemetry(drone="cf1", tick=15, host="ground", bytes_in=10**9), "k")  # late: ignored
+    row = recorder.traffic_per_host()["ground"]
+    assert row["bytes_in_per_s"] == pytest.approx((1500 + 300 + 1000) / 3.0)
+
+
+def test_one_far_off_stamp_does_not_move_the_offset_estimate(recorder):
+    now = clock.wall_time()
+    for second in range(5):
+        recorder.setpoint_lag["cf1"].add(now + second, 0.002)
+    recorder.setpoint_lag["cf1"].add(now + 2.5, -1e12)  # one stamp a forger (or a glitch) set far ahead
+    recorder._on_telemetry(Telemetry(drone="cf1", tick=1, host="ground"), "k")
+    assert recorder.clock_offsets()["controller_hosts_ahead_ms"]["ground"] == pytest.approx(-2.0, abs=0.01)
+
+
+def test_host_names_on_the_wire_are_plain():
+    from swarm_common.wire import WireError, decode, encode
+
+    assert decode(encode(Telemetry(drone="cf1", host="lab-pc.local"))).host == "lab-pc.local"
+    for bad in ("\x1b[2Jhost", "two\nlines", "x" * 65, "-leading"):
+        with pytest.raises(WireError, match="telemetry.host"):
+            decode(encode(Telemetry(drone="cf1", host=bad)))
 
 
 def test_a_router_joins_other_routers_but_not_in_secure_mode(capsys):
@@ -128,3 +161,22 @@ def test_a_router_joins_other_routers_but_not_in_secure_mode(capsys):
     assert '"tcp/10.0.0.1:7447"' in conf.get_json("connect/endpoints")
     assert main(["router", "--secure", "--connect", "tcp/10.0.0.1:7447", "--swarm-id", "x", "--agents", "2"]) == 2
     assert "--connect to another router does not combine with it" in capsys.readouterr().err
+
+
+def test_the_hosts_table_survives_partial_and_edited_records():
+    from orchestrator.recorder import hosts_table
+
+    good = {"traffic_per_host": {"a": {"drones": ["cf1"], "messages_in_per_s": 110.0, "bytes_in_per_s": 68000.0,
+                                       "messages_out_per_s": 30.0, "bytes_out_per_s": 15700.0},
+                                 "b": {"drones": ["cf2"], "messages_in_per_s": 110.0, "bytes_in_per_s": 68000.0,
+                                       "messages_out_per_s": 30.0, "bytes_out_per_s": 15700.0}},
+            "loop_latency": {"by_host": {"a": {"steps": 10, "missed": 0, "median_ms": 39.4, "p99_ms": 67.8,
+                                               "local": True}}},
+            "clock_offsets": {"controller_hosts_ahead_ms": {"a": -0.8, "b": -1100.0}}}
+    text = hosts_table(good)
+    assert "a (here)" in text and "39.4 / 67.8" in text and "-1100.0" in text and "68.0 / 15.7" in text
+    assert hosts_table({}) is None and hosts_table({"traffic_per_host": good["traffic_per_host"]}) is not None
+    for broken in ({**good, "loop_latency": {"by_host": None}}, {**good, "clock_offsets": {"controller_hosts_ahead_ms": None}},
+                   {**good, "traffic_per_host": {"a": {"messages_in_per_s": None}, "b": {}}},
+                   {**good, "traffic_per_host": {"a": None, "b": "x"}}, {**good, "loop_latency": [1, 2]}):
+        assert "per host" in hosts_table(broken)

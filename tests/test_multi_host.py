@@ -56,6 +56,11 @@ def test_lockstep_across_three_hosts_is_bit_identical_to_one_host(world, tmp_pat
     info = many.info
     owned = {"a": ["cf1"], "b": ["cf2", "cf3"]} if secure else {"a": ["cf1"], "b": ["cf2"], "c": ["cf3"]}
     assert {h: row["drones"] for h, row in info["traffic_per_host"].items()} == owned
+    for host, row in info["traffic_per_host"].items():
+        n = len(owned[host])
+        assert 29 * n <= row["messages_out_per_s"] <= 33 * n  # setpoint, plan, telemetry per step (and resends)
+        assert row["messages_in_per_s"] >= 10 * 6 * n  # at least 3 states, 2 plans and the clock per step
+        assert row["bytes_in_per_s"] >= 100 * row["messages_in_per_s"] and row["bytes_out_per_s"] > 0
     by_host = info["loop_latency"]["by_host"]
     assert {h: row["local"] for h, row in by_host.items()} == {h: h == "a" for h in owned}
     assert all(row["steps"] == len(owned[h]) * (len(many.trajectory.t) - 1) for h, row in by_host.items())
@@ -95,7 +100,8 @@ def test_realtime_across_hosts_whose_clocks_disagree(world, tmp_path):
     answered = np.flatnonzero(rec.trajectory.extra["status"][:, 1] >= 0)  # cf2's column: ticks it solved
     last_answer = rec.trajectory.t[answered[-1]]
     assert last_answer >= 1.9
-    assert 0.3 <= stale[0]["t"] - last_answer <= 1.0  # not before its setpoints aged, and no later than alone
+    # Its last setpoint steers 3 periods (FRESH_TICKS), then 3 misses write it off: 0.6 s, as on one host.
+    assert stale[0]["t"] - last_answer == pytest.approx(0.6, abs=0.15)
     assert info["lost_drones"] == ["cf2"]
     others = [0, 2]  # cf1, cf3
     assert (rec.trajectory.pos[:, others, 0].max(axis=0) >= rec.scenario.arrival).all()

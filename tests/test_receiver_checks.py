@@ -97,3 +97,24 @@ def test_physical_bounds_of_a_scenario():
     assert "plan speed" in bounds.violation(PlanMsg(drone="cf1", states=plan))
     assert bounds.violation(Setpoint(drone="cf1", acc=np.array([a, 0, 0]))) is None
     assert "acceleration" in bounds.violation(Setpoint(drone="cf1", acc=np.array([0, 0, 3 * a + 1.5])))
+
+
+def test_the_simulator_refuses_setpoints_for_ticks_it_has_not_published():
+    """A setpoint answers a published state: one for a later tick is forged, even five in a row,
+    and never shuts out the real stream (the simulator's TickOrder has a ceiling)."""
+    published = {"tick": 5}
+    order = TickOrder(0.1, clock=Clock(), ceiling=lambda: published["tick"])
+    assert [order.admit("setpoint/cf1", k) for k in (3, 4, 5)] == ["new", "new", "new"]
+    assert [order.admit("setpoint/cf1", 6 + k) for k in range(6)] == ["far"] * 6
+    assert order.far == 6 and order.newest_tick("setpoint/cf1") == 5
+    published["tick"] = 6
+    assert order.admit("setpoint/cf1", 6) == "new"
+
+
+def test_a_state_whose_time_is_not_its_ticks_is_refused():
+    bounds = PhysicalBounds.of_scenario(load_scenario("forest-b"))  # dt 0.1 s
+    here = dict(drone="cf1", pos=np.array([1.0, 2.0, 1.5]), vel=np.zeros(3))
+    assert bounds.violation(State(tick=20, t=2.0, **here)) is None
+    assert bounds.violation(State(tick=20, t=2.07, **here)) is None  # a mocap bridge's t lies within its tick's period
+    assert "is not tick 20" in bounds.violation(State(tick=20, t=1e12, **here))
+    assert "is not tick 20" in bounds.violation(State(tick=20, t=1.85, **here))
