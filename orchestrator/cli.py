@@ -184,6 +184,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from orchestrator.view.rerun_view import add_view_arg
     from simulator.emulator.plants import PHYSICS
+    from swarm_common.scenario import PLANTS
 
     parser = argparse.ArgumentParser(prog="swarm", description="Predictive Swarm: NMPC aerial swarms.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -194,6 +195,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="pf, nmpc (default), or a plug-in controller (examples/custom_controller.py)")
     p.add_argument("--mode", choices=("decentralized", "centralized"), default="decentralized")
     p.add_argument("--agents", type=at_least(1), default=None, help="override swarm.n_agents")
+    p.add_argument("--plant", choices=PLANTS, default=None,
+                   help="override realism.plant: double-integrator (the NMPC's own model) or crazyflow "
+                        "(Crazyflie 2.x models fed full-state setpoints as the radio bridge feeds real ones)")
     p.add_argument("--runs", default="runs", help="folder for run records (default: runs)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     add_view_arg(p)
@@ -223,6 +227,9 @@ def build_parser() -> argparse.ArgumentParser:
     clock.add_argument("--lockstep", action="store_true", default=True, help="reproducible clock (default)")
     clock.add_argument("--realtime", action="store_true", help="wall clock, agents asynchronous")
     p.add_argument("--agents", type=at_least(1), default=None, help="override swarm.n_agents")
+    p.add_argument("--plant", choices=PLANTS, default=None,
+                   help="override realism.plant: double-integrator (the NMPC's own model) or crazyflow "
+                        "(Crazyflie 2.x models fed full-state setpoints as the radio bridge feeds real ones)")
     p.add_argument("--runs", default="runs")
     p.add_argument("--fault", action="append", default=[], metavar="ACTION:DRONE@SECONDS[+SECONDS]",
                    help="inject kill:cf2@3.0, freeze:cf2@3.0 or freeze:cf2@5+3 (resumes 3 s later); lockstep: at "

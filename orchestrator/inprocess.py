@@ -94,7 +94,8 @@ def run_inprocess(
         from swarm_common.metrics import MetricParams, summarize
 
         tr = result.trajectory
-        summary = summarize(tr.t, tr.pos, tr.vel, world.obstacles, MetricParams.from_scenario(resolved))
+        summary = summarize(tr.t, tr.pos, tr.vel, world.obstacles, MetricParams.from_scenario(resolved),
+                            acc=tr.acc_cmd, dt=resolved.mission.dt)
         return RunOutcome(None, summary, result.wall_time)
     run_dir = new_run_dir(runs_root, scenario.name, controller_label(controller), mode, world.seed)
     summary = write_run(run_dir, resolved, world.obstacles, result.trajectory, info)

@@ -3,7 +3,7 @@
 One cflib link per drone (several radios allowed), each driven by its own thread, so that a
 congested link delays only its own drone. Each drone's mocap position goes to it as ``extpos``
 (its Kalman filter fuses it); the agents' accelerations are integrated into full-state
-setpoints (radio_bridge/setpoints.py) and streamed at a fixed rate, so the firmware's
+setpoints (swarm_common/setpoints.py) and streamed at a fixed rate, so the firmware's
 commander watchdog (level after 0.5 s without setpoints, motors cut after 2 s) never fires
 while the bridge lives.
 

@@ -27,7 +27,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from radio_bridge.setpoints import SetpointIntegrator
+from swarm_common.setpoints import SetpointIntegrator
 from swarm_common.fleet import Flight
 from swarm_common.wire import Command, Setpoint, State
 
@@ -294,9 +294,9 @@ class DronePhases:
         if setpoint is not None and state is not None:
             if self.phase != "flying":
                 self.enter("flying", now)
-            if setpoint.tick != self.applied_tick:  # a new acceleration acts on the drone as it is now
+            if setpoint.tick != self.applied_tick:  # a new acceleration: from the reference, unless the drone strayed
                 self.applied_tick = setpoint.tick
-                self.integrator.anchor(state.pos, state.vel)
+                self.integrator.follow(state.pos, state.vel)
                 self.integrator.command(setpoint.acc)
                 self.ref_time = now
         elif self.phase == "flying":

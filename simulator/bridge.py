@@ -19,7 +19,7 @@ import zenoh
 
 from swarm_common.wire import drone_ids
 from simulator.failsafe import Failsafe
-from simulator.physics import SwarmPhysics
+from simulator.physics import make_physics
 from swarm_common.bus import BadMessages, BusConfig, PhysicalBounds, StatePublishers, TickOrder, open_session, subscribe
 from swarm_common.dynamics import braking_acceleration
 from swarm_common.wire import Clock, Command, Event, Keys, Sequencer, Setpoint, State, encode
@@ -51,7 +51,7 @@ class SimBridge:
         self.deadline = deadline if deadline is not None else max(2.0, 0.1 * len(self.ids))
         self.repeat = repeat  # lockstep: s between repeats of a tick whose setpoints are missing
         self.stale_misses = stale_misses
-        self.physics = SwarmPhysics(self.scenario, world.start, seed=world.seed)
+        self.physics = make_physics(self.scenario, world.start, seed=world.seed)
         self.dt = self.scenario.mission.dt
         self.cond = threading.Condition()
         self.setpoints: dict[str, Setpoint] = {}

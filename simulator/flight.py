@@ -16,7 +16,7 @@ import numpy as np
 
 from agent.controller import ControlOutput, Controller, Observation, Plan
 from agent.observation import Heard, build_observation, choose_neighbours
-from simulator.physics import SwarmPhysics
+from simulator.physics import make_physics
 from swarm_common.runrecord import Trajectory
 from swarm_common.wire import drone_ids
 from swarm_common.world import World
@@ -77,7 +77,7 @@ def fly(
 ) -> FlightResult:
     """Fly until every drone crossed the arrival plane or the duration cap; record everything."""
     scenario = world.scenario
-    physics = SwarmPhysics(scenario, world.start, seed=world.seed)
+    physics = make_physics(scenario, world.start, seed=world.seed)
     dt, n = scenario.mission.dt, physics.n
     max_steps = int(round(scenario.mission.duration / dt))
     u_ref = np.asarray(scenario.mission.direction)

@@ -1,4 +1,5 @@
-"""Physics of N simulated drones: the shared double integrator under limits and optional realism."""
+"""Physics of N simulated drones: the shared double integrator under limits and optional realism,
+or (``realism.plant = "crazyflow"``) crazyflow Crazyflies behind the radio bridge's setpoint path."""
 
 from __future__ import annotations
 
@@ -64,3 +65,60 @@ class SwarmPhysics:
         self.pos, self.vel = step(self.pos, self.vel, self.acc, self.dt)
         self.vel = clip_norm(self.vel, self.v_max)
         return cmd
+
+
+class CrazyflowPhysics(SwarmPhysics):
+    """The same interface, with crazyflow Crazyflies (``simulator/crazyflow.py``) as the drones.
+
+    Each control period, as the radio bridge does for a real Crazyflie, a drone's acceleration is
+    anchored at its state and integrated into full-state setpoints (``swarm_common/setpoints.py``)
+    streamed at the fleet's default setpoint rate; the Mellinger controller tracks them. The
+    drones start hovering at their start positions (after ``SETTLE`` s of hover before tick 0).
+    Latency and noise from the scenario's realism still apply; its acceleration lag does not (the
+    drone has its own). ``reference``: each drone's latest setpoint position, what it was asked
+    to be at."""
+
+    SETTLE = 2.0  # s of hovering at the start before the flight
+
+    def __init__(self, scenario: Scenario, start: np.ndarray, seed: int = 0) -> None:
+        from swarm_common.setpoints import SetpointIntegrator
+        from simulator.crazyflow import BLOCK, CrazyflowFleet, full_state
+        from swarm_common.fleet import Flight
+
+        super().__init__(scenario, start, seed)
+        self.full_state, self.block = full_state, BLOCK
+        flight = Flight(v_max=self.v_max, a_max=self.a_max, z_min=0.0, z_max=scenario.region.z_max + 1.0)
+        self.integrators = [SetpointIntegrator(flight) for _ in range(self.n)]
+        self.chunk = max(1, int(round(1.0 / flight.setpoint_rate / BLOCK)))  # blocks per setpoint
+        self.chunks = max(1, int(round(self.dt / (self.chunk * BLOCK))))  # setpoints per control period
+        self.fleet = CrazyflowFleet(self.pos, scenario.realism.crazyflow_drone)
+        hover = self.pos.copy()
+        for i in range(self.n):
+            self.fleet.command(i, full_state(hover[i], np.zeros(3), np.zeros(3)))
+        self.pos, self.vel, _ = self.fleet.fly(int(round(self.SETTLE / BLOCK)))
+        for i, integrator in enumerate(self.integrators):  # the reference the drone hovers under
+            integrator.anchor(hover[i], np.zeros(3))
+        self.reference = hover
+
+    def step(self, acc_cmd: np.ndarray) -> np.ndarray:
+        cmd = self.sanitize(acc_cmd)
+        self.pending.append(cmd)
+        applied = self.pending.popleft() if len(self.pending) > self.realism.latency_steps else np.zeros_like(cmd)
+        for i, integrator in enumerate(self.integrators):
+            integrator.follow(self.pos[i], self.vel[i])  # as the radio bridge does
+            integrator.command(applied[i])
+        for _ in range(self.chunks):
+            for i, integrator in enumerate(self.integrators):
+                ref = integrator.step(self.chunk * self.block)
+                self.reference[i] = ref.pos
+                self.fleet.command(i, self.full_state(ref.pos, ref.vel, ref.acc))
+            self.pos, self.vel, _ = self.fleet.fly(self.chunk)
+        self.acc = applied
+        return cmd
+
+
+def make_physics(scenario: Scenario, start: np.ndarray, seed: int = 0) -> SwarmPhysics:
+    """The scenario's plant (``realism.plant``)."""
+    if scenario.realism.plant == "crazyflow":
+        return CrazyflowPhysics(scenario, start, seed)
+    return SwarmPhysics(scenario, start, seed)

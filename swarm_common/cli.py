@@ -63,8 +63,17 @@ def add_scenario_args(p: argparse.ArgumentParser, seed: bool = True) -> None:
 
 def load_from_args(args: argparse.Namespace) -> Scenario:
     """The scenario named by ``--scenario`` with its ``--overlay`` files merged on, and (where the
-    command has them) ``--agents`` applied and the world of ``--seed`` checked, before anything starts."""
+    command has them) ``--plant`` and ``--agents`` applied and the world of ``--seed`` checked,
+    before anything starts."""
     scenario = load_scenario(args.scenario, args.overlay)
+    plant = getattr(args, "plant", None)
+    if isinstance(plant, str):
+        scenario = scenario.with_overrides(realism={"plant": plant})
+    if scenario.realism.plant == "crazyflow":
+        import importlib.util
+
+        if importlib.util.find_spec("crazyflow") is None:
+            raise ConfigError(f"{args.scenario}: the crazyflow plant needs the physics extra: pip install -e '.[physics]'")
     agents, seed = getattr(args, "agents", None), getattr(args, "seed", None)
     if isinstance(agents, int):
         try:

@@ -75,6 +75,10 @@ class Summary:
     min_obstacle_clearance: float
     samples: int
     lost: list[str] = field(default_factory=list)  # drones that lost their controller: not in T nor the flock metrics
+    # Plan vs flown (``tracking_errors``), m, over every drone and control period: the plant's
+    # departure from the NMPC's model (0 for the model itself); NaN without the accelerations.
+    tracking_median: float = float("nan")
+    tracking_p99: float = float("nan")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -89,7 +93,16 @@ class Summary:
                       "mean": {k: number(v) for k, v in data["mean"].items()},
                       "std": {k: number(v) for k, v in data["std"].items()},
                       "min_agent_distance": number(data["min_agent_distance"]),
-                      "min_obstacle_clearance": number(data["min_obstacle_clearance"])})
+                      "min_obstacle_clearance": number(data["min_obstacle_clearance"]),
+                      "tracking_median": number(data.get("tracking_median")),
+                      "tracking_p99": number(data.get("tracking_p99"))})
+
+
+def tracking_errors(pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, dt: float) -> np.ndarray:
+    """(steps - 1, N): how far each drone is, one control period on, from where the NMPC's model
+    (the double integrator) put it under the acceleration it was sent: plan vs flown."""
+    predicted = pos[:-1] + vel[:-1] * dt + 0.5 * acc[:-1] * dt * dt
+    return np.linalg.norm(pos[1:] - predicted, axis=-1)
 
 
 def mission_time(t: np.ndarray, pos: np.ndarray, params: MetricParams) -> float:
@@ -171,12 +184,14 @@ SAFETY_SERIES = ("agent_safety", "obs_safety")  # over every drone, lost ones to
 
 def summarize(
     t: np.ndarray, pos: np.ndarray, vel: np.ndarray, obstacles: np.ndarray, params: MetricParams,
-    lost: Sequence[str] = (), drones: Sequence[str] = (),
+    lost: Sequence[str] = (), drones: Sequence[str] = (), acc: np.ndarray | None = None, dt: float | None = None,
 ) -> Summary:
     """Mission time, collisions, and mean/std of each metric over [transient, T].
 
     ``lost`` (names among ``drones``, the trajectory's order) lost their controller during the run:
-    T and the flock metrics are over the others; collisions and safety over every drone."""
+    T and the flock metrics are over the others; collisions and safety over every drone. With the
+    commanded accelerations ``acc`` and the control period ``dt``: the tracking error too, over
+    the drones still controlled."""
     s, agent_contact, obstacle_contact, min_agent = _scan(t, pos, vel, obstacles, params)
     lost = [d for d in drones if d in set(lost)]
     flock = s
@@ -186,6 +201,11 @@ def summarize(
             return _summary_without_flock(s, agent_contact, obstacle_contact, min_agent, lost, params.transient)
         pos, vel = pos[:, keep], vel[:, keep]
         flock = _scan(t, pos, vel, obstacles, params)[0]
+    tracking = (float("nan"),) * 2
+    if acc is not None and dt is not None and len(t) > 1:  # (pos and vel hold the controlled drones now)
+        controlled = [i for i, d in enumerate(drones) if d not in lost] if lost else slice(None)
+        errors = tracking_errors(pos, vel, np.asarray(acc)[:, controlled], dt)
+        tracking = (float(np.median(errors)), float(np.percentile(errors, 99)))
     T = mission_time(t, pos, params)
     end = T if np.isfinite(T) else t[-1]
     window = (t >= params.transient) & (t <= end)
@@ -204,6 +224,8 @@ def summarize(
         min_obstacle_clearance=float(np.min(s.obstacle_clearance)),
         samples=int(window.sum()),
         lost=lost,
+        tracking_median=tracking[0],
+        tracking_p99=tracking[1],
     )
 
 
@@ -241,4 +263,7 @@ def format_summary(summary: Summary, title: str = "") -> str:
                  f"agent-obstacle {summary.obstacle_collisions}")
     lines.append(f"  min distance     agents {summary.min_agent_distance:.3f} m, "
                  f"obstacle surface {summary.min_obstacle_clearance:.3f} m")
+    if np.isfinite(summary.tracking_median):
+        lines.append(f"  tracking         plan vs flown after one period: median {summary.tracking_median * 100:.1f} cm, "
+                     f"p99 {summary.tracking_p99 * 100:.1f} cm")
     return "\n".join(lines)

@@ -107,7 +107,8 @@ def write_run(
     """Write all four files of a run record and return its metric summary; ``RecordNotWritten``
     (with the summary) when the folder cannot take them (a full disk, no permission)."""
     summary = summarize(traj.t, traj.pos, traj.vel, obstacles, MetricParams.from_scenario(scenario),
-                        lost=info.get("lost_drones", ()), drones=drone_ids(scenario.swarm.n_agents))
+                        lost=info.get("lost_drones", ()), drones=drone_ids(scenario.swarm.n_agents),
+                        acc=traj.acc_cmd, dt=scenario.mission.dt)
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
         write_trajectory(run_dir, traj)
@@ -199,4 +200,5 @@ def recompute_metrics(run_dir: Path | str) -> Summary:
     rec = load_run(run_dir)
     t = rec.trajectory
     return summarize(t.t, t.pos, t.vel, rec.obstacles, MetricParams.from_scenario(rec.scenario),
-                     lost=rec.info.get("lost_drones", ()), drones=drone_ids(rec.scenario.swarm.n_agents))
+                     lost=rec.info.get("lost_drones", ()), drones=drone_ids(rec.scenario.swarm.n_agents),
+                     acc=t.acc_cmd, dt=rec.scenario.mission.dt)

@@ -193,6 +193,11 @@ class NmpcParams:
         return self.control_horizon or self.horizon
 
 
+# crazyflow's Crazyflie 2.x models (simulator/crazyflow.py); cf2x_L250 is a stock Crazyflie 2.1.
+CRAZYFLOW_DRONES = ("cf2x_L250", "cf2x_P250", "cf2x_T350", "cf21B_500")
+PLANTS = ("double-integrator", "crazyflow")  # what the simulator flies (Realism.plant)
+
+
 @dataclass(frozen=True)
 class Realism:
     """Optional non-idealities of the simulator, all off by default."""
@@ -201,6 +206,11 @@ class Realism:
     pos_noise: float = spec(0.0, lo=0.0, hi=10.0, doc="std of position estimate noise, m")
     vel_noise: float = spec(0.0, lo=0.0, hi=10.0, doc="std of velocity estimate noise, m/s")
     latency_steps: int = spec(0, lo=0, hi=100, doc="command latency, control periods")
+    crazyflow_drone: str = spec("cf2x_L250", choices=CRAZYFLOW_DRONES,
+                                doc="with plant crazyflow: its drone model (cf2x_L250: a stock Crazyflie 2.1)")
+    plant: str = spec("double-integrator", choices=PLANTS,
+                      doc="what the simulator flies: the NMPC's own model, or crazyflow Crazyflies fed full-state "
+                          "setpoints as the radio bridge feeds real ones (pip install -e '.[physics]')")
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,8 @@ import pytest
 from simulator.emulator.config import DroneSpec
 from simulator.emulator.crtp import Decoded
 from simulator.emulator.firmware import ControlTarget, DroneModel
-from simulator.emulator.plants import PointMassPlant, full_state_command, make_plant, yaw_of
+from simulator.crazyflow import yaw_of
+from simulator.emulator.plants import PointMassPlant, full_state_command, make_plant
 from swarm_common.schema import ConfigError
 
 
@@ -88,3 +89,23 @@ def test_point_mass_plant_is_the_firmware_model_stepped():
         PointMassPlant().advance([b], k * 0.01, 0.01)
     np.testing.assert_array_equal(a.pos, b.pos)
     assert a.pos[2] == pytest.approx(0.5, abs=0.02)
+
+
+@pytest.mark.slow  # a closed-loop flight on the crazyflow plant
+def test_the_swarm_flies_a_forest_on_crazyflies_fed_the_radio_bridges_setpoints(tmp_path):
+    """The simulator's crazyflow plant (``realism.plant``): the agents' accelerations reach each
+    Crazyflie as the radio bridge's full-state setpoints. It crosses, with no collision, at the
+    altitude it started (a reference re-anchored at the drone every step let it sink to the ground)."""
+    from orchestrator.inprocess import run_inprocess
+    from swarm_common.runrecord import load_run
+    from test_distributed import SHORT
+    from swarm_common.scenario import scenario_from_toml
+
+    scenario = scenario_from_toml(SHORT).with_overrides(realism={"plant": "crazyflow"})
+    out = run_inprocess(scenario, "nmpc", seed=1, runs_root=tmp_path)
+    rec = load_run(out.run_dir)
+    assert rec.scenario.realism.plant == "crazyflow"
+    assert out.summary.completed and out.summary.agent_collisions == 0 and out.summary.obstacle_collisions == 0
+    z = rec.trajectory.pos[:, :, 2]
+    assert np.abs(z - z[0]).max() < 0.3  # no sinking
+    assert 0.0 < out.summary.tracking_median < 0.02  # a real drone's, not the model's exact 0

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from swarm_common.fleet import Flight, emulator_crazyflies, load_crazyflies
-from radio_bridge.setpoints import SetpointIntegrator
+from swarm_common.setpoints import SetpointIntegrator
 from swarm_common.schema import ConfigError
 
 GOOD = """

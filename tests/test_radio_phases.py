@@ -357,10 +357,10 @@ def test_a_blocked_link_call_does_not_shorten_the_phase_it_starts():
     assert landed - returned["land"] == within_a_tick(FLIGHT.land_duration + LANDING_GRACE)
 
 
-# --- the setpoint integrator (radio_bridge/setpoints.py) ---------------------------------------
+# --- the setpoint integrator (swarm_common/setpoints.py) ---------------------------------------
 
 def test_an_anchored_reference_holds_still_until_commanded():
-    from radio_bridge.setpoints import SetpointIntegrator
+    from swarm_common.setpoints import SetpointIntegrator
 
     integ = SetpointIntegrator(Flight())
     integ.anchor(np.array([1.0, 2.0, 1.0]), np.zeros(3))
@@ -371,7 +371,7 @@ def test_an_anchored_reference_holds_still_until_commanded():
 
 
 def test_at_the_speed_limit_the_streamed_acceleration_is_what_the_limit_leaves():
-    from radio_bridge.setpoints import SetpointIntegrator
+    from swarm_common.setpoints import SetpointIntegrator
 
     flight = Flight()
     integ = SetpointIntegrator(flight)
@@ -383,7 +383,7 @@ def test_at_the_speed_limit_the_streamed_acceleration_is_what_the_limit_leaves()
 
 
 def test_at_an_altitude_bound_nothing_pushes_further():
-    from radio_bridge.setpoints import SetpointIntegrator
+    from swarm_common.setpoints import SetpointIntegrator
 
     flight = Flight()
     integ = SetpointIntegrator(flight)
@@ -391,3 +391,39 @@ def test_at_an_altitude_bound_nothing_pushes_further():
     integ.command(np.array([0.0, 0.0, 1.0]))
     ref = integ.step(0.05)
     assert ref.pos[2] == flight.z_max and ref.vel[2] == 0.0 and ref.acc[2] == 0.0
+
+
+def test_a_new_acceleration_goes_on_from_the_reference_unless_the_drone_strayed():
+    """The drone's position controller holds a steady offset from its reference (its mass
+    parameter leaves out what it carries): re-anchoring at the drone every step would let it sink."""
+    from swarm_common.setpoints import REANCHOR_DISTANCE, REANCHOR_SPEED, SetpointIntegrator
+
+    integ = SetpointIntegrator(Flight())
+    integ.anchor(np.array([0.0, 0.0, 1.0]), np.zeros(3))
+    integ.command(np.array([0.0, 0.0, 0.5]))
+    climbing = integ.step(0.1)
+    sagged = climbing.pos - np.array([0.0, 0.0, 0.03])  # 3 cm under its reference, as a Mellinger hovers
+    assert integ.follow(sagged, climbing.vel - np.array([0.0, 0.0, 0.1])) is False
+    np.testing.assert_array_equal(integ.ref.pos, climbing.pos)  # the reference went on, not down to the drone
+    np.testing.assert_array_equal(integ.ref.vel, climbing.vel)
+    far = climbing.pos + np.array([REANCHOR_DISTANCE + 0.01, 0.0, 0.0])
+    assert integ.follow(far, climbing.vel) is True
+    np.testing.assert_array_equal(integ.ref.pos, far)
+    fast = integ.ref.vel + np.array([0.0, REANCHOR_SPEED + 0.01, 0.0])
+    assert integ.follow(integ.ref.pos, fast) is True
+    np.testing.assert_array_equal(integ.ref.vel, fast)
+    assert integ.follow(integ.ref.pos + 0.19 * np.array([1.0, 0.0, 0.0]), integ.ref.vel) is False  # within 0.2 m
+
+
+def test_a_drone_that_lags_its_reference_is_not_pulled_back_to_where_it_is_each_step():
+    """The drone stays put (mocap at the hover point) while the agent asks for +0.2 m/s^2: the
+    reference runs ahead across the agent's steps, and starts again at the drone once 0.2 m away."""
+    from swarm_common.setpoints import REANCHOR_DISTANCE
+
+    pilot = Pilot()
+    pilot.flying()
+    before = len(pilot.calls("send_full_state"))
+    pilot.run(2.0)
+    xs = [pos[0] - pilot.pos[0] for _, (pos, _, _) in pilot.calls("send_full_state")[before:]]
+    assert 0.5 * REANCHOR_DISTANCE < max(xs) <= REANCHOR_DISTANCE + 0.05  # anchored every step: under 1 mm
+    assert min(xs[len(xs) // 2:]) < 0.05  # and re-anchored at the drone once it strayed

@@ -13,7 +13,8 @@ from simulator.emulator.config import (
     DEFAULT_PROTOCOL, PROTOCOL_RANGE, EmulatorConfig, build_config, parse_hide_mocap, parse_protocol_versions,
 )
 from simulator.emulator.emulator import Emulator
-from simulator.emulator.plants import CRAZYFLOW_DRONES, DEFAULT_CRAZYFLOW_DRONE, PHYSICS
+from simulator.crazyflow import CRAZYFLOW_DRONES, DEFAULT_CRAZYFLOW_DRONE
+from simulator.emulator.plants import PHYSICS
 from swarm_common.schema import ConfigError
 from swarm_common.cli import add_bus_args, add_scenario_args, bus_from_args, load_from_args, setup_logging
 

@@ -2,10 +2,14 @@
 
 The agents command an acceleration once per control step (dt = 0.1 s). The Crazyflie's own
 position controller wants a reference (position, velocity, acceleration feed-forward) at a
-higher rate. Each new acceleration is anchored at the measured state (so it acts on the drone
-as it is, which is what the NMPC assumed) and integrated with the double integrator until the
-next one. Every reference respects the flight limits: |a| <= a_max, |v| <= v_max, z in
-[z_min, z_max].
+higher rate. Each new acceleration is integrated with the double integrator until the next one,
+from the reference where it is (``follow``): a drone's position controller holds a small steady
+offset from its reference (its mass parameter leaves out a deck, a battery), and a reference
+re-anchored at the measured state every step would never let it build up, so the drone would
+sink (found with the crazyflow plant). A drone that strayed from its reference by more than
+``REANCHOR_DISTANCE`` or ``REANCHOR_SPEED`` gets its reference anchored at the measured state
+again (so the acceleration acts on the drone as it is, which is what the NMPC assumed). Every
+reference respects the flight limits: |a| <= a_max, |v| <= v_max, z in [z_min, z_max].
 """
 
 from __future__ import annotations
@@ -16,6 +20,10 @@ import numpy as np
 
 from swarm_common.fleet import Flight
 from swarm_common.dynamics import braking_acceleration, clip_norm
+
+
+REANCHOR_DISTANCE = 0.2  # m between the drone and its reference: beyond, the reference starts again at the drone
+REANCHOR_SPEED = 0.5  # m/s between their velocities: the same
 
 
 @dataclass
@@ -38,6 +46,17 @@ class SetpointIntegrator:
         """Restart the reference at a measured state."""
         self.ref = FullStateReference(self._clip_pos(np.asarray(pos, float)), clip_norm(np.asarray(vel, float),
                                                                               self.flight.v_max), np.zeros(3))
+
+    def follow(self, pos: np.ndarray, vel: np.ndarray) -> bool:
+        """Before a new acceleration: go on from the reference, unless the drone at (pos, vel)
+        is more than ``REANCHOR_DISTANCE`` from it or ``REANCHOR_SPEED`` off its velocity; then
+        anchor there. True if it anchored."""
+        pos, vel = np.asarray(pos, float), np.asarray(vel, float)
+        if (np.linalg.norm(pos - self.ref.pos) > REANCHOR_DISTANCE
+                or np.linalg.norm(vel - self.ref.vel) > REANCHOR_SPEED):
+            self.anchor(pos, vel)
+            return True
+        return False
 
     def command(self, acc: np.ndarray) -> None:
         """A new acceleration (m/s^2), limited to a_max, held until the next command."""

@@ -1,0 +1,93 @@
+"""N Crazyflies of the crazyflow library in one batched simulation (the ``physics`` extra).
+
+Each is a Crazyflie 2.x model (identified ``cf2x_L250`` by default: a stock Crazyflie 2.1 with
+the 250 mAh battery) under crazyflow's port of the firmware's Mellinger controller, stepped at
+500 Hz with the state controller at 100 Hz, commanded by full-state setpoints. The emulator flies
+its drones with it (``simulator/emulator/plants.py``); so can the simulator (``SwarmPhysics``
+with ``realism.plant = "crazyflow"``).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+
+from swarm_common.scenario import CRAZYFLOW_DRONES
+from swarm_common.schema import ConfigError
+
+DEFAULT_CRAZYFLOW_DRONE = CRAZYFLOW_DRONES[0]
+FREQ = 500  # Hz, dynamics
+BLOCK = 0.01  # s per step call: 5 dynamics steps, one state-controller update
+
+
+def full_state(pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, yaw: float = 0.0, yawrate: float = 0.0) -> np.ndarray:
+    """crazyflow's 16-number state command [pos, vel, acc, quat xyzw, body rates]; the quaternion is
+    the yaw's (an all-zero one is NaN in crazyflow)."""
+    return np.concatenate([pos, vel, acc, (0.0, 0.0, math.sin(yaw / 2.0), math.cos(yaw / 2.0)), (0.0, 0.0, yawrate)])
+
+
+def yaw_of(quat_xyzw: np.ndarray) -> float:
+    x, y, z, w = (float(v) for v in quat_xyzw)
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+class CrazyflowFleet:
+    """``len(start)`` drones placed at ``start`` (n, 3), level and still; ``command`` sets a drone's
+    full-state setpoint, ``fly(blocks)`` advances every drone by blocks x 10 ms."""
+
+    def __init__(self, start: np.ndarray, drone: str = DEFAULT_CRAZYFLOW_DRONE) -> None:
+        if drone not in CRAZYFLOW_DRONES:
+            raise ConfigError(f"crazyflow drone {drone!r}: one of {', '.join(CRAZYFLOW_DRONES)}")
+        # Small arrays: XLA's thread pools would only contend with the bus processes for the cores.
+        os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+        try:
+            import jax.numpy as jnp
+            from crazyflow.control import Control
+            from crazyflow.drones import Drone
+            from crazyflow.sim import Sim
+        except ImportError as exc:
+            raise ConfigError(f"the crazyflow plant needs the physics extra: pip install -e '.[physics]' "
+                              f"({type(exc).__name__}: {exc})") from None
+        self.jnp, self.drone = jnp, drone
+        start = np.asarray(start, dtype=float).reshape(-1, 3)
+        self.n = len(start)
+        self.sim = Sim(n_drones=self.n, control=Control.state, drone=Drone(drone), freq=FREQ, state_freq=100,
+                       attitude_freq=500)
+        self.sim.reset()
+        self.place(start, np.zeros_like(start), np.ones(self.n, dtype=bool))
+        self.cmd = np.zeros((1, self.n, 16))
+        for i in range(self.n):
+            self.cmd[0, i] = full_state(start[i], np.zeros(3), np.zeros(3))
+        self.fly(1)  # compiles the step now (seconds), not at the first tick
+
+    def place(self, pos: np.ndarray, vel: np.ndarray, which: np.ndarray) -> None:
+        """Put drones ``which`` (bool, n) at ``pos``/``vel`` (n, 3): level, not rotating, their
+        controller's integrators cleared."""
+        jnp, data = self.jnp, self.sim.data
+        mask = jnp.asarray(which)[None, :, None]
+        states = data.states
+        level = jnp.zeros_like(states.quat).at[..., 3].set(1.0)
+        states = states.replace(pos=jnp.where(mask, jnp.asarray(pos)[None], states.pos),
+                                vel=jnp.where(mask, jnp.asarray(vel)[None], states.vel),
+                                quat=jnp.where(mask, level, states.quat),
+                                ang_vel=jnp.where(mask, 0.0, states.ang_vel))
+        controls = data.controls
+        state_ctrl = controls.state.replace(pos_err_i=jnp.where(mask, 0.0, controls.state.pos_err_i))
+        attitude = controls.attitude
+        if hasattr(attitude, "r_int_error"):
+            attitude = attitude.replace(r_int_error=jnp.where(mask, 0.0, attitude.r_int_error))
+        self.sim.data = data.replace(states=states, controls=controls.replace(state=state_ctrl, attitude=attitude))
+
+    def command(self, i: int, cmd: np.ndarray) -> None:
+        self.cmd[0, i] = cmd
+
+    def fly(self, blocks: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Advance blocks x 10 ms under the current commands; positions, velocities (n, 3) and
+        attitudes (n, 4, xyzw) after."""
+        for _ in range(blocks):
+            self.sim.state_control(self.cmd)
+            self.sim.step(int(round(BLOCK * FREQ)))
+        states = self.sim.data.states
+        return tuple(np.asarray(a)[0].astype(float) for a in (states.pos, states.vel, states.quat))
