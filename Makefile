@@ -20,8 +20,10 @@ $(PHYSICS): $(STAMP)
 
 setup: $(STAMP)
 
+# `make demo VIEW=web` to watch in a browser (live, file or none as `swarm run --view`)
+VIEW ?=
 demo: $(STAMP)
-	$(BIN)/swarm run --scenario forest-b --controller nmpc --mode decentralized --seed 3
+	$(BIN)/swarm run --scenario forest-b --controller nmpc --mode decentralized --seed 3 $(if $(VIEW),--view $(VIEW))
 
 test: $(PHYSICS)
 	$(BIN)/python -m pytest -q

@@ -6,6 +6,7 @@ import argparse
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 from swarm_common.cli import (
@@ -15,7 +16,7 @@ from swarm_common.cli import (
 
 def drones_named(values: list[str], fleet: list[str]) -> list[str]:
     """The drones of ``--drone cf2 --drone cf4`` or ``--drone cf2,cf4``, each in ``fleet`` and once."""
-    named = [d for v in values for d in v.split(",") if d]
+    named = [d.strip() for v in values for d in v.split(",") if d.strip()]
     unknown = [d for d in named if d not in fleet]
     if unknown or not named:
         raise ValueError(f"--drone {','.join(unknown) or '(none)'}: this swarm's drones are {', '.join(fleet)}")
@@ -38,11 +39,7 @@ def without_drone_args(argv: list[str]) -> list[str]:
     return out
 
 
-INTERRUPTED = 130  # swarm's exit code after Ctrl-C (or SIGTERM to an agent)
-
-
-def _interrupt(signum: int, frame) -> None:
-    raise KeyboardInterrupt(signal.Signals(signum).name)
+INTERRUPTED = 130  # swarm's exit code after Ctrl-C
 
 
 def _die_with_parent() -> None:
@@ -68,7 +65,7 @@ def run_agents(drones: list[str], argv: list[str]) -> int:
         stopping.append(signum)
         for proc in children.values():
             if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM if signum != signal.SIGINT else signal.SIGINT)
+                proc.send_signal(signal.SIGTERM)  # (CasADi may swallow a SIGINT that lands in a solve)
 
     for sig in (signal.SIGTERM, signal.SIGHUP, signal.SIGINT):
         signal.signal(sig, pass_on)
@@ -110,7 +107,6 @@ def cmd_agent(args: argparse.Namespace) -> int:
     if len(named) > 1:
         return run_agents(named, args.argv)
     args.drone = named[0]
-    signal.signal(signal.SIGTERM, _interrupt)  # closes the session and token on the way out (exit 130)
     controller = make_controller(args.controller, sc, realtime=args.realtime)
     drones = drone_ids(sc.swarm.n_agents)
     impairment = None
@@ -123,8 +119,25 @@ def cmd_agent(args: argparse.Namespace) -> int:
                         sc.swarm.neighbours, sc.nmpc.plan_timeout, bus_from_args(args, agent_identity(args.drone)), args.swarm_id,
                         lockstep=lockstep, impairment=impairment, hearing=Hearing.from_scenario(sc, lockstep),
                         starts=dict(zip(drones, world.start)), dt=sc.mission.dt,
-                        bounds=PhysicalBounds.of_scenario(sc))
-    return run_process(proc)
+                        bounds=PhysicalBounds.of_scenario(sc), world_id=world.fingerprint())
+    stop_on_signals(proc)
+    print(f"swarm agent {args.drone}: up on swarm {args.swarm_id} (world {world.fingerprint()}, "
+          f"{'lockstep' if lockstep else 'real time'}); waiting for the run's start", file=sys.stderr, flush=True)
+    code = run_process(proc)
+    if proc.refused:
+        print(f"swarm agent {args.drone}: refused the run's start: {proc.refused}", file=sys.stderr)
+    return code
+
+
+def stop_on_signals(proc) -> None:
+    """SIGTERM, SIGINT and SIGHUP end the agent as the run's stop does: its loop ends, its session
+    and token close (exit 0). A flag and a thread, not an exception: CasADi swallows an interrupt
+    that lands in a solve, and a lock held at that moment must not be taken again."""
+    def handler(signum: int, frame) -> None:
+        threading.Thread(target=proc.stop, name="stop", daemon=True).start()
+
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(sig, handler)
 
 
 def cmd_central(args: argparse.Namespace) -> int:

@@ -34,6 +34,7 @@ from swarm_common.wire import (
 )
 
 log = logging.getLogger("swarm.agent")
+SOURCE_GRACE = 10.0  # s without the states' source (once started): the run is over, the agent ends
 MAX_CELLS = 400  # a range needing more cells than this subscribes to every state (one subscription)
 
 
@@ -92,12 +93,18 @@ class AgentProcess:
                  lockstep: bool = True, plan_wait: float = 1.0, impairment: Impairment | None = None,
                  ready_wait: float = 3.0, hearing: Hearing | None = None,
                  starts: dict[str, np.ndarray] | None = None, dt: float = 0.1,
-                 bounds: PhysicalBounds | None = None) -> None:
+                 bounds: PhysicalBounds | None = None, world_id: str = "") -> None:
         """``hearing``: a communication range (None: every drone's states and plans); ``starts``:
         where the drones start (the first cells and plans to subscribe to, so that tick 0's states
         and plans are heard; without it, subscriptions start after the first step); ``dt``: the
         control period (how far ahead a stream's next tick may plausibly be); ``bounds``: states and
-        plans beyond what a drone can do are dropped (``PhysicalBounds.of_scenario``)."""
+        plans beyond what a drone can do are dropped (``PhysicalBounds.of_scenario``); ``world_id``:
+        the fingerprint of the world this agent flies (``World.fingerprint``): a start command for
+        another world, or for the other clock, is refused and the agent ends (exit code 2).
+
+        Once started, an agent whose states' source (the simulator or the mocap bridge) has been
+        gone for ``SOURCE_GRACE`` s ends too: its run is over, or lost, and no later run may take
+        it for one of its own."""
         if drone not in drones:
             raise ValueError(f"unknown drone {drone!r}; this swarm has {', '.join(drones)}")
         self.drone, self.drones = drone, list(drones)
@@ -116,6 +123,11 @@ class AgentProcess:
         self.lost_at: dict[int, frozenset[str]] = {}  # lockstep: tick -> the drones its clock named lost
         self.ticks: queue.Queue[int | None] = queue.Queue()
         self.stopped = False
+        self.world_id = world_id
+        self.refused: str | None = None  # why this agent refused its run's start (then it ends, exit 2)
+        self.started = False
+        self.sources: set[str] = set()  # the states' sources whose liveliness tokens are up (sim, mocap)
+        self.sources_gone_since: float | None = None
         self.bad = BadMessages(f"agent {drone}")
         self.seq = Sequencer()
         self.stale_count = 0
@@ -153,6 +165,8 @@ class AgentProcess:
             subscribe(self.session, self.keys.clock(), Clock, self._on_clock, self.bad, order=self.order),
             subscribe(self.session, self.keys.cmd("**"), Command, self._on_cmd, self.bad),
             self.session.liveliness().declare_subscriber(self.keys.alive("controller"), self._on_alive, history=True),
+            *(self.session.liveliness().declare_subscriber(self.keys.alive(role), self._on_source, history=True)
+              for role in ("sim", "mocap")),
         ]
         self.publishers = {kind: self.session.declare_publisher(key(drone)) for kind, key in
                            (("setpoint", self.keys.setpoint), ("plan", self.keys.plan),
@@ -250,8 +264,38 @@ class AgentProcess:
     def _on_cmd(self, msg: Command, key: str) -> None:
         if msg.target not in ("all", self.drone):
             return  # another drone's command
+        if msg.command == "start" and msg.target == "all" and not self.started:
+            why = self._refuses(msg)
+            if why:
+                self.refused = why
+                log.error("agent %s: refusing the start: %s", self.drone, why)
+                self.stop()
+                return
+            self.started = True
         if msg.command in ("stop", "emergency"):
             self.stop()
+
+    def _refuses(self, start: Command) -> str | None:
+        """Why this agent cannot fly the run that ``start`` starts (None: it can)."""
+        if start.world and self.world_id and start.world != self.world_id:
+            return (f"the run flies world {start.world}, this agent {self.world_id} (another scenario file or "
+                    "seed: give every process the same world.toml, docs/multi-machine.md)")
+        clock = "lockstep" if self.lockstep else "realtime"
+        if start.clock and start.clock != clock:
+            return f"the run's clock is {start.clock}, this agent's {clock} (--realtime on both, or neither)"
+        return None
+
+    def _on_source(self, sample: zenoh.Sample) -> None:
+        name = "/".join(str(sample.key_expr).split("/")[-2:])
+        with self.cond:
+            (self.sources.add if sample.kind == zenoh.SampleKind.PUT else self.sources.discard)(name)
+            self.sources_gone_since = None if self.sources else time.monotonic()
+
+    def source_lost(self) -> bool:
+        """Started, and the states' source gone for ``SOURCE_GRACE`` s."""
+        with self.cond:
+            since = self.sources_gone_since
+        return self.started and since is not None and time.monotonic() - since >= SOURCE_GRACE
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         drone = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -384,8 +428,16 @@ class AgentProcess:
         return True
 
     def run(self) -> int:
+        """Until stopped (0), the start refused (2) or the states' source lost (1)."""
         while not self.stopped:
-            tick = self.ticks.get()
+            try:
+                tick = self.ticks.get(timeout=1.0)
+            except queue.Empty:
+                if self.source_lost():
+                    log.error("agent %s: the states' source (simulator or mocap bridge) has been gone for %.0f s: "
+                              "ending", self.drone, SOURCE_GRACE)
+                    return 1
+                continue
             if tick is None:
                 break
             while not self.ticks.empty():  # behind: skip to the newest tick
@@ -396,7 +448,7 @@ class AgentProcess:
                 tick = newer
             if not self.stopped:
                 self.step(tick)
-        return 0
+        return 2 if self.refused else 0
 
     def close(self) -> None:
         self.token.undeclare()

@@ -35,7 +35,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
                                 view=view_mode(args), web_port=args.web_port)
     print(format_summary(outcome.summary, title))
     print(f"  wall time        {outcome.wall_time:.1f} s")
-    print_run_record(outcome.run_dir)
+    print_run_record(outcome.run_dir, outcome.view)
     return 0
 
 
@@ -97,13 +97,17 @@ def metrics_printed_if_unwritten(title: str):
         raise
 
 
-def print_run_record(run_dir: Path | None) -> None:
-    """Where the run record is, and its Rerun recording if one was written."""
-    if run_dir is None:
-        return
-    print(f"run record: {run_dir}")
-    if (run_dir / "run.rrd").is_file():
-        print(f"rerun recording: {run_dir / 'run.rrd'} (replay: swarm view {run_dir})")
+def print_run_record(run_dir: Path | None, view=None) -> None:
+    """Where the run record is and its Rerun recording, if one was written (and how to watch it);
+    then a web viewer still serving (``view``) serves until Ctrl-C, saying so."""
+    from orchestrator.view.rerun_view import finish_view
+
+    if run_dir is not None:
+        print(f"run record: {run_dir}")
+        if (run_dir / "run.rrd").is_file():
+            print(f"rerun recording: {run_dir / 'run.rrd'} (replay: swarm view {run_dir}; "
+                  f"in a browser: swarm view {run_dir} --view web)", flush=True)
+    finish_view(view, done="the flight is over (its metrics and record above)")
 
 
 def view_mode(args: argparse.Namespace) -> str:
@@ -155,7 +159,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     hosts = hosts_table(load_run(outcome.run_dir).info)
     if hosts:
         print(hosts)
-    print_run_record(outcome.run_dir)
+    print_run_record(outcome.run_dir, outcome.view)
     return 0
 
 
@@ -177,7 +181,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
     for drone, phase in sorted(outcome.phases.items()):
         print(f"  {drone}: {phase}")
     print(f"  wall time        {outcome.wall_time:.1f} s")
-    print_run_record(outcome.run_dir)
+    print_run_record(outcome.run_dir, outcome.view)
     return 0
 
 

@@ -23,13 +23,14 @@ import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
 from agent.factory import absolute_kind, check_kind, controller_label, is_plugin, load_plugin
 from orchestrator.inprocess import timing_stats
 from orchestrator.recorder import Checkpoint, Recorder
-from orchestrator.view.rerun_view import finish_view, open_world_view
+from orchestrator.view.rerun_view import end_view, open_world_view
 from swarm_common.wire import drone_ids
 from swarm_common.bus import CONTROL, BusConfig, Impairment, PhysicalBounds, free_port, open_session
 from swarm_common.metrics import Summary
@@ -136,6 +137,20 @@ class DistributedOutcome:
     summary: Summary
     events: list[dict] = field(default_factory=list)
     wall_time: float = 0.0
+    view: Any = None  # a web viewer still serving (the command calls finish_view after its output)
+
+
+def controllers_on_bus(session: zenoh.Session, keys: Keys, timeout: float = 1.0, rounds: int = 3) -> set[str]:
+    """The drones whose controller's liveliness token is on the bus now. Asked ``rounds`` times,
+    0.5 s apart: a session just opened may not have heard of the others' yet."""
+    found: set[str] = set()
+    for i in range(rounds):
+        if i:
+            time.sleep(0.5)
+        for reply in session.liveliness().get(keys.alive("controller", "*"), timeout=timeout):
+            if reply.ok is not None:
+                found.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+    return found
 
 
 def _child_env() -> dict[str, str]:
@@ -182,7 +197,10 @@ def run_distributed(
         Impairment.parse(impair)  # refuse a bad spec before any process starts
     world = make_world(scenario, seed)
     drones = drone_ids(scenario.swarm.n_agents)
-    external = list(external or [])
+    external = [d.strip() for item in external or [] for d in item.split(",") if d.strip()]
+    twice = sorted({d for d in external if external.count(d) > 1})
+    if twice:
+        raise ValueError(f"--external {', '.join(twice)} named twice")
     if set(external) - set(drones):
         raise ValueError(f"external drone(s) {', '.join(sorted(set(external) - set(drones)))}: "
                          f"this swarm has {', '.join(drones)}")
@@ -191,13 +209,20 @@ def run_distributed(
     faults = list(faults or [])
     check_faults(faults, drones, set() if mode == "centralized" else set(drones) - set(external), scenario)
     fault_plan = FaultPlan(faults, scenario.mission.dt, lockstep)
-    spawned = ["sim", "central"] if mode == "centralized" else ["sim", *(agent_identity(d) for d in drones
-                                                                         if d not in external)]
+    spawned_agents = [] if mode == "centralized" else [d for d in drones if d not in external]
+    spawned = ["sim", "central"] if mode == "centralized" else ["sim", *(agent_identity(d) for d in spawned_agents)]
+    explicit_id = swarm_id is not None
     run = open_bus_run(new_run_dir(runs_root, scenario.name, controller_label(controller), mode, world.seed),
                        world, drones, bus, swarm_id, view, web_port, spawned=spawned,
                        roles=["sim", "central"] if mode == "centralized" else ["sim"])
     run_dir, logs, swarm_id, bus, keys = run.run_dir, run.logs, run.swarm_id, run.bus, run.keys
     session, recorder, children = run.session, run.recorder, run.children
+    if explicit_id:  # a swarm id others can share: no agent of ours may meet one already flying that drone
+        doubled = sorted(controllers_on_bus(session, keys) & set(spawned_agents))
+        if doubled:
+            run.close()
+            raise ValueError(f"an agent for {', '.join(doubled)} is already on swarm {swarm_id!r} (another host, or "
+                             f"one left over): name it with --external {' --external '.join(doubled)}, or stop it")
     common = ["--scenario", str(run_dir / "scenario.toml"), "--swarm-id", swarm_id]
     clock = ["--lockstep"] if lockstep else ["--realtime"]
     holds = [arg for tick in sorted(fault_plan.hold_ticks()) for arg in ("--hold-at", str(tick))]
@@ -231,7 +256,9 @@ def run_distributed(
         startup = time.perf_counter() - started
         if progress:
             print(f"{len(children.procs)} processes up in {startup:.1f} s; flying", file=sys.stderr)
-        session.put(keys.cmd("all"), encode(seq.stamp(Command(target="all", command="start"))), **CONTROL)
+        session.put(keys.cmd("all"), encode(seq.stamp(Command(target="all", command="start", world=world.fingerprint(),
+                                                              clock="lockstep" if lockstep else "realtime"))),
+                    **CONTROL)
         children.start_cpu_clock()
         last_print = 0.0
         holds_seen, planned_holds = 0, fault_plan.hold_ticks()
@@ -296,8 +323,7 @@ def run_distributed(
             run.sink.close()
         raise failure
     summary = write_run(run_dir, run.resolved, world.obstacles, trajectory, info)
-    finish_view(run.sink)
-    return DistributedOutcome(run_dir, summary, recorder.events, wall)
+    return DistributedOutcome(run_dir, summary, recorder.events, wall, view=end_view(run.sink))
 
 
 @dataclass

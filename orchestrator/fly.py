@@ -19,12 +19,13 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from orchestrator.distributed import Fault, FaultPlan, check_faults, keep_partial_record, open_bus_run
 from orchestrator.recorder import Checkpoint, Recorder
-from orchestrator.view.rerun_view import finish_view
+from orchestrator.view.rerun_view import end_view
 from radio_bridge.phases import LANDING_GRACE, PHASES
 from swarm_common.fleet import load_crazyflies
 from swarm_common.wire import drone_ids
@@ -46,6 +47,7 @@ class FlyOutcome:
     phases: dict[str, str]
     events: list[dict] = field(default_factory=list)
     wall_time: float = 0.0
+    view: Any = None  # a web viewer still serving (the command calls finish_view after its output)
 
 
 class RadioPhases:
@@ -269,5 +271,4 @@ def run_fly(
             run.sink.close()
         raise failure
     summary = write_run(run_dir, run.resolved, world.obstacles, trajectory, info)
-    finish_view(run.sink)
-    return FlyOutcome(run_dir, summary, info["phases"], recorder.events, wall)
+    return FlyOutcome(run_dir, summary, info["phases"], recorder.events, wall, view=end_view(run.sink))

@@ -6,6 +6,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -39,6 +40,7 @@ class RunOutcome:
     run_dir: Path | None
     summary: Summary
     wall_time: float
+    view: Any = None  # a web viewer still serving (the command calls finish_view after its output)
 
 
 def timing_stats(solve_time: np.ndarray) -> dict[str, float]:
@@ -99,8 +101,9 @@ def run_inprocess(
         return RunOutcome(None, summary, result.wall_time)
     run_dir = new_run_dir(runs_root, scenario.name, controller_label(controller), mode, world.seed)
     summary = write_run(run_dir, resolved, world.obstacles, result.trajectory, info)
+    sink = None
     if view != "none":
-        from orchestrator.view.rerun_view import build_recording, finish_view
+        from orchestrator.view.rerun_view import build_recording, end_view
 
-        finish_view(build_recording(run_dir, view, web_port))
-    return RunOutcome(run_dir, summary, result.wall_time)
+        sink = end_view(build_recording(run_dir, view, web_port))
+    return RunOutcome(run_dir, summary, result.wall_time, view=sink)

@@ -13,7 +13,7 @@ import sys
 import threading
 from pathlib import Path
 
-from swarm_common.cli import add_secure_args, setup_logging
+from swarm_common.cli import add_secure_args, setup_logging, zenoh_endpoint
 from swarm_common.security import DEFAULT_PKI
 
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"  # loopback unless asked: other machines need --listen
@@ -133,10 +133,10 @@ def cmd_pki(args: argparse.Namespace) -> int:
 
 def add_cli(sub) -> None:
     p = sub.add_parser("router", help="a Zenoh router: the bus between machines, and the gate of --secure")
-    p.add_argument("--listen", action="append", default=[],
+    p.add_argument("--listen", action="append", default=[], type=zenoh_endpoint,
                    help=f"endpoint (default {DEFAULT_ROUTER_ENDPOINT}, or {DEFAULT_SECURE_ENDPOINT} with --secure: "
                         "this machine only; for other machines e.g. tls/0.0.0.0:7447)")
-    p.add_argument("--connect", action="append", default=[],
+    p.add_argument("--connect", action="append", default=[], type=zenoh_endpoint,
                    help="another machine's router to join, e.g. tcp/10.0.0.1:7447 (a router per host, "
                         "docs/multi-machine.md); repeatable; not with --secure")
     p.add_argument("--zenoh-config", default=None, help="a full Zenoh router config file instead")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import re
 from typing import TYPE_CHECKING, Protocol
 
 from swarm_common.scenario import Scenario, load_scenario
@@ -53,6 +54,18 @@ def positive_seconds(text: str) -> float:
     return value
 
 
+ENDPOINT = re.compile(r"(tcp|udp|tls|quic|ws)/(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.\-_]+):(\d{1,5})|unixsock-stream/.+")
+
+
+def zenoh_endpoint(text: str) -> str:
+    """An argparse type: a Zenoh endpoint, ``<protocol>/<host>:<port>`` (e.g. tcp/10.0.0.1:7447)."""
+    match = ENDPOINT.fullmatch(text.strip())
+    if match is None or (match.group(3) and not 1 <= int(match.group(3)) <= 65535):
+        raise argparse.ArgumentTypeError(f"{text!r}: a Zenoh endpoint is <protocol>/<host>:<port>, "
+                                         "e.g. tcp/10.0.0.1:7447 or tls/10.0.0.1:7447")
+    return text.strip()
+
+
 def add_scenario_args(p: argparse.ArgumentParser, seed: bool = True) -> None:
     """``--scenario``, ``--overlay`` and (optionally) ``--seed``."""
     p.add_argument("--scenario", "-s", default="forest-b", help="scenario name or TOML path")
@@ -92,7 +105,8 @@ def add_bus_args(p: argparse.ArgumentParser, swarm_id: bool = True) -> None:
         p.add_argument("--swarm-id", default="default", help="key prefix swarm/<id>/...")
     p.add_argument("--hub-port", type=port_number, default=7450, help="loopback hub port (default 7450)")
     p.add_argument("--zenoh-config", default=None, help="Zenoh config file (e.g. to reach routers)")
-    p.add_argument("--connect", action="append", default=[], help="Zenoh endpoint, e.g. tcp/10.0.0.2:7447")
+    p.add_argument("--connect", action="append", default=[], type=zenoh_endpoint,
+                   help="Zenoh endpoint, e.g. tcp/10.0.0.2:7447")
     add_secure_args(p)
 
 

@@ -21,7 +21,7 @@ from swarm_common.clock import HOST_NAME, MAX_HOST_NAME, wall_time
 
 SCHEMA_VERSION = 5  # 2: states on cell keys, State.in_range, Telemetry.overheard / neighbours; 3: event/<source>;
 # 4: Clock.lost and unapplied, Command.tick, the commands resume and writeoff; 5: Telemetry.host and its
-# traffic counters (messages_in, bytes_in, messages_out, bytes_out)
+# traffic counters (messages_in, bytes_in, messages_out, bytes_out), Command.world and clock
 # A drone id is one key-expression chunk of ASCII letters, digits, - and _: cf1, drone-7 ("all" is
 # the command target of every drone, never a drone).
 DRONE_ID = re.compile(r"(?!all$)[A-Za-z][A-Za-z0-9_\-]*")
@@ -290,6 +290,8 @@ class Command(Message):
     command: str = "stop"
     pos: list = field(default_factory=list)  # land: the pad [x, y] to land on; empty: where it is
     tick: int = 0  # resume to all: the held tick it ends
+    world: str = ""  # start: the run's world (World.fingerprint); an agent flying another refuses
+    clock: str = ""  # start: "lockstep" or "realtime"; an agent on the other clock refuses
 
     def check(self) -> None:
         if self.command not in COMMANDS:

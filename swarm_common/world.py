@@ -27,6 +27,22 @@ class World:
     obstacles: np.ndarray
     start: np.ndarray
 
+    def fingerprint(self) -> str:
+        """12 hex digits that change with anything the agents' flight depends on: every scenario
+        setting (not its name, description, seed or realism) and the cylinders and starts as generated; the same
+        for a world and its written-out (resolved) scenario."""
+        import hashlib
+        import json
+        from dataclasses import asdict
+
+        # (the obstacles and start sections only say how the arrays below were made; realism is
+        # the simulator's own business)
+        settings = {k: v for k, v in asdict(self.scenario).items()
+                    if k not in ("name", "description", "seed", "obstacles", "start", "realism")}
+        body = json.dumps({"settings": settings, "obstacles": np.round(self.obstacles, 9).tolist(),
+                           "start": np.round(self.start, 9).tolist()}, sort_keys=True, default=str)
+        return hashlib.sha256(body.encode()).hexdigest()[:12]
+
     def resolved_scenario(self) -> Scenario:
         """The scenario with the generated obstacles and start positions written out explicitly."""
         obstacles = replace(

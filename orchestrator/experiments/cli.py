@@ -22,6 +22,7 @@ from orchestrator.experiments.runner import (
 )
 from orchestrator.experiments.sets import SETS, ExperimentSet
 from orchestrator.experiments.sweep import MODELS
+from swarm_common.scenario import PLANTS
 from swarm_common.cli import add_scenario_args, add_secure_args, at_least, load_from_args, positive_seconds
 
 def run_experiment(
@@ -113,7 +114,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 def cmd_sweep(args: argparse.Namespace) -> int:
     from orchestrator.experiments.sweep import run_sweep
 
-    run_sweep(args.scenarios, args.seeds, args.models, args.json)
+    run_sweep(args.scenarios, args.seeds, args.models, args.json, tuple(args.plants))
     return 0
 
 
@@ -168,8 +169,12 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scenarios", nargs="+", default=["forest-a", "forest-b", "forest-c"])
     p.add_argument("--seeds", type=at_least(1), default=10, help="seeds 0..N-1 per scenario and model (default 10)")
     p.add_argument("--models", nargs="+", default=["pf", "nmpc-decentralized", "nmpc-centralized"],
-                   choices=("pf", "nmpc-decentralized", "nmpc-centralized"))
-    p.add_argument("--json", default=None)
+                   choices=("pf", "nmpc-decentralized", "nmpc-centralized"),
+                   help="controllers to fly (default: all three)")
+    p.add_argument("--plants", nargs="+", default=[PLANTS[0]], choices=PLANTS,
+                   help="what the simulator flies (realism.plant; default double-integrator); several: one row each, "
+                        "with the tracking error and the minimum inter-agent distance")
+    p.add_argument("--json", default=None, help="also write the rows to this JSON file")
     p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("bench", help="benchmarks: `swarm bench solver`, `swarm bench loop`")

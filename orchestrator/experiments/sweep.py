@@ -1,4 +1,4 @@
-"""``swarm sweep``: seeds x scenarios x models in-process, aggregated as mean +- std per cell."""
+"""``swarm sweep``: seeds x scenarios x models (x plants) in-process, aggregated as mean +- std per cell."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 
 from orchestrator.inprocess import run_inprocess
 from swarm_common.metrics import Summary
-from swarm_common.scenario import load_scenario
+from swarm_common.scenario import PLANTS, load_scenario
 
 MODELS = {"pf": ("pf", "decentralized"), "nmpc-decentralized": ("nmpc", "decentralized"),
           "nmpc-centralized": ("nmpc", "centralized")}
@@ -19,39 +19,54 @@ def summary_row(s: Summary) -> dict:
     """One run's metrics as a flat row (mission facts plus the mean of every metric series)."""
     return dict(T=s.T, completed=s.completed, agent_collisions=s.agent_collisions,
                 obstacle_collisions=s.obstacle_collisions, min_agent=s.min_agent_distance,
-                min_obs=s.min_obstacle_clearance, **s.mean)
+                min_obs=s.min_obstacle_clearance, tracking_median=s.tracking_median, tracking_p99=s.tracking_p99,
+                **s.mean)
 
 
-def sweep(scenarios: list[str], seeds: int, models: list[str]) -> list[dict]:
+def sweep(scenarios: list[str], seeds: int, models: list[str], plants: tuple[str, ...] = (PLANTS[0],)) -> list[dict]:
+    """One row per scenario, model, plant (``realism.plant``) and seed 0..seeds-1."""
     rows = []
+    total, done = len(scenarios) * len(models) * len(plants) * seeds, 0
     for name in scenarios:
-        sc = load_scenario(name)
-        for model in models:
-            controller, mode = MODELS[model]
-            for seed in range(seeds):
-                s = run_inprocess(sc, controller, mode, seed=seed, runs_root=None).summary
-                rows.append(dict(scenario=name, model=model, seed=seed, **summary_row(s)))
-                print(f"[sweep] {name} {model} seed {seed}: T {s.T:.2f} s, order {s.mean['order']:.3f}, "
-                      f"collisions {s.agent_collisions}/{s.obstacle_collisions}", file=sys.stderr, flush=True)
+        for plant in plants:
+            sc = load_scenario(name).with_overrides(realism={"plant": plant})
+            for model in models:
+                controller, mode = MODELS[model]
+                for seed in range(seeds):
+                    s = run_inprocess(sc, controller, mode, seed=seed, runs_root=None).summary
+                    rows.append(dict(scenario=name, model=model, plant=plant, seed=seed, **summary_row(s)))
+                    done += 1
+                    print(f"[sweep {done}/{total}] {name} {model} {plant} seed {seed}: T {s.T:.2f} s, "
+                          f"order {s.mean['order']:.3f}, collisions {s.agent_collisions}/{s.obstacle_collisions}, "
+                          f"tracking p99 {s.tracking_p99 * 100:.1f} cm", file=sys.stderr, flush=True)
     return rows
 
 
 def table(rows: list[dict]) -> str:
-    out = ["| case | model | T (s) | E_d | E_v | Phi_order | collisions agent/obstacle | min obstacle clearance (m) |",
-           "|---|---|---|---|---|---|---|---|"]
-    cells = dict.fromkeys((r["scenario"], r["model"]) for r in rows)
-    for scenario, model in cells:
-        r = [x for x in rows if x["scenario"] == scenario and x["model"] == model]
+    plants = len({r.get("plant", PLANTS[0]) for r in rows}) > 1
+    out = ["| case | model | " + ("plant | " if plants else "") + "T (s) | E_d | E_v | Phi_order | "
+           "collisions agent/obstacle | min obstacle clearance (m)" + (" | min inter-agent distance (m) | tracking "
+           "median / p99 (cm)" if plants else "") + " |",
+           "|---|---|" + ("---|" if plants else "") + "---|---|---|---|---|---|" + ("---|---|" if plants else "")]
+    cells = dict.fromkeys((r["scenario"], r["model"], r.get("plant", PLANTS[0])) for r in rows)
+    for scenario, model, plant in cells:
+        r = [x for x in rows if x["scenario"] == scenario and x["model"] == model and x.get("plant", PLANTS[0]) == plant]
         col = lambda k: np.array([x[k] for x in r], dtype=float)  # noqa: E731
         pm = lambda k: f"{np.nanmean(col(k)):.3f} ± {np.nanstd(col(k)):.3f}"  # noqa: E731
-        out.append(f"| {scenario} | {model} | {np.nanmean(col('T')):.2f} ± {np.nanstd(col('T')):.2f} | {pm('E_d')} "
-                   f"| {pm('E_v')} | {pm('order')} | {int(col('agent_collisions').sum())}/"
-                   f"{int(col('obstacle_collisions').sum())} | {col('min_obs').min():.3f} |")
+        line = (f"| {scenario} | {model} | " + (f"{plant} | " if plants else "")
+                + f"{np.nanmean(col('T')):.2f} ± {np.nanstd(col('T')):.2f} | {pm('E_d')} "
+                f"| {pm('E_v')} | {pm('order')} | {int(col('agent_collisions').sum())}/"
+                f"{int(col('obstacle_collisions').sum())} | {col('min_obs').min():.3f} |")
+        if plants:
+            line += (f" {col('min_agent').min():.3f} | {np.nanmedian(col('tracking_median')) * 100:.2f} / "
+                     f"{np.nanmax(col('tracking_p99')) * 100:.2f} |")
+        out.append(line)
     return "\n".join(out)
 
 
-def run_sweep(scenarios: list[str], seeds: int, models: list[str], json_path: str | None) -> None:
-    rows = sweep(scenarios, seeds, models)
+def run_sweep(scenarios: list[str], seeds: int, models: list[str], json_path: str | None,
+              plants: tuple[str, ...] = (PLANTS[0],)) -> None:
+    rows = sweep(scenarios, seeds, models, plants)
     print(table(rows))
     if json_path:
         with open(json_path, "w") as fh:

@@ -355,13 +355,16 @@ class RerunSink:
                 kept = f"; {self.rrd_path} is still written" if self.rrd_path else ""
                 print(f"rerun: lost the viewer ({exc}){kept}", file=sys.stderr, flush=True)
 
-    def serve_until_interrupted(self, stop: threading.Event | None = None, stream: TextIO | None = None) -> None:
-        """Web mode: complete ``run.rrd``, then keep serving until Ctrl-C or ``stop``. Other modes: return."""
+    def serve_until_interrupted(self, stop: threading.Event | None = None, stream: TextIO | None = None,
+                                done: str = "") -> None:
+        """Web mode: complete ``run.rrd``, then keep serving until Ctrl-C or ``stop``. Other modes: return.
+        ``done``: what is over (said before the address), e.g. "the flight is over"."""
         if self.mode != "web":
             return
         self.finalize_file()
         stream = stream or sys.stderr
-        print(f"rerun web viewer at {self.address} (Ctrl-C stops)", file=stream, flush=True)
+        lead = f"{done}; " if done else ""
+        print(f"{lead}rerun web viewer at {self.address} keeps serving (Ctrl-C stops)", file=stream, flush=True)
         stop = stop or threading.Event()
         try:
             while not stop.wait(0.5):
@@ -672,13 +675,26 @@ def open_world_view(mode: str, run_dir: Path, scenario: Scenario, obstacles: np.
     return sink
 
 
-def finish_view(sink: RerunSink | None) -> None:
-    """Complete run.rrd and close; in web mode keep serving until Ctrl-C first."""
+def finish_view(sink: RerunSink | None, done: str = "") -> None:
+    """Complete run.rrd and close; in web mode keep serving until Ctrl-C first (``done``: what is
+    over, said with the address)."""
     if sink is not None:
         try:
-            sink.serve_until_interrupted()
+            sink.serve_until_interrupted(done=done)
         finally:
             sink.close()
+
+
+def end_view(sink: RerunSink | None) -> RerunSink | None:
+    """At the end of a run: complete run.rrd; a web viewer is returned still serving (its command
+    prints the results, then ``finish_view``), any other sink is closed (None)."""
+    if sink is None:
+        return None
+    if sink.mode == "web":
+        sink.finalize_file()
+        return sink
+    sink.close()
+    return None
 
 
 def cmd_view(args: argparse.Namespace) -> int:
