@@ -161,15 +161,15 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
                    help="drone id, e.g. cf3; several (cf2,cf4 or repeated): one agent process each")
     p.add_argument("--controller", default="nmpc", metavar="pf|nmpc|MODULE:FACTORY|FILE.py:FACTORY",
                    help="pf, nmpc (default), or a plug-in controller (examples/custom_controller.py)")
-    p.add_argument("--lockstep", action="store_true", default=True)
-    p.add_argument("--realtime", action="store_true")
+    p.add_argument("--lockstep", action="store_true", default=True, help="the simulator's ticks (default)")
+    p.add_argument("--realtime", action="store_true", help="the wall clock: act on each new state")
     p.add_argument("--impair", default=None, help="test harness: lossy neighbour links, e.g. drop=0.2,delayed=0.3,delay=0.1")
     add_bus_args(p)
     p.set_defaults(func=cmd_agent)
 
     p = sub.add_parser("central", help="the centralized NMPC as one process on the bus")
     add_scenario_args(p, seed=False)
-    p.add_argument("--lockstep", action="store_true", default=True)
+    p.add_argument("--lockstep", action="store_true", default=True, help="the simulator's ticks (default)")
     p.add_argument("--realtime", action="store_true", help="reject solves over the time budget")
     add_bus_args(p)
     p.set_defaults(func=cmd_central)

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from swarm_common.cli import (
     add_bus_args, add_scenario_args, add_secure_args, at_least, bus_from_args, load_from_args, positive_seconds,
+    zenoh_endpoint,
 )
 from swarm_common.clock import clock_offset
 from swarm_common.schema import ConfigError
@@ -197,7 +198,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_scenario_args(p)
     p.add_argument("--controller", default="nmpc", metavar="pf|nmpc|MODULE:FACTORY|FILE.py:FACTORY",
                    help="pf, nmpc (default), or a plug-in controller (examples/custom_controller.py)")
-    p.add_argument("--mode", choices=("decentralized", "centralized"), default="decentralized")
+    p.add_argument("--mode", choices=("decentralized", "centralized"), default="decentralized",
+                   help="one controller per drone (default), or the paper's centralized NMPC")
     p.add_argument("--agents", type=at_least(1), default=None, help="override swarm.n_agents")
     p.add_argument("--plant", choices=PLANTS, default=None,
                    help="override realism.plant: double-integrator (the NMPC's own model) or crazyflow "
@@ -209,14 +211,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("metrics", help="recompute the metrics of a recorded run from its files")
     p.add_argument("run", type=Path, help="run record folder, e.g. runs/<id>")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="the metrics as JSON")
     p.set_defaults(func=cmd_metrics)
 
     p = sub.add_parser("scenario", help="list, show or render scenarios")
     p.add_argument("action", choices=("list", "show", "render"))
     p.add_argument("name", nargs="?", help="scenario name or TOML path")
     p.add_argument("--seed", type=at_least(0), default=None, help="world seed (default: the scenario's)")
-    p.add_argument("--overlay", action="append", default=[])
+    p.add_argument("--overlay", action="append", default=[], help="TOML overlay merged onto it")
     p.add_argument("--resolved", action="store_true", help="show: print the resolved world as TOML")
     p.add_argument("-o", "--output", help="render: output PNG path")
     p.set_defaults(func=cmd_scenario)
@@ -234,7 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plant", choices=PLANTS, default=None,
                    help="override realism.plant: double-integrator (the NMPC's own model) or crazyflow "
                         "(Crazyflie 2.x models fed full-state setpoints as the radio bridge feeds real ones)")
-    p.add_argument("--runs", default="runs")
+    p.add_argument("--runs", default="runs", help="folder for run records (default: runs)")
     p.add_argument("--fault", action="append", default=[], metavar="ACTION:DRONE@SECONDS[+SECONDS]",
                    help="inject kill:cf2@3.0, freeze:cf2@3.0 or freeze:cf2@5+3 (resumes 3 s later); lockstep: at "
                         "that exact tick (repeatable)")
@@ -242,8 +244,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--external", action="append", default=[],
                    help="a drone whose agent runs elsewhere (another machine): not spawned, waited for")
     p.add_argument("--swarm-id", default=None, help="key prefix swarm/<id>/... (default: a fresh one)")
-    p.add_argument("--zenoh-config", default=None)
-    p.add_argument("--connect", action="append", default=[])
+    p.add_argument("--zenoh-config", default=None, help="a Zenoh config file for every process of the run")
+    p.add_argument("--connect", action="append", default=[], type=zenoh_endpoint,
+                   help="routers to join, e.g. tcp/10.0.0.1:7447 (every process of the run; docs/multi-machine.md)")
     add_secure_args(p)
     add_view_arg(p)
     p.set_defaults(func=cmd_run)
@@ -255,7 +258,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mocap", default="optitrack", help="mocap source: optitrack, vicon, qualisys, vrpn, mock "
                                                          "(with --emulate: the emulator)")
     p.add_argument("--mocap-host", default="localhost", help="mocap server address")
-    p.add_argument("--runs", default="runs")
+    p.add_argument("--runs", default="runs", help="folder for run records (default: runs)")
     p.add_argument("--fault", action="append", default=[], metavar="ACTION:DRONE@SECONDS[+SECONDS]",
                    help="test: kill:cf2@3.0, freeze:cf2@3.0 or freeze:cf2@5+3 (s after hand-over)")
     p.add_argument("--hide-mocap", action="append", default=[], help="test (--emulate): cf2@3.0 hides that body")

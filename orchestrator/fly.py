@@ -215,8 +215,13 @@ def run_fly(
             told_to_land: set[str] = set()
             pads: dict[str, list[float]] = {}
             cap = scenario.mission.duration
+            shown = None
             while not all(phases().get(d) in GROUNDED for d in drones):
                 t = time.perf_counter() - t0
+                now = "  ".join(f"{d} {phases().get(d, '?')}" for d in drones)
+                if now != shown:  # each drone's radio-bridge phase, as it changes
+                    say(f"t={t:5.1f} s  {now}")
+                    shown = now
                 for step in fault_plan.due(t):
                     recorder.add_event(children.inject(step, t))
                 if emergency_at is not None and t >= emergency_at:
@@ -240,7 +245,8 @@ def run_fly(
                 children.sample_cpu()
                 recorder.wait_change(0.1)  # react to the next state or event
             flight_wall, cpu = children.cpu_fractions()
-            say(f"all on the ground after {flight_wall:.1f} s: {phases()}")
+            say(f"all on the ground after {flight_wall:.1f} s: "
+                + ", ".join(f"{d} {p}" for d, p in sorted(phases().items())))
         finally:  # the drones land (to their pads or in place) before anything else stops
             command("all", "land")
             command("all", "stop")

@@ -23,8 +23,9 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     """Register ``swarm sim-bridge``."""
     p = sub.add_parser("sim-bridge", help="simulated drones on the bus")
     add_scenario_args(p)
-    p.add_argument("--lockstep", action="store_true", default=True)
-    p.add_argument("--realtime", action="store_true")
+    p.add_argument("--lockstep", action="store_true", default=True,
+                   help="wait each tick for every live controller's setpoint (default)")
+    p.add_argument("--realtime", action="store_true", help="step every dt of wall time with the setpoints in")
     p.add_argument("--autostart", action="store_true", help="start without waiting for a start command")
     p.add_argument("--hold-at", type=at_least(0), action="append", default=[], metavar="TICK",
                    help="lockstep: stop before this tick until a resume command (the orchestrator's faults)")

@@ -130,7 +130,8 @@ def print_progress(stream=sys.stderr) -> Callable[[int, int, float], None]:
         now = time.perf_counter()
         if now - last[0] > 0.5:
             last[0] = now
-            stream.write(f"\r  step {step:5d}/{max_steps}  rear drone at x = {rear:6.2f} m ")
+            stream.write(f"\r  step {step:5d} (ends when every drone has crossed; at most {max_steps})  "
+                         f"rear drone at x = {rear:6.2f} m ")
             stream.flush()
 
     return show

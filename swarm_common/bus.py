@@ -139,8 +139,9 @@ def open_session(config: BusConfig) -> zenoh.Session:
             hint = f" (is another run using hub port {config.hub_port}? choose --hub-port)"
         elif config.secure and "connect" in text:
             where = ", ".join(config.connect) or f"tls/localhost:{config.hub_port}"
-            hint = (f" (is the secure router up at {where}? is {config.identity}'s certificate in {config.pki} "
-                    "from that router's CA?)")
+            hint = (f" (is the secure router up at {where}? does its certificate name that host: "
+                    "`swarm pki init --host <address>` on the CA machine, then copy router.pem and router.key? "
+                    f"is {config.identity}'s certificate in {config.pki} from that router's CA?)")
         elif any(e.startswith("tls/") for e in config.connect):
             hint = " (a tls/ endpoint is a secure router: add --secure and --pki)"
         raise BusError(f"cannot open the Zenoh session{hint}: {text}") from None

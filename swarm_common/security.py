@@ -215,8 +215,12 @@ class Pki:
         return created
 
     def _remedy(self) -> str:
-        if (self.root / "ca.key").exists() or not self.ca.exists():
+        if (self.root / "ca.key").exists():
             return f"create them with `swarm pki init --pki {self.root} --agents N` (or --crazyflies FILE)"
+        if not self.ca.exists():
+            return (f"on the machine with the fleet's CA run `swarm pki init --agents N` (or --crazyflies FILE), then "
+                    f"copy ca.pem and this process's .pem and .key into {self.root}; on a first machine, "
+                    f"`swarm pki init --pki {self.root} --agents N` creates the CA here")
         return ("this folder has no ca.key: issue them with `swarm pki init` on the machine that holds it, "
                 "and copy them here")
 

@@ -140,8 +140,11 @@ def test_swarm_radio_land_and_stop_from_another_terminal(crazyflies, forest, tmp
     port, swarm_id = free_port(), "radio-cli"
     pki = str(tmp_path / "pki") if secure else None
     result = {}
+    # A longer way to the plane: the commands below (a few seconds each to start on a loaded
+    # machine) must reach cf2 while it flies, not after it crossed and was sent to its pad.
+    longer = forest.with_overrides(region={"length": 6.0})
     flight = threading.Thread(target=lambda: result.setdefault("out", run_fly(
-        crazyflies, forest, emulate=True, runs_root=tmp_path, progress=False, swarm_id=swarm_id,
+        crazyflies, longer, emulate=True, runs_root=tmp_path, progress=False, swarm_id=swarm_id,
         bus=BusConfig(hub_port=port, pki=pki))), daemon=True)
     flight.start()
     airborne, changed = set(), threading.Condition()

@@ -126,7 +126,9 @@ def bench_solver(scenario_name: str = "forest-c", seed: int = 3, cases: list[str
     for case in selected:
         print(f"[bench] {case.name}: flying {scenario_name} seed {seed} ...", file=sys.stderr, flush=True)
         rows.append(run_case(base, case, seed, max_steps or case.default_steps, compile))
-        print(format_table(rows[-1:]).splitlines()[-2], file=sys.stderr)
+        done = rows[-1]
+        print(f"[bench] {case.name}: {done['steps']} steps, fatrop median {done['fatrop']['median_ms']:.2f} ms, "
+              f"ipopt {done['ipopt']['median_ms']:.2f} ms", file=sys.stderr, flush=True)
     print(format_table(rows))
     if json_path:
         with open(json_path, "w") as fh:

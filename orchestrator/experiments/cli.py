@@ -161,12 +161,13 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--first-seed", type=at_least(0), default=0, help="seeds first-seed.. (default 0)")
     p.add_argument("--agents", type=at_least(1), default=None, help="override swarm.n_agents")
     p.add_argument("--realtime", action="store_true", help="wall clock instead of lockstep")
-    p.add_argument("--runs", default="runs")
+    p.add_argument("--runs", default="runs", help="folder for run records (default: runs)")
     p.add_argument("--json", default=None, help="also write the rows to this JSON file")
     p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("sweep", help="seeds x scenarios x models in-process, as one table")
-    p.add_argument("--scenarios", nargs="+", default=["forest-a", "forest-b", "forest-c"])
+    p.add_argument("--scenarios", nargs="+", default=["forest-a", "forest-b", "forest-c"],
+                   help="scenarios to fly (default: forest-a forest-b forest-c)")
     p.add_argument("--seeds", type=at_least(1), default=10, help="seeds 0..N-1 per scenario and model (default 10)")
     p.add_argument("--models", nargs="+", default=["pf", "nmpc-decentralized", "nmpc-centralized"],
                    choices=("pf", "nmpc-decentralized", "nmpc-centralized"),

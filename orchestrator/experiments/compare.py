@@ -77,5 +77,6 @@ def run_compare(scenario: Scenario, seeds: int, first_seed: int, lockstep: bool,
                 json_path: str | None) -> None:
     rows = compare(scenario, seeds, first_seed, lockstep, runs_root)
     print(side_by_side(rows))
+    print(f"run records: {len(rows)} in {Path(runs_root).resolve()} (each row's folder is in --json's 'run')")
     if json_path:
         Path(json_path).write_text(json.dumps(rows, indent=1))
