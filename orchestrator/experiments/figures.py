@@ -81,7 +81,13 @@ def plot_trajectories(cases: Sequence[ExperimentCase], models: Sequence[str], sh
             ax.tick_params(labelsize=7)
             ax.xaxis.label.set_size(8)
             ax.yaxis.label.set_size(8)
-    fig.tight_layout()
+    handles, labels = next(((h, lab) for ax in axes.ravel() for h, lab in [ax.get_legend_handles_labels()] if h),
+                           ([], []))
+    if handles:  # one legend for every panel: the marks and the drones' colours
+        fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 6), fontsize=8, frameon=False)
+        fig.tight_layout(rect=(0, 0.06 + 0.03 * (len(labels) > 6), 1, 1))
+    else:
+        fig.tight_layout()
     return _save(fig, path)
 
 
