@@ -43,8 +43,11 @@ INTERRUPTED = 130  # swarm's exit code after Ctrl-C
 
 
 def _die_with_parent() -> None:
-    """In a child, before exec: SIGTERM when the parent dies (Linux), so none is orphaned."""
+    """In a child, before exec: SIGTERM when the parent dies (Linux), so none is orphaned; and
+    the signals the parent blocks while it spawns unblocked again (a mask is inherited)."""
     import ctypes
+
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM, signal.SIGHUP, signal.SIGINT})
 
     try:
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
@@ -67,11 +70,16 @@ def run_agents(drones: list[str], argv: list[str]) -> int:
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)  # (CasADi may swallow a SIGINT that lands in a solve)
 
-    for sig in (signal.SIGTERM, signal.SIGHUP, signal.SIGINT):
+    caught = {signal.SIGTERM, signal.SIGHUP, signal.SIGINT}
+    for sig in caught:
         signal.signal(sig, pass_on)
-    for d in drones:
-        children[d] = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "agent", "--drone", d, *rest],
-                                       preexec_fn=_die_with_parent)
+    blocked = signal.pthread_sigmask(signal.SIG_BLOCK, caught)  # one arriving mid-spawn reaches every child
+    try:
+        for d in drones:
+            children[d] = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "agent", "--drone", d, *rest],
+                                           preexec_fn=_die_with_parent)
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
     print(f"swarm agent: {len(children)} agents, one process each: "
           + ", ".join(f"{d} (pid {p.pid})" for d, p in children.items()), file=sys.stderr, flush=True)
     codes: dict[str, int] = {}

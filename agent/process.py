@@ -440,6 +440,8 @@ class AgentProcess:
                 continue
             if tick is None:
                 break
+            if not self.started:  # no flying before this run's start (a late joiner never gets one)
+                continue
             while not self.ticks.empty():  # behind: skip to the newest tick
                 newer = self.ticks.get()
                 if newer is None:

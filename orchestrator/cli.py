@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import signal
 import sys
 from contextlib import contextmanager
@@ -43,11 +42,11 @@ def cmd_sim(args: argparse.Namespace) -> int:
 def cmd_metrics(args: argparse.Namespace) -> int:
     from swarm_common.metrics import format_summary
     from orchestrator.recorder import hosts_table
-    from swarm_common.runrecord import load_run, recompute_metrics
+    from swarm_common.runrecord import load_run, recompute_metrics, to_json
 
     summary = recompute_metrics(args.run)
     if args.json:
-        print(json.dumps(summary.to_dict(), indent=2))
+        print(to_json(summary.to_dict()))
     else:
         print(format_summary(summary, str(args.run)))
         hosts = hosts_table(load_run(args.run).info)

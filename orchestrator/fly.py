@@ -23,7 +23,9 @@ from typing import Any
 
 import numpy as np
 
-from orchestrator.distributed import Fault, FaultPlan, check_faults, keep_partial_record, open_bus_run
+from orchestrator.distributed import (
+    Fault, FaultPlan, check_faults, controllers_on_bus, keep_partial_record, open_bus_run,
+)
 from orchestrator.recorder import Checkpoint, Recorder
 from orchestrator.view.rerun_view import end_view
 from radio_bridge.phases import LANDING_GRACE, PHASES
@@ -145,9 +147,9 @@ def run_fly(
     started = time.perf_counter()
     flight = config.flight
 
-    def command(target: str, what: str, pos: list[float] | None = None) -> None:
-        session.put(keys.cmd(target), encode(seq.stamp(Command(target=target, command=what, pos=pos or []))),
-                    **CONTROL)
+    def command(target: str, what: str, pos: list[float] | None = None, **fields: str) -> None:
+        session.put(keys.cmd(target), encode(seq.stamp(Command(target=target, command=what, pos=pos or [],
+                                                               **fields))), **CONTROL)
 
     def say(text: str) -> None:
         if progress:
@@ -191,6 +193,9 @@ def run_fly(
                                      "--crazyflies", str(crazyflies), "--rate", "50",
                                      "--timeout", f"{flight.mocap_timeout / 2:g}",
                                      "--dt", str(scenario.mission.dt), *common, *run.child_bus("mocap")])
+            doubled = sorted(controllers_on_bus(session, keys) & set(drones))
+            if doubled:  # another agent for one of these drones (left over, another terminal): never two
+                raise ValueError(f"an agent for {', '.join(doubled)} is already on swarm {swarm_id!r}: stop it first")
             for d in drones:
                 children.spawn(d, ["agent", "--drone", d, "--realtime", "--scenario", world_file, *common,
                                    *run.child_bus(agent_identity(d))])
@@ -208,7 +213,7 @@ def run_fly(
             wait_until(phases_are(("airborne", "landing", "landed", "stopped", "lost")),
                        flight.estimator_settle + flight.takeoff_duration + 10.0, "take-off")
             say("airborne; handing over to the agents")
-            command("all", "start")
+            command("all", "start", world=world.fingerprint(), clock="realtime")
             children.start_cpu_clock()
             t0 = time.perf_counter()
             fault_plan = FaultPlan(list(faults or []), scenario.mission.dt, lockstep=False)

@@ -296,7 +296,8 @@ class DronePhases:
                 self.enter("flying", now)
             if setpoint.tick != self.applied_tick:  # a new acceleration: from the reference, unless the drone strayed
                 self.applied_tick = setpoint.tick
-                self.integrator.follow(state.pos, state.vel)
+                if not self.integrator.follow(state.pos, state.vel):  # the reference flies on to now first
+                    self.integrator.step(min(now - self.ref_time, 2.0 / self.flight.setpoint_rate))
                 self.integrator.command(setpoint.acc)
                 self.ref_time = now
         elif self.phase == "flying":

@@ -41,7 +41,8 @@ class CrazyflowFleet:
         if drone not in CRAZYFLOW_DRONES:
             raise ConfigError(f"crazyflow drone {drone!r}: one of {', '.join(CRAZYFLOW_DRONES)}")
         # Small arrays: XLA's thread pools would only contend with the bus processes for the cores.
-        os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+        if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
+            os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
         try:
             import jax.numpy as jnp
             from crazyflow.control import Control

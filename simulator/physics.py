@@ -71,8 +71,8 @@ class CrazyflowPhysics(SwarmPhysics):
     """The same interface, with crazyflow Crazyflies (``simulator/crazyflow.py``) as the drones.
 
     Each control period, as the radio bridge does for a real Crazyflie, a drone's acceleration is
-    anchored at its state and integrated into full-state setpoints (``swarm_common/setpoints.py``)
-    streamed at the fleet's default setpoint rate; the Mellinger controller tracks them. The
+    integrated into full-state setpoints from the reference (``swarm_common/setpoints.py``; re-anchored
+    at the drone only if it strayed), streamed at the fleet's default setpoint rate; the Mellinger controller tracks them. The
     drones start hovering at their start positions (after ``SETTLE`` s of hover before tick 0).
     Latency and noise from the scenario's realism still apply; its acceleration lag does not (the
     drone has its own). ``reference``: each drone's latest setpoint position, what it was asked
@@ -89,8 +89,15 @@ class CrazyflowPhysics(SwarmPhysics):
         self.full_state, self.block = full_state, BLOCK
         flight = Flight(v_max=self.v_max, a_max=self.a_max, z_min=0.0, z_max=scenario.region.z_max + 1.0)
         self.integrators = [SetpointIntegrator(flight) for _ in range(self.n)]
-        self.chunk = max(1, int(round(1.0 / flight.setpoint_rate / BLOCK)))  # blocks per setpoint
-        self.chunks = max(1, int(round(self.dt / (self.chunk * BLOCK))))  # setpoints per control period
+        blocks = int(round(self.dt / BLOCK))
+        if blocks < 1 or abs(blocks * BLOCK - self.dt) > 1e-9:
+            from swarm_common.schema import ConfigError
+
+            raise ConfigError(f"mission.dt = {self.dt}: the crazyflow plant steps in {BLOCK * 1000:.0f} ms blocks; "
+                              "give dt as a multiple of that")
+        per_setpoint = max(1, int(round(1.0 / flight.setpoint_rate / BLOCK)))  # blocks between setpoints
+        # The blocks of one control period, a setpoint before each chunk (the last one shorter if need be).
+        self.chunks = [min(per_setpoint, blocks - k) for k in range(0, blocks, per_setpoint)]
         self.fleet = CrazyflowFleet(self.pos, scenario.realism.crazyflow_drone)
         hover = self.pos.copy()
         for i in range(self.n):
@@ -107,12 +114,12 @@ class CrazyflowPhysics(SwarmPhysics):
         for i, integrator in enumerate(self.integrators):
             integrator.follow(self.pos[i], self.vel[i])  # as the radio bridge does
             integrator.command(applied[i])
-        for _ in range(self.chunks):
+        for chunk in self.chunks:
             for i, integrator in enumerate(self.integrators):
-                ref = integrator.step(self.chunk * self.block)
+                ref = integrator.step(chunk * self.block)
                 self.reference[i] = ref.pos
                 self.fleet.command(i, self.full_state(ref.pos, ref.vel, ref.acc))
-            self.pos, self.vel, _ = self.fleet.fly(self.chunk)
+            self.pos, self.vel, _ = self.fleet.fly(chunk)
         self.acc = applied
         return cmd
 

@@ -54,13 +54,16 @@ def positive_seconds(text: str) -> float:
     return value
 
 
-ENDPOINT = re.compile(r"(tcp|udp|tls|quic|ws)/(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.\-_]+):(\d{1,5})|unixsock-stream/.+")
+# A Zenoh endpoint: <protocol>/<address>[?metadata][#config]; the IP protocols' address is
+# <host>:<port> (a host name, IPv4, or [IPv6] with a zone id).
+ENDPOINT = re.compile(r"(?:(tcp|udp|tls|quic|ws)/(?:\[[0-9A-Fa-f:.]+(?:%[\w.\-]+)?\]|[A-Za-z0-9.\-_]+):(\d{1,5})"
+                      r"|(?:unixsock-stream|unixpipe|vsock|serial)/[^?#]+)(?:[?#].*)?")
 
 
 def zenoh_endpoint(text: str) -> str:
     """An argparse type: a Zenoh endpoint, ``<protocol>/<host>:<port>`` (e.g. tcp/10.0.0.1:7447)."""
     match = ENDPOINT.fullmatch(text.strip())
-    if match is None or (match.group(3) and not 1 <= int(match.group(3)) <= 65535):
+    if match is None or (match.group(2) and not 1 <= int(match.group(2)) <= 65535):
         raise argparse.ArgumentTypeError(f"{text!r}: a Zenoh endpoint is <protocol>/<host>:<port>, "
                                          "e.g. tcp/10.0.0.1:7447 or tls/10.0.0.1:7447")
     return text.strip()
@@ -82,7 +85,7 @@ def load_from_args(args: argparse.Namespace) -> Scenario:
     plant = getattr(args, "plant", None)
     if isinstance(plant, str):
         scenario = scenario.with_overrides(realism={"plant": plant})
-    if scenario.realism.plant == "crazyflow":
+    if hasattr(args, "plant") and scenario.realism.plant == "crazyflow":  # (commands that fly the simulator)
         import importlib.util
 
         if importlib.util.find_spec("crazyflow") is None:

@@ -98,11 +98,18 @@ class Summary:
                       "tracking_p99": number(data.get("tracking_p99"))})
 
 
-def tracking_errors(pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, dt: float) -> np.ndarray:
-    """(steps - 1, N): how far each drone is, one control period on, from where the NMPC's model
-    (the double integrator) put it under the acceleration it was sent: plan vs flown."""
+def tracking_errors(t: np.ndarray, pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, dt: float) -> np.ndarray:
+    """How far each drone is, one control period on, from where the NMPC's model (the double
+    integrator) put it under the acceleration it was sent: plan vs flown, a flat array. Only
+    over rows one period apart whose drone was flown by its controller (a non-zero command: not
+    taking off, braking, hovering or landing, which the record holds as zeros)."""
+    if len(t) < 2:
+        return np.zeros(0)
     predicted = pos[:-1] + vel[:-1] * dt + 0.5 * acc[:-1] * dt * dt
-    return np.linalg.norm(pos[1:] - predicted, axis=-1)
+    errors = np.linalg.norm(pos[1:] - predicted, axis=-1)
+    consecutive = np.isclose(np.diff(t), dt, rtol=0.0, atol=1e-6)[:, None]
+    commanded = np.any(acc[:-1] != 0.0, axis=-1)
+    return errors[consecutive & commanded]
 
 
 def mission_time(t: np.ndarray, pos: np.ndarray, params: MetricParams) -> float:
@@ -204,8 +211,9 @@ def summarize(
     tracking = (float("nan"),) * 2
     if acc is not None and dt is not None and len(t) > 1:  # (pos and vel hold the controlled drones now)
         controlled = [i for i, d in enumerate(drones) if d not in lost] if lost else slice(None)
-        errors = tracking_errors(pos, vel, np.asarray(acc)[:, controlled], dt)
-        tracking = (float(np.median(errors)), float(np.percentile(errors, 99)))
+        errors = tracking_errors(t, pos, vel, np.asarray(acc)[:, controlled], dt)
+        if len(errors):
+            tracking = (float(np.median(errors)), float(np.percentile(errors, 99)))
     T = mission_time(t, pos, params)
     end = T if np.isfinite(T) else t[-1]
     window = (t >= params.transient) & (t <= end)

@@ -89,3 +89,45 @@ def test_swarm_agent_names_one_drone_or_several():
         drones_named([","], fleet)
     argv = ["--drone", "cf2,cf4", "--scenario", "w.toml", "--drone=cf1", "--realtime"]
     assert without_drone_args(argv) == ["--scenario", "w.toml", "--realtime"]
+
+
+def test_zenoh_endpoints_are_checked_when_given():
+    import argparse
+
+    from swarm_common.cli import zenoh_endpoint
+
+    for good in ("tcp/10.0.0.1:7447", "tls/[::1]:7448", "tcp/[fe80::1%eth0]:7447", "tcp/lab-pc:7447#iface=eth0",
+                 "unixsock-stream/tmp/zenoh.sock"):
+        assert zenoh_endpoint(good) == good
+    for bad in ("10.0.0.1:7447", "tcp/10.0.0.1", "tcp/host:0", "tcp/host:70000", "tcp/:7447"):
+        with pytest.raises(argparse.ArgumentTypeError, match="<protocol>/<host>:<port>"):
+            zenoh_endpoint(bad)
+
+
+def test_a_world_and_its_written_out_scenario_have_one_fingerprint():
+    from swarm_common.scenario import load_scenario, scenario_from_toml
+    from swarm_common.world import make_world
+
+    for name, seed in (("forest-b", 3), ("forest-c", 7), ("arena", None)):
+        world = make_world(load_scenario(name), seed)
+        again = make_world(scenario_from_toml(world.resolved_scenario().to_toml()), seed)
+        assert again.fingerprint() == world.fingerprint()
+        assert make_world(scenario_from_toml(world.resolved_scenario().to_toml())).fingerprint() == world.fingerprint()
+    a, b = make_world(load_scenario("forest-b"), 3), make_world(load_scenario("forest-b"), 4)
+    assert a.fingerprint() != b.fingerprint()  # another seed: other cylinders
+    assert a.fingerprint() != make_world(load_scenario("forest-b").with_overrides(mission={"v_ref": 0.6}), 3).fingerprint()
+    plant = make_world(load_scenario("forest-b").with_overrides(realism={"plant": "crazyflow"}), 3)
+    assert plant.fingerprint() == a.fingerprint()  # the simulator's plant is not the agents' business
+
+
+def test_an_agent_refuses_a_start_for_another_world_or_clock():
+    from agent.process import AgentProcess
+    from swarm_common.wire import Command
+
+    agent = AgentProcess.__new__(AgentProcess)  # only the start rule, no session
+    agent.world_id, agent.lockstep = "abc123abc123", True
+    assert agent._refuses(Command(command="start", world="abc123abc123", clock="lockstep")) is None
+    assert agent._refuses(Command(command="start")) is None  # a start that names neither (swarm radio, old runs)
+    assert "the run flies world ffffffffffff" in agent._refuses(Command(command="start", world="ffffffffffff"))
+    assert "the run's clock is realtime, this agent's lockstep" in agent._refuses(Command(command="start",
+                                                                                        clock="realtime"))

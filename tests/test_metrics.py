@@ -103,3 +103,26 @@ def test_lost_drones_leave_t_and_the_flock_metrics_but_not_the_safety_record():
     nobody = summarize(t, pos, vel, np.zeros((0, 3)), params, lost=drones, drones=drones)
     assert not nobody.completed and math.isnan(nobody.T) and math.isnan(nobody.mean["order"])
     assert nobody.agent_collisions == 1
+
+
+def test_tracking_error_is_plan_vs_flown_over_commanded_steps_one_period_apart():
+    from swarm_common.metrics import tracking_errors
+
+    dt = 0.1
+    t = np.arange(6) * dt
+    acc = np.tile([[[0.5, 0.0, 0.0]]], (6, 1, 1))
+    pos, vel = np.zeros((6, 1, 3)), np.zeros((6, 1, 3))
+    for k in range(1, 6):  # the double integrator itself
+        pos[k] = pos[k - 1] + vel[k - 1] * dt + 0.5 * acc[k - 1] * dt * dt
+        vel[k] = vel[k - 1] + acc[k - 1] * dt
+    np.testing.assert_allclose(tracking_errors(t, pos, vel, acc, dt), 0.0, atol=1e-12)
+    lagging = pos.copy()
+    lagging[3:, 0, 0] -= 0.01  # 1 cm short after the step from row 2
+    errors = tracking_errors(t, lagging, vel, acc, dt)
+    assert errors.max() == pytest.approx(0.01) and (errors > 1e-9).sum() == 1
+    gap = np.delete(np.arange(6), 3)  # a tick the recorder did not keep: that pair is not one period
+    assert len(tracking_errors(t[gap], pos[gap], vel[gap], acc[gap], dt)) == 3
+    hovering = acc.copy()
+    hovering[:2] = 0.0  # take-off / hover rows: no command, not the plan's
+    assert len(tracking_errors(t, pos, vel, hovering, dt)) == 3
+    assert len(tracking_errors(t[:1], pos[:1], vel[:1], acc[:1], dt)) == 0

@@ -31,6 +31,7 @@ class Pilot:
         self.phases = DronePhases("cf1", flight, 0.0, act=act)
         self.t = 0.0
         self.pos = np.array([0.0, 0.0, 0.0])
+        self.vel = np.zeros(3)
         self.mocap_on = True
         self.mocap: Received | None = None
         self.setpoint: Received | None = None
@@ -43,7 +44,7 @@ class Pilot:
     def inputs(self) -> Inputs:
         if self.mocap_on:
             self.mocap = Received(State(drone="cf1", tick=int(self.t * 10), t=self.t, pos=self.pos.copy(),
-                                        vel=np.zeros(3)), self.t)
+                                        vel=self.vel.copy()), self.t)
         if self.agent_rate and (self.setpoint is None or self.t - self.setpoint.at >= 1.0 / self.agent_rate - 1e-9):
             tick = 0 if self.setpoint is None else self.setpoint.msg.tick + 1
             self.setpoint = Received(Setpoint(drone="cf1", tick=tick, t=self.t, acc=np.array([0.2, 0.0, 0.0])),
@@ -427,3 +428,25 @@ def test_a_drone_that_lags_its_reference_is_not_pulled_back_to_where_it_is_each_
     xs = [pos[0] - pilot.pos[0] for _, (pos, _, _) in pilot.calls("send_full_state")[before:]]
     assert 0.5 * REANCHOR_DISTANCE < max(xs) <= REANCHOR_DISTANCE + 0.05  # anchored every step: under 1 mm
     assert min(xs[len(xs) // 2:]) < 0.05  # and re-anchored at the drone once it strayed
+
+
+@pytest.mark.parametrize("offset", [0, 1, 2, 3, 4])
+def test_a_drone_that_flies_its_reference_covers_what_the_agent_asked(offset):
+    """Constant 0.2 m/s^2 for 3 s, the drone on its reference: the reference integrates every
+    instant, whatever the phase of the agent's ticks against the streaming (no time dropped when
+    a new acceleration takes over without re-anchoring)."""
+    pilot = Pilot()
+    pilot.airborne()
+    pilot.run(offset * PERIOD)
+    pilot.agent_rate = 10.0
+    pilot.run_until("flying")
+    start, first = pilot.t, len(pilot.calls("send_full_state"))
+    while pilot.t < start + 3.0:
+        pilot.run(PERIOD)
+        _, (pos, vel, _) = pilot.calls("send_full_state")[-1]
+        pilot.pos, pilot.vel = np.array(pos), np.array(vel)  # a drone that flies its reference exactly
+    sent = pilot.calls("send_full_state")[first:]
+    (t0, (p0, v0, _)), (t1, (p1, _, _)) = sent[0], sent[-1]
+    span = t1 - t0
+    expected = v0[0] * span + 0.5 * 0.2 * span ** 2  # from the first reference on
+    assert p1[0] - p0[0] == pytest.approx(expected, rel=0.03)

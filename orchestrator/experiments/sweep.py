@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
-import json
 import sys
 
 import numpy as np
 
 from orchestrator.inprocess import run_inprocess
 from swarm_common.metrics import Summary
+from swarm_common.runrecord import to_json
 from swarm_common.scenario import PLANTS, load_scenario
+from swarm_common.schema import ConfigError
 
 MODELS = {"pf": ("pf", "decentralized"), "nmpc-decentralized": ("nmpc", "decentralized"),
           "nmpc-centralized": ("nmpc", "centralized")}
@@ -66,8 +67,13 @@ def table(rows: list[dict]) -> str:
 
 def run_sweep(scenarios: list[str], seeds: int, models: list[str], json_path: str | None,
               plants: tuple[str, ...] = (PLANTS[0],)) -> None:
+    if "crazyflow" in plants:
+        import importlib.util
+
+        if importlib.util.find_spec("crazyflow") is None:  # before a single run: nothing flown is lost
+            raise ConfigError("--plants crazyflow needs the physics extra: pip install -e '.[physics]'")
     rows = sweep(scenarios, seeds, models, plants)
     print(table(rows))
     if json_path:
         with open(json_path, "w") as fh:
-            json.dump(rows, fh, indent=1)
+            fh.write(to_json(rows))

@@ -62,6 +62,7 @@ class CrazyflowPlant:
         start[:, :2] = np.asarray(starts, dtype=float)
         self.fleet = CrazyflowFleet(start, drone)
         self.clock: float | None = None
+        self.held: dict[int, tuple[tuple[float, ...], tuple[float, ...]]] = {}  # drone -> where crazyflow holds it
 
     def advance(self, models: Sequence[DroneModel], t: float, dt: float) -> None:
         refs = [model.update(t) for model in models]
@@ -93,8 +94,15 @@ class CrazyflowPlant:
                 model.settle(model.pos + new_vel * flown, new_vel, acc, was_airborne[i])
                 self.fleet.command(i, full_state(model.pos, np.zeros(3), np.zeros(3)))
             held_pos[i], held_vel[i] = model.pos, model.vel
-        if not flying.all():
-            self.fleet.place(held_pos, held_vel, ~flying)
+        moved = np.zeros(len(models), dtype=bool)  # (placing costs milliseconds: only when it changed)
+        for i in np.flatnonzero(~flying):
+            where = (tuple(held_pos[i]), tuple(held_vel[i]))
+            moved[i] = self.held.get(i) != where
+            self.held[i] = where
+        for i in np.flatnonzero(flying):
+            self.held.pop(int(i), None)
+        if moved.any():
+            self.fleet.place(held_pos, held_vel, moved)
 
 
 def make_plant(physics: str, starts: Sequence[tuple[float, float]], drone: str = DEFAULT_CRAZYFLOW_DRONE) -> Plant:
