@@ -271,7 +271,9 @@ class AgentProcess:
                 log.error("agent %s: refusing the start: %s", self.drone, why)
                 self.stop()
                 return
-            self.started = True
+            with self.cond:
+                self.started = True
+                self.cond.notify_all()
         if msg.command in ("stop", "emergency"):
             self.stop()
 
@@ -440,8 +442,6 @@ class AgentProcess:
                 continue
             if tick is None:
                 break
-            if not self.started:  # no flying before this run's start (a late joiner never gets one)
-                continue
             while not self.ticks.empty():  # behind: skip to the newest tick
                 newer = self.ticks.get()
                 if newer is None:
