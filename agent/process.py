@@ -5,7 +5,9 @@ near it, see ``Hearing``); on each clock tick (lockstep) or each new own state (
 picks its K nearest neighbours, uses their latest plans when fresh (their state at constant
 velocity otherwise; the rule is ``agent/observation.py``), runs its controller, and publishes
 setpoint, plan, telemetry.
-In lockstep, tick k uses the neighbours' plans of tick k-1 and waits for them up to a deadline.
+In lockstep, tick k uses the neighbours' plans of tick k-1 and waits for them with no time limit
+of its own (the simulator repeats a tick it lacks setpoints for, and the answer to a repeat resends
+them) until they come, the simulator names a newer tick, or the states' source is gone.
 A neighbour counts as cooperative until its controller's liveliness token is seen to go, so the
 order in which tokens propagate at start-up cannot change what tick 0 computes.
 """
@@ -17,6 +19,7 @@ import queue
 import threading
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 import zenoh
@@ -34,6 +37,9 @@ from swarm_common.wire import (
 )
 
 log = logging.getLogger("swarm.agent")
+# Lockstep: at most one resend per this many s, however often the clock of a tick comes again (the
+# simulator repeats every 0.25 s; a replayed clock on the plain bus must not make every agent flood).
+RESEND_GAP = 0.1
 SOURCE_GRACE = 10.0  # s without the states' source (once started): the run is over, the agent ends
 MAX_CELLS = 400  # a range needing more cells than this subscribes to every state (one subscription)
 
@@ -121,6 +127,14 @@ class AgentProcess:
         self.gone: set[str] = set()  # controllers whose liveliness token went away
         self.written_off_now: set[str] = set()  # lockstep: the drones the simulator's latest clock names lost
         self.lost_at: dict[int, frozenset[str]] = {}  # lockstep: tick -> the drones its clock named lost
+        self.clock_tick = -1  # lockstep: the newest tick the simulator's clock has named
+        # Lockstep: whether to wait for the neighbours' plans. Every drone of a swarm runs the same
+        # controller, so theirs make plans when this one's last step made one (a controller that
+        # makes none would have its neighbours wait for plans that never come).
+        self.plans_expected = True
+        self.send_lock = threading.Lock()  # resends (a Zenoh callback) against ``close``
+        self.resent_at = -np.inf  # monotonic time of the latest resend
+        self.unapplied_at: dict[int, frozenset[str]] = {}  # lockstep: tick -> whose setpoint of tick-1 did not fly
         self.ticks: queue.Queue[int | None] = queue.Queue()
         self.stopped = False
         self.world_id = world_id
@@ -236,6 +250,13 @@ class AgentProcess:
             self.stop()
             return
         with self.cond:
+            again = []
+            if self.lockstep and msg.tick == self.clock_tick and time.monotonic() - self.resent_at >= RESEND_GAP:
+                again, self.resent_at = self._to_resend(msg.tick), time.monotonic()
+            self.clock_tick = max(self.clock_tick, msg.tick)
+            self.unapplied_at[msg.tick] = frozenset(msg.unapplied)
+            for old in [t for t in self.unapplied_at if t < msg.tick - 3]:
+                del self.unapplied_at[old]
             self.written_off_now = set(msg.lost) - {self.drone}
             if self.lockstep:  # what each drone's plan of this tick is worth: nothing, from a written-off one
                 self.lost_at[msg.tick] = frozenset(msg.lost)
@@ -245,8 +266,22 @@ class AgentProcess:
                 self.written_off, self.readmitted = True, -1
             elif self.written_off and self.readmitted < 0:
                 self.readmitted = msg.tick
+            self.cond.notify_all()  # a step waiting for this tick's states or plans may be passed
+        with self.send_lock:  # (not under ``self.cond``, which the other callbacks take)
+            for kind, payload in again if not self.stopped else []:
+                self.publishers[kind].put(payload)
+                TRAFFIC.put_out(len(payload))
         if self.lockstep:
             self.ticks.put(msg.tick)
+
+    def _to_resend(self, tick: int) -> list[tuple[str, bytes]]:
+        """Lockstep, the simulator repeats ``tick`` (it lacks setpoints: a message was lost, or a
+        subscription not yet known to its publisher): what to send again, the plan of tick-1, which
+        the others' steps of ``tick`` wait for, and, if this drone stepped ``tick``, that step's
+        messages. Sent as the clock comes, not from the step loop: a drone that still waits for a
+        plan itself must not hold back the plan that another one waits for."""
+        again = [(kind, payload) for kind, payload in self.sent.get(tick - 1, []) if kind == "plan"]
+        return again + (self.sent.get(tick, []) if self.stepped == tick else [])
 
     def _gone(self, d: str) -> bool:
         """``d``'s controller is gone: its token went away, or (lockstep) the simulator wrote it off
@@ -310,6 +345,12 @@ class AgentProcess:
         self.ticks.put(None)
 
     # --- with a range: subscriptions follow the drone ----------------------------------
+    def _hear_plans_of(self, drone: str) -> None:
+        """Subscribe to ``drone``'s plans, if not yet (main thread only, never holding ``self.cond``)."""
+        if drone not in self.plan_subs:
+            self.plan_subs[drone] = subscribe(self.session, self.keys.plan(drone), PlanMsg, self._on_plan, self.bad,
+                                              self.known, **{**self.lossy, "order": self.plan_order})
+
     def _follow(self, pos: np.ndarray, positions: dict[str, np.ndarray] | None = None) -> None:
         """Subscribe to the cells within ``radius + margin`` of ``pos`` and to the plans of the
         drones heard there (at ``positions``, default: their latest states, else their starts);
@@ -333,9 +374,8 @@ class AgentProcess:
                 positions = {**self.starts, **self.last_seen}
         distance = {d: float(np.linalg.norm(p - pos)) for d, p in positions.items() if d != self.drone}
         for d, dist in distance.items():
-            if dist <= hearing.heard and d not in self.plan_subs:
-                self.plan_subs[d] = subscribe(self.session, self.keys.plan(d), PlanMsg, self._on_plan, self.bad,
-                                              self.known, **{**self.lossy, "order": self.plan_order})
+            if dist <= hearing.heard:
+                self._hear_plans_of(d)
         for d in [d for d in self.plan_subs if distance.get(d, np.inf) > hearing.kept]:
             self.plan_subs.pop(d).undeclare()
 
@@ -368,26 +408,58 @@ class AgentProcess:
         own = self.states.get(self.drone)
         return [self.drone] + (list(own.in_range) if own is not None and own.tick >= tick else [])
 
-    def observation(self, tick: int) -> Observation | None:
-        """Wait for own state of ``tick`` and (lockstep) neighbours' plans of tick-1, then build."""
-        end = time.perf_counter() + self.plan_wait
+    def _await(self, missing: Callable[[], list[str]], what: str, tick: int, timeout: float) -> list[str]:
+        """Hold ``self.cond`` until nothing is ``missing()`` or the stop; what is still missing.
 
-        def states_in() -> bool:  # callbacks may deliver them in any order
-            return all(d in self.states and self.states[d].tick >= tick for d in self._needed(tick))
+        Real time: at most ``timeout`` s. Lockstep: no time limit of its own, so that the run never
+        depends on the scheduling. A message lost on the way comes again, because the simulator
+        repeats a tick whose setpoints it lacks (every ``repeat`` s) and the agents that stepped it
+        answer with that tick's messages and the plan of the one before. The wait ends when the
+        simulator names a newer tick (it no longer waits for this drone: its deadline passed, which
+        its record names ``deadline-missed``, or it wrote the drone off) or the states' source has
+        been gone for ``SOURCE_GRACE`` s.
+        """
+        if not self.lockstep:
+            self.cond.wait_for(lambda: self.stopped or not missing(), timeout)
+            return missing()
+        waited = 0
+        while not self.cond.wait_for(lambda: self.stopped or not missing() or self.clock_tick > tick, 1.0):
+            waited += 1
+            if waited == 1:
+                log.warning("agent %s, tick %d: still waiting for %s of %s", self.drone, tick, what,
+                            ",".join(missing()))
+            if self.source_lost():
+                break
+        return missing()
+
+    def _passed(self, tick: int) -> bool:
+        """Stopped, or (lockstep) the simulator named a tick after ``tick``: it no longer waits for it."""
+        return self.stopped or (self.lockstep and self.clock_tick > tick)
+
+    def observation(self, tick: int) -> Observation | None:
+        """Wait for own state of ``tick`` and (lockstep) the neighbours' states of ``tick`` and
+        plans of tick-1, then build (None: stopped, own state missing, or the simulator stepped on
+        without this tick)."""
+
+        def states_missing() -> list[str]:  # callbacks may deliver them in any order
+            return [d for d in self._needed(tick) if not (d in self.states and self.states[d].tick >= tick)]
 
         with self.cond:
-            if not self.cond.wait_for(lambda: self.stopped or states_in(), self.plan_wait):
-                if not (self.drone in self.states and self.states[self.drone].tick >= tick):
-                    return None
-            if self.stopped:
+            if self._await(states_missing, "the states", tick, self.plan_wait) or self._passed(tick):
                 return None
             own = self.states[self.drone]
             chosen = self._chosen_neighbours(own)
-            if self.lockstep and tick > 0:
-                def plans_in() -> bool:
-                    return all(self._gone(d) or d in self.lost_at.get(tick - 1, ()) or tick - 1 in self.plans.get(d, {})
-                               for d in chosen)
-                self.cond.wait_for(lambda: self.stopped or plans_in(), max(0.0, end - time.perf_counter()))
+        if self.hearing is not None:  # one that came near while this drone was not stepping: heard from now
+            for d in chosen:
+                self._hear_plans_of(d)
+        with self.cond:
+            if self.lockstep and tick > 0 and self.plans_expected:
+                def plans_missing() -> list[str]:  # (one whose setpoint of tick-1 was not applied may have none)
+                    return [d for d in chosen if not (self._gone(d) or d in self.lost_at.get(tick - 1, ())
+                                                      or d in self.unapplied_at.get(tick, ())
+                                                      or tick - 1 in self.plans.get(d, {}))]
+                if self._await(plans_missing, f"the plans of tick {tick - 1}", tick, 0.0) or self._passed(tick):
+                    return None
             heard = []
             for d in [d for d in chosen if d in self.states]:  # (one may have gone out of range meanwhile)
                 st, pm = self.states[d], self._plan_for(d, tick)
@@ -401,32 +473,30 @@ class AgentProcess:
 
     def step(self, tick: int) -> bool:
         if self.lockstep and tick <= self.stepped:
-            # The simulator repeats a tick whose setpoints it still waits for (a message lost while
-            # the mesh formed): send this tick's messages, and the plan of the one before, again.
-            if tick == self.stepped:
-                previous_plan = [(kind, payload) for kind, payload in self.sent.get(tick - 1, []) if kind == "plan"]
-                for kind, payload in previous_plan + self.sent.get(tick, []):
-                    self.publishers[kind].put(payload)
-                    TRAFFIC.put_out(len(payload))
-            return True
+            return True  # a repeated tick: answered by resending, as its clock came (``_to_resend``)
         obs = self.observation(tick)
         if obs is None:
+            own = self.states.get(self.drone)
+            if self.hearing is not None and own is not None:  # a step skipped: the subscriptions still follow
+                self._follow(own.pos)
             return False
         if self._comes_back(tick) and hasattr(self.controller, "reset"):
             self.controller.reset()  # what it computed while catching up does not steer what comes next
         cmd = self.controller.compute(obs)
+        self.plans_expected = cmd.plan is not None
         counters = dict(bad_messages=self.bad.total, stale_neighbours=self.stale_count, received=self.received,
                         overheard=self.overheard, neighbours=self.neighbours_used, host=self.host,
                         **TRAFFIC.counters())
         out = [(msg.kind, encode(self.seq.stamp(msg))) for msg in
                command_messages(self.drone, tick, obs.t, cmd, **counters)]
+        with self.cond:  # (before publishing: a repeat of this tick that comes meanwhile resends it)
+            self.stepped = tick
+            self.sent = {k: v for k, v in self.sent.items() if k == tick - 1} | {tick: out}
         for kind, payload in out:
             self.publishers[kind].put(payload)
             TRAFFIC.put_out(len(payload))
         if self.hearing is not None:  # after publishing: off this step's latency
             self._follow(obs.pos)
-        self.stepped = tick
-        self.sent = {k: v for k, v in self.sent.items() if k == tick - 1} | {tick: out}
         return True
 
     def run(self) -> int:
@@ -453,5 +523,7 @@ class AgentProcess:
         return 2 if self.refused else 0
 
     def close(self) -> None:
+        with self.send_lock:  # a resend under way ends first; none starts after
+            self.stopped = True
         self.token.undeclare()
         self.session.close()

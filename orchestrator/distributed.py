@@ -304,6 +304,11 @@ def run_distributed(
         finally:
             run.close()
     trajectory = recorder.trajectory(dt)
+    missing = recorder.missing_ticks()
+    if missing:
+        print(f"the record lacks {len(missing)} ticks (from tick {missing[0]}): some states never reached the "
+              "recorder (traffic lost on a loaded machine or a dropped link); run.json lists them",
+              file=sys.stderr)
     wall = time.perf_counter() - started
     info = {
         **about, "wall_time_s": wall, "flight_wall_time_s": flight_wall,
@@ -315,7 +320,7 @@ def run_distributed(
         "solve_time_s": timing_stats(trajectory.extra["solve_time"]),
         "bad_messages": dict(recorder.bad.counts),
         "bad_reasons": recorder.bad.reasons(), "events": recorder.events,
-        "exit_codes": run.exit_codes(), "lost_drones": recorder.lost,
+        "exit_codes": run.exit_codes(), "lost_drones": recorder.lost, "missing_ticks": missing,
     }
     if failure is not None:
         keep_partial_record(run_dir, trajectory, {**info, "status": f"ended early: {type(failure).__name__}"})

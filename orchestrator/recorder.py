@@ -115,6 +115,14 @@ class Recorder:
         if self.sink is not None and first_of_tick:  # one state per drone and control step, as simulated
             self.sink.state(msg.drone, msg.t, msg.pos, msg.vel)
 
+    def missing_ticks(self) -> list[int]:
+        """The ticks, up to the last one, of which some drone's state never reached the recorder
+        (traffic lost on the way: a loaded machine, a link that dropped); the trajectory has no row
+        for them."""
+        with self.lock:
+            last = self.done_tick if self.done_tick is not None else max(self.states, default=-1)
+            return [k for k in range(last + 1) if len(self.states.get(k, {})) < len(self.drones)]
+
     def wait_last_states(self, timeout: float) -> bool:
         """After the end-of-run clock: until every drone's state of its tick is in (the handlers run
         on threads of their own, and a loaded machine, or a Rerun sink, can leave them behind the

@@ -37,9 +37,12 @@ class SimBridge:
                  deadline: float | None = None, stale_misses: int = STALE_MISSES, autostart: bool = False,
                  repeat: float = 0.25, holds: set[int] | frozenset[int] = frozenset(),
                  hold_timeout: float = 120.0) -> None:
-        """``deadline``: lockstep, s to wait for a tick's setpoints before braking the late drones;
-        default 2 s, or 0.1 s per drone when that is longer (5 s at 50: every agent of a large swarm
-        shares a laptop's cores, and a missed deadline makes the run depend on the scheduling).
+        """``deadline``: lockstep, s to wait for a tick's setpoints (counted from the latest one of
+        them that came in) before braking the late drones; default 10 s, or 0.25 s per drone when
+        that is longer. Long, because a missed deadline makes the run depend on the scheduling: every
+        agent of a large swarm shares a laptop's cores, and a shared or throttled machine can be
+        several times slower than usual. It is the last resort against a hung agent (a crashed one
+        is not waited for: its liveliness token goes).
         ``holds``: lockstep ticks at which to stop, before their states go out, until a ``resume``
         command (the orchestrator injects a fault there: at an exact tick, so the run reproduces)."""
         self.world = world
@@ -48,7 +51,7 @@ class SimBridge:
         self.index = {d: i for i, d in enumerate(self.ids)}
         self.keys = Keys(swarm_id)
         self.lockstep = lockstep
-        self.deadline = deadline if deadline is not None else max(2.0, 0.1 * len(self.ids))
+        self.deadline = deadline if deadline is not None else max(10.0, 0.25 * len(self.ids))
         self.repeat = repeat  # lockstep: s between repeats of a tick whose setpoints are missing
         self.stale_misses = stale_misses
         self.physics = make_physics(self.scenario, world.start, seed=world.seed)
@@ -177,6 +180,10 @@ class SimBridge:
         return [d for d in self.ids if d in self.controllers and self.misses[d] < self.stale_misses
                 and (d not in self.setpoints or self.setpoints[d].tick < tick)]
 
+    def _answered(self, tick: int) -> set[str]:
+        """The drones whose setpoint of ``tick`` is in."""
+        return {d for d, sp in self.setpoints.items() if sp.tick >= tick}
+
     def controlled(self) -> dict[str, bool]:
         """Per drone: its controller is alive and its setpoints are not stale."""
         return {d: d in self.controllers and self.misses[d] < self.stale_misses for d in self.ids}
@@ -212,7 +219,10 @@ class SimBridge:
         return acc, events
 
     def _await_setpoints(self, tick: int) -> None:
-        """Lockstep: until every live controller's setpoint of ``tick`` is in, or the deadline.
+        """Lockstep: until every live controller's setpoint of ``tick`` is in, or the deadline, which
+        counts from the tick's publication or the latest setpoint of it that came in: agents that
+        share a laptop's cores answer one after another, and a late one is one that nothing has
+        been heard from for the deadline, not one that queued behind the others' solves.
 
         While some are missing the tick is published again every ``repeat`` s: a message lost
         while the mesh was still forming (a subscription not yet known to its publisher) is sent
@@ -220,11 +230,23 @@ class SimBridge:
         result does not depend on when the mesh settled.
         """
         end = time.perf_counter() + self.deadline
+        answered: set[str] = set()
+
+        def progress() -> None:  # a setpoint of this tick came in: the deadline counts from it
+            nonlocal answered, end
+            now = self._answered(tick)
+            if now - answered:
+                end = time.perf_counter() + self.deadline
+            answered = now
+
         while True:
             with self.cond:
+                progress()
                 next_repeat = min(end, time.perf_counter() + self.repeat)
                 while self._waiting_for(tick) and not self.stopped:
-                    if not self.cond.wait(max(0.0, next_repeat - time.perf_counter())):
+                    woken = self.cond.wait(max(0.0, next_repeat - time.perf_counter()))
+                    progress()
+                    if not woken:
                         break
                 late = self._waiting_for(tick) if time.perf_counter() >= end and not self.stopped else []
                 if not self._waiting_for(tick) or self.stopped or late:

@@ -81,3 +81,14 @@ def test_real_time_chooses_the_drones_heard_lately_in_drone_order(agent):
     assert agent._chosen_neighbours(own) == ["cf2", "cf4"]
     agent._on_state(state("cf4", 11, 0.0, 1.1), "k")  # still heard, but now beyond 1.0 m
     assert agent._chosen_neighbours(own) == ["cf2"]
+
+
+def test_a_chosen_drone_whose_plans_it_did_not_hear_yet_is_subscribed_to_before_the_wait(agent):
+    """cf3 started 9 m away and came near while cf1 was not stepping (frozen, or written off): cf1
+    subscribes to its plans before it waits for them, so the simulator's repeats can reach it."""
+    assert "cf3" not in agent.plan_subs
+    agent._on_state(state("cf3", 4, 0.4), "k")
+    agent._on_state(state("cf1", 4, 0.0, in_range=["cf3"]), "k")
+    agent.plans_expected = False  # (no plan of tick 3 is coming in this test: do not wait for it)
+    obs = agent.observation(4)
+    assert [n.drone for n in obs.neighbours] == ["cf3"] and "cf3" in agent.plan_subs

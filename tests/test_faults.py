@@ -84,5 +84,9 @@ def test_the_recorder_files_the_lost_list_once_keeps_only_applied_setpoints_and_
 
         threading.Timer(0.2, late_states).start()
         assert rec.wait_last_states(5.0)
+        # Of ticks 0-2 and 4-8 nothing or (tick 5) one drone's state came: the record says which are missing.
+        rec._on_state(State(drone="cf1", tick=5, t=0.5, pos=np.zeros(3), vel=np.zeros(3)), "k")
+        assert rec.missing_ticks() == [0, 1, 2, 4, 5, 6, 7, 8]
+        assert len(rec.trajectory(DT).t) == 2  # ticks 3 and 9: only complete rows
     finally:
         session.close()

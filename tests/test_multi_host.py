@@ -77,14 +77,15 @@ def test_realtime_across_hosts_whose_clocks_disagree(world, tmp_path):
     frozen = {}
 
     def freeze_cf2_in_flight(runs: Path, agents: dict[str, subprocess.Popen]) -> None:
-        def flying_for(seconds: float) -> bool:
+        def cf2_answered(seconds: float) -> bool:  # (in real time a loaded agent may skip ticks)
             try:
                 (run_dir,) = runs.iterdir()
-                return len(np.load(run_dir / "trajectory.npz")["t"]) * 0.1 >= seconds
+                record = np.load(run_dir / "trajectory.npz")
+                return bool((record["t"][record["status"][:, 1] >= 0] >= seconds).any())
             except (OSError, ValueError, KeyError):
                 return False  # not yet there, or being replaced this instant
 
-        wait_until(lambda: flying_for(2.0), 120, "the flight's checkpoint to reach 2 s")
+        wait_until(lambda: cf2_answered(2.0), 120, "the flight's checkpoint to hold cf2's answer at 2 s")
         os.kill(agents["b"].pid, signal.SIGSTOP)  # cf2's agent: b's only one, so the command is that process
         frozen["at"] = True
 
@@ -99,7 +100,7 @@ def test_realtime_across_hosts_whose_clocks_disagree(world, tmp_path):
     assert [e["drone"] for e in stale] == ["cf2"], stale  # nobody else, whatever the clocks
     answered = np.flatnonzero(rec.trajectory.extra["status"][:, 1] >= 0)  # cf2's column: ticks it solved
     last_answer = rec.trajectory.t[answered[-1]]
-    assert last_answer >= 1.9
+    assert last_answer >= 2.0  # it flew until the freeze
     # Its last setpoint steers 3 periods (FRESH_TICKS), then 3 misses write it off: 0.6 s, as on one host.
     assert stale[0]["t"] - last_answer == pytest.approx(0.6, abs=0.15)
     assert info["lost_drones"] == ["cf2"]
