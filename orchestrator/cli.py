@@ -97,6 +97,21 @@ def metrics_printed_if_unwritten(title: str):
         raise
 
 
+def lockstep_verdict(info: dict) -> str:
+    """Whether a lockstep run is what its seed alone decides (docs/architecture.md, "Lockstep clock")."""
+    missed = [e for e in info.get("events", []) if e.get("what") == "deadline-missed"]
+    gaps = info.get("missing_ticks") or []
+    if not missed and not gaps:
+        return "reproducible: no deadline missed, no tick missing from the record"
+    parts = []
+    if missed:
+        parts.append(f"{len(missed)} deadline(s) missed, the first at t = {missed[0]['t']:.1f} s (from there on the "
+                     "run depends on the scheduling)")
+    if gaps:
+        parts.append(f"{len(gaps)} tick(s) missing from the record")
+    return "; ".join(parts)
+
+
 def print_run_record(run_dir: Path | None, view=None) -> None:
     """Where the run record is and its Rerun recording, if one was written (and how to watch it);
     then a web viewer still serving (``view``) serves until Ctrl-C, saying so."""
@@ -156,7 +171,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     for event in outcome.events:
         print(f"  event t={event['t']:.1f} s  {event['source']}: {event['what']} {event['drone']}")
     print(f"  wall time        {outcome.wall_time:.1f} s")
-    hosts = hosts_table(load_run(outcome.run_dir).info)
+    info = load_run(outcome.run_dir).info
+    if not args.realtime:
+        print(f"  lockstep         {lockstep_verdict(info)}")
+    hosts = hosts_table(info)
     if hosts:
         print(hosts)
     print_run_record(outcome.run_dir, outcome.view)

@@ -131,3 +131,12 @@ def test_an_agent_refuses_a_start_for_another_world_or_clock():
     assert "the run flies world ffffffffffff" in agent._refuses(Command(command="start", world="ffffffffffff"))
     assert "the run's clock is realtime, this agent's lockstep" in agent._refuses(Command(command="start",
                                                                                         clock="realtime"))
+
+
+def test_the_lockstep_verdict_names_missed_deadlines_and_gaps():
+    from orchestrator.cli import lockstep_verdict
+
+    assert lockstep_verdict({"events": [], "missing_ticks": []}).startswith("reproducible")
+    missed = {"t": 2.3, "source": "sim", "what": "deadline-missed", "drone": "cf2"}
+    verdict = lockstep_verdict({"events": [missed, {**missed, "t": 2.4}], "missing_ticks": [7]})
+    assert "2 deadline(s) missed, the first at t = 2.3 s" in verdict and "1 tick(s) missing" in verdict
