@@ -3,14 +3,15 @@
 from __future__ import annotations
 
 import random
+import re
 
 import msgpack
 import numpy as np
 import pytest
 
 from swarm_common.wire import (
-    MAX_INT, MESSAGES, Clock, Command, Event, LinkStats, MocapStatus, PlanMsg, Pose, Setpoint, State, Telemetry,
-    WireError, decode, encode,
+    CELL_SIZE, MAX_INT, MESSAGES, Clock, Command, Event, LinkStats, MocapStatus, PlanMsg, Pose, Setpoint, State, Telemetry,
+    Keys, WireError, cells_within, decode, encode,
 )
 
 DRONES = {"cf1", "cf2", "cf3"}
@@ -139,3 +140,85 @@ def test_nesting_past_the_recursion_limit_is_a_wire_error():
         data[field] = deep
         with pytest.raises(WireError):
             decode(msgpack.packb(data), State)
+
+
+def named(reason: str, name: str) -> bool:
+    """The error names the field: ``name:`` or ``<kind>.name:``."""
+    return re.search(rf"(^|[.\s]){re.escape(name)}:", reason) is not None
+
+
+@pytest.mark.parametrize("msg", GOOD, ids=lambda m: m.kind)
+def test_every_number_and_vector_field_is_checked_and_named_in_the_error(msg):
+    """NaN in any float field, in any element of a vector or a plan's states, and -1 in any counter
+    or tick: refused, and the error names the field (what a log reader needs to find the sender's bug)."""
+    base = raw(msg)
+    checked = 0
+    for name, value in base.items():
+        if name in ("v", "kind"):
+            continue
+        if isinstance(value, float):
+            bad = float("nan")
+        elif isinstance(value, int) and not isinstance(value, bool):
+            bad = -1
+        elif isinstance(value, list) and value and all(isinstance(v, float) for v in value):
+            bad = [float("nan")] + value[1:]
+        else:
+            continue
+        with pytest.raises(WireError) as err:
+            decode(msgpack.packb({**base, name: bad}, use_bin_type=True), None, DRONES)
+        assert named(str(err.value), name), (name, str(err.value))
+        checked += 1
+    assert checked >= 2  # the header's seq and stamp, at least
+
+
+def test_a_plan_of_up_to_a_thousand_steps_is_taken_and_a_longer_one_refused():
+    longest = tampered("plan", states=[0.5] * (6 * 1001))
+    assert decode(longest, PlanMsg, DRONES).states.shape == (1001, 6)
+    with pytest.raises(WireError, match="P <= 1000"):
+        decode(tampered("plan", states=[0.5] * (6 * 1002)), PlanMsg, DRONES)
+
+
+def test_cells_within_gives_none_exactly_past_its_limit():
+    """A radius r spans at most (2 r / CELL_SIZE + 2)^2 cells: 16 at r = 1 m."""
+    assert CELL_SIZE == 1.0
+    assert cells_within([0.3, 0.3, 1.0], 1.0, limit=16) is not None
+    assert cells_within([0.3, 0.3, 1.0], 1.0, limit=15) is None
+
+
+def test_bounds_are_inclusive_and_what_lies_past_them_is_refused():
+    """Each bound as the contract states it: the value at the bound is taken, the next one is not."""
+    assert decode(tampered("plan", dt=1e-3), PlanMsg, DRONES).dt == 1e-3
+    assert decode(tampered("plan", dt=10.0), PlanMsg, DRONES).dt == 10.0
+    with pytest.raises(WireError, match="dt: expected a finite number in"):
+        decode(tampered("plan", dt=10.000001), PlanMsg, DRONES)
+    assert decode(tampered("state", pos=[1e6, -1e6, 0.0]), State, DRONES).pos[0] == 1e6
+    with pytest.raises(WireError, match="pos: not finite or beyond"):
+        decode(tampered("state", pos=[1.000001e6, 0.0, 0.0]), State, DRONES)
+    many = [f"d{i}" for i in range(256)]
+    assert len(decode(tampered("state", in_range=many), State, None).in_range) == 256
+    with pytest.raises(WireError, match="state.in_range: expected a list of drone ids"):
+        decode(tampered("state", in_range=many + ["d256"]), State, None)
+    assert decode(tampered("state", in_range=["d" * 64]), State, None).in_range == ["d" * 64]
+    with pytest.raises(WireError, match="state.in_range: expected a list of drone ids"):
+        decode(tampered("state", in_range=["d" * 65]), State, None)
+
+
+def test_an_error_quotes_a_bad_value_short():
+    with pytest.raises(WireError) as err:
+        decode(tampered("cmd", command="x" * 900), Command, DRONES)
+    assert "command 'xxx" in str(err.value) and "..." in str(err.value) and len(str(err.value)) < 200
+    with pytest.raises(WireError) as err:
+        decode(tampered("state", v=[1] * 1000), State, DRONES)
+    assert "schema version <list>, expected" in str(err.value)
+    with pytest.raises(WireError) as err:
+        decode(tampered("state", v=None), State, DRONES)
+    assert "schema version None, expected" in str(err.value)
+    with pytest.raises(WireError) as err:
+        decode(tampered("plan", dt=99.5), PlanMsg, DRONES)
+    assert "got 99.5" in str(err.value)
+
+
+@pytest.mark.parametrize("swarm_id", ["", "a/b", "a*", "x$", "h#", "q?"])
+def test_a_swarm_id_that_would_break_the_key_space_is_refused(swarm_id):
+    with pytest.raises(ValueError, match="invalid swarm id"):
+        Keys(swarm_id)
