@@ -33,6 +33,8 @@ test-fast: $(STAMP)
 
 mutation: $(STAMP)  # resumable: run it again to go on; docs/testing.md
 	$(BIN)/pip install --quiet 'mutmut==3.10.0'
+	@# A run killed while it wrote a module's results leaves them empty: that module starts afresh.
+	@for m in $$(find mutants -name '*.meta' -empty 2>/dev/null); do rm -f "$$m" "$${m%.meta}" mutants/mutmut-stats.json; done
 	$(BIN)/mutmut run
 	$(BIN)/python .ci/mutation-score
 

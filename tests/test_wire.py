@@ -11,7 +11,7 @@ import pytest
 
 from swarm_common.wire import (
     CELL_SIZE, MAX_INT, MESSAGES, Clock, Command, Event, LinkStats, MocapStatus, PlanMsg, Pose, Setpoint, State, Telemetry,
-    Keys, WireError, cells_within, decode, encode,
+    Keys, Sequencer, WireError, cells_within, decode, drone_ids, encode, key_mismatch,
 )
 
 DRONES = {"cf1", "cf2", "cf3"}
@@ -222,3 +222,27 @@ def test_an_error_quotes_a_bad_value_short():
 def test_a_swarm_id_that_would_break_the_key_space_is_refused(swarm_id):
     with pytest.raises(ValueError, match="invalid swarm id"):
         Keys(swarm_id)
+
+
+def test_each_message_belongs_on_its_key_and_nowhere_else():
+    """The key scheme (docs/wire.md): a message whose drone, target or body is not its key's is refused."""
+    keys = Keys("s1")
+    assert [keys.plan("cf2"), keys.setpoint("cf3"), keys.telemetry("cf1"), keys.cmd("all"), keys.alive("controller", "cf1")] \
+        == ["swarm/s1/plan/cf2", "swarm/s1/setpoint/cf3", "swarm/s1/telemetry/cf1", "swarm/s1/cmd/all",
+            "swarm/s1/alive/controller/cf1"]
+    assert keys.alive() == "swarm/s1/alive/*/*" and keys.all() == "swarm/s1/**"
+    state, plan, setpoint, telemetry, clock, command = GOOD[:6]
+    assert key_mismatch(state, keys.state_of(state)) is None and keys.state_of(state) == "swarm/s1/state/c1_2/cf1"
+    assert key_mismatch(state, keys.state("cf1", "c0_0")) == "state for c1_2/cf1 on key swarm/s1/state/c0_0/cf1"
+    assert key_mismatch(plan, keys.plan("cf2")) is None
+    assert key_mismatch(plan, keys.plan("cf1")) == "plan for cf2 on key swarm/s1/plan/cf1"
+    assert key_mismatch(setpoint, keys.setpoint("cf1")) and key_mismatch(telemetry, keys.telemetry("cf2"))
+    assert key_mismatch(command, keys.cmd("cf2")) is None and key_mismatch(command, keys.cmd("all"))
+    assert key_mismatch(clock, "anything/at/all") is None  # the clock has one key, with no drone in it
+
+
+def test_drone_ids_and_sequence_numbers():
+    assert drone_ids(3) == ["cf1", "cf2", "cf3"] and drone_ids(0) == []
+    seq = Sequencer()
+    first, second = seq.stamp(Setpoint(drone="cf1", acc=np.zeros(3))), seq.stamp(Setpoint(drone="cf1", acc=np.zeros(3)))
+    assert (first.seq, second.seq) == (1, 2) and 1.7e9 < first.stamp <= second.stamp
