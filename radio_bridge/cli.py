@@ -75,6 +75,9 @@ def cmd_radio(args: argparse.Namespace) -> int:
         bridge.close()
 
 
+LINK_ROUND = 1.2  # s: the radio bridge sends every drone's link statistics at least once a second
+
+
 def send_command(bus, swarm_id: str, action: str, target: str, timeout: float) -> int:
     """Publish the command at once and again every 0.2 s until the bridge acknowledges it (its phase
     events) for the target, or for every drone it drives (learnt from its link statistics), or the
@@ -94,12 +97,22 @@ def send_command(bus, swarm_id: str, action: str, target: str, timeout: float) -
                 acked[msg.drone] = msg.what
                 changed.notify_all()
 
+    first_link: float | None = None  # when the first link statistics came (monotonic)
+
     def on_link(msg: LinkStats, key: str) -> None:
+        nonlocal first_link
         with changed:
             driven.add(msg.drone)
+            first_link = time.monotonic() if first_link is None else first_link
 
     def done() -> bool:
-        return target in acked if target != "all" else bool(driven) and driven <= set(acked)
+        if target != "all":
+            return target in acked
+        # Every drone the bridge drives is known once a whole round of its link statistics came
+        # (it sends them for all its drones at least every LINK_ROUND s): before that, a drone
+        # whose statistics were not heard yet would be missed, and the stop reported as complete.
+        heard_a_round = first_link is not None and time.monotonic() - first_link >= LINK_ROUND
+        return heard_a_round and driven <= set(acked)
 
     session = open_session(bus)
     seq = Sequencer()
@@ -119,6 +132,11 @@ def send_command(bus, swarm_id: str, action: str, target: str, timeout: float) -
         session.close()
     for drone, what in sorted(acked.items()):
         print(f"  {drone}: {what}")
+    unanswered = sorted((driven if target == "all" else {target}) - set(acked)) if acked else []
+    for drone in unanswered:
+        print(f"  {drone}: no acknowledgement within {timeout:.0f} s", file=sys.stderr)
+    if unanswered:
+        return 1
     if not acked:
         hint = ("" if bus.secure else "; a flight in secure mode needs --secure (and its --pki)")
         print(f"swarm radio {action}: no acknowledgement within {timeout:.0f} s from a radio bridge on swarm "

@@ -19,12 +19,16 @@ DRONES = ["cf1", "cf2", "cf3", "cf4", "cf5", "cf6"]
 X = {"cf1": 0.0, "cf2": 2.0, "cf3": 0.5, "cf4": 3.0, "cf5": 1.0, "cf6": 1.5}  # nearest to cf1: cf3, cf5, cf6
 
 
+def make_agent(lockstep: bool) -> AgentProcess:
+    scenario = load_scenario("forest-a")
+    return AgentProcess("cf1", DRONES, make_controller("pf", scenario), np.zeros((0, 3)), 3, 0.5,
+                        BusConfig(hub_port=free_port(), is_hub=True), "choice-test", lockstep=lockstep,
+                        plan_wait=0.05, ready_wait=0.0)
+
+
 @pytest.fixture(params=[False, True], ids=["realtime", "lockstep"])
 def agent(request):
-    scenario = load_scenario("forest-a")
-    proc = AgentProcess("cf1", DRONES, make_controller("pf", scenario), np.zeros((0, 3)), 3, 0.5,
-                        BusConfig(hub_port=free_port(), is_hub=True), "choice-test", lockstep=request.param,
-                        plan_wait=0.05, ready_wait=0.0)
+    proc = make_agent(request.param)
     yield proc
     proc.close()
 
@@ -87,10 +91,10 @@ def test_it_starts_cold_once_when_taken_back(agent):
 
 
 @pytest.fixture
-def lockstep_agent(agent):
-    if not agent.lockstep:
-        pytest.skip("lockstep only")
-    return agent
+def lockstep_agent():
+    proc = make_agent(lockstep=True)
+    yield proc
+    proc.close()
 
 
 def observe_in_background(agent, tick: int) -> tuple[threading.Thread, list]:
