@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 
 from swarm_common.scenario import ConfigError, Scenario, load_scenario, scenario_from_toml, tomllib
 from swarm_common.schema import to_plain
-from swarm_common.wire import MAX_INT, MAX_SCALAR, MAX_VECTOR, MESSAGES, SCHEMA_VERSION, Message, WireError, decode, encode
+from swarm_common.wire import MAX_INT, MAX_SCALAR, MAX_VECTOR, MESSAGES, Message, WireError, decode, encode
 
 settings.register_profile("ci", max_examples=150, derandomize=True, deadline=None,
                           suppress_health_check=[HealthCheck.too_slow])
