@@ -296,10 +296,13 @@ class DronePhases:
                 self.enter("flying", now)
             if setpoint.tick != self.applied_tick:  # a new acceleration: from the reference, unless the drone strayed
                 self.applied_tick = setpoint.tick
-                if not self.integrator.follow(state.pos, state.vel):  # the reference flies on to now first
-                    self.integrator.step(min(now - self.ref_time, 2.0 / self.flight.setpoint_rate))
-                self.integrator.command(setpoint.acc)
+                self.integrator.step(min(now - self.ref_time, 2.0 / self.flight.setpoint_rate))  # on to now
                 self.ref_time = now
+                # Compared, and anchored if need be, where the drone is now: a state received
+                # 50 ms ago at 1 m/s is 5 cm behind the drone (re-anchoring there threw it back).
+                age = min(max(now - inputs.mocap.at, 0.0), self.flight.mocap_timeout)
+                self.integrator.follow(state.pos + age * state.vel, state.vel)
+                self.integrator.command(setpoint.acc)
         elif self.phase == "flying":
             self.enter("braking", now, "agent silent or setpoints stale")
         step = min(now - self.ref_time, 2.0 / self.flight.setpoint_rate)  # a stall never jumps the reference

@@ -450,3 +450,26 @@ def test_a_drone_that_flies_its_reference_covers_what_the_agent_asked(offset):
     span = t1 - t0
     expected = v0[0] * span + 0.5 * 0.2 * span ** 2  # from the first reference on
     assert p1[0] - p0[0] == pytest.approx(expected, rel=0.03)
+
+
+def test_a_new_acceleration_is_compared_with_where_the_drone_is_now_not_where_mocap_last_saw_it():
+    """A drone at 1 m/s on its reference, its mocap state refreshed only every 0.28 s (a loaded
+    machine, a slow bus): the state held is up to 28 cm behind the drone. Each new acceleration
+    must judge the drone where it is now (the state moved on by its age), so the reference never
+    re-anchors behind the drone and throws it back (found in the emulated crazyflow forest)."""
+    pilot = Pilot()
+    pilot.flying()
+    pilot.mocap_on = False
+    pilot.vel = np.array([1.0, 0.0, 0.0])
+    first, last_seen, end = len(pilot.calls("send_full_state")), -1.0, pilot.t + 4.0
+    while pilot.t < end:
+        if pilot.t - last_seen >= 0.28 - 1e-9:  # mocap catches up: the drone as it is now
+            pilot.mocap = Received(State(drone="cf1", tick=int(pilot.t * 10), t=pilot.t, pos=pilot.pos.copy(),
+                                         vel=pilot.vel.copy()), pilot.t)
+            last_seen = pilot.t
+        pilot.run(PERIOD)
+        _, (pos, vel, _) = pilot.calls("send_full_state")[-1]
+        pilot.pos, pilot.vel = np.array(pos), np.array(vel)  # the drone flies its reference exactly
+    xs = np.array([pos[0] for _, (pos, _, _) in pilot.calls("send_full_state")[first + 2:]])
+    assert np.diff(xs).min() > 0.0  # forward all the way: never thrown back to a stale position
+    assert pilot.phases.phase == "flying"
