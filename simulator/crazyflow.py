@@ -59,6 +59,7 @@ class CrazyflowFleet:
         self.sim.reset()
         self.place(start, np.zeros_like(start), np.ones(self.n, dtype=bool))
         self.cmd = np.zeros((1, self.n, 16))
+        self.staged: np.ndarray | None = None  # the command crazyflow holds (state_control), None: none yet
         for i in range(self.n):
             self.cmd[0, i] = full_state(start[i], np.zeros(3), np.zeros(3))
         self.fly(1)  # compiles the step now (seconds), not at the first tick
@@ -80,6 +81,7 @@ class CrazyflowFleet:
         if hasattr(attitude, "r_int_error"):
             attitude = attitude.replace(r_int_error=jnp.where(mask, 0.0, attitude.r_int_error))
         self.sim.data = data.replace(states=states, controls=controls.replace(state=state_ctrl, attitude=attitude))
+        self.staged = None  # staged afresh at the next step
 
     def command(self, i: int, cmd: np.ndarray) -> None:
         self.cmd[0, i] = cmd
@@ -88,7 +90,9 @@ class CrazyflowFleet:
         """Advance blocks x 10 ms under the current commands; positions, velocities (n, 3) and
         attitudes (n, 4, xyzw) after."""
         for _ in range(blocks):
-            self.sim.state_control(self.cmd)
+            if self.staged is None or not np.array_equal(self.staged, self.cmd):  # (staging costs ~0.5 ms)
+                self.sim.state_control(self.cmd)
+                self.staged = self.cmd.copy()
             self.sim.step(int(round(BLOCK * FREQ)))
         states = self.sim.data.states
         return tuple(np.asarray(a)[0].astype(float) for a in (states.pos, states.vel, states.quat))

@@ -109,3 +109,134 @@ def test_the_swarm_flies_a_forest_on_crazyflies_fed_the_radio_bridges_setpoints(
     z = rec.trajectory.pos[:, :, 2]
     assert np.abs(z - z[0]).max() < 0.3  # no sinking
     assert 0.0 < out.summary.tracking_median < 0.02  # a real drone's, not the model's exact 0
+
+
+@pytest.mark.slow  # starts the emulator (a JAX build of about 15 s) and flies over cflib in real time
+@pytest.mark.parametrize("physics", ["crazyflow", "point-mass"])
+def test_cflib_flies_an_emulated_crazyflow_drone_through_take_off_a_setpoint_stream_and_landing(physics, tmp_path):
+    """The radio bridge's path over the real link: cflib over udp:// to ``swarm emulator
+    --physics``, mocap poses back over Zenoh. Take-off, 4 s of full-state setpoints at 0.3 m/s
+    along x (with the pose fed back as external position), hand-back, landing. The crazyflow
+    Crazyflie follows within centimetres and lands with its motors off; the point mass is the
+    reference: the same path, with the bus's lag as its only error."""
+    import subprocess
+    import sys
+    import time
+    import uuid
+
+    import cflib.crtp
+
+    from orchestrator.distributed import REPO, _child_env, free_port
+    from simulator.emulator.record import load_record
+    from swarm_common.bus import BusConfig, free_udp_ports, open_session
+    from swarm_common.wire import Keys
+    from test_emulator import PoseLog, connected, phases, states, stop_process, stream, wait_tokens, write_crazyflies, \
+        wait_until
+
+    cflib.crtp.init_drivers()
+    hub_port = free_port()
+    session = open_session(BusConfig(hub_port=hub_port, is_hub=True))
+    keys = Keys(f"cfl{uuid.uuid4().hex[:6]}")
+    poses = PoseLog()
+    pose_sub = session.declare_subscriber(keys.mocap("*"), poses.on_sample)
+    (udp_port,) = free_udp_ports(1)
+    toml = write_crazyflies(tmp_path / "crazyflies.toml", {"cf1": udp_port})
+    record = tmp_path / "record.jsonl"
+    x0, y0, z_fly = 0.5, -0.5, 0.6
+    log = open(tmp_path / "emulator.log", "w")
+    proc = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "emulator", "--crazyflies", str(toml),
+                             "--swarm-id", keys.root.split("/", 1)[1], "--hub-port", str(hub_port),
+                             "--record", str(record), "--mocap-rate", "100", "--start", f"{x0},{y0}",
+                             "--physics", physics], env=_child_env(), cwd=str(REPO), stdout=log,
+                            stderr=subprocess.STDOUT)
+    try:
+        token_sub, _, _ = wait_tokens(session, keys, {"cf1"}, proc, timeout=120.0)
+        errors: list[float] = []
+        with connected(f"udp://127.0.0.1:{udp_port}") as cf:
+            for name, value in (("stabilizer.estimator", 2), ("commander.enHighLevel", 1),
+                                ("kalman.resetEstimation", 1), ("locSrv.extPosStdDev", 0.001)):
+                cf.param.set_value(name, value)
+            cf.high_level_commander.takeoff(z_fly, 1.5)
+            poses.wait(lambda p: p.get("cf1") and p["cf1"][-1].pos[2] >= z_fly - 0.05, 20.0, "cf1 at take-off height")
+            time.sleep(1.0)  # the take-off's end: settled at height
+            start = time.monotonic()
+
+            def send() -> None:
+                here = poses.of("cf1")[-1].pos
+                cf.extpos.send_extpos(*here)
+                t = time.monotonic() - start
+                ref = np.array([x0 + 0.3 * t, y0, z_fly])
+                if t >= 0.5:  # past the first half second, the step onto the moving reference
+                    errors.append(float(np.linalg.norm(here - ref)))
+                cf.commander.send_full_state_setpoint(ref.tolist(), [0.3, 0, 0], [0, 0, 0], [0, 0, 0, 1], 0, 0, 0)
+
+            stream(send, lambda: time.monotonic() - start >= 4.0, "4 s of setpoints", timeout=10.0)
+            cf.commander.send_notify_setpoint_stop()
+            cf.high_level_commander.land(0.0, 1.5)
+            got = wait_until(lambda: (lambda es: es if phases(es, "cf1", "landing-done") and any(
+                s["pos"][2] == 0.0 and not s["motors"] for s in states(es[-5:], "cf1")) else None)(load_record(record)),
+                20.0, "cf1 landed with its motors off", lambda: None if proc.poll() is None else pytest.fail(
+                    f"emulator exited with code {proc.returncode}"))
+        token_sub.undeclare()
+    finally:
+        stop_process(proc)
+        pose_sub.undeclare()
+        session.close()
+        log.close()
+    assert got[0]["event"] == "start" and got[0]["physics"] == physics  # the plant that flew
+    whats = [e["what"] for e in phases(got, "cf1")]
+    assert not {"crashed", "watchdog-level", "watchdog-cut"} & set(whats)
+    assert whats.index("low-level") < whats.index("landing") < whats.index("landing-done")
+    last = states(got, "cf1")[-1]
+    assert last["pos"][2] == 0.0 and not last["motors"] and last["pos"][0] > x0 + 0.8  # down where it flew to
+    median, worst = float(np.median(errors)), max(errors)
+    print(f"{physics}: tracking error over {len(errors)} setpoints: median {median * 100:.1f} cm, "
+          f"max {worst * 100:.1f} cm")
+    assert len(errors) >= 40
+    assert median < 0.05 and worst < 0.10  # a Crazyflie under Mellinger holds a 0.3 m/s line within centimetres
+
+
+class HeldPlant:
+    """A plant whose physics takes as long as the test says: it waits inside ``unlocked()``."""
+
+    def __init__(self) -> None:
+        import threading
+        self.inside, self.release = threading.Event(), threading.Event()
+
+    def advance(self, models, t, dt, unlocked):
+        with unlocked():
+            self.inside.set()
+            self.release.wait(10.0)
+
+
+@pytest.mark.slow  # a real emulator in this process: its UDP socket, its loops and a bus session
+def test_packets_are_handled_while_the_plant_computes_its_physics():
+    """A crazyflow step takes milliseconds (far more on a loaded machine). The emulator's loop
+    must not hold the drones' lock meanwhile: held, the UDP thread waited, and setpoints reached
+    the emulated drones in bursts up to 0.9 s late (the Mellinger then lost the drone)."""
+    import socket
+    import time
+
+    from orchestrator.distributed import free_port
+    from simulator.emulator.config import EmulatorConfig
+    from simulator.emulator.emulator import Emulator
+    from swarm_common.bus import BusConfig, free_udp_ports
+
+    (port,) = free_udp_ports(1)
+    emulator = Emulator(EmulatorConfig(drones=(DroneSpec("cf1", "cf1", "127.0.0.1", port, (0.0, 0.0)),),
+                                       swarm_id="held", bus=BusConfig(hub_port=free_port(), is_hub=True)))
+    plant = emulator.plant = HeldPlant()
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        emulator.start()
+        assert plant.inside.wait(10.0), "the flight loop never reached the plant"
+        sender.sendto(b"\xff\x01\x02", ("127.0.0.1", port))  # a malformed packet: handled = counted
+        drone = emulator.drones["cf1"]
+        deadline = time.monotonic() + 5.0
+        while drone.bad_packets == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert drone.bad_packets == 1 and not plant.release.is_set()  # handled while the physics ran
+    finally:
+        plant.release.set()
+        sender.close()
+        emulator.close()

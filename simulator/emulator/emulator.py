@@ -8,7 +8,8 @@ import selectors
 import socket
 import threading
 import time
-from typing import Any, Callable
+from contextlib import contextmanager
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
@@ -135,7 +136,7 @@ class Emulator:
             with self.lock:
                 dt = min(t - last, 0.05)
                 last = t
-                self.plant.advance(self.models, t, dt)
+                self.plant.advance(self.models, t, dt, self._unlocked)
                 for drone in self.drones.values():
                     drone.emit_log_data(t)
                 self._hide_due_bodies(t)  # under the lock, as the UDP thread's phases are
@@ -147,6 +148,15 @@ class Emulator:
             if t >= next_mocap:
                 next_mocap = max(next_mocap + mocap_period, t - mocap_period)
                 self._publish_mocap(t, poses)
+
+    @contextmanager
+    def _unlocked(self) -> Iterator[None]:
+        """Inside the flight loop's locked section: the lock released for the plant's physics."""
+        self.lock.release()
+        try:
+            yield
+        finally:
+            self.lock.acquire()
 
     def _hide_due_bodies(self, t: float) -> None:
         """``--hide-mocap``: a body stops being published once its time after take-off has come."""

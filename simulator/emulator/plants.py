@@ -10,7 +10,8 @@ come with it.
 
 from __future__ import annotations
 
-from typing import Protocol, Sequence
+from contextlib import AbstractContextManager, nullcontext
+from typing import Callable, Protocol, Sequence
 
 import numpy as np
 
@@ -21,15 +22,22 @@ from swarm_common.schema import ConfigError
 PHYSICS = ("point-mass", "crazyflow")
 
 
+Unlocked = Callable[[], AbstractContextManager]
+
+
 class Plant(Protocol):
-    def advance(self, models: Sequence[DroneModel], t: float, dt: float) -> None:
-        """Fly every drone from t - dt to t under the setpoint its firmware selects at t."""
+    def advance(self, models: Sequence[DroneModel], t: float, dt: float, unlocked: Unlocked = nullcontext) -> None:
+        """Fly every drone from t - dt to t under the setpoint its firmware selects at t.
+
+        Called under the emulator's lock; a plant whose physics takes milliseconds runs it inside
+        ``unlocked()``, where the emulator releases that lock, so packets keep being handled
+        meanwhile (held, a crazyflow step made setpoints reach the drones up to 0.9 s late)."""
 
 
 class PointMassPlant:
     """Each drone a point mass under the emulated position controller (``DroneModel.step``)."""
 
-    def advance(self, models: Sequence[DroneModel], t: float, dt: float) -> None:
+    def advance(self, models: Sequence[DroneModel], t: float, dt: float, unlocked: Unlocked = nullcontext) -> None:
         for model in models:
             model.step(t, dt)
 
@@ -64,7 +72,7 @@ class CrazyflowPlant:
         self.clock: float | None = None
         self.held: dict[int, tuple[tuple[float, ...], tuple[float, ...]]] = {}  # drone -> where crazyflow holds it
 
-    def advance(self, models: Sequence[DroneModel], t: float, dt: float) -> None:
+    def advance(self, models: Sequence[DroneModel], t: float, dt: float, unlocked: Unlocked = nullcontext) -> None:
         refs = [model.update(t) for model in models]
         was_airborne = [model.airborne for model in models]
         flying = np.array([model.motors and ref is not None for model, ref in zip(models, refs)])
@@ -80,7 +88,8 @@ class CrazyflowPlant:
         self.clock = max(self.clock + blocks * BLOCK, t - BLOCK)  # past the catch-up: drop the rest
         if blocks == 0:
             return
-        pos, vel, quat = self.fleet.fly(blocks)
+        with unlocked():
+            pos, vel, quat = self.fleet.fly(blocks)
         flown = blocks * BLOCK
         held_pos, held_vel = np.zeros((len(models), 3)), np.zeros((len(models), 3))
         for i, model in enumerate(models):
