@@ -39,6 +39,7 @@ FINAL = ("ready", "landed", "stopped", "lost")  # nothing left to do for this dr
 LANDED_HEIGHT = 0.1  # m above the landing height: on the ground, motors may stop
 LANDING_SETTLE = 0.3  # s after the landing duration before the motors stop (the trajectory has ended)
 LANDING_GRACE = 2.0  # s after the landing duration: motors stop whatever the mocap says
+TAKEOFF_MOCAP_WAIT = 2.0  # s a take-off asked before this bridge has the drone's mocap waits for it, then is refused
 
 
 @dataclass
@@ -91,6 +92,7 @@ class DronePhases:
         self.last_position: State | None = None  # the last mocap state sent as extpos
         self.positions_since: float | None = None  # extpos streaming without a gap since then
         self.start_when_airborne = False
+        self.takeoff_asked: float | None = None  # a take-off waiting for the first mocap position, since
         self.pad_time = 0.0
         self._out: list[Action] = []
 
@@ -150,6 +152,9 @@ class DronePhases:
         elif cmd.command == "start":
             self._start(inputs)
         else:
+            if self.takeoff_asked is not None:
+                self.takeoff_asked = None
+                self._do("event", f"takeoff cancelled: {cmd.command} command")
             self._land(f"{cmd.command} command", cmd.pos or None, inputs)
         return self._decisions()
 
@@ -174,9 +179,15 @@ class DronePhases:
         if self.phase != "ready":
             return
         state = self.mocap(inputs)
-        if state is None:
-            self._do("event", "takeoff refused: no mocap position")
+        if state is None:  # the mocap bridge may see the drone a moment before this bridge does
+            if self.takeoff_asked is None:
+                self.takeoff_asked = inputs.now
+                self._do("event", f"takeoff waits for a mocap position (up to {TAKEOFF_MOCAP_WAIT:g} s)")
+            elif inputs.now - self.takeoff_asked >= TAKEOFF_MOCAP_WAIT:
+                self.takeoff_asked = None
+                self._do("event", f"takeoff refused: no mocap position for {TAKEOFF_MOCAP_WAIT:g} s")
             return
+        self.takeoff_asked = None
         self._do("reset_estimator", state.pos)
         self.positions_since = inputs.now
         self.enter("arming", inputs.now, "estimator reset at the mocap position")
@@ -269,6 +280,8 @@ class DronePhases:
                 self._touch_down(now, "mocap lost")
             elif self.phase == "arming":
                 self.enter("ready", now, "mocap lost before take-off")
+        if self.takeoff_asked is not None:
+            self._takeoff(inputs)
         if self.phase == "arming" and self.positions_since is not None \
                 and now - self.positions_since >= self.flight.estimator_settle:
             self._do("takeoff", self.flight.takeoff_height, self.flight.takeoff_duration)

@@ -108,13 +108,48 @@ def test_takeoff_resets_the_estimator_then_waits_for_it_to_settle():
     assert airborne - started == within_a_tick(FLIGHT.takeoff_duration)
 
 
-def test_takeoff_is_refused_without_mocap():
+def test_takeoff_without_mocap_waits_for_it_then_is_refused():
+    from radio_bridge.phases import TAKEOFF_MOCAP_WAIT
+
     pilot = Pilot()
     pilot.mocap_on = False
-    assert [a.args[0] for a in pilot.command("takeoff")] == ["takeoff refused: no mocap position"]
+    assert [a.args[0] for a in pilot.command("takeoff")] == [
+        f"takeoff waits for a mocap position (up to {TAKEOFF_MOCAP_WAIT:g} s)"]
+    asked = pilot.t
+    pilot.run(TAKEOFF_MOCAP_WAIT + 1.0)
+    refused = [t for t, a in pilot.log if a.name == "event" and a.args[0].startswith("takeoff refused")]
+    assert refused == [within_a_tick(asked + TAKEOFF_MOCAP_WAIT)]
     assert pilot.phases.phase == "ready"
-    pilot.run(2.0)
     assert pilot.calls("takeoff") == [] and pilot.calls("reset_estimator") == []
+    pilot.mocap_on = True  # mocap after the refusal: nothing takes off by itself
+    pilot.run(2.0)
+    assert pilot.calls("reset_estimator") == [] and pilot.phases.phase == "ready"
+
+
+def test_a_takeoff_asked_a_moment_before_the_mocap_arrives_goes_ahead():
+    """The flight's orchestrator saw every drone's state; this bridge may hear one a little later."""
+    pilot = Pilot()
+    pilot.mocap_on = False
+    pilot.command("takeoff")
+    pilot.run(0.5)
+    pilot.mocap_on, seen = True, pilot.t + PERIOD
+    pilot.run_until("arming")
+    (t_reset, (where,)), = pilot.calls("reset_estimator")
+    assert t_reset == within_a_tick(seen) and np.allclose(where, pilot.pos)  # at the first position heard
+    pilot.run_until("airborne")
+    assert pilot.calls("takeoff") and not any(e.startswith("takeoff refused") for e in pilot.events())
+
+
+def test_a_land_command_cancels_a_takeoff_waiting_for_mocap():
+    pilot = Pilot()
+    pilot.mocap_on = False
+    pilot.command("takeoff")
+    pilot.run(0.5)
+    pilot.command("land")
+    pilot.mocap_on = True
+    pilot.run(3.0)
+    assert "takeoff cancelled: land command" in pilot.events()
+    assert pilot.calls("reset_estimator") == [] and pilot.phases.phase == "ready"
 
 
 def test_mocap_lost_while_arming_returns_to_ready():
