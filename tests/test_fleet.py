@@ -106,3 +106,80 @@ def test_braking_brings_the_reference_to_rest_within_a_max():
     integ.hold()
     before = integ.step(0.02).pos
     np.testing.assert_allclose(integ.step(0.02).pos, before)
+
+
+def flight(**fields):
+    from swarm_common.schema import build
+    return build(Flight, fields, "flight")
+
+
+def drone(uri="udp://127.0.0.1:19850", **fields):
+    from swarm_common.fleet import Drone
+    from swarm_common.schema import build
+    return build(Drone, {"id": "cf1", "uri": uri, **fields}, "drone[0]")
+
+
+def test_every_flight_bound_is_where_it_says():
+    """Each limit as written: the value at the bound passes, one step past it is refused with the text."""
+    assert flight(geofence=[1.0, 2.0, 0.0, 1.0]).geofence == (1.0, 2.0, 0.0, 1.0)  # x and y ranges independent
+    for fence in ([1.0, 1.0, 0.0, 1.0], [0.0, 1.0, 2.0, 2.0]):
+        with pytest.raises(ConfigError, match=r"geofence = .*: expected \[x_min, x_max, y_min, y_max\] with min < max"):
+            flight(geofence=fence)
+    assert flight(setpoint_rate=50.0, extpos_rate=50.0).setpoint_rate == 50.0
+    with pytest.raises(ConfigError, match=r"flight.setpoint_rate = 51.0: at most extpos_rate = 50.0 \(the bridge's "
+                                          r"loop runs at extpos_rate\)"):
+        flight(setpoint_rate=51.0, extpos_rate=50.0)
+    with pytest.raises(ConfigError, match=r"flight.z_max = 1.0: must be above z_min = 1.0"):
+        flight(z_min=1.0, z_max=1.0, takeoff_height=1.0)
+    assert flight(z_min=0.5, takeoff_height=0.5).takeoff_height == 0.5
+    assert flight(z_max=1.5, takeoff_height=1.5).takeoff_height == 1.5
+    fenced = Flight(geofence=(0.0, 5.0, 0.0, 4.0))
+    from swarm_common.fleet import GEOFENCE_CEILING
+    assert not fenced.outside_geofence((2.0, 2.0, fenced.z_max + GEOFENCE_CEILING))  # at the ceiling: inside
+    assert fenced.outside_geofence((2.0, 2.0, fenced.z_max + GEOFENCE_CEILING + 1e-9))
+
+
+@pytest.mark.parametrize("uri", ["radio://0/0/2M/E7E7E7E701", "radio://0/125/2M/E7E7E7E701", "udp://127.0.0.1:1",
+                                 "udp://127.0.0.1:65535", "tcp://10.0.0.2:65535"])
+def test_uris_at_their_bounds_are_accepted(uri):
+    assert drone(uri).uri == uri
+
+
+@pytest.mark.parametrize("uri, message", [
+    ("radio://0/126/2M/E7E7E7E701", r"radio channel 126 out of range, allowed 0 to 125"),
+    ("udp://127.0.0.1:0", r"port 0 out of range, allowed 1 to 65535"),
+    ("udp://127.0.0.1:65536", r"port 65536 out of range, allowed 1 to 65535"),
+    ("tcp://10.0.0.2:70000", r"port 70000 out of range, allowed 1 to 65535"),
+    ("serial://x", r"drone\[0\].uri = 'serial://x': not a cflib URI \(radio://0/80/2M/E7E7E7E701, "
+                   r"udp://127.0.0.1:19850, usb://0\)"),
+])
+def test_uris_past_their_bounds_are_refused_with_the_reason(uri, message):
+    with pytest.raises(ConfigError, match=message):
+        drone(uri)
+
+
+def test_drone_ids_and_the_fleet_file_say_what_is_wrong():
+    from swarm_common.fleet import Crazyflies
+    from swarm_common.schema import build
+    with pytest.raises(ConfigError, match=r"drone\[0\].id = 'all': ASCII letters, digits, - and _ only, starting "
+                                          r"with a letter, and not \"all\" \(the command target of every drone\)"):
+        drone(id="all")
+    with pytest.raises(ConfigError, match=r"^\[top\]: no \[\[drone\]\] tables; list at least one Crazyflie$"):
+        build(Crazyflies, {"flight": {}, "drone": []})
+    twice = [{"id": i, "uri": f"udp://127.0.0.1:{19850 + k}"} for k, i in enumerate(["a1", "b1", "a1", "b1"])]
+    with pytest.raises(ConfigError, match=r"^drone.id: duplicate value\(s\) a1, b1$"):
+        build(Crazyflies, {"drone": twice})
+    fleet = emulator_crazyflies(2)
+    with pytest.raises(ConfigError, match=r"^no drone 'cf9' in this file; it lists cf1, cf2$"):
+        fleet.by_id("cf9")
+
+
+def test_the_emulator_fleet_is_cf1_to_cfn_on_consecutive_ports():
+    fleet = emulator_crazyflies(3, host="127.0.0.2", base_port=20000)
+    assert fleet.ids == ["cf1", "cf2", "cf3"]
+    assert [d.rigid_body for d in fleet.drone] == ["cf1", "cf2", "cf3"] and [d.body for d in fleet.drone] == fleet.ids
+    assert [d.uri for d in fleet.drone] == [f"udp://127.0.0.2:{20000 + i}" for i in range(3)]
+    assert fleet.flight == Flight()
+    assert emulator_crazyflies(1).drone[0].uri == "udp://127.0.0.1:19850"  # the emulator's defaults
+    mine = Flight(v_max=0.5)
+    assert emulator_crazyflies(1, mine).flight is mine

@@ -508,3 +508,53 @@ def test_a_new_acceleration_is_compared_with_where_the_drone_is_now_not_where_mo
     xs = np.array([pos[0] for _, (pos, _, _) in pilot.calls("send_full_state")[first + 2:]])
     assert np.diff(xs).min() > 0.0  # forward all the way: never thrown back to a stale position
     assert pilot.phases.phase == "flying"
+
+
+def test_each_phase_change_tells_the_operator_why_in_words():
+    """The radio bridge's log and the run record show these events; each phase, with its reason."""
+    pilot = Pilot()
+    pilot.flying()
+    pilot.agent_rate = None  # the agent goes silent
+    pilot.run(FLIGHT.agent_timeout + 1.0 + FLIGHT.hover_timeout + FLIGHT.land_duration + LANDING_GRACE + 0.5)
+    assert pilot.events() == [
+        "arming: estimator reset at the mocap position", "taking-off", "airborne", "hovering: waiting for the agent",
+        "flying", "braking: agent silent or setpoints stale", "hovering", "landing: hovered without an agent",
+        "landed: motors off after the grace time"]  # the mocap never saw it come down
+    down = Pilot()
+    down.flying()
+    down.command("land")
+    down.pos = np.array([0.0, 0.0, 0.02])
+    down.run(FLIGHT.land_duration + LANDING_SETTLE + 0.1)
+    assert down.events()[-2:] == ["landing: land command", "landed"]
+    cases = {
+        "lost": (lambda p: (p.airborne(), setattr(p, "link_lost", "link error: x"), p.run(0.1)), "lost: link error: x"),
+        "mocap before take-off": (lambda p: (p.command("takeoff"), p.run(0.1), setattr(p, "mocap_on", False),
+                                             setattr(p, "mocap", None), p.run(0.5)), "ready: mocap lost before take-off"),
+        "error": (lambda p: (p.flying(), p.record(p.phases.after_error(p.t))), "landing: after an error"),
+        "no mocap at hand-over": (lambda p: (p.command("takeoff"), p.run_until("airborne"), setattr(p, "mocap_on", False),
+                                             setattr(p, "mocap", None), p.command("start")),
+                                  "landing: no mocap at hand-over"),
+        "stop": (lambda p: (p.flying(), p.command("stop")), "landing: stop command"),
+    }
+    for name, (act, last) in cases.items():
+        pilot = Pilot()
+        act(pilot)
+        assert pilot.events()[-1] == last, name
+
+
+def test_a_stalled_loop_never_jumps_the_reference_more_than_two_setpoint_periods():
+    """The drone's thread stalls 1 s (a loaded machine): the next reference moves on by two
+    setpoint periods of its velocity, not by the whole stall."""
+    pilot = Pilot()
+    pilot.flying()
+    pilot.agent_rate = None
+    held = pilot.setpoint.msg  # no new acceleration: the reference just streams on
+    integrator = pilot.phases.integrator
+    integrator.ref.vel, integrator.ref.acc = np.array([0.8, 0.0, 0.0]), np.zeros(3)
+    before = integrator.ref.pos.copy()
+    pilot.phases.ref_time = pilot.t
+    pilot.t = round(pilot.t + 1.0, 9)  # the next tick comes 1 s late, the setpoint still fresh
+    pilot.setpoint = Received(held, pilot.t)
+    pilot.record(pilot.phases.update(pilot.inputs()))
+    _, (after, _, _) = pilot.calls("send_full_state")[-1]
+    assert after[0] - before[0] == pytest.approx(0.8 * 2.0 / FLIGHT.setpoint_rate, abs=1e-9)
