@@ -49,7 +49,9 @@ _PALETTE = np.array([
 ], dtype=np.uint8)
 _PENDING_TICKS = 64  # incomplete ticks kept while waiting for the last drone's state
 _WARN_EVENTS = ("fault", "lost", "stale", "collision")
-_VIOLATION_EPS = 1e-9  # m^2: slack below this is solver round-off, not a violation
+# m^2 of slack on a squared distance: below it a keep-out of 0.25 m or more loses under 0.2 mm,
+# solver round-off (2e-8 m^2 showed as a "violation" at every start), not a violation
+_VIOLATION_EPS = 1e-4
 
 
 def has_display() -> bool:
@@ -76,12 +78,18 @@ def view_blueprint() -> rrb.Blueprint:
     """3D view and event log on the left; the Fig. 2 panels and the solve times on the right."""
     import rerun.blueprint as rrb
 
+    def plot(name: str, origin: str, y: tuple[float, float] | None = None) -> rrb.TimeSeriesView:
+        # Legends in the lower right, where these series rarely are (they covered the start of
+        # each flight in the upper left); fixed y ranges where the quantity has natural bounds.
+        return rrb.TimeSeriesView(name=name, origin=origin, plot_legend=rrb.PlotLegend(corner="RightBottom"),
+                                  axis_y=rrb.ScalarAxis(range=y) if y else None)
+
     plots = [
-        rrb.TimeSeriesView(name="Inter-agent distance (m)", origin="/metrics/distance"),
-        rrb.TimeSeriesView(name="Speed (m/s)", origin="/metrics/speed"),
-        rrb.TimeSeriesView(name="Order", origin="/metrics/order"),
-        rrb.TimeSeriesView(name="Min distance to obstacle surfaces (m)", origin="/metrics/obstacle_clearance"),
-        rrb.TimeSeriesView(name="Solve time (ms)", origin="/solve_time"),
+        plot("Inter-agent distance (m)", "/metrics/distance"),
+        plot("Speed (m/s)", "/metrics/speed"),
+        plot("Order", "/metrics/order", (0.0, 1.05)),
+        plot("Min distance to obstacle surfaces (m)", "/metrics/obstacle_clearance"),
+        plot("Solve time (ms)", "/solve_time"),
     ]
     return rrb.Blueprint(
         rrb.Horizontal(
@@ -198,9 +206,11 @@ class RerunSink:
                     centers=centers, lengths=np.full(len(obstacles), height), radii=obstacles[:, 2],
                     colors=[(120, 95, 70)], fill_mode="solid",
                 ), static=True)
-            rec.log("world/arrival", rr.LineStrips3D(
-                [_arrival_rectangle(scenario)], colors=[(40, 180, 90)], radii=[0.02], labels=["arrival"],
-            ), static=True)
+            outline = _arrival_rectangle(scenario)
+            rec.log("world/arrival", rr.LineStrips3D([outline], colors=[(40, 180, 90)], radii=[0.02]), static=True)
+            top = outline[np.argmax(outline[:-1, 2] + 1e-6 * outline[:-1, 1])]  # a top corner, away from the drones
+            rec.log("world/arrival/label", rr.Points3D([top], radii=[0.0], labels=["arrival plane"],
+                                                       show_labels=True, colors=[(40, 180, 90)]), static=True)
             range_colors, range_widths = [(31, 119, 180), (160, 160, 160), (160, 160, 160), (60, 60, 60)], [2, 1, 1, 1]
             rec.log("metrics/distance", rr.SeriesLines(
                 colors=range_colors, widths=range_widths,
@@ -262,7 +272,7 @@ class RerunSink:
             self.recording.log(f"{d.path}/plan", rr.LineStrips3D.from_fields(strips=[positions]))
 
     def telemetry(self, drone: str, t: float, solve_time: float, status: int, violation: float) -> None:
-        """Solve time (s; plotted in ms). A safety violation (slack > 1e-9 m^2) is marked in 3D and logged as text."""
+        """Solve time (s; plotted in ms). A safety violation (slack > 1e-4 m^2) is marked in 3D and logged as text."""
         import rerun as rr
 
         rec = self.recording
@@ -302,7 +312,7 @@ class RerunSink:
         import rerun as rr
 
         self.recording.log(f"{d.path}/violation", rr.Points3D(
-            [d.last_pos], radii=[2.5 * self._drone_radius], colors=[(255, 0, 0, 110)], labels=["violation"]))
+            [d.last_pos], radii=[2.5 * self._drone_radius], colors=[(255, 0, 0, 110)]))  # (no label: it hid the drone's)
 
     def _collect(self, index: int, t: float, pos: np.ndarray, vel: np.ndarray) -> None:
         """Gather one tick's states; log the Fig. 2 series when every drone's state is in."""
