@@ -27,7 +27,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from swarm_common.setpoints import SetpointIntegrator
+from swarm_common.dynamics import clip_norm
+from swarm_common.setpoints import REANCHOR_DISTANCE, SetpointIntegrator
 from swarm_common.fleet import Flight
 from swarm_common.wire import Command, Setpoint, State
 
@@ -110,12 +111,19 @@ class DronePhases:
         out, self._out = self._out, []
         return out
 
+    def _cancel_takeoff(self, why: str) -> None:
+        if self.takeoff_asked is not None:
+            self.takeoff_asked, self.start_when_airborne = None, False
+            self._do("event", f"takeoff cancelled: {why}")
+
     def enter(self, phase: str, now: float, why: str = "") -> None:
         """Change phase; the event says ``phase`` or ``phase: why`` (other radio events never start with a phase).
 
         With a ``clock``, the phase starts when it is entered, after the link calls that began it
         returned (a blocked ``land`` must not eat into the landing's time); without one, at ``now``.
         """
+        if phase in ("lost", "stopped"):
+            self._cancel_takeoff(phase)
         if phase != self.phase:
             self.phase, self.since = phase, self.clock() if self.clock is not None else now
             self._do("event", phase if not why else f"{phase}: {why}")
@@ -152,15 +160,14 @@ class DronePhases:
         elif cmd.command == "start":
             self._start(inputs)
         else:
-            if self.takeoff_asked is not None:
-                self.takeoff_asked = None
-                self._do("event", f"takeoff cancelled: {cmd.command} command")
+            self._cancel_takeoff(f"{cmd.command} command")
             self._land(f"{cmd.command} command", cmd.pos or None, inputs)
         return self._decisions()
 
     def after_error(self, now: float) -> list[Action]:
-        """An action failed or raised: land in place if airborne."""
+        """An action failed or raised: land in place if airborne (and no take-off waits on)."""
         self._begin()
+        self._cancel_takeoff("after an error")
         self._touch_down(now, "after an error")
         return self._decisions()
 
@@ -184,7 +191,7 @@ class DronePhases:
                 self.takeoff_asked = inputs.now
                 self._do("event", f"takeoff waits for a mocap position (up to {TAKEOFF_MOCAP_WAIT:g} s)")
             elif inputs.now - self.takeoff_asked >= TAKEOFF_MOCAP_WAIT:
-                self.takeoff_asked = None
+                self.takeoff_asked, self.start_when_airborne = None, False
                 self._do("event", f"takeoff refused: no mocap position for {TAKEOFF_MOCAP_WAIT:g} s")
             return
         self.takeoff_asked = None
@@ -193,7 +200,7 @@ class DronePhases:
         self.enter("arming", inputs.now, "estimator reset at the mocap position")
 
     def _start(self, inputs: Inputs) -> None:
-        if self.phase in ("arming", "taking-off"):
+        if self.phase in ("arming", "taking-off") or self.takeoff_asked is not None:
             self.start_when_airborne = True
         elif self.phase == "airborne":
             self._hand_over(inputs)
@@ -313,8 +320,11 @@ class DronePhases:
                 self.ref_time = now
                 # Compared, and anchored if need be, where the drone is now: a state received
                 # 50 ms ago at 1 m/s is 5 cm behind the drone (re-anchoring there threw it back).
-                age = min(max(now - inputs.mocap.at, 0.0), self.flight.mocap_timeout)
-                self.integrator.follow(state.pos + age * state.vel, state.vel)
+                # Moved on at most v_max and at most REANCHOR_DISTANCE: a wild velocity estimate
+                # must not carry the reference off.
+                age = max(now - inputs.mocap.at, 0.0)
+                ahead = clip_norm(age * clip_norm(state.vel, self.flight.v_max), REANCHOR_DISTANCE)
+                self.integrator.follow(state.pos + ahead, state.vel)
                 self.integrator.command(setpoint.acc)
         elif self.phase == "flying":
             self.enter("braking", now, "agent silent or setpoints stale")

@@ -558,3 +558,55 @@ def test_a_stalled_loop_never_jumps_the_reference_more_than_two_setpoint_periods
     pilot.record(pilot.phases.update(pilot.inputs()))
     _, (after, _, _) = pilot.calls("send_full_state")[-1]
     assert after[0] - before[0] == pytest.approx(0.8 * 2.0 / FLIGHT.setpoint_rate, abs=1e-9)
+
+
+def test_a_takeoff_waiting_for_mocap_ends_with_an_error_a_lost_link_or_an_emergency_stop():
+    for end, expected in (("error", "takeoff cancelled: after an error"), ("lost", "takeoff cancelled: lost"),
+                          ("stopped", "takeoff cancelled: stopped")):
+        pilot = Pilot()
+        pilot.mocap_on = False
+        pilot.command("takeoff")
+        pilot.run(0.5)
+        if end == "error":
+            pilot.record(pilot.phases.after_error(pilot.t))
+        elif end == "lost":
+            pilot.link_lost = "link error: x"
+            pilot.run(0.1)
+        else:
+            pilot.record(pilot.phases.emergency_sent(pilot.t))
+        pilot.mocap_on = True
+        pilot.run(3.0)
+        assert expected in pilot.events(), end
+        assert pilot.calls("reset_estimator") == [] and pilot.calls("takeoff") == [], end
+
+
+def test_start_during_the_wait_for_mocap_hands_over_once_airborne():
+    pilot = Pilot()
+    pilot.mocap_on = False
+    pilot.command("takeoff")
+    pilot.command("start")  # swarm fly's start may come before the bridge hears the mocap
+    pilot.run(0.3)
+    pilot.mocap_on = True
+    pilot.agent_rate = 10.0
+    pilot.run_until("flying")
+    assert "airborne" in pilot.events()
+
+
+def test_a_wild_velocity_estimate_never_carries_the_reference_off():
+    """A drone on its reference with a mocap state 0.28 s old whose velocity reads 3 m/s (v_max
+    is 1): the drone is judged at most v_max and at most REANCHOR_DISTANCE ahead, so the
+    reference stays within reach instead of jumping 0.84 m."""
+    from swarm_common.setpoints import REANCHOR_DISTANCE
+
+    pilot = Pilot()
+    pilot.flying()
+    pilot.mocap_on = False
+    at = pilot.t
+    ref = pilot.phases.integrator.ref
+    pilot.mocap = Received(State(drone="cf1", tick=0, t=at, pos=ref.pos.copy(), vel=np.array([0.0, 0.0, 3.0])), at)
+    pilot.t = round(at + 0.28, 9)
+    before = ref.pos.copy()
+    pilot.setpoint = Received(Setpoint(drone="cf1", tick=10_000, t=pilot.t, acc=np.zeros(3)), pilot.t)
+    pilot.record(pilot.phases.update(pilot.inputs()))
+    _, (after, _, _) = pilot.calls("send_full_state")[-1]
+    assert np.linalg.norm(np.array(after) - before) <= REANCHOR_DISTANCE + 2 * FLIGHT.v_max / FLIGHT.setpoint_rate
