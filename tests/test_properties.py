@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import math
 import os
+import typing
+from dataclasses import fields
 from typing import Any
 
 import msgpack
@@ -45,12 +47,16 @@ VECTORS = st.one_of(*(st.lists(st.floats(allow_nan=True, allow_infinity=True), m
                       for n in (2, 3, 6)),
                     st.lists(st.lists(st.floats(min_value=-2e6, max_value=2e6), min_size=6, max_size=6),
                              min_size=0, max_size=25))
-FIELD_VALUES = st.one_of(VALUES, VECTORS)
+# Numbers just past each bound the decoder applies (and at it), drawn as often as everything else.
+BOUNDS = st.sampled_from([-1, 0, MAX_INT, MAX_INT + 1, 2**63 - 1, -2**63, -MAX_SCALAR, MAX_SCALAR, 1.01 * MAX_SCALAR,
+                          -1.01 * MAX_SCALAR, MAX_VECTOR, 1.01 * MAX_VECTOR, -1.01 * MAX_VECTOR, math.nan, math.inf])
+BOUND_VECTORS = st.one_of(*(st.lists(st.one_of(BOUNDS, st.just(0.0)), min_size=n, max_size=n) for n in (3, 6)))
+FIELD_VALUES = st.one_of(BOUNDS, BOUND_VECTORS, VALUES, VECTORS)
 
 
 def good_message(kind: str) -> dict[str, Any]:
     """A valid message of this kind, as its raw map (from tests/test_wire.py's examples)."""
-    from tests.test_wire import GOOD
+    from test_wire import GOOD
     msg = next(m for m in GOOD if m.kind == kind)
     return msgpack.unpackb(encode(msg), raw=False)
 
@@ -100,6 +106,18 @@ def test_a_valid_message_with_one_field_replaced_is_checked_not_trusted(kind, da
     msg = decodes_or_refuses(msgpack.packb(raw, use_bin_type=True))
     if msg is not None and name not in ("v", "kind"):
         assert msg.kind == kind
+
+
+NUMERIC_FIELDS = sorted((kind, f.name) for kind, cls in MESSAGES.items() for f in fields(cls)
+                        if typing.get_type_hints(cls)[f.name] in (int, float))
+
+
+@given(st.sampled_from(NUMERIC_FIELDS), st.one_of(BOUNDS, st.floats(), st.integers(-2**63, 2**64 - 1)))
+def test_a_number_past_its_bound_in_any_numeric_field_is_refused(kind_field, value):
+    kind, name = kind_field
+    raw = good_message(kind)
+    raw[name] = value
+    decodes_or_refuses(msgpack.packb(raw, use_bin_type=True))
 
 
 @given(st.sampled_from(sorted(MESSAGES)), st.dictionaries(st.text(max_size=12), VALUES, max_size=4),
