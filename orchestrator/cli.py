@@ -196,8 +196,9 @@ def cmd_fly(args: argparse.Namespace) -> int:
                           bus=bus_from_args(args, "orchestrator"), swarm_id=args.swarm_id, view=view_mode(args),
                           web_port=args.web_port, physics=args.physics)
     print(format_summary(outcome.summary, title))
-    for drone, phase in sorted(outcome.phases.items()):
-        print(f"  {drone}: {phase}")
+    crashed = {e.get("drone") for e in outcome.events if e.get("source") == "emulator" and e.get("what") == "crashed"}
+    for drone, phase in sorted(outcome.phases.items()):  # the radio bridge's view; the emulator knows crashes
+        print(f"  {drone}: {phase}" + ("  (CRASHED in the emulator: emulator.jsonl says how)" if drone in crashed else ""))
     print(f"  wall time        {outcome.wall_time:.1f} s")
     print_run_record(outcome.run_dir, outcome.view)
     return 0

@@ -162,13 +162,10 @@ def test_cflib_flies_an_emulated_crazyflow_drone_through_take_off_a_setpoint_str
             start = time.monotonic()
 
             def send() -> None:
-                here = poses.of("cf1")[-1].pos
-                cf.extpos.send_extpos(*here)
+                cf.extpos.send_extpos(*poses.of("cf1")[-1].pos)
                 t = time.monotonic() - start
-                ref = np.array([x0 + 0.3 * t, y0, z_fly])
-                if t >= 0.5:  # past the first half second, the step onto the moving reference
-                    errors.append(float(np.linalg.norm(here - ref)))
-                cf.commander.send_full_state_setpoint(ref.tolist(), [0.3, 0, 0], [0, 0, 0], [0, 0, 0, 1], 0, 0, 0)
+                ref = [x0 + 0.3 * t, y0, z_fly]
+                cf.commander.send_full_state_setpoint(ref, [0.3, 0, 0], [0, 0, 0], [0, 0, 0, 1], 0, 0, 0)
 
             stream(send, lambda: time.monotonic() - start >= 4.0, "4 s of setpoints", timeout=10.0)
             cf.commander.send_notify_setpoint_stop()
@@ -189,10 +186,20 @@ def test_cflib_flies_an_emulated_crazyflow_drone_through_take_off_a_setpoint_str
     assert whats.index("low-level") < whats.index("landing") < whats.index("landing-done")
     last = states(got, "cf1")[-1]
     assert last["pos"][2] == 0.0 and not last["motors"] and last["pos"][0] > x0 + 0.8  # down where it flew to
+    # Tracking judged on the emulator's clock: each recorded state against the setpoint in force
+    # then, moved on by its velocity (so the bus's lag in delivering poses does not count).
+    from test_emulator import packets
+    sent = packets(got, "cf1", "full_state")
+    sent_t = np.array([p["t"] for p in sent])
+    for s in states(got, "cf1"):
+        k = int(np.searchsorted(sent_t, s["t"], side="right")) - 1
+        if k >= 0 and sent_t[0] + 0.5 <= s["t"] <= sent_t[-1]:  # past the step onto the moving reference
+            ref = np.array(sent[k]["values"]["pos"]) + np.array(sent[k]["values"]["vel"]) * (s["t"] - sent_t[k])
+            errors.append(float(np.linalg.norm(np.array(s["pos"]) - ref)))
     median, worst = float(np.median(errors)), max(errors)
-    print(f"{physics}: tracking error over {len(errors)} setpoints: median {median * 100:.1f} cm, "
+    print(f"{physics}: tracking error over {len(errors)} recorded states: median {median * 100:.1f} cm, "
           f"max {worst * 100:.1f} cm")
-    assert len(errors) >= 40
+    assert len(errors) >= 30  # 10 Hz states over the 3.5 s judged
     assert median < 0.05 and worst < 0.10  # a Crazyflie under Mellinger holds a 0.3 m/s line within centimetres
 
 
@@ -201,12 +208,13 @@ class HeldPlant:
 
     def __init__(self) -> None:
         import threading
-        self.inside, self.release = threading.Event(), threading.Event()
+        self.inside, self.release, self.done = threading.Event(), threading.Event(), threading.Event()
 
     def advance(self, models, t, dt, unlocked):
         with unlocked():
             self.inside.set()
             self.release.wait(10.0)
+            self.done.set()
 
 
 @pytest.mark.slow  # a real emulator in this process: its UDP socket, its loops and a bus session
@@ -235,8 +243,31 @@ def test_packets_are_handled_while_the_plant_computes_its_physics():
         deadline = time.monotonic() + 5.0
         while drone.bad_packets == 0 and time.monotonic() < deadline:
             time.sleep(0.01)
-        assert drone.bad_packets == 1 and not plant.release.is_set()  # handled while the physics ran
+        assert drone.bad_packets == 1 and not plant.done.is_set()  # handled while the physics still ran
     finally:
         plant.release.set()
         sender.close()
         emulator.close()
+
+
+def test_a_drone_that_hits_the_ground_hard_has_crashed_and_one_that_lands_has_not():
+    """A real Crazyflie that meets the ground at speed tumbles and its supervisor locks it; the
+    emulator says so (``swarm fly`` prints it) instead of reporting a touchdown."""
+    from simulator.emulator.firmware import HARD_TOUCHDOWN
+
+    def touch(speed: float) -> tuple[DroneModel, list[tuple[str, dict]]]:
+        events: list[tuple[str, dict]] = []
+        model = DroneModel(DroneSpec("cf1", "cf1", "127.0.0.1", 19850, (0.0, 0.0)),
+                           lambda what, **details: events.append((what, details)))
+        model.pos = np.array([0.0, 0.0, 0.05])
+        model.settle(np.array([0.0, 0.0, -0.01]), np.array([0.0, 0.0, -speed]), np.array([0.0, 0.0, -9.81]), True)
+        return model, events
+
+    soft, events = touch(0.5)
+    assert [w for w, _ in events] == ["touchdown"] and not soft.crashed and soft.pos[2] == 0.0
+    hard, events = touch(HARD_TOUCHDOWN + 0.5)
+    assert [w for w, _ in events] == ["touchdown", "crashed"] and hard.crashed
+    assert events[1][1]["reason"] == f"hit the ground at {HARD_TOUCHDOWN + 0.5:.1f} m/s"
+    assert hard.update(1.0) is None and not hard.motors  # no setpoint flies a crashed drone
+    _, again = touch(HARD_TOUCHDOWN)
+    assert [w for w, _ in again] == ["touchdown"]  # at the bound: still a (hard) landing

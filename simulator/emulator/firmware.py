@@ -22,6 +22,7 @@ WDT_SHUTDOWN = 2.0  # s: motors off (COMMANDER_WDT_TIMEOUT_SHUTDOWN)
 NOTIFY_GRACE = 0.1  # s added after notify_setpoint_stop so the HL command that follows is not raced
 ESTOP_WATCHDOG_TIMEOUT = 1.0  # s between emergency-stop-watchdog keepalives
 AIRBORNE = 0.01  # m above ground
+HARD_TOUCHDOWN = 2.0  # m/s down at the ground (a free fall from 0.2 m): a crash, not a landing
 HOVER_THRUST = 38000.0  # RPYT thrust that holds height
 
 
@@ -361,15 +362,21 @@ class DroneModel:
         self.settle(self.pos + vel * dt, vel, acc, was_airborne)
 
     def settle(self, pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, was_airborne: bool) -> None:
-        """Take the state a plant flew to: clamped at the ground, where it rests unless it climbs."""
+        """Take the state a plant flew to: clamped at the ground, where it rests unless it climbs.
+        A drone that hits the ground faster than ``HARD_TOUCHDOWN`` has crashed (motors off until
+        a crash recovery request), as a real one tumbles and its supervisor locks it."""
         self.acc, self.vel, self.pos = acc, vel, pos
         if self.pos[2] <= 0.0:
+            impact = -float(self.vel[2])
             self.pos[2] = 0.0
             self.vel[2] = max(0.0, self.vel[2])
             if acc[2] <= 0.0:
                 self.vel[:] = 0.0
             if was_airborne:
-                self.emit("touchdown")
+                self.emit("touchdown", speed=round(impact, 3))
+                if impact > HARD_TOUCHDOWN and not self.crashed:
+                    self.crashed = True
+                    self.emit("crashed", reason=f"hit the ground at {impact:.1f} m/s")
 
     def supervisor_bitfield(self) -> int:
         """The supervisor state bits cflib decodes (Supervisor.STATES order)."""
