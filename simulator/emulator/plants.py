@@ -92,6 +92,7 @@ class CrazyflowPlant:
             pos, vel, quat = self.fleet.fly(blocks)
         flown = blocks * BLOCK
         held_pos, held_vel = np.zeros((len(models), 3)), np.zeros((len(models), 3))
+        flying &= np.array([model.motors for model in models])  # (an emergency stop handled meanwhile cuts now)
         for i, model in enumerate(models):
             if flying[i]:
                 model.yaw = yaw_of(quat[i])
