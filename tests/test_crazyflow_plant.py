@@ -158,7 +158,7 @@ def test_cflib_flies_an_emulated_crazyflow_drone_through_take_off_a_setpoint_str
                 cf.param.set_value(name, value)
             cf.high_level_commander.takeoff(z_fly, 1.5)
             poses.wait(lambda p: p.get("cf1") and p["cf1"][-1].pos[2] >= z_fly - 0.05, 20.0, "cf1 at take-off height")
-            time.sleep(1.0)  # the take-off's end: settled at height
+            wait_until(lambda: phases(load_record(record), "cf1", "takeoff-done"), 20.0, "the take-off's end")
             start = time.monotonic()
 
             def send() -> None:
