@@ -27,8 +27,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from swarm_common.dynamics import clip_norm
-from swarm_common.setpoints import REANCHOR_DISTANCE, SetpointIntegrator
+from swarm_common.setpoints import SetpointIntegrator
 from swarm_common.fleet import Flight
 from swarm_common.wire import Command, Setpoint, State
 
@@ -316,16 +315,10 @@ class DronePhases:
                 self.enter("flying", now)
             if setpoint.tick != self.applied_tick:  # a new acceleration: from the reference, unless the drone strayed
                 self.applied_tick = setpoint.tick
-                self.integrator.step(min(now - self.ref_time, 2.0 / self.flight.setpoint_rate))  # on to now
-                self.ref_time = now
-                # Compared, and anchored if need be, where the drone is now: a state received
-                # 50 ms ago at 1 m/s is 5 cm behind the drone (re-anchoring there threw it back).
-                # Moved on at most v_max and at most REANCHOR_DISTANCE: a wild velocity estimate
-                # must not carry the reference off.
-                age = max(now - inputs.mocap.at, 0.0)
-                ahead = clip_norm(age * clip_norm(state.vel, self.flight.v_max), REANCHOR_DISTANCE)
-                self.integrator.follow(state.pos + ahead, state.vel)
+                if not self.integrator.follow(state.pos, state.vel):  # the reference flies on to now first
+                    self.integrator.step(min(now - self.ref_time, 2.0 / self.flight.setpoint_rate))
                 self.integrator.command(setpoint.acc)
+                self.ref_time = now
         elif self.phase == "flying":
             self.enter("braking", now, "agent silent or setpoints stale")
         step = min(now - self.ref_time, 2.0 / self.flight.setpoint_rate)  # a stall never jumps the reference

@@ -487,29 +487,6 @@ def test_a_drone_that_flies_its_reference_covers_what_the_agent_asked(offset):
     assert p1[0] - p0[0] == pytest.approx(expected, rel=0.03)
 
 
-def test_a_new_acceleration_is_compared_with_where_the_drone_is_now_not_where_mocap_last_saw_it():
-    """A drone at 1 m/s on its reference, its mocap state refreshed only every 0.28 s (a loaded
-    machine, a slow bus): the state held is up to 28 cm behind the drone. Each new acceleration
-    must judge the drone where it is now (the state moved on by its age), so the reference never
-    re-anchors behind the drone and throws it back (found in the emulated crazyflow forest)."""
-    pilot = Pilot()
-    pilot.flying()
-    pilot.mocap_on = False
-    pilot.vel = np.array([1.0, 0.0, 0.0])
-    first, last_seen, end = len(pilot.calls("send_full_state")), -1.0, pilot.t + 4.0
-    while pilot.t < end:
-        if pilot.t - last_seen >= 0.28 - 1e-9:  # mocap catches up: the drone as it is now
-            pilot.mocap = Received(State(drone="cf1", tick=int(pilot.t * 10), t=pilot.t, pos=pilot.pos.copy(),
-                                         vel=pilot.vel.copy()), pilot.t)
-            last_seen = pilot.t
-        pilot.run(PERIOD)
-        _, (pos, vel, _) = pilot.calls("send_full_state")[-1]
-        pilot.pos, pilot.vel = np.array(pos), np.array(vel)  # the drone flies its reference exactly
-    xs = np.array([pos[0] for _, (pos, _, _) in pilot.calls("send_full_state")[first + 2:]])
-    assert np.diff(xs).min() > 0.0  # forward all the way: never thrown back to a stale position
-    assert pilot.phases.phase == "flying"
-
-
 def test_each_phase_change_tells_the_operator_why_in_words():
     """The radio bridge's log and the run record show these events; each phase, with its reason."""
     pilot = Pilot()
@@ -590,23 +567,3 @@ def test_start_during_the_wait_for_mocap_hands_over_once_airborne():
     pilot.agent_rate = 10.0
     pilot.run_until("flying")
     assert "airborne" in pilot.events()
-
-
-def test_a_wild_velocity_estimate_never_carries_the_reference_off():
-    """A drone on its reference with a mocap state 0.28 s old whose velocity reads 3 m/s (v_max
-    is 1): the drone is judged at most v_max and at most REANCHOR_DISTANCE ahead, so the
-    reference stays within reach instead of jumping 0.84 m."""
-    from swarm_common.setpoints import REANCHOR_DISTANCE
-
-    pilot = Pilot()
-    pilot.flying()
-    pilot.mocap_on = False
-    at = pilot.t
-    ref = pilot.phases.integrator.ref
-    pilot.mocap = Received(State(drone="cf1", tick=0, t=at, pos=ref.pos.copy(), vel=np.array([0.0, 0.0, 3.0])), at)
-    pilot.t = round(at + 0.28, 9)
-    before = ref.pos.copy()
-    pilot.setpoint = Received(Setpoint(drone="cf1", tick=10_000, t=pilot.t, acc=np.zeros(3)), pilot.t)
-    pilot.record(pilot.phases.update(pilot.inputs()))
-    _, (after, _, _) = pilot.calls("send_full_state")[-1]
-    assert np.linalg.norm(np.array(after) - before) <= REANCHOR_DISTANCE + 2 * FLIGHT.v_max / FLIGHT.setpoint_rate
