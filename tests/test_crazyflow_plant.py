@@ -223,7 +223,8 @@ def test_packets_are_handled_while_the_plant_computes_its_physics():
     must not hold the drones' lock meanwhile: held, the UDP thread waited, and setpoints reached
     the emulated drones in bursts up to 0.9 s late (the Mellinger then lost the drone)."""
     import socket
-    import time
+
+    from test_emulator import wait_until
 
     from orchestrator.distributed import free_port
     from simulator.emulator.config import EmulatorConfig
@@ -240,9 +241,7 @@ def test_packets_are_handled_while_the_plant_computes_its_physics():
         assert plant.inside.wait(10.0), "the flight loop never reached the plant"
         sender.sendto(b"\xff\x01\x02", ("127.0.0.1", port))  # a malformed packet: handled = counted
         drone = emulator.drones["cf1"]
-        deadline = time.monotonic() + 5.0
-        while drone.bad_packets == 0 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        wait_until(lambda: drone.bad_packets, 5.0, "the packet handled while the plant holds")
         assert drone.bad_packets == 1 and not plant.done.is_set()  # handled while the physics still ran
     finally:
         plant.release.set()

@@ -31,7 +31,7 @@ class Plant(Protocol):
 
         Called under the emulator's lock; a plant whose physics takes milliseconds runs it inside
         ``unlocked()``, where the emulator releases that lock, so packets keep being handled
-        meanwhile (held, a crazyflow step made setpoints reach the drones up to 0.9 s late)."""
+        meanwhile (held, a crazyflow step made setpoints reach the drones up to 0.98 s late)."""
 
 
 class PointMassPlant:
