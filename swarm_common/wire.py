@@ -163,7 +163,9 @@ class Message:
         return out
 
     def check(self) -> None:
-        """Validate values after decoding; raise WireError."""
+        """Validate what the field types do not say, after decoding; raise WireError. (The decoder has
+        already bounded every field by its type: floats finite within MAX_SCALAR, counters within
+        [0, MAX_INT], strings within MAX_TEXT; see ``_bounded``.)"""
 
     def key_chunks(self) -> tuple[str, ...]:
         """The last chunks of the only key this message may travel on (its drone, target, body)."""
@@ -184,7 +186,6 @@ class State(Message):
     in_range: list = field(default_factory=list)
 
     def check(self) -> None:
-        self.t = _finite(self.t, "t")
         self.pos, self.vel = _vec(self.pos, 3, "pos"), _vec(self.vel, 3, "vel")
         if not isinstance(self.in_range, list) or len(self.in_range) > MAX_LIST \
                 or not all(isinstance(d, str) and DRONE_ID.fullmatch(d) and len(d) <= 64 for d in self.in_range):
@@ -212,7 +213,7 @@ class PlanMsg(Message):
         return out
 
     def check(self) -> None:
-        self.t0, self.dt = _finite(self.t0, "t0"), _finite(self.dt, "dt", 1e-3, 10.0)
+        self.dt = _finite(self.dt, "dt", 1e-3, 10.0)
         states = self.states
         if not isinstance(states, list) or not states or len(states) % 6 or len(states) > 6 * 1001:
             raise WireError("states: expected a flat list of 6 x (P+1) numbers, P <= 1000")
@@ -229,7 +230,6 @@ class Setpoint(Message):
     acc: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     def check(self) -> None:
-        self.t = _finite(self.t, "t")
         self.acc = _vec(self.acc, 3, "acc")
 
 
@@ -255,8 +255,6 @@ class Telemetry(Message):
     bytes_out: int = 0  # their payload bytes
 
     def check(self) -> None:
-        self.solve_time = _finite(self.solve_time, "solve_time")
-        self.violation = _finite(self.violation, "violation")
         if self.host and not HOST_NAME.fullmatch(self.host):
             raise WireError(f"telemetry.host {_short(self.host)}: a host name is letters, digits, '.', '_' and '-', "
                             f"at most {MAX_HOST_NAME}")
@@ -274,7 +272,6 @@ class Clock(Message):
     unapplied: list = field(default_factory=list)  # the drones whose setpoint of tick - 1 was not applied
 
     def check(self) -> None:
-        self.t = _finite(self.t, "t")
         for name in ("lost", "unapplied"):
             names = getattr(self, name)
             if not isinstance(names, list) or len(names) > MAX_LIST \
@@ -325,7 +322,6 @@ class Pose(Message):
     def check(self) -> None:
         if not self.name:
             raise WireError("pose: empty rigid-body name")
-        self.t = _finite(self.t, "t")
         self.pos = _vec(self.pos, 3, "pos")
 
 
@@ -340,7 +336,6 @@ class MocapStatus(Message):
     lost: list = field(default_factory=list)
 
     def check(self) -> None:
-        self.frame_rate = _finite(self.frame_rate, "frame_rate")
         if not isinstance(self.lost, list) or len(self.lost) > MAX_LIST \
                 or not all(isinstance(b, str) and len(b) <= MAX_TEXT for b in self.lost):
             raise WireError("mocap.lost: expected a list of body names")
@@ -359,9 +354,6 @@ class LinkStats(Message):
     link_quality: float = -1.0  # % of packets acknowledged at first try (radio only); -1: unknown
     latency_ms: float = -1.0  # cflib's p95 round-trip of link pings; -1: not measured
 
-    def check(self) -> None:
-        self.link_quality = _finite(self.link_quality, "link_quality")
-        self.latency_ms = _finite(self.latency_ms, "latency_ms")
 
 
 MESSAGES: dict[str, type[Message]] = {
@@ -445,8 +437,10 @@ def _decode(payload: bytes, expect: type[Message] | None, drones: Container[str]
         raise WireError(f"unknown drone id {drone!r}")
     if drones is not None and any(d not in drones for d in getattr(msg, "in_range", ())):
         raise WireError("state.in_range: an unknown drone id")
-    if drones is not None and isinstance(msg, Clock) and any(d not in drones for d in msg.lost + msg.unapplied):
-        raise WireError("clock.lost: an unknown drone id")
+    if drones is not None and isinstance(msg, Clock):
+        for name in ("lost", "unapplied"):
+            if any(d not in drones for d in getattr(msg, name)):
+                raise WireError(f"clock.{name}: an unknown drone id")
     return msg
 
 

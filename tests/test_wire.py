@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import random
 import re
 
@@ -246,3 +247,112 @@ def test_drone_ids_and_sequence_numbers():
     seq = Sequencer()
     first, second = seq.stamp(Setpoint(drone="cf1", acc=np.zeros(3))), seq.stamp(Setpoint(drone="cf1", acc=np.zeros(3)))
     assert (first.seq, second.seq) == (1, 2) and 1.7e9 < first.stamp <= second.stamp
+
+
+@pytest.mark.parametrize("payload, text", [
+    (b"\xc1\xff garbage", "not msgpack: FormatError"),
+    (msgpack.packb([1, 2, 3]), "payload is not a map"),
+    (tampered("state", kind="nosuch"), "unexpected message kind 'nosuch'"),
+    (tampered("state", kind=[1]), "unexpected message kind <list>"),
+    (b"\x91" * 100_000 + b"\x00", "not msgpack: StackError"),  # nested past msgpack's own limit
+    (tampered("cmd", command="selfdestruct"),
+     "command 'selfdestruct': must be one of takeoff, start, land, stop, emergency, resume, writeoff"),
+    (tampered("cmd", pos=[1.0]), "cmd.pos: expected [] or [x, y]"),
+    (tampered("pose", name=""), "pose: empty rigid-body name"),
+    (tampered("mocap", lost=[1, 2]), "mocap.lost: expected a list of body names"),
+    (tampered("state", in_range=["cf2", "cf2"]), "state.in_range: a drone named twice, or the drone itself"),
+    (tampered("state", in_range=["cf1"]), "state.in_range: a drone named twice, or the drone itself"),
+    (tampered("state", in_range=["all"]), "state.in_range: expected a list of drone ids"),
+    (tampered("state", in_range=["cf9"]), "state.in_range: an unknown drone id"),
+    (tampered("clock", lost=["cf9"]), "clock.lost: an unknown drone id"),
+    (tampered("clock", unapplied=["cf9"]), "clock.unapplied: an unknown drone id"),
+    (tampered("plan", states=[0.0] * 7), "states: expected a flat list of 6 x (P+1) numbers, P <= 1000"),
+    (tampered("telemetry", host="bad host!"),
+     "telemetry.host 'bad host!': a host name is letters, digits, '.', '_' and '-', at most 64"),
+])
+def test_each_refusal_says_exactly_why(payload, text):
+    """The text a receiver logs is the whole reason, naming the field and quoting the value."""
+    with pytest.raises(WireError) as err:
+        decode(payload, None, DRONES)
+    assert str(err.value) == text
+
+
+def test_list_text_counter_and_status_bounds_are_inclusive():
+    """At each bound the message is taken; one past it, refused, naming the field."""
+    names = [f"d{i}" for i in range(256)]
+    clock = decode(tampered("clock", lost=names, unapplied=names), Clock, None)
+    assert clock.lost == names and clock.unapplied == names
+    for name in ("lost", "unapplied"):
+        with pytest.raises(WireError, match=f"^clock.{name}: expected a list of drone ids$"):
+            decode(tampered("clock", **{name: names + ["d256"]}), Clock, None)
+        assert decode(tampered("clock", **{name: ["d" * 64]}), Clock, None)
+        with pytest.raises(WireError, match=f"^clock.{name}: expected a list of drone ids$"):
+            decode(tampered("clock", **{name: ["d" * 65]}), Clock, None)
+    assert decode(tampered("mocap", lost=names), MocapStatus).lost == names
+    with pytest.raises(WireError, match="^mocap.lost: expected a list of body names$"):
+        decode(tampered("mocap", lost=names + ["b"]), MocapStatus)
+    assert decode(tampered("mocap", lost=["b" * 1024]), MocapStatus).lost == ["b" * 1024]
+    with pytest.raises(WireError, match="^mocap.lost: expected a list of body names$"):
+        decode(tampered("mocap", lost=["b" * 1025]), MocapStatus)
+    assert decode(tampered("telemetry", status=3), Telemetry, DRONES).status == 3
+    with pytest.raises(WireError, match="^telemetry.status 4: solve status codes are 0..3$"):
+        decode(tampered("telemetry", status=4), Telemetry, DRONES)
+    assert decode(tampered("telemetry", received=MAX_INT), Telemetry, DRONES).received == MAX_INT
+    with pytest.raises(WireError, match=rf"^telemetry.received: {MAX_INT + 1} outside \[0, {MAX_INT}\]$"):
+        decode(tampered("telemetry", received=MAX_INT + 1), Telemetry, DRONES)
+    assert decode(tampered("event", what="x" * 1024), Event).what == "x" * 1024
+    with pytest.raises(WireError, match="^event.what: longer than 1024 characters$"):
+        decode(tampered("event", what="x" * 1025), Event)
+
+
+def test_a_host_name_is_kept_and_vectors_arrive_as_floats():
+    assert decode(tampered("telemetry", host="lab-pc.local_2"), Telemetry, DRONES).host == "lab-pc.local_2"
+    state = decode(tampered("state", pos=[1, 2, 3], vel=[0, 0, 1]), State, DRONES)
+    assert state.pos.dtype == np.float64 and state.vel.dtype == np.float64 and state.pos.tolist() == [1.0, 2.0, 3.0]
+    plan = decode(tampered("plan", states=list(range(12))), PlanMsg, DRONES)
+    assert plan.states.dtype == np.float64 and plan.states.shape == (2, 6)
+    assert isinstance(decode(tampered("state", t=2), State, DRONES).t, float)
+
+
+def test_every_key_without_arguments_is_the_wildcard_over_its_kind():
+    keys = Keys("Lab7")
+    assert [keys.state(), keys.plan(), keys.setpoint(), keys.telemetry(), keys.cmd(), keys.event(), keys.mocap(),
+            keys.link(), keys.clock(), keys.mocap_status()] == [
+        "swarm/Lab7/state/*/*", "swarm/Lab7/plan/*", "swarm/Lab7/setpoint/*", "swarm/Lab7/telemetry/*",
+        "swarm/Lab7/cmd/*", "swarm/Lab7/event/*", "swarm/Lab7/mocap/*", "swarm/Lab7/link/*", "swarm/Lab7/clock",
+        "swarm/Lab7/mocap-status"]
+    assert Keys("X").state(cell="c0_0") == "swarm/X/state/c0_0/*" and Keys("X").state("cf1") == "swarm/X/state/*/cf1"
+
+
+def brute_force_cells(pos: list[float], radius: float, size: float) -> set[str]:
+    """Every cell whose nearest point to ``pos`` lies within ``radius``, by scanning a wide square."""
+    out = set()
+    reach = int(radius / size) + 3
+    cx, cy = math.floor(pos[0] / size), math.floor(pos[1] / size)
+    for ix in range(cx - reach, cx + reach + 1):
+        for iy in range(cy - reach, cy + reach + 1):
+            nearest = np.clip(pos[:2], [ix * size, iy * size], [(ix + 1) * size, (iy + 1) * size])
+            if np.hypot(*(np.asarray(pos[:2]) - nearest)) <= radius:
+                out.add(f"c{ix}_{iy}")
+    return out
+
+
+@pytest.mark.parametrize("size", [0.5, 1.0, 2.0])
+def test_cells_follow_the_cell_size(monkeypatch, size):
+    """Cell keys and the cells within a range, for other cell sizes than the shipped 1 m too."""
+    import swarm_common.wire as wire
+
+    monkeypatch.setattr(wire, "CELL_SIZE", size)
+    assert wire.cell_of([3.0, -1.0, 1.0]) == f"c{math.floor(3.0 / size)}_{math.floor(-1.0 / size)}"
+    rng = np.random.default_rng(1)
+    for _ in range(100):
+        pos, radius = list(rng.uniform(-9, 9, 3)), float(rng.uniform(0.05, 3.0))
+        assert wire.cells_within(pos, radius) == brute_force_cells(pos, radius, size)
+    # Cells are half-open, [i, i + 1) x CELL_SIZE as cell_of's floor makes them: from the centre of
+    # c0_0, the points at exactly the radius lie in c1_0 and c0_1 (listed), while c-1_0 and c0_-1
+    # only come arbitrarily close (not listed).
+    edge = [size / 2, size / 2, 1.0]
+    assert wire.cells_within(edge, size / 2) == {"c0_0", "c1_0", "c0_1"}
+    cells = (2 / size + 2) ** 2  # the most cells a 1 m range can touch
+    assert wire.cells_within([0.1, 0.1, 0.0], 1.0, limit=math.ceil(cells)) is not None
+    assert wire.cells_within([0.1, 0.1, 0.0], 1.0, limit=math.ceil(cells) - 1) is None
