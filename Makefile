@@ -35,6 +35,10 @@ mutation: $(STAMP)  # resumable: run it again to go on; docs/testing.md
 	$(BIN)/pip install --quiet 'mutmut==3.10.0'
 	@# A run killed while it wrote a module's results leaves them empty: that module starts afresh.
 	@for m in $$(find mutants -name '*.meta' -empty 2>/dev/null); do rm -f "$$m" "$${m%.meta}" mutants/mutmut-stats.json; done
+	@# A module whose source or whose tests changed since its results starts afresh too (kept results would be stale).
+	@for m in $$(sed -n 's/^only_mutate = \[\(.*\)\]/\1/p' pyproject.toml | tr -d '",'); do \
+		if [ -f "mutants/$$m.meta" ] && [ -n "$$(find "$$m" tests -name '*.py' -newer "mutants/$$m.meta" | head -1)" ]; then \
+			echo "mutation: $$m or its tests changed: its mutants run again"; rm -f "mutants/$$m" "mutants/$$m.meta" mutants/mutmut-stats.json; fi; done
 	$(BIN)/mutmut run
 	$(BIN)/python .ci/mutation-score
 

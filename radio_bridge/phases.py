@@ -246,7 +246,7 @@ class DronePhases:
                 return f"the way there passes the cylinder at ({x:.2f}, {y:.2f}) closer than {self.clearance:.2f} m"
         return None
 
-    def _touch_down(self, now: float, why: str = "") -> None:
+    def _touch_down(self, now: float, why: str) -> None:
         """Land in place now (high-level commander)."""
         if self.phase in AIRBORNE:
             self._do("hand_back")
@@ -311,8 +311,7 @@ class DronePhases:
         now = inputs.now
         setpoint = self.agent_setpoint(inputs)
         if setpoint is not None and state is not None:
-            if self.phase != "flying":
-                self.enter("flying", now)
+            self.enter("flying", now)  # (from braking or hovering; no change when flying)
             if setpoint.tick != self.applied_tick:  # a new acceleration: from the reference, unless the drone strayed
                 self.applied_tick = setpoint.tick
                 if not self.integrator.follow(state.pos, state.vel):  # the reference flies on to now first

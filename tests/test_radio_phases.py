@@ -26,10 +26,13 @@ def within_a_tick(seconds: float):
 class Pilot:
     """Drives one ``DronePhases`` on a simulated clock, as the radio bridge's drone thread does."""
 
-    def __init__(self, flight: Flight = FLIGHT, act=None) -> None:
+    def __init__(self, flight: Flight = FLIGHT, act=None, own_clock: bool = False) -> None:
+        """``own_clock``: the phases read the time from a clock of their own (this pilot's), not from
+        the inputs, as the radio bridge's do (so a link call that blocks moves it on)."""
         self.flight = flight
-        self.phases = DronePhases("cf1", flight, 0.0, act=act)
         self.t = 0.0
+        self.clock = (lambda: self.t) if own_clock else None
+        self.phases = DronePhases("cf1", flight, 0.0, act=act, clock=self.clock)
         self.pos = np.array([0.0, 0.0, 0.0])
         self.vel = np.zeros(3)
         self.mocap_on = True
@@ -52,7 +55,10 @@ class Pilot:
         return Inputs(self.t, self.mocap, self.setpoint, self.agent_alive, self.link_lost)
 
     def record(self, actions: list[Action]) -> list[Action]:
+        """Log the decisions; a phase entered meanwhile began now (or at the phases' own clock)."""
         self.log += [(self.t, a) for a in actions]
+        if any(a.name == "event" and a.args[0].split(":")[0] == self.phases.phase for a in actions):
+            assert self.phases.since == (self.clock() if self.clock else self.t), self.phases.phase
         return actions
 
     def command(self, what: str, pos: list[float] | None = None) -> list[Action]:
@@ -87,6 +93,14 @@ class Pilot:
         self.command("start")
         assert self.phases.phase == "hovering"
 
+    def assert_a_new_takeoff_waits_airborne_for_its_own_start(self) -> None:
+        """A take-off now flies up and stays airborne: an earlier take-off's start did not carry over."""
+        self.command("takeoff")
+        self.pos = np.array([0.0, 0.0, self.flight.takeoff_height])
+        self.run_until("airborne")
+        self.run(1.0)
+        assert self.phases.phase == "airborne"
+
     def flying(self) -> None:
         self.airborne()
         self.agent_rate = 10.0
@@ -113,8 +127,8 @@ def test_takeoff_without_mocap_waits_for_it_then_is_refused():
 
     pilot = Pilot()
     pilot.mocap_on = False
-    assert [a.args[0] for a in pilot.command("takeoff")] == [
-        f"takeoff waits for a mocap position (up to {TAKEOFF_MOCAP_WAIT:g} s)"]
+    assert pilot.command("takeoff") == [
+        Action("event", (f"takeoff waits for a mocap position (up to {TAKEOFF_MOCAP_WAIT:g} s)",))]
     asked = pilot.t
     pilot.run(TAKEOFF_MOCAP_WAIT + 1.0)
     refused = [t for t, a in pilot.log if a.name == "event" and a.args[0].startswith("takeoff refused")]
@@ -380,8 +394,7 @@ def test_a_blocked_link_call_does_not_shorten_the_phase_it_starts():
             pilot.t = round(pilot.t + 0.5, 9)  # the call blocks half a second of real time
             returned[action.name] = pilot.t
 
-    pilot = Pilot(act=act)
-    pilot.phases.clock = lambda: pilot.t
+    pilot = Pilot(act=act, own_clock=True)
     pilot.command("takeoff")
     pilot.run_until("taking-off")
     pilot.pos = np.array([0.0, 0.0, FLIGHT.takeoff_height])
@@ -394,6 +407,25 @@ def test_a_blocked_link_call_does_not_shorten_the_phase_it_starts():
 
 
 # --- the setpoint integrator (swarm_common/setpoints.py) ---------------------------------------
+
+def test_a_new_acceleration_after_a_stall_moves_the_reference_on_two_setpoint_periods_at_most():
+    """The reference flies on to now before a new acceleration applies, but a stalled loop never
+    makes it jump by more than two setpoint periods (as for the stream itself, below)."""
+    pilot = Pilot()
+    pilot.flying()
+    pilot.agent_rate = None
+    integrator = pilot.phases.integrator
+    integrator.ref.vel, integrator.ref.acc = np.array([0.8, 0.0, 0.0]), np.zeros(3)
+    pilot.pos, pilot.vel = integrator.ref.pos.copy(), integrator.ref.vel.copy()  # on its reference: followed
+    before = integrator.ref.pos.copy()
+    pilot.phases.ref_time = pilot.t
+    pilot.t = round(pilot.t + 1.0, 9)  # the loop stalled 1 s; a new acceleration is waiting
+    new = Setpoint(drone="cf1", tick=pilot.setpoint.msg.tick + 1, t=pilot.t, acc=np.zeros(3))
+    pilot.setpoint = Received(new, pilot.t)
+    pilot.record(pilot.phases.update(pilot.inputs()))
+    _, (after, _, _) = pilot.calls("send_full_state")[-1]
+    assert after[0] - before[0] == pytest.approx(0.8 * 2.0 / FLIGHT.setpoint_rate, abs=1e-9)
+
 
 def test_an_anchored_reference_holds_still_until_commanded():
     from swarm_common.setpoints import SetpointIntegrator
@@ -449,6 +481,21 @@ def test_a_new_acceleration_goes_on_from_the_reference_unless_the_drone_strayed(
     assert integ.follow(integ.ref.pos, fast) is True
     np.testing.assert_array_equal(integ.ref.vel, fast)
     assert integ.follow(integ.ref.pos + 0.19 * np.array([1.0, 0.0, 0.0]), integ.ref.vel) is False  # within 0.2 m
+
+
+def test_the_reanchor_thresholds_and_the_rest_speed_are_strict_bounds():
+    """A drone exactly REANCHOR_DISTANCE (or REANCHOR_SPEED) off its reference is still followed;
+    a reference exactly at 1 mm/s is not yet at rest (both are "beyond" / "below" bounds)."""
+    from swarm_common.setpoints import REANCHOR_DISTANCE, REANCHOR_SPEED, SetpointIntegrator
+
+    integ = SetpointIntegrator(Flight())
+    integ.anchor(np.array([0.0, 0.0, 1.0]), np.zeros(3))
+    assert integ.follow(np.array([REANCHOR_DISTANCE, 0.0, 1.0]), np.zeros(3)) is False
+    assert integ.follow(np.array([0.0, 0.0, 1.0]), np.array([0.0, REANCHOR_SPEED, 0.0])) is False
+    integ.anchor(np.array([0.0, 0.0, 1.0]), np.array([1e-3, 0.0, 0.0]))
+    assert integ.brake(0.1) is False
+    integ.anchor(np.array([0.0, 0.0, 1.0]), np.array([0.999e-3, 0.0, 0.0]))
+    assert integ.brake(0.1) is True
 
 
 def test_a_drone_that_lags_its_reference_is_not_pulled_back_to_where_it_is_each_step():
@@ -567,3 +614,172 @@ def test_start_during_the_wait_for_mocap_hands_over_once_airborne():
     pilot.agent_rate = 10.0
     pilot.run_until("flying")
     assert "airborne" in pilot.events()
+
+
+# --- each rule at its exact bound, and the words of each decision ------------------------------
+
+EXACT = Flight(geofence=(-1.0, 6.0, -2.0, 2.0), estimator_settle=1.0, takeoff_duration=2.5, land_duration=1.7,
+               hover_timeout=3.0, pad_speed=0.4)  # durations whose sums and differences are exact in binary
+
+
+def test_every_timer_fires_on_the_tick_its_time_is_up_not_one_later():
+    """Take-off after exactly ``estimator_settle``, airborne after exactly ``takeoff_duration``,
+    setpoints from the first tick of the hand-over, landing after exactly ``hover_timeout``, the
+    motors off exactly ``land_duration + LANDING_SETTLE`` after a touch-down at exactly 0.1 m."""
+    pilot = Pilot(EXACT)
+    pilot.command("takeoff")
+    pilot.command("start")
+    assert pilot.run_until("taking-off") == 1.0
+    pilot.pos = np.array([0.0, 0.0, 1.0])
+    assert pilot.run_until("hovering") == 3.5
+    assert pilot.calls("send_full_state")[0][0] == 3.5
+    assert pilot.run_until("landing") == 6.5
+    assert pilot.events()[-1] == "landing: hovered without an agent"
+    pilot.pos = np.array([0.0, 0.0, EXACT.land_height + 0.1])
+    assert pilot.run_until("landed") == 8.5
+    assert pilot.events()[-1] == "landed"
+
+
+def test_the_grace_time_and_a_pad_flight_end_exactly_on_time():
+    flight = Flight(geofence=(-1.0, 6.0, -2.0, 2.0), estimator_settle=1.0, takeoff_duration=2.5, land_duration=2.0,
+                    pad_speed=0.4)
+    pilot = Pilot(flight)
+    pilot.command("takeoff")
+    pilot.command("start")
+    pilot.pos = np.array([0.0, 0.0, 1.0])
+    pilot.run_until("hovering")
+    pilot.run(0.5)
+    assert pilot.t == 4.0
+    actions = pilot.command("land", [0.8, 0.0])  # 0.8 m at 0.4 m/s: 2 s
+    assert [a.name for a in actions] == ["hand_back", "go_to", "event"] and actions[1].args[1] == 2.0
+    assert pilot.events()[-1] == "to-pad: land command"
+    assert pilot.run_until("landing") == 6.0
+    assert pilot.run_until("landed") == 10.0  # never seen down: motors off after exactly 2.0 + LANDING_GRACE
+    assert pilot.events()[-1] == "landed: motors off after the grace time"
+
+
+def test_a_pad_a_few_centimetres_away_still_takes_a_second():
+    pilot = Pilot()
+    pilot.flying()
+    actions = pilot.command("land", [float(pilot.pos[0]) + 0.1, float(pilot.pos[1])])
+    assert actions[1].name == "go_to" and actions[1].args[1] == 1.0
+
+
+def test_mocap_and_setpoints_are_fresh_up_to_their_timeouts_inclusive():
+    phases = DronePhases("cf1", EXACT)
+    st = State(drone="cf1", pos=np.zeros(3), vel=np.zeros(3))
+    sp = Setpoint(drone="cf1", acc=np.zeros(3))
+    assert phases.mocap(Inputs(0.3, mocap=Received(st, 0.0))) is st  # mocap_timeout 0.3
+    assert phases.mocap(Inputs(0.3 + 1e-9, mocap=Received(st, 0.0))) is None
+    assert phases.agent_setpoint(Inputs(0.5, setpoint=Received(sp, 0.0))) is sp  # agent_timeout 0.5
+    assert phases.agent_setpoint(Inputs(0.5 + 1e-9, setpoint=Received(sp, 0.0))) is None
+    assert phases.agent_setpoint(Inputs(0.1, setpoint=Received(sp, 0.0), agent_alive=False)) is None
+
+
+def test_a_takeoff_asked_late_in_the_run_waits_exactly_its_two_seconds_from_then():
+    from radio_bridge.phases import TAKEOFF_MOCAP_WAIT
+
+    pilot = Pilot()
+    pilot.mocap_on = False
+    pilot.run(3.0)
+    pilot.command("takeoff")
+    pilot.command("start")
+    pilot.run(TAKEOFF_MOCAP_WAIT - PERIOD)
+    assert not any(e.startswith("takeoff refused") for e in pilot.events())
+    pilot.run(PERIOD)
+    assert pilot.t == 5.0 and pilot.events()[-1] == "takeoff refused: no mocap position for 2 s"
+    pilot.mocap_on = True
+    pilot.assert_a_new_takeoff_waits_airborne_for_its_own_start()
+
+
+def test_a_start_while_arming_or_taking_off_hands_over_once_airborne():
+    for phase in ("arming", "taking-off"):
+        pilot = Pilot()
+        pilot.command("takeoff")
+        pilot.run_until(phase)
+        pilot.command("start")
+        pilot.pos = np.array([0.0, 0.0, 1.0])
+        pilot.run_until("hovering")
+        assert "airborne" in pilot.events(), phase
+
+
+def test_a_cancelled_takeoffs_start_does_not_carry_over():
+    pilot = Pilot()
+    pilot.mocap_on = False
+    pilot.command("takeoff")
+    pilot.command("start")
+    pilot.command("land")
+    pilot.mocap_on = True
+    pilot.assert_a_new_takeoff_waits_airborne_for_its_own_start()
+
+
+def test_land_words_while_arming_and_on_a_refused_pad_and_a_second_land_on_the_way_to_a_pad():
+    pilot = Pilot()
+    pilot.command("takeoff")
+    pilot.command("land")
+    assert pilot.events()[-1] == "ready: land command"
+    pilot = Pilot()
+    pilot.flying()
+    pilot.command("land", [9.0, 0.0])
+    assert pilot.events()[-2:] == ["pad [9.0, 0.0] refused: outside the geofence", "landing: land command; in place"]
+    pilot = Pilot()
+    pilot.flying()
+    pilot.command("land", [1.0, 1.0])
+    assert pilot.phases.phase == "to-pad"
+    assert pilot.command("stop") == [] and pilot.phases.phase == "to-pad"  # it keeps going; lands over the pad
+
+
+def test_a_non_finite_pad_is_refused_in_words():
+    pilot = Pilot()
+    pilot.flying()
+    pilot.command("land", [float("inf"), 0.0])
+    assert pilot.events()[-2] == "pad [inf, 0.0] refused: not a finite [x, y]"
+
+
+@pytest.mark.parametrize("start, pad, cylinder, refused", [
+    ((2.0, 1.0), (3.0, 1.0), (1.0, 1.1, 0.2), False),  # behind the start, on the line drawn backwards
+    ((2.0, 1.0), (3.0, 1.0), (4.0, 1.1, 0.2), False),  # past the pad, on the line drawn onwards
+    ((2.0, 1.0), (3.0, 1.0), (2.5, 1.1, 0.2), True),  # on the way
+    ((2.0, 0.0), (2.0, 2.0), (2.0, 1.0, 0.2), True),  # on the way, flying along y
+    ((0.0, 0.0), (2.0, 0.0), (1.0, 0.5, 0.25), False),  # exactly r + clearance from the way: still clear
+    ((1.0, 1.0), (1.0, 1.0), (1.0, 1.3, 0.2), True),  # a pad where it is, next to a tree
+])
+def test_a_pad_is_refused_only_for_a_cylinder_on_the_way_itself(start, pad, cylinder, refused):
+    phases = DronePhases("cf1", FLIGHT, obstacles=np.array([cylinder]), clearance=0.25)
+    assert (phases.pad_refusal(list(pad), np.array([*start, 1.0])) is not None) is refused
+
+
+def test_without_obstacles_or_clearance_no_pad_inside_the_geofence_is_refused():
+    assert DronePhases("cf1", FLIGHT, clearance=0.5).pad_refusal([2.0, 0.0], np.array([-0.5, 0.0, 1.0])) is None
+    trees = np.array([[1.0, 0.3, 0.25]])  # the way passes 5 cm from its surface
+    assert DronePhases("cf1", FLIGHT, obstacles=trees).pad_refusal([2.0, 0.0], np.array([0.0, 0.0, 1.0])) is None
+
+
+def test_a_drone_not_yet_connected_decides_nothing():
+    phases = DronePhases("cf1", FLIGHT)
+    st = State(drone="cf1", pos=np.zeros(3), vel=np.zeros(3))
+    assert phases.update(Inputs(0.1, mocap=Received(st, 0.1))) == [] and phases.phase == "connecting"
+    assert not phases.can_emergency_stop()
+
+
+def test_a_failed_connection_an_emergency_stop_and_an_error_say_why_and_when():
+    phases = DronePhases("cf1", FLIGHT)
+    assert phases.connect_failed("udp://x: refused", 4.0) == [Action("event", ("lost: udp://x: refused",))]
+    assert (phases.phase, phases.since) == ("lost", 4.0) and not phases.can_emergency_stop()
+    phases = DronePhases("cf1", FLIGHT)
+    assert phases.connected(1.0) == [Action("event", ("ready",))] and phases.since == 1.0
+    assert phases.can_emergency_stop()
+    assert phases.emergency_sent(2.0) == [Action("event", ("stopped: emergency stop",))] and phases.since == 2.0
+    pilot = Pilot()
+    pilot.flying()
+    actions = pilot.record(pilot.phases.after_error(pilot.t))
+    assert [a.name for a in actions] == ["hand_back", "land", "event"]
+    assert actions[-1].args == ("landing: after an error",)
+
+
+def test_the_first_setpoint_is_flown_whatever_its_tick():
+    pilot = Pilot()
+    pilot.airborne()
+    pilot.setpoint = Received(Setpoint(drone="cf1", tick=1, t=pilot.t, acc=np.array([0.0, 0.4, 0.0])), pilot.t)
+    pilot.run(0.1)
+    assert pilot.phases.phase == "flying" and np.allclose(pilot.calls("send_full_state")[-1][1][2], [0.0, 0.4, 0.0])
