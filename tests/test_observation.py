@@ -60,3 +60,33 @@ def test_the_observation_carries_the_neighbours_state_and_predicts_it_at_constan
     n = obs.neighbours[0]
     assert n.drone == "cf2" and n.t == 0.8
     np.testing.assert_allclose(n.predicted_positions(1.0, 2, 0.1)[:, 0], [1.1, 1.15, 1.2])
+
+
+def test_one_heard_drone_is_chosen_and_none_gives_indices_that_select_nothing():
+    own = np.array([0.0, 0.0, 1.0])
+    assert choose_neighbours(own, np.array([[4.0, 0.0, 1.0]]), 3).tolist() == [0]
+    none = np.zeros((0, 3))
+    assert none[choose_neighbours(own, none, 3)].shape == (0, 3)  # integer indices, usable as such
+
+
+def test_ties_go_to_the_first_listed_drone_however_many_are_heard():
+    """Drones at two distances, 1 m and 2 m exactly, mixed in the list: the K chosen are the first
+    three at 1 m in drone-id order, not an arbitrary three (numpy's default sort is not stable)."""
+    axes = np.vstack([np.eye(3), -np.eye(3)])
+    others = np.vstack([axes, axes, 2 * axes, 2 * axes])[np.random.default_rng(3).permutation(24)]
+    near = np.flatnonzero(np.linalg.norm(others, axis=1) == 1.0)
+    assert choose_neighbours(np.zeros(3), others, 3).tolist() == near[:3].tolist()
+
+
+def test_with_a_range_only_the_drones_within_it_are_chosen_its_edge_included():
+    own = np.array([0.0, 0.0, 1.0])
+    others = np.array([[1.5, 0.0, 1.0], [0.5, 0.0, 1.0], [1.5000001, 0.0, 1.0], [0.0, 1.0, 1.0]])
+    assert choose_neighbours(own, others, 3, comm_radius=1.5).tolist() == [1, 3, 0]
+    assert choose_neighbours(own, others, 3, comm_radius=0.1).tolist() == []
+
+
+def test_the_observation_carries_the_drones_own_time_state_and_the_obstacles():
+    trees = np.array([[1.0, 2.0, 0.3]])
+    obs, _ = build_observation(1.2, np.array([1.0, 2.0, 3.0]), np.array([0.1, 0.0, 0.0]), [], trees, 0.5, False)
+    assert obs.t == 1.2 and obs.pos.tolist() == [1.0, 2.0, 3.0] and obs.vel.tolist() == [0.1, 0.0, 0.0]
+    assert obs.obstacles is trees and obs.neighbours == []
