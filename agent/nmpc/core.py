@@ -69,7 +69,6 @@ class NmpcCore:
 
     def __init__(self, scenario: Scenario, shape: ProblemShape, kind: str | None = None,
                  compile: bool | None = None, enforce_deadline: bool = False) -> None:
-        self.scenario = scenario
         self.shape = shape
         self.solver: NlpSolver = make_solver(shape, solver_settings(scenario, kind), compile)
         self.problem = self.solver.problem
