@@ -35,10 +35,11 @@ mutation: $(STAMP)  # resumable: run it again to go on; docs/testing.md
 	$(BIN)/pip install --quiet 'mutmut==3.10.0'
 	@# A run killed while it wrote a module's results leaves them empty: that module starts afresh.
 	@for m in $$(find mutants -name '*.meta' -empty 2>/dev/null); do rm -f "$$m" "$${m%.meta}" mutants/mutmut-stats.json; done
-	@# A module whose source or whose tests changed since its results starts afresh too (kept results would be stale).
-	@for m in $$(sed -n 's/^only_mutate = \[\(.*\)\]/\1/p' pyproject.toml | tr -d '",'); do \
-		if [ -f "mutants/$$m.meta" ] && [ -n "$$(find "$$m" tests -name '*.py' -newer "mutants/$$m.meta" | head -1)" ]; then \
-			echo "mutation: $$m or its tests changed: its mutants run again"; rm -f "mutants/$$m" "mutants/$$m.meta" mutants/mutmut-stats.json; fi; done
+	@# A module just added to only_mutate has a plain copy in mutants/ (copied while it was not mutated) and
+	@# no results: mutmut would take the copy as done. (Changed sources and tests mutmut notices itself.)
+	@for m in $$($(BIN)/python -c "import tomllib; print(*tomllib.load(open('pyproject.toml', 'rb'))['tool']['mutmut']['only_mutate'])"); do \
+		if [ -f "mutants/$$m" ] && [ ! -f "mutants/$$m.meta" ]; then \
+			echo "mutation: $$m is new to mutation testing: copied afresh"; rm -f "mutants/$$m" mutants/mutmut-stats.json; fi; done
 	$(BIN)/mutmut run
 	$(BIN)/python .ci/mutation-score
 

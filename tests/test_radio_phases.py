@@ -236,15 +236,16 @@ def test_a_gone_agent_token_brakes_even_with_fresh_setpoints():
     assert pilot.phases.phase in ("braking", "hovering")
 
 
-def test_setpoints_resume_a_hovering_drone():
+@pytest.mark.parametrize("waiting", ["braking", "hovering"])
+def test_setpoints_resume_a_braking_or_hovering_drone_on_the_first_fresh_one(waiting):
     pilot = Pilot()
     pilot.flying()
     pilot.agent_rate = None
-    pilot.run_until("hovering")
+    pilot.run_until(waiting)
     pilot.agent_rate = 10.0
-    pilot.setpoint = None
-    pilot.run(2 * PERIOD)
-    assert pilot.phases.phase == "flying"
+    since = pilot.t
+    assert pilot.run_until("flying") == pytest.approx(since + PERIOD, abs=1e-9)
+    assert pilot.events()[-1] == "flying" and pilot.events()[-2].startswith(waiting)
 
 
 def test_lost_mocap_in_flight_lands_within_the_mocap_timeout():
@@ -619,7 +620,7 @@ def test_start_during_the_wait_for_mocap_hands_over_once_airborne():
 # --- each rule at its exact bound, and the words of each decision ------------------------------
 
 EXACT = Flight(geofence=(-1.0, 6.0, -2.0, 2.0), estimator_settle=1.0, takeoff_duration=2.5, land_duration=1.7,
-               hover_timeout=3.0, pad_speed=0.4)  # durations whose sums and differences are exact in binary
+               hover_timeout=3.0, pad_speed=0.4)  # durations whose sums and differences come out exact on the loop's ticks
 
 
 def test_every_timer_fires_on_the_tick_its_time_is_up_not_one_later():
@@ -658,7 +659,7 @@ def test_the_grace_time_and_a_pad_flight_end_exactly_on_time():
     assert pilot.events()[-1] == "landed: motors off after the grace time"
 
 
-def test_a_pad_a_few_centimetres_away_still_takes_a_second():
+def test_a_pad_ten_centimetres_away_still_takes_a_second():
     pilot = Pilot()
     pilot.flying()
     actions = pilot.command("land", [float(pilot.pos[0]) + 0.1, float(pilot.pos[1])])
@@ -713,7 +714,7 @@ def test_a_cancelled_takeoffs_start_does_not_carry_over():
     pilot.assert_a_new_takeoff_waits_airborne_for_its_own_start()
 
 
-def test_land_words_while_arming_and_on_a_refused_pad_and_a_second_land_on_the_way_to_a_pad():
+def test_land_words_while_arming_and_on_a_refused_pad_and_a_stop_on_the_way_to_a_pad():
     pilot = Pilot()
     pilot.command("takeoff")
     pilot.command("land")

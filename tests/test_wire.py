@@ -258,6 +258,8 @@ def test_drone_ids_and_sequence_numbers():
     (tampered("cmd", command="selfdestruct"),
      "command 'selfdestruct': must be one of takeoff, start, land, stop, emergency, resume, writeoff"),
     (tampered("cmd", pos=[1.0]), "cmd.pos: expected [] or [x, y]"),
+    (tampered("cmd", pos=[True, 0.0]), "cmd.pos: expected a finite number in [-1e+06, 1e+06], got True"),
+    (tampered("cmd", pos=["x", 0.0]), "cmd.pos: expected a finite number in [-1e+06, 1e+06], got 'x'"),
     (tampered("pose", name=""), "pose: empty rigid-body name"),
     (tampered("mocap", lost=[1, 2]), "mocap.lost: expected a list of body names"),
     (tampered("state", in_range=["cf2", "cf2"]), "state.in_range: a drone named twice, or the drone itself"),
