@@ -368,3 +368,19 @@ def listening_addresses(port: int) -> set[str]:
                 ip = ipaddress.ip_address(raw)
                 out.add(str(ip.ipv4_mapped or ip) if width == 16 else str(ip))
     return out
+
+
+def test_a_replay_plays_from_its_start_and_every_drone_fits_the_solve_time_legend():
+    """A finished run opens playing in a loop on the run's own clock (not frozen on its last frame);
+    a live run has no time panel of its own and follows its newest data. The solve-time panel,
+    with one legend entry per drone, is the tallest of the plots."""
+    from orchestrator.view.rerun_view import view_blueprint
+
+    replay = view_blueprint(replay=True)
+    panel = replay.time_panel
+    assert (panel.timeline, panel.play_state, panel.loop_mode) == (TIMELINE, "playing", "all")
+    assert not hasattr(view_blueprint(), "time_panel")
+    plots = replay.root_container.contents[1]
+    names = [view.name for view in plots.contents]
+    assert names[-1] == "Solve time (ms)" and max(plots.row_shares) == plots.row_shares[-1]
+    assert plots.row_shares.count(max(plots.row_shares)) == 1

@@ -74,8 +74,11 @@ def add_view_arg(parser: argparse.ArgumentParser, choices: Sequence[str] = VIEW_
     parser.add_argument("--web-port", type=port_number, default=None, help="--view web: HTTP port (default: a free one)")
 
 
-def view_blueprint() -> rrb.Blueprint:
-    """3D view and event log on the left; the Fig. 2 panels and the solve times on the right."""
+def view_blueprint(replay: bool = False) -> rrb.Blueprint:
+    """3D view and event log on the left; the Fig. 2 panels and the solve times on the right.
+
+    ``replay``: a finished run, played from its start in a loop (a live run follows its newest
+    data instead; a recording's complete data would otherwise open on its last frame)."""
     import rerun.blueprint as rrb
 
     def plot(name: str, origin: str, y: tuple[float, float] | None = None) -> rrb.TimeSeriesView:
@@ -91,6 +94,7 @@ def view_blueprint() -> rrb.Blueprint:
         plot("Min distance to obstacle surfaces (m)", "/metrics/obstacle_clearance"),
         plot("Solve time (ms)", "/solve_time"),
     ]
+    timing = [rrb.TimePanel(timeline=TIMELINE, play_state="playing", loop_mode="all")] if replay else []
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
@@ -98,9 +102,12 @@ def view_blueprint() -> rrb.Blueprint:
                 rrb.TextLogView(name="Events", origin="/events"),
                 row_shares=[4, 1],
             ),
-            rrb.Vertical(*plots),
+            # The solve times carry one legend entry per drone: the tallest panel, so that the
+            # legend shows every drone; order and clearance have one entry and bounded shapes.
+            rrb.Vertical(*plots, row_shares=[1.0, 1.0, 0.8, 0.8, 1.6]),
             column_shares=[3, 2],
         ),
+        *timing,
         collapse_panels=False,
     )
 
@@ -484,7 +491,7 @@ def _spawn_native_viewer(port: int, log_path: Path | None, files: Sequence[Path]
 
 
 def _serve_web(rec: rr.RecordingStream, file_sinks: list[Any], web_port: int | None,
-               log_path: Path | None = None) -> tuple[str, subprocess.Popen]:
+               log_path: Path | None = None, replay: bool = False) -> tuple[str, subprocess.Popen]:
     """Serve ``rec`` over gRPC on 127.0.0.1, and the web viewer over HTTP on 127.0.0.1 too; the
     viewer's URL and the process serving it. (The SDK's ``serve_web_viewer`` binds every
     interface; the ``rerun`` program beside it takes ``--bind``.)"""
@@ -495,7 +502,7 @@ def _serve_web(rec: rr.RecordingStream, file_sinks: list[Any], web_port: int | N
         raise RuntimeError("--view web needs the `rerun` program of rerun-sdk (not found beside Python or on PATH)")
     grpc_port, web_port = free_port(), web_port or free_port()
     rec.set_sinks(rr.GrpcServerSink(bind_ip="127.0.0.1", port=grpc_port), *file_sinks,
-                  default_blueprint=view_blueprint())
+                  default_blueprint=view_blueprint(replay))
     uri = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
     log: Any = subprocess.DEVNULL
     if log_path is not None:
@@ -539,9 +546,11 @@ def open_view(
     web_port: int | None = None,
     trail_seconds: float = 10.0,
     stream: TextIO | None = None,
+    replay: bool = False,
 ) -> RerunSink | None:
     """Open the view of one run; None for ``none``.
 
+    ``replay``: the run is over (a record replayed): the viewer plays it from its start.
     ``mode`` None picks ``default_view_mode()``. ``live`` spawns the native viewer (falls back to
     ``file``, with a message, when it cannot start), ``web`` serves the web viewer on 127.0.0.1 and
     prints its address, ``file`` only writes. Every mode but ``none`` also writes
@@ -569,7 +578,7 @@ def open_view(
         log_path = Path(run_dir) / "logs" / "rerun-viewer.log" if run_dir is not None else None
         if _spawn_native_viewer(port, log_path) is not None:
             address = f"rerun+http://127.0.0.1:{port}/proxy"
-            rec.set_sinks(rr.GrpcSink(address), *file_sinks, default_blueprint=view_blueprint())
+            rec.set_sinks(rr.GrpcSink(address), *file_sinks, default_blueprint=view_blueprint(replay))
         else:
             reason = "no display (DISPLAY/WAYLAND_DISPLAY unset)" if not has_display() else "the viewer did not start"
             if rrd_path is None:
@@ -582,10 +591,10 @@ def open_view(
     server = None
     if mode == "web":
         log_path = Path(run_dir) / "logs" / "rerun-web.log" if run_dir is not None else None
-        address, server = _serve_web(rec, file_sinks, web_port, log_path)
+        address, server = _serve_web(rec, file_sinks, web_port, log_path, replay)
         print(f"rerun web viewer: {address}", file=stream, flush=True)
     if mode == "file":
-        rec.set_sinks(*file_sinks, default_blueprint=view_blueprint())
+        rec.set_sinks(*file_sinks, default_blueprint=view_blueprint(replay))
     if recording_name or run_dir is not None:
         rec.send_recording_name(recording_name or Path(run_dir).name)
     return RerunSink(rec, mode, rrd_path, address, trail_seconds, server)
@@ -654,7 +663,7 @@ def open_recording(rrd_path: Path, mode: str, web_port: int | None = None,
     if not stores:
         raise ValueError(f"{rrd_path}: no recording in this file")
     rec = _new_recording(stores[0].application_id, stores[0].recording_id)
-    address, server = _serve_web(rec, [], web_port)
+    address, server = _serve_web(rec, [], web_port, replay=True)
     rr.send_chunks(reader.stream(store=stores[0]), recording=rec)
     rec.flush()
     print(f"rerun web viewer: {address}", file=stream, flush=True)
@@ -667,7 +676,8 @@ def build_recording(run_dir: Path | str, mode: str = "file", web_port: int | Non
     from swarm_common.runrecord import load_run
 
     run = load_run(run_dir)
-    sink = open_view(mode, run_dir, recording_name=Path(run_dir).name, web_port=web_port, stream=stream)
+    sink = open_view(mode, run_dir, recording_name=Path(run_dir).name, web_port=web_port, stream=stream,
+                     replay=True)
     if sink is not None:
         log_trajectory(sink, run)
         sink.finalize_file()
