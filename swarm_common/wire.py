@@ -355,7 +355,6 @@ class LinkStats(Message):
     latency_ms: float = -1.0  # cflib's p95 round-trip of link pings; -1: not measured
 
 
-
 MESSAGES: dict[str, type[Message]] = {
     cls.kind: cls for cls in (State, PlanMsg, Setpoint, Telemetry, Clock, Command, Event, Pose, MocapStatus,
                               LinkStats)
