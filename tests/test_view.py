@@ -384,3 +384,18 @@ def test_a_replay_plays_from_its_start_and_every_drone_fits_the_solve_time_legen
     names = [view.name for view in plots.contents]
     assert names[-1] == "Solve time (ms)" and max(plots.row_shares) == plots.row_shares[-1]
     assert plots.row_shares.count(max(plots.row_shares)) == 1
+
+
+def test_the_camera_frames_the_region_from_outside_it_whatever_the_drones_do():
+    """Fixed on the region (not fitted to the data: a drone lost 19 m away had shrunk the forest to
+    a dot): it looks at the region's middle from before its near edge, beside it and above it."""
+    from orchestrator.view.rerun_view import _camera, view_blueprint
+
+    region = scenario_from_toml("[region]\nx_min = -3.0\ny_min = 2.0\nlength = 8.0\nwidth = 6.0\n").region
+    eye = _camera(region)
+    (position,), (target,) = eye.position.as_arrow_array().to_pylist(), eye.look_target.as_arrow_array().to_pylist()
+    assert target == pytest.approx([1.0, 5.0, (region.z_min + region.z_max) / 2])
+    assert position[0] < region.x_min and position[1] < region.y_min and position[2] > region.z_max
+    swarm_view = view_blueprint(region=region).root_container.contents[0].contents[0]
+    assert "EyeControls3D" in swarm_view.properties
+    assert "EyeControls3D" not in view_blueprint().root_container.contents[0].contents[0].properties

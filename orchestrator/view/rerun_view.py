@@ -34,7 +34,7 @@ if TYPE_CHECKING:
     import rerun.blueprint as rrb
 
     from swarm_common.runrecord import RunRecord
-    from swarm_common.scenario import Scenario
+    from swarm_common.scenario import Region, Scenario
 
 VIEW_MODES = ("live", "web", "file", "none")
 TIMELINE = "sim_time"
@@ -74,11 +74,13 @@ def add_view_arg(parser: argparse.ArgumentParser, choices: Sequence[str] = VIEW_
     parser.add_argument("--web-port", type=port_number, default=None, help="--view web: HTTP port (default: a free one)")
 
 
-def view_blueprint(replay: bool = False) -> rrb.Blueprint:
+def view_blueprint(replay: bool = False, region: Region | None = None) -> rrb.Blueprint:
     """3D view and event log on the left; the Fig. 2 panels and the solve times on the right.
 
     ``replay``: a finished run, played from its start in a loop (a live run follows its newest
-    data instead; a recording's complete data would otherwise open on its last frame)."""
+    data instead; a recording's complete data would otherwise open on its last frame).
+    ``region``: the camera frames the forest from behind the start, above its near corner, and
+    stays there (fitted to the data, a drone lost far away would shrink the forest to a dot)."""
     import rerun.blueprint as rrb
 
     def plot(name: str, origin: str, y: tuple[float, float] | None = None) -> rrb.TimeSeriesView:
@@ -98,7 +100,8 @@ def view_blueprint(replay: bool = False) -> rrb.Blueprint:
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.Spatial3DView(name="Swarm", origin="/", contents=["+ /world/**", "+ /drones/**"]),
+                rrb.Spatial3DView(name="Swarm", origin="/", contents=["+ /world/**", "+ /drones/**"],
+                                  eye_controls=_camera(region) if region is not None else None),
                 rrb.TextLogView(name="Events", origin="/events"),
                 row_shares=[4, 1],
             ),
@@ -110,6 +113,16 @@ def view_blueprint(replay: bool = False) -> rrb.Blueprint:
         *timing,
         collapse_panels=False,
     )
+
+
+def _camera(region: Region) -> rrb.EyeControls3D:
+    """Looking at the middle of the region from before its near edge and outside its right side, from above."""
+    import rerun.blueprint as rrb
+
+    span = max(region.length, region.width)
+    target = [region.x_min + region.length / 2, region.y_min + region.width / 2, (region.z_min + region.z_max) / 2]
+    eye = [region.x_min - 0.1 * span, region.y_min - 0.45 * span, region.z_max + 0.4 * span]
+    return rrb.EyeControls3D(position=eye, look_target=target, eye_up=[0.0, 0.0, 1.0])
 
 
 class _Trail:
@@ -158,8 +171,10 @@ class RerunSink:
     def __init__(
         self, recording: rr.RecordingStream, mode: str, rrd_path: Path | None = None,
         address: str | None = None, trail_seconds: float = 10.0, server: subprocess.Popen | None = None,
+        replay: bool = False,
     ) -> None:
         self.recording = recording
+        self.replay = replay  # a finished run replayed (``view_blueprint``)
         self.server = server  # web mode: the process serving the viewer (stopped by ``close``)
         self.mode = mode
         self.rrd_path = rrd_path
@@ -203,6 +218,7 @@ class RerunSink:
             for name in self._order:
                 self._drone(name)
             rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+            rec.send_blueprint(view_blueprint(self.replay, region))  # now the camera can frame the region
             rec.log("world/region", rr.Boxes3D(
                 mins=[[region.x_min, region.y_min, region.z_min]], sizes=[[region.length, region.width, height]],
                 colors=[(150, 150, 150)], fill_mode="majorwireframe",
@@ -597,7 +613,7 @@ def open_view(
         rec.set_sinks(*file_sinks, default_blueprint=view_blueprint(replay))
     if recording_name or run_dir is not None:
         rec.send_recording_name(recording_name or Path(run_dir).name)
-    return RerunSink(rec, mode, rrd_path, address, trail_seconds, server)
+    return RerunSink(rec, mode, rrd_path, address, trail_seconds, server, replay)
 
 
 def log_trajectory(sink: RerunSink, run: RunRecord) -> None:
