@@ -399,3 +399,51 @@ def test_the_camera_frames_the_region_from_outside_it_whatever_the_drones_do():
     swarm_view = view_blueprint(region=region).root_container.contents[0].contents[0]
     assert "EyeControls3D" in swarm_view.properties
     assert "EyeControls3D" not in view_blueprint().root_container.contents[0].contents[0].properties
+
+
+def children_of(pid: int) -> list[int]:
+    """The PIDs whose parent is ``pid`` (Linux /proc)."""
+    out = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                stat = open(f"/proc/{entry}/stat").read()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(entry))
+    return out
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
+def test_a_killed_web_view_takes_its_viewer_server_with_it(flown, tmp_path, env_with_repo, sig):
+    """``swarm view --view web`` serves until Ctrl-C; killed (or its terminal closed) instead, it
+    still stops the viewer's server, which runs in a session of its own (found left over: four
+    `rerun --serve-web` processes after their `swarm view` had been killed)."""
+    from test_emulator import wait_until
+
+    run_dir = copy_run(flown, tmp_path / "run")
+    web_port = free_port()
+    proc = subprocess.Popen([*SWARM, "view", str(run_dir), "--view", "web", "--web-port", str(web_port)],
+                            stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env_with_repo,
+                            start_new_session=True)
+    servers: list[int] = []
+    try:
+        for line in proc.stderr:
+            if "keeps serving" in line:
+                break
+        assert listening_addresses(web_port) == {"127.0.0.1"}
+        servers = children_of(proc.pid)
+        assert servers, "no viewer server process under swarm view"
+        proc.send_signal(sig)
+        assert proc.wait(30) == 0
+        wait_until(lambda: listening_addresses(web_port) == set(), 10.0, "the viewer's server to stop")
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+        for pid in servers:  # (only if the test failed: a server left behind)
+            try:
+                os.killpg(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass

@@ -399,11 +399,18 @@ class RerunSink:
         lead = f"{done}; " if done else ""
         print(f"{lead}rerun web viewer at {self.address} keeps serving (Ctrl-C stops)", file=stream, flush=True)
         stop = stop or threading.Event()
+        # A kill or a closed terminal ends the serving as Ctrl-C does, so that the caller's ``close``
+        # stops the viewer's server too (it runs in a session of its own: nothing else would).
+        handled = (signal.SIGTERM, signal.SIGHUP) if threading.current_thread() is threading.main_thread() else ()
+        previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in handled}
         try:
             while not stop.wait(0.5):
                 pass
         except KeyboardInterrupt:
             pass
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
 
     def close(self) -> None:
         """Flush, complete ``run.rrd`` and disconnect (stops the web stream; a native viewer keeps its data).
