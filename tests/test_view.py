@@ -415,11 +415,12 @@ def children_of(pid: int) -> list[int]:
     return out
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP, signal.SIGKILL])
 def test_a_killed_web_view_takes_its_viewer_server_with_it(flown, tmp_path, env_with_repo, sig):
     """``swarm view --view web`` serves until Ctrl-C; killed (or its terminal closed) instead, it
     still stops the viewer's server, which runs in a session of its own (found left over: four
-    `rerun --serve-web` processes after their `swarm view` had been killed)."""
+    `rerun --serve-web` processes after their `swarm view` had been killed). SIGTERM and SIGHUP
+    end it as Ctrl-C does; after a SIGKILL the server notices its parent's pipe close."""
     from test_emulator import wait_until
 
     run_dir = copy_run(flown, tmp_path / "run")
@@ -436,7 +437,7 @@ def test_a_killed_web_view_takes_its_viewer_server_with_it(flown, tmp_path, env_
         servers = children_of(proc.pid)
         assert servers, "no viewer server process under swarm view"
         proc.send_signal(sig)
-        assert proc.wait(30) == 0
+        assert proc.wait(30) == (-signal.SIGKILL if sig == signal.SIGKILL else 0)
         wait_until(lambda: listening_addresses(web_port) == set(), 10.0, "the viewer's server to stop")
     finally:
         if proc.poll() is None:

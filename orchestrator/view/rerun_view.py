@@ -513,6 +513,12 @@ def _spawn_native_viewer(port: int, log_path: Path | None, files: Sequence[Path]
     return None
 
 
+# Runs the viewer's server (the arguments) in a process group of its own, and ends that group when
+# the pipe on its stdin closes: when this process ends, however it ends (a SIGKILL too), the
+# server goes with it. The shell itself waits for the server, so a server that fails ends it.
+_SERVE_UNTIL_PARENT_GOES = 'exec 3<&0; "$@" </dev/null 3<&- & server=$!; (read -r _ <&3; kill 0) & wait "$server"'
+
+
 def _serve_web(rec: rr.RecordingStream, file_sinks: list[Any], web_port: int | None,
                log_path: Path | None = None, replay: bool = False) -> tuple[str, subprocess.Popen]:
     """Serve ``rec`` over gRPC on 127.0.0.1, and the web viewer over HTTP on 127.0.0.1 too; the
@@ -532,8 +538,9 @@ def _serve_web(rec: rr.RecordingStream, file_sinks: list[Any], web_port: int | N
         log_path.parent.mkdir(parents=True, exist_ok=True)
         log = open(log_path, "ab")
     try:
-        proc = subprocess.Popen([exe, "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web_port), uri],
-                                stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
+        proc = subprocess.Popen(["sh", "-c", _SERVE_UNTIL_PARENT_GOES, "sh", exe, "--serve-web", "--bind", "127.0.0.1",
+                                 "--web-viewer-port", str(web_port), uri],
+                                stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.PIPE, start_new_session=True)
     finally:
         if log is not subprocess.DEVNULL:
             log.close()
