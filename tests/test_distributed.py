@@ -134,13 +134,15 @@ def test_frozen_agent_is_judged_stale_by_time(short, tmp_path):
     out = run_distributed(short.with_overrides(mission={"duration": 12.0}), seed=1, runs_root=tmp_path,
                           faults=[Fault("freeze", "cf3", 2.0)], progress=False, lockstep=False)
     rec = load_run(out.run_dir)
-    first = {}
-    for e in rec.info["events"]:
-        first.setdefault((e["what"], e["drone"]), e["t"])
+    first = {}  # each event of cf3's from the freeze on (under load, an agent slow to make its first
+    for e in rec.info["events"]:  # step can be stale for a tick at the start, and recover)
+        if e["drone"] == "cf3" and e["t"] >= 2.0:
+            first.setdefault(e["what"], e["t"])
     # Its liveliness lease may expire later; the timestamps catch it well before that.
-    assert first[("controller-stale", "cf3")] < first.get(("controller-lost", "cf3"), np.inf)
-    assert first[("controller-stale", "cf3")] <= 2.0 + 1.0
-    assert first[("landing", "cf3")] - first[("hovering", "cf3")] == pytest.approx(3.0, abs=0.11)
+    assert first["controller-stale"] < first.get("controller-lost", np.inf)
+    assert first["controller-stale"] <= 2.0 + 1.0
+    assert "controller-recovered" not in first
+    assert first["landing"] - first["hovering"] == pytest.approx(3.0, abs=0.11)
     assert out.summary.lost == ["cf3"]
     assert (rec.trajectory.pos[:, [0, 1], 0].max(axis=0) >= rec.scenario.arrival).all()
     assert out.summary.agent_collisions == 0 and out.summary.obstacle_collisions == 0
