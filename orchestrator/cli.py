@@ -10,7 +10,7 @@ from pathlib import Path
 
 from swarm_common.cli import (
     add_bus_args, add_scenario_args, add_secure_args, at_least, bus_from_args, load_from_args, positive_seconds,
-    zenoh_endpoint,
+    show_defaults, zenoh_endpoint,
 )
 from swarm_common.clock import clock_offset
 from swarm_common.schema import ConfigError
@@ -233,7 +233,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_metrics)
 
     p = sub.add_parser("scenario", help="list, show or render scenarios")
-    p.add_argument("action", choices=("list", "show", "render"))
+    p.add_argument("action", choices=("list", "show", "render"),
+                   help="list: every shipped scenario; show: one as text (--resolved: its world as TOML); render: a PNG")
     p.add_argument("name", nargs="?", help="scenario name or TOML path")
     p.add_argument("--seed", type=at_least(0), default=None, help="world seed (default: the scenario's)")
     p.add_argument("--overlay", action="append", default=[], help="TOML overlay merged onto it")
@@ -302,7 +303,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     for module in (agent_cli, simulator_cli, emulator_cli, mocap_cli, radio_cli, router, experiments_cli, rerun_view):
         module.add_cli(sub)
-    return parser
+    return show_defaults(parser)
 
 
 def radio_command_parser() -> argparse.ArgumentParser:
@@ -311,7 +312,7 @@ def radio_command_parser() -> argparse.ArgumentParser:
 
     parser = argparse.ArgumentParser(prog="swarm")
     radio_cli.add_cli(parser.add_subparsers(dest="command", required=True))
-    return parser
+    return show_defaults(parser)
 
 
 def main(argv: list[str] | None = None) -> int:

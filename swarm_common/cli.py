@@ -20,6 +20,33 @@ if TYPE_CHECKING:
     from swarm_common.bus import BusConfig
 
 
+class DefaultsShown(argparse.HelpFormatter):
+    """Help that ends each option with its default, unless the help already names it or there is none."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if "default" in text or default in (None, False, True, argparse.SUPPRESS, [], ""):
+            return text
+        shown = " ".join(map(str, default)) if isinstance(default, (list, tuple)) else "%(default)s"
+        return f"{text} (default: {shown})" if text else f"default: {shown}"
+
+
+class RawDefaultsShown(DefaultsShown, argparse.RawDescriptionHelpFormatter):
+    """``DefaultsShown``, keeping the description's own line breaks."""
+
+
+def show_defaults(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """``parser`` and every subcommand's parser below it print their options' defaults in --help."""
+    raw = issubclass(parser.formatter_class, argparse.RawDescriptionHelpFormatter)
+    parser.formatter_class = RawDefaultsShown if raw else DefaultsShown
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                show_defaults(sub)
+    return parser
+
+
 def at_least(low: int):
     """An argparse type: a whole number >= ``low``, refused with the rule otherwise."""
     def parse(text: str) -> int:

@@ -140,3 +140,38 @@ def test_the_lockstep_verdict_names_missed_deadlines_and_gaps():
     missed = {"t": 2.3, "source": "sim", "what": "deadline-missed", "drone": "cf2"}
     verdict = lockstep_verdict({"events": [missed, {**missed, "t": 2.4}], "missing_ticks": [7]})
     assert "2 deadline(s) missed, the first at t = 2.3 s" in verdict and "1 tick(s) missing" in verdict
+
+
+def _options(parser, path=("swarm",)):
+    """(command path, option names, help as --help prints it) of every option of every subcommand."""
+    import argparse
+
+    formatter = parser._get_formatter()
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from _options(sub, (*path, name))
+        elif not isinstance(action, argparse._HelpAction):
+            yield " ".join(path), "/".join(action.option_strings) or action.dest, formatter._expand_help(action) \
+                if action.help is not None else None, action.default
+
+
+@pytest.mark.parametrize("parser", ["swarm", "swarm radio <command>"])
+def test_every_option_has_help_that_names_its_default(parser):
+    from orchestrator.cli import build_parser, radio_command_parser
+
+    missing = []
+    for command, option, text, default in _options(build_parser() if parser == "swarm" else radio_command_parser()):
+        if not text:
+            missing.append(f"{command} {option}: no help")
+        elif default not in (None, False, True, [], "") and "default" not in text:
+            missing.append(f"{command} {option}: default {default!r} not shown")
+    assert not missing, "\n".join(missing)
+
+
+def test_help_shows_the_default_of_an_option_whose_text_does_not(capsys):
+    with pytest.raises(SystemExit):
+        main(["fly", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "mocap server address (default: localhost)" in text
+    assert "drones, URIs and flight settings (default: config/crazyflies.toml)" in text

@@ -179,7 +179,9 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("bench", help="benchmarks: `swarm bench solver`, `swarm bench loop`")
-    p.add_argument("what", choices=("solver", "loop"))
+    p.add_argument("what", choices=("solver", "loop"),
+                   help="solver: one NMPC solve's time over a recorded forest flight; loop: the swarm's processes in "
+                        "real time, per agent count (docs/nmpc.md)")
     p.add_argument("--agents", type=at_least(1), nargs="+", default=[5, 10, 20],
                    help="loop only: agent counts (default: 5 10 20)")
     p.add_argument("--duration", type=positive_seconds, default=15.0, help="loop only: seconds flown per agent count (default 15)")
