@@ -40,6 +40,7 @@ from swarm_common.wire import Command, LinkStats, Sequencer, encode
 from swarm_common.world import make_world
 
 GROUNDED = ("landed", "stopped", "lost", "ready")
+STATUS_EVERY = 5.0  # s: the phases line is printed again this often while nothing changes
 
 
 @dataclass
@@ -220,13 +221,13 @@ def run_fly(
             told_to_land: set[str] = set()
             pads: dict[str, list[float]] = {}
             cap = scenario.mission.duration
-            shown = None
+            shown, shown_at = None, -np.inf
             while not all(phases().get(d) in GROUNDED for d in drones):
                 t = time.perf_counter() - t0
                 now = "  ".join(f"{d} {phases().get(d, '?')}" for d in drones)
-                if now != shown:  # each drone's radio-bridge phase, as it changes
+                if now != shown or t - shown_at >= STATUS_EVERY:  # each drone's radio-bridge phase, as it changes
                     say(f"t={t:5.1f} s  {now}")
-                    shown = now
+                    shown, shown_at = now, t
                 for step in fault_plan.due(t):
                     recorder.add_event(children.inject(step, t))
                 if emergency_at is not None and t >= emergency_at:

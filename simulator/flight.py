@@ -73,7 +73,7 @@ class FlightResult:
 def fly(
     world: World,
     policy: SwarmPolicy,
-    progress: Callable[[int, int, float], None] | None = None,
+    progress: Callable[..., None] | None = None,
 ) -> FlightResult:
     """Fly until every drone crossed the arrival plane or the duration cap; record everything."""
     scenario = world.scenario
@@ -93,6 +93,8 @@ def fly(
         vel_log.append(physics.vel.copy())
         crossed |= physics.pos @ u_ref >= scenario.arrival
         if crossed.all() or k == max_steps:
+            if progress is not None:
+                progress(k, max_steps, float(np.min(physics.pos @ u_ref)), True)
             acc_log.append(np.zeros((n, 3)))
             solve_time.append(np.zeros(n))
             status.append(np.zeros(n, dtype=np.int8))
@@ -122,16 +124,20 @@ def fly(
     return FlightResult(trajectory, bool(crossed.all()), time.perf_counter() - wall_start, k)
 
 
-def print_progress(stream=sys.stderr) -> Callable[[int, int, float], None]:
-    """A one-line progress display: step, simulated time, progress of the last drone."""
+def print_progress(stream=sys.stderr) -> Callable[..., None]:
+    """A one-line progress display: step, simulated time, progress of the last drone; redrawn at
+    most twice a second, and once more at the end (``done``) with how the flight ended."""
     last = [0.0]
 
-    def show(step: int, max_steps: int, rear: float) -> None:
+    def show(step: int, max_steps: int, rear: float, done: bool = False) -> None:
         now = time.perf_counter()
-        if now - last[0] > 0.5:
+        if now - last[0] > 0.5 or done:
             last[0] = now
-            stream.write(f"\r  step {step:5d} (ends when every drone has crossed; at most {max_steps})  "
-                         f"rear drone at x = {rear:6.2f} m ")
+            if not done:
+                why = f"ends when every drone has crossed; at most {max_steps}"
+            else:
+                why = "every drone has crossed" if step < max_steps else "the step cap"
+            stream.write(f"\r  step {step:5d} ({why})  rear drone at x = {rear:6.2f} m" + " " * 20)
             stream.flush()
 
     return show

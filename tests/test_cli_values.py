@@ -175,3 +175,20 @@ def test_help_shows_the_default_of_an_option_whose_text_does_not(capsys):
     text = " ".join(capsys.readouterr().out.split())
     assert "mocap server address (default: localhost)" in text
     assert "drones, URIs and flight settings (default: config/crazyflies.toml)" in text
+
+
+def test_the_progress_line_is_drawn_at_the_last_step_and_says_how_the_flight_ended():
+    import io
+
+    from simulator.flight import print_progress
+
+    out = io.StringIO()
+    show = print_progress(out)
+    show(0, 600, -1.0)
+    show(5, 600, 0.0)  # within half a second of the last line: not drawn
+    show(218, 600, 10.0, True)
+    lines = out.getvalue().split("\r")[1:]
+    assert [line.split("(")[0].strip() for line in lines] == ["step     0", "step   218"]
+    assert "(every drone has crossed)  rear drone at x =  10.00 m" in lines[-1]
+    show(600, 600, 3.0, True)
+    assert "step   600 (the step cap)" in out.getvalue().split("\r")[-1]

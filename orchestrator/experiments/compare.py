@@ -77,6 +77,7 @@ def run_compare(scenario: Scenario, seeds: int, first_seed: int, lockstep: bool,
                 json_path: str | None) -> None:
     rows = compare(scenario, seeds, first_seed, lockstep, runs_root)
     print(side_by_side(rows))
-    print(f"run records: {len(rows)} in {Path(runs_root).resolve()} (each row's folder is in --json's 'run')")
+    where = f"each row's folder: 'run' in {json_path}" if json_path else "--json FILE lists each row's folder"
+    print(f"run records: {len(rows)} in {Path(runs_root).resolve()} ({where})")
     if json_path:
         Path(json_path).write_text(json.dumps(rows, indent=1))
