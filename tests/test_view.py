@@ -136,6 +136,17 @@ def test_run_rrd_has_world_drones_trails_and_fig2_series(flown, tmp_path):
     np.testing.assert_allclose(np.array(strips[-1][0]), traj.pos[-100:, 1], atol=1e-5)
     np.testing.assert_allclose(np.array(strips[5][0]), traj.pos[:6, 1], atol=1e-5)
 
+    # Names float above their drones at four heights by index, so that neighbours' names do not overlap.
+    lifts = []
+    for i, d in enumerate(drones):
+        assert static(data[f"/drones/{d}/label"], "Points3D:labels") == [d]
+        _, label_at = temporal(data[f"/drones/{d}/label"], "Points3D:positions")
+        lift = np.array(label_at[-1][0]) - traj.pos[-1, i]
+        np.testing.assert_allclose(lift[:2], 0.0, atol=1e-5)
+        lifts.append(round(float(lift[2]), 3))
+    assert lifts[:4] == [0.12, 0.24, 0.36, 0.48] and "Points3D:labels" not in {
+        n for rb in data["/drones/cf1"] for n in rb.schema.names}
+
     # Fig. 2 series against values computed directly from the trajectory.
     k = len(traj.t) // 2
     assert order[k][0] == pytest.approx(order_at(traj.pos[k], traj.vel[k], sc.swarm.neighbours), abs=1e-9)

@@ -38,6 +38,7 @@ if TYPE_CHECKING:
 
 VIEW_MODES = ("live", "web", "file", "none")
 TIMELINE = "sim_time"
+LABEL_LIFT = 0.12  # m: a drone's name is drawn this far above it, times 1 to 4 by its index
 RRD_NAME = "run.rrd"
 APP_ID = "predictive_swarm"
 
@@ -154,6 +155,8 @@ class _Drone:
         self.index = index
         self.color = _PALETTE[index % len(_PALETTE)]
         self.path = f"drones/{name}"
+        # its name floats above it, at one of four heights by index, so that neighbours' names do not overlap
+        self.label_lift = np.array([0.0, 0.0, LABEL_LIFT * (1 + index % 4)])
         self.trail = _Trail(trail_points)
         self.last_pos = np.zeros(3)
         self.violating = False
@@ -165,7 +168,7 @@ class RerunSink:
 
     Build it with ``open_view``. Times are simulation seconds on the ``sim_time`` timeline; the
     recording has no wall-clock timeline. Per-drone colours, labels and radii are logged once
-    (static), so a state costs two small log calls. Calls after ``close`` are ignored.
+    (static), so a state costs three small log calls. Calls after ``close`` are ignored.
     """
 
     def __init__(
@@ -257,8 +260,9 @@ class RerunSink:
         d = self._drones[name] = _Drone(name, self._order.index(name), round(self.trail_seconds / self._dt))
         plan_color = (0.6 * d.color + 0.4 * 255).astype(np.uint8)
         rec = self.recording
-        rec.log(d.path, rr.Points3D.from_fields(
-            radii=[self._drone_radius], colors=[d.color], labels=[name], show_labels=True), static=True)
+        rec.log(d.path, rr.Points3D.from_fields(radii=[self._drone_radius], colors=[d.color]), static=True)
+        rec.log(f"{d.path}/label", rr.Points3D.from_fields(
+            radii=[0.0], colors=[d.color], labels=[name], show_labels=True), static=True)
         rec.log(f"{d.path}/trail", rr.LineStrips3D.from_fields(colors=[d.color], radii=[0.015]), static=True)
         rec.log(f"{d.path}/plan", rr.LineStrips3D.from_fields(colors=[plan_color], radii=[0.01]), static=True)
         rec.log(f"solve_time/{name}", rr.SeriesLines(colors=[d.color], names=[name]), static=True)
@@ -276,6 +280,7 @@ class RerunSink:
             d.last_pos[:] = pos
             rec.set_time(TIMELINE, duration=t)
             rec.log(d.path, rr.Points3D.from_fields(positions=[pos]))
+            rec.log(f"{d.path}/label", rr.Points3D.from_fields(positions=[pos + d.label_lift]))
             rec.log(f"{d.path}/trail", rr.LineStrips3D.from_fields(strips=[d.trail.push(pos)]))
             if d.violating:
                 self._log_violation_marker(d)
