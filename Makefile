@@ -26,7 +26,7 @@ demo: $(STAMP)
 	$(BIN)/swarm run --scenario forest-b --controller nmpc --mode decentralized --seed 3 $(if $(VIEW),--view $(VIEW))
 
 test: $(PHYSICS)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=15  # the 15 slowest tests listed at the end (the suite stays well under 15 min)
 
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -q -m "not slow"

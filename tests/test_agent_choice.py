@@ -15,6 +15,8 @@ from swarm_common.bus import BusConfig, free_port
 from swarm_common.scenario import load_scenario
 from swarm_common.wire import Clock, PlanMsg, State
 
+pytestmark = pytest.mark.timeout(60)  # a wait that never ends fails its test (mutation testing relies on it)
+
 DRONES = ["cf1", "cf2", "cf3", "cf4", "cf5", "cf6"]
 X = {"cf1": 0.0, "cf2": 2.0, "cf3": 0.5, "cf4": 3.0, "cf5": 1.0, "cf6": 1.5}  # nearest to cf1: cf3, cf5, cf6
 

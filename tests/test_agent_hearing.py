@@ -9,6 +9,8 @@ from swarm_common.bus import BusConfig, free_port
 from swarm_common.scenario import load_scenario
 from swarm_common.wire import PlanMsg, State, cells_within
 
+pytestmark = pytest.mark.timeout(60)  # a wait that never ends fails its test (mutation testing relies on it)
+
 
 @pytest.fixture
 def agent(request):

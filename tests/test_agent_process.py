@@ -1,0 +1,948 @@
+"""One bus agent's own rules, rule by rule: what it counts, files, forgets, resends, refuses and
+when it ends. A real Zenoh session in this process (no flight, no other program), fed through
+its callbacks or the bus; its outgoing messages read back from the bus.
+
+tests/test_agent_choice.py covers neighbour choice and the lockstep waits, tests/test_agent_hearing.py
+a communication range; the flights (tests/test_distributed.py) cover the whole."""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from agent.controller import ControlOutput, Plan, SolveStats
+from agent.process import SOURCE_GRACE, AgentProcess, Hearing, command_messages
+from swarm_common.bus import BusConfig, PhysicalBounds, free_port, open_session
+from swarm_common.scenario import load_scenario
+from swarm_common.wire import Clock, Command, Keys, PlanMsg, State, cells_within, decode, encode
+
+# A Zenoh bus of its own per test (a few tenths of a second each): slow, for `make test-fast`. A wait
+# that never ends fails its test (mutation testing relies on it: its own limit counts CPU seconds).
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(60)]
+
+DRONES = ["cf1", "cf2", "cf3", "cf4"]
+X = {"cf1": 0.0, "cf2": 0.5, "cf3": 1.0, "cf4": 1.5}
+
+
+class CountingController:
+    """A plug-in controller (the interface allows any): a fixed acceleration and a straight plan; counts its steps."""
+
+    def __init__(self) -> None:
+        self.steps: list[float] = []
+        self.resets = 0
+
+    def compute(self, obs) -> ControlOutput:
+        self.steps.append(obs.t)
+        states = np.tile(np.r_[obs.pos, obs.vel], (5, 1))
+        return ControlOutput(acc=np.array([0.1, 0.0, 0.0]), plan=Plan(obs.t, 0.1, states),
+                             stats=SolveStats(solve_time=0.002, iterations=4, status=0, violation=0.0))
+
+    def reset(self) -> None:
+        self.resets += 1
+
+
+def make_agent(lockstep: bool, **kwargs) -> AgentProcess:
+    """cf1's agent; its session is the hub of a bus of its own (``bus_port``)."""
+    port = free_port()
+    proc = AgentProcess("cf1", DRONES, kwargs.pop("controller", CountingController()), np.zeros((0, 3)), 3, 0.5,
+                        BusConfig(hub_port=port, is_hub=True), "process-test", lockstep=lockstep, plan_wait=0.05,
+                        ready_wait=0.0, **kwargs)
+    proc.bus_port = port
+    return proc
+
+
+def run_to_end(agent: AgentProcess, timeout: float = 10.0) -> int | None:
+    """``agent.run()`` in a thread: its exit code, or None if it has not ended within ``timeout``."""
+    ended: list[int] = []
+    thread = threading.Thread(target=lambda: ended.append(agent.run()), daemon=True)
+    thread.start()
+    thread.join(timeout)
+    return ended[0] if ended else None
+
+
+def wait_until(condition, timeout: float = 5.0) -> bool:
+    end = time.monotonic() + timeout
+    while not condition() and time.monotonic() < end:
+        time.sleep(0.01)
+    return condition()
+
+
+@pytest.fixture(params=[True, False], ids=["lockstep", "realtime"])
+def agent(request):
+    proc = make_agent(request.param)
+    yield proc
+    proc.close()
+
+
+@pytest.fixture
+def lockstep_agent():
+    proc = make_agent(True)
+    yield proc
+    proc.close()
+
+
+@pytest.fixture
+def realtime_agent():
+    proc = make_agent(False)
+    yield proc
+    proc.close()
+
+
+def state(drone: str, tick: int, x: float | None = None, seq: int | None = None, t: float | None = None) -> State:
+    return State(drone=drone, tick=tick, t=tick * 0.1 if t is None else t,
+                 pos=np.array([X[drone] if x is None else x, 0.0, 1.5]), vel=np.zeros(3),
+                 seq=tick + 1 if seq is None else seq, stamp=float(tick))
+
+
+def plan(drone: str, tick: int) -> PlanMsg:
+    return PlanMsg(drone=drone, tick=tick, t0=tick * 0.1, dt=0.1, states=np.tile([X[drone], 0, 1.5, 0, 0, 0], (21, 1)))
+
+
+def hear_everyone(agent: AgentProcess, tick: int, lost: tuple[str, ...] = ()) -> None:
+    """Every drone's state of ``tick``, every other drone's plan of tick-1; lockstep, the clock of
+    ``tick`` (naming ``lost`` written off)."""
+    for d in DRONES:
+        agent._on_state(state(d, tick), "k")
+        if d != agent.drone and tick > 0:
+            agent._on_plan(plan(d, tick - 1), "k")
+    if agent.lockstep:
+        agent._on_clock(Clock(tick=tick, t=tick * 0.1, lost=list(lost)), "k")
+
+
+def seen(messages: list) -> list[tuple[str, int, int]]:
+    return [(m.kind, m.tick, m.seq) for m in messages]
+
+
+class Outbox:
+    """What the agent puts on the bus for its drone, decoded, in order of arrival."""
+
+    def __init__(self, agent: AgentProcess) -> None:
+        self.messages: queue.Queue = queue.Queue()
+        self.subs = [agent.session.declare_subscriber(key(agent.drone), self._on_sample)
+                     for key in (agent.keys.setpoint, agent.keys.plan, agent.keys.telemetry)]
+
+    def _on_sample(self, sample) -> None:
+        self.messages.put(decode(bytes(sample.payload.to_bytes())))
+
+    def take(self, count: int, timeout: float = 5.0) -> list:
+        return [self.messages.get(timeout=timeout) for _ in range(count)]
+
+    def nothing_more(self, wait: float = 0.3) -> bool:
+        try:
+            self.messages.get(timeout=wait)
+        except queue.Empty:
+            return True
+        return False
+
+    def close(self) -> None:
+        for sub in self.subs:
+            sub.undeclare()
+
+
+@pytest.fixture
+def outbox(lockstep_agent):
+    box = Outbox(lockstep_agent)
+    yield box
+    box.close()
+
+
+# --- what it publishes --------------------------------------------------------------------------
+
+def test_a_step_publishes_setpoint_plan_and_telemetry_with_its_counters():
+    cmd = ControlOutput(acc=np.array([0.1, -0.2, 0.3]), plan=Plan(1.0, 0.05, np.ones((3, 6))),
+                        stats=SolveStats(solve_time=0.004, iterations=7, status=1, violation=0.02))
+    setpoint, plan_msg, telemetry = command_messages("cf2", 10, 1.0, cmd, received=12, host="lab-1")
+    assert (setpoint.drone, setpoint.tick, setpoint.t) == ("cf2", 10, 1.0)
+    np.testing.assert_array_equal(setpoint.acc, [0.1, -0.2, 0.3])
+    assert (plan_msg.drone, plan_msg.tick, plan_msg.t0, plan_msg.dt) == ("cf2", 10, 1.0, 0.05)
+    np.testing.assert_array_equal(plan_msg.states, np.ones((3, 6)))
+    assert (telemetry.drone, telemetry.tick, telemetry.solve_time, telemetry.iterations, telemetry.status,
+            telemetry.violation, telemetry.received, telemetry.host) == ("cf2", 10, 0.004, 7, 1, 0.02, 12, "lab-1")
+
+
+def test_a_controller_without_a_plan_publishes_setpoint_and_telemetry_only():
+    kinds = [m.kind for m in command_messages("cf2", 3, 0.3, ControlOutput(acc=np.zeros(3)))]
+    assert kinds == ["setpoint", "telemetry"]
+
+
+def test_an_agent_for_a_drone_not_in_the_swarm_is_refused_at_once():
+    with pytest.raises(ValueError, match="unknown drone 'cf9'; this swarm has cf1, cf2, cf3, cf4"):
+        AgentProcess("cf9", DRONES, CountingController(), np.zeros((0, 3)), 3, 0.5, BusConfig(), "x")
+
+
+def test_the_published_step_carries_the_counters_of_what_it_heard(lockstep_agent, outbox):
+    agent = lockstep_agent
+    hear_everyone(agent, 0)
+    agent._on_state(state("cf2", 0, seq=50), "k")  # the same tick again (a repeat): the same state, not new
+    hear_everyone(agent, 1)
+    assert agent.step(1)
+    setpoint, plan_msg, telemetry = sorted(outbox.take(3), key=lambda m: m.seq)
+    assert (setpoint.kind, setpoint.tick, plan_msg.kind, plan_msg.tick) == ("setpoint", 1, "plan", 1)
+    np.testing.assert_array_equal(setpoint.acc, [0.1, 0.0, 0.0])
+    assert telemetry.kind == "telemetry"
+    # 4 states of tick 0, 4 states and 3 plans of tick 1; the repeated state of tick 0 not counted
+    assert (telemetry.received, telemetry.neighbours, telemetry.stale_neighbours, telemetry.bad_messages,
+            telemetry.host) == (11, 3, 0, 0, agent.host)
+    assert (telemetry.solve_time, telemetry.iterations) == (0.002, 4)
+    assert setpoint.seq < plan_msg.seq < telemetry.seq
+
+
+# --- what it files and forgets ------------------------------------------------------------------
+
+def test_an_older_state_is_counted_but_never_replaces_a_newer_one(agent):
+    agent._on_state(state("cf2", 5), "k")
+    agent._on_state(state("cf2", 3), "k")
+    assert agent.states["cf2"].tick == 5 and agent.received == 2
+
+
+def test_the_same_state_twice_counts_once(agent):
+    agent._on_state(state("cf2", 5), "k")
+    agent._on_state(state("cf2", 5), "k")
+    assert agent.received == 1
+
+
+def test_a_state_of_the_same_tick_again_replaces_it_and_counts_only_in_real_time(agent):
+    agent._on_state(state("cf2", 5, x=0.5), "k")
+    agent._on_state(state("cf2", 5, x=0.6, seq=99), "k")
+    assert agent.states["cf2"].pos[0] == 0.6
+    assert agent.received == (1 if agent.lockstep else 2)
+
+
+def test_real_time_steps_once_per_own_state_tick(realtime_agent):
+    agent = realtime_agent
+    for msg in (state("cf2", 4), state("cf1", 4), state("cf1", 4, seq=77), state("cf1", 3), state("cf1", 5)):
+        agent._on_state(msg, "k")
+    ticks = []
+    while not agent.ticks.empty():
+        ticks.append(agent.ticks.get())
+    assert ticks == [4, 5]
+
+
+def test_plans_are_filed_by_tick_and_only_the_last_four_ticks_kept(agent):
+    for tick in (3, 4, 5, 6, 7, 8):
+        agent._on_plan(plan("cf2", tick), "k")
+    assert sorted(agent.plans["cf2"]) == [5, 6, 7, 8]
+    agent._on_plan(plan("cf2", 8), "k")  # a resend of the same plan
+    assert agent.received == (6 if agent.lockstep else 7)
+
+
+def test_lockstep_uses_the_plan_of_the_tick_before_and_real_time_the_newest(agent):
+    for tick in (7, 8, 9, 10):
+        agent._on_plan(plan("cf2", tick), "k")
+    assert agent._plan_for("cf2", 10).tick == (9 if agent.lockstep else 10)
+    assert agent._plan_for("cf3", 10) is None
+
+
+def test_lockstep_skips_a_plan_made_while_its_drone_was_written_off(lockstep_agent):
+    agent = lockstep_agent
+    for tick in (7, 8, 9):
+        agent._on_plan(plan("cf2", tick), "k")
+    agent._on_clock(Clock(tick=9, t=0.9, lost=["cf2"]), "k")
+    assert agent._plan_for("cf2", 10).tick == 8
+    agent._on_clock(Clock(tick=10, t=1.0, lost=["cf2"]), "k")
+    agent._on_plan(plan("cf2", 10), "k")
+    assert agent._plan_for("cf2", 11).tick == 8
+
+
+def test_the_clock_keeps_the_last_four_ticks_of_lost_and_unapplied(lockstep_agent):
+    agent = lockstep_agent
+    for tick in range(3, 9):
+        agent._on_clock(Clock(tick=tick, t=tick * 0.1, lost=["cf3"], unapplied=["cf4"]), "k")
+    assert sorted(agent.lost_at) == sorted(agent.unapplied_at) == [5, 6, 7, 8]
+    assert agent.lost_at[8] == {"cf3"} and agent.unapplied_at[8] == {"cf4"}
+    assert agent.written_off_now == {"cf3"} and agent.clock_tick == 8
+    agent._on_clock(Clock(tick=6, t=0.6), "k")  # a late clock never moves the newest tick back
+    assert agent.clock_tick == 8
+
+
+def test_the_clock_naming_itself_lost_does_not_make_it_its_own_obstacle(lockstep_agent):
+    agent = lockstep_agent
+    agent._on_clock(Clock(tick=4, t=0.4, lost=["cf1", "cf2"]), "k")
+    assert agent.written_off_now == {"cf2"} and agent.written_off and agent._gone("cf2") and not agent._gone("cf3")
+
+
+def test_each_lockstep_tick_of_the_clock_is_queued_and_real_time_ignores_it(agent):
+    agent._on_clock(Clock(tick=2, t=0.2), "k")
+    agent._on_clock(Clock(tick=3, t=0.3), "k")
+    queued = []
+    while not agent.ticks.empty():
+        queued.append(agent.ticks.get())
+    assert queued == ([2, 3] if agent.lockstep else [])
+    agent._on_state(state("cf1", 4), "k")  # lockstep steps on the clock, never on its own state
+    assert (agent.ticks.get_nowait() if not agent.ticks.empty() else None) == (None if agent.lockstep else 4)
+
+
+def test_a_controller_token_that_goes_makes_its_drone_gone_and_one_that_comes_back_not(agent):
+    other = open_session(BusConfig(hub_port=agent.bus_port))
+    try:
+        token = other.liveliness().declare_token(agent.keys.alive("controller", "cf2"))
+        token.undeclare()
+        assert wait_until(lambda: "cf2" in agent.gone)
+        assert agent._gone("cf2") and not agent._gone("cf3")
+        token = other.liveliness().declare_token(agent.keys.alive("controller", "cf2"))
+        assert wait_until(lambda: "cf2" not in agent.gone)
+        token.undeclare()
+    finally:
+        other.close()
+
+
+def test_a_source_token_makes_the_source_known_and_its_loss_is_timed(agent):
+    other = open_session(BusConfig(hub_port=agent.bus_port))
+    try:
+        token = other.liveliness().declare_token(agent.keys.alive("sim", "lockstep"))
+        assert wait_until(lambda: agent.sources == {"sim/lockstep"})
+        assert agent.sources_gone_since is None
+        before = time.monotonic()
+        token.undeclare()
+        assert wait_until(lambda: not agent.sources)
+        assert before <= agent.sources_gone_since <= time.monotonic()
+    finally:
+        other.close()
+
+
+def test_a_source_gone_ends_the_run_only_once_started_and_after_the_grace(agent):
+    agent.sources_gone_since = time.monotonic() - SOURCE_GRACE - 0.5
+    assert not agent.source_lost()  # not started: a source coming late is not lost
+    agent.started = True
+    assert agent.source_lost()
+    agent.sources_gone_since = time.monotonic() - SOURCE_GRACE + 3.0
+    assert not agent.source_lost()
+    agent.sources_gone_since = None
+    assert not agent.source_lost()
+
+
+def test_run_ends_with_code_1_once_the_source_is_lost(agent, caplog):
+    agent.started, agent.sources_gone_since = True, time.monotonic() - SOURCE_GRACE - 0.5
+    with caplog.at_level("ERROR", logger="swarm.agent"):
+        assert run_to_end(agent) == 1
+    assert [r.getMessage() for r in caplog.records] == [
+        "agent cf1: the states' source (simulator or mocap bridge) has been gone for 10 s: ending"]
+
+
+def test_run_waits_for_ticks_however_long_they_take_and_ends_with_0_on_a_stop(agent):
+    ended = []
+    thread = threading.Thread(target=lambda: ended.append(agent.run()), daemon=True)
+    thread.start()
+    thread.join(1.5)  # longer than its 1 s poll of the queue
+    assert thread.is_alive()
+    agent.stop()
+    thread.join(5.0)
+    assert ended == [0]
+
+
+# --- commands -----------------------------------------------------------------------------------
+
+def test_another_drones_command_is_ignored_and_its_own_stop_stops_it(agent):
+    agent._on_cmd(Command(target="cf2", command="stop"), "k")
+    agent._on_cmd(Command(target="cf2", command="emergency"), "k")
+    assert not agent.stopped
+    agent._on_cmd(Command(target="cf1", command="land"), "k")
+    assert not agent.stopped  # landing is the radio bridge's; the agent flies on until stopped
+    agent._on_cmd(Command(target="cf1", command="stop"), "k")
+    assert agent.stopped and agent.ticks.get_nowait() is None
+
+
+@pytest.mark.parametrize("target", ["cf1", "all"])
+def test_an_emergency_stops_it(agent, target):
+    agent._on_cmd(Command(target=target, command="emergency"), "k")
+    assert agent.stopped
+
+
+def test_only_a_start_to_all_starts_it(agent):
+    agent._on_cmd(Command(target="cf1", command="start"), "k")
+    assert not agent.started
+    agent._on_cmd(Command(target="all", command="start", clock="lockstep" if agent.lockstep else "realtime"), "k")
+    assert agent.started and not agent.stopped and agent.refused is None
+
+
+def test_a_start_for_another_world_is_refused_and_the_agent_ends_with_code_2():
+    agent = make_agent(True, world_id="abc123")
+    try:
+        agent._on_cmd(Command(target="all", command="start", world="def456"), "k")
+        assert not agent.started and agent.stopped
+        assert agent.refused == ("the run flies world def456, this agent abc123 (another scenario file or seed: "
+                                 "give every process the same world.toml, docs/multi-machine.md)")
+        assert run_to_end(agent) == 2
+        agent._on_cmd(Command(target="all", command="start", world="abc123"), "k")  # too late: it refused
+        assert run_to_end(agent) == 2
+    finally:
+        agent.close()
+
+
+def test_a_start_for_the_same_world_or_naming_none_is_taken():
+    for world in ("abc123", ""):
+        agent = make_agent(True, world_id="abc123")
+        try:
+            agent._on_cmd(Command(target="all", command="start", world=world, clock="lockstep"), "k")
+            assert agent.started and agent.refused is None
+        finally:
+            agent.close()
+
+
+def test_a_start_on_the_other_clock_is_refused(agent, caplog):
+    other = "realtime" if agent.lockstep else "lockstep"
+    with caplog.at_level("ERROR", logger="swarm.agent"):
+        agent._on_cmd(Command(target="all", command="start", clock=other), "k")
+    assert [r.getMessage() for r in caplog.records] == [f"agent cf1: refusing the start: {agent.refused}"]
+    assert not agent.started and agent.stopped
+    mine = "lockstep" if agent.lockstep else "realtime"
+    assert agent.refused == f"the run's clock is {other}, this agent's {mine} (--realtime on both, or neither)"
+
+
+def test_a_second_start_is_not_judged_again(lockstep_agent):
+    agent = lockstep_agent
+    agent._on_cmd(Command(target="all", command="start", clock="lockstep"), "k")
+    agent._on_cmd(Command(target="all", command="start", clock="realtime"), "k")  # a replay, edited: too late
+    assert agent.started and not agent.stopped and agent.refused is None
+
+
+def test_commands_and_the_last_clock_arrive_over_the_bus(lockstep_agent):
+    agent = lockstep_agent
+    other = open_session(BusConfig(hub_port=agent.bus_port))
+    try:
+        keys = Keys("process-test")
+        assert wait_until(lambda: (other.put(keys.cmd("all"), encode(Command(target="all", command="start"))),
+                                   agent.started)[1])
+        other.put(keys.clock(), encode(Clock(tick=0, t=0.0, done=True)))
+        assert wait_until(lambda: agent.stopped)
+        assert run_to_end(agent) == 0
+    finally:
+        other.close()
+
+
+# --- resending a repeated tick ------------------------------------------------------------------
+
+def test_a_repeated_tick_resends_the_plan_before_and_its_own_step_at_most_once_per_gap(lockstep_agent, outbox,
+                                                                                       monkeypatch):
+    monkeypatch.setattr("agent.process.RESEND_GAP", 60.0)  # (so that the second repeat is within it, however slow)
+    agent = lockstep_agent
+    hear_everyone(agent, 0)
+    assert agent.step(0)
+    first = outbox.take(3)
+    hear_everyone(agent, 1)
+    assert agent.step(1)
+    second = outbox.take(3)
+    agent._on_clock(Clock(tick=1, t=0.1), "k")  # tick 1 again: its answers went missing
+    again = outbox.take(4)  # (the same bytes again; Zenoh may deliver different keys in any order)
+    plan_0 = next(m for m in first if m.kind == "plan")
+    assert sorted(seen(again)) == sorted(seen([plan_0, *second]))
+    agent._on_clock(Clock(tick=1, t=0.1), "k")  # again at once: within the gap, nothing more
+    assert outbox.nothing_more()
+    assert agent.step(1)  # the step loop's copy of the repeated tick: answered already, not computed
+    assert len(agent.controller.steps) == 2 and outbox.nothing_more()
+
+
+def test_a_repeat_of_a_tick_not_yet_stepped_resends_only_the_plan_before(lockstep_agent, outbox):
+    agent = lockstep_agent
+    hear_everyone(agent, 0)
+    assert agent.step(0)
+    outbox.take(3)
+    agent._on_clock(Clock(tick=1, t=0.1), "k")  # a new tick: nothing to resend
+    agent._on_clock(Clock(tick=1, t=0.1), "k")  # its repeat
+    assert [(m.kind, m.tick) for m in outbox.take(1)] == [("plan", 0)] and outbox.nothing_more()
+    assert agent.stepped == 0 and agent.controller.steps == [0.0]
+
+
+def test_a_stopped_agent_resends_nothing(lockstep_agent, outbox):
+    agent = lockstep_agent
+    hear_everyone(agent, 0)
+    assert agent.step(0)
+    outbox.take(3)
+    agent._on_clock(Clock(tick=0, t=0.0), "k")  # a repeat: answered
+    outbox.take(3)
+    agent.stop()
+    agent.resent_at = -np.inf  # (as if the gap had passed)
+    agent._on_clock(Clock(tick=0, t=0.0), "k")
+    assert outbox.nothing_more()
+
+
+def test_only_the_last_two_ticks_are_kept_for_resending(lockstep_agent, outbox):
+    agent = lockstep_agent
+    for tick in range(4):
+        hear_everyone(agent, tick)
+        assert agent.step(tick)
+    assert sorted(agent.sent) == [2, 3] and agent.stepped == 3
+
+
+# --- the step loop ------------------------------------------------------------------------------
+
+def test_run_skips_to_the_newest_tick_when_behind(realtime_agent):
+    agent = realtime_agent
+    for d in DRONES:
+        agent._on_state(state(d, 1), "k")
+    for d in DRONES:
+        agent._on_state(state(d, 2), "k")
+    agent.ticks.put(None)
+    ended = []
+    threading.Thread(target=lambda: ended.append(agent.run()), daemon=True).start()
+    assert wait_until(lambda: ended == [0])
+    assert agent.controller.steps == []  # the stop came after its ticks: nothing stepped
+
+    agent2 = make_agent(False)
+    outbox = Outbox(agent2)
+    try:
+        for tick in (1, 2, 3):
+            agent2._on_state(state("cf1", tick), "k")
+        done = []
+        thread = threading.Thread(target=lambda: done.append(agent2.run()), daemon=True)
+        thread.start()
+        assert wait_until(lambda: agent2.controller.steps == [pytest.approx(0.3)])
+        assert {m.tick for m in outbox.take(3)} == {3} and outbox.nothing_more()  # ticks 1 and 2 skipped
+        agent2.stop()
+        thread.join(5.0)
+        assert done == [0] and agent2.controller.steps == [pytest.approx(0.3)]
+    finally:
+        outbox.close()
+        agent2.close()
+
+
+def test_real_time_gives_up_a_step_whose_own_state_does_not_come(realtime_agent):
+    agent = realtime_agent
+    agent._on_state(state("cf2", 5), "k")
+    assert agent.observation(5) is None  # after plan_wait (0.05 s)
+    assert not agent.step(5) and agent.controller.steps == []
+
+
+def test_real_time_needs_only_its_own_state_and_lockstep_every_drones(agent):
+    assert agent._needed(3) == (DRONES if agent.lockstep else ["cf1"])
+
+
+def test_real_time_steps_on_its_own_state_with_whichever_neighbours_it_heard(realtime_agent):
+    agent = realtime_agent
+    agent._on_state(state("cf1", 5), "k")
+    agent._on_state(state("cf3", 4), "k")
+    obs = agent.observation(5)
+    assert [n.drone for n in obs.neighbours] == ["cf3"] and agent.neighbours_used == 1
+
+
+def test_lockstep_gives_up_the_wait_once_the_source_is_lost(lockstep_agent):
+    agent = lockstep_agent
+    agent._on_state(state("cf1", 5), "k")  # the others' states of tick 5 never come
+    agent.started, agent.sources_gone_since = True, time.monotonic() - SOURCE_GRACE - 0.5
+    thread, out = observe_in_background(agent, 5)
+    thread.join(10.0)
+    assert out == [None] and not agent.stopped
+
+
+def test_a_step_drawn_from_a_plan_older_than_the_timeout_is_counted_stale(realtime_agent):
+    agent = realtime_agent
+    agent._on_plan(plan("cf2", 0), "k")
+    agent._on_state(state("cf2", 9), "k")
+    agent._on_state(state("cf1", 9), "k")
+    obs = agent.observation(9)
+    assert obs.neighbours[0].plan is None and agent.stale_count == 1
+
+
+def test_a_drone_taken_back_resets_its_controller_once(lockstep_agent):
+    agent = lockstep_agent
+    hear_everyone(agent, 3, lost=("cf1",))  # written off: it steps on (catching up), unheeded
+    assert agent.step(3) and agent.controller.resets == 0
+    hear_everyone(agent, 4)  # taken back
+    assert agent.step(4) and agent.controller.resets == 1
+    hear_everyone(agent, 5)
+    assert agent.step(5) and agent.controller.resets == 1
+
+
+# --- what its subscriptions let through ---------------------------------------------------------
+
+class Bus:
+    """The hub of a bus of its own (the test's session, as a simulator's), and what it puts."""
+
+    def __init__(self) -> None:
+        self.port = free_port()
+        self.session = open_session(BusConfig(hub_port=self.port, is_hub=True))
+        self.keys = Keys("process-test")
+
+    def put_until(self, key: str, payload: bytes, arrived, timeout: float = 5.0) -> bool:
+        """Put ``payload`` again every 50 ms until ``arrived()`` (the agent's subscriptions reach
+        this session a moment after it opens)."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            self.session.put(key, payload)
+            if wait_until(arrived, 0.05):
+                return True
+        return False
+
+
+@pytest.fixture
+def bus():
+    hub = Bus()
+    yield hub
+    hub.session.close()
+
+
+def agent_on(bus: Bus, lockstep: bool, **kwargs) -> AgentProcess:
+    scenario = load_scenario("forest-a")
+    return AgentProcess("cf1", DRONES, CountingController(), np.zeros((0, 3)), 3, 0.5, BusConfig(hub_port=bus.port),
+                        "process-test", lockstep=lockstep, plan_wait=0.05, ready_wait=0.0,
+                        bounds=PhysicalBounds.of_scenario(scenario), dt=0.1, **kwargs)
+
+
+@pytest.mark.parametrize("lockstep", [True, False], ids=["lockstep", "realtime"])
+def test_states_plans_clock_and_commands_arrive_and_bad_ones_are_counted_by_key(bus, lockstep):
+    keys = bus.keys
+    sim_token = bus.session.liveliness().declare_token(keys.alive("sim", "lockstep"))  # before the agent: history
+    agent = agent_on(bus, lockstep)
+    try:
+        assert wait_until(lambda: agent.sources == {"sim/lockstep"})
+        good = state("cf2", 3)
+        assert bus.put_until(keys.state_of(good), encode(good), lambda: "cf2" in agent.states)
+        assert bus.put_until(keys.plan("cf2"), encode(plan("cf2", 3)), lambda: 3 in agent.plans.get("cf2", {}))
+        assert bus.put_until(keys.clock(), encode(Clock(tick=3, t=0.3)), lambda: agent.clock_tick == 3)
+        assert agent.bad.total == 0
+        bad_cases = {  # key -> payloads each refused there
+            keys.state_of(state("cf3", 3)): [
+                b"garbage", encode(plan("cf3", 3)),  # not a state
+                encode(State(drone="cf3", tick=3, t=0.3, pos=np.array([1.0, 0, 1.5]), vel=np.array([99.0, 0, 0]))),
+                encode(state("cf3", 3 + 10_000))],  # forged far ahead
+            keys.state_of(state("cf9", 3, x=1.0)): [encode(state("cf9", 3, x=1.0))],  # not of this swarm
+            keys.plan("cf3"): [b"garbage", encode(plan("cf3", 3 + 10_000))],
+            keys.clock(): [b"garbage", encode(Clock(tick=3 + 10_000, t=1000.3))],
+            keys.cmd("cf1"): [b"garbage"],
+        }
+        for key, payloads in bad_cases.items():
+            for payload in payloads:
+                bus.session.put(key, payload)
+        expected = {key: len(payloads) for key, payloads in bad_cases.items()}
+        assert wait_until(lambda: dict(agent.bad.counts) == expected), dict(agent.bad.counts)
+        assert "cf3" not in agent.states and "cf3" not in agent.plans and "cf9" not in agent.states
+        assert agent.clock_tick == 3 and not agent.stopped
+        assert bus.put_until(keys.cmd("cf1"), encode(Command(target="cf1", command="stop")), lambda: agent.stopped)
+        sim_token.undeclare()
+        assert wait_until(lambda: not agent.sources)
+    finally:
+        agent.close()
+
+
+def test_with_a_range_its_own_state_and_the_cells_near_it_arrive_checked(bus):
+    scenario = load_scenario("forest-a").with_overrides(swarm={"comm_radius": 1.0})
+    keys = bus.keys
+    agent = agent_on(bus, True, hearing=Hearing.from_scenario(scenario, True),
+                     starts={d: np.array([X[d], 0.0, 1.5]) for d in DRONES})
+    try:
+        own, near = state("cf1", 2), state("cf2", 2)
+        assert bus.put_until(keys.state_of(own), encode(own), lambda: "cf1" in agent.states)
+        assert bus.put_until(keys.state_of(near), encode(near), lambda: "cf2" in agent.states)
+        assert bus.put_until(keys.plan("cf2"), encode(plan("cf2", 2)), lambda: 2 in agent.plans.get("cf2", {}))
+        fast_own = State(drone="cf1", tick=3, t=0.3, pos=np.zeros(3), vel=np.array([99.0, 0, 0]))
+        far_own = state("cf1", 3 + 10_000)
+        for msg in (fast_own, far_own):
+            bus.session.put(keys.state_of(msg), encode(msg))
+        bus.session.put(keys.state_of(own), b"garbage")
+        bus.session.put(keys.plan("cf2"), b"garbage")
+        assert keys.state_of(own) == keys.state_of(fast_own) == keys.state_of(far_own)  # one cell
+        # each comes twice: on the subscription to its own drone's key and on its cell's
+        expected = {keys.state_of(own): 6, keys.plan("cf2"): 1}
+        assert wait_until(lambda: dict(agent.bad.counts) == expected), dict(agent.bad.counts)
+        assert agent.states["cf1"].tick == 2
+    finally:
+        agent.close()
+
+
+# --- the rules of one step ----------------------------------------------------------------------
+
+@pytest.mark.parametrize("lockstep", [True, False], ids=["lockstep", "realtime"])
+def test_a_range_gives_a_margin_of_what_two_drones_close_in_three_steps_or_one(lockstep):
+    scenario = load_scenario("forest-a").with_overrides(swarm={"comm_radius": 2.0})
+    assert Hearing.from_scenario(load_scenario("forest-a"), lockstep) is None  # no range: every drone heard
+    hearing = Hearing.from_scenario(scenario, lockstep)
+    dt, v, a = scenario.mission.dt, scenario.limits.v_max, scenario.limits.a_max
+    margin = (3 if lockstep else 1) * 2 * (v * dt + 0.5 * a * dt**2)
+    assert hearing.radius == 2.0 and hearing.margin == pytest.approx(margin, rel=1e-12)
+    assert hearing.heard == pytest.approx(2.0 + margin) and hearing.kept == pytest.approx(2.0 + 2 * margin)
+
+
+def test_the_first_step_trusts_neighbours_without_plans_and_waits_for_none(lockstep_agent):
+    agent = lockstep_agent
+    for d in DRONES:
+        agent._on_state(state(d, 0), "k")
+    agent._on_clock(Clock(tick=0, t=0.0), "k")
+    thread, out = observe_in_background(agent, 0)
+    thread.join(5.0)
+    assert not thread.is_alive()
+    assert all(n.cooperative and n.plan is None for n in out[0].neighbours) and agent.stale_count == 0
+
+
+def test_neighbours_plans_reach_the_controller_as_sent(realtime_agent):
+    agent = realtime_agent
+    sent = PlanMsg(drone="cf2", tick=8, t0=0.8, dt=0.05, states=np.tile([0.5, 0, 1.5, 0.1, 0, 0], (21, 1)))
+    sent.states[3, 0] = 0.7
+    agent._on_plan(sent, "k")
+    agent._on_state(state("cf2", 8, t=0.79), "k")
+    agent._on_state(state("cf1", 8), "k")
+    (neighbour,) = agent.observation(8).neighbours
+    assert (neighbour.t, neighbour.plan.t0, neighbour.plan.dt) == (0.79, 0.8, 0.05)
+    np.testing.assert_array_equal(neighbour.plan.states, sent.states)
+
+
+def test_stale_neighbours_add_up_over_steps(realtime_agent):
+    agent = realtime_agent
+    agent._on_plan(plan("cf2", 0), "k")
+    for tick in (9, 10):
+        agent._on_state(state("cf2", tick), "k")
+        agent._on_state(state("cf1", tick), "k")
+        agent.observation(tick)
+    assert agent.stale_count == 2
+
+
+def observe_in_background(agent, tick: int) -> tuple[threading.Thread, list]:
+    out = []
+    thread = threading.Thread(target=lambda: out.append(agent.observation(tick)), daemon=True)
+    thread.start()
+    return thread, out
+
+
+def test_lockstep_waits_for_the_plans_of_the_tick_before_except_from_the_lost_and_gone(lockstep_agent, caplog):
+    agent = lockstep_agent
+    for d in DRONES:
+        agent._on_state(state(d, 5), "k")
+    agent._on_plan(plan("cf2", 4), "k")
+    agent.gone.add("cf4")  # its token went: nobody waits for it
+    agent._on_clock(Clock(tick=4, t=0.4, lost=["cf3"]), "k")  # cf3 written off at tick 4: its plan of 4 is worth nothing
+    agent._on_clock(Clock(tick=5, t=0.5), "k")
+    thread, out = observe_in_background(agent, 5)
+    thread.join(5.0)
+    assert not thread.is_alive() and [n.drone for n in out[0].neighbours] == ["cf2", "cf3", "cf4"]
+    agent._on_clock(Clock(tick=6, t=0.6), "k")
+    for d in DRONES:
+        agent._on_state(state(d, 6), "k")
+    with caplog.at_level("WARNING", logger="swarm.agent"):
+        thread, out = observe_in_background(agent, 6)  # no plan of tick 5 from cf2, nor cf3 (back in)
+        assert wait_until(lambda: caplog.records, 10.0) and thread.is_alive()
+        assert [r.getMessage() for r in caplog.records] == [
+            "agent cf1, tick 6: still waiting for the plans of tick 5 of cf2,cf3"]
+        agent._on_plan(plan("cf2", 5), "k")
+        agent._on_plan(plan("cf3", 5), "k")
+        thread.join(5.0)
+    assert out[0] is not None and len(caplog.records) == 1
+
+
+def test_lockstep_says_once_which_states_it_still_waits_for(lockstep_agent, caplog):
+    agent = lockstep_agent
+    agent._on_state(state("cf1", 2), "k")
+    agent._on_state(state("cf3", 2), "k")
+    agent.plans_expected = False  # (its last step made no plan: it waits for none)
+    with caplog.at_level("WARNING", logger="swarm.agent"):
+        thread, out = observe_in_background(agent, 2)
+        assert wait_until(lambda: caplog.records, 10.0)
+        thread.join(1.2)  # (another poll: still said once)
+        assert [r.getMessage() for r in caplog.records] == [
+            "agent cf1, tick 2: still waiting for the states of cf2,cf4"]
+        agent._on_state(state("cf2", 2), "k")
+        agent._on_state(state("cf4", 2), "k")
+        thread.join(5.0)
+    assert out[0] is not None
+
+
+def test_real_time_takes_its_state_as_soon_as_it_comes_and_no_sooner():
+    agent = make_agent(False)
+    try:
+        agent.plan_wait = 30.0
+        thread, out = observe_in_background(agent, 4)
+        thread.join(0.3)
+        assert thread.is_alive()
+        agent._on_state(state("cf1", 4), "k")
+        thread.join(10.0)  # far less than the 30 s it may wait
+        assert not thread.is_alive() and out[0] is not None and out[0].t == pytest.approx(0.4)
+    finally:
+        agent.close()
+
+
+def test_a_step_passed_or_stopped_is_not_taken(lockstep_agent):
+    agent = lockstep_agent
+    assert not agent._passed(3)
+    agent._on_clock(Clock(tick=4, t=0.4), "k")
+    assert agent._passed(3) and not agent._passed(4)
+    agent.stop()
+    assert agent._passed(4)
+
+
+def test_with_a_range_lockstep_waits_for_the_drones_its_current_state_names(bus):
+    scenario = load_scenario("forest-a").with_overrides(swarm={"comm_radius": 1.0})
+    agent = agent_on(bus, True, hearing=Hearing.from_scenario(scenario, True))
+    try:
+        assert agent._needed(7) == ["cf1"]
+        agent._on_state(State(drone="cf1", tick=6, t=0.6, pos=np.zeros(3), vel=np.zeros(3), in_range=["cf2"]), "k")
+        assert agent._needed(7) == ["cf1"]  # an older state's list does not count for tick 7
+        assert agent._needed(6) == ["cf1", "cf2"]
+    finally:
+        agent.close()
+
+
+@pytest.fixture
+def ranged(bus):
+    """cf1's real-time agent with a range of 1 m, starting at x = 0 (cf2 at 0.5, cf3 at 1.0, cf4 at 1.5)."""
+    scenario = load_scenario("forest-a").with_overrides(swarm={"comm_radius": 1.0})
+    agent = agent_on(bus, False, hearing=Hearing.from_scenario(scenario, False),
+                     starts={d: np.array([X[d], 0.0, 1.5]) for d in DRONES})
+    yield agent
+    agent.close()
+
+
+def test_a_drone_exactly_at_the_hearing_distance_is_heard_and_one_just_past_it_forgotten(ranged):
+    agent = ranged
+    heard = agent.hearing.heard
+    agent._on_state(State(drone="cf1", tick=1, t=0.1, pos=np.zeros(3), vel=np.zeros(3)), "k")
+    agent._on_state(State(drone="cf2", tick=1, t=0.1, pos=np.array([heard, 0, 0]), vel=np.zeros(3)), "k")
+    agent._on_state(State(drone="cf3", tick=1, t=0.1, pos=np.array([0, -np.nextafter(heard, 9), 0]),
+                          vel=np.zeros(3)), "k")
+    agent._on_state(State(drone="cf4", tick=1, t=0.1, pos=np.array([0, 0, -np.nextafter(heard, 9)]),
+                          vel=np.zeros(3)), "k")
+    assert sorted(agent.states) == ["cf1", "cf2"] and agent.overheard == 2
+
+
+def test_a_plan_from_beyond_range_is_judged_by_where_it_starts_and_counted(ranged):
+    agent = ranged
+    agent._on_state(State(drone="cf1", tick=1, t=0.1, pos=np.zeros(3), vel=np.zeros(3)), "k")
+    far_start = PlanMsg(drone="cf2", tick=1, t0=0.1, dt=0.1, states=np.zeros((21, 6)))
+    far_start.states[0, 0] = 5.0  # the plan starts 5 m away; the rest of it is near
+    agent._on_plan(far_start, "k")
+    agent._on_plan(far_start, "k")
+    assert "cf2" not in agent.plans and agent.overheard == 2
+    near_start = PlanMsg(drone="cf2", tick=2, t0=0.2, dt=0.1, states=np.zeros((21, 6)))
+    near_start.states[1:, 0] = 5.0
+    agent._on_plan(near_start, "k")
+    assert 2 in agent.plans["cf2"]
+
+
+def test_real_time_with_a_range_chooses_among_the_drones_heard_within_the_plan_timeout(ranged):
+    agent = ranged
+    agent._on_state(state("cf2", 5), "k")  # 0.5 s before cf1's state: exactly the plan timeout
+    agent._on_state(state("cf3", 4), "k")  # 0.6 s before
+    own = state("cf1", 10)
+    agent._on_state(own, "k")
+    assert agent._candidates(own) == ["cf2"]
+
+
+def test_subscriptions_follow_the_drone_once_it_moved_a_quarter_cell(ranged):
+    agent = ranged
+    hearing = agent.hearing
+    start_cells = set(agent.cell_subs)
+    agent._follow(np.array([0.24, 0.0, 1.5]))
+    assert set(agent.cell_subs) == start_cells and agent.followed_at[0] == 0.0
+    agent._follow(np.array([0.0, 0.26, 1.5]))
+    assert agent.followed_at[1] == 0.26
+    where = np.array([6.0, 0.0, 1.5])
+    before = set(agent.cell_subs)
+    agent._follow(where)
+    wanted = cells_within(where, hearing.heard + 0.25)
+    kept = cells_within(where, hearing.kept + 0.25)
+    assert set(agent.cell_subs) == wanted | (before & kept) and before - kept  # (some of before were dropped)
+
+
+def test_plan_subscriptions_start_within_hearing_and_end_only_past_the_kept_distance(ranged):
+    agent = ranged
+    heard, kept = agent.hearing.heard, agent.hearing.kept
+    assert heard < X["cf4"] and set(agent.plan_subs) == {"cf2", "cf3"}  # cf4 starts beyond hearing
+    agent.last_seen.update(cf2=np.array([kept, 0.0, 1.5]), cf3=np.array([np.nextafter(kept, 99), 0.0, 1.5]),
+                           cf4=np.array([0.0, 0.0, 1.5]))
+    agent._follow(np.array([0.0, 0.0, 1.5]))
+    assert set(agent.plan_subs) == {"cf2", "cf4"}
+    agent.last_seen["cf3"] = np.array([heard, 0.0, 1.5])
+    agent._follow(np.array([0.0, 0.0, 1.5]))
+    assert set(agent.plan_subs) == {"cf2", "cf3", "cf4"}
+
+
+def test_a_range_too_wide_for_cells_hears_every_state_and_filters_by_distance(bus):
+    scenario = load_scenario("forest-a").with_overrides(swarm={"comm_radius": 40.0})
+    agent = agent_on(bus, False, hearing=Hearing.from_scenario(scenario, False),
+                     starts={d: np.array([X[d], 0.0, 1.5]) for d in DRONES})
+    try:
+        assert set(agent.cell_subs) == {"*"}
+        far = State(drone="cf2", tick=1, t=0.1, pos=np.array([30.0, -20.0, 1.5]), vel=np.zeros(3))
+        assert bus.put_until(bus.keys.state_of(far), encode(far), lambda: "cf2" in agent.states)
+    finally:
+        agent.close()
+
+
+def test_a_skipped_step_with_a_range_still_moves_the_subscriptions(ranged):
+    agent = ranged
+    agent._on_state(State(drone="cf1", tick=3, t=0.3, pos=np.array([4.0, 0.0, 1.5]), vel=np.zeros(3)), "k")
+    before = set(agent.cell_subs)
+    assert not agent.step(4)  # no state of tick 4: skipped
+    assert set(agent.cell_subs) != before and agent.followed_at[0] == 4.0
+
+
+def test_a_step_with_a_range_moves_the_subscriptions_after_publishing(ranged):
+    agent = ranged
+    agent._on_state(State(drone="cf1", tick=3, t=0.3, pos=np.array([4.0, 0.0, 1.5]), vel=np.zeros(3)), "k")
+    assert agent.step(3) and agent.followed_at[0] == 4.0
+
+
+def test_the_published_counters_are_the_agents_own(ranged, bus):
+    agent = ranged
+    outbox = Outbox(agent)
+    try:
+        agent.bad.add("k", "a test's bad message")
+        agent._on_state(State(drone="cf1", tick=9, t=0.9, pos=np.array([0.0, 0, 1.5]), vel=np.zeros(3)), "k")
+        agent._on_state(State(drone="cf4", tick=9, t=0.9, pos=np.array([5.0, 0, 1.5]), vel=np.zeros(3)), "k")  # overheard
+        agent._on_plan(plan("cf2", 0), "k")  # 0.9 s old at the step: stale
+        agent._on_state(State(drone="cf2", tick=9, t=0.9, pos=np.array([0.3, 0, 1.5]), vel=np.zeros(3)), "k")
+        assert agent.step(9)
+        telemetry = next(m for m in outbox.take(3) if m.kind == "telemetry")
+        assert (telemetry.bad_messages, telemetry.stale_neighbours, telemetry.overheard, telemetry.neighbours,
+                telemetry.received) == (1, 1, 1, 1, 3)
+    finally:
+        outbox.close()
+
+
+def test_a_skipped_step_without_a_range_follows_nothing(realtime_agent):
+    agent = realtime_agent
+    agent._on_state(state("cf1", 3), "k")
+    assert not agent.step(4) and agent.followed_at is None
+
+
+def test_cells_are_worked_out_again_only_past_a_quarter_cell_from_where_they_were(ranged):
+    agent = ranged
+    agent._follow(np.array([6.0, 0.0, 1.5]))
+    agent._follow(np.array([6.2, 0.0, 1.5]))
+    assert agent.followed_at[0] == 6.0
+    agent._follow(np.array([6.25, 0.0, 1.5]))  # exactly a quarter cell: not past it
+    assert agent.followed_at[0] == 6.0
+
+
+def test_the_cells_subscribed_are_those_within_hearing_and_kept_until_past_the_kept_distance(ranged):
+    agent = ranged
+    hearing = agent.hearing
+    for i in range(10):  # jumps of 10 m, to places all over a cell: nothing of before is kept
+        where = np.array([10.0 * (i + 1) + 0.137 * i, 0.093 * i, 1.5])
+        agent._follow(where)
+        assert set(agent.cell_subs) == cells_within(where, hearing.heard + 0.25)
+    for x in np.arange(200.0, 203.0, 0.3):  # short moves: what lies within the kept distance stays
+        where = np.array([x, 0.4 * x - 80.0, 1.5])
+        before = set(agent.cell_subs)
+        agent._follow(where)
+        assert set(agent.cell_subs) == cells_within(where, hearing.heard + 0.25) | (
+            before & cells_within(where, hearing.kept + 0.25))
+
+
+def test_a_range_whose_kept_cells_are_too_many_hears_every_state(bus):
+    margin = Hearing.from_scenario(load_scenario("forest-a").with_overrides(swarm={"comm_radius": 1.0}), False).margin
+    radius = 9.0 - 0.25 - 1.5 * margin  # 400 cells reach 9 m: the heard ones within, the kept ones beyond
+    hearing = Hearing.from_scenario(load_scenario("forest-a").with_overrides(swarm={"comm_radius": radius}), False)
+    assert cells_within([0.0, 0.0], hearing.heard + 0.25, 400) is not None
+    assert cells_within([0.0, 0.0], hearing.kept + 0.25, 400) is None
+    agent = agent_on(bus, False, hearing=hearing, starts={d: np.array([X[d], 0.0, 1.5]) for d in DRONES})
+    try:
+        assert set(agent.cell_subs) == {"*"}
+    finally:
+        agent.close()
+
+
+def test_with_a_range_what_arrives_on_a_cell_or_plan_key_is_checked_like_everything_else(ranged, bus):
+    agent = ranged
+    keys = bus.keys
+    own = state("cf1", 2)
+    assert bus.put_until(keys.state_of(own), encode(own), lambda: "cf1" in agent.states)
+    stranger = State(drone="cf9", tick=2, t=0.2, pos=np.array([0.3, 0.0, 1.5]), vel=np.zeros(3))
+    cell_of_cf2 = keys.state_of(state("cf2", 2))
+    bus.session.put(keys.state_of(stranger), encode(stranger))  # not of this swarm
+    bus.session.put(cell_of_cf2, encode(plan("cf2", 2)))  # a plan on a state key
+    bus.session.put(keys.plan("cf2"), encode(state("cf2", 2)))  # a state on a plan key
+    expected = {keys.state_of(stranger): 1, cell_of_cf2: 1, keys.plan("cf2"): 1}
+    assert wait_until(lambda: dict(agent.bad.counts) == expected), dict(agent.bad.counts)
+    assert "cf9" not in agent.states and "cf2" not in agent.states and "cf2" not in agent.plans
