@@ -946,3 +946,18 @@ def test_with_a_range_what_arrives_on_a_cell_or_plan_key_is_checked_like_everyth
     expected = {keys.state_of(stranger): 1, cell_of_cf2: 1, keys.plan("cf2"): 1}
     assert wait_until(lambda: dict(agent.bad.counts) == expected), dict(agent.bad.counts)
     assert "cf9" not in agent.states and "cf2" not in agent.states and "cf2" not in agent.plans
+
+
+def test_lockstep_waits_at_tick_1_for_the_plans_of_tick_0(lockstep_agent):
+    agent = lockstep_agent
+    for d in DRONES:
+        agent._on_state(state(d, 1), "k")
+    for d in ("cf2", "cf3"):
+        agent._on_plan(plan(d, 0), "k")
+    agent._on_clock(Clock(tick=1, t=0.1), "k")
+    thread, out = observe_in_background(agent, 1)
+    thread.join(0.5)
+    assert thread.is_alive()  # cf4's plan of tick 0 is still on its way
+    agent._on_plan(plan("cf4", 0), "k")
+    thread.join(5.0)
+    assert out[0] is not None and all(n.plan is not None for n in out[0].neighbours)
