@@ -56,6 +56,14 @@ def end_processes(procs: list[tuple[int, str]], grace: float = 5.0) -> None:
     send(signal.SIGKILL)
 
 
+def wait_until(condition, timeout: float = 10.0) -> bool:
+    """Poll ``condition`` every 10 ms until it holds or ``timeout`` s pass; whether it holds."""
+    end = time.monotonic() + timeout
+    while not condition() and time.monotonic() < end:
+        time.sleep(0.01)
+    return bool(condition())
+
+
 @pytest.fixture
 def forest_a() -> Scenario:
     return load_scenario("forest-a")

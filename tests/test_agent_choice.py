@@ -3,7 +3,6 @@ of more drones than K + 1, fresh plans used and stale ones not, drones the simul
 treated as gone, a cold start when it comes back. A real Zenoh session, no flight."""
 
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -14,6 +13,7 @@ from agent.process import AgentProcess
 from swarm_common.bus import BusConfig, free_port
 from swarm_common.scenario import load_scenario
 from swarm_common.wire import Clock, PlanMsg, State
+from conftest import wait_until
 
 pytestmark = pytest.mark.timeout(60)  # a wait that never ends fails its test (mutation testing relies on it)
 
@@ -153,13 +153,6 @@ def test_a_repeated_tick_resends_the_plan_of_the_one_before_at_once(lockstep_age
     thread.join(5.0)
     assert out[0] is not None
     sub.undeclare()
-
-
-def wait_until(condition, timeout: float = 5.0) -> bool:
-    end = time.monotonic() + timeout
-    while not condition() and time.monotonic() < end:
-        time.sleep(0.01)
-    return condition()
 
 
 class PlanlessController:

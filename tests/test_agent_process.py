@@ -19,6 +19,7 @@ from agent.process import SOURCE_GRACE, AgentProcess, Hearing, command_messages
 from swarm_common.bus import BusConfig, PhysicalBounds, free_port, open_session
 from swarm_common.scenario import load_scenario
 from swarm_common.wire import Clock, Command, Keys, PlanMsg, State, cells_within, decode, encode
+from conftest import wait_until
 
 # A Zenoh bus of its own per test (a few tenths of a second each): slow, for `make test-fast`. A wait
 # that never ends fails its test (mutation testing relies on it: its own limit counts CPU seconds).
@@ -62,13 +63,6 @@ def run_to_end(agent: AgentProcess, timeout: float = 10.0) -> int | None:
     thread.start()
     thread.join(timeout)
     return ended[0] if ended else None
-
-
-def wait_until(condition, timeout: float = 5.0) -> bool:
-    end = time.monotonic() + timeout
-    while not condition() and time.monotonic() < end:
-        time.sleep(0.01)
-    return condition()
 
 
 @pytest.fixture(params=[True, False], ids=["lockstep", "realtime"])

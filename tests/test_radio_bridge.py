@@ -26,6 +26,7 @@ from simulator.emulator.emulator import Emulator
 from swarm_common.bus import BusConfig, free_port, free_udp_ports, open_session
 from swarm_common.fleet import load_crazyflies
 from swarm_common.wire import Command, Event, Keys, LinkStats, Setpoint, State, decode, encode
+from conftest import wait_until
 
 # A Zenoh bus of its own per test (a few tenths of a second each): slow, for `make test-fast`. A wait
 # that never ends fails its test (mutation testing relies on it: its own limit counts CPU seconds).
@@ -33,13 +34,6 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(60)]
 
 DRONES = ("cf1", "cf2", "cf3")
 SWARM = "bridge-test"
-
-
-def wait_until(condition, timeout: float = 10.0) -> bool:
-    end = time.monotonic() + timeout
-    while not condition() and time.monotonic() < end:
-        time.sleep(0.01)
-    return bool(condition())
 
 
 def fleet_file(path: Path, ports: list[int], flight: str = "connect_timeout = 1.0\n") -> Path:
