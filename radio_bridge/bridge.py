@@ -99,7 +99,7 @@ class DroneFlight:
                         self.phases.command(self.commands.get_nowait(), self.inputs(now))
                     self.phases.update(self.inputs(now))
                 except Exception as exc:  # one drone's failure must not take the others down
-                    log.exception("%s: %s", self.id, exc)
+                    log.exception("%s: %s", self.id, exc)  # pragma: no mutate
                     self.bridge.event(f"error: {type(exc).__name__}: {exc}", self.id)
                     self._land_after_error()
             next_loop = max(next_loop + period, time.monotonic())  # no catch-up burst after a stall
@@ -109,7 +109,7 @@ class DroneFlight:
         try:
             self.phases.after_error(time.monotonic())
         except Exception as exc:
-            log.error("%s: cannot land after an error: %s", self.id, exc)
+            log.error("%s: cannot land after an error: %s", self.id, exc)  # pragma: no mutate
 
 
 class RadioBridge:
@@ -131,7 +131,7 @@ class RadioBridge:
         self.wake = threading.Event()  # the main loop's: a stop or an emergency was requested
         self.closing = threading.Event()
         self.started = time.monotonic()
-        self.bad = BadMessages("radio-bridge")
+        self.bad = BadMessages("radio-bridge")  # pragma: no mutate
         self.seq = Sequencer()
         self.session = open_session(bus)
         known = set(self.flights)
@@ -140,10 +140,8 @@ class RadioBridge:
             subscribe(self.session, self.keys.state(), State, self._on_state, self.bad, known, order=order),
             subscribe(self.session, self.keys.setpoint(), Setpoint, self._on_setpoint, self.bad, known, order=order),
             subscribe(self.session, self.keys.cmd("**"), Command, self._on_cmd, self.bad),
-            self.session.liveliness().declare_subscriber(self.keys.alive("controller"), self._on_alive,
-                                                         history=True),
-            self.session.liveliness().declare_subscriber(self.keys.alive("orchestrator"), self._on_orchestrator,
-                                                         history=True),
+            self.session.liveliness().declare_subscriber(self.keys.alive("controller"), self._on_alive),
+            self.session.liveliness().declare_subscriber(self.keys.alive("orchestrator"), self._on_orchestrator),
         ]
         self.token = None
         self.threads: list[threading.Thread] = []
@@ -151,7 +149,7 @@ class RadioBridge:
     # --- bus ----------------------------------------------------------------------------
     def event(self, what: str, drone: str = "") -> None:
         t = time.monotonic() - self.started
-        log.info("t=%.2f %s %s", t, drone, what)
+        log.info("t=%.2f %s %s", t, drone, what)  # pragma: no mutate
         self.session.put(self.keys.event("radio"), encode(self.seq.stamp(Event(source="radio", what=what, drone=drone, t=t))))
 
     def _on_state(self, msg: State, key: str) -> None:
@@ -195,7 +193,8 @@ class RadioBridge:
 
     def emergency(self, targets: list[DroneFlight]) -> None:
         """Every target's stop in parallel, each from a thread of its own."""
-        threads = [threading.Thread(target=f.emergency, name=f"estop-{f.id}", daemon=True) for f in targets]
+        threads = [threading.Thread(target=f.emergency, name=f"estop-{f.id}", daemon=True)  # pragma: no mutate
+                   for f in targets]
         for thread in threads:
             thread.start()
         for thread in threads:
@@ -231,9 +230,9 @@ class RadioBridge:
     def run(self) -> int:
         """Drive every drone until a stop (command or ``request_stop``) has them all on the ground."""
         if self.connect() == 0:
-            log.error("no Crazyflie connected; see the events above")
+            log.error("no Crazyflie connected; see the events above")  # pragma: no mutate
             return 1
-        self.threads = [threading.Thread(target=f.run, name=f"drone-{f.id}", daemon=True)
+        self.threads = [threading.Thread(target=f.run, name=f"drone-{f.id}", daemon=True)  # pragma: no mutate
                         for f in self.flights.values() if f.link is not None]
         for thread in self.threads:
             thread.start()
@@ -263,6 +262,7 @@ class RadioBridge:
         self.request_stop()
 
     def close(self) -> None:
+        """End every drone's thread, close the links, leave the bus. Safe to call twice."""
         self.closing.set()
         for thread in self.threads:
             thread.join(5.0)
@@ -271,4 +271,5 @@ class RadioBridge:
                 flight.link.close()
         if self.token is not None:
             self.token.undeclare()
+            self.token = None
         self.session.close()

@@ -208,6 +208,40 @@ def test_an_orchestrator_that_goes_lands_every_drone_once(bridge, bus):
 
 # --- what it says -------------------------------------------------------------------------------
 
+def test_link_statistics_go_out_on_each_drones_own_key(bridge, bus):
+    got: queue.Queue[str] = queue.Queue()
+    sub = bus.session.declare_subscriber(bus.keys.link(), lambda sample: got.put(str(sample.key_expr)))
+    bridge.publish_link_stats()
+    assert sorted(got.get(timeout=5.0) for _ in DRONES) == [bus.keys.link(d) for d in DRONES]
+    sub.undeclare()
+
+
+def test_one_pad_for_two_drones_is_refused_too(bus, tmp_path):
+    radio = RadioBridge(load_crazyflies(fleet_file(tmp_path / "two.toml", free_udp_ports(2))),
+                        BusConfig(hub_port=bus.port), SWARM)
+    try:
+        radio._on_cmd(Command(target="all", command="land", pos=[1.0, 2.0]), "k")
+        assert [queued(radio, d) for d in ("cf1", "cf2")] == [[("all", "land", [])]] * 2
+    finally:
+        radio.close()
+
+
+def test_every_drone_keeps_clear_of_the_worlds_cylinders_on_its_way_to_a_pad(bus, tmp_path):
+    cylinders = np.array([[1.0, 0.0, 0.2], [2.0, 1.0, 0.3]])
+    radio = RadioBridge(load_crazyflies(fleet_file(tmp_path / "crazyflies.toml", free_udp_ports(3))),
+                        BusConfig(hub_port=bus.port), SWARM, obstacles=cylinders, clearance=0.25)
+    try:
+        for flight in radio.flights.values():
+            np.testing.assert_array_equal(flight.phases.obstacles, cylinders)
+            assert flight.phases.clearance == 0.25 and flight.phases.id == flight.id
+    finally:
+        radio.close()
+
+
+def test_without_a_world_a_flight_to_a_pad_has_nothing_to_keep_clear_of(bridge):
+    assert all(f.phases.clearance == 0.0 and f.phases.obstacles.shape == (0, 3) for f in bridge.flights.values())
+
+
 def test_link_statistics_without_links_say_so(bridge, bus):
     bridge.publish_link_stats()
     stats = sorted((bus.links.get(timeout=5.0) for _ in DRONES), key=lambda m: m.drone)
@@ -219,13 +253,14 @@ def test_an_event_names_its_drone_and_the_time_since_the_bridge_started(bridge, 
     bridge.event("hello", "cf2")
     event = bus.events.get(timeout=5.0)
     assert (event.source, event.drone, event.what) == ("radio", "cf2", "hello")
-    assert 0.0 <= event.t <= time.monotonic() - bridge.started
+    assert 0.0 < event.t <= time.monotonic() - bridge.started
 
 
 def test_no_drone_answering_ends_the_run_with_code_1_and_says_why_for_each(bridge, bus):
     assert bridge.run() == 1
     events = dict(bus.event_texts(3))
-    assert set(events) == set(DRONES) and all(text.startswith("lost") for text in events.values())
+    assert set(events) == set(DRONES)
+    assert all(text.startswith(f"lost: {drone} (udp://") for drone, text in events.items()), events  # and why
     assert all(f.phase == "lost" for f in bridge.flights.values())
 
 
@@ -339,3 +374,84 @@ def test_an_emergency_over_the_bus_stops_the_motors_at_once(emulated, mocap, bus
     bus.put(bus.keys.cmd("cf1"), Command(target="cf1", command="emergency"))
     assert wait_until(lambda: radio.flights["cf1"].phase == "stopped", 5.0), radio.flights["cf1"].phase
     assert wait_until(lambda: emulator.drones["cf1"].model.locked, 5.0)  # the firmware's emergency lock
+
+
+def stream_setpoints(bus: Bus, acc: list[float], stop: threading.Event) -> threading.Thread:
+    """An agent's part: cf1's liveliness token and an acceleration setpoint at 10 Hz."""
+    def loop() -> None:
+        token = bus.session.liveliness().declare_token(bus.keys.alive("controller", "cf1"))
+        tick = 0
+        while not stop.is_set():
+            bus.put(bus.keys.setpoint("cf1"), Setpoint(drone="cf1", tick=tick, t=tick * 0.1, acc=np.array(acc)))
+            tick += 1
+            stop.wait(0.1)
+        token.undeclare()
+    thread = threading.Thread(target=loop, daemon=True)
+    thread.start()
+    return thread
+
+
+def airborne(bus: Bus, radio: RadioBridge) -> None:
+    bus.put(bus.keys.cmd("all"), Command(target="all", command="takeoff"))
+    assert wait_until(lambda: radio.flights["cf1"].phase == "airborne", 15.0), radio.flights["cf1"].phase
+
+
+def test_the_agents_setpoints_fly_the_drone_and_their_end_brakes_it(emulated, mocap, bus):
+    emulator, radio, ended, runner = emulated
+    airborne(bus, radio)
+    stop = threading.Event()
+    agent = stream_setpoints(bus, [0.4, 0.0, 0.0], stop)
+    try:
+        bus.put(bus.keys.cmd("all"), Command(target="all", command="start"))
+        assert wait_until(lambda: radio.flights["cf1"].phase == "flying", 10.0), radio.flights["cf1"].phase
+        x0 = emulator.drones["cf1"].model.pos[0]
+        assert wait_until(lambda: emulator.drones["cf1"].model.pos[0] > x0 + 0.1, 10.0)  # along +x, as asked
+        assert abs(emulator.drones["cf1"].model.pos[1]) < 0.05
+    finally:
+        stop.set()
+        agent.join(2.0)
+    texts = phase_texts(bus, "cf1", "braking")  # the agent gone: it brakes, then hovers
+    assert texts[-3:] == ["hovering: waiting for the agent", "flying", "braking: agent silent or setpoints stale"]
+    assert phase_texts(bus, "cf1", "hovering") == ["hovering"]
+
+
+def test_a_lost_link_is_reported_and_an_emergency_then_sends_nothing(emulated, mocap, bus):
+    emulator, radio, ended, runner = emulated
+    airborne(bus, radio)
+    emulator.close()  # the drone is gone: its radio stops answering
+    assert wait_until(lambda: radio.flights["cf1"].phase == "lost", 15.0), radio.flights["cf1"].phase
+    assert phase_texts(bus, "cf1", "lost")[-1].startswith("lost: ")
+    last = bus.links.get(timeout=5.0)
+    while last.phase != "lost":
+        last = bus.links.get(timeout=5.0)
+    assert not last.connected
+    bus.put(bus.keys.cmd("cf1"), Command(target="cf1", command="emergency"))  # no link to send it on
+    bus.put(bus.keys.cmd("cf1"), Command(target="cf1", command="land"))  # (a marker: after the emergency)
+    assert wait_until(lambda: radio.flights["cf1"].commands.empty(), 5.0)
+    assert radio.flights["cf1"].phase == "lost"
+
+
+def test_an_error_in_a_drones_loop_is_reported_and_the_drone_lands(emulated, mocap, bus):
+    emulator, radio, ended, runner = emulated
+    airborne(bus, radio)
+
+    def jammed(*args) -> None:
+        raise RuntimeError("radio jammed")
+
+    link = radio.flights["cf1"].link
+    link.send_full_state = jammed  # the next setpoint to the drone raises in its loop
+    bus.put(bus.keys.cmd("all"), Command(target="all", command="start"))
+    texts = phase_texts(bus, "cf1", "landed")
+    assert "error: RuntimeError: radio jammed" in texts, texts
+    assert texts[texts.index("error: RuntimeError: radio jammed") + 1] == "landing: after an error", texts
+    assert wait_until(lambda: emulator.drones["cf1"].model.pos[2] < 0.1, 5.0)
+
+
+def test_the_bridge_declares_itself_alive_once_its_links_are_up_and_not_after(emulated, bus):
+    emulator, radio, ended, runner = emulated
+    alive = lambda: [str(r.ok.key_expr) for r in bus.session.liveliness().get(bus.keys.alive("radio", "**"))]
+    assert wait_until(lambda: alive() == [bus.keys.alive("radio", "bridge")], 5.0), alive()
+    radio.request_stop()
+    runner.join(10.0)
+    radio.close()
+    assert wait_until(lambda: alive() == [], 5.0), alive()
