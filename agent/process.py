@@ -28,7 +28,7 @@ from agent.controller import ControlOutput, Controller, Observation, Plan
 from agent.observation import Heard, build_observation, choose_neighbours
 from swarm_common.bus import (
     TRAFFIC, BadMessages, BusConfig, ImpairedLink, Impairment, PhysicalBounds, TickOrder, open_session, subscribe,
-    wait_matched,
+    wait_matched, watch_liveliness,
 )
 from swarm_common.clock import host_name
 from swarm_common.scenario import Scenario
@@ -178,8 +178,8 @@ class AgentProcess:
             *heard,
             subscribe(self.session, self.keys.clock(), Clock, self._on_clock, self.bad, order=self.order),
             subscribe(self.session, self.keys.cmd("**"), Command, self._on_cmd, self.bad),
-            self.session.liveliness().declare_subscriber(self.keys.alive("controller"), self._on_alive, history=True),
-            *(self.session.liveliness().declare_subscriber(self.keys.alive(role), self._on_source, history=True)
+            watch_liveliness(self.session, self.keys.alive("controller"), self._on_alive, history=True),
+            *(watch_liveliness(self.session, self.keys.alive(role), self._on_source, history=True)
               for role in ("sim", "mocap")),
         ]
         self.publishers = {kind: self.session.declare_publisher(key(drone)) for kind, key in

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from swarm_common.cli import (
     add_bus_args, add_scenario_args, add_secure_args, at_least, bus_from_args, load_from_args, positive_seconds,
-    show_defaults, zenoh_endpoint,
+    lossy_output, show_defaults, zenoh_endpoint,
 )
 from swarm_common.clock import clock_offset
 from swarm_common.schema import ConfigError
@@ -319,6 +319,7 @@ def main(argv: list[str] | None = None) -> int:
     from radio_bridge.cli import ACTIONS
 
     argv = sys.argv[1:] if argv is None else argv
+    lossy_output()  # a full disk under logs/ loses log lines, never the process
     quick = len(argv) > 1 and argv[0] == "radio" and argv[1] in ACTIONS and argv[1] != "run"
     args = (radio_command_parser() if quick else build_parser()).parse_args(argv)
     args.argv = argv[1:]  # after the subcommand (swarm agent passes it on to one process per drone)

@@ -32,7 +32,7 @@ from orchestrator.inprocess import timing_stats
 from orchestrator.recorder import Checkpoint, Recorder
 from orchestrator.view.rerun_view import end_view, open_world_view
 from swarm_common.wire import drone_ids
-from swarm_common.bus import CONTROL, BusConfig, Impairment, PhysicalBounds, free_port, open_session
+from swarm_common.bus import CONTROL, BusConfig, Impairment, PhysicalBounds, free_port, open_session, watch_liveliness
 from swarm_common.metrics import Summary
 from swarm_common.runrecord import new_run_dir, write_info, write_run, write_trajectory
 from swarm_common.scenario import Scenario
@@ -526,7 +526,7 @@ class Children:
         self._cpu_last: dict[str, tuple[float, float]] = {}
         self.rss_mb: dict[str, float] = {}  # the largest resident memory seen per child
         self.observed: dict[str, subprocess.Popen] = {}  # measured (CPU, memory) but not managed: the router
-        self._sub = session.liveliness().declare_subscriber(keys.alive(), self._on_alive, history=True)
+        self._sub = watch_liveliness(session, keys.alive(), self._on_alive, history=True)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         name = "/".join(str(sample.key_expr).split("/")[-2:])

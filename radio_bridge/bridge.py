@@ -28,7 +28,7 @@ import zenoh
 from radio_bridge.link import CrazyflieLink, LinkError
 from radio_bridge.phases import FINAL, Action, DronePhases, Inputs, Received
 from swarm_common.fleet import Crazyflies, Drone
-from swarm_common.bus import BadMessages, BusConfig, TickOrder, open_session, subscribe
+from swarm_common.bus import BadMessages, BusConfig, TickOrder, open_session, subscribe, watch_liveliness
 from swarm_common.wire import SIM_COMMANDS, Command, Event, Keys, LinkStats, Sequencer, Setpoint, State, encode
 
 log = logging.getLogger("swarm.radio")
@@ -140,8 +140,8 @@ class RadioBridge:
             subscribe(self.session, self.keys.state(), State, self._on_state, self.bad, known, order=order),
             subscribe(self.session, self.keys.setpoint(), Setpoint, self._on_setpoint, self.bad, known, order=order),
             subscribe(self.session, self.keys.cmd("**"), Command, self._on_cmd, self.bad),
-            self.session.liveliness().declare_subscriber(self.keys.alive("controller"), self._on_alive),
-            self.session.liveliness().declare_subscriber(self.keys.alive("orchestrator"), self._on_orchestrator),
+            watch_liveliness(self.session, self.keys.alive("controller"), self._on_alive),
+            watch_liveliness(self.session, self.keys.alive("orchestrator"), self._on_orchestrator),
         ]
         self.token = None
         self.threads: list[threading.Thread] = []

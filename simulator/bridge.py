@@ -20,7 +20,7 @@ import zenoh
 from swarm_common.wire import drone_ids
 from simulator.failsafe import Failsafe
 from simulator.physics import make_physics
-from swarm_common.bus import BadMessages, BusConfig, PhysicalBounds, StatePublishers, TickOrder, open_session, subscribe
+from swarm_common.bus import BadMessages, BusConfig, PhysicalBounds, StatePublishers, TickOrder, open_session, subscribe, watch_liveliness
 from swarm_common.dynamics import braking_acceleration
 from swarm_common.wire import Clock, Command, Event, Keys, Sequencer, Setpoint, State, encode
 from swarm_common.world import World
@@ -79,7 +79,7 @@ class SimBridge:
                       order=TickOrder(self.dt, ceiling=lambda: self.published_tick),
                       bounds=PhysicalBounds.of_scenario(self.scenario)),
             subscribe(self.session, self.keys.cmd("**"), Command, self._on_cmd, self.bad),
-            self.session.liveliness().declare_subscriber(self.keys.alive("controller"), self._on_alive, history=True),
+            watch_liveliness(self.session, self.keys.alive("controller"), self._on_alive, history=True),
         ]
         self.token = self.session.liveliness().declare_token(self.keys.alive("sim", "bridge"))
         self.state_pubs = StatePublishers(self.session, self.keys)

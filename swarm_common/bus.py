@@ -497,6 +497,29 @@ class ImpairedLink:
             deliver()
 
 
+def on_zenoh_thread(handler: Callable[[zenoh.Sample], None]) -> zenoh.handlers.Callback:
+    """``handler`` as a Zenoh callback run on the thread that received the sample.
+
+    A plain Python callable would get a Python thread of its own (zenoh-python's default), which
+    is not a daemon: a process whose session was never closed (an exception on the way out) then
+    never exits, and its liveliness tokens never go. Handlers given this way must not block.
+    """
+    return zenoh.handlers.Callback(handler, indirect=False)
+
+
+def watch_liveliness(session: zenoh.Session, key: str, handler: Callable[[zenoh.Sample], None],
+                     history: bool = False):
+    """Liveliness tokens matching ``key``: ``handler(sample)`` on each arrival (PUT) and loss
+    (DELETE), on Zenoh's thread; ``history`` also reports the tokens already there."""
+    def guarded(sample: zenoh.Sample) -> None:
+        try:
+            handler(sample)
+        except Exception:  # a handler bug must not kill Zenoh's thread
+            log.exception("liveliness handler for %s", key)
+
+    return session.liveliness().declare_subscriber(key, on_zenoh_thread(guarded), history=history)
+
+
 def subscribe(
     session: zenoh.Session,
     key: str,

@@ -8,8 +8,10 @@ the one ``swarm`` command. This module is what they have in common, so imports p
 from __future__ import annotations
 
 import argparse
+import io
 import logging
 import re
+import sys
 from typing import TYPE_CHECKING, Protocol
 
 from swarm_common.scenario import Scenario, load_scenario
@@ -162,6 +164,49 @@ def bus_from_args(args: argparse.Namespace, identity: str = "") -> BusConfig:
 def setup_logging() -> None:
     """One log format for every process (each writes its own log file under a run's ``logs/``)."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+
+
+class LossyStream(io.TextIOBase):
+    """An output stream whose failed writes are lost, not raised: a process's log on a full disk
+    (or a closed pipe) must not take the process, and with it a drone's control, down."""
+
+    def __init__(self, stream) -> None:
+        self.stream = stream
+        self.lost = 0  # writes that failed
+
+    def write(self, text: str) -> int:
+        try:
+            return self.stream.write(text)
+        except (OSError, ValueError):  # ValueError: the stream was closed
+            self.lost += 1
+            return len(text)
+
+    def flush(self) -> None:
+        try:
+            self.stream.flush()
+        except (OSError, ValueError):
+            self.lost += 1
+
+    def writable(self) -> bool:
+        return True
+
+    def isatty(self) -> bool:
+        return self.stream.isatty()
+
+    def fileno(self) -> int:
+        return self.stream.fileno()
+
+    @property
+    def encoding(self) -> str:
+        return getattr(self.stream, "encoding", "utf-8")
+
+
+def lossy_output() -> None:
+    """``sys.stdout`` and ``sys.stderr`` as ``LossyStream``s (once)."""
+    for name in ("stdout", "stderr"):
+        stream = getattr(sys, name)
+        if stream is not None and not isinstance(stream, LossyStream):
+            setattr(sys, name, LossyStream(stream))
 
 
 class Process(Protocol):

@@ -10,7 +10,7 @@ import pytest
 from agent.controller import ControlOutput
 from agent.factory import make_controller
 from agent.process import AgentProcess
-from swarm_common.bus import BusConfig, free_port
+from swarm_common.bus import BusConfig, free_port, on_zenoh_thread
 from swarm_common.scenario import load_scenario
 from swarm_common.wire import Clock, PlanMsg, State
 from conftest import wait_until
@@ -139,7 +139,8 @@ def test_a_repeated_tick_resends_the_plan_of_the_one_before_at_once(lockstep_age
     two agents that each wait for the other's lost plan never hold each other up."""
     agent = lockstep_agent
     plans = []
-    sub = agent.session.declare_subscriber(agent.keys.plan("cf1"), lambda sample: plans.append(bytes(sample.payload.to_bytes())))
+    sub = agent.session.declare_subscriber(agent.keys.plan("cf1"), on_zenoh_thread(
+        lambda sample: plans.append(bytes(sample.payload.to_bytes()))))
     hear_all(agent, 9, {"cf3": 1, "cf5": 1, "cf6": 1})
     assert agent.step(9)
     assert wait_until(lambda: len(plans) == 1)

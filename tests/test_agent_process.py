@@ -16,7 +16,7 @@ import pytest
 
 from agent.controller import ControlOutput, Plan, SolveStats
 from agent.process import SOURCE_GRACE, AgentProcess, Hearing, command_messages
-from swarm_common.bus import BusConfig, PhysicalBounds, free_port, open_session
+from swarm_common.bus import BusConfig, PhysicalBounds, free_port, on_zenoh_thread, open_session
 from swarm_common.scenario import load_scenario
 from swarm_common.wire import Clock, Command, Keys, PlanMsg, State, cells_within, decode, encode
 from conftest import wait_until
@@ -116,7 +116,7 @@ class Outbox:
 
     def __init__(self, agent: AgentProcess) -> None:
         self.messages: queue.Queue = queue.Queue()
-        self.subs = [agent.session.declare_subscriber(key(agent.drone), self._on_sample)
+        self.subs = [agent.session.declare_subscriber(key(agent.drone), on_zenoh_thread(self._on_sample))
                      for key in (agent.keys.setpoint, agent.keys.plan, agent.keys.telemetry)]
 
     def _on_sample(self, sample) -> None:

@@ -13,7 +13,7 @@ import zenoh
 
 from conftest import REPO, SWARM, children_of, end_processes
 from orchestrator.distributed import _child_env, free_port
-from swarm_common.bus import BusConfig, open_session
+from swarm_common.bus import BusConfig, open_session, watch_liveliness
 from swarm_common.wire import Keys
 
 pytestmark = pytest.mark.slow  # processes
@@ -43,7 +43,7 @@ def wait_tokens(session: zenoh.Session, swarm_id: str, drones: set[str], timeout
             (alive.add if sample.kind == zenoh.SampleKind.PUT else alive.discard)(str(sample.key_expr).rsplit("/", 1)[-1])
             cond.notify_all()
 
-    sub = session.liveliness().declare_subscriber(Keys(swarm_id).alive("controller"), on_alive, history=True)
+    sub = watch_liveliness(session, Keys(swarm_id).alive("controller"), on_alive, history=True)
     try:
         with cond:
             assert cond.wait_for(lambda: drones <= alive, timeout), f"agents up: {sorted(alive)}"

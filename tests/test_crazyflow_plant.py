@@ -128,7 +128,7 @@ def test_cflib_flies_an_emulated_crazyflow_drone_through_take_off_a_setpoint_str
 
     from orchestrator.distributed import REPO, _child_env, free_port
     from simulator.emulator.record import load_record
-    from swarm_common.bus import BusConfig, free_udp_ports, open_session
+    from swarm_common.bus import BusConfig, free_udp_ports, on_zenoh_thread, open_session
     from swarm_common.wire import Keys
     from test_emulator import PoseLog, connected, phases, states, stop_process, stream, wait_tokens, write_crazyflies, \
         wait_until
@@ -138,7 +138,7 @@ def test_cflib_flies_an_emulated_crazyflow_drone_through_take_off_a_setpoint_str
     session = open_session(BusConfig(hub_port=hub_port, is_hub=True))
     keys = Keys(f"cfl{uuid.uuid4().hex[:6]}")
     poses = PoseLog()
-    pose_sub = session.declare_subscriber(keys.mocap("*"), poses.on_sample)
+    pose_sub = session.declare_subscriber(keys.mocap("*"), on_zenoh_thread(poses.on_sample))
     (udp_port,) = free_udp_ports(1)
     toml = write_crazyflies(tmp_path / "crazyflies.toml", {"cf1": udp_port})
     record = tmp_path / "record.jsonl"

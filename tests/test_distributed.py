@@ -10,7 +10,7 @@ import pytest
 
 from conftest import children_of, end_processes
 from orchestrator.distributed import Fault, free_port, run_distributed
-from swarm_common.bus import BusConfig, open_session
+from swarm_common.bus import BusConfig, on_zenoh_thread, open_session
 from swarm_common.runrecord import load_run, recompute_metrics
 from swarm_common.scenario import scenario_from_toml
 from swarm_common.wire import Keys
@@ -303,7 +303,7 @@ def test_one_drones_stop_stops_that_drone_not_the_run(short, tmp_path):
     def stop_cf3():
         session = open_session(BusConfig(hub_port=port))
         got_state = threading.Event()
-        sub = session.declare_subscriber(keys.state("cf3"), lambda s: got_state.set())
+        sub = session.declare_subscriber(keys.state("cf3"), on_zenoh_thread(lambda s: got_state.set()))
         try:
             if got_state.wait(60):
                 session.put(keys.cmd("cf3"), encode(Sequencer().stamp(Command(target="cf3", command="stop"))))
@@ -430,8 +430,9 @@ def test_a_full_runs_folder_is_one_clear_error_and_the_metrics_are_printed(tmp_p
     assert "Traceback" not in done.stderr
     errors = [line for line in done.stderr.splitlines() if "error:" in line]
     assert len(errors) == 1 and "No space left on device" in errors[0] and str(tiny_folder) in errors[0], errors
-    if command == "sim":  # the flight is in memory: its metrics are printed all the same
-        assert "T   " in done.stdout and "(completed)" in done.stdout
+    # The flight is in memory: its metrics are printed all the same. Over the bus, the processes whose
+    # logs cannot be written either (the same folder) fly on: they lose log lines, not the drone.
+    assert "T   " in done.stdout and "(completed)" in done.stdout
 
 
 def test_fuzz_on_every_key_leaves_a_lockstep_run_bit_identical_and_is_counted(short, tmp_path):

@@ -34,7 +34,7 @@ from cflib.utils.encoding import compress_quaternion, decompress_quaternion
 
 from orchestrator.distributed import REPO, _child_env, free_port
 from simulator.emulator.record import load_record
-from swarm_common.bus import BusConfig, free_udp_ports, open_session
+from swarm_common.bus import BusConfig, free_udp_ports, on_zenoh_thread, open_session, watch_liveliness
 from swarm_common.wire import Keys, Pose, decode
 
 pytestmark = pytest.mark.slow  # processes or closed-loop flights: `make test-fast` skips them
@@ -155,7 +155,7 @@ def wait_tokens(session: zenoh.Session, keys: Keys, drones: set[str], proc: subp
             (alive.add if sample.kind == zenoh.SampleKind.PUT else alive.discard)(name)
             cond.notify_all()
 
-    sub = session.liveliness().declare_subscriber(keys.alive("emulator"), on_alive, history=True)
+    sub = watch_liveliness(session, keys.alive("emulator"), on_alive, history=True)
     deadline = time.monotonic() + timeout
     with cond:
         while not drones <= alive:
@@ -187,7 +187,7 @@ def emulator(bus, tmp_path_factory):
     toml = write_crazyflies(tmp / "crazyflies.toml", ports)
     keys = Keys(f"emu{uuid.uuid4().hex[:6]}")
     poses = PoseLog()
-    pose_sub = session.declare_subscriber(keys.mocap("*"), poses.on_sample)
+    pose_sub = session.declare_subscriber(keys.mocap("*"), on_zenoh_thread(poses.on_sample))
     record = tmp / "record.jsonl"
     args = [sys.executable, "-m", "orchestrator.cli", "emulator", "--crazyflies", str(toml),
             "--swarm-id", keys.root.split("/", 1)[1], "--hub-port", str(hub_port), "--record", str(record),

@@ -17,7 +17,7 @@ from mocap_bridge.bridge import MocapBridge, MocapConfig, body_map
 from mocap_bridge.filter import BodyTrack, FilterConfig, Outcome
 from mocap_bridge.sources import BodyFrame
 from orchestrator.distributed import _child_env, free_port
-from swarm_common.bus import BusConfig, open_session
+from swarm_common.bus import BusConfig, on_zenoh_thread, open_session
 from swarm_common.schema import ConfigError, build
 from swarm_common.wire import Event, Keys, MocapStatus, Pose, Sequencer, State, WireError, decode, encode
 
@@ -155,7 +155,7 @@ class BusWatch:
         self.states: dict[str, list[State]] = {}
         self.events: list[Event] = []
         self.statuses: list[MocapStatus] = []
-        self._subs = [session.declare_subscriber(key, self._on_sample)
+        self._subs = [session.declare_subscriber(key, on_zenoh_thread(self._on_sample))
                       for key in (keys.state(), keys.event(), keys.mocap_status())]
 
     def _on_sample(self, sample) -> None:

@@ -23,7 +23,7 @@ import zenoh
 from radio_bridge.bridge import RadioBridge
 from simulator.emulator.config import DroneSpec, EmulatorConfig
 from simulator.emulator.emulator import Emulator
-from swarm_common.bus import BusConfig, free_port, free_udp_ports, open_session
+from swarm_common.bus import BusConfig, free_port, free_udp_ports, on_zenoh_thread, open_session
 from swarm_common.fleet import load_crazyflies
 from swarm_common.wire import Command, Event, Keys, LinkStats, Setpoint, State, decode, encode
 from conftest import wait_until
@@ -53,8 +53,8 @@ class Bus:
         self.keys = Keys(SWARM)
         self.events: queue.Queue[Event] = queue.Queue()
         self.links: queue.Queue[LinkStats] = queue.Queue()
-        self.subs = [self.session.declare_subscriber(self.keys.event("radio"), self._on(self.events)),
-                     self.session.declare_subscriber(self.keys.link(), self._on(self.links))]
+        self.subs = [self.session.declare_subscriber(self.keys.event("radio"), on_zenoh_thread(self._on(self.events))),
+                     self.session.declare_subscriber(self.keys.link(), on_zenoh_thread(self._on(self.links)))]
 
     @staticmethod
     def _on(into: queue.Queue):
@@ -210,7 +210,7 @@ def test_an_orchestrator_that_goes_lands_every_drone_once(bridge, bus):
 
 def test_link_statistics_go_out_on_each_drones_own_key(bridge, bus):
     got: queue.Queue[str] = queue.Queue()
-    sub = bus.session.declare_subscriber(bus.keys.link(), lambda sample: got.put(str(sample.key_expr)))
+    sub = bus.session.declare_subscriber(bus.keys.link(), on_zenoh_thread(lambda sample: got.put(str(sample.key_expr))))
     bridge.publish_link_stats()
     assert sorted(got.get(timeout=5.0) for _ in DRONES) == [bus.keys.link(d) for d in DRONES]
     sub.undeclare()

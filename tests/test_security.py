@@ -10,7 +10,7 @@ import pytest
 import zenoh
 
 from orchestrator.distributed import start_router, stop_router
-from swarm_common.bus import BusConfig, BusError, free_port, open_session
+from swarm_common.bus import BusConfig, BusError, free_port, on_zenoh_thread, open_session, watch_liveliness
 from swarm_common.security import Pki, SecurityError, access_control, agent_identity, grants, identities
 from swarm_common.wire import Clock, Command, Keys, PlanMsg, Sequencer, Setpoint, State, encode
 
@@ -135,8 +135,8 @@ class Observer:
         self.tokens: list[str] = []
         self.cond = threading.Condition()
         keys = Keys(SWARM)
-        self.sub = self.session.declare_subscriber(keys.all(), self._on)
-        self.live = self.session.liveliness().declare_subscriber(keys.alive(), self._on_token)
+        self.sub = self.session.declare_subscriber(keys.all(), on_zenoh_thread(self._on))
+        self.live = watch_liveliness(self.session, keys.alive(), self._on_token)
 
     def _on(self, sample) -> None:
         with self.cond:
