@@ -14,6 +14,7 @@ import os
 
 import numpy as np
 
+from swarm_common.cache import cache_root
 from swarm_common.scenario import CRAZYFLOW_DRONES
 from swarm_common.schema import ConfigError
 
@@ -43,6 +44,9 @@ class CrazyflowFleet:
         # Small arrays: XLA's thread pools would only contend with the bus processes for the cores.
         if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
             os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
+        # XLA's compiled steps kept on disk: the next process with the same fleet starts seconds sooner.
+        os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(cache_root() / "jax"))
+        os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
         try:
             import jax.numpy as jnp
             from crazyflow.control import Control

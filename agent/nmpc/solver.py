@@ -25,6 +25,7 @@ import numpy as np
 from agent.nmpc import problem as problem_module
 from agent.nmpc import terms as terms_module
 from agent.nmpc.problem import Problem, ProblemShape, build_problem
+from swarm_common.cache import cache_root
 
 SOLVERS = ("fatrop", "ipopt")
 
@@ -46,8 +47,7 @@ class SolverSettings:
 
 
 def cache_dir() -> Path:
-    root = os.environ.get("SWARM_CACHE_DIR") or Path.home() / ".cache" / "predictive-swarm"
-    return Path(root) / "solvers"
+    return cache_root() / "solvers"
 
 
 def _options(problem: Problem, settings: SolverSettings, compile: bool) -> dict:
