@@ -18,7 +18,7 @@ pytestmark = pytest.mark.slow  # processes or closed-loop flights: `make test-fa
 WIDE = """
 name = "wide"
 [region]
-length = 3.0
+length = 2.0
 width = 12.0
 [swarm]
 n_agents = 20
@@ -26,7 +26,7 @@ neighbours = 3
 comm_radius = 1.0
 [obstacles]
 density = 0.06
-x_min = 0.8
+x_min = 0.5
 [start]
 center = [-0.5, 6.0, 1.5]
 size = [1.0, 11.0, 0.6]
