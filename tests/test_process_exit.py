@@ -37,7 +37,12 @@ def test_an_agent_whose_log_cannot_be_written_keeps_running(env_with_repo, tmp_p
             agent.wait(8.0)
     finally:
         agent.terminate()
-        agent.wait(20.0)
+        try:
+            agent.wait(20.0)
+        finally:
+            if agent.poll() is None:  # (an agent that hangs on its way out must not outlive the test)
+                agent.kill()
+                agent.wait()
 
 
 class Broken:
