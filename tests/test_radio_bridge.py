@@ -173,7 +173,8 @@ def test_states_setpoints_and_commands_arrive_over_the_bus_and_bad_ones_are_coun
     unknown = State(drone="cf9", tick=4, t=0.4, pos=np.zeros(3), vel=np.zeros(3))
     far = State(drone="cf1", tick=4 + 1_000_000, t=0.4, pos=np.array([0.5, 0.5, 1.0]), vel=np.zeros(3))
     bad = {keys.state_of(unknown): [encode(unknown)], keys.state_of(far): [encode(far)],
-           keys.setpoint("cf2"): [b"garbage", encode(st)], keys.cmd("cf3"): [b"garbage"]}
+           keys.setpoint("cf2"): [b"garbage", encode(st)], keys.cmd("cf3"): [b"garbage"],
+           keys.state("cf1", "c0_0"): [encode(Setpoint(drone="cf1", tick=5, t=0.5, acc=np.zeros(3)))]}  # wrong kind
     for key, payloads in bad.items():
         for payload in payloads:
             bus.session.put(key, payload)
@@ -351,6 +352,8 @@ def test_a_stop_lands_an_airborne_drone_and_ends_the_bridge(emulated, mocap, bus
     bus.put(bus.keys.cmd("all"), Command(target="all", command="takeoff"))
     assert wait_until(lambda: radio.flights["cf1"].phase == "airborne", 15.0), radio.flights["cf1"].phase
     radio.request_stop()  # (airborne waits for a start without a time limit: only the stop lands it)
+    texts = phase_texts(bus, "cf1", "landed")
+    assert texts[-2:] == ["landing: stop command", "landed"], texts  # landed by the stop, not by an error
     runner.join(15.0)
     assert ended == [0] and radio.flights["cf1"].phase == "landed"
     assert emulator.drones["cf1"].model.pos[2] < 0.1
@@ -407,6 +410,13 @@ def test_the_agents_setpoints_fly_the_drone_and_their_end_brakes_it(emulated, mo
         x0 = emulator.drones["cf1"].model.pos[0]
         assert wait_until(lambda: emulator.drones["cf1"].model.pos[0] > x0 + 0.1, 10.0)  # along +x, as asked
         assert abs(emulator.drones["cf1"].model.pos[1]) < 0.05
+        # The drone's loop runs at the extpos rate (50 Hz): neither spinning nor stalling between updates.
+        flight, loops = radio.flights["cf1"], []
+        measured = flight.inputs
+        flight.inputs = lambda now: (loops.append(now), measured(now))[1]
+        time.sleep(1.0)  # (a window to count in, not a wait for something)
+        flight.inputs = measured
+        assert 0.3 * 50 <= len(loops) / (loops[-1] - loops[0]) <= 3 * 50, len(loops)
     finally:
         stop.set()
         agent.join(2.0)
@@ -425,10 +435,10 @@ def test_a_lost_link_is_reported_and_an_emergency_then_sends_nothing(emulated, m
     while last.phase != "lost":
         last = bus.links.get(timeout=5.0)
     assert not last.connected
-    bus.put(bus.keys.cmd("cf1"), Command(target="cf1", command="emergency"))  # no link to send it on
-    bus.put(bus.keys.cmd("cf1"), Command(target="cf1", command="land"))  # (a marker: after the emergency)
-    assert wait_until(lambda: radio.flights["cf1"].commands.empty(), 5.0)
-    assert radio.flights["cf1"].phase == "lost"
+    sent: list[str] = []
+    radio.flights["cf1"].link.emergency_stop = lambda: sent.append("emergency")  # what would go out on it
+    radio.emergency([radio.flights["cf1"]])  # (what an emergency command does, here in the test's thread)
+    assert sent == [] and radio.flights["cf1"].phase == "lost"  # no link to send it on: nothing tried
 
 
 def test_an_error_in_a_drones_loop_is_reported_and_the_drone_lands(emulated, mocap, bus):
