@@ -319,9 +319,9 @@ def main(argv: list[str] | None = None) -> int:
     from radio_bridge.cli import ACTIONS
 
     argv = sys.argv[1:] if argv is None else argv
-    lossy_output()  # a full disk under logs/ loses log lines, never the process
     quick = len(argv) > 1 and argv[0] == "radio" and argv[1] in ACTIONS and argv[1] != "run"
     args = (radio_command_parser() if quick else build_parser()).parse_args(argv)
+    lossy_output("" if quick else args.command)  # a full disk under logs/ loses log lines, never the process
     args.argv = argv[1:]  # after the subcommand (swarm agent passes it on to one process per drone)
     try:
         clock_offset()  # a bad SWARM_CLOCK_OFFSET is refused before anything starts

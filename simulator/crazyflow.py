@@ -34,6 +34,20 @@ def yaw_of(quat_xyzw: np.ndarray) -> float:
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
+JAX_CACHE_BYTES = 256 * 2**20
+
+
+def keep_compiled_steps(jax) -> None:
+    """XLA's compiled steps on disk (``$SWARM_CACHE_DIR/jax`` unless ``JAX_COMPILATION_CACHE_DIR``
+    names a folder): the next process with the same fleet starts seconds sooner. A size cap makes
+    JAX write entries under a file lock, so plants starting together do not corrupt them."""
+    if not jax.config.jax_compilation_cache_dir:
+        jax.config.update("jax_compilation_cache_dir", str(cache_root() / "jax"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    if jax.config.jax_compilation_cache_max_size < 0:
+        jax.config.update("jax_compilation_cache_max_size", JAX_CACHE_BYTES)
+
+
 class CrazyflowFleet:
     """``len(start)`` drones placed at ``start`` (n, 3), level and still; ``command`` sets a drone's
     full-state setpoint, ``fly(blocks)`` advances every drone by blocks x 10 ms."""
@@ -44,10 +58,8 @@ class CrazyflowFleet:
         # Small arrays: XLA's thread pools would only contend with the bus processes for the cores.
         if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
             os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
-        # XLA's compiled steps kept on disk: the next process with the same fleet starts seconds sooner.
-        os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(cache_root() / "jax"))
-        os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
         try:
+            import jax
             import jax.numpy as jnp
             from crazyflow.control import Control
             from crazyflow.drones import Drone
@@ -55,6 +67,7 @@ class CrazyflowFleet:
         except ImportError as exc:
             raise ConfigError(f"the crazyflow plant needs the physics extra: pip install -e '.[physics]' "
                               f"({type(exc).__name__}: {exc})") from None
+        keep_compiled_steps(jax)
         self.jnp, self.drone = jnp, drone
         start = np.asarray(start, dtype=float).reshape(-1, 3)
         self.n = len(start)

@@ -167,17 +167,22 @@ def setup_logging() -> None:
 
 
 class LossyStream(io.TextIOBase):
-    """An output stream whose failed writes are lost, not raised: a process's log on a full disk
-    (or a closed pipe) must not take the process, and with it a drone's control, down."""
+    """An output stream whose failed writes are lost, not raised: a bus process's log on a full
+    disk must not take the process, and with it a drone's control, down. Counts what it lost."""
 
     def __init__(self, stream) -> None:
         self.stream = stream
-        self.lost = 0  # writes that failed
+        self.lost = 0  # writes (or flushes) that failed
 
     def write(self, text: str) -> int:
         try:
             return self.stream.write(text)
-        except (OSError, ValueError):  # ValueError: the stream was closed
+        except OSError:
+            self.lost += 1
+            return len(text)
+        except ValueError:  # a closed stream is lost too; a text it cannot encode is a bug: raise
+            if not self.stream.closed:
+                raise
             self.lost += 1
             return len(text)
 
@@ -197,13 +202,26 @@ class LossyStream(io.TextIOBase):
         return self.stream.fileno()
 
     @property
-    def encoding(self) -> str:
-        return getattr(self.stream, "encoding", "utf-8")
+    def encoding(self) -> str | None:
+        return getattr(self.stream, "encoding", None)
+
+    @property
+    def errors(self) -> str | None:
+        return getattr(self.stream, "errors", None)
+
+    def __getattr__(self, name: str):  # buffer, line_buffering, ...: the stream's own
+        return getattr(self.stream, name)
 
 
-def lossy_output() -> None:
-    """``sys.stdout`` and ``sys.stderr`` as ``LossyStream``s (once)."""
-    for name in ("stdout", "stderr"):
+# Commands that run as a process on the bus for a whole flight: their output is a log.
+BUS_PROCESSES = frozenset({"agent", "central", "sim-bridge", "emulator", "mocap", "radio", "router"})
+
+
+def lossy_output(command: str) -> None:
+    """``sys.stderr`` as a ``LossyStream`` for every command, ``sys.stdout`` too for a bus process
+    (its log). A one-shot command's stdout is its result: a failed write there stays an error."""
+    names = ("stdout", "stderr") if command in BUS_PROCESSES else ("stderr",)
+    for name in names:
         stream = getattr(sys, name)
         if stream is not None and not isinstance(stream, LossyStream):
             setattr(sys, name, LossyStream(stream))

@@ -27,14 +27,30 @@ def test_a_process_that_never_closes_its_session_still_exits(env_with_repo):
 
 
 def test_an_agent_whose_log_cannot_be_written_keeps_running(env_with_repo, tmp_path):
+    import threading
+
+    import zenoh
+
+    from swarm_common.bus import BusConfig, free_port, open_session, watch_liveliness
+    from swarm_common.wire import Keys
+
+    port, swarm = free_port(), "fullog"
+    hub = open_session(BusConfig(hub_port=port, is_hub=True))
+    alive, seen = threading.Event(), []
+    def on_token(sample: zenoh.Sample) -> None:
+        seen.append(sample.kind)
+        alive.set() if sample.kind == zenoh.SampleKind.PUT else alive.clear()
+    sub = watch_liveliness(hub, Keys(swarm).alive("controller", "cf1"), on_token, history=True)
     (tmp_path / "w.toml").write_text('name = "w"\n')
     with open("/dev/full", "w") as full:  # every write fails: No space left on device
         agent = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "agent", "--drone", "cf1", "--scenario",
-                                  str(tmp_path / "w.toml"), "--lockstep"], env=env_with_repo, stdout=full,
-                                 stderr=full)
+                                  str(tmp_path / "w.toml"), "--lockstep", "--swarm-id", swarm, "--hub-port", str(port)],
+                                 env=env_with_repo, stdout=full, stderr=full)
     try:
-        with pytest.raises(subprocess.TimeoutExpired):  # it waits for its run's start, as it should
-            agent.wait(8.0)
+        assert alive.wait(60.0), "the agent never came up"
+        with pytest.raises(subprocess.TimeoutExpired):  # past its first lines: it waits for its run's start
+            agent.wait(3.0)
+        assert alive.is_set() and seen == [zenoh.SampleKind.PUT]
     finally:
         agent.terminate()
         try:
@@ -43,6 +59,15 @@ def test_an_agent_whose_log_cannot_be_written_keeps_running(env_with_repo, tmp_p
             if agent.poll() is None:  # (an agent that hangs on its way out must not outlive the test)
                 agent.kill()
                 agent.wait()
+            sub.undeclare()
+            hub.close()
+
+
+def test_a_one_shot_commands_output_is_its_result_and_a_failed_write_is_an_error(env_with_repo):
+    with open("/dev/full", "w") as full:
+        done = subprocess.run([sys.executable, "-m", "orchestrator.cli", "scenario", "list"], env=env_with_repo,
+                              stdout=full, stderr=subprocess.PIPE, text=True, timeout=60)
+    assert done.returncode == 2 and "No space left on device" in done.stderr, done.stderr
 
 
 class Broken:
@@ -63,3 +88,8 @@ def test_a_lossy_stream_counts_what_it_lost_and_passes_the_rest_on():
     ok = LossyStream(kept)
     print("kept", file=ok)
     assert kept.getvalue() == "kept\n" and ok.lost == 0
+    ascii_only = LossyStream(io.TextIOWrapper(io.BytesIO(), encoding="ascii"))
+    with pytest.raises(UnicodeEncodeError):  # a text the stream cannot encode is a bug, not a full disk
+        ascii_only.write("±")
+    kept.close()
+    assert ok.write("after the end") and ok.lost == 1  # a closed stream loses the line

@@ -420,9 +420,10 @@ def test_the_agents_setpoints_fly_the_drone_and_their_end_brakes_it(emulated, mo
     finally:
         stop.set()
         agent.join(2.0)
-    texts = phase_texts(bus, "cf1", "braking")  # the agent gone: it brakes, then hovers
-    assert texts[-3:] == ["hovering: waiting for the agent", "flying", "braking: agent silent or setpoints stale"]
-    assert phase_texts(bus, "cf1", "hovering") == ["hovering"]
+    texts = phase_texts(bus, "cf1", "hovering")  # up to the hover that waits for the agent
+    while texts[-1] != "hovering":  # the agent gone: it brakes, then hovers (a braking mid-flight, a
+        texts += phase_texts(bus, "cf1", "hovering")  # setpoint late on a loaded machine, flies on)
+    assert "flying" in texts and texts[-2:] == ["braking: agent silent or setpoints stale", "hovering"], texts
 
 
 def test_a_lost_link_is_reported_and_an_emergency_then_sends_nothing(emulated, mocap, bus):
