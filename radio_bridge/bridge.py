@@ -165,8 +165,8 @@ class RadioBridge:
     def _on_orchestrator(self, sample: zenoh.Sample) -> None:
         """The ``swarm fly`` that started this flight is gone (killed, crashed): land every drone."""
         if sample.kind == zenoh.SampleKind.DELETE and not self.stop_requested.is_set():
+            self.request_stop()  # first the landing, then the word of it
             self.event("orchestrator lost: landing every drone")
-            self.request_stop()
 
     def _on_cmd(self, msg: Command, key: str) -> None:
         """Commands are queued to each drone's thread; emergency stops go out at once. ``resume``
