@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 from contextlib import contextmanager
@@ -326,6 +327,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         clock_offset()  # a bad SWARM_CLOCK_OFFSET is refused before anything starts
         return args.func(args)
+    except BrokenPipeError:  # `swarm ... | head`: the reader has what it wanted; quiet, as Unix tools are
+        sys.stderr.flush()
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # (no second error at exit's flush)
+        return 141
     except (ConfigError, OSError, ValueError, TimeoutError, RuntimeError) as exc:  # world errors are ConfigErrors
         # RuntimeError covers swarm_common.bus.BusError (a Zenoh session that cannot open)
         print(f"swarm {args.command}: error: {exc}", file=sys.stderr)

@@ -456,4 +456,5 @@ class Checkpoint:
         except Exception as exc:  # the flight goes on without checkpoints; the final write reports it again
             if self.failed is None:
                 self.failed = f"cannot write the run record in {self.run_dir}: {type(exc).__name__}: {exc}"
-                log.error(self.failed)
+                log.warning("%s; flying on (the metrics are kept in memory, the end of the run tries "
+                            "again)", self.failed)

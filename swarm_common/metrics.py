@@ -272,6 +272,7 @@ def format_summary(summary: Summary, title: str = "") -> str:
     lines.append(f"  min distance     agents {summary.min_agent_distance:.3f} m, "
                  f"obstacle surface {summary.min_obstacle_clearance:.3f} m")
     if np.isfinite(summary.tracking_median):
+        exact = "  (the point-mass plant flies the plan exactly)" if summary.tracking_p99 == 0.0 else ""
         lines.append(f"  tracking         plan vs flown after one period: median {summary.tracking_median * 100:.1f} cm, "
-                     f"p99 {summary.tracking_p99 * 100:.1f} cm")
+                     f"p99 {summary.tracking_p99 * 100:.1f} cm{exact}")
     return "\n".join(lines)

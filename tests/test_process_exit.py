@@ -93,3 +93,16 @@ def test_a_lossy_stream_counts_what_it_lost_and_passes_the_rest_on():
         ascii_only.write("±")
     kept.close()
     assert ok.write("after the end") and ok.lost == 1  # a closed stream loses the line
+
+
+def test_a_reader_that_stops_early_ends_the_command_quietly(env_with_repo):
+    import os
+
+    read, write = os.pipe()
+    os.close(read)  # `swarm scenario list | head -0`: nobody reads
+    try:
+        done = subprocess.run([sys.executable, "-m", "orchestrator.cli", "scenario", "list"], env=env_with_repo,
+                              stdout=write, stderr=subprocess.PIPE, text=True, timeout=60)
+    finally:
+        os.close(write)
+    assert done.returncode == 141 and done.stderr == "", done.stderr  # as a Unix tool ends on SIGPIPE
