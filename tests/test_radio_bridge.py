@@ -10,6 +10,7 @@ tests/test_radio_phases.py; the whole fleet flying, in separate processes, tests
 from __future__ import annotations
 
 import queue
+from dataclasses import replace
 import threading
 import time
 from pathlib import Path
@@ -23,7 +24,7 @@ import zenoh
 from radio_bridge.bridge import RadioBridge
 from simulator.emulator.config import DroneSpec, EmulatorConfig
 from simulator.emulator.emulator import Emulator
-from swarm_common.bus import BusConfig, free_port, free_udp_ports, on_zenoh_thread, open_session
+from swarm_common.bus import FAR_AHEAD, MALFORMED, BusConfig, free_port, free_udp_ports, on_zenoh_thread, open_session
 from swarm_common.fleet import load_crazyflies
 from swarm_common.wire import Command, Event, Keys, LinkStats, Setpoint, State, decode, encode
 from conftest import wait_until
@@ -173,13 +174,19 @@ def test_states_setpoints_and_commands_arrive_over_the_bus_and_bad_ones_are_coun
     unknown = State(drone="cf9", tick=4, t=0.4, pos=np.zeros(3), vel=np.zeros(3))
     far = State(drone="cf1", tick=4 + 1_000_000, t=0.4, pos=np.array([0.5, 0.5, 1.0]), vel=np.zeros(3))
     bad = {keys.state_of(unknown): [encode(unknown)], keys.state_of(far): [encode(far)],
-           keys.setpoint("cf2"): [b"garbage", encode(st)], keys.cmd("cf3"): [b"garbage"],
-           keys.state("cf1", "c0_0"): [encode(Setpoint(drone="cf1", tick=5, t=0.5, acc=np.zeros(3)))]}  # wrong kind
+           keys.setpoint("cf2"): [b"garbage", encode(st), encode(replace(sp, tick=4 + 1_000_000))],
+           keys.setpoint("cf9"): [encode(replace(sp, drone="cf9"))], keys.cmd("cf3"): [b"garbage", encode(Setpoint(drone="cf3", tick=5, t=0.5, acc=np.zeros(3)))],
+           keys.state("cf1", "c7_7"): [encode(Setpoint(drone="cf1", tick=5, t=0.5, acc=np.zeros(3)))]}  # wrong kind
+    assert len(bad) == 6  # (six keys: none of them replaced another in this dict)
     for key, payloads in bad.items():
         for payload in payloads:
             bus.session.put(key, payload)
     expected = {key: len(payloads) for key, payloads in bad.items()}
     assert wait_until(lambda: dict(bridge.bad.counts) == expected), dict(bridge.bad.counts)
+    reasons = bridge.bad.reasons()
+    assert reasons[keys.cmd("cf3")] == {MALFORMED: 2}  # a setpoint there: refused by its kind
+    assert reasons[keys.setpoint("cf2")] == {MALFORMED: 2, FAR_AHEAD: 1}  # a state there too; a forged tick
+    assert reasons[keys.setpoint("cf9")] == {MALFORMED: 1} and bridge.setpoints["cf2"].msg.tick == 4
     assert bridge.states["cf1"].msg.tick == 4 and "cf9" not in bridge.states
 
 
