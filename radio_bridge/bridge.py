@@ -57,7 +57,7 @@ class DroneFlight:
     def inputs(self, now: float) -> Inputs:
         """What this thread knows now: the newest mocap state and setpoint, liveness, the link."""
         link = self.link
-        lost = (link.error or "link lost") if link is not None and link.lost.is_set() else None
+        lost = (link.error or "link lost") if link is not None and link.is_lost else None
         return Inputs(now, self.bridge.states.get(self.id), self.bridge.setpoints.get(self.id),
                       self.id not in self.bridge.controllers_gone, lost)
 
@@ -222,7 +222,7 @@ class RadioBridge:
     def publish_link_stats(self) -> None:
         for flight in self.flights.values():
             link = flight.link
-            msg = LinkStats(drone=flight.id, phase=flight.phase, connected=link is not None and not link.lost.is_set(),
+            msg = LinkStats(drone=flight.id, phase=flight.phase, connected=link is not None and not link.is_lost,
                             sent=link.sent if link else 0, link_quality=link.link_quality if link else -1.0,
                             latency_ms=link.latency_ms if link else -1.0)
             self.session.put(self.keys.link(flight.id), encode(self.seq.stamp(msg)))

@@ -43,6 +43,7 @@ class CrazyflieLink:
         self.sent = 0
         self.latency_ms = -1.0
         self.link_quality = -1.0
+        self.closed = False  # by close(): no longer a loss
         self.cf.fully_connected.add_callback(lambda uri: self.connected.set())
         self.cf.connection_failed.add_callback(self._on_failure)
         self.cf.connection_lost.add_callback(self._on_failure)
@@ -52,6 +53,13 @@ class CrazyflieLink:
     def _on_failure(self, uri: str, message: str) -> None:
         self.error = message
         self.lost.set()
+
+    @property
+    def is_lost(self) -> bool:
+        """The link failed: cflib said so, or dropped its driver without saying. (A send that fails
+        on cflib's own ping thread makes cflib stop that thread from itself, which raises, and its
+        ``connection_lost`` never comes; its driver is gone all the same.)"""
+        return self.lost.is_set() or (self.connected.is_set() and self.cf.link is None and not self.closed)
 
     def _on_latency(self, value: float) -> None:
         self.latency_ms = float(value)
@@ -158,6 +166,7 @@ class CrazyflieLink:
         self.sent += 2
 
     def close(self) -> None:
+        self.closed = True
         try:
             self.cf.close_link()
         except Exception as exc:  # closing a half-open link must not mask the original problem

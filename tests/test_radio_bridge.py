@@ -473,3 +473,15 @@ def test_the_bridge_declares_itself_alive_once_its_links_are_up_and_not_after(em
     runner.join(10.0)
     radio.close()
     assert wait_until(lambda: alive() == [], 5.0), alive()
+
+
+def test_a_link_whose_driver_cflib_dropped_without_a_word_is_lost_but_not_once_closed():
+    from radio_bridge.link import CrazyflieLink
+
+    link = CrazyflieLink("cf1", "udp://127.0.0.1:1")
+    assert not link.is_lost  # never connected: a failure to connect is connect()'s to report
+    link.connected.set()
+    link.cf.link = None  # what cflib's error callback does first, before the callbacks that can raise
+    assert link.is_lost
+    link.close()
+    assert not link.is_lost  # closed by us: not a loss
