@@ -156,7 +156,6 @@ def write_report(exp: ExperimentSet, seeds: int, cells: Sequence[CellResult], fi
                  result: ExperimentResult, machine: Machine, command: str) -> Path:
     """``report.md``: aggregated tables next to the paper's values, figures, timing, machine."""
     out = result.out
-    runs_shown = os.path.relpath(result.runs_dir, out)
     flown_total = sum(c.run_wall_time.total for c in cells if c.run_wall_time.count)
     drones = "/".join(sorted({str(c.scenario.swarm.n_agents) for c in exp.cases}))
     log_wall = sum(e.wall_time_s for e in result.log)
@@ -173,9 +172,10 @@ def write_report(exp: ExperimentSet, seeds: int, cells: Sequence[CellResult], fi
         f"({result.runs_total} in-process runs, {drones} drones)",
         f"- flying time: {clock_text(log_wall)} wall time ({log_wall:.0f} s) for {log_runs} runs in {len(result.log)} "
         f"invocation(s) on {log_workers} worker(s), load average at their start {log_load} "
-        f"(from `{runs_shown}/{LOG_NAME}`; the cores may be shared with other jobs)",
+        f"(`flying_log` in `results.json` beside this report, a copy of `{LOG_NAME}` in the runs folder; "
+        "the cores may be shared with other jobs)",
         f"- this invocation: {clock_text(result.wall_time)} ({result.runs_flown} runs flown, "
-        f"{result.runs_reused} reused from `{runs_shown}/`)"
+        f"{result.runs_reused} reused from the runs folder)"
         + (f", **{len(result.failures)} failed**" if result.failures else ""),
         f"- sum of the per-run wall times (setup + flight, all runs): {flown_total:.0f} s",
         f"- machine: {machine.cores} cores ({machine.processor}, {machine.platform})",

@@ -94,9 +94,9 @@ PAPER_VALUES: dict[tuple[str, str, str], dict[str, PaperValue]] = {
 }
 
 PAPER_SOURCES = {
-    "density": "`../shared/reference/model-notes.md`, *Paper results to reproduce* (T, E_v, Phi_order, "
+    "density": "The team's reference notes (`model-notes.md`, kept with the preprint outside this repository), *Paper results to reproduce* (T, E_v, Phi_order, "
                "collisions; 10 runs per case); PF Phi_obs_safety: preprint section 2.2.",
-    "compare": "`../shared/reference/model-notes.md`, *Single comparison run (density 0.20)*: one run on "
+    "compare": "The team's reference notes (`model-notes.md`, kept with the preprint outside this repository), *Single comparison run (density 0.20)*: one run on "
                "forest C, not an average over seeds (T, E_d, R_d, E_v, R_v); Phi_order (mean ± std over time), "
                "the safeties and the minimum obstacle distance of that run: preprint section 2.1.",
     "scalability": "Preprint section 2.3 (NMPC only; the notes give none, and the paper's PF numbers are in "
