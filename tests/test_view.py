@@ -412,6 +412,24 @@ def test_the_camera_frames_the_region_from_outside_it_whatever_the_drones_do():
     assert "EyeControls3D" not in view_blueprint().root_container.contents[0].contents[0].properties
 
 
+def test_the_camera_frames_the_start_area_with_the_region():
+    """The drones start upstream of the forest: the framed box reaches back to the start box's
+    near edge (or to the first explicit position), and no further than the region elsewhere."""
+    from orchestrator.view.rerun_view import _camera, framed
+
+    boxed = scenario_from_toml("[start]\nkind = \"box\"\ncenter = [-0.5, 5.0, 1.75]\nsize = [1.0, 1.0, 1.0]\n")
+    frame = framed(boxed)
+    assert (frame.x_min, frame.x_max) == pytest.approx((-1.0, boxed.region.x_max))
+    assert (frame.y_min, frame.y_max) == (boxed.region.y_min, boxed.region.y_max)
+    (target,) = _camera(frame).look_target.as_arrow_array().to_pylist()
+    assert target[0] == pytest.approx((-1.0 + boxed.region.x_max) / 2)
+    explicit = scenario_from_toml("[swarm]\nn_agents = 2\n[start]\nkind = \"explicit\"\n"
+                                  "positions = [[-2.0, 1.0, 1.0], [-1.0, 3.0, 1.0]]\n")
+    frame = framed(explicit)
+    assert (frame.x_min, frame.y_min) == (-2.0, explicit.region.y_min)
+    assert frame.x_max == explicit.region.x_max and frame.z_max == explicit.region.z_max
+
+
 def children_of(pid: int) -> list[int]:
     """The PIDs whose parent is ``pid`` (Linux /proc)."""
     out = []

@@ -116,6 +116,24 @@ def view_blueprint(replay: bool = False, region: Region | None = None) -> rrb.Bl
     )
 
 
+def framed(scenario: Scenario) -> Region:
+    """The region widened to take in the start area too (upstream of it, as the paper's start cube
+    is), so that the camera shows every drone at the start, not only the forest."""
+    from dataclasses import replace
+
+    region, start = scenario.region, scenario.start
+    if start.kind == "box":
+        centre, half = np.array(scenario.start_center), np.array(start.size) / 2
+        low, high = centre - half, centre + half
+    elif start.positions:
+        low, high = np.min(start.positions, axis=0), np.max(start.positions, axis=0)
+    else:
+        return region
+    x_min, y_min = min(region.x_min, float(low[0])), min(region.y_min, float(low[1]))
+    x_max, y_max = max(region.x_max, float(high[0])), max(region.y_max, float(high[1]))
+    return replace(region, x_min=x_min, y_min=y_min, length=x_max - x_min, width=y_max - y_min)
+
+
 def _camera(region: Region) -> rrb.EyeControls3D:
     """Looking at the middle of the region from before its near edge and outside its right side, from above."""
     import rerun.blueprint as rrb
@@ -221,7 +239,7 @@ class RerunSink:
             for name in self._order:
                 self._drone(name)
             rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-            rec.send_blueprint(view_blueprint(self.replay, region))  # now the camera can frame the region
+            rec.send_blueprint(view_blueprint(self.replay, framed(scenario)))  # now the camera can frame the flight
             rec.log("world/region", rr.Boxes3D(
                 mins=[[region.x_min, region.y_min, region.z_min]], sizes=[[region.length, region.width, height]],
                 colors=[(150, 150, 150)], fill_mode="majorwireframe",
