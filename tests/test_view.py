@@ -399,13 +399,13 @@ def test_a_replay_plays_from_its_start_and_every_drone_fits_the_solve_time_legen
 
 def test_the_camera_frames_the_region_from_outside_it_whatever_the_drones_do():
     """Fixed on the region (not fitted to the data: a drone lost 19 m away had shrunk the forest to
-    a dot): it looks at the region's middle from before its near edge, beside it and above it."""
+    a dot): it looks 40 % of the way into the region from before its near edge, beside it and above it."""
     from orchestrator.view.rerun_view import _camera, view_blueprint
 
     region = scenario_from_toml("[region]\nx_min = -3.0\ny_min = 2.0\nlength = 8.0\nwidth = 6.0\n").region
     eye = _camera(region)
     (position,), (target,) = eye.position.as_arrow_array().to_pylist(), eye.look_target.as_arrow_array().to_pylist()
-    assert target == pytest.approx([1.0, 5.0, (region.z_min + region.z_max) / 2])
+    assert target == pytest.approx([-3.0 + 0.4 * 8.0, 5.0, (region.z_min + region.z_max) / 2])
     assert position[0] < region.x_min and position[1] < region.y_min and position[2] > region.z_max
     swarm_view = view_blueprint(region=region).root_container.contents[0].contents[0]
     assert "EyeControls3D" in swarm_view.properties
@@ -422,7 +422,7 @@ def test_the_camera_frames_the_start_area_with_the_region():
     assert (frame.x_min, frame.x_max) == pytest.approx((-1.0, boxed.region.x_max))
     assert (frame.y_min, frame.y_max) == (boxed.region.y_min, boxed.region.y_max)
     (target,) = _camera(frame).look_target.as_arrow_array().to_pylist()
-    assert target[0] == pytest.approx((-1.0 + boxed.region.x_max) / 2)
+    assert target[0] == pytest.approx(-1.0 + 0.4 * (boxed.region.x_max + 1.0))
     explicit = scenario_from_toml("[swarm]\nn_agents = 2\n[start]\nkind = \"explicit\"\n"
                                   "positions = [[-2.0, 1.0, 1.0], [-1.0, 3.0, 1.0]]\n")
     frame = framed(explicit)

@@ -135,12 +135,13 @@ def framed(scenario: Scenario) -> Region:
 
 
 def _camera(region: Region) -> rrb.EyeControls3D:
-    """Looking at the middle of the region from before its near edge and outside its right side, from above."""
+    """Looking along the migration at a point 40 % of the way through the region, from behind its
+    near edge and outside its right side, from above: the start in the foreground, the forest beyond."""
     import rerun.blueprint as rrb
 
     span = max(region.length, region.width)
-    target = [region.x_min + region.length / 2, region.y_min + region.width / 2, (region.z_min + region.z_max) / 2]
-    eye = [region.x_min - 0.1 * span, region.y_min - 0.45 * span, region.z_max + 0.4 * span]
+    target = [region.x_min + 0.4 * region.length, region.y_min + region.width / 2, (region.z_min + region.z_max) / 2]
+    eye = [region.x_min - 0.25 * span, region.y_min - 0.35 * span, region.z_max + 0.45 * span]
     return rrb.EyeControls3D(position=eye, look_target=target, eye_up=[0.0, 0.0, 1.0])
 
 
