@@ -26,15 +26,18 @@ print(repr(res.w.round(9).tolist()), res.success)
 """
 
 
-def run(env):
-    return subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env,
+def run(env, cwd=None):
+    return subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env, cwd=cwd,
                           timeout=300, check=True)
 
 
 def test_second_process_loads_the_compiled_solver(tmp_path, env_with_repo, monkeypatch):
     env = {**env_with_repo, "SWARM_CACHE_DIR": str(tmp_path)}
-    first = run(env)
+    user_folder = tmp_path / "user"
+    user_folder.mkdir()
+    first = run(env, cwd=user_folder)
     assert "compiling fatrop solver" in first.stderr
+    assert list(user_folder.iterdir()) == []  # CasADi's generated C file does not stay where the user is
     monkeypatch.setenv("SWARM_CACHE_DIR", str(tmp_path))
     shape = ProblemShape(agents=1, external=1, horizon=4, control_horizon=4, obstacle_slots=1, dt=0.1)
     cached = cache_dir() / f"fatrop-{formulation_key(shape, SolverSettings('fatrop', 30), True)}.casadi"

@@ -50,7 +50,14 @@ def cache_dir() -> Path:
     return cache_root() / "solvers"
 
 
-def _options(problem: Problem, settings: SolverSettings, compile: bool) -> dict:
+def _jit_name(key: str) -> str:
+    """The generated C file's prefix, unique to this build: CasADi's nlpsol writes a copy of the file
+    (``<prefix><random>.c``) to the current folder whatever ``jit_options.directory`` says, and
+    leaves it there; ``load_or_build`` removes it."""
+    return f"jit_nmpc_{key}_{os.getpid()}_"
+
+
+def _options(problem: Problem, settings: SolverSettings, compile: bool, jit_name: str = "jit_nmpc") -> dict:
     opts: dict = {"print_time": False, "expand": True, "error_on_fail": False}
     common = {"max_iter": settings.max_iter, "mu_init": 1e-2, "tol": settings.tol}
     if settings.kind == "fatrop":
@@ -60,7 +67,7 @@ def _options(problem: Problem, settings: SolverSettings, compile: bool) -> dict:
     if compile:
         scratch = cache_dir() / "build"  # the compiler's temporary files: here, not in the user's folder
         scratch.mkdir(parents=True, exist_ok=True)
-        opts.update(jit=True, compiler="shell", jit_serialize="embed", jit_temp_suffix=True,
+        opts.update(jit=True, compiler="shell", jit_serialize="embed", jit_temp_suffix=True, jit_name=jit_name,
                     jit_options={"flags": ["-O1"], "verbose": False, "directory": f"{scratch}{os.sep}"})
     return opts
 
@@ -96,7 +103,12 @@ def load_or_build(problem: Problem, settings: SolverSettings, compile: bool) -> 
         shape = problem.shape
         print(f"compiling {kind} solver (agents={shape.agents}, external={shape.external}, "
               f"P={shape.horizon}); cached afterwards in {folder} ...", file=sys.stderr, flush=True)
-        solver = ca.nlpsol("nmpc", kind, problem.nlp, _options(problem, settings, compile))
+        name = _jit_name(key)
+        try:
+            solver = ca.nlpsol("nmpc", kind, problem.nlp, _options(problem, settings, compile, name))
+        finally:
+            for stray in Path.cwd().glob(f"{name}*.c"):  # not in the user's folder (see ``_jit_name``)
+                stray.unlink(missing_ok=True)
         tmp = path.with_suffix(f".tmp{os.getpid()}")
         solver.save(str(tmp))
         tmp.replace(path)
