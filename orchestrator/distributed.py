@@ -33,6 +33,7 @@ from orchestrator.recorder import Checkpoint, Recorder
 from orchestrator.view.rerun_view import end_view, open_world_view
 from swarm_common.wire import drone_ids
 from swarm_common.bus import CONTROL, BusConfig, Impairment, PhysicalBounds, free_port, open_session, watch_liveliness
+from swarm_common.cli import ProgressLine
 from swarm_common.metrics import Summary
 from swarm_common.runrecord import new_run_dir, write_info, write_run, write_trajectory
 from swarm_common.scenario import Scenario
@@ -260,7 +261,7 @@ def run_distributed(
                                                               clock="lockstep" if lockstep else "realtime"))),
                     **CONTROL)
         children.start_cpu_clock()
-        last_print = 0.0
+        last_print, line = 0.0, ProgressLine()
         holds_seen, planned_holds = 0, fault_plan.hold_ticks()
         while not recorder.done.wait(0.05):
             t = recorder.last_tick * dt
@@ -287,13 +288,12 @@ def run_distributed(
             run.check_router()
             if progress and time.perf_counter() - last_print > 1.0:
                 last_print = time.perf_counter()
-                print(f"\r  t = {t:5.1f} s  messages {recorder.messages}", end="", file=sys.stderr, flush=True)
+                line.show(f"  t = {t:5.1f} s  messages {recorder.messages}")
         flight_wall, cpu = children.cpu_fractions()
         if not recorder.wait_last_states(10.0):
             print(f"the last states (tick {recorder.done_tick}) did not all reach the recorder within 10 s; "
                   "the record ends earlier", file=sys.stderr)
-        if progress:
-            print(file=sys.stderr)
+        line.end()
     except BaseException as exc:  # Ctrl-C, SIGTERM, SIGHUP, a child that died: stop, keep the record, re-raise
         failure = exc
     finally:

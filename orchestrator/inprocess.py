@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -75,8 +74,6 @@ def run_inprocess(
     policy = make_policy(world, controller, mode)
     setup = time.perf_counter() - start
     result = fly(world, policy, print_progress() if progress else None)
-    if progress:
-        print(file=sys.stderr)
     status = result.trajectory.extra["status"][:-1]
     info = {
         "controller": controller,

@@ -7,7 +7,6 @@ plans published at the previous step); the centralized NMPC is another policy.
 
 from __future__ import annotations
 
-import sys
 import time
 from dataclasses import dataclass
 from typing import Callable, Protocol, Sequence
@@ -17,6 +16,7 @@ import numpy as np
 from agent.controller import ControlOutput, Controller, Observation, Plan
 from agent.observation import Heard, build_observation, choose_neighbours
 from simulator.physics import make_physics
+from swarm_common.cli import ProgressLine
 from swarm_common.runrecord import Trajectory
 from swarm_common.wire import drone_ids
 from swarm_common.world import World
@@ -124,9 +124,10 @@ def fly(
     return FlightResult(trajectory, bool(crossed.all()), time.perf_counter() - wall_start, k)
 
 
-def print_progress(stream=sys.stderr) -> Callable[..., None]:
+def print_progress(stream: ProgressLine | None = None) -> Callable[..., None]:
     """A one-line progress display: step, simulated time, progress of the last drone; redrawn at
-    most twice a second, and once more at the end (``done``) with how the flight ended."""
+    most twice a second, and once more at the end (``done``) with how the flight ended, then left."""
+    line = stream or ProgressLine()
     last = [0.0]
 
     def show(step: int, max_steps: int, rear: float, done: bool = False) -> None:
@@ -137,7 +138,8 @@ def print_progress(stream=sys.stderr) -> Callable[..., None]:
                 why = f"ends when every drone has crossed; at most {max_steps}"
             else:
                 why = "every drone has crossed" if step < max_steps else "the step cap"
-            stream.write(f"\r  step {step:5d} ({why})  rear drone at x = {rear:6.2f} m" + " " * 20)
-            stream.flush()
+            line.show(f"  step {step:5d} ({why})  rear drone at x = {rear:6.2f} m" + " " * 20, final=done)
+            if done:
+                line.end()
 
     return show

@@ -12,7 +12,8 @@ import io
 import logging
 import re
 import sys
-from typing import TYPE_CHECKING, Protocol
+import time
+from typing import TYPE_CHECKING, Protocol, TextIO
 
 from swarm_common.scenario import Scenario, load_scenario
 from swarm_common.schema import ConfigError
@@ -164,6 +165,39 @@ def bus_from_args(args: argparse.Namespace, identity: str = "") -> BusConfig:
 def setup_logging() -> None:
     """One log format for every process (each writes its own log file under a run's ``logs/``)."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+
+
+class ProgressLine:
+    """A progress display on ``stream`` (default stderr). On a terminal it is one line redrawn in
+    place; in a log or a pipe it is a plain line at most every ``log_every`` s and at the end, so
+    that a redirected log holds no carriage returns. ``tty`` overrides the guess (tests)."""
+
+    def __init__(self, stream: TextIO | None = None, log_every: float = 10.0, tty: bool | None = None) -> None:
+        self.stream = stream if stream is not None else sys.stderr
+        is_tty = getattr(self.stream, "isatty", None)
+        self.tty = tty if tty is not None else bool(is_tty and is_tty())
+        self.log_every = log_every
+        self.last = -float("inf")
+        self.drawn = False
+
+    def show(self, text: str, final: bool = False) -> None:
+        """Draw ``text`` (``final``: the last one, always written)."""
+        now = time.monotonic()
+        if self.tty:
+            self.stream.write("\r" + text)
+        elif final or now - self.last >= self.log_every:
+            self.stream.write(text.strip() + "\n")
+        else:
+            return
+        self.last, self.drawn = now, True
+        self.stream.flush()
+
+    def end(self) -> None:
+        """Leave the line: a newline after an in-place line; nothing in a log."""
+        if self.tty and self.drawn:
+            self.stream.write("\n")
+            self.stream.flush()
+        self.drawn = False
 
 
 class LossyStream(io.TextIOBase):

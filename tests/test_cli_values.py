@@ -181,14 +181,37 @@ def test_the_progress_line_is_drawn_at_the_last_step_and_says_how_the_flight_end
     import io
 
     from simulator.flight import print_progress
+    from swarm_common.cli import ProgressLine
 
     out = io.StringIO()
-    show = print_progress(out)
+    show = print_progress(ProgressLine(out, tty=True))
     show(0, 600, -1.0)
     show(5, 600, 0.0)  # within half a second of the last line: not drawn
     show(218, 600, 10.0, True)
+    assert out.getvalue().endswith("\n")  # the line is left at the end
     lines = out.getvalue().split("\r")[1:]
     assert [line.split("(")[0].strip() for line in lines] == ["step     0", "step   218"]
     assert "(every drone has crossed)  rear drone at x =  10.00 m" in lines[-1]
     show(600, 600, 3.0, True)
     assert "step   600 (the step cap)" in out.getvalue().split("\r")[-1]
+
+
+def test_in_a_log_the_progress_is_plain_lines_now_and_then_and_the_last_one():
+    """Redirected to a file (not a terminal), no carriage returns: the first line, then at most
+    one per ``log_every`` s, and the final one whatever the time."""
+    import io
+
+    from swarm_common.cli import ProgressLine
+
+    out = io.StringIO()
+    assert not ProgressLine(out).tty  # a StringIO is no terminal
+    line = ProgressLine(out, log_every=3600.0)
+    line.show("  step 1")
+    line.show("  step 2")  # within the hour: not written
+    line.show("  step 3 (done)", final=True)
+    line.end()
+    assert out.getvalue() == "step 1\nstep 3 (done)\n"
+    every = ProgressLine(io.StringIO(), log_every=0.0)
+    every.show("a")
+    every.show("b")
+    assert every.stream.getvalue() == "a\nb\n"

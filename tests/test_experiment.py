@@ -16,6 +16,7 @@ from orchestrator.cli import build_parser
 from orchestrator.experiments.cli import run_experiment
 from orchestrator.experiments.report import Aggregate, format_aggregate
 from orchestrator.experiments.runner import ProgressBar, is_finished, plan_jobs
+from swarm_common.cli import ProgressLine
 from orchestrator.experiments.sets import METRICS, MODEL_LABELS, PAPER_VALUES, SETS, ExperimentCase, ExperimentSet
 from orchestrator.experiments.sweep import MODELS, summary_row
 from swarm_common.metrics import SERIES, Summary
@@ -140,7 +141,7 @@ def test_cli_registers_experiment(tmp_path):
 
 
 def test_progress_bar_shows_runs_elapsed_and_eta(capsys):
-    bar = ProgressBar(total=10, reused=4, stream=sys.stderr)
+    bar = ProgressBar(total=10, reused=4, line=ProgressLine(sys.stderr, tty=True))
     bar.update()
     bar.advance("forest-a pf s0")
     bar.close()

@@ -16,10 +16,11 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Sequence, TextIO
+from typing import Sequence
 
 from orchestrator.experiments.sets import MODEL_COST, ExperimentSet
 from orchestrator.experiments.sweep import MODELS
+from swarm_common.cli import ProgressLine
 from swarm_common.scenario import Scenario
 from swarm_common.world import make_world
 
@@ -100,9 +101,9 @@ def clock_text(seconds: float) -> str:
 class ProgressBar:
     """``[#####.....] 12/90 runs  elapsed 1:23  ETA 4:10`` on stderr, redrawn in place."""
 
-    def __init__(self, total: int, reused: int, stream: TextIO | None = None, width: int = 30) -> None:
+    def __init__(self, total: int, reused: int, line: ProgressLine | None = None, width: int = 30) -> None:
         self.total, self.done, self.reused = total, reused, reused
-        self.stream, self.width = stream or sys.stderr, width
+        self.line, self.width = line or ProgressLine(log_every=60.0), width
         self.started = time.perf_counter()
 
     def update(self, last: str = "") -> None:
@@ -111,17 +112,16 @@ class ProgressBar:
         remaining = self.total - self.done
         eta = elapsed / flown * remaining if flown else float("nan")
         filled = int(self.width * self.done / max(self.total, 1))
-        self.stream.write(f"\r  [{'#' * filled}{'.' * (self.width - filled)}] {self.done}/{self.total} runs  "
-                          f"elapsed {clock_text(elapsed)}  ETA {clock_text(eta if remaining else 0.0)}  {last:<32}")
-        self.stream.flush()
+        self.line.show(f"  [{'#' * filled}{'.' * (self.width - filled)}] {self.done}/{self.total} runs  "
+                       f"elapsed {clock_text(elapsed)}  ETA {clock_text(eta if remaining else 0.0)}  {last:<32}",
+                       final=not remaining)
 
     def advance(self, last: str) -> None:
         self.done += 1
         self.update(last)
 
     def close(self) -> None:
-        self.stream.write("\n")
-        self.stream.flush()
+        self.line.end()
 
 
 def fly_pending(pending: Sequence[RunJob], total: int, workers: int, progress: bool = True) -> list[RunDone]:

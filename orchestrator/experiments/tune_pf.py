@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import tomli_w
 
+from swarm_common.cli import ProgressLine
 from swarm_common.scenario import PfParams, Scenario
 
 # Search box per parameter (lower, upper); CMA-ES works on the unit cube mapped onto it.
@@ -66,7 +67,7 @@ def _bar(done: int, total: int, best: float, started: float) -> str:
     width = 30
     filled = int(width * done / max(total, 1))
     elapsed = time.perf_counter() - started
-    return f"\r  [{'#' * filled}{'.' * (width - filled)}] gen {done}/{total}  best {best:.4f}  {elapsed:5.0f} s"
+    return f"  [{'#' * filled}{'.' * (width - filled)}] gen {done}/{total}  best {best:.4f}  {elapsed:5.0f} s"
 
 
 def write_overlay(params: PfParams, output: Path, comment: str) -> None:
@@ -108,6 +109,7 @@ def tune_pf(
     es = state["es"]
     started = time.perf_counter()
     ctx = multiprocessing.get_context("spawn")
+    line = ProgressLine(log_every=60.0)
     with ctx.Pool(max(1, workers)) as pool:
         while state["generation"] < generations:
             candidates = es.ask()
@@ -120,9 +122,9 @@ def tune_pf(
             state_path.parent.mkdir(parents=True, exist_ok=True)
             with state_path.open("wb") as fh:
                 pickle.dump(state, fh)
-            sys.stderr.write(_bar(state["generation"], generations, state["best"], started))
-            sys.stderr.flush()
-    sys.stderr.write("\n")
+            line.show(_bar(state["generation"], generations, state["best"], started),
+                      final=state["generation"] == generations)
+    line.end()
     params = to_params(state["best_unit"], scenario.pf)
     write_overlay(
         params, output,
