@@ -155,7 +155,8 @@ class AgentProcess:
         # Test harness: the neighbours' states and plans cross a lossy link (own state does not).
         self.lossy = dict(impaired=ImpairedLink(impairment), spared=frozenset({drone})) if impairment else {}
         self.order = TickOrder(dt)  # states and clock: newest first, forged far-future ticks dropped
-        self.plan_order = TickOrder(dt, keep_old=True)  # plans are filed by tick: a resent older one counts
+        self.plan_order = TickOrder(dt, keep_old=True, follows=self.order)  # plans are filed by tick: a resent
+        # older one counts; a plan as new as the newest state is never far ahead
         self.lossy["order"] = self.order
         self.lossy["bounds"] = bounds
         self.session = open_session(bus)

@@ -369,11 +369,15 @@ class TickOrder:
     """
 
     def __init__(self, dt: float, keep_old: bool = False, slack: int = 20, confirm: int = 5,
-                 clock: Callable[[], float] = time.monotonic, ceiling: Callable[[], int] | None = None) -> None:
+                 clock: Callable[[], float] = time.monotonic, ceiling: Callable[[], int] | None = None,
+                 follows: TickOrder | None = None) -> None:
         """``ceiling``: for the receiver that makes the ticks (the simulator), the newest tick that
-        exists; one beyond it is forged, refused as "far" and never adopted."""
+        exists; one beyond it is forged, refused as "far" and never adopted. ``follows``: another
+        order whose newest tick counts as this one's too (plans follow states: a plan as new as
+        the newest state is plausible, however long no plan has come, as when the last neighbour
+        went out of range a while ago, in a lockstep run faster than real time)."""
         self.dt, self.keep_old, self.slack, self.confirm, self.clock = dt, keep_old, slack, confirm, clock
-        self.ceiling = ceiling
+        self.ceiling, self.follows = ceiling, follows
         self.newest: dict[str, int] = {}  # stream -> its newest tick accepted
         self.front = (0, clock())  # the newest tick accepted on any stream, and when
         self.rival: dict[tuple[str, str], tuple[int, int]] = {}  # (stream, verdict) -> (last, advances in a row)
@@ -396,6 +400,8 @@ class TickOrder:
                 verdict = "old"
             else:
                 front, when = self.front
+                if self.follows is not None and self.follows.front[0] > front:
+                    front, when = self.follows.front  # (a tuple, replaced whole: read without its lock)
                 verdict = "new" if tick <= front + self.slack + 2 * (now - when) / self.dt else "far"
             if verdict != "new":
                 rival = (stream, verdict)  # behind and ahead are told apart: replays do not mix with restarts

@@ -44,6 +44,24 @@ def test_the_bound_grows_with_the_time_since_the_newest_tick():
     assert order.admit("state/cf1", 180) == "far"
 
 
+def test_an_order_that_follows_another_is_bounded_by_the_newest_tick_of_either():
+    """Plans follow states: a plan as new as the newest state is plausible, however long no plan
+    came (time does not pass here, as in a lockstep run faster than real time); one far past both
+    is not."""
+    clock = Clock()
+    states = TickOrder(0.1, clock=clock)
+    plans = TickOrder(0.1, keep_old=True, clock=clock, follows=states)
+    alone = TickOrder(0.1, keep_old=True, clock=clock)
+    for order in (plans, alone):
+        assert order.admit("plan/cf2", 2) == "new"
+    for k in range(3, 204, 10):
+        assert states.admit("state/cf1", k) == "new"
+    assert alone.admit("plan/cf2", 203) == "far"
+    assert plans.admit("plan/cf2", 203) == "new"
+    assert plans.admit("plan/cf3", 203 + 21) == "far"  # past the slack of the newest state too
+    assert states.newest_tick("plan/cf2") is None  # the order followed is not changed
+
+
 def test_a_forgery_that_got_in_first_loses_to_the_real_stream():
     """One forged tick adopted (within the slack of a fresh receiver), then the real stream from 0,
     with refused far-future forgeries between its messages: adopted after ``confirm`` advances."""

@@ -1,0 +1,98 @@
+"""One bus agent at the edges its other tests leave: a drone that comes back into range many ticks
+on, a lossy link, a start before any states' source is up, the first ticks of a real-time run, the
+traffic counters it publishes. A real Zenoh session in this process, as in tests/test_agent_process.py
+(whose helpers these tests use); mutation testing found each rule unchecked."""
+
+from __future__ import annotations
+
+import pytest
+
+from agent.process import AgentProcess
+from swarm_common.bus import TRAFFIC, Impairment
+from swarm_common.wire import Command, encode
+from test_agent_process import Outbox, agent_on, bus, make_agent, plan, ranged, state  # noqa: F401 (bus, ranged: fixtures)
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(60)]
+
+
+def test_a_drone_back_in_range_many_ticks_on_is_heard_at_once(ranged, bus):
+    """Out of range, a drone is forgotten: when it comes back, 200 ticks later, its first state and
+    plan are taken at once, neither refused nor mixed with what it sent before it left."""
+    agent, keys = ranged, bus.keys
+    own = state("cf1", 2)
+    assert bus.put_until(keys.state_of(own), encode(own), lambda: "cf1" in agent.states)
+    near = state("cf2", 2)
+    assert bus.put_until(keys.state_of(near), encode(near), lambda: "cf2" in agent.states)
+    assert bus.put_until(keys.plan("cf2"), encode(plan("cf2", 2)), lambda: 2 in agent.plans.get("cf2", {}))
+    away = state("cf2", 3, x=agent.hearing.heard + 0.1)  # past hearing, on a cell still subscribed
+    assert bus.put_until(keys.state_of(away), encode(away), lambda: agent.overheard == 1)
+    assert "cf2" not in agent.states and "cf2" not in agent.plans
+    for tick in range(13, 204, 10):  # meanwhile its own drone flies on (each step within the slack)
+        own = state("cf1", tick)
+        assert bus.put_until(keys.state_of(own), encode(own), lambda: agent.states["cf1"].tick == own.tick)
+    back = state("cf2", 203)
+    assert bus.put_until(keys.state_of(back), encode(back), lambda: "cf2" in agent.states)
+    assert bus.put_until(keys.plan("cf2"), encode(plan("cf2", 203)), lambda: 203 in agent.plans.get("cf2", {}))
+    assert agent.states["cf2"].tick == 203 and list(agent.plans["cf2"]) == [203] and agent.bad.total == 0
+
+
+@pytest.mark.parametrize("lockstep", [True, False], ids=["lockstep", "realtime"])
+def test_a_lossy_link_loses_the_neighbours_messages_but_never_the_drones_own_state(bus, lockstep):
+    """The test harness's impairment (``--impair``): every neighbour's state and plan dropped at
+    ``drop=1``, while the drone's own state, which comes from its own mocap or simulator, arrives."""
+    agent = agent_on(bus, lockstep, impairment=Impairment(drop=1.0))
+    keys = bus.keys
+    try:
+        first = state("cf1", 1)
+        assert bus.put_until(keys.state_of(first), encode(first), lambda: "cf1" in agent.states)
+        for _ in range(20):
+            bus.session.put(keys.state_of(state("cf2", 1)), encode(state("cf2", 1)))
+            bus.session.put(keys.plan("cf2"), encode(plan("cf2", 1)))
+        marker = state("cf1", 2)  # sent after them: once it is in, they have been handled
+        assert bus.put_until(keys.state_of(marker), encode(marker), lambda: agent.states["cf1"].tick == 2)
+        assert "cf2" not in agent.states and "cf2" not in agent.plans and agent.bad.total == 0
+    finally:
+        agent.close()
+
+
+@pytest.mark.parametrize("lockstep", [True, False], ids=["lockstep", "realtime"])
+def test_an_agent_started_before_any_source_is_up_has_not_lost_it(lockstep):
+    """Started with no simulator or mocap bridge up yet: nothing was lost, so it waits and goes on."""
+    agent = make_agent(lockstep)
+    try:
+        agent._on_cmd(Command(target="all", command="start"), "k")
+        assert agent.started and not agent.sources
+        assert agent.source_lost() is False
+    finally:
+        agent.close()
+
+
+def test_real_time_acts_on_the_first_two_ticks():
+    agent = make_agent(False)
+    try:
+        for tick in (0, 1):
+            agent._on_state(state("cf1", tick), "k")
+        assert [agent.ticks.get(timeout=1.0) for _ in range(2)] == [0, 1]
+    finally:
+        agent.close()
+
+
+def test_the_telemetry_carries_this_processes_traffic_counters():
+    """``messages_in``, ``bytes_in``, ``messages_out``, ``bytes_out``: the process's totals just
+    before the step (a receiver adds up their differences)."""
+    agent: AgentProcess = make_agent(False)
+    outbox = Outbox(agent)
+    try:
+        agent._on_state(state("cf1", 1), "k")
+        assert agent.step(1)  # puts its three messages: the counters are not all zero
+        outbox.take(3)
+        agent._on_state(state("cf1", 2), "k")
+        before = TRAFFIC.counters()
+        assert agent.step(2)
+        telemetry = next(m for m in outbox.take(3) if m.kind == "telemetry")
+        assert before["messages_out"] >= 3 and before["bytes_out"] > 0
+        assert {name: getattr(telemetry, name) for name in before} == before
+    finally:
+        outbox.close()
+        agent.close()
+
