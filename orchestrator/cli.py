@@ -205,13 +205,27 @@ def cmd_fly(args: argparse.Namespace) -> int:
     return 0
 
 
+COMMAND_ROLES = {  # `swarm --help` lists the commands by what they are for
+    "fly and compare": ("sim", "run", "fly", "compare", "sweep", "experiment", "tune-pf", "bench"),
+    "look at a run": ("view", "metrics", "scenario"),
+    "one process of a flight (`run` and `fly` start them; by hand on other machines, docs/multi-machine.md)":
+        ("agent", "central", "sim-bridge", "emulator", "mocap", "radio", "router"),
+    "secure mode (docs/security.md)": ("pki",),
+}
+
+
+def commands_by_role() -> str:
+    return "commands by role:\n" + "\n".join(f"  {role}:\n    {', '.join(names)}" for role, names in COMMAND_ROLES.items())
+
+
 def build_parser() -> argparse.ArgumentParser:
     from orchestrator.view.rerun_view import add_view_arg
     from simulator.emulator.plants import PHYSICS
     from swarm_common.scenario import PLANTS
 
-    parser = argparse.ArgumentParser(prog="swarm", description="Predictive Swarm: NMPC aerial swarms.")
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = argparse.ArgumentParser(prog="swarm", description="Predictive Swarm: NMPC aerial swarms.",
+                                     epilog=commands_by_role(), formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("sim", help="fly a swarm in-process in simulation and write a run record")
     add_scenario_args(p)
@@ -219,7 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="pf, nmpc (default), or a plug-in controller (examples/custom_controller.py)")
     p.add_argument("--mode", choices=("decentralized", "centralized"), default="decentralized",
                    help="one controller per drone (default), or the paper's centralized NMPC")
-    p.add_argument("--agents", type=at_least(1), default=None, help="override swarm.n_agents")
+    p.add_argument("--agents", type=at_least(1), default=None, help="override swarm.n_agents (default: the scenario's)")
     p.add_argument("--plant", choices=PLANTS, default=None,
                    help="override realism.plant: double-integrator (the NMPC's own model) or crazyflow "
                         "(Crazyflie 2.x models fed full-state setpoints as the radio bridge feeds real ones)")
@@ -252,7 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     clock = p.add_mutually_exclusive_group()
     clock.add_argument("--lockstep", action="store_true", default=True, help="reproducible clock (default)")
     clock.add_argument("--realtime", action="store_true", help="wall clock, agents asynchronous")
-    p.add_argument("--agents", type=at_least(1), default=None, help="override swarm.n_agents")
+    p.add_argument("--agents", type=at_least(1), default=None, help="override swarm.n_agents (default: the scenario's)")
     p.add_argument("--plant", choices=PLANTS, default=None,
                    help="override realism.plant: double-integrator (the NMPC's own model) or crazyflow "
                         "(Crazyflie 2.x models fed full-state setpoints as the radio bridge feeds real ones)")

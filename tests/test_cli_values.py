@@ -169,6 +169,21 @@ def test_every_option_has_help_that_names_its_default(parser):
     assert not missing, "\n".join(missing)
 
 
+def test_swarm_help_lists_every_command_under_exactly_one_role(capsys):
+    import argparse
+
+    from orchestrator.cli import COMMAND_ROLES, build_parser
+
+    parser = build_parser()
+    (commands,) = [a.choices for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    listed = [name for names in COMMAND_ROLES.values() for name in names]
+    assert sorted(listed) == sorted(commands)  # each once, none left out, none that does not exist
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--help"])
+    text = capsys.readouterr().out
+    assert text.startswith("usage: swarm [-h] COMMAND ...") and "one process of a flight" in text
+
+
 def test_help_shows_the_default_of_an_option_whose_text_does_not(capsys):
     with pytest.raises(SystemExit):
         main(["fly", "--help"])
