@@ -258,6 +258,17 @@ def _summary_without_flock(s: Series, agent_contact: np.ndarray, obstacle_contac
                    samples=int(window.sum()), lost=lost)
 
 
+SERIES_MEANING = {  # format_summary's words for each series (the paper's Fig. 2; model-notes' definitions)
+    "E_d": "spacing error: mean |d - d_ref| / d_ref to the nearest neighbours",
+    "R_d": "spacing spread: (max - min) of those distances / d_ref",
+    "E_v": "speed error: mean |v - v_ref| / v_ref",
+    "R_v": "speed spread: (max - min) speed / v_ref",
+    "order": "alignment: mean cosine between neighbours' headings (1: all parallel)",
+    "agent_safety": "share of drone pairs not in contact",
+    "obs_safety": "share of drone-cylinder pairs not in contact",
+}
+
+
 def format_summary(summary: Summary, title: str = "") -> str:
     """A plain-text table of one run's metrics."""
     lines = [title] if title else []
@@ -265,8 +276,9 @@ def format_summary(summary: Summary, title: str = "") -> str:
     if summary.lost:
         status += f"; over the drones still controlled, lost: {', '.join(summary.lost)}"
     lines.append(f"  T                {summary.T:8.2f} s   ({status})")
+    lines.append("  over time, from the transient to T: mean +- std")
     for name in SERIES:
-        lines.append(f"  {name:<16} {summary.mean[name]:8.3f} +- {summary.std[name]:.3f}")
+        lines.append(f"  {name:<16} {summary.mean[name]:8.3f} +- {summary.std[name]:.3f}   {SERIES_MEANING[name]}")
     lines.append(f"  collisions       agent-agent {summary.agent_collisions}, "
                  f"agent-obstacle {summary.obstacle_collisions}")
     lines.append(f"  min distance     agents {summary.min_agent_distance:.3f} m, "

@@ -126,3 +126,20 @@ def test_tracking_error_is_plan_vs_flown_over_commanded_steps_one_period_apart()
     hovering[:2] = 0.0  # take-off / hover rows: no command, not the plan's
     assert len(tracking_errors(t, pos, vel, hovering, dt)) == 3
     assert len(tracking_errors(t[:1], pos[:1], vel[:1], acc[:1], dt)) == 0
+
+
+def test_the_printed_summary_says_what_each_figure_means():
+    from swarm_common.metrics import SERIES, SERIES_MEANING, format_summary
+
+    t = np.arange(0, 5, 0.1)
+    pos = np.zeros((len(t), 2, 3))
+    pos[:, 1, 0] = 0.8
+    pos[:, :, 0] += 0.5 * t[:, None]
+    vel = np.tile([0.5, 0.0, 0.0], (len(t), 2, 1))
+    params = MetricParams(d_ref=0.8, v_ref=0.5, drone_radius=0.1, arrival=100.0, transient=0.0, neighbours=1,
+                          u_ref=(1.0, 0.0, 0.0))
+    lines = format_summary(summarize(t, pos, vel, np.zeros((0, 3)), params)).splitlines()
+    for name in SERIES:
+        (line,) = [line for line in lines if line.split()[0] == name]
+        assert line.endswith(SERIES_MEANING[name])
+    assert "E_d                 0.000 +- 0.000" in "\n".join(lines)  # exactly d_ref apart, at v_ref
