@@ -311,6 +311,10 @@ def test_a_host_name_is_kept_and_vectors_arrive_as_floats():
     assert decode(tampered("telemetry", host="lab-pc.local_2"), Telemetry, DRONES).host == "lab-pc.local_2"
     state = decode(tampered("state", pos=[1, 2, 3], vel=[0, 0, 1]), State, DRONES)
     assert state.pos.dtype == np.float64 and state.vel.dtype == np.float64 and state.pos.tolist() == [1.0, 2.0, 3.0]
+    mixed = decode(tampered("state", pos=[1, 0.5, 3], vel=[0.0, 0, 1]), State, DRONES)  # ints and floats in one
+    assert mixed.pos.tolist() == [1.0, 0.5, 3.0] and mixed.vel.tolist() == [0.0, 0.0, 1.0]
+    with pytest.raises(WireError, match="^pos: expected a list of 3 numbers$"):
+        decode(tampered("state", pos=[1, True, 3]), State, DRONES)  # a bool is no number here
     plan = decode(tampered("plan", states=list(range(12))), PlanMsg, DRONES)
     assert plan.states.dtype == np.float64 and plan.states.shape == (2, 6)
     assert isinstance(decode(tampered("state", t=2), State, DRONES).t, float)
