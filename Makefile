@@ -22,6 +22,7 @@ setup: $(STAMP)
 
 # `make demo VIEW=web` to watch in a browser (live, file or none as `swarm run --view`)
 VIEW ?=
+MUTATION_CHILDREN ?= 8
 demo: $(STAMP)
 	$(BIN)/swarm run --scenario forest-b --controller nmpc --mode decentralized --seed 3 $(if $(VIEW),--view $(VIEW))
 
@@ -40,7 +41,8 @@ mutation: $(STAMP)  # resumable: run it again to go on; docs/testing.md
 	@for m in $$($(BIN)/python -c "import tomllib; print(*tomllib.load(open('pyproject.toml', 'rb'))['tool']['mutmut']['only_mutate'])"); do \
 		if [ -f "mutants/$$m" ] && [ ! -f "mutants/$$m.meta" ]; then \
 			echo "mutation: $$m is new to mutation testing: copied afresh"; rm -f "mutants/$$m" mutants/mutmut-stats.json; fi; done
-	$(BIN)/mutmut run
+	@# The bus agent's and the radio bridge's tests mostly wait on the bus: 8 children keep 2 cores busy.
+	$(BIN)/mutmut run --max-children $(MUTATION_CHILDREN)
 	$(BIN)/python .ci/mutation-score
 
 bench: $(STAMP)
