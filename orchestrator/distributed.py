@@ -553,16 +553,41 @@ class Children:
         except subprocess.TimeoutExpired:
             return False
 
+    RESYNC = 5.0  # s between liveliness queries while a wait goes on
+
     def wait_alive(self, wanted: set[str], timeout: float) -> None:
-        """Until every token in ``wanted`` is up; a child that dies meanwhile fails at once."""
+        """Until every token in ``wanted`` is up; a child that dies meanwhile fails at once.
+
+        Every ``RESYNC`` s of waiting, the tokens are also asked for (a liveliness query): once,
+        under load, the subscription missed the arrival of three agents' tokens that were up,
+        and the run timed out. A token found so is taken, with a warning."""
         deadline = time.perf_counter() + timeout
+        next_query = time.perf_counter() + self.RESYNC
         with self.changed:
             while not wanted <= self.alive:
                 self.check()
                 if time.perf_counter() > deadline:
                     raise TimeoutError(f"processes not up after {timeout:.0f} s: missing "
                                        f"{', '.join(sorted(wanted - self.alive))}; logs in {self.logs}")
+                if time.perf_counter() > next_query:
+                    self.changed.release()  # (the query's replies come on Zenoh's thread, as _on_alive's)
+                    try:
+                        found = self.tokens_on_bus()
+                    finally:
+                        self.changed.acquire()
+                    missed = (found & wanted) - self.alive
+                    if missed:
+                        print(f"warning: the liveliness subscription missed {', '.join(sorted(missed))} "
+                              "(found by a query): taken", file=sys.stderr)
+                        self.alive |= missed
+                    next_query = time.perf_counter() + self.RESYNC
+                    continue
                 self.changed.wait(0.5)
+
+    def tokens_on_bus(self, timeout: float = 1.0) -> set[str]:
+        """"<role>/<name>" of every liveliness token a query finds now."""
+        return {"/".join(str(reply.ok.key_expr).split("/")[-2:])
+                for reply in self.session.liveliness().get(self.keys.alive(), timeout=timeout) if reply.ok is not None}
 
     def check(self) -> None:
         """RuntimeError with the log tail of any child that has exited."""

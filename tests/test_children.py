@@ -1,0 +1,48 @@
+"""How a run waits for its processes (orchestrator.distributed.Children), on a bus of its own."""
+
+import pytest
+
+from orchestrator.distributed import Children
+from swarm_common.bus import BusConfig, free_port, open_session
+from swarm_common.wire import Keys
+from conftest import wait_until
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(60)]
+
+
+@pytest.fixture
+def bus():
+    port = free_port()
+    hub = open_session(BusConfig(hub_port=port, is_hub=True))
+    other = open_session(BusConfig(hub_port=port))
+    yield hub, other
+    other.close()
+    hub.close()
+
+
+def test_a_token_whose_arrival_the_subscription_missed_is_found_by_a_query(bus, tmp_path, monkeypatch, capsys):
+    hub, other = bus
+    keys = Keys("children-test")
+    token = other.liveliness().declare_token(keys.alive("controller", "cf1"))
+    children = Children(hub, keys, tmp_path)
+    assert wait_until(lambda: "controller/cf1" in children.alive)
+    with children.changed:
+        children.alive.discard("controller/cf1")  # as if its arrival had been lost
+    monkeypatch.setattr(Children, "RESYNC", 0.2)
+    children.wait_alive({"controller/cf1"}, timeout=10.0)
+    assert "controller/cf1" in children.alive
+    assert "missed controller/cf1 (found by a query)" in capsys.readouterr().err
+    token.undeclare()
+    assert wait_until(lambda: "controller/cf1" not in children.alive)
+
+
+def test_a_token_that_is_not_there_is_not_found_and_the_wait_times_out(bus, tmp_path, monkeypatch):
+    hub, other = bus
+    keys = Keys("children-test")
+    token = other.liveliness().declare_token(keys.alive("controller", "cf2"))
+    children = Children(hub, keys, tmp_path)
+    monkeypatch.setattr(Children, "RESYNC", 0.2)
+    with pytest.raises(TimeoutError, match="missing controller/cf1; logs in"):
+        children.wait_alive({"controller/cf1", "controller/cf2"}, timeout=1.5)
+    assert children.alive == {"controller/cf2"}
+    token.undeclare()
