@@ -206,10 +206,11 @@ def cmd_fly(args: argparse.Namespace) -> int:
 
 
 COMMAND_ROLES = {  # `swarm --help` lists the commands by what they are for
-    "fly and compare": ("sim", "run", "fly", "compare", "sweep", "experiment", "tune-pf", "bench"),
+    "fly in simulation and compare": ("sim", "run", "compare", "sweep", "experiment", "tune-pf", "bench"),
+    "fly Crazyflies (`swarm radio stop`: the emergency stop, from any terminal)": ("fly", "radio", "mocap", "emulator"),
     "look at a run": ("view", "metrics", "scenario"),
-    "one process of a flight (`run` and `fly` start them; by hand on other machines, docs/multi-machine.md)":
-        ("agent", "central", "sim-bridge", "emulator", "mocap", "radio", "router"),
+    "processes of a flight that `run` starts (by hand on other machines, docs/multi-machine.md)":
+        ("agent", "central", "sim-bridge", "router"),
     "secure mode (docs/security.md)": ("pki",),
 }
 

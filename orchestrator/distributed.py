@@ -28,6 +28,7 @@ from typing import Any
 import zenoh
 
 from agent.factory import absolute_kind, check_kind, controller_label, is_plugin, load_plugin
+from agent.nmpc.solver import compile_notice
 from orchestrator.inprocess import timing_stats
 from orchestrator.recorder import Checkpoint, Recorder
 from orchestrator.view.rerun_view import end_view, open_world_view
@@ -250,6 +251,9 @@ def run_distributed(
     try:
         for name, args in commands.items():
             children.spawn(name, args)
+        notice = compile_notice() if controller == "nmpc" and mode == "decentralized" else None
+        if progress and notice:
+            print(notice, file=sys.stderr)
         if external and progress:
             print(f"waiting for the external agents {', '.join(external)} (swarm id {swarm_id}, world in "
                   f"{run_dir / 'scenario.toml'})", file=sys.stderr)
@@ -289,6 +293,8 @@ def run_distributed(
             if progress and time.perf_counter() - last_print > 1.0:
                 last_print = time.perf_counter()
                 line.show(f"  t = {t:5.1f} s  messages {recorder.messages}")
+        if progress:
+            line.show(f"  t = {recorder.last_tick * dt:5.1f} s  messages {recorder.messages}  (flight over)", final=True)
         flight_wall, cpu = children.cpu_fractions()
         if not recorder.wait_last_states(10.0):
             print(f"the last states (tick {recorder.done_tick}) did not all reach the recorder within 10 s; "

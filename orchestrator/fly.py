@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from agent.nmpc.solver import compile_notice
 from orchestrator.distributed import (
     Fault, FaultPlan, check_faults, controllers_on_bus, keep_partial_record, open_bus_run,
 )
@@ -203,6 +204,9 @@ def run_fly(
             children.spawn("radio", ["radio", "--crazyflies", str(crazyflies), "--scenario", world_file, *common,
                                      *run.child_bus("radio")])
             say(f"emergency stop from any terminal: swarm radio stop --swarm-id {swarm_id} {' '.join(run.bus.args())}")
+            notice = compile_notice()
+            if notice:
+                say(notice)
             children.wait_alive(wanted, start_timeout)
             lost = [d for d, p in phases().items() if p == "lost"]
             if lost:

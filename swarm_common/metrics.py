@@ -272,17 +272,19 @@ SERIES_MEANING = {  # format_summary's words for each series (the paper's Fig. 2
 def format_summary(summary: Summary, title: str = "") -> str:
     """A plain-text table of one run's metrics."""
     lines = [title] if title else []
-    status = "completed" if summary.completed else "NOT completed (the time cap, or the run ended early)"
+    status = ("completed: every drone crossed the arrival plane" if summary.completed
+              else "NOT completed (the time cap, or the run ended early)")
     if summary.lost:
         status += f"; over the drones still controlled, lost: {', '.join(summary.lost)}"
     lines.append(f"  T                {summary.T:8.2f} s   ({status})")
-    lines.append("  over time, from the transient to T: mean +- std")
+    lines.append("  over time, from the transient (scenario mission.transient) to T: mean +- std")
     for name in SERIES:
         lines.append(f"  {name:<16} {summary.mean[name]:8.3f} +- {summary.std[name]:.3f}   {SERIES_MEANING[name]}")
     lines.append(f"  collisions       agent-agent {summary.agent_collisions}, "
                  f"agent-obstacle {summary.obstacle_collisions}")
-    lines.append(f"  min distance     agents {summary.min_agent_distance:.3f} m, "
-                 f"obstacle surface {summary.min_obstacle_clearance:.3f} m")
+    lines.append(f"  min distance     agents {summary.min_agent_distance:.3f} m (centre to centre: bodies touch below "
+                 f"2 drone radii), obstacle surface {summary.min_obstacle_clearance:.3f} m (centre to the cylinder's "
+                 "surface: touching below 1 drone radius)")
     if np.isfinite(summary.tracking_median):
         exact = "  (the point-mass plant flies the plan exactly)" if summary.tracking_p99 == 0.0 else ""
         lines.append(f"  tracking         plan vs flown after one period: median {summary.tracking_median * 100:.1f} cm, "

@@ -181,7 +181,7 @@ def test_swarm_help_lists_every_command_under_exactly_one_role(capsys):
     with pytest.raises(SystemExit):
         parser.parse_args(["--help"])
     text = capsys.readouterr().out
-    assert text.startswith("usage: swarm [-h] COMMAND ...") and "one process of a flight" in text
+    assert text.startswith("usage: swarm [-h] COMMAND ...") and "the emergency stop" in text
 
 
 def test_help_shows_the_default_of_an_option_whose_text_does_not(capsys):

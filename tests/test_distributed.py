@@ -432,7 +432,7 @@ def test_a_full_runs_folder_is_one_clear_error_and_the_metrics_are_printed(tmp_p
     assert len(errors) == 1 and "No space left on device" in errors[0] and str(tiny_folder) in errors[0], errors
     # The flight is in memory: its metrics are printed all the same. Over the bus, the processes whose
     # logs cannot be written either (the same folder) fly on: they lose log lines, not the drone.
-    assert "T   " in done.stdout and "(completed)" in done.stdout
+    assert "T   " in done.stdout and "(completed: every drone crossed the arrival plane)" in done.stdout
 
 
 def test_fuzz_on_every_key_leaves_a_lockstep_run_bit_identical_and_is_counted(short, tmp_path):

@@ -57,3 +57,17 @@ def test_formulation_key_changes_with_the_formulation():
     assert formulation_key(base, fatrop, True) != formulation_key(other, fatrop, True)
     assert formulation_key(base, fatrop, True) != formulation_key(base, fatrop.with_kind("ipopt"), True)
     assert formulation_key(base, fatrop, True) != formulation_key(base, SolverSettings("fatrop", 50, 1e-8), True)
+
+
+def test_a_user_is_told_when_the_agents_will_compile_their_solver_first(tmp_path, monkeypatch):
+    from agent.nmpc.solver import compile_notice
+
+    monkeypatch.setenv("SWARM_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("SWARM_NMPC_COMPILE", "1")
+    assert "compile their NMPC solver first" in compile_notice() and str(tmp_path) in compile_notice()
+    cache_dir().mkdir(parents=True)
+    (cache_dir() / "fatrop-0123.casadi").write_bytes(b"")  # one is cached: they load it
+    assert compile_notice() is None
+    (cache_dir() / "fatrop-0123.casadi").unlink()
+    monkeypatch.setenv("SWARM_NMPC_COMPILE", "0")  # compilation off: nothing to wait for
+    assert compile_notice() is None

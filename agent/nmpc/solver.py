@@ -50,6 +50,15 @@ def cache_dir() -> Path:
     return cache_root() / "solvers"
 
 
+def compile_notice() -> str | None:
+    """For a user about to wait on agents: that they compile their solver first, if no compiled
+    solver is cached yet (None: they load one; compilation off)."""
+    if os.environ.get("SWARM_NMPC_COMPILE", "1") == "0" or any(cache_dir().glob("*.casadi")):
+        return None
+    return (f"the agents compile their NMPC solver first (once: about 30-40 s on a 2-core laptop; "
+            f"cached afterwards in {cache_dir()})")
+
+
 def _jit_name(key: str) -> str:
     """The generated C file's prefix, unique to this build: CasADi's nlpsol writes a copy of the file
     (``<prefix><random>.c``) to the current folder whatever ``jit_options.directory`` says, and
