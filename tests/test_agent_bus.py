@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from swarm_common.bus import MALFORMED, watch_liveliness
+from swarm_common.bus import FAR_AHEAD, MALFORMED, watch_liveliness
 from swarm_common.wire import Clock, PlanMsg, encode
 from conftest import wait_until
 from test_agent_process import (  # noqa: F401 (bus, lockstep_agent, ranged: fixtures)
@@ -119,3 +119,14 @@ def test_after_a_step_that_made_a_plan_lockstep_waits_for_the_neighbours_plans(l
     thread.join(5.0)
     assert stepped == [True] and len(agent.controller.steps) == 2
 
+
+
+def test_with_a_range_a_forged_plan_far_ahead_on_a_neighbours_plan_key_is_refused(ranged, bus):
+    """The plan subscriptions that follow the drone check the order of ticks as the others do."""
+    agent, keys = ranged, bus.keys
+    own = state("cf1", 2)
+    assert bus.put_until(keys.state_of(own), encode(own), lambda: "cf1" in agent.states)
+    assert bus.put_until(keys.plan("cf2"), encode(plan("cf2", 2)), lambda: 2 in agent.plans.get("cf2", {}))
+    bus.session.put(keys.plan("cf2"), encode(plan("cf2", 2 + 10_000)))
+    assert wait_until(lambda: agent.bad.total == 1), agent.bad.reasons()
+    assert agent.bad.reasons() == {keys.plan("cf2"): {FAR_AHEAD: 1}} and list(agent.plans["cf2"]) == [2]
