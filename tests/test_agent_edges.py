@@ -56,8 +56,10 @@ def test_a_lossy_link_loses_the_neighbours_messages_but_never_the_drones_own_sta
 
 
 @pytest.mark.parametrize("lockstep", [True, False], ids=["lockstep", "realtime"])
-def test_an_agent_started_before_any_source_is_up_has_not_lost_it(lockstep):
-    """Started with no simulator or mocap bridge up yet: nothing was lost, so it waits and goes on."""
+def test_an_agent_started_before_any_source_is_up_has_not_lost_it(lockstep, monkeypatch):
+    """Started with no simulator or mocap bridge up yet: nothing was lost, so it waits and goes on,
+    however long (the grace time set to nothing: still not lost)."""
+    monkeypatch.setattr("agent.process.SOURCE_GRACE", 0.0)
     agent = make_agent(lockstep)
     try:
         agent._on_cmd(Command(target="all", command="start"), "k")

@@ -216,6 +216,17 @@ def test_real_time_steps_once_per_own_state_tick(realtime_agent):
     assert ticks == [4, 5]
 
 
+def test_real_time_steps_on_its_own_states_only(realtime_agent):
+    """A neighbour's state (or a forged one) of a newer tick never moves the agent's own ticks on."""
+    agent = realtime_agent
+    for msg in (state("cf2", 5), state("cf3", 9), state("cf1", 4), state("cf4", 12), state("cf1", 5)):
+        agent._on_state(msg, "k")
+    ticks = []
+    while not agent.ticks.empty():
+        ticks.append(agent.ticks.get())
+    assert ticks == [4, 5] and agent.last_tick == 5
+
+
 def test_plans_are_filed_by_tick_and_only_the_last_four_ticks_kept(agent):
     for tick in (3, 4, 5, 6, 7, 8):
         agent._on_plan(plan("cf2", tick), "k")

@@ -62,6 +62,15 @@ def test_an_order_that_follows_another_is_bounded_by_the_newest_tick_of_either()
     assert states.newest_tick("plan/cf2") is None  # the order followed is not changed
 
 
+def test_a_lower_tick_on_another_stream_does_not_pull_the_bound_back():
+    clock = Clock()
+    order = TickOrder(0.1, slack=20, clock=clock)
+    assert all(order.admit("state/cf1", k) == "new" for k in range(10, 101, 10))
+    assert order.admit("state/cf2", 50) == "new"  # a drone behind the others (a late joiner)
+    assert order.admit("state/cf1", 101) == "new" and order.far == 0
+    assert order.admit("state/cf3", 121) == "new" and order.admit("state/cf3", 142) == "far"
+
+
 def test_a_forgery_that_got_in_first_loses_to_the_real_stream():
     """One forged tick adopted (within the slack of a fresh receiver), then the real stream from 0,
     with refused far-future forgeries between its messages: adopted after ``confirm`` advances."""
