@@ -269,6 +269,33 @@ def test_leaving_the_geofence_on_any_side_lands(where):
     assert "landing: left the geofence" in pilot.events()
 
 
+@pytest.mark.parametrize("phase", ["taking-off", "airborne"])
+def test_leaving_the_geofence_before_the_agent_flies_it_lands_too(phase):
+    """Every airborne phase is fenced, not only those the agent drives (a take-off drifting out)."""
+    pilot = Pilot()
+    pilot.command("takeoff")
+    pilot.run_until("taking-off")
+    if phase == "airborne":
+        pilot.pos = np.array([0.0, 0.0, FLIGHT.takeoff_height])
+        pilot.run_until("airborne")
+    pilot.pos = np.array([6.1, 0.0, pilot.pos[2]])
+    pilot.run(PERIOD)
+    assert pilot.phases.phase == "landing" and "landing: left the geofence" in pilot.events()
+
+
+def test_a_restarted_agents_setpoints_fly_though_their_ticks_start_again_lower():
+    """A new acceleration is one of another tick, lower ones too (the agent restarted, a second run)."""
+    pilot = Pilot()
+    pilot.flying()
+    pilot.run(1.0)
+    assert pilot.setpoint.msg.tick > 5
+    pilot.agent_rate = None
+    pilot.setpoint = Received(Setpoint(drone="cf1", tick=0, t=pilot.t, acc=np.array([0.0, 0.7, 0.0])), pilot.t)
+    pilot.run(PERIOD)
+    assert pilot.phases.phase == "flying" and pilot.phases.applied_tick == 0
+    assert pilot.phases.integrator.ref.acc[1] == pytest.approx(0.7)
+
+
 def test_inside_the_geofence_keeps_flying():
     pilot = Pilot()
     pilot.flying()
