@@ -313,6 +313,21 @@ def test_a_brake_leaves_nothing_to_fall_back_on_and_the_next_failure_brakes_agai
     np.testing.assert_array_equal(solver.calls[1][0], ctrl.core.initial_guess(START))  # so it starts cold again
 
 
+def test_a_brake_on_a_non_finite_velocity_forgets_the_plan_it_had():
+    """Warm, with a good plan to fall back on: a state whose velocity alone is NaN brakes at once
+    (the solver is not asked), and the next failed solve brakes too, not back onto the old plan."""
+    probe = LocalNmpcController(SMALL).core
+    good = SolveResult(plan_vector(probe, START[0], VARIED), True, 7, 0.012, "Solve_Succeeded")
+    ctrl, solver = scripted([good, SolveResult(np.zeros(probe.problem.n_w), False, 0, 0.0, "error")])
+    assert ctrl.compute(observe(0.0, START[0])).stats.status == STATUS_OK
+    odd = START[0].copy()
+    odd[4] = np.nan
+    braked = ctrl.compute(observe(0.1, odd))
+    assert braked.stats.status == STATUS_FALLBACK_BRAKE and braked.stats.detail == "state not finite"
+    assert len(solver.calls) == 1 and np.isfinite(braked.acc).all()
+    assert ctrl.compute(observe(0.2, START[0])).stats.status == STATUS_FALLBACK_BRAKE
+
+
 def test_one_iteration_that_keeps_to_the_dynamics_is_flown_and_an_answer_on_its_budget_is_in_time():
     probe = LocalNmpcController(SMALL).core
     w = plan_vector(probe, START[0], VARIED)
