@@ -14,8 +14,8 @@ import zenoh
 from swarm_common.bus import FAR_AHEAD, MALFORMED, watch_liveliness
 from swarm_common.wire import Clock, PlanMsg, encode
 from conftest import wait_until
-from test_agent_process import (  # noqa: F401 (bus, lockstep_agent, ranged: fixtures)
-    DRONES, agent_on, bus, hear_everyone, lockstep_agent, plan, ranged, state)
+from test_agent_process import (  # noqa: F401 (bus, lockstep_agent, ranged, realtime_agent: fixtures)
+    DRONES, agent_on, bus, hear_everyone, lockstep_agent, plan, ranged, realtime_agent, state)
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(60)]
 
@@ -130,3 +130,15 @@ def test_with_a_range_a_forged_plan_far_ahead_on_a_neighbours_plan_key_is_refuse
     bus.session.put(keys.plan("cf2"), encode(plan("cf2", 2 + 10_000)))
     assert wait_until(lambda: agent.bad.total == 1), agent.bad.reasons()
     assert agent.bad.reasons() == {keys.plan("cf2"): {FAR_AHEAD: 1}} and list(agent.plans["cf2"]) == [2]
+
+
+def test_only_tick_0_counts_a_neighbour_without_a_plan_as_a_flockmate(realtime_agent):
+    """At tick 0 nobody has planned yet; from tick 1 on, a neighbour without a plan is stale and
+    only an obstacle."""
+    agent = realtime_agent
+    for tick in (0, 1):
+        agent._on_state(state("cf1", tick), "k")
+        agent._on_state(state("cf2", tick), "k")
+        obs = agent.observation(tick)
+        (cf2,) = [n for n in obs.neighbours if n.drone == "cf2"]
+        assert (tick, cf2.cooperative, agent.stale_count) == (tick, tick == 0, tick)

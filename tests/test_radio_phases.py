@@ -466,6 +466,20 @@ def test_an_anchored_reference_holds_still_until_commanded():
     assert ref.vel.shape == (3,)
 
 
+def test_a_drone_anchored_faster_than_the_limit_gets_a_reference_at_the_limit_and_no_jump():
+    """Anchored on a measured state above ``v_max`` (a gust, a noisy estimate): the reference starts
+    at ``v_max`` along the same direction, and the next step asks no acceleration past ``a_max``."""
+    from swarm_common.setpoints import SetpointIntegrator
+
+    flight = Flight()
+    integ = SetpointIntegrator(flight)
+    integ.anchor(np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.5 * flight.v_max, 0.0]))
+    np.testing.assert_allclose(integ.ref.vel, [0.0, flight.v_max, 0.0])
+    integ.command(np.zeros(3))
+    ref = integ.step(1.0 / flight.setpoint_rate)
+    assert np.linalg.norm(ref.acc) <= flight.a_max + 1e-9 and np.linalg.norm(ref.vel) <= flight.v_max + 1e-9
+
+
 def test_at_the_speed_limit_the_streamed_acceleration_is_what_the_limit_leaves():
     from swarm_common.setpoints import SetpointIntegrator
 
