@@ -40,8 +40,8 @@ SWARM = "bridge-test"
 def fleet_file(path: Path, ports: list[int], flight: str = "connect_timeout = 1.0\n") -> Path:
     text = "[flight]\n" + flight
     for drone, port in zip(DRONES, ports):
-        text += f'\n[[drone]]\nid = "{drone}"\nuri = "udp://127.0.0.1:{port}"\nbody = "{drone}"\n'
-    path.write_text(text)
+        text += f'\n[[drone]]\nid = "{drone}"\nuri = "udp://127.0.0.1:{port}"\nbody = "body-{drone}"\n'
+    path.write_text(text)  # (a mocap body named apart from its drone: nothing may take one for the other)
     return path
 
 
@@ -151,10 +151,11 @@ def test_an_emergency_without_a_link_changes_nothing_and_queues_nothing(bridge):
 def test_signals_ask_for_a_stop_or_an_emergency(bridge):
     bridge.request_stop()
     assert bridge.stop_requested.is_set() and bridge.wake.is_set() and not bridge.emergency_requested.is_set()
-    fresh = bridge
-    fresh.stop_requested.clear()
-    fresh.request_emergency()
-    assert fresh.emergency_requested.is_set() and fresh.stop_requested.is_set()  # motors off, and the bridge ends
+    bridge.stop_requested.clear()
+    bridge.wake.clear()  # as after the main loop woke
+    bridge.request_emergency()
+    assert bridge.emergency_requested.is_set() and bridge.stop_requested.is_set()  # motors off, and the bridge ends
+    assert bridge.wake.is_set()  # the main loop acts on it now, not at its next poll
 
 
 # --- what it hears ------------------------------------------------------------------------------
