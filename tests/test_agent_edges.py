@@ -10,6 +10,7 @@ import pytest
 from agent.process import AgentProcess
 from swarm_common.bus import TRAFFIC, Impairment
 from swarm_common.wire import Command, encode
+from conftest import wait_until
 from test_agent_process import Outbox, agent_on, bus, make_agent, plan, ranged, state  # noqa: F401 (bus, ranged: fixtures)
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(60)]
@@ -51,6 +52,7 @@ def test_a_lossy_link_loses_the_neighbours_messages_but_never_the_drones_own_sta
         marker = state("cf1", 2)  # sent after them: once it is in, they have been handled
         assert bus.put_until(keys.state_of(marker), encode(marker), lambda: agent.states["cf1"].tick == 2)
         assert "cf2" not in agent.states and "cf2" not in agent.plans and agent.bad.total == 0
+        assert wait_until(lambda: agent.lossy["impaired"].dropped == 40)  # dropped on the way, every one
     finally:
         agent.close()
 
@@ -88,6 +90,7 @@ def test_the_telemetry_carries_this_processes_traffic_counters():
         agent._on_state(state("cf1", 1), "k")
         assert agent.step(1)  # puts its three messages: the counters are not all zero
         outbox.take(3)
+        assert wait_until(lambda: 1 in agent.plans.get("cf1", {}))  # its own plan came back to it: counted in
         agent._on_state(state("cf1", 2), "k")
         before = TRAFFIC.counters()
         assert agent.step(2)

@@ -41,6 +41,7 @@ def test_a_token_that_is_not_there_is_not_found_and_the_wait_times_out(bus, tmp_
     keys = Keys("children-test")
     token = other.liveliness().declare_token(keys.alive("controller", "cf2"))
     children = Children(hub, keys, tmp_path)
+    assert wait_until(lambda: "controller/cf2" in children.alive)
     monkeypatch.setattr(Children, "RESYNC", 0.2)
     with pytest.raises(TimeoutError, match="missing controller/cf1; logs in"):
         children.wait_alive({"controller/cf1", "controller/cf2"}, timeout=1.5)
