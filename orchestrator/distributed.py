@@ -142,6 +142,17 @@ class DistributedOutcome:
     view: Any = None  # a web viewer still serving (the command calls finish_view after its output)
 
 
+def token_name(key_expr: object) -> str:
+    """``<role>/<name>`` of a liveliness token's key."""
+    return "/".join(str(key_expr).split("/")[-2:])
+
+
+def tokens_on_bus(session: zenoh.Session, keys: Keys, role: str = "*", timeout: float = 1.0) -> set[str]:
+    """``<role>/<name>`` of every liveliness token (of ``role``) that a query finds on the bus now."""
+    return {token_name(reply.ok.key_expr) for reply in session.liveliness().get(keys.alive(role), timeout=timeout)
+            if reply.ok is not None}
+
+
 def controllers_on_bus(session: zenoh.Session, keys: Keys, timeout: float = 1.0, rounds: int = 3) -> set[str]:
     """The drones whose controller's liveliness token is on the bus now. Asked ``rounds`` times,
     0.5 s apart: a session just opened may not have heard of the others' yet."""
@@ -149,9 +160,7 @@ def controllers_on_bus(session: zenoh.Session, keys: Keys, timeout: float = 1.0,
     for i in range(rounds):
         if i:
             time.sleep(0.5)
-        for reply in session.liveliness().get(keys.alive("controller", "*"), timeout=timeout):
-            if reply.ok is not None:
-                found.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+        found |= {name.split("/")[1] for name in tokens_on_bus(session, keys, "controller", timeout)}
     return found
 
 
@@ -535,7 +544,7 @@ class Children:
         self._sub = watch_liveliness(session, keys.alive(), self._on_alive, history=True)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
-        name = "/".join(str(sample.key_expr).split("/")[-2:])
+        name = token_name(sample.key_expr)
         with self.changed:
             (self.alive.add if sample.kind == zenoh.SampleKind.PUT else self.alive.discard)(name)
             self.changed.notify_all()
@@ -578,7 +587,7 @@ class Children:
                 if time.perf_counter() > next_query:
                     self.changed.release()  # (the query's replies come on Zenoh's thread, as _on_alive's)
                     try:
-                        found = self.tokens_on_bus()
+                        found = tokens_on_bus(self.session, self.keys)
                     finally:
                         self.changed.acquire()
                     missed = (found & wanted) - self.alive
@@ -589,11 +598,6 @@ class Children:
                     next_query = time.perf_counter() + self.RESYNC
                     continue
                 self.changed.wait(0.5)
-
-    def tokens_on_bus(self, timeout: float = 1.0) -> set[str]:
-        """"<role>/<name>" of every liveliness token a query finds now."""
-        return {"/".join(str(reply.ok.key_expr).split("/")[-2:])
-                for reply in self.session.liveliness().get(self.keys.alive(), timeout=timeout) if reply.ok is not None}
 
     def check(self) -> None:
         """RuntimeError with the log tail of any child that has exited."""
