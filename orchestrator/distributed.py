@@ -28,7 +28,7 @@ from typing import Any
 import zenoh
 
 from agent.factory import absolute_kind, check_kind, controller_label, is_plugin, load_plugin
-from agent.nmpc.solver import compile_notice
+from agent.nmpc.compiled import compile_notice
 from orchestrator.inprocess import timing_stats
 from orchestrator.recorder import Checkpoint, Recorder
 from orchestrator.view.rerun_view import end_view, open_world_view

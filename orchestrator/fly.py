@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from agent.nmpc.solver import compile_notice
+from agent.nmpc.compiled import compile_notice
 from orchestrator.distributed import (
     Fault, FaultPlan, check_faults, controllers_on_bus, keep_partial_record, open_bus_run,
 )

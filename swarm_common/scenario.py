@@ -175,9 +175,11 @@ class NmpcParams:
     slack_l2: float = spec(100.0, lo=0.0, hi=1e9, doc="quadratic weight on safety violation")
     obstacle_slots: int = spec(8, lo=0, hi=64, doc="nearest cylinders considered per agent")
     sensing_radius: float = spec(4.0, lo=0.0, hi=1000.0, doc="obstacles seen within, m")
-    solver: str = spec("fatrop", choices=("fatrop", "ipopt"))
+    solver: str = spec("fatrop", choices=("fatrop", "ipopt", "rti"),
+                       doc="fatrop/ipopt: solved to convergence; rti: SQP steps on a QP (docs/nmpc.md)")
     max_iter: int = spec(50, lo=1, hi=10000)
     tolerance: float = spec(1e-4, lo=1e-12, hi=1.0, doc="solver convergence tolerance (fatrop/IPOPT tol)")
+    sqp_steps: int = spec(1, lo=1, hi=100, doc="rti: SQP steps per control step at most")
     time_budget: float | None = spec(None, lo=0.0, hi=10.0, lo_open=True,
                                      doc="solve deadline, s, at most dt; default 0.8 dt")
     plan_timeout: float = spec(0.5, lo=0.0, hi=60.0, doc="neighbour plan older than this is stale, s")
@@ -187,6 +189,8 @@ class NmpcParams:
             raise ConfigError(
                 f"{where}.control_horizon = {self.control_horizon}: must be <= horizon = {self.horizon}"
             )
+        if self.solver == "rti" and self.control_steps < self.horizon:
+            raise ConfigError(f"{where}.solver = \"rti\" needs control_horizon = horizon (it is {self.control_horizon})")
 
     @property
     def control_steps(self) -> int:

@@ -19,7 +19,7 @@ from agent.controller import (
 from agent.nmpc.core import DYNAMICS_TOLERANCE, obstacle_slots, scalar_params, solver_settings
 from agent.nmpc.local import LocalNmpcController
 from agent.nmpc.problem import SCALARS
-from agent.nmpc.solver import SolveResult
+from agent.nmpc.settings import SolveResult
 from swarm_common.dynamics import braking_acceleration, rollout
 from swarm_common.scenario import scenario_from_toml
 

@@ -6,16 +6,18 @@ import sys
 import pytest
 
 from agent.nmpc.problem import ProblemShape
-from agent.nmpc.solver import SolverSettings, cache_dir, formulation_key
+from agent.nmpc.compiled import cache_dir, formulation_key
+from agent.nmpc.settings import SolverSettings
 
 pytestmark = pytest.mark.slow  # processes or closed-loop flights: `make test-fast` skips them
 
 SCRIPT = """
 import sys, numpy as np
 from agent.nmpc.problem import ProblemShape
-from agent.nmpc.solver import SolverSettings, make_solver
+from agent.nmpc.settings import SolverSettings
+from agent.nmpc.solver import make_solver
 shape = ProblemShape(agents=1, external=1, horizon=4, control_horizon=4, obstacle_slots=1, dt=0.1)
-solver = make_solver(shape, SolverSettings("fatrop", 30), compile=True)
+solver = make_solver(shape, SolverSettings(sys.argv[1], 30), compile=True)
 lay = solver.problem.layout
 p = lay.pack(x0=[0, 0, 1, 0.5, 0, 0], ext_pos=np.tile([2.0, 0.0, 1.0], 4), ext_active=[1.0],
              sep_w=[0, 1.0], obs=[3.0, 0.5, 0.45, 1.0],
@@ -26,24 +28,26 @@ print(repr(res.w.round(9).tolist()), res.success)
 """
 
 
-def run(env, cwd=None):
-    return subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env, cwd=cwd,
+def run(env, kind, cwd=None):
+    return subprocess.run([sys.executable, "-c", SCRIPT, kind], capture_output=True, text=True, env=env, cwd=cwd,
                           timeout=300, check=True)
 
 
-def test_second_process_loads_the_compiled_solver(tmp_path, env_with_repo, monkeypatch):
+@pytest.mark.parametrize("kind", ["fatrop", "rti"])
+def test_second_process_loads_the_compiled_solver(kind, tmp_path, env_with_repo, monkeypatch):
     env = {**env_with_repo, "SWARM_CACHE_DIR": str(tmp_path)}
     user_folder = tmp_path / "user"
     user_folder.mkdir()
-    first = run(env, cwd=user_folder)
-    assert "compiling fatrop solver" in first.stderr
+    first = run(env, kind, cwd=user_folder)
+    assert f"compiling {kind} solver" in first.stderr
     assert list(user_folder.iterdir()) == []  # CasADi's generated C file does not stay where the user is
     monkeypatch.setenv("SWARM_CACHE_DIR", str(tmp_path))
     shape = ProblemShape(agents=1, external=1, horizon=4, control_horizon=4, obstacle_slots=1, dt=0.1)
-    cached = cache_dir() / f"fatrop-{formulation_key(shape, SolverSettings('fatrop', 30), True)}.casadi"
-    assert cached.is_file()
+    (cached,) = cache_dir().glob(f"{kind}-*.casadi")
+    if kind == "fatrop":
+        assert cached.name == f"fatrop-{formulation_key(shape, SolverSettings('fatrop', 30), True)}.casadi"
     stamp = cached.stat().st_mtime_ns
-    second = run(env)
+    second = run(env, kind)
     assert "compiling" not in second.stderr
     assert cached.stat().st_mtime_ns == stamp
     assert second.stdout == first.stdout and second.stdout.strip().endswith("True")
@@ -60,7 +64,7 @@ def test_formulation_key_changes_with_the_formulation():
 
 
 def test_a_user_is_told_when_the_agents_will_compile_their_solver_first(tmp_path, monkeypatch):
-    from agent.nmpc.solver import compile_notice
+    from agent.nmpc.compiled import compile_notice
 
     monkeypatch.setenv("SWARM_CACHE_DIR", str(tmp_path))
     monkeypatch.setenv("SWARM_NMPC_COMPILE", "1")

@@ -17,7 +17,9 @@ from agent.controller import (
     STATUS_FALLBACK_BRAKE, STATUS_FALLBACK_PLAN, STATUS_OK, STATUS_SUBOPTIMAL, ControlOutput, Plan, SolveStats,
 )
 from agent.nmpc.problem import OBSTACLE_SLOT, SCALARS, ProblemShape
-from agent.nmpc.solver import NlpSolver, SolveResult, SolverSettings, make_solver
+from agent.nmpc.settings import SolveResult, SolverSettings
+from agent.nmpc.rti import RtiSolver
+from agent.nmpc.solver import NlpSolver, make_solver
 from swarm_common.dynamics import braking_acceleration, rollout
 from swarm_common.geometry import nearest_obstacles
 from swarm_common.scenario import Scenario
@@ -41,7 +43,7 @@ def scalar_params(scenario: Scenario) -> np.ndarray:
 def solver_settings(scenario: Scenario, kind: str | None = None) -> SolverSettings:
     """The scenario's solver settings (``kind`` overrides its choice of solver)."""
     prm = scenario.nmpc
-    return SolverSettings(kind or prm.solver, prm.max_iter, prm.tolerance)
+    return SolverSettings(kind or prm.solver, prm.max_iter, prm.tolerance, prm.sqp_steps)
 
 
 def obstacle_slots(pos: np.ndarray, obstacles: np.ndarray, radius: float, slots: int,
@@ -70,7 +72,7 @@ class NmpcCore:
     def __init__(self, scenario: Scenario, shape: ProblemShape, kind: str | None = None,
                  compile: bool | None = None, enforce_deadline: bool = False) -> None:
         self.shape = shape
-        self.solver: NlpSolver = make_solver(shape, solver_settings(scenario, kind), compile)
+        self.solver: NlpSolver | RtiSolver = make_solver(shape, solver_settings(scenario, kind), compile)
         self.problem = self.solver.problem
         self.scalars = scalar_params(scenario)
         self.dt = shape.dt
@@ -82,7 +84,7 @@ class NmpcCore:
         # a late solve is applied and shows in the solve-time telemetry, so runs stay reproducible.
         self.enforce_deadline = enforce_deadline
         self.w_prev: np.ndarray | None = None
-        self.shadow: NlpSolver | None = None  # benchmarks: a second solver fed the same inputs
+        self.shadow: NlpSolver | RtiSolver | None = None  # benchmarks: a second solver fed the same inputs
         self.shadow_results: list[SolveResult] = []
         self.fallback = [AgentPlanState() for _ in range(shape.agents)]
         self.pos_index, self.vel_index = self.problem.pos_index, self.problem.vel_index

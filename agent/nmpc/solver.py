@@ -1,69 +1,24 @@
-"""Build NMPC solvers once, cache them on disk, call them with numpy arrays.
+"""NMPC solvers: built once, called with numpy arrays, one interface (``solve``) for all.
 
-``fatrop`` (structure-exploiting interior point for optimal control) is the fast solver;
-``ipopt`` solves the very same NLP as the reference. With ``compile`` the problem's functions
-are JIT-compiled to C and the binary is embedded in the serialized solver, which is stored
-under ``$SWARM_CACHE_DIR`` (default ``~/.cache/predictive-swarm/solvers``) keyed by a hash
-of the formulation (shape, options, the source of the term and problem builders, CasADi's
-version). Concurrent processes take a file lock, so only one of them compiles.
+``fatrop`` (structure-exploiting interior point for optimal control) solves the NLP to
+convergence; ``ipopt`` solves the very same NLP as the reference; ``rti`` takes a few SQP steps
+on a condensed QP per call, warm-started by the previous step (``agent.nmpc.rti``). With
+``compile`` the problem's functions are JIT-compiled to C and kept in the disk cache
+(``agent.nmpc.compiled``).
 """
 
 from __future__ import annotations
 
-import fcntl
-import hashlib
-import json
 import os
-import sys
 import time
-from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
-from agent.nmpc import problem as problem_module
-from agent.nmpc import terms as terms_module
+from agent.nmpc.compiled import cached_function, jit_options
 from agent.nmpc.problem import Problem, ProblemShape, build_problem
-from swarm_common.cache import cache_root
-
-SOLVERS = ("fatrop", "ipopt")
-
-
-@dataclass(frozen=True)
-class SolverSettings:
-    """Which NLP solver, and when it stops: iteration cap and convergence tolerance."""
-
-    kind: str = "fatrop"
-    max_iter: int = 50
-    tol: float = 1e-4
-
-    def __post_init__(self) -> None:
-        if self.kind not in SOLVERS:
-            raise ValueError(f"unknown solver {self.kind!r}; choose one of {', '.join(SOLVERS)}")
-
-    def with_kind(self, kind: str) -> "SolverSettings":
-        return SolverSettings(kind, self.max_iter, self.tol)
-
-
-def cache_dir() -> Path:
-    return cache_root() / "solvers"
-
-
-def compile_notice() -> str | None:
-    """For a user about to wait on agents: that they compile their solver first, if no compiled
-    solver is cached yet (None: they load one; compilation off)."""
-    if os.environ.get("SWARM_NMPC_COMPILE", "1") == "0" or any(cache_dir().glob("*.casadi")):
-        return None
-    return (f"the agents compile their NMPC solver first (once: about 30-40 s on a 2-core laptop; "
-            f"cached afterwards in {cache_dir()})")
-
-
-def _jit_name(key: str) -> str:
-    """The generated C file's prefix, unique to this build: CasADi's nlpsol writes a copy of the file
-    (``<prefix><random>.c``) to the current folder whatever ``jit_options.directory`` says, and
-    leaves it there; ``load_or_build`` removes it."""
-    return f"jit_nmpc_{key}_{os.getpid()}_"
+from agent.nmpc.rti import RtiSolver
+from agent.nmpc.settings import SolveResult, SolverSettings
 
 
 def _options(problem: Problem, settings: SolverSettings, compile: bool, jit_name: str = "jit_nmpc") -> dict:
@@ -74,22 +29,8 @@ def _options(problem: Problem, settings: SolverSettings, compile: bool, jit_name
     else:
         opts.update(ipopt={"print_level": 0, "sb": "yes", "warm_start_init_point": "yes", **common})
     if compile:
-        scratch = cache_dir() / "build"  # the compiler's temporary files: here, not in the user's folder
-        scratch.mkdir(parents=True, exist_ok=True)
-        opts.update(jit=True, compiler="shell", jit_serialize="embed", jit_temp_suffix=True, jit_name=jit_name,
-                    jit_options={"flags": ["-O1"], "verbose": False, "directory": f"{scratch}{os.sep}"})
+        opts.update(jit_options(jit_name))
     return opts
-
-
-def formulation_key(shape: ProblemShape, settings: SolverSettings, compile: bool) -> str:
-    """Hash of everything that determines the compiled solver."""
-    sources = b"".join(Path(m.__file__).read_bytes() for m in (terms_module, problem_module))
-    blob = json.dumps(
-        {"shape": shape.to_dict(), "settings": asdict(settings), "compile": compile,
-         "casadi": ca.__version__, "source": hashlib.sha256(sources).hexdigest()},
-        sort_keys=True,
-    )
-    return hashlib.sha256(blob.encode()).hexdigest()[:20]
 
 
 def load_or_build(problem: Problem, settings: SolverSettings, compile: bool) -> ca.Function:
@@ -97,41 +38,11 @@ def load_or_build(problem: Problem, settings: SolverSettings, compile: bool) -> 
     kind = settings.kind
     if not compile:
         return ca.nlpsol("nmpc", kind, problem.nlp, _options(problem, settings, compile))
-    key = formulation_key(problem.shape, settings, compile)
-    folder = cache_dir()
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"{kind}-{key}.casadi"
-    with open(folder / f"{kind}-{key}.lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        if path.is_file():
-            try:
-                return ca.Function.load(str(path))
-            except RuntimeError as exc:
-                print(f"solver cache {path} unreadable ({exc}); rebuilding", file=sys.stderr)
-        start = time.perf_counter()
-        shape = problem.shape
-        print(f"compiling {kind} solver (agents={shape.agents}, external={shape.external}, "
-              f"P={shape.horizon}); cached afterwards in {folder} ...", file=sys.stderr, flush=True)
-        name = _jit_name(key)
-        try:
-            solver = ca.nlpsol("nmpc", kind, problem.nlp, _options(problem, settings, compile, name))
-        finally:
-            for stray in Path.cwd().glob(f"{name}*.c"):  # not in the user's folder (see ``_jit_name``)
-                stray.unlink(missing_ok=True)
-        tmp = path.with_suffix(f".tmp{os.getpid()}")
-        solver.save(str(tmp))
-        tmp.replace(path)
-        print(f"compiled in {time.perf_counter() - start:.1f} s", file=sys.stderr, flush=True)
-        return solver
 
+    def build(name: str) -> ca.Function:
+        return ca.nlpsol("nmpc", kind, problem.nlp, _options(problem, settings, compile, name))
 
-@dataclass
-class SolveResult:
-    w: np.ndarray
-    success: bool
-    iterations: int
-    solve_time: float
-    status: str
+    return cached_function(problem, settings, kind, build)
 
 
 class NlpSolver:
@@ -160,7 +71,7 @@ class NlpSolver:
                            str(stats.get("return_status", "")))
 
 
-def make_solver(shape: ProblemShape, settings: SolverSettings, compile: bool | None = None) -> NlpSolver:
+def make_solver(shape: ProblemShape, settings: SolverSettings, compile: bool | None = None) -> NlpSolver | RtiSolver:
     """Problem + solver for ``shape``.
 
     ``compile`` defaults to on for the local problem (JIT saves ~15 % there) and off for the
@@ -170,4 +81,6 @@ def make_solver(shape: ProblemShape, settings: SolverSettings, compile: bool | N
     """
     if compile is None:
         compile = os.environ.get("SWARM_NMPC_COMPILE", "1") != "0" and shape.agents == 1
+    if settings.kind == "rti":
+        return RtiSolver(build_problem(shape), settings, compile)
     return NlpSolver(build_problem(shape), settings, compile)

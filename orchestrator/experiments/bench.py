@@ -2,9 +2,10 @@
 
 ``bench solver``: solve times over closed-loop flights through forest-c (in-process).
 
-For each case the swarm flies with the fast solver (fatrop); IPOPT solves exactly the same
-problems (same parameters, bounds and warm start) alongside, without being applied, so the
-two columns compare like with like. Times are wall-clock per solve, one thread.
+For each case the swarm flies with the solver under test (``--solver``: fatrop by default, or
+rti); IPOPT solves exactly the same problems (same parameters, bounds and warm start)
+alongside, without being applied, so the two columns compare like with like. Times are
+wall-clock per solve, one thread.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import numpy as np
 from agent.nmpc.core import solver_settings
 from agent.nmpc.solver import make_solver
 from simulator.flight import DecentralizedPolicy, fly
+from swarm_common.metrics import MetricParams, summarize
 from swarm_common.scenario import Scenario, load_scenario
 from swarm_common.world import make_world
 
@@ -67,19 +69,20 @@ def case_scenario(base: Scenario, case: BenchCase, max_steps: int | None) -> Sce
     )
 
 
-def run_case(base: Scenario, case: BenchCase, seed: int, max_steps: int | None, compile: bool | None) -> dict:
+def run_case(base: Scenario, case: BenchCase, seed: int, max_steps: int | None, compile: bool | None,
+             solver: str = "fatrop") -> dict:
     from agent.factory import make_controller
     from agent.nmpc.central import CentralizedPolicy
 
     scenario = case_scenario(base, case, max_steps)
     world = make_world(scenario, seed)
     if case.mode == "decentralized":
-        controllers = [make_controller("nmpc", scenario, solver="fatrop", compile=compile) for _ in range(case.agents)]
+        controllers = [make_controller("nmpc", scenario, solver=solver, compile=compile) for _ in range(case.agents)]
         shadow = make_solver(controllers[0].shape, solver_settings(scenario, "ipopt"), compile)
         cores = [c.core for c in controllers]
         policy = DecentralizedPolicy(controllers, world)
     else:
-        policy = CentralizedPolicy(world, "fatrop", compile)
+        policy = CentralizedPolicy(world, solver, compile)
         shadow = make_solver(policy.solver.shape, solver_settings(scenario, "ipopt"), compile)
         cores = [policy.solver.core]
     for core in cores:
@@ -91,25 +94,29 @@ def run_case(base: Scenario, case: BenchCase, seed: int, max_steps: int | None, 
     fast = (solve_time if case.mode == "decentralized" else solve_time[:, :1]).ravel()
     ref = [r.solve_time for core in cores for r in core.shadow_results]
     fast_iters = result.trajectory.extra["iterations"][:-1].ravel()
-    out = {"case": case.name, "mode": case.mode, "agents": case.agents, "horizon": case.horizon,
+    tr = result.trajectory
+    summary = summarize(tr.t, tr.pos, tr.vel, world.obstacles, MetricParams.from_scenario(scenario))
+    out = {"case": case.name, "mode": case.mode, "agents": case.agents, "horizon": case.horizon, "solver": solver,
            "steps": result.steps, "completed": result.completed,
-           "fatrop": percentiles(fast), "ipopt": percentiles(ref),
-           "fatrop_iterations_median": float(np.median(fast_iters)),
+           "collisions": summary.agent_collisions + summary.obstacle_collisions,
+           solver: percentiles(fast), "ipopt": percentiles(ref),
+           f"{solver}_iterations_median": float(np.median(fast_iters)),
            "ipopt_failures": int(sum(not r.success for core in cores for r in core.shadow_results))}
-    out["ratio_median"] = out["ipopt"]["median_ms"] / out["fatrop"]["median_ms"]
+    out["ratio_median"] = out["ipopt"]["median_ms"] / out[solver]["median_ms"]
     return out
 
 
 def format_table(rows: list[dict]) -> str:
     head = (f"{'case':<20}{'steps':>6}  {'solver':<7}{'median':>8}{'p90':>8}{'p99':>8}{'max':>8}  ms"
-            f"   ipopt/fatrop (median)")
+            f"   ipopt/flown (median)")
     lines = [head, "-" * len(head)]
     for r in rows:
-        for solver in ("fatrop", "ipopt"):
+        for solver in (r["solver"], "ipopt"):
             s = r[solver]
-            ratio = f"   {r['ratio_median']:.1f}x" if solver == "fatrop" else ""
-            label = r["case"] if solver == "fatrop" else ""
-            steps = str(r["steps"]) if solver == "fatrop" else ""
+            flown = solver == r["solver"]
+            ratio = f"   {r['ratio_median']:.1f}x" if flown else ""
+            label = r["case"] if flown else ""
+            steps = str(r["steps"]) if flown else ""
             lines.append(f"{label:<20}{steps:>6}  {solver:<7}{s['median_ms']:8.2f}{s['p90_ms']:8.2f}"
                          f"{s['p99_ms']:8.2f}{s['max_ms']:8.2f}{ratio}")
     return "\n".join(lines)
@@ -117,29 +124,29 @@ def format_table(rows: list[dict]) -> str:
 
 def bench_solver(scenario_name: str = "forest-c", seed: int = 3, cases: list[str] | None = None,
                  max_steps: int | None = None, json_path: str | None = None,
-                 compile: bool | None = None) -> list[dict]:
+                 compile: bool | None = None, solver: str = "fatrop") -> list[dict]:
     base = load_scenario(scenario_name)
     selected = [c for c in DEFAULT_CASES if cases is None or c.name in cases]
     if cases and not selected:
         raise ValueError(f"no such case; known: {', '.join(c.name for c in DEFAULT_CASES)}")
     rows = []
     for case in selected:
-        print(f"[bench] {case.name}: flying {scenario_name} seed {seed} ...", file=sys.stderr, flush=True)
-        rows.append(run_case(base, case, seed, max_steps or case.default_steps, compile))
+        print(f"[bench] {case.name}: flying {scenario_name} seed {seed} with {solver} ...", file=sys.stderr, flush=True)
+        rows.append(run_case(base, case, seed, max_steps or case.default_steps, compile, solver))
         done = rows[-1]
-        print(f"[bench] {case.name}: {done['steps']} steps, fatrop median {done['fatrop']['median_ms']:.2f} ms, "
+        print(f"[bench] {case.name}: {done['steps']} steps, {solver} median {done[solver]['median_ms']:.2f} ms, "
               f"ipopt {done['ipopt']['median_ms']:.2f} ms", file=sys.stderr, flush=True)
     print(format_table(rows))
     if json_path:
         with open(json_path, "w") as fh:
-            json.dump({"scenario": scenario_name, "seed": seed, "results": rows}, fh, indent=2)
+            json.dump({"scenario": scenario_name, "seed": seed, "solver": solver, "results": rows}, fh, indent=2)
         print(f"wrote {json_path}")
     return rows
 
 
 def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = (5, 10, 20), seed: int = 3,
                duration: float = 15.0, json_path: str | None = None, runs_root: str | None = None,
-               pki: str | None = None) -> list[dict]:
+               pki: str | None = None, solver: str | None = None) -> list[dict]:
     """``swarm bench loop``: real-time flights with one process per drone over Zenoh.
 
     Per agent count: state-to-setpoint latency through the bus (median, p99, max), control steps
@@ -148,12 +155,15 @@ def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = 
     the swarm's start-up time, and the states and plans each agent took in per second.
     ``runs_root``: keep each flight's run record there (default: a temporary folder, removed).
     ``pki``: fly in secure mode (mTLS through one router, access control) with that PKI folder.
+    ``solver``: the agents' NMPC solver (default: the scenario's).
     """
     from orchestrator.distributed import run_distributed
     from swarm_common.bus import BusConfig, free_port
     from swarm_common.runrecord import load_run
 
     base = load_scenario(scenario_name)
+    if solver:
+        base = base.with_overrides(nmpc={"solver": solver})
     rows = []
     for n in agent_counts:
         scenario = case_scenario(base, BenchCase(f"loop N={n}", "decentralized", n, base.nmpc.horizon),
@@ -188,7 +198,7 @@ def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = 
     if json_path:
         with open(json_path, "w") as fh:
             json.dump({"scenario": scenario_name, "seed": seed, "duration_s": duration, "secure": bool(pki),
-                       "results": rows}, fh, indent=2)
+                       "solver": base.nmpc.solver, "results": rows}, fh, indent=2)
         print(f"wrote {json_path}")
     return rows
 

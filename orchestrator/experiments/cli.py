@@ -125,10 +125,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from orchestrator.experiments.bench import bench_loop
 
         bench_loop(args.scenario or "swarm-50", tuple(args.agents), args.seed, args.duration, args.json, args.runs,
-                   args.pki if args.secure else None)
+                   args.pki if args.secure else None, args.solver)
         return 0
     compile = None if args.compile is None else args.compile == "on"
-    bench_solver(args.scenario or "forest-c", args.seed, args.case or None, args.max_steps, args.json, compile)
+    bench_solver(args.scenario or "forest-c", args.seed, args.case or None, args.max_steps, args.json, compile,
+                 args.solver or "fatrop")
     return 0
 
 
@@ -194,6 +195,9 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-steps", type=at_least(1), default=None, help="solver only: cap each flight at this many steps")
     p.add_argument("--compile", choices=("on", "off"), default=None,
                    help="solver only: JIT-compile the solvers (default: local on, centralized off)")
+    p.add_argument("--solver", choices=("fatrop", "rti"), default=None,
+                   help="the NMPC solver flown (default: solver fatrop, loop the scenario's); solver: IPOPT solves "
+                        "the same problems alongside")
     p.add_argument("--json", default=None, help="also write the measured numbers to this JSON file")
     p.add_argument("--runs", default=None, help="loop only: keep each flight's run record in this folder "
                                                 "(default: not kept)")

@@ -1,0 +1,99 @@
+"""Compiled CasADi functions, cached on disk and shared between processes.
+
+A JIT-compiled function embeds its binary and is stored under ``$SWARM_CACHE_DIR`` (default
+``~/.cache/predictive-swarm/solvers``), keyed by a hash of the formulation (shape, settings, the
+source of the term and problem builders, CasADi's version). Concurrent processes take a file
+lock, so only one of them compiles.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import json
+import os
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Callable
+
+import casadi as ca
+
+from agent.nmpc import problem as problem_module
+from agent.nmpc import terms as terms_module
+from agent.nmpc.problem import Problem, ProblemShape
+from agent.nmpc.settings import SolverSettings
+from swarm_common.cache import cache_root
+
+
+def cache_dir() -> Path:
+    return cache_root() / "solvers"
+
+
+def compile_notice() -> str | None:
+    """For a user about to wait on agents: that they compile their solver first, if no compiled
+    solver is cached yet (None: they load one; compilation off)."""
+    if os.environ.get("SWARM_NMPC_COMPILE", "1") == "0" or any(cache_dir().glob("*.casadi")):
+        return None
+    return (f"the agents compile their NMPC solver first (once: about 30-40 s on a 2-core laptop; "
+            f"cached afterwards in {cache_dir()})")
+
+
+def _jit_name(key: str) -> str:
+    """The generated C file's prefix, unique to this build: CasADi's nlpsol writes a copy of the file
+    (``<prefix><random>.c``) to the current folder whatever ``jit_options.directory`` says, and
+    leaves it there; ``load_or_build`` removes it."""
+    return f"jit_nmpc_{key}_{os.getpid()}_"
+
+
+def jit_options(jit_name: str, flags: tuple[str, ...] = ("-O1",)) -> dict:
+    """CasADi options that JIT-compile a function and embed its binary (so it can be saved)."""
+    scratch = cache_dir() / "build"  # the compiler's temporary files: here, not in the user's folder
+    scratch.mkdir(parents=True, exist_ok=True)
+    return {"jit": True, "compiler": "shell", "jit_serialize": "embed", "jit_temp_suffix": True, "jit_name": jit_name,
+            "jit_options": {"flags": list(flags), "verbose": False, "directory": f"{scratch}{os.sep}"}}
+
+
+def formulation_key(shape: ProblemShape, settings: SolverSettings, compile: bool, extra_sources: tuple = ()) -> str:
+    """Hash of everything that determines the compiled solver (``extra_sources``: more modules
+    whose code shapes it)."""
+    sources = b"".join(Path(m.__file__).read_bytes() for m in (terms_module, problem_module, *extra_sources))
+    blob = json.dumps(
+        {"shape": shape.to_dict(), "settings": asdict(settings), "compile": compile,
+         "casadi": ca.__version__, "source": hashlib.sha256(sources).hexdigest()},
+        sort_keys=True,
+    )
+    return hashlib.sha256(blob.encode()).hexdigest()[:20]
+
+
+def cached_function(problem: Problem, settings: SolverSettings, kind: str,
+                    build: Callable[[str], ca.Function], extra_sources: tuple = ()) -> ca.Function:
+    """A compiled function of ``problem`` from the disk cache; ``build(jit_name)`` makes it (JIT,
+    binary embedded) when absent, and it is stored for the next process."""
+    key = formulation_key(problem.shape, settings, True, extra_sources)
+    folder = cache_dir()
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{kind}-{key}.casadi"
+    with open(folder / f"{kind}-{key}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if path.is_file():
+            try:
+                return ca.Function.load(str(path))
+            except RuntimeError as exc:
+                print(f"solver cache {path} unreadable ({exc}); rebuilding", file=sys.stderr)
+        start = time.perf_counter()
+        shape = problem.shape
+        print(f"compiling {kind} solver (agents={shape.agents}, external={shape.external}, "
+              f"P={shape.horizon}); cached afterwards in {folder} ...", file=sys.stderr, flush=True)
+        name = _jit_name(key)
+        try:
+            solver = build(name)
+        finally:
+            for stray in Path.cwd().glob(f"{name}*.c"):  # not in the user's folder (see ``_jit_name``)
+                stray.unlink(missing_ok=True)
+        tmp = path.with_suffix(f".tmp{os.getpid()}")
+        solver.save(str(tmp))
+        tmp.replace(path)
+        print(f"compiled in {time.perf_counter() - start:.1f} s", file=sys.stderr, flush=True)
+        return solver

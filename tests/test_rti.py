@@ -1,0 +1,176 @@
+"""The real-time-iteration solver (agent/nmpc/rti.py): the same NLP as fatrop, solved by SQP steps
+on a condensed QP. Its answers are checked against fatrop's on problems recorded from a forest
+flight, against the real (nonlinear) constraints, and in closed loop."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from agent.controller import STATUS_FALLBACK_BRAKE, STATUS_FALLBACK_PLAN, STATUS_OK, Neighbour, Observation
+from agent.factory import make_controller
+from agent.nmpc import rti as rti_module
+from agent.nmpc.central import CentralizedSolver
+from agent.nmpc.local import LocalNmpcController, local_shape
+from agent.nmpc.problem import build_problem
+from agent.nmpc.rti import RtiSolver
+from agent.nmpc.settings import SolverSettings
+from agent.nmpc.solver import make_solver
+from orchestrator.inprocess import make_policy
+from simulator.flight import DecentralizedPolicy, fly
+from swarm_common.schema import ConfigError
+from swarm_common.metrics import MetricParams, summarize
+from swarm_common.scenario import load_scenario, scenario_from_toml
+from swarm_common.world import make_world
+
+# A drone, a cylinder ahead of it and a neighbour coming the other way: every kind of row.
+SMALL = scenario_from_toml('[nmpc]\nhorizon = 8\nobstacle_slots = 2\n[obstacles]\nkind = "explicit"\n'
+                           'list = [[0.8, 5.02, 0.3]]\n')
+START = Observation(0.0, np.array([0.0, 5.0, 1.5]), np.array([0.5, 0.0, 0.0]),
+                    [Neighbour("b", 0.0, np.array([1.2, 5.3, 1.5]), np.array([-0.5, 0.0, 0.0]))],
+                    np.array([[0.8, 5.02, 0.3]]))
+
+
+def problem_of(ctrl: LocalNmpcController, obs: Observation):
+    """(w0, params, lbx, ubx) as the core hands them to its solver at this observation, cold."""
+    core = ctrl.core
+    x0 = np.concatenate([obs.pos, obs.vel])[None]
+    params = ctrl.parameters(obs)
+    w0 = ctrl.break_symmetry(core.initial_guess(x0), params, obs.vel)
+    return (w0, params, *core.bounds(x0))
+
+
+def inequality_rows(problem, w: np.ndarray, params: np.ndarray) -> np.ndarray:
+    g = np.asarray(ca.Function("g", [problem.nlp["x"], problem.nlp["p"]], [problem.nlp["g"]])(w, params)).ravel()
+    return g[~np.array(problem.equality)]
+
+
+def test_converged_steps_reach_fatrop_s_optimum_and_every_plan_meets_the_real_constraints():
+    ctrl = LocalNmpcController(SMALL, kind="fatrop")
+    args = problem_of(ctrl, START)
+    ref = ctrl.core.solver.solve(*args)
+    problem = ctrl.core.problem
+    converged = RtiSolver(problem, SolverSettings("rti", sqp_steps=40)).solve(*args)
+    assert ref.success and converged.success and converged.iterations < 40  # stopped on a small step
+    u0 = problem.u_index[0]
+    np.testing.assert_allclose(converged.w[u0], ref.w[u0], atol=1e-2)
+    np.testing.assert_allclose(converged.w[problem.pos_index.ravel()], ref.w[problem.pos_index.ravel()], atol=5e-3)
+    one = RtiSolver(problem).solve(*args)
+    assert one.iterations == 1
+    for result in (one, converged):
+        # Linearised convex residuals lie below the real ones: every real safety row holds.
+        assert inequality_rows(problem, result.w, args[1]).min() >= -1e-6
+        assert ctrl.core.dynamics_residual(result.w) < 1e-9
+        assert (result.w >= args[2] - 1e-7).all() and (result.w <= args[3] + 1e-7).all()
+
+
+def test_a_row_left_out_of_the_first_working_set_is_added_when_the_solution_breaks_it(monkeypatch):
+    ctrl = LocalNmpcController(SMALL, kind="rti")
+    args = problem_of(ctrl, START)
+    full = RtiSolver(ctrl.core.problem).solve(*args)
+    monkeypatch.setattr(rti_module, "NEAR_BOUND", -1.0)  # no row starts in the working set
+    lazy = RtiSolver(ctrl.core.problem)
+    out = lazy.solve(*args)
+    assert lazy.stats()["qp_rounds"] > 1
+    np.testing.assert_allclose(out.w, full.w, atol=1e-6)
+    assert inequality_rows(ctrl.core.problem, out.w, args[1]).min() >= -1e-6
+
+
+def test_refusals_and_failures_reach_the_core_s_fallbacks():
+    ctrl = LocalNmpcController(SMALL, kind="rti")
+    w0, params, lbx, ubx = problem_of(ctrl, START)
+    solver = ctrl.core.solver
+    bad = params.copy()
+    bad[0] = np.nan
+    assert not solver.solve(w0, bad, lbx, ubx).success
+    crossed = lbx.copy()
+    crossed[ctrl.core.problem.u_index[2]] = 5.0  # above the upper bound: no QP solution
+    failed = solver.solve(w0, params, crossed, ubx)
+    assert not failed.success and "qp failed" in failed.status
+    assert ctrl.compute(START).stats.status == STATUS_OK
+    ctrl.core.solver.solve = lambda *a: failed
+    later = Observation(0.1, START.pos + [0.05, 0, 0], START.vel, START.neighbours, START.obstacles)
+    assert ctrl.compute(later).stats.status == STATUS_FALLBACK_PLAN
+    ctrl.core.reset()
+    assert ctrl.compute(later).stats.status == STATUS_FALLBACK_BRAKE
+
+
+def test_held_inputs_are_refused_with_a_clear_error():
+    with pytest.raises(ConfigError, match="rti.*needs control_horizon = horizon"):
+        scenario_from_toml('[nmpc]\nsolver = "rti"\nhorizon = 8\ncontrol_horizon = 4\n')
+    held = SMALL.with_overrides(nmpc={"control_horizon": 4})
+    with pytest.raises(ValueError, match="no held inputs"):
+        RtiSolver(build_problem(local_shape(held)))
+
+
+def test_the_centralized_problem_converges_to_fatrop_s_optimum_too():
+    sc = scenario_from_toml('[swarm]\nn_agents = 3\n[nmpc]\nhorizon = 6\nobstacle_slots = 1\n'
+                            '[obstacles]\nkind = "explicit"\nlist = [[1.0, 5.0, 0.3]]\n')
+    obstacles = np.array([[1.0, 5.0, 0.3]])
+    pos = np.array([[0.0, 4.8, 1.5], [0.0, 5.3, 1.5], [0.2, 5.0, 1.6]])
+    vel = np.tile([0.5, 0.0, 0.0], (3, 1))
+    fat = CentralizedSolver(sc, obstacles, "fatrop")
+    x0 = np.hstack([pos, vel])
+    args = (fat.core.initial_guess(x0), fat.parameters(pos, vel), *fat.core.bounds(x0))
+    ref = fat.core.solver.solve(*args)
+    out = make_solver(fat.shape, SolverSettings("rti", sqp_steps=40)).solve(*args)
+    assert ref.success and out.success
+    np.testing.assert_allclose(out.w, ref.w, atol=5e-3)
+    assert inequality_rows(fat.core.problem, out.w, args[1]).min() >= -1e-6
+
+
+@pytest.fixture(scope="module")
+def forest_problems():
+    """Every local problem of a 4 s fatrop flight of forest-c (the drones entering the forest)."""
+    sc = load_scenario("forest-c").with_overrides(mission={"duration": 4.0})
+    world = make_world(sc, 3)
+    controllers = [make_controller("nmpc", sc, solver="fatrop") for _ in range(sc.swarm.n_agents)]
+    problems = []
+
+    class Recorder:
+        def solve(self, *args):
+            problems.append([np.array(a, copy=True) for a in args])
+
+    for c in controllers:
+        c.core.shadow = Recorder()
+    fly(world, DecentralizedPolicy(controllers, world))
+    return controllers[0].core, problems
+
+
+@pytest.mark.slow  # a closed-loop flight records the problems
+def test_on_recorded_forest_problems_rti_matches_fatrop_and_keeps_every_real_safety_row(forest_problems):
+    core, problems = forest_problems
+    problem = core.problem
+    converged = RtiSolver(problem, SolverSettings("rti", sqp_steps=30))
+    one_step = RtiSolver(problem)
+    u0, plan = problem.u_index[0], problem.pos_index.ravel()
+    assert len(problems) == 200
+    for w0, params, lbx, ubx in problems[::4]:
+        ref = core.solver.solve(w0, params, lbx, ubx)
+        out = converged.solve(w0, params, lbx, ubx)
+        assert ref.success and out.success
+        # Stated tolerance: the first input within 0.01 m/s^2, the plan within 5 mm.
+        assert np.abs(out.w[u0] - ref.w[u0]).max() < 1e-2
+        assert np.abs(out.w[plan] - ref.w[plan]).max() < 5e-3
+        step = one_step.solve(w0, params, lbx, ubx)
+        assert step.success and inequality_rows(problem, step.w, params).min() >= -1e-6
+
+
+@pytest.mark.slow  # closed-loop flights
+@pytest.mark.parametrize("mode", ["decentralized", "centralized"])
+def test_rti_flies_the_forest_without_contact_and_the_same_way_twice(mode):
+    sc = load_scenario("forest-c").with_overrides(nmpc={"solver": "rti"}, mission={"duration": 12.0})
+    if mode == "centralized":
+        sc = sc.with_overrides(swarm={"n_agents": 3}, mission={"duration": 6.0})
+    runs = []
+    for _ in range(2):
+        world = make_world(sc, 3)
+        runs.append(fly(world, make_policy(world, "nmpc", mode)))
+    a, b = (r.trajectory for r in runs)
+    np.testing.assert_array_equal(a.pos, b.pos)  # deterministic: same seed, same trajectory
+    summary = summarize(a.t, a.pos, a.vel, world.obstacles, MetricParams.from_scenario(sc))
+    assert summary.agent_collisions == 0 and summary.obstacle_collisions == 0
+    assert (a.extra["status"][:-1] == STATUS_OK).mean() > 0.99
+    flown = a.pos[-1, :, 0] - a.pos[0, :, 0]
+    assert flown.min() > 0.5 * sc.mission.v_ref * sc.mission.duration  # every drone went on, into the forest
