@@ -65,6 +65,20 @@ def test_converged_steps_reach_fatrop_s_optimum_and_every_plan_meets_the_real_co
         assert (result.w >= args[2] - 1e-7).all() and (result.w <= args[3] + 1e-7).all()
 
 
+def test_after_the_first_step_only_steps_that_lower_the_cost_are_taken():
+    ctrl = LocalNmpcController(SMALL, kind="rti")
+    w0, params, lbx, ubx = problem_of(ctrl, START)
+    problem = ctrl.core.problem
+    cost = ca.Function("f", [problem.nlp["x"], problem.nlp["p"]], [problem.nlp["f"]])
+    costs = []
+    for steps in range(1, 9):
+        out = RtiSolver(problem, SolverSettings("rti", sqp_steps=steps)).solve(w0, params, lbx, ubx)
+        assert out.success and 1 <= out.iterations <= steps
+        assert inequality_rows(problem, out.w, params).min() >= -1e-6
+        costs.append(float(cost(out.w, params)))
+    assert all(b <= a + 1e-12 for a, b in zip(costs, costs[1:])) and costs[-1] < costs[0]
+
+
 def test_a_row_left_out_of_the_first_working_set_is_added_when_the_solution_breaks_it(monkeypatch):
     ctrl = LocalNmpcController(SMALL, kind="rti")
     args = problem_of(ctrl, START)
@@ -142,7 +156,7 @@ def forest_problems():
 def test_on_recorded_forest_problems_rti_matches_fatrop_and_keeps_every_real_safety_row(forest_problems):
     core, problems = forest_problems
     problem = core.problem
-    converged = RtiSolver(problem, SolverSettings("rti", sqp_steps=30))
+    converged = RtiSolver(problem, SolverSettings("rti", sqp_steps=100))
     one_step = RtiSolver(problem)
     u0, plan = problem.u_index[0], problem.pos_index.ravel()
     assert len(problems) == 200

@@ -98,6 +98,7 @@ class Problem:
     u_index: list[np.ndarray]  # per stage k = 0..P-1: indices of u_k (3 n)
     s_index: list[np.ndarray]  # per stage k = 1..P (entry 0 empty): indices of s_k (n)
     n_w: int
+    least_squares: tuple[ca.SX, ca.SX, ca.SX]  # (weights, residuals, linear): f = weights . residuals^2 + linear
 
     @property
     def pos_index(self) -> np.ndarray:
@@ -143,8 +144,8 @@ def build_problem(shape: ProblemShape) -> Problem:
     def positions(x: ca.SX) -> list[ca.SX]:
         return [x[per * i : per * i + 3] for i in range(n)]
 
-    def stage_cost(x: ca.SX, stage: int) -> ca.SX:
-        cost = ca.SX(0)
+    def stage_cost(x: ca.SX, stage: int) -> terms.CostTerm:
+        cost = terms.CostTerm()
         own = positions(x)
         ext = [ext_pos[3 * j : 3 * j + 3, stage - 1] for j in range(e)]
         for i in range(n):
@@ -191,11 +192,12 @@ def build_problem(shape: ProblemShape) -> Problem:
     x0 = ca.SX.sym("x0", shape.nx)
     add_var(x0, x_index)
     states, slacks = [x0], [None]
-    cost = ca.SX(0)
+    cost = terms.CostTerm()
     for k in range(P):
         u = ca.SX.sym(f"u{k}", 3 * n)
         add_var(u, u_index)
-        cost += sum(terms.effort(u[3 * i : 3 * i + 3], sc["w_u"]) for i in range(n))
+        for i in range(n):
+            cost += terms.effort(u[3 * i : 3 * i + 3], sc["w_u"])
         x_next = ca.SX.sym(f"x{k + 1}", shape.nx)
         add_rows(x_next - _dynamics(shape, states[k], u), eq=True)
         if k == 0:
@@ -211,10 +213,12 @@ def build_problem(shape: ProblemShape) -> Problem:
         states.append(x_next)
         slacks.append(s)
         cost += stage_cost(x_next, k + 1)
-        cost += sum(terms.violation_penalty(s[i], sc["slack_l1"], sc["slack_l2"]) for i in range(n))
+        for i in range(n):
+            cost += terms.violation_penalty(s[i], sc["slack_l1"], sc["slack_l2"])
     add_rows(safety_rows(states[P], slacks[P], P), eq=False)
-    nlp = {"x": ca.vertcat(*w), "f": cost, "g": ca.vertcat(*g), "p": par}
+    nlp = {"x": ca.vertcat(*w), "f": cost.value(), "g": ca.vertcat(*g), "p": par}
+    least_squares = (ca.vertcat(*cost.weights), ca.vertcat(*cost.residuals), cost.linear)
     return Problem(
         shape=shape, nlp=nlp, equality=equality, lbg=np.array(lbg), ubg=np.array(ubg), layout=layout,
-        x_index=x_index, u_index=u_index, s_index=s_index, n_w=count[0],
+        x_index=x_index, u_index=u_index, s_index=s_index, n_w=count[0], least_squares=least_squares,
     )

@@ -7,8 +7,9 @@ build time, from the NLP itself. Each SQP step then builds a QP in ``q`` from on
 CasADi function of the very same NLP (``problem.build_problem``: same cost terms, same
 constraints):
 
-* Hessian: the cost's exact Hessian per stage (the cost is separable by stage), each stage's
-  block clipped to positive semi-definite, then condensed (a convexified SQP);
+* Hessian: Gauss-Newton, ``2 J' diag(w) J`` from the cost's least-squares form (``terms.CostTerm``),
+  positive semi-definite by construction; a block per stage (the cost is separable by stage),
+  then condensed. The gradient is exact, so the SQP's fixed point is the NLP's optimum;
 * constraints: the safety rows linearised at the current iterate. Their residuals
   (``||p - c||^2 - d^2``) are convex, so their linearisation lies below them: a plan that meets
   the linearised rows meets the real ones (safe by construction, up to the slack);
@@ -36,8 +37,7 @@ from agent.nmpc.problem import Problem
 from agent.nmpc.compiled import cached_function, jit_options
 from agent.nmpc.settings import SolveResult, SolverSettings
 
-# Eigenvalues of each stage's Hessian block are clipped to at least this; the QP's Hessian gets
-# it on its diagonal too, so the QP is strictly convex.
+# Added to the QP Hessian's diagonal, so the QP is strictly convex.
 HESSIAN_FLOOR = 1e-6
 # An SQP step this small (in the inputs and slacks, infinity norm) ends a call's iterations early.
 STEP_TOLERANCE = 1e-4
@@ -100,7 +100,9 @@ class RtiSolver:
 
         # The cost's Hessian: a (6n x 6n) block per stage over [positions, velocities], and a
         # block over the free variables; nothing may couple the two.
-        hess, _ = ca.hessian(nlp["f"], w)
+        weights, residuals, _ = problem.least_squares  # Gauss-Newton: 2 J' diag(weights) J, never indefinite
+        jac_r = ca.jacobian(residuals, w)
+        hess = 2 * ca.mtimes(jac_r.T, ca.mtimes(ca.diag(weights), jac_r))
         h_rows, h_cols = (np.asarray(v) for v in hess.sparsity().get_triplet())
         where = {(int(r), int(c)): k for k, (r, c) in enumerate(zip(h_rows, h_cols))}
         stage_vars = np.concatenate([pos.reshape(P + 1, 3 * n), vel.reshape(P + 1, 3 * n)], axis=1)
@@ -150,7 +152,7 @@ class RtiSolver:
         self._stage_vars = stage_vars
 
         # Compiled functions, called through buffers (no per-call conversion).
-        outputs = [ca.gradient(nlp["f"], w), ca.vertcat(*hess.nonzeros()), g_in, ca.vertcat(*jac.nonzeros())]
+        outputs = [ca.gradient(nlp["f"], w), ca.vertcat(*hess.nonzeros()), g_in, ca.vertcat(*jac.nonzeros()), nlp["f"]]
         if compile:
             derivs = cached_function(problem, SolverSettings("rti"), "rti", lambda name: ca.Function(
                 "rti_derivs", [w, p], outputs, jit_options(name, ("-O2",))), (sys.modules[__name__],))
@@ -162,12 +164,14 @@ class RtiSolver:
         self._grad, self._g = np.zeros(n_w), np.zeros(m)
         self._hess_nz, self._jac_nz = np.zeros(nnz + 1), np.zeros(j_nnz + 1)  # last entry: a zero for padding
         self._c = np.zeros(len(eq_rows))
+        self._cost_value = np.zeros(1)
         self._derivs = self._bind(derivs, [self._w, self._p],
-                                  [self._grad, self._hess_nz[:nnz], self._g, self._jac_nz[:j_nnz]])
+                                  [self._grad, self._hess_nz[:nnz], self._g, self._jac_nz[:j_nnz], self._cost_value])
+        self._buffers = [self._w, self._grad, self._hess_nz, self._g, self._jac_nz, self._cost_value]
+        self._rows_used, self._rounds = 0, 0  # the last QP's working set: rows, rounds to settle it
         self._initial = self._bind(initial, [self._p], [self._c])
         self._was_active = np.zeros(m, dtype=bool)
         self._stats: dict = {}
-        self._eye_stage = np.eye(6 * n)
         self._keep_u = np.zeros(self.n_q, dtype=bool)
         self._keep_u[: self.n_u] = True
         self._row_nz, self._row_cols = self._padded_rows(jac.sparsity(), m, j_nnz)
@@ -202,11 +206,6 @@ class RtiSolver:
         n, P = self.problem.shape.agents, self.problem.shape.horizon
         side = 3 * n
         blocks = self._hess_nz[self._stage_nz]  # (P+1, 6n, 6n)
-        # Convexify each stage's block: shift its diagonal by Gershgorin's bound on a negative
-        # eigenvalue (damping where the cost curves down; the SQP's fixed point is unchanged).
-        off = np.abs(blocks).sum(axis=2) - 2 * np.abs(self._diagonal(blocks))
-        shift = np.maximum(0.0, (off - self._diagonal(blocks)).max(axis=1))
-        blocks = blocks + shift[:, None, None] * self._eye_stage
         paired = blocks.reshape(P + 1, 2, side, 2, side).transpose(0, 1, 3, 2, 4).reshape(-1, side * side)
         h_u = (self._coef_pairs @ paired).reshape(P, P, side, side).transpose(0, 2, 1, 3).reshape(self.n_u, self.n_u)
         H = np.zeros((self.n_q, self.n_q))
@@ -218,10 +217,6 @@ class RtiSolver:
         f -= H @ q
         return H, f
 
-    @staticmethod
-    def _diagonal(blocks: np.ndarray) -> np.ndarray:
-        return np.diagonal(blocks, axis1=1, axis2=2)
-
     def _safety_rows(self, rows: np.ndarray) -> np.ndarray:
         """The linearised safety rows ``rows``' matrix in q (inputs through the coefficients)."""
         n_rows, side = len(rows), 3 * self.problem.shape.agents
@@ -230,7 +225,59 @@ class RtiSolver:
         a_u = coef[:, 0, :, None] * jac_state[:, 0, None, :] + coef[:, 1, :, None] * jac_state[:, 1, None, :]
         return np.hstack([a_u.reshape(n_rows, self.n_u), self._jac_nz[self._row_free_nz[rows]]])
 
+    def _evaluate(self, q: np.ndarray, t: np.ndarray) -> None:
+        """The compiled derivatives at iterate q (into the bound buffers)."""
+        self._w[:] = self.T @ q + t
+        self._derivs[1]()
+
+    def _qp_step(self, q: np.ndarray, t: np.ndarray, damping: float, bounds: tuple) -> tuple[np.ndarray | None, str]:
+        """One SQP step from q (derivatives already evaluated there): the QP's solution over the
+        working set of rows, grown until no row left out is violated. None and why, on failure."""
+        lb_q, ub_q, boxed, box_lb, box_ub = bounds
+        H, f = self._cost(q)
+        if damping > 0:  # Levenberg-Marquardt: a shorter step along a scaled steepest descent
+            extra = damping * np.diagonal(H)
+            H.flat[:: self.n_q + 1] += extra
+            f -= extra * q
+        g, w_box = self._g, self._w[boxed]
+        work_safe = self._was_active | (g - self._lbg < NEAR_BOUND)
+        work_box = (w_box - box_lb < NEAR_BOUND) | (box_ub - w_box < NEAR_BOUND)
+        for rounds in range(1, MAX_ROUNDS + 1):
+            safe = np.flatnonzero(work_safe)
+            a_safe = self._safety_rows(safe)
+            keep = self._keep_u.copy()  # the inputs, and the slacks that a working row holds
+            keep[self.n_u:] = (a_safe[:, self.n_u:] != 0).any(axis=0)
+            in_box = boxed[work_box]
+            A = np.vstack([a_safe, self.T[in_box]])[:, keep]
+            safe_offset = g[safe] - a_safe @ q
+            lower = np.concatenate([lb_q[keep], self._lbg[safe] - safe_offset, box_lb[work_box] - t[in_box]])
+            upper = np.concatenate([ub_q[keep], np.minimum(self._ubg[safe] - safe_offset, INF), box_ub[work_box] - t[in_box]])
+            x_kept, _, flag, info = daqp.solve(H[np.ix_(keep, keep)], f[keep], A, upper, np.maximum(lower, -INF))
+            if flag < 1:
+                return None, f"qp failed (daqp exit {flag})"
+            x = np.zeros(self.n_q)
+            x[keep] = x_kept
+            # Every row at the new plan: safety rows linearised, velocity boxes exact.
+            change = self.T @ (x - q)
+            safety = g + (self._jac_nz[self._row_nz] * change[self._row_cols]).sum(axis=1)
+            box_now = w_box + change[boxed]
+            late_safe = ~work_safe & (safety < self._lbg - ROW_TOLERANCE)
+            late_box = ~work_box & ((box_now < box_lb - ROW_TOLERANCE) | (box_now > box_ub + ROW_TOLERANCE))
+            if not (late_safe.any() or late_box.any()):
+                lam = np.asarray(info["lam"])[int(keep.sum()):]
+                self._was_active[:] = False
+                self._was_active[safe[lam[: len(safe)] != 0]] = True
+                self._rows_used, self._rounds = int(work_safe.sum() + work_box.sum()), rounds
+                return x, "sqp step"
+            work_safe |= late_safe
+            work_box |= late_box
+        return None, "qp working set did not settle"
+
     def solve(self, w0: np.ndarray, params: np.ndarray, lbx: np.ndarray, ubx: np.ndarray) -> SolveResult:
+        """SQP steps from the guess w0, at most ``sqp_steps``. The first step is always taken (the
+        real-time iteration); later ones only if they lower the cost, damped more after each that
+        does not (every iterate after the first meets the real constraints, so the cost alone
+        judges them)."""
         start = time.perf_counter()
         if not (np.isfinite(params).all() and np.isfinite(w0).all()):
             return SolveResult(w0, False, 0, 0.0, "refused: non-finite parameters or guess")
@@ -238,60 +285,30 @@ class RtiSolver:
         self._initial[1]()
         t = self._t_of_c @ self._c
         q = w0[self._free].copy()
-        lb_q, ub_q = np.maximum(lbx[self._free], -INF), np.minimum(ubx[self._free], INF)
         boxed = self._states[np.isfinite(lbx[self._states]) | np.isfinite(ubx[self._states])]
-        box_lb, box_ub = lbx[boxed], ubx[boxed]
-        status, steps, rounds, n_work = "no step", 0, 0, 0
-        for steps in range(1, self.sqp_steps + 1):
-            w = self.T @ q + t
-            self._w[:] = w
-            self._derivs[1]()
-            H, f = self._cost(q)
-            g = self._g
-            work_safe = self._was_active | (g - self._lbg < NEAR_BOUND)
-            w_box = w[boxed]
-            work_box = (w_box - box_lb < NEAR_BOUND) | (box_ub - w_box < NEAR_BOUND)
-            for rounds in range(1, MAX_ROUNDS + 1):
-                safe = np.flatnonzero(work_safe)
-                a_safe = self._safety_rows(safe)
-                keep = self._keep_u.copy()  # the inputs, and the slacks that a working row holds
-                keep[self.n_u:] = (a_safe[:, self.n_u:] != 0).any(axis=0)
-                in_box = boxed[work_box]
-                A = np.vstack([a_safe, self.T[in_box]])[:, keep]
-                offset = np.concatenate([g[safe] - a_safe @ q, t[in_box]])
-                lower = np.concatenate([lb_q[keep], self._lbg[safe] - offset[: len(safe)], box_lb[work_box] - offset[len(safe):]])
-                upper = np.concatenate([ub_q[keep], np.minimum(self._ubg[safe] - offset[: len(safe)], INF),
-                                        box_ub[work_box] - offset[len(safe):]])
-                x_kept, _, flag, info = daqp.solve(H[np.ix_(keep, keep)], f[keep], A, upper, np.maximum(lower, -INF))
-                if flag < 1:
-                    break
-                x = np.zeros(self.n_q)
-                x[keep] = x_kept
-                # Every row, at the new plan: safety rows linearised, boxes exact.
-                change = self.T @ (x - q)
-                safety = g + (self._jac_nz[self._row_nz] * change[self._row_cols]).sum(axis=1)
-                box_now = w_box + change[boxed]
-                late_safe = ~work_safe & (safety < self._lbg - ROW_TOLERANCE)
-                late_box = ~work_box & ((box_now < box_lb - ROW_TOLERANCE) | (box_now > box_ub + ROW_TOLERANCE))
-                if not (late_safe.any() or late_box.any()):
-                    break
-                work_safe |= late_safe
-                work_box |= late_box
-            n_work = int(work_safe.sum() + work_box.sum())
-            if flag < 1 or late_safe.any() or late_box.any():
-                # The last completed step's plan (safe: it met the linearised rows) or, on the first
-                # step, the guess; iterations count completed steps only, so a guess is never flown.
-                status = f"qp failed (daqp exit {flag})" if flag < 1 else "qp working set did not settle"
-                self._stats = {"success": False, "iter_count": steps - 1, "return_status": status}
-                return SolveResult(self.T @ q + t, False, steps - 1, time.perf_counter() - start, status)
-            lam = np.asarray(info["lam"])[int(keep.sum()):]
-            self._was_active[:] = False
-            self._was_active[safe[lam[: len(safe)] != 0]] = True
+        bounds = (np.maximum(lbx[self._free], -INF), np.minimum(ubx[self._free], INF), boxed, lbx[boxed], ubx[boxed])
+        self._evaluate(q, t)
+        status, taken, damping, cost = "no step", 0, 0.0, float(self._cost_value[0])
+        for attempt in range(1, self.sqp_steps + 1):
+            x, why = self._qp_step(q, t, damping, bounds)
+            if x is None:
+                # The last taken step's plan (safe: it met the linearised rows) or, before any, the
+                # guess; iterations count taken steps only, so a guess is never flown.
+                self._stats = {"success": False, "iter_count": taken, "return_status": why}
+                return SolveResult(self.T @ q + t, False, taken, time.perf_counter() - start, why)
             step = float(np.abs(x - q).max())
-            q = x
-            status = "converged" if step < STEP_TOLERANCE else "sqp step"
-            if step < STEP_TOLERANCE:
+            if step < STEP_TOLERANCE or (taken == 0 and attempt == self.sqp_steps):
+                q, taken = x, taken + 1
+                status = "converged" if step < STEP_TOLERANCE else "sqp step"
                 break
-        self._stats = {"success": True, "iter_count": steps, "return_status": status, "qp_rounds": rounds,
-                       "qp_rows": n_work, "rows": len(self._g) + len(boxed)}
-        return SolveResult(self.T @ q + t, True, steps, time.perf_counter() - start, status)
+            saved = [a.copy() for a in self._buffers]
+            self._evaluate(x, t)
+            if taken > 0 and float(self._cost_value[0]) > cost:
+                for a, old in zip(self._buffers, saved):
+                    a[:] = old
+                damping, status = max(10 * damping, 1e-3), "sqp step rejected"
+                continue
+            q, cost, taken, damping, status = x, float(self._cost_value[0]), taken + 1, damping / 10, "sqp step"
+        self._stats = {"success": True, "iter_count": taken, "return_status": status, "qp_rows": self._rows_used,
+                       "qp_rounds": self._rounds, "rows": len(self._g) + len(boxed)}
+        return SolveResult(self.T @ q + t, True, taken, time.perf_counter() - start, status)

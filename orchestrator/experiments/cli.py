@@ -21,7 +21,7 @@ from orchestrator.experiments.runner import (
     Invocation, append_log, clock_text, fly_pending, is_finished, plan_jobs, read_log,
 )
 from orchestrator.experiments.sets import SETS, ExperimentSet
-from orchestrator.experiments.sweep import MODELS
+from orchestrator.experiments.sweep import DEFAULT_MODELS, MODELS
 from swarm_common.scenario import PLANTS
 from swarm_common.cli import add_scenario_args, add_secure_args, at_least, load_from_args, positive_seconds
 
@@ -170,9 +170,9 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scenarios", nargs="+", default=["forest-a", "forest-b", "forest-c"],
                    help="scenarios to fly (default: forest-a forest-b forest-c)")
     p.add_argument("--seeds", type=at_least(1), default=10, help="seeds 0..N-1 per scenario and model (default 10)")
-    p.add_argument("--models", nargs="+", default=["pf", "nmpc-decentralized", "nmpc-centralized"],
-                   choices=("pf", "nmpc-decentralized", "nmpc-centralized"),
-                   help="controllers to fly (default: all three)")
+    p.add_argument("--models", nargs="+", default=list(DEFAULT_MODELS), choices=tuple(MODELS),
+                   help="controllers to fly (default: pf nmpc-decentralized nmpc-centralized; the -rti ones "
+                        "fly the NMPC with nmpc.solver = rti)")
     p.add_argument("--plants", nargs="+", default=[PLANTS[0]], choices=PLANTS,
                    help="what the simulator flies (realism.plant; default double-integrator); several: one row each, "
                         "with the tracking error and the minimum inter-agent distance")

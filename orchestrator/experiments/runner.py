@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Sequence
 
 from orchestrator.experiments.sets import MODEL_COST, ExperimentSet
-from orchestrator.experiments.sweep import MODELS
+from orchestrator.experiments.sweep import MODELS, flown_by
 from swarm_common.cli import ProgressLine
 from swarm_common.scenario import Scenario
 from swarm_common.world import make_world
@@ -66,10 +66,10 @@ def is_finished(job: RunJob) -> bool:
         recorded = (run / "scenario.toml").read_text()
     except (OSError, ValueError):  # missing, torn or not text (UnicodeDecodeError, JSONDecodeError)
         return False
-    controller, mode = MODELS[job.model]
+    controller, mode, scenario = flown_by(job.model, job.scenario)
     if (info.get("controller"), info.get("mode"), info.get("seed")) != (controller, mode, job.seed):
         return False
-    return recorded == make_world(job.scenario, job.seed).resolved_scenario().to_toml()
+    return recorded == make_world(scenario, job.seed).resolved_scenario().to_toml()
 
 
 def fly_job(job: RunJob) -> RunDone:
@@ -78,10 +78,10 @@ def fly_job(job: RunJob) -> RunDone:
 
     partial = job.run_dir.parent / ".partial" / job.run_dir.name
     shutil.rmtree(partial, ignore_errors=True)
-    controller, mode = MODELS[job.model]
+    controller, mode, scenario = flown_by(job.model, job.scenario)
     started = time.perf_counter()
     try:
-        outcome = run_inprocess(job.scenario, controller, mode, seed=job.seed, runs_root=partial)
+        outcome = run_inprocess(scenario, controller, mode, seed=job.seed, runs_root=partial)
     except Exception as exc:  # a failed run is reported, and must not stop the other runs
         shutil.rmtree(partial, ignore_errors=True)
         return RunDone(job, time.perf_counter() - started, f"{type(exc).__name__}: {exc}")

@@ -9,11 +9,20 @@ import numpy as np
 from orchestrator.inprocess import run_inprocess
 from swarm_common.metrics import Summary
 from swarm_common.runrecord import to_json
-from swarm_common.scenario import PLANTS, load_scenario
+from swarm_common.scenario import PLANTS, Scenario, load_scenario
 from swarm_common.schema import ConfigError
 
-MODELS = {"pf": ("pf", "decentralized"), "nmpc-decentralized": ("nmpc", "decentralized"),
-          "nmpc-centralized": ("nmpc", "centralized")}
+# model: (controller, mode, NMPC solver; None: the scenario's)
+MODELS = {"pf": ("pf", "decentralized", None), "nmpc-decentralized": ("nmpc", "decentralized", None),
+          "nmpc-centralized": ("nmpc", "centralized", None),
+          "nmpc-decentralized-rti": ("nmpc", "decentralized", "rti"), "nmpc-centralized-rti": ("nmpc", "centralized", "rti")}
+DEFAULT_MODELS = ("pf", "nmpc-decentralized", "nmpc-centralized")
+
+
+def flown_by(model: str, scenario: Scenario) -> tuple[str, str, Scenario]:
+    """(controller, mode, scenario with the model's NMPC solver) of a model name."""
+    controller, mode, solver = MODELS[model]
+    return controller, mode, scenario.with_overrides(nmpc={"solver": solver}) if solver else scenario
 
 
 def summary_row(s: Summary) -> dict:
@@ -32,9 +41,9 @@ def sweep(scenarios: list[str], seeds: int, models: list[str], plants: tuple[str
         for plant in plants:
             sc = load_scenario(name).with_overrides(realism={"plant": plant})
             for model in models:
-                controller, mode = MODELS[model]
+                controller, mode, flown = flown_by(model, sc)
                 for seed in range(seeds):
-                    s = run_inprocess(sc, controller, mode, seed=seed, runs_root=None).summary
+                    s = run_inprocess(flown, controller, mode, seed=seed, runs_root=None).summary
                     rows.append(dict(scenario=name, model=model, plant=plant, seed=seed, **summary_row(s)))
                     done += 1
                     print(f"[sweep {done}/{total}] {name} {model} {plant} seed {seed}: T {s.T:.2f} s, "
