@@ -75,3 +75,24 @@ def test_a_user_is_told_when_the_agents_will_compile_their_solver_first(tmp_path
     (cache_dir() / "fatrop-0123.casadi").unlink()
     monkeypatch.setenv("SWARM_NMPC_COMPILE", "0")  # compilation off: nothing to wait for
     assert compile_notice() is None
+
+
+def test_a_cached_function_that_does_not_fit_the_problem_is_built_again(tmp_path, monkeypatch, capfd):
+    """A cache entry of other code (another version, a foreign file) under this key is not used:
+    its sizes are checked, and it is rebuilt rather than crashing the agent."""
+    import casadi as ca
+
+    from agent.nmpc import rti
+    from agent.nmpc.problem import build_problem
+    from agent.nmpc.rti import RtiSolver
+
+    monkeypatch.setenv("SWARM_CACHE_DIR", str(tmp_path))
+    shape = ProblemShape(agents=1, external=1, horizon=4, control_horizon=4, obstacle_slots=1, dt=0.1)
+    key = formulation_key(shape, SolverSettings("rti"), True, (rti.SOURCE_DIGEST,))
+    cache_dir().mkdir(parents=True)
+    x = ca.SX.sym("x", 2)
+    ca.Function("other", [x], [2 * x]).save(str(cache_dir() / f"rti-{key}.casadi"))
+    solver = RtiSolver(build_problem(shape), compile=True)
+    assert "does not fit this problem; rebuilding" in capfd.readouterr().err
+    assert solver.derivatives.n_out() == 6
+    assert ca.Function.load(str(cache_dir() / f"rti-{key}.casadi")).n_out() == 6

@@ -27,6 +27,17 @@ from agent.nmpc.settings import SolverSettings
 from swarm_common.cache import cache_root
 
 
+def source_digest(path: str) -> str:
+    """SHA-256 of a module's source. Taken when the module is imported: the code that runs is the
+    code that was read then, whatever the file holds later (an edit while a run goes on must not
+    file the old code's solver under the new code's key)."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+# The builders every cached function depends on, as this process loaded them.
+BUILDER_DIGESTS = (source_digest(terms_module.__file__), source_digest(problem_module.__file__))
+
+
 def cache_dir() -> Path:
     return cache_root() / "solvers"
 
@@ -55,23 +66,23 @@ def jit_options(jit_name: str, flags: tuple[str, ...] = ("-O1",)) -> dict:
             "jit_options": {"flags": list(flags), "verbose": False, "directory": f"{scratch}{os.sep}"}}
 
 
-def formulation_key(shape: ProblemShape, settings: SolverSettings, compile: bool, extra_sources: tuple = ()) -> str:
-    """Hash of everything that determines the compiled solver (``extra_sources``: more modules
-    whose code shapes it)."""
-    sources = b"".join(Path(m.__file__).read_bytes() for m in (terms_module, problem_module, *extra_sources))
+def formulation_key(shape: ProblemShape, settings: SolverSettings, compile: bool, extra_digests: tuple = ()) -> str:
+    """Hash of everything that determines the compiled solver (``extra_digests``: ``source_digest``
+    of more modules whose code shapes it)."""
     blob = json.dumps(
         {"shape": shape.to_dict(), "settings": asdict(settings), "compile": compile,
-         "casadi": ca.__version__, "source": hashlib.sha256(sources).hexdigest()},
+         "casadi": ca.__version__, "source": hashlib.sha256("".join(BUILDER_DIGESTS + extra_digests).encode()).hexdigest()},
         sort_keys=True,
     )
     return hashlib.sha256(blob.encode()).hexdigest()[:20]
 
 
-def cached_function(problem: Problem, settings: SolverSettings, kind: str,
-                    build: Callable[[str], ca.Function], extra_sources: tuple = ()) -> ca.Function:
+def cached_function(problem: Problem, settings: SolverSettings, kind: str, build: Callable[[str], ca.Function],
+                    fits: Callable[[ca.Function], bool], extra_digests: tuple = ()) -> ca.Function:
     """A compiled function of ``problem`` from the disk cache; ``build(jit_name)`` makes it (JIT,
-    binary embedded) when absent, and it is stored for the next process."""
-    key = formulation_key(problem.shape, settings, True, extra_sources)
+    binary embedded) when absent, and it is stored for the next process. A cached one that does
+    not ``fits`` (its inputs' and outputs' sizes) is built again."""
+    key = formulation_key(problem.shape, settings, True, extra_digests)
     folder = cache_dir()
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"{kind}-{key}.casadi"
@@ -79,7 +90,10 @@ def cached_function(problem: Problem, settings: SolverSettings, kind: str,
         fcntl.flock(lock, fcntl.LOCK_EX)
         if path.is_file():
             try:
-                return ca.Function.load(str(path))
+                cached = ca.Function.load(str(path))
+                if fits(cached):
+                    return cached
+                print(f"solver cache {path} does not fit this problem; rebuilding", file=sys.stderr)
             except RuntimeError as exc:
                 print(f"solver cache {path} unreadable ({exc}); rebuilding", file=sys.stderr)
         start = time.perf_counter()

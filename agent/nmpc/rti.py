@@ -26,7 +26,6 @@ one SQP step per call tracks the optimum, as acados' real-time iteration does.
 
 from __future__ import annotations
 
-import sys
 import time
 
 import casadi as ca
@@ -34,7 +33,7 @@ import daqp
 import numpy as np
 
 from agent.nmpc.problem import Problem
-from agent.nmpc.compiled import cached_function, jit_options
+from agent.nmpc.compiled import cached_function, jit_options, source_digest
 from agent.nmpc.settings import SolveResult, SolverSettings
 
 # Added to the QP Hessian's diagonal, so the QP is strictly convex.
@@ -42,11 +41,12 @@ HESSIAN_FLOOR = 1e-6
 # An SQP step this small (in the inputs and slacks, infinity norm) ends a call's iterations early.
 STEP_TOLERANCE = 1e-4
 INF = 1e20  # what DAQP takes as an infinite bound
+SOURCE_DIGEST = source_digest(__file__)  # this code, as imported: part of the compiled function's cache key
 # A row enters the QP's first working set when its linearised value at the current iterate lies
 # within this of its bound (constraint units: m^2 for the safety rows, m/s for the velocity box).
 NEAR_BOUND = 0.3
 ROW_TOLERANCE = 1e-6  # a left-out row violated by more than this is added and the QP solved again
-MAX_ROUNDS = 6  # working-set rounds per SQP step (each adds every violated row)
+MAX_ROUNDS = 8  # working-set rounds per SQP step (each adds every violated row and wanted slack)
 
 
 class RtiSolver:
@@ -91,111 +91,79 @@ class RtiSolver:
         for i in range(n):
             for a in range(3):
                 expect[:, :, i, a, u_cols[:, i, a]] = coef
-        actual = np.stack([self.T[pos], self.T[vel]], axis=1)  # (P+1, 2, n, 3, n_q)
-        if not np.allclose(actual, expect):
+        if not np.allclose(np.stack([self.T[pos], self.T[vel]], axis=1), expect):
             raise ValueError("the rti solver expects the same double integrator for every drone and axis")
-        self._coef = coef
-        self._coef_pairs = np.einsum("kaj,kbl->kabjl", coef, coef).reshape((P + 1) * 4, P * P).T.copy()
-        self._coef_flat = coef.transpose(2, 0, 1).reshape(P, -1).copy()  # (P, (P+1)*2)
 
-        # The cost's Hessian: a (6n x 6n) block per stage over [positions, velocities], and a
-        # block over the free variables; nothing may couple the two.
-        weights, residuals, _ = problem.least_squares  # Gauss-Newton: 2 J' diag(weights) J, never indefinite
+        # Gauss-Newton Hessian, 2 J' diag(weights) J (never indefinite): a block per stage over its
+        # positions and velocities (sub-blocks pos-pos, pos-vel, vel-pos, vel-vel, those that any
+        # term fills), and a block over the inputs and slacks; nothing may couple the two.
+        weights, residuals, _ = problem.least_squares
         jac_r = ca.jacobian(residuals, w)
         hess = 2 * ca.mtimes(jac_r.T, ca.mtimes(ca.diag(weights), jac_r))
-        h_rows, h_cols = (np.asarray(v) for v in hess.sparsity().get_triplet())
-        where = {(int(r), int(c)): k for k, (r, c) in enumerate(zip(h_rows, h_cols))}
-        stage_vars = np.concatenate([pos.reshape(P + 1, 3 * n), vel.reshape(P + 1, 3 * n)], axis=1)
-        nnz = len(h_rows)
-        self._stage_nz = np.full((P + 1, 6 * n, 6 * n), nnz, dtype=int)
-        for k in range(P + 1):
-            for a, va in enumerate(stage_vars[k]):
-                for b, vb in enumerate(stage_vars[k]):
-                    self._stage_nz[k, a, b] = where.get((int(va), int(vb)), nnz)
-        q_of = {int(v): c for c, v in enumerate(self._free)}
-        covered = int((self._stage_nz < nnz).sum())
-        free_pairs = [(k, q_of[int(r)], q_of[int(c)]) for k, (r, c) in enumerate(zip(h_rows, h_cols))
-                      if int(r) in q_of and int(c) in q_of]
-        if covered + len(free_pairs) != nnz:
-            raise ValueError("the rti solver expects no cost term coupling states with inputs or slacks")
-        self._free_nz = np.array([k for k, _, _ in free_pairs], dtype=int)
-        self._free_flat = np.array([r * self.n_q + c for _, r, c in free_pairs], dtype=int)
+        side = 3 * n
+        parts = (pos.reshape(P + 1, side), vel.reshape(P + 1, side))
+        self._pairs = [(a, b) for a in range(2) for b in range(2)
+                       if any(hess[parts[a][k].tolist(), parts[b][k].tolist()].nnz() for k in range(P + 1))]
+        stage_blocks = [ca.reshape(hess[parts[a][k].tolist(), parts[b][k].tolist()].T, side * side, 1)
+                        for k in range(P + 1) for a, b in self._pairs]  # each block's entries, row by row
+        in_blocks = sum(hess[parts[a][k].tolist(), parts[b][k].tolist()].nnz()
+                        for k in range(P + 1) for a in range(2) for b in range(2))
+        free_block = hess[self._free.tolist(), self._free.tolist()]
+        if in_blocks + free_block.nnz() != hess.nnz():
+            raise ValueError("the rti solver expects no cost term coupling states with inputs or slacks, or stages")
+        pair_coef = [np.einsum("kj,kl->kjl", coef[:, a], coef[:, b]).reshape(P + 1, P * P) for a, b in self._pairs]
+        self._coef_pairs = np.stack(pair_coef, axis=1).reshape(-1, P * P).T.copy()  # (P*P, (P+1)*pairs)
+        self._side = side
 
-        # Safety rows: each depends on one stage's positions (and velocities) and on slacks.
-        jac = ca.jacobian(g_in, w)
-        j_rows, j_cols = (np.asarray(v) for v in jac.sparsity().get_triplet())
-        m, j_nnz = len(in_rows), len(j_rows)
-        stage_of_var = np.full(n_w, -1)
-        slot_of_var = np.full(n_w, -1)
-        for k in range(P + 1):
-            stage_of_var[stage_vars[k]] = k
-            slot_of_var[stage_vars[k]] = np.arange(6 * n)
-        self._row_stage = np.zeros(m, dtype=int)
-        self._row_state_nz = np.full((m, 6 * n), j_nnz, dtype=int)
-        self._row_free_nz = np.full((m, self.n_q - self.n_u), j_nnz, dtype=int)
-        for k, (r, c) in enumerate(zip(j_rows, j_cols)):
-            if stage_of_var[c] >= 0:
-                self._row_stage[r] = stage_of_var[c]
-                self._row_state_nz[r, slot_of_var[c]] = k
-            elif q_of.get(int(c), -1) >= self.n_u:
-                self._row_free_nz[r, q_of[int(c)] - self.n_u] = k
-            else:
-                raise ValueError("the rti solver expects the safety rows to depend on states and slacks only")
-        for r in range(m):
-            slots = self._row_state_nz[r] < j_nnz
-            if slots.any() and len({int(stage_of_var[j_cols[k]]) for k in self._row_state_nz[r][slots]}) != 1:
-                raise ValueError("the rti solver expects each safety row to depend on one stage")
+        # Everything a QP needs, in q, from one compiled function of (w, p): the cost's gradient
+        # (T' grad f), the stage blocks, the free block, the safety rows and their Jacobian (J T).
+        T = ca.sparsify(ca.DM(self.T))
+        m = len(in_rows)
+        jac_q = ca.mtimes(ca.jacobian(g_in, w), T)
+        outputs = [ca.densify(ca.mtimes(T.T, ca.gradient(nlp["f"], w))), ca.densify(ca.vertcat(*stage_blocks)),
+                   ca.vertcat(*free_block.nonzeros()), ca.densify(g_in), ca.vertcat(*jac_q.nonzeros()), nlp["f"]]
+        derivs = ca.Function("rti_derivs", [w, p], outputs)
+        if compile:
+            sizes = [derivs.nnz_out(k) for k in range(derivs.n_out())]
+            derivs = cached_function(
+                problem, SolverSettings("rti"), "rti",
+                lambda name: ca.Function("rti_derivs", [w, p], outputs, jit_options(name, ("-O2",))),
+                lambda cached: [cached.nnz_out(k) for k in range(cached.n_out())] == sizes
+                and cached.nnz_in(0) == n_w and cached.nnz_in(1) == problem.layout.size, (SOURCE_DIGEST,))
+        initial = ca.Function("rti_initial", [p], [ca.substitute(g_eq, w, ca.DM.zeros(n_w))])
         self._lbg, self._ubg = problem.lbg[in_rows], problem.ubg[in_rows]
         if np.isfinite(self._ubg).any():
             raise ValueError("the rti solver expects safety rows bounded below only")
         self._states = states
-        self._stage_vars = stage_vars
-
-        # Compiled functions, called through buffers (no per-call conversion).
-        outputs = [ca.gradient(nlp["f"], w), ca.vertcat(*hess.nonzeros()), g_in, ca.vertcat(*jac.nonzeros()), nlp["f"]]
-        if compile:
-            derivs = cached_function(problem, SolverSettings("rti"), "rti", lambda name: ca.Function(
-                "rti_derivs", [w, p], outputs, jit_options(name, ("-O2",))), (sys.modules[__name__],))
-        else:
-            derivs = ca.Function("rti_derivs", [w, p], outputs)
-        initial = ca.Function("rti_initial", [p], [ca.substitute(g_eq, w, ca.DM.zeros(n_w))])
-        self._w = np.zeros(n_w)
-        self._p = np.zeros(problem.layout.size)
-        self._grad, self._g = np.zeros(n_w), np.zeros(m)
-        self._hess_nz, self._jac_nz = np.zeros(nnz + 1), np.zeros(j_nnz + 1)  # last entry: a zero for padding
-        self._c = np.zeros(len(eq_rows))
-        self._cost_value = np.zeros(1)
+        # Buffers the compiled functions read and write (no per-call conversion).
+        self._w, self._p, self._c = np.zeros(n_w), np.zeros(problem.layout.size), np.zeros(len(eq_rows))
+        self._f_q, self._blocks = np.zeros(self.n_q), np.zeros(((P + 1) * len(self._pairs), side * side))
+        self._g, self._cost_value = np.zeros(m), np.zeros(1)
+        # The sparse outputs, and where their non-zeros go in the dense arrays the QP is built from.
+        self._free_nz, self._jac_nz = np.zeros(free_block.nnz()), np.zeros(jac_q.nnz())
+        self._free_hess, self._jac_q = np.zeros((self.n_q, self.n_q)), np.zeros((self.n_q, m))  # jac_q: (J T)'
+        rows, cols = (np.asarray(v, dtype=int) for v in free_block.sparsity().get_triplet())
+        self._free_at = rows * self.n_q + cols
+        rows, cols = (np.asarray(v, dtype=int) for v in jac_q.sparsity().get_triplet())
+        self._jac_at = cols * m + rows
+        self._buffers = [self._w, self._f_q, self._blocks, self._free_hess, self._g, self._jac_q, self._cost_value]
+        self.derivatives = derivs  # (w, p) -> T' grad f, stage blocks, free block and J T (non-zeros), g, f
         self._derivs = self._bind(derivs, [self._w, self._p],
-                                  [self._grad, self._hess_nz[:nnz], self._g, self._jac_nz[:j_nnz], self._cost_value])
-        self._buffers = [self._w, self._grad, self._hess_nz, self._g, self._jac_nz, self._cost_value]
-        self._rows_used, self._rounds = 0, 0  # the last QP's working set: rows, rounds to settle it
+                                  [self._f_q, self._blocks, self._free_nz, self._g, self._jac_nz, self._cost_value])
         self._initial = self._bind(initial, [self._p], [self._c])
+        self._rows_used, self._rounds = 0, 0  # the last QP's working set: rows, rounds to settle it
         self._was_active = np.zeros(m, dtype=bool)
         self._stats: dict = {}
         self._keep_u = np.zeros(self.n_q, dtype=bool)
         self._keep_u[: self.n_u] = True
-        self._row_nz, self._row_cols = self._padded_rows(jac.sparsity(), m, j_nnz)
-
-    @staticmethod
-    def _padded_rows(sparsity: ca.Sparsity, n_rows: int, nnz: int) -> tuple[np.ndarray, np.ndarray]:
-        """Per row, the positions of its non-zeros and their columns, padded to equal length with
-        the position ``nnz`` (a zero) and column 0."""
-        rows, cols = (np.asarray(v) for v in sparsity.get_triplet())
-        width = max(1, int(np.bincount(rows, minlength=n_rows).max())) if len(rows) else 1
-        at, col = np.full((n_rows, width), nnz, dtype=int), np.zeros((n_rows, width), dtype=int)
-        fill = np.zeros(n_rows, dtype=int)
-        for k, (r, c) in enumerate(zip(rows, cols)):
-            at[r, fill[r]], col[r, fill[r]] = k, c
-            fill[r] += 1
-        return at, col
 
     @staticmethod
     def _bind(function: ca.Function, args: list[np.ndarray], results: list[np.ndarray]):
         buffer, call = function.buffer()
         for k, a in enumerate(args):
-            buffer.set_arg(k, memoryview(a))
+            buffer.set_arg(k, memoryview(a.reshape(-1)))
         for k, r in enumerate(results):
-            buffer.set_res(k, memoryview(r))
+            buffer.set_res(k, memoryview(r.reshape(-1)))
         return buffer, call
 
     def stats(self) -> dict:
@@ -203,37 +171,28 @@ class RtiSolver:
 
     def _cost(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The QP's Hessian and linear term at iterate q (absolute form: 0.5 x'Hx + f'x)."""
-        n, P = self.problem.shape.agents, self.problem.shape.horizon
-        side = 3 * n
-        blocks = self._hess_nz[self._stage_nz]  # (P+1, 6n, 6n)
-        paired = blocks.reshape(P + 1, 2, side, 2, side).transpose(0, 1, 3, 2, 4).reshape(-1, side * side)
-        h_u = (self._coef_pairs @ paired).reshape(P, P, side, side).transpose(0, 2, 1, 3).reshape(self.n_u, self.n_u)
-        H = np.zeros((self.n_q, self.n_q))
-        H[: self.n_u, : self.n_u] = h_u
-        H.flat[self._free_flat] += self._hess_nz[self._free_nz]
+        P, side = self.problem.shape.horizon, self._side
+        h_u = (self._coef_pairs @ self._blocks).reshape(P, P, side, side).transpose(0, 2, 1, 3)
+        H = self._free_hess.copy()
+        H[: self.n_u, : self.n_u] += h_u.reshape(self.n_u, self.n_u)
         H.flat[:: self.n_q + 1] += HESSIAN_FLOOR
-        f = self._grad[self._free]
-        f[: self.n_u] += (self._coef_flat @ self._grad[self._stage_vars].reshape(-1, side)).ravel()
-        f -= H @ q
-        return H, f
-
-    def _safety_rows(self, rows: np.ndarray) -> np.ndarray:
-        """The linearised safety rows ``rows``' matrix in q (inputs through the coefficients)."""
-        n_rows, side = len(rows), 3 * self.problem.shape.agents
-        jac_state = self._jac_nz[self._row_state_nz[rows]].reshape(n_rows, 2, side)
-        coef = self._coef[self._row_stage[rows]]  # (rows, 2, P)
-        a_u = coef[:, 0, :, None] * jac_state[:, 0, None, :] + coef[:, 1, :, None] * jac_state[:, 1, None, :]
-        return np.hstack([a_u.reshape(n_rows, self.n_u), self._jac_nz[self._row_free_nz[rows]]])
+        return H, self._f_q - H @ q
 
     def _evaluate(self, q: np.ndarray, t: np.ndarray) -> None:
         """The compiled derivatives at iterate q (into the bound buffers)."""
         self._w[:] = self.T @ q + t
         self._derivs[1]()
+        self._free_hess.flat[self._free_at] = self._free_nz
+        self._jac_q.flat[self._jac_at] = self._jac_nz
 
     def _qp_step(self, q: np.ndarray, t: np.ndarray, damping: float, bounds: tuple) -> tuple[np.ndarray | None, str]:
-        """One SQP step from q (derivatives already evaluated there): the QP's solution over the
-        working set of rows, grown until no row left out is violated. None and why, on failure."""
+        """One SQP step from q (derivatives already evaluated there): the QP's solution over a
+        working set of rows and slacks, both grown until the solution is that of the whole QP:
+        no row left out is violated, and no slack left out (at 0) would lower the cost (its
+        reduced cost, the L1 penalty's weight minus its rows' multipliers, is not negative; the
+        slacks are rarely needed, so most QPs have the inputs alone). None and why, on failure."""
         lb_q, ub_q, boxed, box_lb, box_ub = bounds
+        n_u = self.n_u
         H, f = self._cost(q)
         if damping > 0:  # Levenberg-Marquardt: a shorter step along a scaled steepest descent
             extra = damping * np.diagonal(H)
@@ -242,35 +201,44 @@ class RtiSolver:
         g, w_box = self._g, self._w[boxed]
         work_safe = self._was_active | (g - self._lbg < NEAR_BOUND)
         work_box = (w_box - box_lb < NEAR_BOUND) | (box_ub - w_box < NEAR_BOUND)
+        slack_on = q[n_u:] > 1e-6  # slacks the previous plan used
+        keep = self._keep_u.copy()
         for rounds in range(1, MAX_ROUNDS + 1):
             safe = np.flatnonzero(work_safe)
-            a_safe = self._safety_rows(safe)
-            keep = self._keep_u.copy()  # the inputs, and the slacks that a working row holds
-            keep[self.n_u:] = (a_safe[:, self.n_u:] != 0).any(axis=0)
+            a_safe = self._jac_q[:, safe].T
+            held = (a_safe[:, n_u:] != 0).any(axis=0)  # slacks that a working row holds
+            keep[n_u:] = slack_on & held
             in_box = boxed[work_box]
             A = np.vstack([a_safe, self.T[in_box]])[:, keep]
             safe_offset = g[safe] - a_safe @ q
             lower = np.concatenate([lb_q[keep], self._lbg[safe] - safe_offset, box_lb[work_box] - t[in_box]])
-            upper = np.concatenate([ub_q[keep], np.minimum(self._ubg[safe] - safe_offset, INF), box_ub[work_box] - t[in_box]])
-            x_kept, _, flag, info = daqp.solve(H[np.ix_(keep, keep)], f[keep], A, upper, np.maximum(lower, -INF))
+            upper = np.concatenate([ub_q[keep], np.minimum(self._ubg[safe] - safe_offset, INF),
+                                    box_ub[work_box] - t[in_box]])
+            x_kept, _, flag, info = daqp.solve(H[np.ix_(keep, keep)], f[keep], A, upper, np.maximum(lower, -INF),
+                                               primal_start=q[keep])
             if flag < 1:
+                if (held & ~slack_on).any():  # infeasible without its slacks: give the rows theirs
+                    slack_on |= held
+                    continue
                 return None, f"qp failed (daqp exit {flag})"
             x = np.zeros(self.n_q)
             x[keep] = x_kept
             # Every row at the new plan: safety rows linearised, velocity boxes exact.
-            change = self.T @ (x - q)
-            safety = g + (self._jac_nz[self._row_nz] * change[self._row_cols]).sum(axis=1)
-            box_now = w_box + change[boxed]
+            safety = g + (x - q) @ self._jac_q
+            box_now = w_box + self.T[boxed] @ (x - q)
             late_safe = ~work_safe & (safety < self._lbg - ROW_TOLERANCE)
             late_box = ~work_box & ((box_now < box_lb - ROW_TOLERANCE) | (box_now > box_ub + ROW_TOLERANCE))
-            if not (late_safe.any() or late_box.any()):
-                lam = np.asarray(info["lam"])[int(keep.sum()):]
+            lam_safe = np.asarray(info["lam"])[int(keep.sum()):][: len(safe)]  # < 0: a row held at its bound
+            reduced = H[n_u:] @ x + f[n_u:] + a_safe[:, n_u:].T @ lam_safe
+            wanted = held & ~keep[n_u:] & (reduced < -ROW_TOLERANCE)
+            if not (late_safe.any() or late_box.any() or wanted.any()):
                 self._was_active[:] = False
-                self._was_active[safe[lam[: len(safe)] != 0]] = True
+                self._was_active[safe[lam_safe != 0]] = True
                 self._rows_used, self._rounds = int(work_safe.sum() + work_box.sum()), rounds
                 return x, "sqp step"
             work_safe |= late_safe
             work_box |= late_box
+            slack_on |= wanted
         return None, "qp working set did not settle"
 
     def solve(self, w0: np.ndarray, params: np.ndarray, lbx: np.ndarray, ubx: np.ndarray) -> SolveResult:

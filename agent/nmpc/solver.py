@@ -42,7 +42,11 @@ def load_or_build(problem: Problem, settings: SolverSettings, compile: bool) -> 
     def build(name: str) -> ca.Function:
         return ca.nlpsol("nmpc", kind, problem.nlp, _options(problem, settings, compile, name))
 
-    return cached_function(problem, settings, kind, build)
+    def fits(solver: ca.Function) -> bool:
+        return (solver.nnz_in("x0"), solver.nnz_in("p"), solver.nnz_in("lbg")) == (
+            problem.n_w, problem.layout.size, len(problem.lbg))
+
+    return cached_function(problem, settings, kind, build, fits)
 
 
 class NlpSolver:
