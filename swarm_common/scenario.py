@@ -175,8 +175,9 @@ class NmpcParams:
     slack_l2: float = spec(100.0, lo=0.0, hi=1e9, doc="quadratic weight on safety violation")
     obstacle_slots: int = spec(8, lo=0, hi=64, doc="nearest cylinders considered per agent")
     sensing_radius: float = spec(4.0, lo=0.0, hi=1000.0, doc="obstacles seen within, m")
-    solver: str = spec("fatrop", choices=("fatrop", "ipopt", "rti"),
-                       doc="fatrop/ipopt: solved to convergence; rti: SQP steps on a QP (docs/nmpc.md)")
+    solver: str = spec("rti", choices=("fatrop", "ipopt", "rti"),
+                       doc="rti: SQP steps on a QP, warm-started (fast); fatrop/ipopt: solved to convergence "
+                           "(docs/nmpc.md)")
     max_iter: int = spec(50, lo=1, hi=10000)
     tolerance: float = spec(1e-4, lo=1e-12, hi=1.0, doc="solver convergence tolerance (fatrop/IPOPT tol)")
     sqp_steps: int = spec(1, lo=1, hi=100, doc="rti: SQP steps per control step at most")
@@ -190,7 +191,8 @@ class NmpcParams:
                 f"{where}.control_horizon = {self.control_horizon}: must be <= horizon = {self.horizon}"
             )
         if self.solver == "rti" and self.control_steps < self.horizon:
-            raise ConfigError(f"{where}.solver = \"rti\" needs control_horizon = horizon (it is {self.control_horizon})")
+            raise ConfigError(f"{where}.control_horizon = {self.control_horizon} needs solver = \"fatrop\" or \"ipopt\" "
+                              f"(the rti solver, the default, has no held inputs)")
 
     @property
     def control_steps(self) -> int:

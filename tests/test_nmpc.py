@@ -119,7 +119,7 @@ def test_start_inside_safety_distance_returns_least_violating_plan():
 
 
 def test_inputs_after_the_control_horizon_are_held():
-    sc = scenario_from_toml(OPEN_SPACE.format(duration=5.0) + "[nmpc]\nhorizon = 20\ncontrol_horizon = 5\n")
+    sc = scenario_from_toml(OPEN_SPACE.format(duration=5.0) + "[nmpc]\nhorizon = 20\ncontrol_horizon = 5\nsolver = \"fatrop\"\n")
     ctrl = LocalNmpcController(sc)
     ctrl.compute(Observation(0.0, np.array([0.0, 5.0, 1.5]), np.zeros(3), [], np.zeros((0, 3))))
     _, inputs, _ = ctrl.core.unpack(ctrl.core.w_prev)

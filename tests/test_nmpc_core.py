@@ -378,9 +378,10 @@ def test_a_two_stage_horizon_shifts_its_one_remaining_slack():
 
 def test_the_solver_kind_and_its_settings_come_from_the_scenario_unless_overridden():
     ctrl = LocalNmpcController(SMALL, kind="ipopt")
-    assert ctrl.core.solver.kind == "ipopt" and LocalNmpcController(SMALL).core.solver.kind == "fatrop"
-    tight = SMALL.with_overrides(nmpc={"tolerance": 1e-6, "max_iter": 20})
-    assert (solver_settings(tight).tol, solver_settings(tight).max_iter) == (1e-6, 20)
+    assert ctrl.core.solver.kind == "ipopt" and LocalNmpcController(SMALL).core.solver.kind == "rti"
+    tight = SMALL.with_overrides(nmpc={"tolerance": 1e-6, "max_iter": 20, "sqp_steps": 3})
+    assert (solver_settings(tight).tol, solver_settings(tight).max_iter, solver_settings(tight).sqp_steps) == (1e-6, 20, 3)
+    assert LocalNmpcController(tight).core.solver.sqp_steps == 3
     turned = SMALL.with_overrides(mission={"u_ref": [0.0, 0.6, 0.8]})
     values = dict(zip(SCALARS, scalar_params(turned)))
     assert [values[f"u_ref_{a}"] for a in "xyz"] == pytest.approx(list(turned.mission.direction))

@@ -111,9 +111,10 @@ def test_refusals_and_failures_reach_the_core_s_fallbacks():
 
 
 def test_held_inputs_are_refused_with_a_clear_error():
-    with pytest.raises(ConfigError, match="rti.*needs control_horizon = horizon"):
-        scenario_from_toml('[nmpc]\nsolver = "rti"\nhorizon = 8\ncontrol_horizon = 4\n')
-    held = SMALL.with_overrides(nmpc={"control_horizon": 4})
+    with pytest.raises(ConfigError, match='control_horizon = 4 needs solver = "fatrop" or "ipopt"'):
+        scenario_from_toml('[nmpc]\nhorizon = 8\ncontrol_horizon = 4\n')  # rti, the default
+    assert scenario_from_toml('[nmpc]\nhorizon = 8\ncontrol_horizon = 4\nsolver = "fatrop"\n').nmpc.control_steps == 4
+    held = SMALL.with_overrides(nmpc={"control_horizon": 4, "solver": "fatrop"})
     with pytest.raises(ValueError, match="no held inputs"):
         RtiSolver(build_problem(local_shape(held)))
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from agent.controller import ControlOutput
-from agent.nmpc.core import NmpcCore, obstacle_slots
-from agent.nmpc.problem import ProblemShape
+from agent.nmpc.core import NmpcCore, obstacle_slots, sideways_guess
+from agent.nmpc.problem import OBSTACLE_SLOT, ProblemShape
 from swarm_common.geometry import nearest_neighbours, pairwise_distances
 from swarm_common.scenario import Scenario
 
@@ -30,6 +30,8 @@ class CentralizedSolver:
         self.w_sep = scenario.nmpc.w_sep
         self.sensing_radius = scenario.nmpc.sensing_radius
         self.clearance = scenario.obstacle_clearance
+        self.d_agent = scenario.d_agent
+        self.u_ref = scenario.mission.direction
 
     def parameters(self, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
         n = self.shape.agents
@@ -45,10 +47,24 @@ class CentralizedSolver:
             x0=np.hstack([pos, vel]), sep_w=sep_w, obs=slots, scalars=self.core.scalars,
         )
 
+    def break_symmetry(self, w0: np.ndarray, params: np.ndarray, vel: np.ndarray) -> np.ndarray:
+        """``core.sideways_guess`` for every drone, against the others' guesses and its cylinders."""
+        layout, n = self.core.problem.layout, self.shape.agents
+        slots = params[layout.slices["obs"]].reshape(n, -1, OBSTACLE_SLOT)
+        index = self.core.pos_index[1:]  # (P, n, 3)
+        guess = w0[index]
+        out = w0.copy()
+        for i in range(n):
+            others = np.delete(guess, i, axis=1)
+            out[index[:, i]] = sideways_guess(guess[:, i], vel[i], self.u_ref, slots[i], others, self.d_agent)
+        return out
+
     def solve(self, t: float, pos: np.ndarray, vel: np.ndarray) -> list[ControlOutput]:
         x0 = np.hstack([pos, vel])
-        params = self.parameters(pos, vel) if np.isfinite(x0).all() else np.zeros(self.core.problem.layout.size)
-        return self.core.solve(x0, params, t)
+        if not np.isfinite(x0).all():
+            return self.core.solve(x0, np.zeros(self.core.problem.layout.size), t)
+        params = self.parameters(pos, vel)
+        return self.core.solve(x0, params, t, lambda w0: self.break_symmetry(w0, params, vel))
 
 
 class CentralizedPolicy:

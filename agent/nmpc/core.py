@@ -58,6 +58,40 @@ def obstacle_slots(pos: np.ndarray, obstacles: np.ndarray, radius: float, slots:
     return out
 
 
+def sideways_guess(guess: np.ndarray, vel: np.ndarray, u_ref, slots: np.ndarray, others: np.ndarray,
+                   d_agent: float) -> np.ndarray:
+    """Warm-start convention for symmetric conflicts (exact head-on, aimed at a cylinder axis).
+
+    ``guess`` (P, 3): one drone's guessed positions, stages 1..P; ``slots`` (M, 4): its obstacle
+    slots; ``others`` (P, K, 3): the other drones' predicted positions. A guessed position that
+    comes within the safety distance (plus a margin) of another drone or of a cylinder axis is
+    moved sideways, perpendicular to the heading, on the side it already lies on; dead-centre
+    conflicts go to the right, so two drones meeting head-on pass on consistent sides. The problem
+    and its optima are unchanged: only the solver's starting point, which symmetry would otherwise
+    trap (an interior-point method on a saddle; the rti solver's linearisation, a wall straight ahead).
+    """
+    heading = vel[:2] if np.linalg.norm(vel[:2]) > 0.05 else np.asarray(u_ref[:2], dtype=float)
+    P = len(guess)
+    live = slots[:, 3] > 0
+    cylinders, keep_out = slots[live, :2], slots[live, 2]
+    if np.linalg.norm(heading) < 1e-9 or (not others.shape[1] and not len(cylinders)):
+        return guess
+    heading = heading / np.linalg.norm(heading)
+    right = np.array([heading[1], -heading[0]])
+    near_in_z = np.abs(guess[:, None, 2] - others[:, :, 2]) < d_agent
+    centres = np.concatenate([np.broadcast_to(cylinders, (P, len(cylinders), 2)), others[:, :, :2]], axis=1)
+    clearance = np.concatenate([np.broadcast_to(keep_out + 0.1, (P, len(cylinders))),
+                                np.where(near_in_z, d_agent + 0.15, 0.0)], axis=1)
+    gap = guess[:, None, :2] - centres  # (P, C, 2)
+    dist = np.linalg.norm(gap, axis=-1)
+    side = gap @ right
+    sign = np.where(np.abs(side) < 1e-3, 1.0, np.sign(side))
+    depth = np.maximum(clearance - dist, 0.0)
+    out = guess.copy()
+    out[:, :2] += (sign * depth).sum(axis=1)[:, None] * right
+    return out
+
+
 @dataclass
 class AgentPlanState:
     """What one drone keeps between steps for its fallback: last good inputs and their age."""

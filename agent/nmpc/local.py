@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from agent.controller import ControlOutput, Observation
-from agent.nmpc.core import NmpcCore, obstacle_slots
+from agent.nmpc.core import NmpcCore, obstacle_slots, sideways_guess
 from agent.nmpc.problem import OBSTACLE_SLOT, ProblemShape
 from swarm_common.scenario import Scenario
 
@@ -61,39 +61,15 @@ class LocalNmpcController:
         )
 
     def break_symmetry(self, w0: np.ndarray, params: np.ndarray, vel: np.ndarray) -> np.ndarray:
-        """Warm-start convention for symmetric conflicts (exact head-on, aimed at a cylinder axis).
-
-        A guessed position that comes within the safety distance (plus a margin) of a neighbour's
-        prediction or of a cylinder axis is moved sideways, perpendicular to the heading, on the
-        side it already lies on; dead-centre conflicts go to the right, so two drones meeting
-        head-on pass on consistent sides. The problem and its optima are unchanged: only the
-        interior-point method's starting point, which symmetry would otherwise trap.
-        """
+        """Warm-start convention for symmetric conflicts (``core.sideways_guess``), against the
+        neighbours' predictions and the cylinders in this drone's slots."""
         layout, P, k = self.core.problem.layout, self.shape.horizon, self.k
-        heading = vel[:2] if np.linalg.norm(vel[:2]) > 0.05 else np.asarray(self.u_ref[:2])
-        if np.linalg.norm(heading) < 1e-9:
-            return w0
-        heading = heading / np.linalg.norm(heading)
-        right = np.array([heading[1], -heading[0]])
         active = params[layout.slices["ext_active"]] > 0
         slots = params[layout.slices["obs"]].reshape(-1, OBSTACLE_SLOT)
-        cylinders, keep_out = slots[slots[:, 3] > 0, :2], slots[slots[:, 3] > 0, 2]
-        if not active.any() and not len(cylinders):
-            return w0
-        guess_idx = self.core.pos_index[1:, 0]  # (P, 3): own predicted positions, stages 1..P
-        guess = w0[guess_idx]
         ext = params[layout.slices["ext_pos"]].reshape(P, k, 3)[:, active]  # (P, K', 3)
-        near_in_z = np.abs(guess[:, None, 2] - ext[:, :, 2]) < self.d_agent
-        centres = np.concatenate([np.broadcast_to(cylinders, (P, len(cylinders), 2)), ext[:, :, :2]], axis=1)
-        clearance = np.concatenate([np.broadcast_to(keep_out + 0.1, (P, len(cylinders))),
-                                    np.where(near_in_z, self.d_agent + 0.15, 0.0)], axis=1)
-        gap = guess[:, None, :2] - centres  # (P, C, 2)
-        dist = np.linalg.norm(gap, axis=-1)
-        side = gap @ right
-        sign = np.where(np.abs(side) < 1e-3, 1.0, np.sign(side))
-        depth = np.maximum(clearance - dist, 0.0)
+        guess_idx = self.core.pos_index[1:, 0]  # (P, 3): own predicted positions, stages 1..P
         out = w0.copy()
-        out[guess_idx[:, :2]] += (sign * depth).sum(axis=1)[:, None] * right
+        out[guess_idx] = sideways_guess(w0[guess_idx], vel, self.u_ref, slots, ext, self.d_agent)
         return out
 
     def compute(self, obs: Observation) -> ControlOutput:

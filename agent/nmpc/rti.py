@@ -46,6 +46,11 @@ SOURCE_DIGEST = source_digest(__file__)  # this code, as imported: part of the c
 # within this of its bound (constraint units: m^2 for the safety rows, m/s for the velocity box).
 NEAR_BOUND = 0.3
 ROW_TOLERANCE = 1e-6  # a left-out row violated by more than this is added and the QP solved again
+# How much the guess's inputs count against its positions when the plan's inputs are fitted to
+# both (m^2 per (m/s^2)^2). 0.1: a moved guess moves the plan enough to leave a symmetric stall,
+# and an unmoved one keeps its inputs (a dense forest flies as without the fit; 0.01 and below
+# let the frequent small moves near cylinders steer the plan: forest-c seed 3, E_v 0.012 -> 0.020).
+GUESS_INPUT_WEIGHT = 0.1
 MAX_ROUNDS = 8  # working-set rounds per SQP step (each adds every violated row and wanted slack)
 
 
@@ -93,6 +98,14 @@ class RtiSolver:
                 expect[:, :, i, a, u_cols[:, i, a]] = coef
         if not np.allclose(np.stack([self.T[pos], self.T[vel]], axis=1), expect):
             raise ValueError("the rti solver expects the same double integrator for every drone and axis")
+
+        # The guess's inputs are fitted to its positions (stages 1..P) as well as to its inputs, so
+        # that a guess whose positions were moved (``LocalNmpcController.break_symmetry``) moves
+        # the plan: u = argmin ||p(u) - p_guess||^2 + GUESS_INPUT_WEIGHT ||u - u_guess||^2.
+        self._pos_rows = pos[1:].ravel()
+        G = self.T[self._pos_rows][:, : self.n_u]
+        fit = np.linalg.inv(G.T @ G + GUESS_INPUT_WEIGHT * np.eye(self.n_u))
+        self._fit_pos, self._fit_inputs = fit @ G.T, GUESS_INPUT_WEIGHT * fit
 
         # Gauss-Newton Hessian, 2 J' diag(weights) J (never indefinite): a block per stage over its
         # positions and velocities (sub-blocks pos-pos, pos-vel, vel-pos, vel-vel, those that any
@@ -253,6 +266,7 @@ class RtiSolver:
         self._initial[1]()
         t = self._t_of_c @ self._c
         q = w0[self._free].copy()
+        q[: self.n_u] = self._fit_pos @ (w0[self._pos_rows] - t[self._pos_rows]) + self._fit_inputs @ q[: self.n_u]
         boxed = self._states[np.isfinite(lbx[self._states]) | np.isfinite(ubx[self._states])]
         bounds = (np.maximum(lbx[self._free], -INF), np.minimum(ubx[self._free], INF), boxed, lbx[boxed], ubx[boxed])
         self._evaluate(q, t)

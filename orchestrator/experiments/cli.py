@@ -171,8 +171,8 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
                    help="scenarios to fly (default: forest-a forest-b forest-c)")
     p.add_argument("--seeds", type=at_least(1), default=10, help="seeds 0..N-1 per scenario and model (default 10)")
     p.add_argument("--models", nargs="+", default=list(DEFAULT_MODELS), choices=tuple(MODELS),
-                   help="controllers to fly (default: pf nmpc-decentralized nmpc-centralized; the -rti ones "
-                        "fly the NMPC with nmpc.solver = rti)")
+                   help="controllers to fly (default: pf nmpc-decentralized nmpc-centralized, with the scenario's "
+                        "NMPC solver; the -fatrop ones with nmpc.solver = fatrop)")
     p.add_argument("--plants", nargs="+", default=[PLANTS[0]], choices=PLANTS,
                    help="what the simulator flies (realism.plant; default double-integrator); several: one row each, "
                         "with the tracking error and the minimum inter-agent distance")

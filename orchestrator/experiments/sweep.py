@@ -15,7 +15,8 @@ from swarm_common.schema import ConfigError
 # model: (controller, mode, NMPC solver; None: the scenario's)
 MODELS = {"pf": ("pf", "decentralized", None), "nmpc-decentralized": ("nmpc", "decentralized", None),
           "nmpc-centralized": ("nmpc", "centralized", None),
-          "nmpc-decentralized-rti": ("nmpc", "decentralized", "rti"), "nmpc-centralized-rti": ("nmpc", "centralized", "rti")}
+          "nmpc-decentralized-fatrop": ("nmpc", "decentralized", "fatrop"),
+          "nmpc-centralized-fatrop": ("nmpc", "centralized", "fatrop")}
 DEFAULT_MODELS = ("pf", "nmpc-decentralized", "nmpc-centralized")
 
 
