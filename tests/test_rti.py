@@ -110,6 +110,24 @@ def test_refusals_and_failures_reach_the_core_s_fallbacks():
     assert ctrl.compute(later).stats.status == STATUS_FALLBACK_BRAKE
 
 
+def test_overflowing_numbers_and_a_qp_solver_that_raises_are_failures_never_exceptions(monkeypatch):
+    ctrl = LocalNmpcController(SMALL, kind="rti")
+    w0, params, lbx, ubx = problem_of(ctrl, START)
+    solver, layout = ctrl.core.solver, ctrl.core.problem.layout
+    huge = params.copy()
+    huge[layout.slices["ext_pos"]] = 1e200  # finite, but its squares overflow
+    out = solver.solve(w0, huge, lbx, ubx)
+    assert not out.success and out.iterations == 0 and "non-finite" in out.status
+
+    def broken(*args, **kwargs):
+        raise ValueError("bad input")
+
+    monkeypatch.setattr(rti_module.daqp, "solve", broken)
+    out = solver.solve(w0, params, lbx, ubx)
+    assert not out.success and out.iterations == 0 and out.status == "error: ValueError: bad input"
+    assert ctrl.compute(START).stats.status == STATUS_FALLBACK_BRAKE  # first step: nothing to follow
+
+
 def test_held_inputs_are_refused_with_a_clear_error():
     with pytest.raises(ConfigError, match='control_horizon = 4 needs solver = "fatrop" or "ipopt"'):
         scenario_from_toml('[nmpc]\nhorizon = 8\ncontrol_horizon = 4\n')  # rti, the default

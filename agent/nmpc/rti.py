@@ -206,6 +206,8 @@ class RtiSolver:
         slacks are rarely needed, so most QPs have the inputs alone). None and why, on failure."""
         lb_q, ub_q, boxed, box_lb, box_ub = bounds
         n_u = self.n_u
+        if not all(np.isfinite(a).all() for a in (self._f_q, self._blocks, self._free_nz, self._g, self._jac_nz)):
+            return None, "non-finite derivatives"
         H, f = self._cost(q)
         if damping > 0:  # Levenberg-Marquardt: a shorter step along a scaled steepest descent
             extra = damping * np.diagonal(H)
@@ -236,6 +238,8 @@ class RtiSolver:
                 return None, f"qp failed (daqp exit {flag})"
             x = np.zeros(self.n_q)
             x[keep] = x_kept
+            if not np.isfinite(x).all():
+                return None, "qp gave a non-finite solution"
             # Every row at the new plan: safety rows linearised, velocity boxes exact.
             safety = g + (x - q) @ self._jac_q
             box_now = w_box + self.T[boxed] @ (x - q)
@@ -258,10 +262,17 @@ class RtiSolver:
         """SQP steps from the guess w0, at most ``sqp_steps``. The first step is always taken (the
         real-time iteration); later ones only if they lower the cost, damped more after each that
         does not (every iterate after the first meets the real constraints, so the cost alone
-        judges them)."""
+        judges them). Never raises: a failure is a result without iterations (the core's fallbacks)."""
         start = time.perf_counter()
         if not (np.isfinite(params).all() and np.isfinite(w0).all()):
             return SolveResult(w0, False, 0, 0.0, "refused: non-finite parameters or guess")
+        try:
+            return self._solve(w0, params, lbx, ubx, start)
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError, RuntimeError) as exc:  # never down a drone
+            self._stats = {"success": False, "iter_count": 0, "return_status": f"error: {exc}"}
+            return SolveResult(w0, False, 0, time.perf_counter() - start, f"error: {type(exc).__name__}: {exc}")
+
+    def _solve(self, w0: np.ndarray, params: np.ndarray, lbx: np.ndarray, ubx: np.ndarray, start: float) -> SolveResult:
         self._p[:] = params
         self._initial[1]()
         t = self._t_of_c @ self._c

@@ -2,7 +2,7 @@
 
 ``bench solver``: solve times over closed-loop flights through forest-c (in-process).
 
-For each case the swarm flies with the solver under test (``--solver``: fatrop by default, or
+For each case the swarm flies with the solver under test (``--solver``; default the scenario's,
 rti); IPOPT solves exactly the same problems (same parameters, bounds and warm start)
 alongside, without being applied, so the two columns compare like with like. Times are
 wall-clock per solve, one thread.
@@ -124,8 +124,9 @@ def format_table(rows: list[dict]) -> str:
 
 def bench_solver(scenario_name: str = "forest-c", seed: int = 3, cases: list[str] | None = None,
                  max_steps: int | None = None, json_path: str | None = None,
-                 compile: bool | None = None, solver: str = "fatrop") -> list[dict]:
+                 compile: bool | None = None, solver: str | None = None) -> list[dict]:
     base = load_scenario(scenario_name)
+    solver = solver or base.nmpc.solver
     selected = [c for c in DEFAULT_CASES if cases is None or c.name in cases]
     if cases and not selected:
         raise ValueError(f"no such case; known: {', '.join(c.name for c in DEFAULT_CASES)}")

@@ -129,7 +129,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         return 0
     compile = None if args.compile is None else args.compile == "on"
     bench_solver(args.scenario or "forest-c", args.seed, args.case or None, args.max_steps, args.json, compile,
-                 args.solver or "fatrop")
+                 args.solver)
     return 0
 
 
@@ -196,8 +196,8 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--compile", choices=("on", "off"), default=None,
                    help="solver only: JIT-compile the solvers (default: local on, centralized off)")
     p.add_argument("--solver", choices=("fatrop", "rti"), default=None,
-                   help="the NMPC solver flown (default: solver fatrop, loop the scenario's); solver: IPOPT solves "
-                        "the same problems alongside")
+                   help="the NMPC solver flown (default: the scenario's, rti unless it says otherwise); solver: "
+                        "IPOPT solves the same problems alongside")
     p.add_argument("--json", default=None, help="also write the measured numbers to this JSON file")
     p.add_argument("--runs", default=None, help="loop only: keep each flight's run record in this folder "
                                                 "(default: not kept)")
