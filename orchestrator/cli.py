@@ -10,7 +10,8 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from swarm_common.cli import (
-    add_bus_args, add_scenario_args, add_secure_args, at_least, bus_from_args, load_from_args, positive_seconds,
+    add_bus_args, add_scenario_args, add_secure_args, add_solver_arg, at_least, bus_from_args, load_from_args,
+    positive_seconds,
     lossy_output, show_defaults, zenoh_endpoint,
 )
 from swarm_common.clock import clock_offset
@@ -30,12 +31,13 @@ def cmd_sim(args: argparse.Namespace) -> int:
     print(f"flying {scenario.swarm.n_agents} drones through {scenario.name} "
           f"({args.controller}, {args.mode}, seed {args.seed if args.seed is not None else scenario.seed})",
           file=sys.stderr)
-    title = f"{scenario.name} / {args.controller} / {args.mode}"
+    title = f"{scenario.name} / {controller_title(args.controller, scenario)} / {args.mode}"
     with metrics_printed_if_unwritten(title):
         outcome = run_inprocess(scenario, args.controller, args.mode, args.seed, args.runs, progress=not args.quiet,
                                 view=view_mode(args), web_port=args.web_port)
     print(format_summary(outcome.summary, title))
     print(f"  wall time        {outcome.wall_time:.1f} s")
+    print_solve_times(outcome.run_dir, args.controller, scenario)
     print_run_record(outcome.run_dir, outcome.view)
     return 0
 
@@ -113,6 +115,23 @@ def lockstep_verdict(info: dict) -> str:
     return "; ".join(parts)
 
 
+def controller_title(controller: str, scenario) -> str:
+    """The controller as a run's title names it: the NMPC with its solver."""
+    return f"nmpc ({scenario.nmpc.solver})" if controller == "nmpc" else controller
+
+
+def print_solve_times(run_dir: Path | None, controller: str, scenario) -> None:
+    """The NMPC's solve times from the run record (per control step, over every drone)."""
+    if run_dir is None or controller != "nmpc":
+        return
+    from swarm_common.runrecord import load_run
+
+    stats = load_run(run_dir).info.get("solve_time_s") or {}
+    if stats.get("median") is not None:
+        print(f"  solve time       median {stats['median'] * 1e3:.2f} ms, p99 {stats['p99'] * 1e3:.2f} ms per control "
+              f"step ({scenario.nmpc.solver})")
+
+
 def print_run_record(run_dir: Path | None, view=None) -> None:
     """Where the run record is and its Rerun recording, if one was written (and how to watch it);
     then a web viewer still serving (``view``) serves until Ctrl-C, saying so."""
@@ -162,7 +181,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.zenoh_config or args.connect or args.secure:
         bus = BusConfig(hub_port=free_port(), config_file=args.zenoh_config, connect=tuple(args.connect),
                         pki=args.pki if args.secure else None)
-    title = f"{scenario.name} / {args.controller} / {args.mode} (distributed)"
+    title = f"{scenario.name} / {controller_title(args.controller, scenario)} / {args.mode} (distributed)"
     with metrics_printed_if_unwritten(title):
         outcome = run_distributed(scenario, args.mode, args.controller, args.seed, lockstep=not args.realtime,
                                   runs_root=args.runs, faults=[Fault.parse(f) for f in args.fault], bus=bus,
@@ -175,6 +194,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     info = load_run(outcome.run_dir).info
     if not args.realtime:
         print(f"  lockstep         {lockstep_verdict(info)}")
+    print_solve_times(outcome.run_dir, args.controller, scenario)
     hosts = hosts_table(info)
     if hosts:
         print(hosts)
@@ -189,7 +209,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
 
     scenario = load_from_args(args)
     end_like_ctrl_c(also_sigint=False)
-    title = f"{scenario.name} / fly{' (emulated)' if args.emulate else ''}"
+    title = f"{scenario.name} / fly{' (emulated)' if args.emulate else ''} / nmpc ({scenario.nmpc.solver})"
     with metrics_printed_if_unwritten(title):
         outcome = run_fly(args.crazyflies, scenario, args.seed, emulate=args.emulate, mocap_source=args.mocap,
                           mocap_host=args.mocap_host, runs_root=args.runs, faults=[Fault.parse(f) for f in args.fault],
@@ -238,6 +258,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plant", choices=PLANTS, default=None,
                    help="override realism.plant: double-integrator (the NMPC's own model) or crazyflow "
                         "(Crazyflie 2.x models fed full-state setpoints as the radio bridge feeds real ones)")
+    add_solver_arg(p)
     p.add_argument("--runs", default="runs", help="folder for run records (default: runs)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     add_view_arg(p)
@@ -271,6 +292,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plant", choices=PLANTS, default=None,
                    help="override realism.plant: double-integrator (the NMPC's own model) or crazyflow "
                         "(Crazyflie 2.x models fed full-state setpoints as the radio bridge feeds real ones)")
+    add_solver_arg(p)
     p.add_argument("--runs", default="runs", help="folder for run records (default: runs)")
     p.add_argument("--fault", action="append", default=[], metavar="ACTION:DRONE@SECONDS[+SECONDS]",
                    help="inject kill:cf2@3.0, freeze:cf2@3.0 or freeze:cf2@5+3 (resumes 3 s later); lockstep: at "
@@ -288,6 +310,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("fly", help="fly Crazyflies (or the emulator's) from take-off to landing")
     add_scenario_args(p)
+    add_solver_arg(p)
     p.add_argument("--crazyflies", default="config/crazyflies.toml", help="drones, URIs and flight settings")
     p.add_argument("--emulate", action="store_true", help="start the Crazyflie emulator (no hardware)")
     p.add_argument("--mocap", default="optitrack", help="mocap source: optitrack, vicon, qualisys, vrpn, mock "

@@ -247,7 +247,8 @@ def run_distributed(
     seq = Sequencer()
     started = time.perf_counter()
     dt = scenario.mission.dt
-    about = {"controller": controller, "mode": mode, "runtime": "distributed",
+    about = {"controller": controller, "solver": scenario.nmpc.solver if controller == "nmpc" else None,
+             "mode": mode, "runtime": "distributed",
              "clock": "lockstep" if lockstep else "realtime", "seed": world.seed, "scenario": scenario.name,
              "swarm_id": swarm_id, "faults": [f.__dict__ for f in faults], "impairment": impair,
              "transport": run.transport()}

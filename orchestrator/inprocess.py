@@ -77,6 +77,7 @@ def run_inprocess(
     status = result.trajectory.extra["status"][:-1]
     info = {
         "controller": controller,
+        "solver": scenario.nmpc.solver if controller == "nmpc" else None,
         "mode": mode,
         "runtime": "in-process",
         "seed": world.seed,

@@ -109,9 +109,15 @@ def add_scenario_args(p: argparse.ArgumentParser, seed: bool = True) -> None:
 
 def load_from_args(args: argparse.Namespace) -> Scenario:
     """The scenario named by ``--scenario`` with its ``--overlay`` files merged on, and (where the
-    command has them) ``--plant`` and ``--agents`` applied and the world of ``--seed`` checked,
+    command has them) ``--solver``, ``--plant`` and ``--agents`` applied and the world of ``--seed`` checked,
     before anything starts."""
     scenario = load_scenario(args.scenario, args.overlay)
+    solver = getattr(args, "solver", None)
+    if isinstance(solver, str):
+        try:
+            scenario = scenario.with_overrides(nmpc={"solver": solver})
+        except ConfigError as exc:
+            raise ConfigError(f"--solver {solver} with {args.scenario}: {exc}") from None
     plant = getattr(args, "plant", None)
     if isinstance(plant, str):
         scenario = scenario.with_overrides(realism={"plant": plant})
@@ -130,6 +136,15 @@ def load_from_args(args: argparse.Namespace) -> Scenario:
     elif seed is not None and isinstance(seed, int):
         make_world(scenario, seed)  # the run's own world: its errors before anything starts
     return scenario
+
+
+def add_solver_arg(p: argparse.ArgumentParser) -> None:
+    """``--solver``: the NMPC's solver, over the scenario's ``nmpc.solver``."""
+    from agent.nmpc.settings import SOLVERS
+
+    p.add_argument("--solver", choices=SOLVERS, default=None,
+                   help="override nmpc.solver: rti (the default: one SQP step per control step), fatrop or ipopt "
+                        "(solved to convergence); docs/nmpc.md")
 
 
 def add_bus_args(p: argparse.ArgumentParser, swarm_id: bool = True) -> None:

@@ -57,6 +57,33 @@ def test_too_many_drones_for_the_start_box_names_the_flag_and_scenario_without_n
     assert "--agents 6 with arena: start.positions: 5 positions for swarm.n_agents = 6" in capsys.readouterr().err
 
 
+def test_solver_flag_overrides_the_scenario_and_a_held_input_horizon_is_refused_with_it(capsys, tmp_path):
+    held = tmp_path / "held.toml"
+    held.write_text('[nmpc]\ncontrol_horizon = 5\nsolver = "fatrop"\n')
+    assert main(["sim", "--overlay", str(held), "--solver", "rti", "--runs", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert '--solver rti with forest-b: nmpc.control_horizon = 5 needs solver = "fatrop" or "ipopt"' in err
+    assert "flying" not in err  # refused before anything starts
+    with pytest.raises(SystemExit):
+        main(["run", "--solver", "acados"])
+    assert "argument --solver: invalid choice: 'acados'" in capsys.readouterr().err
+
+
+@pytest.mark.slow  # a short closed-loop flight
+def test_a_sim_run_names_its_solver_in_the_title_the_record_and_the_solve_times(capsys, tmp_path):
+    import json
+
+    short = tmp_path / "short.toml"
+    short.write_text("[mission]\nduration = 1.0\n")
+    assert main(["sim", "--overlay", str(short), "--solver", "fatrop", "--quiet", "--view", "none",
+                 "--runs", str(tmp_path / "runs")]) == 0
+    out = capsys.readouterr().out
+    assert "forest-b / nmpc (fatrop) / decentralized" in out
+    assert "solve time       median" in out and "per control step (fatrop)" in out
+    (run,) = (tmp_path / "runs").iterdir()
+    assert json.loads((run / "run.json").read_text())["solver"] == "fatrop"
+
+
 def test_a_corrupt_trajectory_is_named_with_its_file(capsys, tmp_path):
     from swarm_common.runrecord import Trajectory, write_run
     from swarm_common.scenario import load_scenario

@@ -47,7 +47,7 @@ def compile_notice() -> str | None:
     solver is cached yet (None: they load one; compilation off)."""
     if os.environ.get("SWARM_NMPC_COMPILE", "1") == "0" or any(cache_dir().glob("*.casadi")):
         return None
-    return (f"the agents compile their NMPC solver first (once: about 30-40 s on a 2-core laptop; "
+    return (f"the agents compile their NMPC solver first (once: about 20 s on a 2-core laptop; "
             f"cached afterwards in {cache_dir()})")
 
 

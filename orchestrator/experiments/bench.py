@@ -70,7 +70,7 @@ def case_scenario(base: Scenario, case: BenchCase, max_steps: int | None) -> Sce
 
 
 def run_case(base: Scenario, case: BenchCase, seed: int, max_steps: int | None, compile: bool | None,
-             solver: str = "fatrop") -> dict:
+             solver: str) -> dict:
     from agent.factory import make_controller
     from agent.nmpc.central import CentralizedPolicy
 

@@ -21,6 +21,7 @@ from orchestrator.experiments.runner import (
     Invocation, append_log, clock_text, fly_pending, is_finished, plan_jobs, read_log,
 )
 from orchestrator.experiments.sets import SETS, ExperimentSet
+from agent.nmpc.settings import SOLVERS
 from orchestrator.experiments.sweep import DEFAULT_MODELS, MODELS
 from swarm_common.scenario import PLANTS
 from swarm_common.cli import add_scenario_args, add_secure_args, at_least, load_from_args, positive_seconds
@@ -195,7 +196,7 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-steps", type=at_least(1), default=None, help="solver only: cap each flight at this many steps")
     p.add_argument("--compile", choices=("on", "off"), default=None,
                    help="solver only: JIT-compile the solvers (default: local on, centralized off)")
-    p.add_argument("--solver", choices=("fatrop", "rti"), default=None,
+    p.add_argument("--solver", choices=SOLVERS, default=None,
                    help="the NMPC solver flown (default: the scenario's, rti unless it says otherwise); solver: "
                         "IPOPT solves the same problems alongside")
     p.add_argument("--json", default=None, help="also write the measured numbers to this JSON file")
