@@ -15,7 +15,7 @@ import sys
 import time
 from typing import TYPE_CHECKING, Protocol, TextIO
 
-from swarm_common.scenario import Scenario, load_scenario
+from swarm_common.scenario import SOLVERS, Scenario, load_scenario
 from swarm_common.schema import ConfigError
 from swarm_common.world import make_world
 
@@ -140,8 +140,6 @@ def load_from_args(args: argparse.Namespace) -> Scenario:
 
 def add_solver_arg(p: argparse.ArgumentParser) -> None:
     """``--solver``: the NMPC's solver, over the scenario's ``nmpc.solver``."""
-    from agent.nmpc.settings import SOLVERS
-
     p.add_argument("--solver", choices=SOLVERS, default=None,
                    help="override nmpc.solver: rti (the default: one SQP step per control step), fatrop or ipopt "
                         "(solved to convergence); docs/nmpc.md")

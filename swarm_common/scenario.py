@@ -160,6 +160,9 @@ class PfParams:
     sensing_radius: float = spec(3.0, lo=0.0, hi=1000.0, doc="obstacles seen within, m")
 
 
+SOLVERS = ("rti", "fatrop", "ipopt")  # the NMPC's solvers (agent/nmpc/solver.py); the first is the default
+
+
 @dataclass(frozen=True)
 class NmpcParams:
     """Predictive swarm model (paper section 4.3); weights from the authors' code."""
@@ -175,7 +178,7 @@ class NmpcParams:
     slack_l2: float = spec(100.0, lo=0.0, hi=1e9, doc="quadratic weight on safety violation")
     obstacle_slots: int = spec(8, lo=0, hi=64, doc="nearest cylinders considered per agent")
     sensing_radius: float = spec(4.0, lo=0.0, hi=1000.0, doc="obstacles seen within, m")
-    solver: str = spec("rti", choices=("fatrop", "ipopt", "rti"),
+    solver: str = spec("rti", choices=SOLVERS,
                        doc="rti: SQP steps on a QP, warm-started (fast); fatrop/ipopt: solved to convergence "
                            "(docs/nmpc.md)")
     max_iter: int = spec(50, lo=1, hi=10000)

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-SOLVERS = ("fatrop", "ipopt", "rti")
+from swarm_common.scenario import SOLVERS
 
 
 @dataclass(frozen=True)

@@ -21,9 +21,8 @@ from orchestrator.experiments.runner import (
     Invocation, append_log, clock_text, fly_pending, is_finished, plan_jobs, read_log,
 )
 from orchestrator.experiments.sets import SETS, ExperimentSet
-from agent.nmpc.settings import SOLVERS
 from orchestrator.experiments.sweep import DEFAULT_MODELS, MODELS
-from swarm_common.scenario import PLANTS
+from swarm_common.scenario import PLANTS, SOLVERS
 from swarm_common.cli import add_scenario_args, add_secure_args, at_least, load_from_args, positive_seconds
 
 def run_experiment(
