@@ -110,6 +110,102 @@ def test_refusals_and_failures_reach_the_core_s_fallbacks():
     assert ctrl.compute(later).stats.status == STATUS_FALLBACK_BRAKE
 
 
+def every_row_qp(solver: RtiSolver, w0, params, lbx, ubx) -> np.ndarray:
+    """The first SQP step's QP with every safety row, every velocity box and every slack, solved
+    by DAQP in one go: what the working set must reproduce."""
+    import daqp
+
+    solver._p[:] = params
+    solver._initial[1]()
+    t = solver._t_of_c @ solver._c
+    q = w0[solver._free].copy()
+    q[: solver.n_u] = solver._fit_pos @ (w0[solver._pos_rows] - t[solver._pos_rows]) + solver._fit_inputs @ q[: solver.n_u]
+    boxed = solver._states[np.isfinite(lbx[solver._states]) | np.isfinite(ubx[solver._states])]
+    solver._evaluate(q, t)
+    H, f = solver._cost(q)
+    rows = solver._jac_q.T
+    A = np.vstack([rows, solver.T[boxed]])
+    offset = solver._g - rows @ q
+    inf = rti_module.INF
+    lower = np.concatenate([np.maximum(lbx[solver._free], -inf), solver._lbg - offset, lbx[boxed] - t[boxed]])
+    upper = np.concatenate([np.minimum(ubx[solver._free], inf), np.full(len(offset), inf), ubx[boxed] - t[boxed]])
+    x, _, flag, _ = daqp.solve(H, f, A, upper, np.maximum(lower, -inf))
+    assert flag == 1
+    return solver.T @ np.asarray(x) + t
+
+
+@pytest.mark.parametrize("gap", [0.6, 0.05])  # a neighbour near (rows active), and inside the safety distance (slacks)
+def test_the_working_set_answer_is_the_whole_qp_s(gap):
+    ctrl = LocalNmpcController(SMALL, kind="rti")
+    near = Neighbour("b", 0.0, START.pos + [gap, 0.0, 0.0], np.zeros(3))
+    obs = Observation(0.0, START.pos, START.vel, [near], START.obstacles)
+    args = problem_of(ctrl, obs)
+    out = RtiSolver(ctrl.core.problem).solve(*args)
+    whole = every_row_qp(RtiSolver(ctrl.core.problem), *args)
+    assert out.success
+    np.testing.assert_allclose(out.w, whole, atol=1e-7)
+    slacks = np.concatenate(ctrl.core.problem.s_index[1:])
+    assert (out.w[slacks].max() > 1e-3) == (gap < 0.25)  # the slacks were needed exactly when inside
+
+
+def test_a_rejected_step_leaves_nothing_of_itself_behind(monkeypatch):
+    """A trial step whose cost is not a number is rejected, and the next attempt starts from the
+    restored derivatives (none of the trial's values linger)."""
+    ctrl = LocalNmpcController(SMALL, kind="rti")
+    args = problem_of(ctrl, START)
+    solver = RtiSolver(ctrl.core.problem, SolverSettings("rti", sqp_steps=4))
+    buffer, call = solver._derivs
+    calls = []
+
+    def poisoned():
+        call()
+        calls.append(1)
+        if len(calls) == 3:  # 1: the guess, 2: the first step (always taken), 3: the second step, on trial
+            solver._cost_value[0] = np.nan
+            solver._jac_nz[:] = np.nan
+
+    solver._derivs = (buffer, poisoned)
+    out = solver.solve(*args)
+    assert len(calls) >= 4 and out.success and out.iterations >= 1, (len(calls), out.status, out.iterations)
+    assert inequality_rows(ctrl.core.problem, out.w, args[1]).min() >= -1e-6
+
+
+def test_nan_bounds_are_refused_and_a_reset_solver_answers_as_a_fresh_one():
+    ctrl = LocalNmpcController(SMALL, kind="rti")
+    w0, params, lbx, ubx = problem_of(ctrl, START)
+    solver = ctrl.core.solver
+    bad = lbx.copy()
+    bad[ctrl.core.problem.u_index[0][0]] = np.nan
+    refused = solver.solve(w0, params, bad, ubx)
+    assert not refused.success and refused.status == "refused: NaN bounds"
+    fresh = RtiSolver(ctrl.core.problem).solve(w0, params, lbx, ubx)
+    solver.solve(w0, params + 0.01, lbx, ubx)  # leaves its active rows behind
+    ctrl.core.reset()
+    np.testing.assert_array_equal(solver.solve(w0, params, lbx, ubx).w, fresh.w)
+
+
+@pytest.mark.slow  # ten centralized drones, cold, about 20 s
+def test_a_working_set_that_needs_many_rounds_settles_on_ten_drones_at_high_speed():
+    """Ten drones bunched near two cylinders, cold starts at up to ~15 m/s: one of these QPs needs
+    9 rounds to settle its working set (a fixed cap of 8 once made it fail)."""
+    rng = np.random.default_rng(8)
+    sc = scenario_from_toml('[swarm]\nn_agents = 10\n[nmpc]\nhorizon = 20\nobstacle_slots = 2\n')
+    obstacles = np.column_stack([rng.normal(1, 1, (6, 1)), rng.normal(5, 1, (6, 1)), rng.uniform(0.1, 0.4, (6, 1))])
+    central = CentralizedSolver(sc, obstacles, "rti")
+    rounds = []
+    for _ in range(8):
+        pos = np.array([0.0, 5.0, 1.5]) + rng.normal(0, 1.0, (10, 3))
+        vel = rng.normal(0, 6.0, (10, 3))
+        x0 = np.hstack([pos, vel])
+        params = central.parameters(pos, vel)
+        w0 = central.break_symmetry(central.core.initial_guess(x0), params, vel)
+        out = central.core.solver.solve(w0, params, *central.core.bounds(x0))
+        assert out.success, out.status
+        assert inequality_rows(central.core.problem, out.w, params).min() >= -1e-6
+        rounds.append(central.core.solver.stats()["qp_rounds"])
+    assert max(rounds) >= 9
+
+
 def test_overflowing_numbers_and_a_qp_solver_that_raises_are_failures_never_exceptions(monkeypatch):
     ctrl = LocalNmpcController(SMALL, kind="rti")
     w0, params, lbx, ubx = problem_of(ctrl, START)

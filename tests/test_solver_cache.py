@@ -45,7 +45,10 @@ def test_second_process_loads_the_compiled_solver(kind, tmp_path, env_with_repo,
     shape = ProblemShape(agents=1, external=1, horizon=4, control_horizon=4, obstacle_slots=1, dt=0.1)
     (cached,) = cache_dir().glob(f"{kind}-*.casadi")
     if kind == "fatrop":
-        assert cached.name == f"fatrop-{formulation_key(shape, SolverSettings('fatrop', 30), True)}.casadi"
+        from agent.nmpc import solver as solver_module
+
+        key = formulation_key(shape, SolverSettings("fatrop", 30), True, (solver_module.SOURCE_DIGEST,))
+        assert cached.name == f"fatrop-{key}.casadi"
     stamp = cached.stat().st_mtime_ns
     second = run(env, kind)
     assert "compiling" not in second.stderr
@@ -61,6 +64,19 @@ def test_formulation_key_changes_with_the_formulation():
     assert formulation_key(base, fatrop, True) != formulation_key(other, fatrop, True)
     assert formulation_key(base, fatrop, True) != formulation_key(base, fatrop.with_kind("ipopt"), True)
     assert formulation_key(base, fatrop, True) != formulation_key(base, SolverSettings("fatrop", 50, 1e-8), True)
+    # Settings a solver does not build in leave its key alone; a module's source changes it.
+    assert formulation_key(base, fatrop, True) == formulation_key(base, SolverSettings("fatrop", 50, sqp_steps=4), True)
+    rti = SolverSettings("rti")
+    assert formulation_key(base, rti, True) == formulation_key(base, SolverSettings("rti", 7, 1e-9, 3), True)
+    assert formulation_key(base, rti, True, ("a",)) != formulation_key(base, rti, True, ("b",))
+
+
+def test_the_cache_key_covers_the_dynamics_and_the_compiler_flags_as_imported():
+    from agent.nmpc import compiled
+    from swarm_common import dynamics
+
+    assert compiled.source_digest(dynamics.__file__) in compiled.BUILDER_DIGESTS
+    assert compiled.source_digest(compiled.__file__) in compiled.BUILDER_DIGESTS
 
 
 def test_a_user_is_told_when_the_agents_will_compile_their_solver_first(tmp_path, monkeypatch):

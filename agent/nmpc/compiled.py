@@ -24,6 +24,7 @@ from agent.nmpc import problem as problem_module
 from agent.nmpc import terms as terms_module
 from agent.nmpc.problem import Problem, ProblemShape
 from agent.nmpc.settings import SolverSettings
+from swarm_common import dynamics as dynamics_module
 from swarm_common.cache import cache_root
 
 
@@ -34,8 +35,10 @@ def source_digest(path: str) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-# The builders every cached function depends on, as this process loaded them.
-BUILDER_DIGESTS = (source_digest(terms_module.__file__), source_digest(problem_module.__file__))
+# What every cached function is built from, as this process loaded it: the cost terms, the
+# problem, the dynamics inside it, and this module (the compiler's flags).
+BUILDER_DIGESTS = tuple(source_digest(m.__file__) for m in (terms_module, problem_module, dynamics_module)) + (
+    source_digest(__file__),)
 
 
 def cache_dir() -> Path:
@@ -67,10 +70,12 @@ def jit_options(jit_name: str, flags: tuple[str, ...] = ("-O1",)) -> dict:
 
 
 def formulation_key(shape: ProblemShape, settings: SolverSettings, compile: bool, extra_digests: tuple = ()) -> str:
-    """Hash of everything that determines the compiled solver (``extra_digests``: ``source_digest``
-    of more modules whose code shapes it)."""
+    """Hash of everything that determines the compiled solver: the shape, the settings that enter it
+    (``settings.compiled_fields``), CasADi's version, the builders' sources and ``extra_digests``
+    (``source_digest`` of more modules whose code shapes it, e.g. the solver's options)."""
+    used = {name: value for name, value in asdict(settings).items() if name in settings.compiled_fields()}
     blob = json.dumps(
-        {"shape": shape.to_dict(), "settings": asdict(settings), "compile": compile,
+        {"shape": shape.to_dict(), "settings": used, "compile": compile,
          "casadi": ca.__version__, "source": hashlib.sha256("".join(BUILDER_DIGESTS + extra_digests).encode()).hexdigest()},
         sort_keys=True,
     )

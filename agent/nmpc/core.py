@@ -132,6 +132,7 @@ class NmpcCore:
         """Forget what is carried between steps (warm start, fallback plans): the next solve starts cold."""
         self.w_prev = None
         self.fallback = [AgentPlanState() for _ in range(self.shape.agents)]
+        self.solver.reset()
 
     # --- bounds and warm start -------------------------------------------------------------
     def _base_bounds(self) -> tuple[np.ndarray, np.ndarray]:

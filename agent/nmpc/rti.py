@@ -51,7 +51,6 @@ ROW_TOLERANCE = 1e-6  # a left-out row violated by more than this is added and t
 # and an unmoved one keeps its inputs (a dense forest flies as without the fit; 0.01 and below
 # let the frequent small moves near cylinders steer the plan: forest-c seed 3, E_v 0.012 -> 0.020).
 GUESS_INPUT_WEIGHT = 0.1
-MAX_ROUNDS = 8  # working-set rounds per SQP step (each adds every violated row and wanted slack)
 
 
 class RtiSolver:
@@ -159,7 +158,8 @@ class RtiSolver:
         self._free_at = rows * self.n_q + cols
         rows, cols = (np.asarray(v, dtype=int) for v in jac_q.sparsity().get_triplet())
         self._jac_at = cols * m + rows
-        self._buffers = [self._w, self._f_q, self._blocks, self._free_hess, self._g, self._jac_q, self._cost_value]
+        self._buffers = [self._w, self._f_q, self._blocks, self._free_nz, self._free_hess, self._g, self._jac_nz,
+                         self._jac_q, self._cost_value]  # all that an evaluation writes (restored after a rejected step)
         self.derivatives = derivs  # (w, p) -> T' grad f, stage blocks, free block and J T (non-zeros), g, f
         self._derivs = self._bind(derivs, [self._w, self._p],
                                   [self._f_q, self._blocks, self._free_nz, self._g, self._jac_nz, self._cost_value])
@@ -181,6 +181,10 @@ class RtiSolver:
 
     def stats(self) -> dict:
         return self._stats
+
+    def reset(self) -> None:
+        """Forget the rows active in the last step (the next solve starts as a fresh solver's)."""
+        self._was_active[:] = False
 
     def _cost(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The QP's Hessian and linear term at iterate q (absolute form: 0.5 x'Hx + f'x)."""
@@ -216,9 +220,10 @@ class RtiSolver:
         g, w_box = self._g, self._w[boxed]
         work_safe = self._was_active | (g - self._lbg < NEAR_BOUND)
         work_box = (w_box - box_lb < NEAR_BOUND) | (box_ub - w_box < NEAR_BOUND)
-        slack_on = q[n_u:] > 1e-6  # slacks the previous plan used
+        slack_on = (q[n_u:] > 1e-6) | (lb_q[n_u:] > 0)  # slacks the previous plan used, or held above 0
         keep = self._keep_u.copy()
-        for rounds in range(1, MAX_ROUNDS + 1):
+        # Each round that does not settle adds a row or a slack, so this ends by the time all are in.
+        for rounds in range(1, len(work_safe) + len(box_lb) + len(slack_on) + 2):
             safe = np.flatnonzero(work_safe)
             a_safe = self._jac_q[:, safe].T
             held = (a_safe[:, n_u:] != 0).any(axis=0)  # slacks that a working row holds
@@ -266,6 +271,8 @@ class RtiSolver:
         start = time.perf_counter()
         if not (np.isfinite(params).all() and np.isfinite(w0).all()):
             return SolveResult(w0, False, 0, 0.0, "refused: non-finite parameters or guess")
+        if np.isnan(lbx).any() or np.isnan(ubx).any():
+            return SolveResult(w0, False, 0, 0.0, "refused: NaN bounds")
         try:
             return self._solve(w0, params, lbx, ubx, start)
         except (ValueError, ArithmeticError, np.linalg.LinAlgError, RuntimeError) as exc:  # never down a drone
@@ -296,7 +303,7 @@ class RtiSolver:
                 break
             saved = [a.copy() for a in self._buffers]
             self._evaluate(x, t)
-            if taken > 0 and float(self._cost_value[0]) > cost:
+            if taken > 0 and not float(self._cost_value[0]) <= cost:  # higher, or not a number
                 for a, old in zip(self._buffers, saved):
                     a[:] = old
                 damping, status = max(10 * damping, 1e-3), "sqp step rejected"

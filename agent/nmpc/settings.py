@@ -23,6 +23,10 @@ class SolverSettings:
         if self.kind not in SOLVERS:
             raise ValueError(f"unknown solver {self.kind!r}; choose one of {', '.join(SOLVERS)}")
 
+    def compiled_fields(self) -> tuple[str, ...]:
+        """The settings built into a compiled solver: the others change nothing in it."""
+        return ("kind",) if self.kind == "rti" else ("kind", "max_iter", "tol")
+
     def with_kind(self, kind: str) -> "SolverSettings":
         return SolverSettings(kind, self.max_iter, self.tol, self.sqp_steps)
 

@@ -15,10 +15,12 @@ import time
 import casadi as ca
 import numpy as np
 
-from agent.nmpc.compiled import cached_function, jit_options
+from agent.nmpc.compiled import cached_function, jit_options, source_digest
 from agent.nmpc.problem import Problem, ProblemShape, build_problem
 from agent.nmpc.rti import RtiSolver
 from agent.nmpc.settings import SolveResult, SolverSettings
+
+SOURCE_DIGEST = source_digest(__file__)  # this module's solver options, as imported: part of the cache key
 
 
 def _options(problem: Problem, settings: SolverSettings, compile: bool, jit_name: str = "jit_nmpc") -> dict:
@@ -46,7 +48,7 @@ def load_or_build(problem: Problem, settings: SolverSettings, compile: bool) -> 
         return (solver.nnz_in("x0"), solver.nnz_in("p"), solver.nnz_in("lbg")) == (
             problem.n_w, problem.layout.size, len(problem.lbg))
 
-    return cached_function(problem, settings, kind, build, fits)
+    return cached_function(problem, settings, kind, build, fits, (SOURCE_DIGEST,))
 
 
 class NlpSolver:
@@ -57,6 +59,9 @@ class NlpSolver:
         self.kind = settings.kind
         self.function = load_or_build(problem, settings, compile)
         self.lbg, self.ubg = problem.lbg, problem.ubg
+
+    def reset(self) -> None:
+        """Nothing to forget: fatrop and IPOPT start from the guess they are given."""
 
     def solve(self, w0: np.ndarray, params: np.ndarray, lbx: np.ndarray, ubx: np.ndarray) -> SolveResult:
         start = time.perf_counter()
