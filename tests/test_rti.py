@@ -115,20 +115,14 @@ def every_row_qp(solver: RtiSolver, w0, params, lbx, ubx) -> np.ndarray:
     by DAQP in one go: what the working set must reproduce."""
     import daqp
 
-    solver._p[:] = params
-    solver._initial[1]()
-    t = solver._t_of_c @ solver._c
-    q = w0[solver._free].copy()
-    q[: solver.n_u] = solver._fit_pos @ (w0[solver._pos_rows] - t[solver._pos_rows]) + solver._fit_inputs @ q[: solver.n_u]
-    boxed = solver._states[np.isfinite(lbx[solver._states]) | np.isfinite(ubx[solver._states])]
-    solver._evaluate(q, t)
+    q, t, (lb_q, ub_q, boxed, box_lb, box_ub) = solver.start(w0, params, lbx, ubx)
     H, f = solver._cost(q)
     rows = solver._jac_q.T
     A = np.vstack([rows, solver.T[boxed]])
     offset = solver._g - rows @ q
     inf = rti_module.INF
-    lower = np.concatenate([np.maximum(lbx[solver._free], -inf), solver._lbg - offset, lbx[boxed] - t[boxed]])
-    upper = np.concatenate([np.minimum(ubx[solver._free], inf), np.full(len(offset), inf), ubx[boxed] - t[boxed]])
+    lower = np.concatenate([lb_q, solver._lbg - offset, box_lb - t[boxed]])
+    upper = np.concatenate([ub_q, np.full(len(offset), inf), box_ub - t[boxed]])
     x, _, flag, _ = daqp.solve(H, f, A, upper, np.maximum(lower, -inf))
     assert flag == 1
     return solver.T @ np.asarray(x) + t

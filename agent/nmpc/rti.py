@@ -99,7 +99,7 @@ class RtiSolver:
             raise ValueError("the rti solver expects the same double integrator for every drone and axis")
 
         # The guess's inputs are fitted to its positions (stages 1..P) as well as to its inputs, so
-        # that a guess whose positions were moved (``LocalNmpcController.break_symmetry``) moves
+        # that a guess whose positions were moved (``core.sideways_guess``) moves
         # the plan: u = argmin ||p(u) - p_guess||^2 + GUESS_INPUT_WEIGHT ||u - u_guess||^2.
         self._pos_rows = pos[1:].ravel()
         G = self.T[self._pos_rows][:, : self.n_u]
@@ -279,7 +279,9 @@ class RtiSolver:
             self._stats = {"success": False, "iter_count": 0, "return_status": f"error: {exc}"}
             return SolveResult(w0, False, 0, time.perf_counter() - start, f"error: {type(exc).__name__}: {exc}")
 
-    def _solve(self, w0: np.ndarray, params: np.ndarray, lbx: np.ndarray, ubx: np.ndarray, start: float) -> SolveResult:
+    def start(self, w0: np.ndarray, params: np.ndarray, lbx: np.ndarray, ubx: np.ndarray) -> tuple:
+        """A solve's first iterate q (the guess's inputs fitted to its positions too), the state
+        offset t (w = T q + t), the bounds as the QPs take them; derivatives evaluated at q."""
         self._p[:] = params
         self._initial[1]()
         t = self._t_of_c @ self._c
@@ -288,6 +290,11 @@ class RtiSolver:
         boxed = self._states[np.isfinite(lbx[self._states]) | np.isfinite(ubx[self._states])]
         bounds = (np.maximum(lbx[self._free], -INF), np.minimum(ubx[self._free], INF), boxed, lbx[boxed], ubx[boxed])
         self._evaluate(q, t)
+        return q, t, bounds
+
+    def _solve(self, w0: np.ndarray, params: np.ndarray, lbx: np.ndarray, ubx: np.ndarray, start: float) -> SolveResult:
+        q, t, bounds = self.start(w0, params, lbx, ubx)
+        boxed = bounds[2]
         status, taken, damping, cost = "no step", 0, 0.0, float(self._cost_value[0])
         for attempt in range(1, self.sqp_steps + 1):
             x, why = self._qp_step(q, t, damping, bounds)
