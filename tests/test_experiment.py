@@ -18,7 +18,7 @@ from orchestrator.experiments.report import Aggregate, format_aggregate
 from orchestrator.experiments.runner import ProgressBar, is_finished, plan_jobs
 from swarm_common.cli import ProgressLine
 from orchestrator.experiments.sets import METRICS, MODEL_LABELS, PAPER_VALUES, SETS, ExperimentCase, ExperimentSet
-from orchestrator.experiments.sweep import MODELS, summary_row
+from orchestrator.experiments.sweep import DEFAULT_MODELS, MODELS, summary_row
 from swarm_common.metrics import SERIES, Summary
 from swarm_common.scenario import Scenario, load_scenario
 
@@ -60,6 +60,7 @@ def test_report_has_a_row_per_case_and_model_and_valid_figures(experiment):
         for model in exp.models:
             assert report.count(f"| {case.name} | {MODEL_LABELS[model]} |") == 3  # flight, safety, compute
     assert "Phi_order" in report and "min obstacle clearance (m)" in report
+    assert f"; NMPC solver {exp.cases[0].scenario.nmpc.solver})" in report
     assert "cores" in report and "wall time" in report
     names = {p.name for p in result.figures}
     assert names == {"trajectories-density.png", "timeseries-forest-a.png", "timeseries-forest-c.png",
@@ -128,7 +129,7 @@ def test_sets_follow_the_paper():
     assert [c.value for c in density.cases] == [0.06, 0.12, 0.20]
     assert [(c.group, c.value) for c in scalability.cases] == [
         ("d_ref", 0.5), ("d_ref", 1.0), ("d_ref", 1.5), ("v_ref", 0.5), ("v_ref", 1.0), ("v_ref", 1.5)]
-    assert set(density.models) == set(compare.models) == set(MODELS)
+    assert set(density.models) == set(compare.models) == set(DEFAULT_MODELS)  # the paper's three
     assert scalability.models == ("pf", "nmpc-centralized")
     assert [c.name for c in compare.cases] == ["forest-c"]
 

@@ -16,7 +16,7 @@ from orchestrator.experiments.sets import (
     FLIGHT_METRICS, METRICS, MODEL_LABELS, PAPER_LABELS, PAPER_SOURCES, SAFETY_METRICS,
     ExperimentSet, PaperValue,
 )
-from orchestrator.experiments.sweep import summary_row
+from orchestrator.experiments.sweep import MODELS, flown_by, summary_row
 from swarm_common.metrics import Summary
 from swarm_common.runrecord import to_json
 
@@ -158,6 +158,8 @@ def write_report(exp: ExperimentSet, seeds: int, cells: Sequence[CellResult], fi
     out = result.out
     flown_total = sum(c.run_wall_time.total for c in cells if c.run_wall_time.count)
     drones = "/".join(sorted({str(c.scenario.swarm.n_agents) for c in exp.cases}))
+    solvers = "/".join(sorted({flown_by(m, c.scenario)[2].nmpc.solver for c in exp.cases for m in exp.models
+                               if MODELS[m][0] == "nmpc"})) or "none"
     log_wall = sum(e.wall_time_s for e in result.log)
     log_runs = sum(e.runs_flown for e in result.log)
     log_workers = "/".join(sorted({str(e.workers) for e in result.log})) or "no"
@@ -169,7 +171,7 @@ def write_report(exp: ExperimentSet, seeds: int, cells: Sequence[CellResult], fi
         "",
         f"- cases: {', '.join(c.name for c in exp.cases)}; models: "
         f"{', '.join(MODEL_LABELS.get(m, m) for m in exp.models)}; seeds 0..{seeds - 1} "
-        f"({result.runs_total} in-process runs, {drones} drones)",
+        f"({result.runs_total} in-process runs, {drones} drones; NMPC solver {solvers})",
         f"- flying time: {clock_text(log_wall)} wall time ({log_wall:.0f} s) for {log_runs} runs in {len(result.log)} "
         f"invocation(s) on {log_workers} worker(s), load average at their start {log_load} "
         f"(`flying_log` in `results.json` beside this report, a copy of `{LOG_NAME}` in the runs folder; "
