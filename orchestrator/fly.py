@@ -41,10 +41,6 @@ from swarm_common.wire import Command, LinkStats, Sequencer, encode
 from swarm_common.world import make_world
 
 GROUNDED = ("landed", "stopped", "lost", "ready")
-# A drone whose motors were cut (phase "stopped") is still falling: its sources stay up until the
-# mocap shows it below ON_GROUND, or FALL_GRACE s (a fall from 3 m takes 0.8 s), so the record holds
-# the fall.
-ON_GROUND, FALL_GRACE = 0.02, 2.0
 STATUS_EVERY = 5.0  # s: the phases line is printed again this often while nothing changes
 
 
@@ -267,12 +263,6 @@ def run_fly(
             if "radio" in children.procs:
                 longest_pad_trip = 2.0 * scenario.region.length / flight.pad_speed
                 children.wait_exit("radio", longest_pad_trip + flight.land_duration + LANDING_GRACE + 5.0)
-            falling = [d for d in drones if phases().get(d) == "stopped"]
-            fall_ends = time.perf_counter() + FALL_GRACE
-            while falling and time.perf_counter() < fall_ends:
-                falling = [d for d in falling if (state := recorder.latest_state(d)) is not None
-                           and state.pos[2] > ON_GROUND]
-                recorder.wait_change(0.1)
             children.stop(terminate=("mocap", "emulator"))  # the drones are down: their sources may go
             link_sub.undeclare()
             token.undeclare()
