@@ -8,6 +8,7 @@ they decode, which is what these tests check against.
 from __future__ import annotations
 
 import socket
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,34 +20,14 @@ from swarm_common.fleet import Flight
 from simulator.emulator.record import load_record
 from swarm_common.bus import free_udp_ports
 from swarm_common.runrecord import load_run
-from swarm_common.scenario import scenario_from_toml
+from swarm_common.scenario import load_scenario
 
 pytestmark = pytest.mark.slow  # processes or closed-loop flights: `make test-fast` skips them
 
-SMALL_FOREST = """
-name = "small-forest"
-[region]
-length = 3.0
-width = 3.0
-z_min = 0.3
-z_max = 2.0
-[swarm]
-n_agents = 3
-[obstacles]
-kind = "explicit"
-radius = 0.25
-list = [[1.4, 1.1, 0.25], [1.9, 2.1, 0.25]]
-[start]
-kind = "explicit"
-positions = [[-0.6, 1.0, 1.0], [-0.6, 2.0, 1.0], [-0.1, 1.5, 1.0]]
-[mission]
-v_ref = 0.6
-d_ref = 0.8
-duration = 30.0
-[limits]
-v_max = 1.0
-a_max = 2.0
-"""
+REPO = Path(__file__).resolve().parent.parent
+# crazyflow Crazyflies behind cflib, the radio bridge and the mocap came up to 5.3 cm inside the
+# planned keep-out of this forest (docs/emulator.md): they fly with the margin budgeted for that.
+OVERLAYS = {"point-mass": [], "crazyflow": [REPO / "scenarios" / "overlays" / "crazyflow-margin.toml"]}
 
 
 @pytest.fixture
@@ -62,7 +43,7 @@ def crazyflies(tmp_path):
 
 @pytest.fixture
 def forest():
-    return scenario_from_toml(SMALL_FOREST)
+    return load_scenario("small-forest")  # scenarios/small-forest.toml
 
 
 def by_drone(entries, event, drone):
@@ -77,8 +58,9 @@ def final_state(entries, drone):
     return by_drone(entries, "state", drone)[-1]
 
 
-def test_three_drones_take_off_cross_the_forest_and_land_past_the_plane(crazyflies, forest, tmp_path):
-    physics = "point-mass"  # (with crazyflow this flight does not yet pass: docs/emulator.md)
+@pytest.mark.parametrize("physics", ["point-mass", "crazyflow"])
+def test_three_drones_take_off_cross_the_forest_and_land_past_the_plane(crazyflies, tmp_path, physics):
+    forest = load_scenario("small-forest", OVERLAYS[physics])
     out = run_fly(crazyflies, forest, emulate=True, runs_root=tmp_path, progress=False, physics=physics)
     record = load_record(out.run_dir / "emulator.jsonl")
     rec = load_run(out.run_dir)
@@ -88,6 +70,9 @@ def test_three_drones_take_off_cross_the_forest_and_land_past_the_plane(crazyfli
         end = final_state(record, d)
         assert end["pos"][0] >= forest.arrival and end["pos"][2] < 0.02 and not end["motors"]
         assert "takeoff" in phases_of(record, d) and "landing-done" in phases_of(record, d)
+        flown = by_drone(record, "state", d)
+        assert not any(e["crashed"] for e in flown)
+        assert max(abs(e["yaw"]) for e in flown) < 60  # degrees: it never tumbled (crazyflow flies its attitude)
         setpoints = [e["values"] for e in by_drone(record, "packet", d) if e["kind"] == "full_state"]
         assert len(setpoints) > 50  # the swarm really flew it, at the streaming rate
         vel, acc = np.array([s["vel"] for s in setpoints]), np.array([s["acc"] for s in setpoints])
