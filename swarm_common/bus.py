@@ -8,6 +8,7 @@ a Zenoh config file replaces all of this.
 
 from __future__ import annotations
 
+import ctypes
 import heapq
 import json
 import logging
@@ -503,6 +504,25 @@ class ImpairedLink:
             deliver()
 
 
+_KEPT_THREAD_STATES: set[int] = set()  # the Zenoh threads whose Python thread state is kept
+
+
+def _keep_thread_state() -> None:
+    """Keep the calling Zenoh thread's Python thread state for the life of the process.
+
+    Each time a Zenoh (Rust) thread runs a Python callback, pyo3 takes the GIL with
+    ``PyGILState_Ensure`` and gives it back with ``PyGILState_Release``: on a thread that Python
+    did not start, that builds a thread state and tears it down again, with its 16 KB frame stack
+    mapped and unmapped (py-spy and strace on an agent: one mmap/munmap pair per message). That
+    is 60 to 100 us of CPU per callback on this machine (docs/nmpc.md, "The real-time loop").
+    One ``PyGILState_Ensure`` never released keeps the thread state, and the release after each
+    callback is then only a count down."""
+    ident = threading.get_ident()
+    if ident not in _KEPT_THREAD_STATES:
+        _KEPT_THREAD_STATES.add(ident)
+        ctypes.pythonapi.PyGILState_Ensure()
+
+
 def on_zenoh_thread(handler: Callable[[zenoh.Sample], None]) -> zenoh.handlers.Callback:
     """``handler`` as a Zenoh callback run on the thread that received the sample.
 
@@ -510,7 +530,11 @@ def on_zenoh_thread(handler: Callable[[zenoh.Sample], None]) -> zenoh.handlers.C
     is not a daemon: a process whose session was never closed (an exception on the way out) then
     never exits, and its liveliness tokens never go. Handlers given this way must not block.
     """
-    return zenoh.handlers.Callback(handler, indirect=False)
+    def kept(sample: zenoh.Sample) -> None:
+        _keep_thread_state()
+        handler(sample)
+
+    return zenoh.handlers.Callback(kept, indirect=False)
 
 
 def watch_liveliness(session: zenoh.Session, key: str, handler: Callable[[zenoh.Sample], None],
@@ -593,4 +617,5 @@ def subscribe(
         else:
             deliver(msg, key_str)
 
-    return session.declare_subscriber(key, zenoh.handlers.Callback(on_sample, indirect=own_thread))
+    return session.declare_subscriber(key, zenoh.handlers.Callback(on_sample, indirect=True) if own_thread
+                                      else on_zenoh_thread(on_sample))

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import zenoh
 
-from swarm_common.bus import FAR_AHEAD, MALFORMED, watch_liveliness
-from swarm_common.wire import Clock, PlanMsg, encode
+from swarm_common.bus import FAR_AHEAD, MALFORMED, BadMessages, BusConfig, open_session, subscribe, watch_liveliness
+from swarm_common.wire import Clock, PlanMsg, State, encode
 from conftest import wait_until
 from test_agent_process import (  # noqa: F401 (bus, lockstep_agent, ranged, realtime_agent: fixtures)
     DRONES, agent_on, bus, hear_everyone, lockstep_agent, plan, ranged, realtime_agent, state)
@@ -142,3 +142,28 @@ def test_only_tick_0_counts_a_neighbour_without_a_plan_as_a_flockmate(realtime_a
         obs = agent.observation(tick)
         (cf2,) = [n for n in obs.neighbours if n.drone == "cf2"]
         assert (tick, cf2.cooperative, agent.stale_count) == (tick, tick == 0, tick)
+
+
+def test_a_zenoh_thread_keeps_its_python_thread_state_from_one_message_to_the_next(bus):
+    """pyo3 would build and tear down a Python thread state for every callback on a Zenoh thread
+    (its frame stack mapped and unmapped each time); ``subscribe`` keeps it. Seen from Python: a
+    thread-local value set in one callback is still there in the next one on that thread."""
+    local, counts = threading.local(), {}
+
+    def handler(msg: State, key: str) -> None:
+        local.count = getattr(local, "count", 0) + 1
+        counts[threading.get_ident()] = local.count
+
+    session = open_session(BusConfig(hub_port=bus.port))
+    try:
+        sub = subscribe(session, bus.keys.state(), State, handler, BadMessages("test"), set(DRONES))
+        first = state("cf2", 0)
+        assert bus.put_until(bus.keys.state_of(first), encode(first), lambda: counts)
+        for tick in range(1, 30):
+            msg = state("cf2", tick)
+            bus.session.put(bus.keys.state_of(msg), encode(msg))
+        assert wait_until(lambda: sum(counts.values()) >= 30)
+        assert max(counts.values()) >= 10  # (a fresh thread state per callback: 1 on every thread)
+        sub.undeclare()
+    finally:
+        session.close()
