@@ -178,9 +178,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     scenario = load_from_args(args)  # with --agents applied
     end_like_ctrl_c(also_sigint=True)
     bus = None
-    if args.zenoh_config or args.connect or args.secure:
+    if args.zenoh_config or args.connect or args.secure or args.router:
         bus = BusConfig(hub_port=free_port(), config_file=args.zenoh_config, connect=tuple(args.connect),
-                        pki=args.pki if args.secure else None)
+                        pki=args.pki if args.secure else None, routed=args.router)
     title = f"{scenario.name} / {controller_title(args.controller, scenario)} / {args.mode} (distributed)"
     with metrics_printed_if_unwritten(title):
         outcome = run_distributed(scenario, args.mode, args.controller, args.seed, lockstep=not args.realtime,
@@ -304,6 +304,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh-config", default=None, help="a Zenoh config file for every process of the run")
     p.add_argument("--connect", action="append", default=[], type=zenoh_endpoint,
                    help="routers to join, e.g. tcp/10.0.0.1:7447 (every process of the run; docs/multi-machine.md)")
+    p.add_argument("--router", action="store_true",
+                   help="every process a client of one router that the run starts on loopback, not a peer of "
+                        "every other (default: peers): cheaper for large swarms (docs/nmpc.md, \"The real-time loop\")")
     add_secure_args(p)
     add_view_arg(p)
     p.set_defaults(func=cmd_run)

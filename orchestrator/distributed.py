@@ -361,7 +361,7 @@ class BusRun:
     recorder: Recorder
     children: "Children"
     sink: object | None  # Rerun sink (orchestrator/view/rerun_view.py) or None
-    router: subprocess.Popen | None = None  # secure mode: the run's own router, stopped last
+    router: subprocess.Popen | None = None  # secure or routed: the run's own router, stopped last
     private: Path | None = None  # secure mode: each child's own PKI folder in here, removed at the end
 
     def child_bus(self, identity: str) -> list[str]:
@@ -373,9 +373,9 @@ class BusRun:
         return BusConfig(hub_port=self.bus.hub_port, connect=self.bus.connect, pki=str(own.root)).args()
 
     def transport(self) -> dict:
-        """How the bus was secured, for run.json."""
+        """How the bus was secured and routed, for run.json."""
         if not self.bus.secure:
-            return {"secure": False}
+            return {"secure": False, **({"router": "this run's (plain)"} if self.router is not None else {})}
         return {"secure": True, "pki": str(Path(self.bus.pki).resolve()),
                 "router": "this run's" if self.router is not None else ", ".join(self.bus.connect) or "a config file's"}
 
@@ -383,7 +383,7 @@ class BusRun:
         """RuntimeError if the run's own router has died: nothing reaches anyone any more (the
         drones' watchdogs take over: the simulator brakes, the radio bridge lands)."""
         if self.router is not None and self.router.poll() is not None:
-            raise RuntimeError(f"the secure router exited (code {self.router.returncode}); "
+            raise RuntimeError(f"the {'secure ' if self.bus.secure else ''}router exited (code {self.router.returncode}); "
                                f"see {self.logs / 'router.log'}")
 
     def exit_codes(self) -> dict[str, int | None]:
@@ -427,6 +427,8 @@ def open_bus_run(run_dir: Path, world: World, drones: list[str], bus: BusConfig 
             print(f"PKI {bus.pki}: created{new} {', '.join(c for c in created if c != 'ca')}", file=sys.stderr)
         private = Path(tempfile.mkdtemp(prefix=f"swarm-{swarm_id}-pki-"))  # 0700
         hub = bus.as_identity("orchestrator")
+    elif bus.routed and not (bus.config_file or bus.connect):  # every process a client of the run's own router
+        bus = hub = BusConfig(hub_port=bus.hub_port, connect=(f"tcp/127.0.0.1:{bus.hub_port}",))
     else:
         hub = BusConfig(hub_port=bus.hub_port, is_hub=not (bus.config_file or bus.connect),
                         config_file=bus.config_file, connect=bus.connect)
@@ -436,6 +438,8 @@ def open_bus_run(run_dir: Path, world: World, drones: list[str], bus: BusConfig 
             router_pki = Pki(Path(bus.pki)).export("router", private / "router")
             router = start_router(str(router_pki.root), swarm_id, drones, bus.hub_port, logs / "router.log",
                                   ["orchestrator", *roles])
+        elif hub.connect == (f"tcp/127.0.0.1:{bus.hub_port}",):
+            router = start_router(None, swarm_id, drones, bus.hub_port, logs / "router.log")
         sink = open_world_view(view, run_dir, resolved, world.obstacles, drones, web_port)
         session = open_session(hub)
     except BaseException:  # nothing of it left behind: the router stopped, the keys' copies removed
@@ -451,27 +455,28 @@ def open_bus_run(run_dir: Path, world: World, drones: list[str], bus: BusConfig 
     return BusRun(run_dir, resolved, logs, swarm_id, bus, keys, session, recorder, children, sink, router, private)
 
 
-def start_router(pki: str, swarm_id: str, drones: list[str], port: int, log: Path, roles: list[str] | None = None,
-                 timeout: float = 20.0) -> subprocess.Popen:
-    """A secure router for one run on ``tls/127.0.0.1:<port>`` as a child process (its output in
-    ``log``), letting in the drones' agents and ``roles`` (default: every role), returned once its
-    session is open."""
+def start_router(pki: str | None, swarm_id: str, drones: list[str], port: int, log: Path,
+                 roles: list[str] | None = None, timeout: float = 20.0) -> subprocess.Popen:
+    """A router for one run as a child process (its output in ``log``), returned once its session is
+    open: secure (``pki``) on ``tls/127.0.0.1:<port>``, letting in the drones' agents and ``roles``
+    (default: every role); plain (``pki`` None) on ``tcp/127.0.0.1:<port>``."""
+    flags = (["--secure", "--pki", pki, "--swarm-id", swarm_id, "--drones", ",".join(drones),
+              *(["--roles", ",".join(roles)] if roles is not None else []), "--listen", f"tls/127.0.0.1:{port}"]
+             if pki is not None else ["--listen", f"tcp/127.0.0.1:{port}"])
+    what = "secure router" if pki is not None else "router"
     with open(log, "w") as log_file:
-        proc = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "router", "--secure", "--pki", pki,
-                                 "--swarm-id", swarm_id, "--drones", ",".join(drones),
-                                 *(["--roles", ",".join(roles)] if roles is not None else []),
-                                 "--listen", f"tls/127.0.0.1:{port}"],
+        proc = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "router", *flags],
                                 env=_child_env(), stdout=log_file, stderr=subprocess.STDOUT, cwd=str(REPO),
                                 start_new_session=True)
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if proc.poll() is not None:
-            raise RuntimeError(f"the secure router exited (code {proc.returncode}):\n{log.read_text()[-2000:]}")
+            raise RuntimeError(f"the {what} exited (code {proc.returncode}):\n{log.read_text()[-2000:]}")
         if "listening on" in log.read_text():  # printed once its session is open (not just any listener there)
             return proc
         time.sleep(0.05)
     stop_router(proc)
-    raise TimeoutError(f"the secure router did not listen on port {port} within {timeout:.0f} s; see {log}")
+    raise TimeoutError(f"the {what} did not listen on port {port} within {timeout:.0f} s; see {log}")
 
 
 def stop_router(proc: subprocess.Popen | None) -> None:

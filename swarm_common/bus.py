@@ -44,6 +44,12 @@ class BusConfig:
     Secure (``pki`` set; docs/security.md): a client of the router on ``tls/localhost:<hub_port>``
     (or of the ``connect`` endpoints), with ``identity``'s certificate, over mutually
     authenticated TLS only; the router's access control decides what it may put.
+
+    ``routed`` (plain): a run's processes are clients of one router that the run starts on
+    ``tcp/127.0.0.1:<hub_port>`` (``swarm run --router``), not peers of each other. A peer pays
+    for every subscription any other peer declares or drops (0.25-0.4 ms of CPU each on this
+    machine), and agents with a range re-declare as they move: with a router only the router
+    does (docs/nmpc.md, "The real-time loop").
     """
 
     hub_port: int = DEFAULT_PORT
@@ -52,6 +58,7 @@ class BusConfig:
     connect: tuple[str, ...] = ()
     pki: str | None = None
     identity: str = ""
+    routed: bool = False
 
     @property
     def secure(self) -> bool:

@@ -75,8 +75,13 @@ def test_lockstep_run_reaches_the_plane_and_is_reproducible(short, tmp_path, mod
     assert done and first.summary.completed
     assert first.summary.agent_collisions == 0 and first.summary.obstacle_collisions == 0
     assert rec.info["runtime"] == "distributed" and (rec.trajectory.extra["status"][:-1] >= 0).all()
-    second = run_distributed(short, mode, seed=1, runs_root=tmp_path, progress=False)
-    np.testing.assert_array_equal(load_run(second.run_dir).trajectory.pos, rec.trajectory.pos)
+    # Again, every process a client of the run's own router (`swarm run --router`): the same flight.
+    second = run_distributed(short, mode, seed=1, runs_root=tmp_path, progress=False,
+                             bus=BusConfig(hub_port=free_port(), routed=True))
+    again = load_run(second.run_dir)
+    assert again.info["transport"] == {"secure": False, "router": "this run's (plain)"}
+    assert again.info["exit_codes"]["router"] is not None and "router" in again.info["cpu_fraction"]
+    np.testing.assert_array_equal(again.trajectory.pos, rec.trajectory.pos)
 
 
 def test_killed_agent_hovers_lands_and_the_others_fly_on(short, tmp_path):

@@ -147,7 +147,7 @@ def bench_solver(scenario_name: str = "forest-c", seed: int = 3, cases: list[str
 
 def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = (5, 10, 20), seed: int = 3,
                duration: float = 15.0, json_path: str | None = None, runs_root: str | None = None,
-               pki: str | None = None, solver: str | None = None) -> list[dict]:
+               pki: str | None = None, solver: str | None = None, routed: bool = False) -> list[dict]:
     """``swarm bench loop``: real-time flights with one process per drone over Zenoh.
 
     Per agent count: state-to-setpoint latency through the bus (median, p99, max), control steps
@@ -157,6 +157,7 @@ def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = 
     ``runs_root``: keep each flight's run record there (default: a temporary folder, removed).
     ``pki``: fly in secure mode (mTLS through one router, access control) with that PKI folder.
     ``solver``: the agents' NMPC solver (default: the scenario's).
+    ``routed``: every process a client of one plain router on loopback (default: peers).
     """
     from orchestrator.distributed import run_distributed
     from swarm_common.bus import BusConfig, free_port
@@ -170,8 +171,9 @@ def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = 
         scenario = case_scenario(base, BenchCase(f"loop N={n}", "decentralized", n, base.nmpc.horizon),
                                  round(duration / base.mission.dt))
         print(f"[bench loop] {n} agents, real time, {duration:.0f} s of {scenario_name}"
-              f"{', secure' if pki else ''} ...", file=sys.stderr, flush=True)
-        bus = BusConfig(hub_port=free_port(), pki=pki) if pki else None
+              f"{', secure' if pki else ''}{', through a router' if routed and not pki else ''} ...",
+              file=sys.stderr, flush=True)
+        bus = BusConfig(hub_port=free_port(), pki=pki, routed=routed) if pki or routed else None
         with tempfile.TemporaryDirectory() as scratch:
             out = run_distributed(scenario, "decentralized", "nmpc", seed, lockstep=False,
                                   runs_root=runs_root or scratch, progress=False, bus=bus)
@@ -187,7 +189,7 @@ def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = 
                      "solve_median_ms": info["solve_time_s"]["median"] * 1e3,
                      "solve_p99_ms": info["solve_time_s"]["p99"] * 1e3,
                      "cpu_per_agent": float(np.mean(agents)), "cpu_sim": info["cpu_fraction"].get("sim", 0.0),
-                     "router_percent": 100 * info["cpu_fraction"].get("router", 0.0),  # secure mode's router
+                     "router_percent": 100 * info["cpu_fraction"].get("router", 0.0),  # the run's router (secure, routed)
                      "cpu_ms_per_step": float(np.mean(agents)) * base.mission.dt * 1e3,
                      "rss_mb_per_agent": float(np.mean(rss)) if rss else float("nan"),
                      "startup_s": info["startup_s"],
@@ -199,6 +201,7 @@ def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = 
     if json_path:
         with open(json_path, "w") as fh:
             json.dump({"scenario": scenario_name, "seed": seed, "duration_s": duration, "secure": bool(pki),
+                       "routed": routed or bool(pki),
                        "solver": base.nmpc.solver, "results": rows}, fh, indent=2)
         print(f"wrote {json_path}")
     return rows

@@ -125,7 +125,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from orchestrator.experiments.bench import bench_loop
 
         bench_loop(args.scenario or "swarm-50", tuple(args.agents), args.seed, args.duration, args.json, args.runs,
-                   args.pki if args.secure else None, args.solver)
+                   args.pki if args.secure else None, args.solver, args.router)
         return 0
     compile = None if args.compile is None else args.compile == "on"
     bench_solver(args.scenario or "forest-c", args.seed, args.case or None, args.max_steps, args.json, compile,
@@ -201,5 +201,8 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", default=None, help="also write the measured numbers to this JSON file")
     p.add_argument("--runs", default=None, help="loop only: keep each flight's run record in this folder "
                                                 "(default: not kept)")
+    p.add_argument("--router", action="store_true",
+                   help="loop only: every process a client of one loopback router, not a peer of every other "
+                        "(default: peers; swarm run --router)")
     add_secure_args(p)
     p.set_defaults(func=cmd_bench)
