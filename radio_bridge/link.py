@@ -49,6 +49,20 @@ class CrazyflieLink:
         self.cf.connection_lost.add_callback(self._on_failure)
         self.cf.link_statistics.latency_updated.add_callback(self._on_latency)
         self.cf.link_statistics.link_quality_updated.add_callback(self._on_quality)
+        for callback in list(self.cf.disconnected.callbacks):  # cflib's own: stops the statistics, waiting
+            if getattr(callback, "__name__", "") == "<lambda>" and "link_statistics" in callback.__code__.co_names:
+                self.cf.disconnected.remove_callback(callback)
+        self.cf.disconnected.add_callback(self._stop_statistics_without_waiting)
+
+    def _stop_statistics_without_waiting(self, uri: str) -> None:
+        """Stop cflib's link statistics from a thread of its own. cflib stops them on a disconnect
+        by joining its ping thread; when the disconnect comes from a send that failed (a link error
+        raised inside ``Crazyflie.send_packet``, under its send lock), that ping thread waits on the
+        same lock, and the join never returns: the drone's loop and ``close_link`` both hung (CI,
+        2026-12-17). From a thread of its own, the join waits only until the failed send is done.
+        (A reconnect at that moment may leave the latency figure stale; nothing else depends on it.)"""
+        threading.Thread(target=self.cf.link_statistics.stop, name=f"{self.drone}-statistics-stop",
+                         daemon=True).start()
 
     def _on_failure(self, uri: str, message: str) -> None:
         self.error = message

@@ -570,3 +570,25 @@ def test_a_link_opened_before_the_emulator_listens_is_retried_until_it_does(bus,
     finally:
         link.close()
         stop_process(proc)
+
+
+def test_closing_lets_a_drone_with_its_motors_off_fall_to_the_ground_first(bus, tmp_path):
+    """A drone stopped in the air (the emergency stop) is still falling when `swarm fly` ends, and
+    the emulator with it: the record holds the fall down to the ground, not the drone frozen in
+    the air (a clean-clone CI run once ended one 0.17 m up)."""
+    from simulator.emulator.config import DroneSpec, EmulatorConfig
+    from simulator.emulator.emulator import Emulator
+
+    _, hub_port = bus
+    (port,) = free_udp_ports(1)
+    emulator = Emulator(EmulatorConfig(drones=(DroneSpec("cf1", "cf1", "127.0.0.1", port, (0.0, 0.0)),),
+                                       swarm_id="falls", bus=BusConfig(hub_port=hub_port),
+                                       record=tmp_path / "emulator.jsonl"))
+    emulator.start()
+    with emulator.lock:
+        model = emulator.drones["cf1"].model
+        model.pos, model.vel, model.motors = np.array([0.0, 0.0, 1.0]), np.zeros(3), False
+    emulator.close()
+    states = [e for e in load_record(tmp_path / "emulator.jsonl") if e["event"] == "state"]
+    assert states[-1]["pos"][2] == 0.0 and not states[-1]["motors"]
+    assert any(0.0 < s["pos"][2] < 1.0 for s in states)  # it was recorded falling

@@ -486,3 +486,33 @@ def test_a_link_whose_driver_cflib_dropped_without_a_word_is_lost_but_not_once_c
     assert link.is_lost
     link.close()
     assert not link.is_lost  # closed by us: not a loss
+
+
+def test_a_disconnect_while_a_send_holds_cflibs_lock_does_not_wait_for_the_ping_thread():
+    """A send that fails raises cflib's link error under its send lock, and the disconnect then
+    stops the link statistics. cflib's own way joins its ping thread, which waits on that lock:
+    a deadlock (it hung a CI run). Here the real ping thread is blocked on the held lock, as it was
+    there, and the disconnect still returns; once the lock is free the ping thread ends."""
+    from radio_bridge.link import CrazyflieLink
+
+    link = CrazyflieLink("cf1", "udp://127.0.0.1:1")
+    cf = link.cf
+    assert not any(getattr(cb, "__name__", "") == "<lambda>" and "link_statistics" in cb.__code__.co_names
+                   for cb in cf.disconnected.callbacks)  # cflib's joining callback is gone
+    returned, pinging = threading.Event(), threading.Event()
+    send = cf.send_packet
+
+    def noted_send(packet, *args, **kwargs):  # the ping thread's way into the lock
+        pinging.set()
+        return send(packet, *args, **kwargs)
+
+    cf.send_packet = noted_send
+    with cf._send_lock:  # the failing send's thread holds it
+        cf.link_statistics.start()  # the ping thread pings at once: it blocks on the lock
+        pinger = cf.link_statistics.latency._ping_thread_instance
+        assert wait_until(pinging.is_set, 5.0)  # inside its ping: it cannot end without the lock
+        caller = threading.Thread(target=lambda: (cf.disconnected.call(link.uri), returned.set()), daemon=True)
+        caller.start()
+        assert wait_until(returned.is_set, 5.0)  # cflib's callback would wait forever here
+    assert wait_until(lambda: not pinger.is_alive(), 5.0)
+    link.close()

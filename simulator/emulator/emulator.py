@@ -23,6 +23,7 @@ from swarm_common.schema import ConfigError
 from swarm_common.wire import Event, Keys, Message, Pose, Sequencer, encode
 
 log = logging.getLogger("swarm.emulator")
+FALL_WAIT = 2.0  # s: at close, the most it waits for drones falling with their motors off (1 m: 0.45 s)
 
 
 class Emulator:
@@ -172,11 +173,26 @@ class Emulator:
             msg = Pose(name=body, frame=self.frame, t=t, pos=pos)
             self.publishers[drone].put(encode(self._stamp(msg)))
 
+    def _falling(self) -> bool:
+        """Some drone is in the air with its motors off (an emergency stop, a watchdog's cut)."""
+        with self.lock:
+            return any(not c.model.motors and c.model.airborne for c in self.drones.values())
+
     def close(self) -> None:
-        """Stop the loops, undeclare the tokens, close sockets, the session and the record."""
+        """Let the drones whose motors are off fall to the ground (at most ``FALL_WAIT`` s: a drone
+        stopped in the air is still falling when the radio bridge, and then the emulator, end), stop
+        the loops, record every drone's final state, undeclare the tokens, close sockets, the
+        session and the record."""
+        end = time.monotonic() + FALL_WAIT
+        while self.threads and self._falling() and time.monotonic() < end:
+            time.sleep(0.01)
         self.stopping.set()
         for thread in self.threads:
             thread.join(timeout=2.0)
+        with self.lock:
+            t = round(self.now(), 4)
+            for d, c in self.drones.items():
+                self.record.write({"t": t, "event": "state", "drone": d, **c.model.snapshot()})
         for token in self.tokens:
             token.undeclare()
         self.tokens.clear()
