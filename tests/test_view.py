@@ -18,9 +18,14 @@ import pytest
 
 from conftest import SWARM
 from orchestrator.inprocess import run_inprocess
-from orchestrator.view.rerun_view import RRD_NAME, TIMELINE, free_port, log_trajectory, open_recording, open_view
+from orchestrator.view.rerun_view import (
+    _FOCAL_PX, _LABEL_DROP_PX, _LABEL_GAP_PX, _LABEL_HEIGHT_PX, _LAYOUT_MAX_DRONES, ARRIVAL_LABEL, RRD_NAME, TIMELINE,
+    LabelView, arrival_label_point, framed, free_port, label_layout, label_width, legend_lead, log_trajectory,
+    open_recording, open_view,
+)
 from swarm_common.runrecord import load_run
-from swarm_common.scenario import scenario_from_toml
+from swarm_common.scenario import load_scenario, scenario_from_toml
+from swarm_common.world import make_world
 
 pytestmark = pytest.mark.slow  # processes or closed-loop flights: `make test-fast` skips them
 
@@ -76,6 +81,47 @@ def temporal(batches: list, column: str) -> tuple[np.ndarray, list]:
             values += rb.column(column).to_pylist()
     order = np.argsort(times, kind="stable")
     return np.asarray(times, dtype=float)[order] * 1e-9, [values[i] for i in order]
+
+
+def shown(batches: list, column: str) -> dict[float, object]:
+    """sim_time in s -> the value of one component the viewer shows then: of the rows logged at
+    that time, the last (the greatest row id)."""
+    rows: dict[int, tuple[bytes, object]] = {}
+    for rb in batches:
+        if TIMELINE in rb.schema.names and column in rb.schema.names:
+            for t, row, value in zip(rb.column(TIMELINE).cast("int64").to_pylist(),
+                                     rb.column("rerun.controls.RowId").to_pylist(), rb.column(column).to_pylist()):
+                if t not in rows or row > rows[t][0]:
+                    rows[t] = (row, value)
+    return {t * 1e-9: value for t, (_, value) in sorted(rows.items())}
+
+
+def label_boxes(view: LabelView, anchors: np.ndarray, names: list[str]) -> np.ndarray:
+    """(n, 4) boxes (left, right, bottom, top; px on the view's screen, y up) of rerun's labels
+    hung from ``anchors``."""
+    px, _ = view.project(anchors)
+    half = np.array([label_width(name) for name in names]) / 2
+    top = px[:, 1] - _LABEL_DROP_PX
+    return np.column_stack([px[:, 0] - half, px[:, 0] + half, top - _LABEL_HEIGHT_PX, top])
+
+
+def overlap(a: np.ndarray, b: np.ndarray) -> bool:
+    return bool(a[0] < b[1] and b[0] < a[1] and a[2] < b[3] and b[2] < a[3])
+
+
+def assert_names_readable(view: LabelView, positions: np.ndarray, anchors: np.ndarray, names: list[str],
+                          radius: float, arrival: np.ndarray, when: str = "") -> None:
+    """No two names overlap on the view's screen, and none covers a drone or the arrival label."""
+    boxes = label_boxes(view, anchors, names)
+    px, depth = view.project(positions)
+    dot = _FOCAL_PX * radius / depth
+    dots = np.column_stack([px[:, 0] - dot, px[:, 0] + dot, px[:, 1] - dot, px[:, 1] + dot])
+    (arrival_box,) = label_boxes(view, arrival[None], [ARRIVAL_LABEL])
+    for i, box in enumerate(boxes):
+        assert not overlap(box, arrival_box), f"{when}: {names[i]} on the arrival plane's label"
+        for j in range(len(boxes)):
+            assert j == i or not overlap(box, dots[j]), f"{when}: {names[i]} covers {names[j]}"
+            assert j <= i or not overlap(box, boxes[j]), f"{when}: {names[i]} and {names[j]} overlap"
 
 
 def static(batches: list, column: str):
@@ -136,16 +182,27 @@ def test_run_rrd_has_world_drones_trails_and_fig2_series(flown, tmp_path):
     np.testing.assert_allclose(np.array(strips[-1][0]), traj.pos[-100:, 1], atol=1e-5)
     np.testing.assert_allclose(np.array(strips[5][0]), traj.pos[:6, 1], atol=1e-5)
 
-    # Names float above their drones at four heights by index, so that neighbours' names do not overlap.
-    lifts = []
-    for i, d in enumerate(drones):
+    # Names where label_layout puts them for each tick, each with a leader from its drone up to its
+    # lower edge: at every tick, the start's 1 m cube included, they are apart, and clear of the
+    # drones and of the arrival plane's label on the screen of the view as it opens (the names had
+    # been lifted straight up by 0.12 to 0.48 m by index, and overlapped there).
+    view, arrival = LabelView(framed(sc)), arrival_label_point(sc)
+    anchors, leaders = [], []
+    for d in drones:
         assert static(data[f"/drones/{d}/label"], "Points3D:labels") == [d]
-        _, label_at = temporal(data[f"/drones/{d}/label"], "Points3D:positions")
-        lift = np.array(label_at[-1][0]) - traj.pos[-1, i]
-        np.testing.assert_allclose(lift[:2], 0.0, atol=1e-5)
-        lifts.append(round(float(lift[2]), 3))
-    assert lifts[:4] == [0.12, 0.24, 0.36, 0.48] and "Points3D:labels" not in {
-        n for rb in data["/drones/cf1"] for n in rb.schema.names}
+        at, strips = shown(data[f"/drones/{d}/label"], "Points3D:positions"), shown(data[f"/drones/{d}/label"],
+                                                                                     "LineStrips3D:strips")
+        assert list(at) == pytest.approx(list(traj.t)) and list(strips) == list(at)
+        anchors.append([p[0] for p in at.values()])
+        leaders.append([strip[0] for strip in strips.values()])
+    anchors, leaders = np.array(anchors).transpose(1, 0, 2), np.array(leaders).transpose(1, 0, 2, 3)
+    assert "Points3D:labels" not in {n for rb in data["/drones/cf1"] for n in rb.schema.names}
+    np.testing.assert_allclose(leaders[:, :, 0], traj.pos, atol=1e-5)
+    for k in range(len(traj.t)):
+        assert_names_readable(view, traj.pos[k], anchors[k], drones, sc.swarm.drone_radius, arrival, f"t = {traj.t[k]}")
+    expected, feet = label_layout(view, traj.pos[-1], drones, sc.swarm.drone_radius, [(arrival, ARRIVAL_LABEL)])
+    np.testing.assert_allclose(anchors[-1], expected, atol=1e-4)
+    np.testing.assert_allclose(leaders[-1, :, 1], feet, atol=1e-4)
 
     # Fig. 2 series against values computed directly from the trajectory.
     k = len(traj.t) // 2
@@ -395,6 +452,80 @@ def test_a_replay_plays_from_its_start_and_every_drone_fits_the_solve_time_legen
     names = [view.name for view in plots.contents]
     assert names[-1] == "Solve time (ms)" and max(plots.row_shares) == plots.row_shares[-1]
     assert plots.row_shares.count(max(plots.row_shares)) == 1
+
+
+@pytest.mark.parametrize("name", ["forest-a", "forest-b", "forest-c", "small-forest"])
+def test_names_at_the_start_are_apart_and_clear_of_the_drones_and_the_arrival_label(name):
+    """The five drones of a forest start in a 1 m cube seen from some 11 m, the three of
+    small-forest 0.5 m to 1 m apart: their names still stand apart (in a row above them), cover no
+    drone and not the arrival plane's label, on the screen of the view as it opens at 1600 x 860;
+    each hangs from a leader that starts at its own lower edge and stays short."""
+    sc = load_scenario(name)
+    view, arrival = LabelView(framed(sc)), arrival_label_point(sc)
+    names = [f"cf{i + 1}" for i in range(sc.swarm.n_agents)]
+    for seed in range(8):
+        start = make_world(sc, seed).start
+        anchors, feet = label_layout(view, start, names, sc.swarm.drone_radius, [(arrival, ARRIVAL_LABEL)])
+        assert_names_readable(view, start, anchors, names, sc.swarm.drone_radius, arrival, f"{name} seed {seed}")
+        boxes, (foot_px, _) = label_boxes(view, anchors, names), view.project(feet)
+        np.testing.assert_allclose(foot_px, np.column_stack([boxes[:, :2].mean(axis=1), boxes[:, 2]]), atol=1e-6)
+        reach = np.linalg.norm(foot_px - view.project(start)[0], axis=1)
+        assert reach.max() < 150.0, f"{name} seed {seed}: a name {reach.max():.0f} px from its drone"
+
+
+def test_a_name_with_room_sits_just_above_its_drone_and_a_crowd_of_names_stays_above_theirs():
+    """Laid out only where needed: a drone alone has its name straight above it; beyond
+    ``_LAYOUT_MAX_DRONES`` drones (a row of names would outgrow the view) every name stays there."""
+    sc = load_scenario("forest-b")
+    view = LabelView(framed(sc))
+    lone = np.array([[2.0, 5.0, 1.5], [6.0, 2.0, 1.5]])
+    anchors, feet = label_layout(view, lone, ["cf1", "cf2"], 0.1)
+    (drone_px, depth), (foot_px, _) = view.project(lone), view.project(feet)
+    np.testing.assert_allclose(foot_px[:, 0], drone_px[:, 0], atol=1e-6)
+    np.testing.assert_allclose(foot_px[:, 1], drone_px[:, 1] + _FOCAL_PX * 0.1 / depth + _LABEL_GAP_PX, atol=1e-6)
+    n = _LAYOUT_MAX_DRONES + 1
+    crowd = np.array(sc.start_center) + np.linspace(-0.05, 0.05, n)[:, None]
+    anchors, feet = label_layout(view, crowd, [f"cf{i + 1}" for i in range(n)], 0.1)
+    np.testing.assert_allclose(view.project(feet)[0][:, 0], view.project(crowd)[0][:, 0], atol=1e-6)
+
+
+def test_the_solve_time_legend_sits_before_the_flight_where_no_series_is():
+    """Inside the plots every corner covered data (in the lower right, the solve times' bulk and
+    the end of each flight). Every time axis starts ``lead`` before the flight, aligned; the one
+    legend left, the solve times' (one entry per drone), sits in that strip; the other plots name
+    their series in their titles. The strip is 0.3 of the expected flight time."""
+    import rerun.blueprint as rrb
+
+    from orchestrator.view.rerun_view import view_blueprint
+
+    plots = view_blueprint(replay=True, lead=6.3).root_container.contents[1].contents
+    for view in plots:
+        (time_range,) = view.properties["TimeAxis"].view_range.as_arrow_array().to_pylist()
+        assert time_range == {"start": -6_300_000_000, "end": None}, view.name
+        legend = view.properties["PlotLegend"]
+        visible = legend.visible.as_arrow_array().to_pylist() == [True]
+        assert visible == (view.name == "Solve time (ms)"), view.name
+        assert legend.corner.as_arrow_array().to_pylist() == [rrb.components.Corner2D.LeftTop.value]
+    assert [view.name for view in plots][:2] == ["Inter-agent distance (m): mean, min/max, d_ref",
+                                                 "Speed (m/s): mean, min/max, v_ref"]
+    assert legend_lead(load_scenario("forest-b")) == pytest.approx(0.3 * (10.0 + 0.5) / 0.5)
+    small = load_scenario("small-forest")
+    assert legend_lead(small) == pytest.approx(0.3 * (3.0 - np.mean([-0.6, -0.6, -0.1])) / 0.6)
+
+
+def test_a_served_run_rrd_gets_the_runs_camera_and_time_axes(flown, tmp_path):
+    """``swarm view runs/<id> --view web`` forwards the file's recording alone (not its blueprints):
+    it sends the blueprint ``world`` would, from the run's scenario.toml (it had opened on the
+    default camera, fitted to the data, and without the legend's strip)."""
+    from orchestrator.view.rerun_view import _run_blueprint
+
+    blueprint = _run_blueprint(flown / "scenario.toml")
+    swarm_view = blueprint.root_container.contents[0].contents[0]
+    assert "EyeControls3D" in swarm_view.properties
+    (time_range,) = blueprint.root_container.contents[1].contents[-1].properties["TimeAxis"].view_range \
+        .as_arrow_array().to_pylist()
+    assert time_range["start"] == pytest.approx(-legend_lead(load_run(flown).scenario) * 1e9, abs=1)
+    assert _run_blueprint(tmp_path / "scenario.toml") is None
 
 
 def test_the_camera_frames_the_region_from_outside_it_whatever_the_drones_do():

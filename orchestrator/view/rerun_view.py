@@ -38,8 +38,21 @@ if TYPE_CHECKING:
 
 VIEW_MODES = ("live", "web", "file", "none")
 TIMELINE = "sim_time"
-LABEL_LIFT = 0.12  # m: a drone's name is drawn this far above it, times 1 to 4 by its index
+# m: a drone's name hangs this far above it until the first complete tick lays the names out
+# (``label_layout``): about a label's height above a drone seen from 10 m
+LABEL_LIFT = 0.5
+# Rerun 0.41's labels and 3D view in a 1600 x 860 page (measured in headless Chromium): a label is a
+# box 6 px a character + 12 px wide and 23 px tall, hung 1 px below its point; the 3D view's
+# camera has 480 px per unit of tangent (a 55 degree field of view over the view's 500 px height).
+_LABEL_CHAR_PX, _LABEL_PAD_PX, _LABEL_HEIGHT_PX, _LABEL_DROP_PX = 6.0, 12.0, 23.0, 1.0
+_FOCAL_PX = 480.0
+_LABEL_GAP_PX = 3.0  # between two labels, and between a label and the drone it names
+_LAYOUT_MAX_DRONES = 12  # beyond, a row of names would outgrow the view: each stays above its drone
+# The plots' time axes start this fraction of the expected flight time before the flight: the
+# strip where the solve-time legend sits, clear of the data (no series has any before t = 0).
+_LEGEND_LEAD = 0.3
 RRD_NAME = "run.rrd"
+ARRIVAL_LABEL = "arrival plane"
 APP_ID = "predictive_swarm"
 
 # Solve status codes (agent/controller.py) worth an event-log line when a drone enters or leaves them.
@@ -75,27 +88,37 @@ def add_view_arg(parser: argparse.ArgumentParser, choices: Sequence[str] = VIEW_
     parser.add_argument("--web-port", type=port_number, default=None, help="--view web: HTTP port (default: a free one)")
 
 
-def view_blueprint(replay: bool = False, region: Region | None = None) -> rrb.Blueprint:
+def view_blueprint(replay: bool = False, region: Region | None = None, lead: float = 3.0) -> rrb.Blueprint:
     """3D view and event log on the left; the Fig. 2 panels and the solve times on the right.
 
     ``replay``: a finished run, played from its start in a loop (a live run follows its newest
     data instead; a recording's complete data would otherwise open on its last frame).
     ``region``: the camera frames the forest from behind the start, above its near corner, and
-    stays there (fitted to the data, a drone lost far away would shrink the forest to a dot)."""
+    stays there (fitted to the data, a drone lost far away would shrink the forest to a dot).
+    ``lead``: s of time axis before the flight starts, where the solve-time legend goes
+    (``legend_lead`` of the scenario; the default serves until ``RerunSink.world`` knows it)."""
     import rerun.blueprint as rrb
+    from rerun.encodings import TimeRange, TimeRangeBoundary
 
-    def plot(name: str, origin: str, y: tuple[float, float] | None = None) -> rrb.TimeSeriesView:
-        # Legends in the lower right, where these series rarely are (they covered the start of
-        # each flight in the upper left); fixed y ranges where the quantity has natural bounds.
-        return rrb.TimeSeriesView(name=name, origin=origin, plot_legend=rrb.PlotLegend(corner="RightBottom"),
+    # Every plot's time axis starts ``lead`` before t = 0, so that they stay aligned under one
+    # another and the one legend sits in that strip, which no series reaches; inside the plots
+    # any corner covered data (lower right: the solve times' bulk and the end of the flight).
+    axis_x = rrb.TimeAxis(view_range=TimeRange(start=TimeRangeBoundary.absolute(seconds=-lead),
+                                               end=TimeRangeBoundary.infinite()))
+
+    def plot(name: str, origin: str, y: tuple[float, float] | None = None, legend: bool = False) -> rrb.TimeSeriesView:
+        # Without a legend the title names the series (a 4-line legend filled the 90 px high plots);
+        # fixed y ranges only where the quantity has natural bounds.
+        return rrb.TimeSeriesView(name=name, origin=origin, axis_x=axis_x,
+                                  plot_legend=rrb.PlotLegend(corner="LeftTop", visible=legend),
                                   axis_y=rrb.ScalarAxis(range=y) if y else None)
 
     plots = [
-        plot("Inter-agent distance (m)", "/metrics/distance"),
-        plot("Speed (m/s)", "/metrics/speed"),
+        plot("Inter-agent distance (m): mean, min/max, d_ref", "/metrics/distance"),
+        plot("Speed (m/s): mean, min/max, v_ref", "/metrics/speed"),
         plot("Order", "/metrics/order", (0.0, 1.05)),
         plot("Min distance to obstacle surfaces (m)", "/metrics/obstacle_clearance"),
-        plot("Solve time (ms)", "/solve_time"),
+        plot("Solve time (ms)", "/solve_time", legend=True),
     ]
     timing = [rrb.TimePanel(timeline=TIMELINE, play_state="playing", loop_mode="all")] if replay else []
     return rrb.Blueprint(
@@ -134,15 +157,131 @@ def framed(scenario: Scenario) -> Region:
     return replace(region, x_min=x_min, y_min=y_min, length=x_max - x_min, width=y_max - y_min)
 
 
-def _camera(region: Region) -> rrb.EyeControls3D:
-    """Looking along the migration at a point 40 % of the way through the region, from behind its
-    near edge and outside its right side, from above: the start in the foreground, the forest beyond."""
-    import rerun.blueprint as rrb
+def legend_lead(scenario: Scenario) -> float:
+    """The ``lead`` of ``view_blueprint``: 0.3 of the expected flight time (from the start to the
+    arrival plane at v_ref, within the mission's duration), whatever the scenario a strip of some
+    80 px of a plot's 430 at 1600 x 860 px: the y axis's numbers take 20, the legend 50 (0.2 had
+    put its edge on t = 0 in a forest-b flight 6 % longer than expected)."""
+    start = scenario.start
+    centre = np.mean(start.positions, axis=0) if start.kind == "explicit" and start.positions \
+        else np.asarray(scenario.start_center)
+    span = scenario.arrival - float(centre @ np.asarray(scenario.mission.direction))
+    return _LEGEND_LEAD * float(np.clip(span / scenario.mission.v_ref, 1.0, scenario.mission.duration))
 
+
+def _eye(region: Region) -> tuple[np.ndarray, np.ndarray]:
+    """The camera's position and look target: looking along the migration at a point 40 % of the
+    way through the region, from behind its near edge and outside its right side, from above."""
     span = max(region.length, region.width)
     target = [region.x_min + 0.4 * region.length, region.y_min + region.width / 2, (region.z_min + region.z_max) / 2]
     eye = [region.x_min - 0.25 * span, region.y_min - 0.35 * span, region.z_max + 0.45 * span]
-    return rrb.EyeControls3D(position=eye, look_target=target, eye_up=[0.0, 0.0, 1.0])
+    return np.array(eye), np.array(target)
+
+
+def _camera(region: Region) -> rrb.EyeControls3D:
+    """The 3D view's camera (``_eye``): the start in the foreground, the forest beyond."""
+    import rerun.blueprint as rrb
+
+    eye, target = _eye(region)
+    return rrb.EyeControls3D(position=eye.tolist(), look_target=target.tolist(), eye_up=[0.0, 0.0, 1.0])
+
+
+class LabelView:
+    """The 3D view's opening camera (``_eye``) as a pinhole: world points to px in the view as it
+    opens in a 1600 x 860 page (x right, y up, from the view's centre), and back."""
+
+    def __init__(self, region: Region) -> None:
+        self.eye, target = _eye(region)
+        self.forward = (target - self.eye) / np.linalg.norm(target - self.eye)
+        right = np.cross(self.forward, [0.0, 0.0, 1.0])
+        self.right = right / np.linalg.norm(right)
+        self.up = np.cross(self.right, self.forward)
+
+    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(n, 2) px and (n,) depths (m along the view, at least 1 cm) of (n, 3) world points."""
+        rel = np.asarray(points, dtype=float).reshape(-1, 3) - self.eye
+        depth = np.maximum(rel @ self.forward, 0.01)
+        return _FOCAL_PX * np.column_stack([rel @ self.right, rel @ self.up]) / depth[:, None], depth
+
+    def unproject(self, px: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """(n, 3) world points at ``depth`` that project to ``px``."""
+        px = np.asarray(px, dtype=float).reshape(-1, 2) / _FOCAL_PX
+        return self.eye + depth[:, None] * (self.forward + px[:, :1] * self.right + px[:, 1:] * self.up)
+
+
+def label_width(text: str) -> float:
+    """px: the width of rerun's box around a label."""
+    return _LABEL_CHAR_PX * len(text) + _LABEL_PAD_PX
+
+
+def _spread(want: np.ndarray, width: np.ndarray) -> np.ndarray:
+    """Centres of boxes in a row, in the order given, as near ``want`` as they can be without
+    overlapping (least squares: pool adjacent violators on the centres less their spacing)."""
+    shift = np.concatenate([[0.0], np.cumsum((width[:-1] + width[1:]) / 2 + _LABEL_GAP_PX)])
+    blocks: list[list[float]] = []  # [sum, count] of runs pooled to one shift-free centre
+    for value in want - shift:
+        blocks.append([value, 1.0])
+        while len(blocks) > 1 and blocks[-2][0] / blocks[-2][1] > blocks[-1][0] / blocks[-1][1]:
+            total, count = blocks.pop()
+            blocks[-1][0] += total
+            blocks[-1][1] += count
+    return np.concatenate([np.full(int(count), total / count) for total, count in blocks]) + shift
+
+
+def label_layout(view: LabelView, positions: np.ndarray, names: Sequence[str], radius: float,
+                 fixed: Sequence[tuple[np.ndarray, str]] = ()) -> tuple[np.ndarray, np.ndarray]:
+    """Where each drone's label hangs (the point rerun draws it under) and the top of its leader
+    (the label's lower edge), both (n, 3) in the world, laid out on the view's screen.
+
+    A label sits just above its drone unless it would overlap another label, a drone, or a
+    ``fixed`` label ((point, text) pairs, e.g. the arrival plane's): then the overlapping ones
+    share a row above the highest of them (and above what they would cover), side by side in the
+    left-to-right order of their drones, each as near above its own as the row allows. At the
+    start, where a 1 m cube of drones is some 50 px wide on screen, that is one row of names.
+    Above ``_LAYOUT_MAX_DRONES`` drones every label stays above its own (and the cost linear)."""
+    px, depth = view.project(positions)
+    n = len(px)
+    width = np.array([label_width(name) for name in names])
+    dot = _FOCAL_PX * radius / depth
+    want = px[:, 1] + dot + _LABEL_GAP_PX  # a label's lower edge: just above its drone
+    x, y = px[:, 0].copy(), want.copy()  # the labels' centres and lower edges
+    group, floor = np.arange(n), np.full(n, -np.inf)  # labels sharing a row; the row's lowest edge
+    # What labels must not cover: the drones, then the fixed labels (x, lower and upper edge, width)
+    fixed_px = view.project(np.array([point for point, _ in fixed]))[0] if fixed else np.zeros((0, 2))
+    ox = np.concatenate([px[:, 0], fixed_px[:, 0]])
+    otop = np.concatenate([px[:, 1] + dot, fixed_px[:, 1] - _LABEL_DROP_PX])
+    obottom = np.concatenate([px[:, 1] - dot, otop[n:] - _LABEL_HEIGHT_PX])
+    owidth = np.concatenate([2 * dot, [label_width(text) for _, text in fixed]])
+    own = np.eye(n, len(ox), dtype=bool)  # a label stays clear of its own drone by construction
+
+    def place(g: int) -> None:
+        members = np.flatnonzero(group == g)
+        members = members[np.lexsort((members, px[members, 0]))]
+        x[members] = _spread(px[members, 0], width[members])
+        y[members] = max(float(want[members].max()), floor[g])
+
+    turns = n * (len(ox) + 1) if n <= _LAYOUT_MAX_DRONES else 0
+    for _ in range(turns):  # each turn joins two rows or lifts one: a bound, seldom reached
+        near = np.abs(x[:, None] - x[None]) < (width[:, None] + width[None]) / 2 + _LABEL_GAP_PX
+        near &= np.abs(y[:, None] - y[None]) < _LABEL_HEIGHT_PX + _LABEL_GAP_PX
+        clash = np.argwhere(near & (group[:, None] != group[None]))
+        if len(clash):
+            keep, gone = sorted((group[clash[0, 0]], group[clash[0, 1]]))
+            group[group == gone] = keep
+            floor[keep] = max(floor[keep], floor[gone])
+            place(keep)
+            continue
+        covers = np.abs(x[:, None] - ox[None]) < (width[:, None] + owidth[None]) / 2 + _LABEL_GAP_PX
+        covers &= y[:, None] < otop[None] + _LABEL_GAP_PX
+        covers &= y[:, None] + _LABEL_HEIGHT_PX > obottom[None] - _LABEL_GAP_PX
+        clash = np.argwhere(covers & ~own)
+        if not len(clash):
+            break
+        g = group[clash[0, 0]]
+        floor[g] = otop[clash[0, 1]] + _LABEL_GAP_PX
+        place(g)
+    anchors = view.unproject(np.column_stack([x, y + _LABEL_HEIGHT_PX + _LABEL_DROP_PX]), depth)
+    return anchors, view.unproject(np.column_stack([x, y]), depth)
 
 
 class _Trail:
@@ -174,8 +313,10 @@ class _Drone:
         self.index = index
         self.color = _PALETTE[index % len(_PALETTE)]
         self.path = f"drones/{name}"
-        # its name floats above it, at one of four heights by index, so that neighbours' names do not overlap
-        self.label_lift = np.array([0.0, 0.0, LABEL_LIFT * (1 + index % 4)])
+        # from the drone to the point its name hangs from, and to the top of the name's leader
+        # (``label_layout``, once per complete tick; the states in between keep them)
+        self.label_offset = np.array([0.0, 0.0, LABEL_LIFT])
+        self.leader_offset = np.zeros(3)
         self.trail = _Trail(trail_points)
         self.last_pos = np.zeros(3)
         self.violating = False
@@ -209,6 +350,8 @@ class RerunSink:
         self._drone_radius = 0.1
         self._params: MetricParams | None = None
         self._obstacles = np.zeros((0, 3))
+        self._view: LabelView | None = None  # the camera the drones' names are laid out for
+        self._fixed_labels: list[tuple[np.ndarray, str]] = []
         self._pending: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self._last_tick = -1
         self._file_finalized = False
@@ -240,7 +383,10 @@ class RerunSink:
             for name in self._order:
                 self._drone(name)
             rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-            rec.send_blueprint(view_blueprint(self.replay, framed(scenario)))  # now the camera can frame the flight
+            frame = framed(scenario)
+            self._view = LabelView(frame)
+            # now the camera can frame the flight, and the time axes make room for the legend
+            rec.send_blueprint(view_blueprint(self.replay, frame, legend_lead(scenario)))
             rec.log("world/region", rr.Boxes3D(
                 mins=[[region.x_min, region.y_min, region.z_min]], sizes=[[region.length, region.width, height]],
                 colors=[(150, 150, 150)], fill_mode="majorwireframe",
@@ -253,9 +399,10 @@ class RerunSink:
                 ), static=True)
             outline = _arrival_rectangle(scenario)
             rec.log("world/arrival", rr.LineStrips3D([outline], colors=[(40, 180, 90)], radii=[0.02]), static=True)
-            top = outline[np.argmax(outline[:-1, 2] + 1e-6 * outline[:-1, 1])]  # a top corner, away from the drones
-            rec.log("world/arrival/label", rr.Points3D([top], radii=[0.0], labels=["arrival plane"],
+            top = arrival_label_point(scenario)
+            rec.log("world/arrival/label", rr.Points3D([top], radii=[0.0], labels=[ARRIVAL_LABEL],
                                                        show_labels=True, colors=[(40, 180, 90)]), static=True)
+            self._fixed_labels = [(top, ARRIVAL_LABEL)]  # the drones' names keep clear of it
             range_colors, range_widths = [(31, 119, 180), (160, 160, 160), (160, 160, 160), (60, 60, 60)], [2, 1, 1, 1]
             rec.log("metrics/distance", rr.SeriesLines(
                 colors=range_colors, widths=range_widths,
@@ -281,7 +428,8 @@ class RerunSink:
         rec = self.recording
         rec.log(d.path, rr.Points3D.from_fields(radii=[self._drone_radius], colors=[d.color]), static=True)
         rec.log(f"{d.path}/label", rr.Points3D.from_fields(
-            radii=[0.0], colors=[d.color], labels=[name], show_labels=True), static=True)
+            radii=[0.0], colors=[d.color], labels=[name], show_labels=True),
+            rr.LineStrips3D.from_fields(colors=[d.color], radii=[rr.Radius.ui_points(1.0)]), static=True)
         rec.log(f"{d.path}/trail", rr.LineStrips3D.from_fields(colors=[d.color], radii=[0.015]), static=True)
         rec.log(f"{d.path}/plan", rr.LineStrips3D.from_fields(colors=[plan_color], radii=[0.01]), static=True)
         rec.log(f"solve_time/{name}", rr.SeriesLines(colors=[d.color], names=[name]), static=True)
@@ -299,7 +447,7 @@ class RerunSink:
             d.last_pos[:] = pos
             rec.set_time(TIMELINE, duration=t)
             rec.log(d.path, rr.Points3D.from_fields(positions=[pos]))
-            rec.log(f"{d.path}/label", rr.Points3D.from_fields(positions=[pos + d.label_lift]))
+            self._log_label(d, pos)
             rec.log(f"{d.path}/trail", rr.LineStrips3D.from_fields(strips=[d.trail.push(pos)]))
             if d.violating:
                 self._log_violation_marker(d)
@@ -355,6 +503,23 @@ class RerunSink:
             self.recording.set_time(TIMELINE, duration=t)
             self.recording.log("events", rr.TextLog(text, level=level))
 
+    def _log_label(self, d: _Drone, pos: np.ndarray) -> None:
+        """The drone's name where its offset puts it, with a leader from the drone to it."""
+        import rerun as rr
+
+        self.recording.log(f"{d.path}/label", rr.Points3D.from_fields(positions=[pos + d.label_offset]),
+                           rr.LineStrips3D.from_fields(strips=[[pos, pos + d.leader_offset]]))
+
+    def _lay_out_labels(self, pos: np.ndarray) -> None:
+        """Lay the names out for one complete tick (``label_layout``) and log them again at its time."""
+        if self._view is None:
+            return
+        anchors, feet = label_layout(self._view, pos, self._order, self._drone_radius, self._fixed_labels)
+        for i, name in enumerate(self._order):
+            d = self._drones[name]
+            d.label_offset, d.leader_offset = anchors[i] - pos[i], feet[i] - pos[i]
+            self._log_label(d, pos[i])
+
     def _log_violation_marker(self, d: _Drone) -> None:
         import rerun as rr
 
@@ -377,6 +542,7 @@ class RerunSink:
             del self._pending[tick]
             self._last_tick = max(self._last_tick, tick)
             self._log_series(t, row[0], row[1])
+            self._lay_out_labels(row[0])
 
     def _log_series(self, t: float, pos: np.ndarray, vel: np.ndarray) -> None:
         """One tick of swarm_common.metrics.series: distances (K nearest), speeds, order, clearance."""
@@ -469,6 +635,13 @@ def _arrival_rectangle(scenario: Scenario) -> np.ndarray:
     a1, a2 = 0.5 * np.abs(e1) @ extent, 0.5 * np.abs(e2) @ extent
     signs = ((-1, -1), (1, -1), (1, 1), (-1, 1), (-1, -1))
     return np.array([centre + s1 * a1 * e1 + s2 * a2 * e2 for s1, s2 in signs])
+
+
+def arrival_label_point(scenario: Scenario) -> np.ndarray:
+    """Where the arrival plane's label hangs: a top corner of it, away from the drones (at its
+    centre it sat on the drones' names)."""
+    outline = _arrival_rectangle(scenario)
+    return outline[np.argmax(outline[:-1, 2] + 1e-6 * outline[:-1, 1])]
 
 
 def _stop_group(proc: subprocess.Popen, grace: float = 5.0) -> None:
@@ -718,10 +891,26 @@ def open_recording(rrd_path: Path, mode: str, web_port: int | None = None,
         raise ValueError(f"{rrd_path}: no recording in this file")
     rec = _new_recording(stores[0].application_id, stores[0].recording_id)
     address, server = _serve_web(rec, [], web_port, replay=True)
+    blueprint = _run_blueprint(rrd_path.parent / "scenario.toml")
+    if blueprint is not None:  # the file's own blueprint stays in it: only its recording is forwarded
+        rec.send_blueprint(blueprint)
     rr.send_chunks(reader.stream(store=stores[0]), recording=rec)
     rec.flush()
     print(f"rerun web viewer: {address}", file=stream, flush=True)
     return RerunSink(rec, "web", None, address, server=server)
+
+
+def _run_blueprint(scenario_toml: Path) -> rrb.Blueprint | None:
+    """The replay's blueprint for the run whose scenario is ``scenario_toml``, as ``world`` sends
+    it (camera, time axes); None without a readable one (the default blueprint stays)."""
+    from swarm_common.scenario import scenario_of_record
+    from swarm_common.schema import ConfigError
+
+    try:
+        scenario = scenario_of_record(scenario_toml.read_text(), str(scenario_toml))
+    except (OSError, ConfigError):
+        return None
+    return view_blueprint(True, framed(scenario), legend_lead(scenario))
 
 
 def build_recording(run_dir: Path | str, mode: str = "file", web_port: int | None = None,
