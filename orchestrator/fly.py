@@ -218,6 +218,8 @@ def run_fly(
             wait_until(phases_are(("airborne", "landing", "landed", "stopped", "lost")),
                        flight.estimator_settle + flight.takeoff_duration + 10.0, "take-off")
             say("airborne; handing over to the agents")
+            with recorder.lock:  # the record's flight starts here (``Recorder.first_tick``)
+                recorder.first_tick = max(st.tick for st in recorder.latest.values())
             command("all", "start", world=world.fingerprint(), clock="realtime")
             children.start_cpu_clock()
             t0 = time.perf_counter()

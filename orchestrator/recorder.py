@@ -59,6 +59,9 @@ class Recorder:
         self.setpoint_arrival: dict[tuple[int, str], float] = {}  # wall clock at this process
         self.events: list[dict] = []
         self.latest: dict[str, State] = {}
+        # ``swarm fly``: the tick of the hand-over to the agents. The trajectory starts there and its
+        # times count from it, as a simulated flight's do (not the drones on the ground, taking off).
+        self.first_tick: int | None = None
         self.messages = 0
         self.last_tick = -1
         self.lost: list[str] = []  # from the simulator's last clock: drones that ended without a controller
@@ -306,14 +309,17 @@ class Recorder:
 
         ``hold_missing`` (real flights, where a body can drop out of the mocap): every tick from
         the first at which all drones were seen, a missing drone held at its previous state
-        (the ``seen`` array marks the states that really arrived).
+        (the ``seen`` array marks the states that really arrived). From ``first_tick`` on, if set.
         """
         with self.lock:
             rows: list[tuple[int, dict[str, State]]] = []
             held: dict[str, State] = {}
+            first = self.first_tick or 0
             for k in sorted(self.states):
                 row = self.states[k]
                 held.update(row)
+                if k < first:
+                    continue
                 if len(row) == len(self.drones):
                     rows.append((k, dict(row)))
                 elif hold_missing and len(held) == len(self.drones):
@@ -342,7 +348,7 @@ class Recorder:
                  "stale_neighbours": stale, "neighbours": used}
         if hold_missing:
             extra["seen"] = seen
-        return Trajectory(t=np.array([k for k, _ in rows]) * dt, pos=pos, vel=vel, acc_cmd=acc, extra=extra)
+        return Trajectory(t=(np.array([k for k, _ in rows]) - first) * dt, pos=pos, vel=vel, acc_cmd=acc, extra=extra)
 
 
 def hosts_table(info: dict) -> str | None:

@@ -84,6 +84,9 @@ def test_three_drones_take_off_cross_the_forest_and_land_past_the_plane(crazyfli
     assert out.summary.agent_collisions == 0 and out.summary.obstacle_collisions == 0
     assert rec.info["runtime"] == "fly" and all(link["sent"] > 0 for link in rec.info["links"].values())
     assert rec.info["physics"] == physics and record[0]["physics"] == physics
+    # The record's flight is the agents' part, from the hand-over (the drones airborne at t = 0), so
+    # that its metrics compare with a simulated flight's: not the drones on the ground, taking off.
+    assert rec.trajectory.t[0] == 0.0 and (rec.trajectory.pos[0, :, 2] > 0.8).all()
 
 
 def test_a_killed_agent_hovers_then_lands_and_a_drone_without_mocap_lands(crazyflies, forest, tmp_path):
