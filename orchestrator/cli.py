@@ -254,7 +254,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="pf, nmpc (default), or a plug-in controller (examples/custom_controller.py)")
     p.add_argument("--mode", choices=("decentralized", "centralized"), default="decentralized",
                    help="one controller per drone (default), or the paper's centralized NMPC")
-    p.add_argument("--agents", type=at_least(1), default=None, help="override swarm.n_agents (default: the scenario's)")
+    p.add_argument("--agents", type=at_least(1), default=None,
+                   help="override swarm.n_agents (default: the scenario's); with a communication range the start "
+                        "box widens in proportion (the density kept)")
     p.add_argument("--plant", choices=PLANTS, default=None,
                    help="override realism.plant: double-integrator (the NMPC's own model) or crazyflow "
                         "(Crazyflie 2.x models fed full-state setpoints as the radio bridge feeds real ones)")
@@ -288,7 +290,9 @@ def build_parser() -> argparse.ArgumentParser:
     clock = p.add_mutually_exclusive_group()
     clock.add_argument("--lockstep", action="store_true", default=True, help="reproducible clock (default)")
     clock.add_argument("--realtime", action="store_true", help="wall clock, agents asynchronous")
-    p.add_argument("--agents", type=at_least(1), default=None, help="override swarm.n_agents (default: the scenario's)")
+    p.add_argument("--agents", type=at_least(1), default=None,
+                   help="override swarm.n_agents (default: the scenario's); with a communication range the start "
+                        "box widens in proportion (the density kept)")
     p.add_argument("--plant", choices=PLANTS, default=None,
                    help="override realism.plant: double-integrator (the NMPC's own model) or crazyflow "
                         "(Crazyflie 2.x models fed full-state setpoints as the radio bridge feeds real ones)")

@@ -129,7 +129,7 @@ def load_from_args(args: argparse.Namespace) -> Scenario:
     agents, seed = getattr(args, "agents", None), getattr(args, "seed", None)
     if isinstance(agents, int):
         try:
-            scenario = scenario.with_overrides(swarm={"n_agents": agents})
+            scenario = scenario.with_agents(agents)
             make_world(scenario, seed)
         except ConfigError as exc:
             raise ConfigError(f"--agents {agents} with {args.scenario}: {exc}") from None

@@ -314,6 +314,16 @@ class Scenario:
         merged = deep_merge(to_plain(self), {k: dict(v) for k, v in sections.items()})
         return build(Scenario, merged)
 
+    def with_agents(self, n: int) -> "Scenario":
+        """A copy with ``n`` drones (``--agents``). With a communication range and a start box, the
+        box widens along y in proportion, so that the density, and what one agent hears, stay the
+        scenario's: ten drones in ``swarm-50``'s box would start out of each other's range."""
+        if self.swarm.comm_radius is None or self.start.kind != "box":
+            return self.with_overrides(swarm={"n_agents": n})
+        size = list(self.start.size)
+        size[1] = max(1.0, size[1] * n / self.swarm.n_agents)
+        return self.with_overrides(swarm={"n_agents": n}, start={"size": size})
+
 
 RENAMED = {  # (table, old key): how to say it now
     ("safety", "d_obs"): "replaced by safety.obstacle_margin, the margin beyond contact: the keep-out from a "

@@ -156,3 +156,12 @@ def test_a_short_region_without_generated_cylinders_loads():
     sc = scenario_from_toml('[region]\nlength = 0.8\n[obstacles]\nkind = "none"\n[start]\nsize = [0.5, 0.5, 0.5]\n'
                             "min_separation = 0.25\n[swarm]\nn_agents = 3\n")
     assert sc.arrival == 0.8
+
+
+def test_with_agents_keeps_a_ranged_swarms_density_and_leaves_others_box_alone():
+    swarm = load_scenario("swarm-50")  # a 1.5 m range: ten drones in its box would not hear each other
+    ten = swarm.with_agents(10)
+    assert ten.swarm.n_agents == 10 and ten.swarm.comm_radius == swarm.swarm.comm_radius
+    assert ten.start.size[1] == pytest.approx(swarm.start.size[1] / 5) and ten.start.size[0] == swarm.start.size[0]
+    forest = load_scenario("forest-c")  # no range: the box is the scenario's
+    assert forest.with_agents(8).start.size == forest.start.size and forest.with_agents(8).swarm.n_agents == 8

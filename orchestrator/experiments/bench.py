@@ -55,18 +55,11 @@ def case_scenario(base: Scenario, case: BenchCase, max_steps: int | None) -> Sce
     along y in proportion (same density: what one agent hears stays the same); without one the
     5-drone box grows as the cube root of N (a denser, all-hearing swarm)."""
     duration = base.mission.duration if max_steps is None else max_steps * base.mission.dt
-    size = list(base.start.size)
-    if base.swarm.comm_radius is not None:
-        size[1] = max(1.0, size[1] * case.agents / base.swarm.n_agents)
-    else:
+    scaled = base.with_agents(case.agents)  # with a range: the box widened (``Scenario.with_agents``)
+    if base.swarm.comm_radius is None:
         side = (case.agents / 5) ** (1 / 3)
-        size = [side, max(1.0, side * 2), side]
-    return base.with_overrides(
-        swarm={"n_agents": case.agents},
-        start={"size": size},
-        nmpc={"horizon": case.horizon},
-        mission={"duration": duration},
-    )
+        scaled = scaled.with_overrides(start={"size": [side, max(1.0, side * 2), side]})
+    return scaled.with_overrides(nmpc={"horizon": case.horizon}, mission={"duration": duration})
 
 
 def run_case(base: Scenario, case: BenchCase, seed: int, max_steps: int | None, compile: bool | None,
