@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import signal
 import sys
@@ -32,7 +33,8 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--crazyflies", default="config/crazyflies.toml", help="drones, URIs and flight settings")
     p.add_argument("--drone", default="all", help="command target (default: all)")
     p.add_argument("--scenario", default=None,
-                   help="the bridge: the world flown (its cylinders); a landing pad whose way crosses one is refused")
+                   help="the bridge: the world flown (its cylinders); a landing pad whose way crosses one is "
+                        "refused (default: none, and the ways to the pads are not checked: a warning says so)")
     p.add_argument("--timeout", type=float, default=3.0, help="commands: seconds to wait for acknowledgements")
     add_bus_args(p)
     p.set_defaults(func=cmd_radio)
@@ -54,6 +56,10 @@ def cmd_radio(args: argparse.Namespace) -> int:
         world = make_world(load_scenario(args.scenario))
         obstacles, clearance = world.obstacles, 2 * world.scenario.swarm.drone_radius
     setup_logging()
+    if obstacles is None:
+        logging.getLogger("swarm.radio").warning(
+            "no --scenario: the ways to the landing pads are not checked against the cylinders (give it the "
+            "world flown, as swarm fly does)")
     bridge = RadioBridge(config, bus_from_args(args, "radio"), args.swarm_id, obstacles, clearance)
     interrupts = {"count": 0}
 
