@@ -194,12 +194,24 @@ def cmd_run(args: argparse.Namespace) -> int:
     info = load_run(outcome.run_dir).info
     if not args.realtime:
         print(f"  lockstep         {lockstep_verdict(info)}")
+    else:
+        print(f"  real time        {loop_line(info.get('loop_latency', {}))}")
     print_solve_times(outcome.run_dir, args.controller, scenario)
     hosts = hosts_table(info)
     if hosts:
         print(hosts)
     print_run_record(outcome.run_dir, outcome.view)
     return 0
+
+
+def loop_line(loop: dict) -> str:
+    """A real-time run's loop, in words: the control steps whose setpoint missed the period, and
+    the state-to-setpoint latency (run.json ``loop_latency``)."""
+    missed = f"{loop.get('missed', 0)} of {loop.get('steps', 0)} control steps missed their period"
+    if "median_ms" not in loop:
+        return missed
+    return (f"{missed}; state to setpoint median {loop['median_ms']:.1f} ms, p99 {loop['p99_ms']:.1f} ms, "
+            f"max {loop['max_ms']:.1f} ms")
 
 
 def cmd_fly(args: argparse.Namespace) -> int:

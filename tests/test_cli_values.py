@@ -257,3 +257,12 @@ def test_in_a_log_the_progress_is_plain_lines_now_and_then_and_the_last_one():
     every.show("a")
     every.show("b")
     assert every.stream.getvalue() == "a\nb\n"
+
+
+def test_a_real_time_runs_loop_is_said_in_words():
+    from orchestrator.cli import loop_line
+
+    line = loop_line({"steps": 669, "missed": 2, "median_ms": 11.84, "p99_ms": 22.4, "max_ms": 34.6})
+    assert line == ("2 of 669 control steps missed their period; state to setpoint median 11.8 ms, p99 22.4 ms, "
+                    "max 34.6 ms")
+    assert loop_line({"steps": 10, "missed": 10}) == "10 of 10 control steps missed their period"
