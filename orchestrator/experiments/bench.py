@@ -100,17 +100,17 @@ def run_case(base: Scenario, case: BenchCase, seed: int, max_steps: int | None, 
 
 
 def format_table(rows: list[dict]) -> str:
-    head = (f"{'case':<20}{'steps':>6}  {'solver':<7}{'median':>8}{'p90':>8}{'p99':>8}{'max':>8}  ms"
-            f"   ipopt/flown (median)")
+    head = (f"{'case':<20}{'steps':>6}  {'solver':<7}{'median ms':>10}{'p90':>8}{'p99':>8}{'max':>8}"
+            f"  ipopt/flown (median)")
     lines = [head, "-" * len(head)]
     for r in rows:
         for solver in (r["solver"], "ipopt"):
             s = r[solver]
             flown = solver == r["solver"]
-            ratio = f"   {r['ratio_median']:.1f}x" if flown else ""
+            ratio = f"  {r['ratio_median']:>19.1f}x" if flown else ""
             label = r["case"] if flown else ""
             steps = str(r["steps"]) if flown else ""
-            lines.append(f"{label:<20}{steps:>6}  {solver:<7}{s['median_ms']:8.2f}{s['p90_ms']:8.2f}"
+            lines.append(f"{label:<20}{steps:>6}  {solver:<7}{s['median_ms']:10.2f}{s['p90_ms']:8.2f}"
                          f"{s['p99_ms']:8.2f}{s['max_ms']:8.2f}{ratio}")
     return "\n".join(lines)
 
