@@ -9,8 +9,11 @@ with ``realism.plant = "crazyflow"``).
 
 from __future__ import annotations
 
+import contextlib
+import io
 import math
 import os
+import warnings
 
 import numpy as np
 
@@ -58,16 +61,19 @@ class CrazyflowFleet:
         # Small arrays: XLA's thread pools would only contend with the bus processes for the cores.
         if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
             os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
-        try:
-            import jax
-            import jax.numpy as jnp
-            from crazyflow.control import Control
-            from crazyflow.drones import Drone
-            from crazyflow.sim import Sim
+        try:  # (mujoco prints "Failed to import warp" to stdout: an optional GPU backend, not needed here)
+            with contextlib.redirect_stdout(io.StringIO()):
+                import jax
+                import jax.numpy as jnp
+                from crazyflow.control import Control
+                from crazyflow.drones import Drone
+                from crazyflow.sim import Sim
         except ImportError as exc:
             raise ConfigError(f"the crazyflow plant needs the physics extra: pip install -e '.[physics]' "
                               f"({type(exc).__name__}: {exc})") from None
         keep_compiled_steps(jax)
+        # crazyflow attaches its MuJoCo specs without a prefix and MuJoCo warns each time: harmless here
+        warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix", category=UserWarning)
         self.jnp, self.drone = jnp, drone
         start = np.asarray(start, dtype=float).reshape(-1, 3)
         self.n = len(start)
