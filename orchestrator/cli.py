@@ -63,8 +63,10 @@ def cmd_scenario(args: argparse.Namespace) -> int:
     from swarm_common.world import make_world
 
     if args.action == "list":
-        for name in list_scenarios():
-            print(f"{name:<10} {load_scenario(name).description}")
+        names = list_scenarios()
+        width = max(map(len, names), default=0)
+        for name in names:
+            print(f"{name:<{width}}  {load_scenario(name).description}")
         return 0
     if not args.name:
         raise ConfigError("name a scenario, e.g. `swarm scenario show forest-c`")

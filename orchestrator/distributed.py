@@ -375,7 +375,9 @@ class BusRun:
     def transport(self) -> dict:
         """How the bus was secured and routed, for run.json."""
         if not self.bus.secure:
-            return {"secure": False, **({"router": "this run's (plain)"} if self.router is not None else {})}
+            routers = ("this run's (plain)" if self.router is not None else ", ".join(self.bus.connect)
+                       or ("a config file's" if self.bus.config_file else None))
+            return {"secure": False, **({"router": routers} if routers else {})}
         return {"secure": True, "pki": str(Path(self.bus.pki).resolve()),
                 "router": "this run's" if self.router is not None else ", ".join(self.bus.connect) or "a config file's"}
 
@@ -427,8 +429,11 @@ def open_bus_run(run_dir: Path, world: World, drones: list[str], bus: BusConfig 
             print(f"PKI {bus.pki}: created{new} {', '.join(c for c in created if c != 'ca')}", file=sys.stderr)
         private = Path(tempfile.mkdtemp(prefix=f"swarm-{swarm_id}-pki-"))  # 0700
         hub = bus.as_identity("orchestrator")
-    elif bus.routed and not (bus.config_file or bus.connect):  # every process a client of the run's own router
-        bus = hub = BusConfig(hub_port=bus.hub_port, connect=(f"tcp/127.0.0.1:{bus.hub_port}",))
+    elif bus.routed:  # every process a client of the run's own router
+        if bus.config_file or bus.connect:
+            raise ValueError("--router starts the run's own router: not with --connect or --zenoh-config, "
+                             "which name the routers to use")
+        bus = hub = BusConfig(hub_port=bus.hub_port, connect=(f"tcp/127.0.0.1:{bus.hub_port}",), routed=True)
     else:
         hub = BusConfig(hub_port=bus.hub_port, is_hub=not (bus.config_file or bus.connect),
                         config_file=bus.config_file, connect=bus.connect)
@@ -438,7 +443,7 @@ def open_bus_run(run_dir: Path, world: World, drones: list[str], bus: BusConfig 
             router_pki = Pki(Path(bus.pki)).export("router", private / "router")
             router = start_router(str(router_pki.root), swarm_id, drones, bus.hub_port, logs / "router.log",
                                   ["orchestrator", *roles])
-        elif hub.connect == (f"tcp/127.0.0.1:{bus.hub_port}",):
+        elif bus.routed:
             router = start_router(None, swarm_id, drones, bus.hub_port, logs / "router.log")
         sink = open_world_view(view, run_dir, resolved, world.obstacles, drones, web_port)
         session = open_session(hub)

@@ -45,7 +45,8 @@ class BusConfig:
     (or of the ``connect`` endpoints), with ``identity``'s certificate, over mutually
     authenticated TLS only; the router's access control decides what it may put.
 
-    ``routed`` (plain): a run's processes are clients of one router that the run starts on
+    ``routed`` (plain; read by ``orchestrator.distributed.open_bus_run``, which starts the router
+    and gives every process ``connect`` to it): a run's processes are clients of one router on
     ``tcp/127.0.0.1:<hub_port>`` (``swarm run --router``), not peers of each other. A peer pays
     for every subscription any other peer declares or drops (0.25-0.4 ms of CPU each on this
     machine), and agents with a range re-declare as they move: with a router only the router

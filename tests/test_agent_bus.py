@@ -148,11 +148,12 @@ def test_a_zenoh_thread_keeps_its_python_thread_state_from_one_message_to_the_ne
     """pyo3 would build and tear down a Python thread state for every callback on a Zenoh thread
     (its frame stack mapped and unmapped each time); ``subscribe`` keeps it. Seen from Python: a
     thread-local value set in one callback is still there in the next one on that thread."""
-    local, counts = threading.local(), {}
+    local, counts, arrived = threading.local(), {}, []
 
     def handler(msg: State, key: str) -> None:
         local.count = getattr(local, "count", 0) + 1
         counts[threading.get_ident()] = local.count
+        arrived.append(msg.tick)
 
     session = open_session(BusConfig(hub_port=bus.port))
     try:
@@ -162,8 +163,8 @@ def test_a_zenoh_thread_keeps_its_python_thread_state_from_one_message_to_the_ne
         for tick in range(1, 30):
             msg = state("cf2", tick)
             bus.session.put(bus.keys.state_of(msg), encode(msg))
-        assert wait_until(lambda: sum(counts.values()) >= 30)
-        assert max(counts.values()) >= 10  # (a fresh thread state per callback: 1 on every thread)
+        assert wait_until(lambda: len(arrived) >= 30)
+        assert max(counts.values()) >= 10, counts  # (a fresh thread state per callback: 1 on every thread)
         sub.undeclare()
     finally:
         session.close()

@@ -266,3 +266,8 @@ def test_a_real_time_runs_loop_is_said_in_words():
     assert line == ("2 of 669 control steps missed their period; state to setpoint median 11.8 ms, p99 22.4 ms, "
                     "max 34.6 ms")
     assert loop_line({"steps": 10, "missed": 10}) == "10 of 10 control steps missed their period"
+
+
+def test_router_with_routers_of_ones_own_is_refused(capsys, tmp_path):
+    assert main(["run", "--router", "--connect", "tcp/127.0.0.1:7447", "--runs", str(tmp_path)]) == 2
+    assert "--router starts the run's own router: not with --connect or --zenoh-config" in capsys.readouterr().err

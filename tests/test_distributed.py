@@ -500,3 +500,31 @@ def test_a_secure_run_whose_router_dies_ends_with_a_clear_error(tmp_path, env_wi
     assert rec.info["status"] == "ended early: RuntimeError" and len(rec.trajectory.t) >= 20
     assert rec.info["transport"]["secure"] is True and rec.info["exit_codes"]["router"] == -9
     assert not any(folder.exists() for folder in folders)  # removed with the run
+
+
+def test_connecting_to_a_router_of_ones_own_on_the_hub_port_starts_no_second_one(short, tmp_path):
+    """A plain ``--connect`` to this machine's own router (``swarm router``) uses it: the run does
+    not start a router of its own on that port (which would fail: address in use)."""
+    import subprocess
+    import sys
+
+    from orchestrator.distributed import _child_env
+    from test_fly_emulated import wait_for_listener
+
+    port = free_port()
+    router = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"],
+                              env=_child_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        wait_for_listener(port, 30)
+        out = run_distributed(short, "decentralized", seed=1, runs_root=tmp_path, progress=False,
+                              bus=BusConfig(hub_port=port, connect=(f"tcp/127.0.0.1:{port}",)))
+        rec = load_run(out.run_dir)
+        assert out.summary.completed and "router" not in rec.info["exit_codes"]
+        assert rec.info["transport"] == {"secure": False, "router": f"tcp/127.0.0.1:{port}"}
+    finally:
+        router.terminate()
+        try:
+            router.wait(10)
+        except subprocess.TimeoutExpired:
+            router.kill()
+            router.wait()
