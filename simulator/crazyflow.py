@@ -37,6 +37,14 @@ def yaw_of(quat_xyzw: np.ndarray) -> float:
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
+def tilt_of(quat_xyzw: np.ndarray) -> float:
+    """rad between the body's z axis and the world's (0 level, pi upside down): a roll or pitch
+    flip that the yaw does not show."""
+    x, y, z, w = (float(v) for v in quat_xyzw)
+    norm = x * x + y * y + z * z + w * w
+    return math.acos(max(-1.0, min(1.0, 1.0 - 2.0 * (x * x + y * y) / norm)))
+
+
 JAX_CACHE_BYTES = 256 * 2**20
 
 

@@ -72,7 +72,8 @@ def test_three_drones_take_off_cross_the_forest_and_land_past_the_plane(crazyfli
         assert "takeoff" in phases_of(record, d) and "landing-done" in phases_of(record, d)
         flown = by_drone(record, "state", d)
         assert not any(e["crashed"] for e in flown)
-        assert max(abs(e["yaw"]) for e in flown) < 60  # degrees: it never tumbled (crazyflow flies its attitude)
+        # degrees: it never spun nor tipped over (crazyflow flies its attitude; the point mass stays level)
+        assert max(abs(e["yaw"]) for e in flown) < 60 and max(e["tilt"] for e in flown) < 60
         setpoints = [e["values"] for e in by_drone(record, "packet", d) if e["kind"] == "full_state"]
         assert len(setpoints) > 50  # the swarm really flew it, at the streaming rate
         vel, acc = np.array([s["vel"] for s in setpoints]), np.array([s["acc"] for s in setpoints])

@@ -99,6 +99,7 @@ class DroneModel:
         self.vel = np.zeros(3)
         self.acc = np.zeros(3)
         self.yaw = 0.0
+        self.tilt = 0.0  # rad from level: flown by a plant with an attitude (crazyflow), 0 for the point mass
         self.mode = "off"
         self.motors = False
         self.ll_ref: ControlTarget | None = None
@@ -391,5 +392,6 @@ class DroneModel:
 
     def snapshot(self) -> dict[str, Any]:
         return {"pos": [round(float(p), 5) for p in self.pos], "vel": [round(float(v), 5) for v in self.vel],
-                "yaw": round(math.degrees(self.yaw), 3), "motors": self.motors, "mode": self.mode,
+                "yaw": round(math.degrees(self.yaw), 3), "tilt": round(math.degrees(self.tilt), 3),
+                "motors": self.motors, "mode": self.mode,
                 "hl": self.hl_state, "crashed": self.crashed, "locked": self.locked}

@@ -15,7 +15,7 @@ from typing import Callable, Protocol, Sequence
 
 import numpy as np
 
-from simulator.crazyflow import BLOCK, DEFAULT_CRAZYFLOW_DRONE, CrazyflowFleet, full_state, yaw_of
+from simulator.crazyflow import BLOCK, DEFAULT_CRAZYFLOW_DRONE, CrazyflowFleet, full_state, tilt_of, yaw_of
 from simulator.emulator.firmware import G, ControlTarget, DroneModel
 from swarm_common.schema import ConfigError
 
@@ -95,7 +95,7 @@ class CrazyflowPlant:
         flying &= np.array([model.motors for model in models])  # (an emergency stop handled meanwhile cuts now)
         for i, model in enumerate(models):
             if flying[i]:
-                model.yaw = yaw_of(quat[i])
+                model.yaw, model.tilt = yaw_of(quat[i]), tilt_of(quat[i])
                 model.flight_time += flown
                 model.settle(pos[i].copy(), vel[i].copy(), (vel[i] - old_vel[i]) / flown, was_airborne[i])
             else:  # motors off: a point mass under gravity, crazyflow's copy held with it
