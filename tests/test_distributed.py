@@ -508,7 +508,7 @@ def test_connecting_to_a_router_of_ones_own_on_the_hub_port_starts_no_second_one
     import subprocess
     import sys
 
-    from orchestrator.distributed import _child_env
+    from orchestrator.distributed import _child_env, stop_router
     from test_fly_emulated import wait_for_listener
 
     port = free_port()
@@ -522,9 +522,4 @@ def test_connecting_to_a_router_of_ones_own_on_the_hub_port_starts_no_second_one
         assert out.summary.completed and "router" not in rec.info["exit_codes"]
         assert rec.info["transport"] == {"secure": False, "router": f"tcp/127.0.0.1:{port}"}
     finally:
-        router.terminate()
-        try:
-            router.wait(10)
-        except subprocess.TimeoutExpired:
-            router.kill()
-            router.wait()
+        stop_router(router)
