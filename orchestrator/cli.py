@@ -273,7 +273,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "box widens in proportion (the density kept)")
     p.add_argument("--plant", choices=PLANTS, default=None,
                    help="override realism.plant: double-integrator (the NMPC's own model) or crazyflow "
-                        "(Crazyflie 2.x models fed full-state setpoints as the radio bridge feeds real ones)")
+                        "(Crazyflie 2.x models fed full-state setpoints as the radio bridge feeds real ones) "
+                        "(default: the scenario's, double-integrator unless it says otherwise)")
     add_solver_arg(p)
     p.add_argument("--runs", default="runs", help="folder for run records (default: runs)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
@@ -292,7 +293,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=at_least(0), default=None, help="world seed (default: the scenario's)")
     p.add_argument("--overlay", action="append", default=[], help="TOML overlay merged onto it")
     p.add_argument("--resolved", action="store_true", help="show: print the resolved world as TOML")
-    p.add_argument("-o", "--output", help="render: output PNG path")
+    p.add_argument("-o", "--output", help="render: output PNG path (default: <name>-s<seed>.png in the current folder)")
     p.set_defaults(func=cmd_scenario)
 
     p = sub.add_parser("run", help="fly with one process per drone (or the central solver) over Zenoh")
@@ -309,7 +310,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "box widens in proportion (the density kept)")
     p.add_argument("--plant", choices=PLANTS, default=None,
                    help="override realism.plant: double-integrator (the NMPC's own model) or crazyflow "
-                        "(Crazyflie 2.x models fed full-state setpoints as the radio bridge feeds real ones)")
+                        "(Crazyflie 2.x models fed full-state setpoints as the radio bridge feeds real ones) "
+                        "(default: the scenario's, double-integrator unless it says otherwise)")
     add_solver_arg(p)
     p.add_argument("--runs", default="runs", help="folder for run records (default: runs)")
     p.add_argument("--fault", action="append", default=[], metavar="ACTION:DRONE@SECONDS[+SECONDS]",

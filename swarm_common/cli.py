@@ -99,9 +99,10 @@ def zenoh_endpoint(text: str) -> str:
     return text.strip()
 
 
-def add_scenario_args(p: argparse.ArgumentParser, seed: bool = True) -> None:
+def add_scenario_args(p: argparse.ArgumentParser, seed: bool = True,
+                      scenario_help: str = "scenario name or TOML path") -> None:
     """``--scenario``, ``--overlay`` and (optionally) ``--seed``."""
-    p.add_argument("--scenario", "-s", default="forest-b", help="scenario name or TOML path")
+    p.add_argument("--scenario", "-s", default="forest-b", help=scenario_help)
     p.add_argument("--overlay", action="append", default=[], help="TOML overlay merged onto it; repeat for several, applied in order (default: none)")
     if seed:
         p.add_argument("--seed", type=at_least(0), default=None, help="run seed (world and start) (default: the scenario's seed)")

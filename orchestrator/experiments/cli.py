@@ -144,7 +144,8 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--runs", default=None, help="run records folder (default <out>/runs)")
     p.add_argument("--scenario", default=None, help="compare: the scenario (default forest-c)")
     p.add_argument("--models", nargs="+", choices=tuple(MODELS), default=None,
-                   help="override the set's models")
+                   help="override the set's models (default: the set's own: PF and both NMPC modes; scalability: PF "
+                        "and the centralized NMPC, as the paper)")
     p.set_defaults(func=cmd_experiment)
 
     p = sub.add_parser("tune-pf", help="tune the PF parameters with CMA-ES on random forests")
@@ -160,7 +161,8 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     add_scenario_args(p, seed=False)
     p.add_argument("--seeds", type=at_least(1), default=5, help="worlds flown, each by both modes (default 5)")
     p.add_argument("--first-seed", type=at_least(0), default=0, help="seeds first-seed.. (default 0)")
-    p.add_argument("--agents", type=at_least(1), default=None, help="override swarm.n_agents")
+    p.add_argument("--agents", type=at_least(1), default=None,
+                   help="override swarm.n_agents (default: the scenario's)")
     p.add_argument("--realtime", action="store_true", help="wall clock instead of lockstep")
     p.add_argument("--runs", default="runs", help="folder for run records (default: runs)")
     p.add_argument("--json", default=None, help="also write the rows to this JSON file")
@@ -191,7 +193,8 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
                         "(default swarm-50: a 1.5 m communication range, the start box widened with N)")
     p.add_argument("--seed", type=at_least(0), default=3, help="world and start seed (default 3)")
     p.add_argument("--case", action="append", default=[],
-                   help='solver only: only this case, e.g. "local P=20" or "central N=5 P=20" (repeatable)')
+                   help='solver only: only this case, e.g. "local P=20" or "central N=5 P=20" (repeatable; '
+                        'default: every case)')
     p.add_argument("--max-steps", type=at_least(1), default=None, help="solver only: cap each flight at this many steps")
     p.add_argument("--compile", choices=("on", "off"), default=None,
                    help="solver only: JIT-compile the solvers (default: local on, centralized off)")

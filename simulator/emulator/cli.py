@@ -82,7 +82,8 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("emulator", help="emulated Crazyflies for cflib on udp://, poses on the bus as mocap")
     p.add_argument("--crazyflies", required=True, help="crazyflies.toml; every drone needs a udp://host:port URI")
-    add_scenario_args(p)
+    add_scenario_args(p, scenario_help="scenario name or TOML path whose start positions the drones take "
+                                       "(default: none: --start, else a line along x)")
     p.set_defaults(scenario=None)  # start positions from a scenario only when one is named
     p.add_argument("--start", action="append", default=[], metavar="X,Y",
                    help="ground start of the next drone (repeat per drone); default: scenario, else a line")
