@@ -57,6 +57,8 @@ class SimBridge:
         self.physics = make_physics(self.scenario, world.start, seed=world.seed)
         self.dt = self.scenario.mission.dt
         self.cond = threading.Condition()
+        self.outbox: list[tuple[str, str, float]] = []  # events queued under ``cond``, in their order
+        self.publishing = threading.Lock()  # one flush at a time: the bus gets the outbox's order
         self.setpoints: dict[str, Setpoint] = {}
         self.controllers: set[str] = set()
         self.gone: set[str] = set()  # controllers whose token went away
@@ -97,7 +99,6 @@ class SimBridge:
         one drone it takes that drone's controller back (waited for again); ``writeoff`` to one drone
         writes it off now (the harness froze it: no three deadlines of waiting for it)."""
         if msg.command in ("resume", "writeoff"):
-            events = []
             with self.cond:
                 if msg.target == "all" and msg.command == "resume":
                     self.resumed.add(msg.tick)
@@ -105,10 +106,9 @@ class SimBridge:
                     self.misses[msg.target] = 0
                 elif msg.target in self.misses and self.misses[msg.target] < self.stale_misses:
                     self.misses[msg.target] = self.stale_misses
-                    events.append(("controller-stale", msg.target))
+                    self._queue("controller-stale", msg.target)
                 self.cond.notify_all()
-            for what, drone in events:
-                self._event(what, drone)
+            self._flush()
             return
         if msg.target != "all":
             return
@@ -124,8 +124,10 @@ class SimBridge:
     def _on_alive(self, sample: zenoh.Sample) -> None:
         drone = str(sample.key_expr).rsplit("/", 1)[-1]
         with self.cond:
-            lost = sample.kind != zenoh.SampleKind.PUT and not self.finished
-            back = sample.kind == zenoh.SampleKind.PUT and drone in self.gone
+            if sample.kind != zenoh.SampleKind.PUT and not self.finished:
+                self._queue("controller-lost", drone)  # before the step that sees it gone queues "hovering"
+            if sample.kind == zenoh.SampleKind.PUT and drone in self.gone:
+                self._queue("controller-back", drone)  # its token again (a frozen agent, reconnected)
             if sample.kind == zenoh.SampleKind.PUT:
                 self.controllers.add(drone)
                 self.gone.discard(drone)
@@ -133,15 +135,28 @@ class SimBridge:
                 self.controllers.discard(drone)
                 self.gone.add(drone)
             self.cond.notify_all()
-        if lost:
-            self._event("controller-lost", drone)
-        if back:  # its token again (a frozen agent whose session was closed, reconnected)
-            self._event("controller-back", drone)
+        self._flush()
+
+    def _queue(self, what: str, drone: str = "") -> None:
+        """Queue an event at the physics time; the caller holds ``cond``. Events go out in the order
+        they were queued, so a cause (``controller-lost``) precedes its effect (``hovering``)."""
+        self.outbox.append((what, drone, self.physics_time))
+
+    def _flush(self) -> None:
+        """Publish the queued events, in order; called without ``cond`` (no Zenoh call under the lock
+        its callbacks take)."""
+        with self.publishing:
+            with self.cond:
+                batch, self.outbox = self.outbox, []
+            for what, drone, t in batch:
+                log.info("t=%.1f %s %s", t, what, drone)
+                event = Event(source="sim", what=what, drone=drone, t=t)
+                self.session.put(self.keys.event("sim"), encode(self.seq.stamp(event)))
 
     def _event(self, what: str, drone: str = "") -> None:
-        t = self.physics_time
-        log.info("t=%.1f %s %s", t, what, drone)
-        self.session.put(self.keys.event("sim"), encode(self.seq.stamp(Event(source="sim", what=what, drone=drone, t=t))))
+        with self.cond:
+            self._queue(what, drone)
+        self._flush()
 
     # --- stepping -----------------------------------------------------------------------
     def in_range(self) -> list[list[str]]:
@@ -187,6 +202,15 @@ class SimBridge:
     def controlled(self) -> dict[str, bool]:
         """Per drone: its controller is alive and its setpoints are not stale."""
         return {d: d in self.controllers and self.misses[d] < self.stale_misses for d in self.ids}
+
+    def decide(self, tick: int) -> np.ndarray:
+        """The accelerations of tick ``tick`` (``commands``), its events published."""
+        with self.cond:
+            acc, events = self.commands(tick)
+            for what, drone in events:
+                self._queue(what, drone)
+        self._flush()
+        return acc
 
     def commands(self, tick: int) -> tuple[np.ndarray, list[tuple[str, str]]]:
         """Accelerations for tick k (the drone's setpoint, or braking without a fresh one; the
@@ -303,10 +327,7 @@ class SimBridge:
             self.publish(tick)
             if self.lockstep:
                 self._await_setpoints(tick)
-            with self.cond:
-                acc, events = self.commands(tick)
-            for what, drone in events:  # no Zenoh call under the lock its callbacks take
-                self._event(what, drone)
+            acc = self.decide(tick)
             if not self.lockstep:
                 next_wall += self.dt
                 time.sleep(max(0.0, next_wall - time.perf_counter()))

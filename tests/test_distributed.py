@@ -333,6 +333,44 @@ def test_one_drones_stop_stops_that_drone_not_the_run(short, tmp_path):
     assert x[-1, 2] < rec.scenario.arrival  # cf3 hovers where it was stopped
 
 
+def test_the_sim_publishes_a_lost_controller_before_the_hovering_it_causes(short):
+    """Loss of a controller's token and the step that then hovers its drone run on two threads; the
+    events go out in the order they were decided, even when the loss's own put is the slow one."""
+    import zenoh
+
+    from simulator.bridge import SimBridge
+    from swarm_common.wire import decode
+    from swarm_common.world import make_world
+
+    bridge = SimBridge(make_world(short, 1), BusConfig(hub_port=free_port()), "order", lockstep=False)
+    session, published = bridge.session, []
+
+    def slow_put(key, payload):
+        what = decode(bytes(payload)).what
+        if what == "controller-lost":
+            time.sleep(0.3)  # the liveliness thread is slow to publish
+        published.append(what)
+        session.put(key, payload)
+
+    class Gone:  # the liveliness sample of cf1's token dropped
+        key_expr, kind = bridge.keys.alive("controller", "cf1"), zenoh.SampleKind.DELETE
+
+    bridge.session = type("Slow", (), {"put": staticmethod(slow_put)})()
+    try:
+        with bridge.cond:
+            bridge.controllers |= set(bridge.ids)
+        alive = threading.Thread(target=bridge._on_alive, args=(Gone,))
+        alive.start()
+        with bridge.cond:
+            assert bridge.cond.wait_for(lambda: "cf1" not in bridge.controllers, 5)
+        bridge.decide(0)  # cf1 without a controller: it hovers
+        alive.join(5)
+    finally:
+        bridge.session = session
+        bridge.close()
+    assert published == ["controller-lost", "hovering"]
+
+
 def _start_run(tmp_path, env, extra: tuple[str, ...] = ()):
     import subprocess
 
