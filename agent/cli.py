@@ -102,7 +102,7 @@ def run_agents(drones: list[str], argv: list[str]) -> int:
 
 def cmd_agent(args: argparse.Namespace) -> int:
     from agent.factory import make_controller
-    from agent.process import AgentProcess, Hearing
+    from agent.process import AgentProcess
     from swarm_common.bus import PhysicalBounds
     from swarm_common.security import agent_identity
     from swarm_common.wire import drone_ids
@@ -125,8 +125,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     lockstep = not args.realtime
     proc = AgentProcess(args.drone, drones, controller, world.obstacles,
                         sc.swarm.neighbours, sc.nmpc.plan_timeout, bus_from_args(args, agent_identity(args.drone)), args.swarm_id,
-                        lockstep=lockstep, impairment=impairment, hearing=Hearing.from_scenario(sc, lockstep),
-                        starts=dict(zip(drones, world.start)), dt=sc.mission.dt,
+                        lockstep=lockstep, impairment=impairment, comm_radius=sc.swarm.comm_radius, dt=sc.mission.dt,
                         bounds=PhysicalBounds.of_scenario(sc), world_id=world.fingerprint())
     stop_on_signals(proc)
     print(f"swarm agent {args.drone}: up on swarm {args.swarm_id} (world {world.fingerprint()}, "

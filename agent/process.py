@@ -1,7 +1,7 @@
 """``swarm agent --drone cf3``: one drone's brain, knowing only what arrives on the bus.
 
-Hears the drones' states and plans (every drone's, or with a communication range only those
-near it, see ``Hearing``); on each clock tick (lockstep) or each new own state (real time) it
+Hears the drones' states and plans (every drone's; with a communication range, the one ``Nearby``
+message per step that the states' source relays, ``swarm_common/nearby.py``); on each clock tick (lockstep) or each new own state (real time) it
 picks its K nearest neighbours, uses their latest plans when fresh (their state at constant
 velocity otherwise; the rule is ``agent/observation.py``), runs its controller, and publishes
 setpoint, plan, telemetry.
@@ -18,7 +18,6 @@ import logging
 import queue
 import threading
 import time
-from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -31,78 +30,38 @@ from swarm_common.bus import (
     wait_matched, watch_liveliness,
 )
 from swarm_common.clock import host_name
-from swarm_common.scenario import Scenario
-from swarm_common.wire import (
-    CELL_SIZE, Clock, Command, Keys, Message, PlanMsg, Sequencer, Setpoint, State, Telemetry, cells_within, encode,
-)
+from swarm_common.wire import Clock, Command, Keys, Message, Nearby, PlanMsg, Sequencer, Setpoint, State, Telemetry, encode
 
 log = logging.getLogger("swarm.agent")
 # Lockstep: at most one resend per this many s, however often the clock of a tick comes again (the
 # simulator repeats every 0.25 s; a replayed clock on the plain bus must not make every agent flood).
 RESEND_GAP = 0.1
 SOURCE_GRACE = 10.0  # s without the states' source (once started): the run is over, the agent ends
-MAX_CELLS = 400  # a range needing more cells than this subscribes to every state (one subscription)
 
 
 def command_messages(drone: str, tick: int, t: float, cmd: ControlOutput, **counters: int | str) -> list[Message]:
-    """What a controller publishes per drone and step: setpoint, plan (if any), telemetry
-    (``counters``: its other fields, such as bad_messages, received, neighbours)."""
-    out: list[Message] = [Setpoint(drone=drone, tick=tick, t=t, acc=cmd.acc)]
+    """What a controller publishes per drone and step, in this order: plan (if any), setpoint,
+    telemetry (``counters``: its other fields, such as bad_messages, received, neighbours). The
+    plan goes first: with a communication range the simulator relays it (``swarm_common/nearby.py``),
+    and its lockstep steps on once the setpoint is in, which then comes after the plan on the link."""
+    out: list[Message] = []
     if cmd.plan is not None:
         out.append(PlanMsg(drone=drone, tick=tick, t0=cmd.plan.t0, dt=cmd.plan.dt, states=cmd.plan.states))
+    out.append(Setpoint(drone=drone, tick=tick, t=t, acc=cmd.acc))
     s = cmd.stats
     out.append(Telemetry(drone=drone, tick=tick, solve_time=s.solve_time, iterations=s.iterations,
                          status=s.status, violation=s.violation, **counters))
     return out
 
 
-@dataclass(frozen=True)
-class Hearing:
-    """A communication range: an agent uses the drones within ``radius`` (m) and subscribes to
-    their traffic ``margin`` beyond it, so that a drone coming into range was already heard.
-
-    States travel on cell keys (``state/<cell>/<drone>``): the agent subscribes to the cells
-    within ``radius + margin`` and re-declares as it moves; plans on per-drone keys, subscribed
-    for the drones heard within ``radius + margin``. Subscriptions are dropped only beyond
-    ``radius + 2 margin`` (no churn at a boundary).
-    """
-
-    radius: float
-    margin: float
-
-    @classmethod
-    def from_scenario(cls, scenario: Scenario, lockstep: bool) -> "Hearing | None":
-        """The scenario's range (None: every drone is heard). The margin is what two drones
-        closing at top speed cover in one control step (real time: a drone coming into range
-        is heard a step later at worst, as over a lossy link), or in three (lockstep, so that
-        nothing is missed: a state of tick k reaches an agent whose cells follow its position
-        at tick k-1, a plan of tick k-1 one whose plan subscriptions were made at tick k-2)."""
-        radius = scenario.swarm.comm_radius
-        if radius is None:
-            return None
-        dt, limits = scenario.mission.dt, scenario.limits
-        step = limits.v_max * dt + 0.5 * limits.a_max * dt**2  # the most a drone moves in one step
-        return cls(radius, (3 if lockstep else 1) * 2 * step)
-
-    @property
-    def heard(self) -> float:
-        return self.radius + self.margin
-
-    @property
-    def kept(self) -> float:
-        return self.radius + 2 * self.margin
-
-
 class AgentProcess:
     def __init__(self, drone: str, drones: list[str], controller: Controller, obstacles: np.ndarray,
                  neighbours: int, plan_timeout: float, bus: BusConfig, swarm_id: str,
                  lockstep: bool = True, plan_wait: float = 1.0, impairment: Impairment | None = None,
-                 ready_wait: float = 3.0, hearing: Hearing | None = None,
-                 starts: dict[str, np.ndarray] | None = None, dt: float = 0.1,
+                 ready_wait: float = 3.0, comm_radius: float | None = None, dt: float = 0.1,
                  bounds: PhysicalBounds | None = None, world_id: str = "") -> None:
-        """``hearing``: a communication range (None: every drone's states and plans); ``starts``:
-        where the drones start (the first cells and plans to subscribe to, so that tick 0's states
-        and plans are heard; without it, subscriptions start after the first step); ``dt``: the
+        """``comm_radius``: a communication range, m (None: every drone's states and plans; set:
+        only its ``Nearby`` messages, which the lossy-link ``impairment`` does not touch); ``dt``: the
         control period (how far ahead a stream's next tick may plausibly be); ``bounds``: states and
         plans beyond what a drone can do are dropped (``PhysicalBounds.of_scenario``); ``world_id``:
         the fingerprint of the world this agent flies (``World.fingerprint``): a start command for
@@ -146,11 +105,12 @@ class AgentProcess:
         self.seq = Sequencer()
         self.stale_count = 0
         self.received = 0  # states and plans taken in (the traffic this agent's cost depends on)
-        self.overheard = 0  # states and plans delivered from beyond the range (cells are square): dropped
+        self.overheard = 0  # states and plans relayed from beyond the range: dropped (a source's fault)
         self.neighbours_used = 0
         self.host = host_name()
         self.last_tick = -1
-        self.hearing = hearing
+        self.comm_radius = comm_radius
+        self.near: list[str] = []  # with a range: the drones in range in the newest Nearby message
         self.known = set(self.drones)
         # Test harness: the neighbours' states and plans cross a lossy link (own state does not).
         self.lossy = dict(impaired=ImpairedLink(impairment), spared=frozenset({drone})) if impairment else {}
@@ -160,21 +120,14 @@ class AgentProcess:
         self.lossy["order"] = self.order
         self.lossy["bounds"] = bounds
         self.session = open_session(bus)
-        self.cell_subs: dict[str, zenoh.Subscriber] = {}  # with a range: cell ("*": all) -> its states' subscription
-        self.followed_at: np.ndarray | None = None  # where the cell subscriptions were last worked out
-        self.starts = {d: np.asarray(p, dtype=float) for d, p in (starts or {}).items()}
-        self.last_seen: dict[str, np.ndarray] = {}  # with a range: each drone's latest position heard, in range or not
-        self.plan_subs: dict[str, zenoh.Subscriber] = {}  # with a range: drone -> its plans' subscription
-        if hearing is None:
+        if comm_radius is None:
             heard = [subscribe(self.session, self.keys.state(), State, self._on_state, self.bad, self.known,
                                **self.lossy),
                      subscribe(self.session, self.keys.plan(), PlanMsg, self._on_plan, self.bad, self.known,
                                **{**self.lossy, "order": self.plan_order})]
         else:
-            heard = [subscribe(self.session, self.keys.state(drone), State, self._on_state, self.bad, self.known,
+            heard = [subscribe(self.session, self.keys.nearby(drone), Nearby, self._on_nearby, self.bad, self.known,
                                order=self.order, bounds=bounds)]
-            if starts and drone in starts:
-                self._follow(np.asarray(starts[drone], dtype=float), starts)
         self._subs = [
             *heard,
             subscribe(self.session, self.keys.clock(), Clock, self._on_clock, self.bad, order=self.order),
@@ -191,33 +144,21 @@ class AgentProcess:
         self.written_off = False  # the simulator's clock names this drone lost (a frozen agent)
         self.readmitted = -1  # the first tick, after being written off, whose clock no longer names it
         # Ready once the simulator's and recorder's subscriptions have reached this session (if any
-        # run within a few seconds): the first setpoint and telemetry then reach them.
-        wait_matched([self.publishers["setpoint"], self.publishers["telemetry"]], ready_wait)
+        # run within a few seconds): the first setpoint and telemetry (with a range: plan, which the
+        # simulator relays) then reach them.
+        wait_matched([self.publishers[kind] for kind in ("setpoint", "telemetry", *(("plan",) if comm_radius else ()))],
+                     ready_wait)
         self.token = self.session.liveliness().declare_token(self.keys.alive("controller", drone))
 
     # --- bus callbacks ------------------------------------------------------------------
-    def _beyond_hearing(self, pos: np.ndarray) -> bool:
-        """With a range: ``pos`` is beyond ``radius + margin`` of this drone's latest state."""
-        own = self.states.get(self.drone)
-        return own is not None and float(np.linalg.norm(pos - own.pos)) > self.hearing.heard
-
     def _on_state(self, msg: State, key: str) -> None:
         with self.cond:
             previous = self.states.get(msg.drone)
             if previous is not None and (previous.seq, previous.stamp) == (msg.seq, msg.stamp):
-                return  # its own state twice: on its own key and on its cell's
+                return  # the same message twice
             if previous is not None and previous.tick > msg.tick:
                 self.received += 1
-                return  # a late (reordered) state never replaces a newer one, nor makes it forgotten
-            if self.hearing is not None and msg.drone != self.drone:
-                self.last_seen[msg.drone] = msg.pos  # where its plan subscription is judged from
-                if self._beyond_hearing(msg.pos):
-                    self.overheard += 1  # out of range now: forgotten, so neither chosen nor its plans kept
-                    self.states.pop(msg.drone, None)
-                    self.plans.pop(msg.drone, None)
-                    self.order.forget(f"state/{msg.drone}")  # it may come back many ticks on
-                    self.plan_order.forget(f"plan/{msg.drone}")
-                    return
+                return  # a late (reordered) state never replaces a newer one
             if not (self.lockstep and previous is not None and previous.tick == msg.tick):
                 self.received += 1  # (a repeated lockstep tick is the same state again)
             self.states[msg.drone] = msg
@@ -228,16 +169,48 @@ class AgentProcess:
 
     def _on_plan(self, msg: PlanMsg, key: str) -> None:
         with self.cond:
-            if self.hearing is not None and self._beyond_hearing(msg.states[0, :3]):
-                self.overheard += 1
-                return
-            history = self.plans.setdefault(msg.drone, {})
-            if not (self.lockstep and msg.tick in history):
-                self.received += 1  # (a plan resent for a repeated lockstep tick is not new)
-            history[msg.tick] = msg
-            for old in [t for t in history if t < msg.tick - 3]:
-                del history[old]
+            self._file_plan(msg)
             self.cond.notify_all()
+
+    def _file_plan(self, msg: PlanMsg) -> None:
+        """Keep ``msg`` with the last few ticks of its drone's plans (the caller holds ``self.cond``)."""
+        history = self.plans.setdefault(msg.drone, {})
+        if not (self.lockstep and msg.tick in history):
+            self.received += 1  # (a plan resent for a repeated lockstep tick is not new)
+        history[msg.tick] = msg
+        for old in [t for t in history if t < msg.tick - 3]:
+            del history[old]
+
+    def _on_nearby(self, msg: Nearby, key: str) -> None:
+        """With a range: this step's own state, the states of the drones in range and their plans,
+        in one message from the states' source. A drone it names beyond the range is dropped and
+        counted (``overheard``): this agent checks the range itself."""
+        own = msg.states[0]
+        with self.cond:
+            previous = self.states.get(self.drone)
+            if previous is not None and previous.tick > own.tick:
+                return  # (the order lets no older tick through; a guard, not a path)
+            repeat = previous is not None and previous.tick == own.tick
+            near = []
+            others = msg.states[1:]
+            if others:  # (the distances as ``choose_neighbours`` and the relay work them out: the same bits)
+                dist = np.linalg.norm(np.array([st.pos for st in others]) - own.pos, axis=1)
+                for st, beyond in zip(others, (dist > self.comm_radius).tolist()):
+                    if beyond:
+                        self.overheard += 1
+                        continue
+                    near.append(st.drone)
+                    self.states[st.drone] = st
+            for plan in msg.plans:
+                if plan.drone in near:
+                    self._file_plan(plan)
+            if not (self.lockstep and repeat):
+                self.received += 1 + len(near)  # (a repeated lockstep tick brings the same states again)
+            self.states[self.drone], self.near = own, near
+            self.cond.notify_all()
+        if not self.lockstep and own.tick > self.last_tick:
+            self.last_tick = own.tick  # real time: act once per control step
+            self.ticks.put(own.tick)
 
     def _plan_for(self, drone: str, tick: int) -> PlanMsg | None:
         """Lockstep: the neighbour's plan of tick-1 exactly (none if it was written off then: a thawed
@@ -345,69 +318,25 @@ class AgentProcess:
         self.stopped = True
         self.ticks.put(None)
 
-    # --- with a range: subscriptions follow the drone ----------------------------------
-    def _hear_plans_of(self, drone: str) -> None:
-        """Subscribe to ``drone``'s plans, if not yet (main thread only, never holding ``self.cond``)."""
-        if drone not in self.plan_subs:
-            self.plan_subs[drone] = subscribe(self.session, self.keys.plan(drone), PlanMsg, self._on_plan, self.bad,
-                                              self.known, **{**self.lossy, "order": self.plan_order})
-
-    def _follow(self, pos: np.ndarray, positions: dict[str, np.ndarray] | None = None) -> None:
-        """Subscribe to the cells within ``radius + margin`` of ``pos`` and to the plans of the
-        drones heard there (at ``positions``, default: their latest states, else their starts);
-        drop what lies beyond ``radius + 2 margin``. Cells are worked out again only once the
-        drone has moved a quarter cell (their radius includes that quarter); a range wider than
-        ``MAX_CELLS`` cells subscribes to every state instead, and filters by distance."""
-        hearing = self.hearing
-        if self.followed_at is None or np.linalg.norm(pos[:2] - self.followed_at[:2]) > CELL_SIZE / 4:
-            self.followed_at = pos.copy()
-            wanted = cells_within(pos, hearing.heard + CELL_SIZE / 4, MAX_CELLS)
-            kept = cells_within(pos, hearing.kept + CELL_SIZE / 4, MAX_CELLS)
-            if wanted is None or kept is None:
-                wanted = kept = {"*"}
-            for cell in wanted - self.cell_subs.keys():
-                self.cell_subs[cell] = subscribe(self.session, self.keys.state("*", cell), State, self._on_state,
-                                                 self.bad, self.known, **self.lossy)
-            for cell in self.cell_subs.keys() - kept:
-                self.cell_subs.pop(cell).undeclare()
-        if positions is None:  # where each drone was last heard of (its start until then)
-            with self.cond:
-                positions = {**self.starts, **self.last_seen}
-        distance = {d: float(np.linalg.norm(p - pos)) for d, p in positions.items() if d != self.drone}
-        for d, dist in distance.items():
-            if dist <= hearing.heard:
-                self._hear_plans_of(d)
-        for d in [d for d in self.plan_subs if distance.get(d, np.inf) > hearing.kept]:
-            self.plan_subs.pop(d).undeclare()
-
     # --- one control step ---------------------------------------------------------------
     def _candidates(self, own: State) -> list[str]:
-        """The drones this step may choose from: every drone heard; with a range, those heard
-        lately (lockstep: those the simulated radio says are in range at this tick)."""
-        if self.hearing is None:
+        """The drones this step may choose from: every drone heard; with a range, those in range
+        in the Nearby message that brought ``own`` (in drone order)."""
+        if self.comm_radius is None:
             return [d for d in self.drones if d != self.drone and d in self.states]
-        if self.lockstep:
-            return [d for d in own.in_range if d != self.drone and d in self.states and self.states[d].tick == own.tick]
-        return [d for d in self.drones if d != self.drone and d in self.states
-                and own.t - self.states[d].t <= self.plan_timeout]
+        return [d for d in self.near if self.states[d].tick == own.tick]
 
     def _chosen_neighbours(self, own: State) -> list[str]:
         others = self._candidates(own)
         if not others:
             return []
-        radius = self.hearing.radius if self.hearing is not None else None
-        nearest = choose_neighbours(own.pos, np.array([self.states[d].pos for d in others]), self.k, radius)
+        nearest = choose_neighbours(own.pos, np.array([self.states[d].pos for d in others]), self.k, self.comm_radius)
         return [others[j] for j in nearest]
 
     def _needed(self, tick: int) -> list[str]:
-        """Lockstep: the drones whose states of ``tick`` this step waits for (every drone, or with a
-        range those in range); real time: only its own."""
-        if not self.lockstep:
-            return [self.drone]
-        if self.hearing is None:
-            return self.drones
-        own = self.states.get(self.drone)
-        return [self.drone] + (list(own.in_range) if own is not None and own.tick >= tick else [])
+        """Lockstep: the drones whose states of ``tick`` this step waits for (every drone; with a
+        range its own, which comes in one message with those in range); real time: only its own."""
+        return self.drones if self.lockstep and self.comm_radius is None else [self.drone]
 
     def _await(self, missing: Callable[[], list[str]], what: str, tick: int, timeout: float) -> list[str]:
         """Hold ``self.cond`` until nothing is ``missing()`` or the stop; what is still missing.
@@ -450,10 +379,6 @@ class AgentProcess:
                 return None
             own = self.states[self.drone]
             chosen = self._chosen_neighbours(own)
-        if self.hearing is not None:  # one that came near while this drone was not stepping: heard from now
-            for d in chosen:
-                self._hear_plans_of(d)
-        with self.cond:
             if self.lockstep and tick > 0 and self.plans_expected:
                 def plans_missing() -> list[str]:  # (one whose setpoint of tick-1 was not applied may have none)
                     return [d for d in chosen if not (self._gone(d) or d in self.lost_at.get(tick - 1, ())
@@ -462,7 +387,7 @@ class AgentProcess:
                 if self._await(plans_missing, f"the plans of tick {tick - 1}", tick, 0.0) or self._passed(tick):
                     return None
             heard = []
-            for d in [d for d in chosen if d in self.states]:  # (one may have gone out of range meanwhile)
+            for d in chosen:
                 st, pm = self.states[d], self._plan_for(d, tick)
                 plan = Plan(pm.t0, pm.dt, pm.states) if pm is not None else None
                 heard.append(Heard(d, st.t, st.pos, st.vel, plan, alive=not self._gone(d)))
@@ -477,9 +402,6 @@ class AgentProcess:
             return True  # a repeated tick: answered by resending, as its clock came (``_to_resend``)
         obs = self.observation(tick)
         if obs is None:
-            own = self.states.get(self.drone)
-            if self.hearing is not None and own is not None:  # a step skipped: the subscriptions still follow
-                self._follow(own.pos)
             return False
         if self._comes_back(tick) and hasattr(self.controller, "reset"):
             self.controller.reset()  # what it computed while catching up does not steer what comes next
@@ -496,8 +418,6 @@ class AgentProcess:
         for kind, payload in out:
             self.publishers[kind].put(payload)
             TRAFFIC.put_out(len(payload))
-        if self.hearing is not None:  # after publishing: off this step's latency
-            self._follow(obs.pos)
         return True
 
     def run(self) -> int:

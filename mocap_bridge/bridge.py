@@ -24,7 +24,8 @@ import numpy as np
 from mocap_bridge.filter import BodyTrack, Estimate, FilterConfig, Outcome
 from mocap_bridge.sources import SOURCES, BodyFrame, FrameSource, make_source
 from swarm_common.fleet import load_crazyflies
-from swarm_common.bus import BadMessages, BusConfig, StatePublishers, open_session
+from swarm_common.bus import BadMessages, BusConfig, StatePublishers, TickOrder, open_session
+from swarm_common.nearby import NearbyRelay
 from swarm_common.schema import ConfigError, build, spec, to_plain
 from swarm_common.wire import DRONE_ID, Event, Keys, MocapStatus, Sequencer, State, encode
 
@@ -45,6 +46,9 @@ class MocapConfig:
     rate: float = spec(10.0, lo=0.5, hi=500.0, doc="State messages per drone per second")
     dt: float = spec(0.1, lo=0.001, hi=10.0, doc="control period: tick = int(t / dt), s")
     status_period: float = spec(1.0, lo=0.05, hi=60.0, doc="MocapStatus every this many seconds")
+    comm_radius: float | None = spec(None, lo=0.1, hi=1000.0,
+                                     doc="the scenario's communication range, m: relay each agent its Nearby message")
+    neighbours: int = spec(3, lo=1, hi=50, doc="the K nearest a controller chooses (the plans a Nearby holds)")
     filter: FilterConfig = field(default_factory=FilterConfig)
 
     def validate(self, where: str) -> None:
@@ -130,6 +134,11 @@ class MocapBridge:
         self.source = source or make_source(self.config.source, self.session, self.keys, self.bad,
                                             self.config.host, dict(self.config.options))
         self.state_pubs = StatePublishers(self.session, self.keys)
+        self.tick = 0  # the newest tick published
+        self.relayed_tick = -1  # the newest tick whose Nearby messages are out
+        self.relay = None if self.config.comm_radius is None else NearbyRelay(
+            self.session, self.keys, sorted(set(self.drone_of.values())), self.config.comm_radius,
+            self.config.neighbours, self.bad, TickOrder(self.config.dt, keep_old=True, ceiling=lambda: self.tick))
         self.event_pub = self.session.declare_publisher(self.keys.event("mocap"))
         self.status_pub = self.session.declare_publisher(self.keys.mocap_status())
         self.token = self.session.liveliness().declare_token(self.keys.alive("mocap", "bridge"))
@@ -221,8 +230,12 @@ class MocapBridge:
         for what, drone in events:
             log.info("mocap: t=%.2f %s %s", t, what, drone)
             self.event_pub.put(encode(self.seq.stamp(Event(source="mocap", what=what, drone=drone, t=t))))
+        self.tick = max(self.tick, tick)
         for state in states:
             self.state_pubs.put(state, encode(self.seq.stamp(state)))  # on its cell's key
+        if self.relay is not None and tick > self.relayed_tick:  # with a range: each agent's one message per tick
+            self.relayed_tick = tick
+            self.relay.publish(states)
         self.stats.states_published += len(states)
 
     def status(self, window: float) -> MocapStatus:
@@ -281,5 +294,7 @@ class MocapBridge:
         if self._reader is not None:
             self._reader.join(2.0)  # a source blocked in a vendor SDK call is a daemon thread: left behind
         self.source.close()
+        if self.relay is not None:
+            self.relay.close()
         self.token.undeclare()
         self.session.close()

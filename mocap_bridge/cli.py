@@ -31,6 +31,12 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
                    help="consecutive agreeing outliers after which the track restarts there (default 5)")
     p.add_argument("--timeout", type=float, default=0.3, help="body unseen this long is lost, s (default 0.3)")
     p.add_argument("--cutoff", type=float, default=5.0, metavar="HZ", help="velocity low-pass cutoff (default 5)")
+    p.add_argument("--comm-radius", type=float, default=None, metavar="M",
+                   help="the scenario's communication range: send each agent the states and plans of the drones "
+                        "within it, one Nearby message per step (default: none; agents then hear every drone)")
+    p.add_argument("--neighbours", type=int, default=3, metavar="K",
+                   help="with --comm-radius: the K nearest a controller chooses, whose plans a message must hold "
+                        "(default 3)")
     add_bus_args(p)
     p.set_defaults(func=cmd_mocap)
 
@@ -55,6 +61,7 @@ def config_from_args(args: argparse.Namespace):
     return build(MocapConfig, {
         "bodies": body_map(args.crazyflies, args.body), "source": args.source, "host": args.host,
         "options": _options(args.mocap_option), "rate": args.rate, "dt": args.dt,
+        "comm_radius": args.comm_radius, "neighbours": args.neighbours,
         "filter": {"cutoff_hz": args.cutoff, "max_speed": args.max_speed, "reinit_after": args.reinit_after,
                    "timeout": args.timeout},
     }, "mocap")

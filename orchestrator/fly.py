@@ -189,12 +189,15 @@ def run_fly(
                 wanted |= {f"emulator/{d}" for d in drones}
                 # cflib gets "connection refused" from a port not yet bound: the radio starts after.
                 children.wait_alive({f"emulator/{d}" for d in drones}, start_timeout)
+            radius = scenario.swarm.comm_radius  # with a range, the agents hear what the mocap bridge relays
+            relayed = [] if radius is None else ["--comm-radius", f"{radius:g}", "--neighbours",
+                                                 str(scenario.swarm.neighbours)]
             # The mocap bridge holds a body's last estimate until its own timeout; half the radio
             # bridge's keeps a lost body from landing later than 1.5 x mocap_timeout.
             children.spawn("mocap", ["mocap", "--source", "bus" if emulate else mocap_source, "--host", mocap_host,
                                      "--crazyflies", str(crazyflies), "--rate", "50",
                                      "--timeout", f"{flight.mocap_timeout / 2:g}",
-                                     "--dt", str(scenario.mission.dt), *common, *run.child_bus("mocap")])
+                                     "--dt", str(scenario.mission.dt), *relayed, *common, *run.child_bus("mocap")])
             doubled = sorted(controllers_on_bus(session, keys) & set(drones))
             if doubled:  # another agent for one of these drones (left over, another terminal): never two
                 raise ValueError(f"an agent for {', '.join(doubled)} is already on swarm {swarm_id!r}: stop it first")

@@ -17,12 +17,12 @@ import time
 import numpy as np
 import zenoh
 
-from swarm_common.wire import drone_ids
 from simulator.failsafe import Failsafe
 from simulator.physics import make_physics
 from swarm_common.bus import BadMessages, BusConfig, PhysicalBounds, StatePublishers, TickOrder, open_session, subscribe, watch_liveliness
 from swarm_common.dynamics import braking_acceleration
-from swarm_common.wire import Clock, Command, Event, Keys, Sequencer, Setpoint, State, encode
+from swarm_common.nearby import NearbyRelay
+from swarm_common.wire import Clock, Command, Event, Keys, Sequencer, Setpoint, State, drone_ids, encode
 from swarm_common.world import World
 
 log = logging.getLogger("swarm.sim")
@@ -83,6 +83,11 @@ class SimBridge:
             subscribe(self.session, self.keys.cmd("**"), Command, self._on_cmd, self.bad),
             watch_liveliness(self.session, self.keys.alive("controller"), self._on_alive, history=True),
         ]
+        radius = self.scenario.swarm.comm_radius
+        self.relay = None if radius is None else NearbyRelay(
+            self.session, self.keys, self.ids, radius, self.scenario.swarm.neighbours, self.bad,
+            TickOrder(self.dt, keep_old=True, ceiling=lambda: self.published_tick),
+            PhysicalBounds.of_scenario(self.scenario))
         self.token = self.session.liveliness().declare_token(self.keys.alive("sim", "bridge"))
         self.state_pubs = StatePublishers(self.session, self.keys)
         self.clock_pub = self.session.declare_publisher(self.keys.clock())
@@ -159,23 +164,17 @@ class SimBridge:
         self._flush()
 
     # --- stepping -----------------------------------------------------------------------
-    def in_range(self) -> list[list[str]]:
-        """Lockstep with a communication range: per drone, the others within range (the simulated
-        radio), so each agent knows whose states of this tick to wait for. Empty lists otherwise."""
-        radius = self.scenario.swarm.comm_radius
-        if not self.lockstep or radius is None:
-            return [[] for _ in self.ids]
-        pos = self.physics.pos
-        near = np.linalg.norm(pos[:, None] - pos[None], axis=-1) <= radius
-        return [[d for j, d in enumerate(self.ids) if near[i, j] and j != i] for i in range(len(self.ids))]
-
     def publish(self, tick: int, done: bool = False) -> None:
         t = tick * self.dt
         self.published_tick = max(self.published_tick, tick)  # before the states: answers may come at once
-        for (d, i), heard in zip(self.index.items(), self.in_range()):
-            msg = State(drone=d, tick=tick, t=t, pos=self.physics.pos[i].copy(), vel=self.physics.vel[i].copy(),
-                        in_range=heard)
-            self.state_pubs.put(msg, encode(self.seq.stamp(msg)))  # on its cell's key
+        states = []
+        for d, i in self.index.items():
+            msg = self.seq.stamp(State(drone=d, tick=tick, t=t, pos=self.physics.pos[i].copy(),
+                                       vel=self.physics.vel[i].copy()))
+            self.state_pubs.put(msg, encode(msg))  # on its cell's key
+            states.append(msg)
+        if self.relay is not None:  # with a range: each agent's one message of this tick
+            self.relay.publish(states)
         self.clock_pub.put(encode(self.seq.stamp(self._clock(tick, done))))
 
     def _clock(self, tick: int, done: bool) -> Clock:
@@ -353,5 +352,7 @@ class SimBridge:
         return 0
 
     def close(self) -> None:
+        if self.relay is not None:
+            self.relay.close()
         self.token.undeclare()
         self.session.close()

@@ -25,7 +25,7 @@ from typing import Callable
 import numpy as np
 import zenoh
 
-from swarm_common.wire import MAX_INT, Keys, Message, PlanMsg, Setpoint, State, WireError, decode, key_mismatch
+from swarm_common.wire import MAX_INT, Keys, Message, Nearby, PlanMsg, Setpoint, State, WireError, decode, key_mismatch
 
 log = logging.getLogger("swarm.bus")
 DEFAULT_PORT = 7450
@@ -360,6 +360,11 @@ class PhysicalBounds:
             return None
         if isinstance(msg, Setpoint) and math.hypot(*msg.acc.tolist()) > self.acc:
             return f"acceleration {math.hypot(*msg.acc.tolist()):.1f} m/s^2 above {self.acc:.1f}"
+        if isinstance(msg, Nearby):  # what it relays, each as if it had come alone
+            for inner in (*msg.states, *msg.plans):
+                why = self.violation(inner)
+                if why:
+                    return f"{inner.kind} of {inner.drone}: {why}"
         return None
 
 

@@ -57,8 +57,9 @@ def grants(keys: Keys, drones: list[str]) -> dict[str, Grant]:
     out = {
         "orchestrator": Grant(put=(keys.cmd(),), tokens=(keys.alive("orchestrator"),)),
         "operator": Grant(put=(keys.cmd(),)),
-        "sim": Grant(put=(keys.state(), keys.clock(), keys.event("sim")), tokens=(keys.alive("sim"),)),
-        "mocap": Grant(put=(keys.state(), keys.mocap_status(), keys.event("mocap")), tokens=(keys.alive("mocap"),)),
+        "sim": Grant(put=(keys.state(), keys.nearby(), keys.clock(), keys.event("sim")), tokens=(keys.alive("sim"),)),
+        "mocap": Grant(put=(keys.state(), keys.nearby(), keys.mocap_status(), keys.event("mocap")),
+                       tokens=(keys.alive("mocap"),)),
         "emulator": Grant(put=(keys.mocap(), keys.event("emulator")), tokens=(keys.alive("emulator"),)),
         "radio": Grant(put=(keys.link(), keys.event("radio")), tokens=(keys.alive("radio"),)),
         "central": Grant(put=(keys.setpoint(), keys.plan(), keys.telemetry()), tokens=(keys.alive("controller"),)),

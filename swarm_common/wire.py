@@ -19,9 +19,10 @@ import numpy as np
 
 from swarm_common.clock import HOST_NAME, MAX_HOST_NAME, wall_time
 
-SCHEMA_VERSION = 5  # 2: states on cell keys, State.in_range, Telemetry.overheard / neighbours; 3: event/<source>;
+SCHEMA_VERSION = 6  # 2: states on cell keys, Telemetry.overheard / neighbours; 3: event/<source>;
 # 4: Clock.lost and unapplied, Command.tick, the commands resume and writeoff; 5: Telemetry.host and its
-# traffic counters (messages_in, bytes_in, messages_out, bytes_out), Command.world and clock
+# traffic counters (messages_in, bytes_in, messages_out, bytes_out), Command.world and clock; 6: Nearby
+# (nearby/<drone>: a communication range's traffic, one message per agent and step), State.in_range gone
 # A drone id is one key-expression chunk of ASCII letters, digits, - and _: cf1, drone-7 ("all" is
 # the command target of every drone, never a drone).
 DRONE_ID = re.compile(r"(?!all$)[A-Za-z][A-Za-z0-9_\-]*")
@@ -34,30 +35,14 @@ def drone_ids(n: int) -> list[str]:
     return [f"cf{i + 1}" for i in range(n)]
 
 
-# States travel on a key that names the horizontal cell the drone is in (``state/<cell>/<drone>``),
-# so an agent with a communication range subscribes to the cells near it, not to the swarm.
+# States travel on a key that names the horizontal cell the drone is in (``state/<cell>/<drone>``):
+# a subscriber may take one region's states. (Agents with a communication range hear ``Nearby``.)
 CELL_SIZE = 1.0  # m, side of a square cell in the x-y plane
 
 
 def cell_of(pos: np.ndarray | list[float]) -> str:
     """The key chunk of the cell holding ``pos``: ``c<ix>_<iy>``, e.g. ``c3_-2``."""
     return f"c{math.floor(pos[0] / CELL_SIZE)}_{math.floor(pos[1] / CELL_SIZE)}"
-
-
-def cells_within(pos: np.ndarray | list[float], radius: float, limit: int | None = None) -> set[str] | None:
-    """Every cell that has a point within ``radius`` (horizontally) of ``pos``; None when that
-    would be more than ``limit`` cells (then subscribe to every state instead)."""
-    x, y = float(pos[0]), float(pos[1])
-    if limit is not None and (2 * radius / CELL_SIZE + 2) ** 2 > limit:
-        return None
-    out = set()
-    for ix in range(math.floor((x - radius) / CELL_SIZE), math.floor((x + radius) / CELL_SIZE) + 1):
-        dx = max(ix * CELL_SIZE - x, 0.0, x - (ix + 1) * CELL_SIZE)  # distance to the cell along x
-        for iy in range(math.floor((y - radius) / CELL_SIZE), math.floor((y + radius) / CELL_SIZE) + 1):
-            dy = max(iy * CELL_SIZE - y, 0.0, y - (iy + 1) * CELL_SIZE)
-            if dx * dx + dy * dy <= radius * radius:
-                out.add(f"c{ix}_{iy}")
-    return out
 
 
 class WireError(ValueError):
@@ -78,7 +63,10 @@ class Keys:
     def state_of(self, msg: "State") -> str:  # the one key a state may travel on
         return self.state(msg.drone, cell_of(msg.pos))
 
-    def plan(self, drone: str = "*") -> str:  # agent -> neighbours, recorder
+    def nearby(self, drone: str = "*") -> str:  # states' source -> one agent, with a communication range
+        return f"{self.root}/nearby/{drone}"
+
+    def plan(self, drone: str = "*") -> str:  # agent -> neighbours, recorder; with a range -> states' source
         return f"{self.root}/plan/{drone}"
 
     def setpoint(self, drone: str = "*") -> str:  # agent / central -> simulator or radio bridge
@@ -118,7 +106,7 @@ MAX_INT = 2**31 - 1  # ticks, sequence numbers, counters, iterations: 0 .. MAX_I
 MAX_VECTOR = 1e6  # m, m/s, m/s^2: positions, velocities, accelerations, plan states
 MAX_SCALAR = 1e12  # s and the like: times (wall-clock stamps are ~1.8e9), rates, qualities
 MAX_TEXT = 1024  # characters of any string field
-MAX_LIST = 256  # entries of a list of names (mocap status, a state's in_range): above swarm.n_agents' cap
+MAX_LIST = 256  # entries of a list (names in a mocap status or clock, a Nearby's states): above swarm.n_agents' cap
 MAX_STATUS = 3  # solve status codes (agent/controller.py STATUS_*)
 
 
@@ -184,17 +172,9 @@ class State(Message):
     t: float = 0.0
     pos: np.ndarray = field(default_factory=lambda: np.zeros(3))
     vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    # Lockstep simulation with a communication range only: the drones whose states of this tick
-    # reach this drone, so that its agent knows whom to wait for (real time: always empty).
-    in_range: list = field(default_factory=list)
 
     def check(self) -> None:
         self.pos, self.vel = _vec(self.pos, 3, "pos"), _vec(self.vel, 3, "vel")
-        if not isinstance(self.in_range, list) or len(self.in_range) > MAX_LIST \
-                or not all(isinstance(d, str) and DRONE_ID.fullmatch(d) and len(d) <= 64 for d in self.in_range):
-            raise WireError("state.in_range: expected a list of drone ids")
-        if len(set(self.in_range)) != len(self.in_range) or self.drone in self.in_range:
-            raise WireError("state.in_range: a drone named twice, or the drone itself")
 
     def key_chunks(self) -> tuple[str, ...]:
         return cell_of(self.pos), self.drone
@@ -234,6 +214,49 @@ class Setpoint(Message):
 
     def check(self) -> None:
         self.acc = _vec(self.acc, 3, "acc")
+
+
+@dataclass
+class Nearby(Message):
+    """With a communication range, the states' source's one message to one agent per step: that
+    drone's state first, then the states of the drones within range (of the same tick, in drone
+    order), and the newest plan of a tick before this one of each of those that has made one, as
+    their agents sent them."""
+
+    kind: ClassVar[str] = "nearby"
+    key_field: ClassVar[str | None] = "drone"
+    drone: str = ""
+    tick: int = 0
+    states: list = field(default_factory=list)  # State, own first
+    plans: list = field(default_factory=list)  # PlanMsg, drones among the states' (never its own)
+
+    def body(self) -> dict[str, Any]:
+        out = super().body()
+        out["states"] = [m.body() for m in self.states]
+        out["plans"] = [m.body() for m in self.plans]
+        return out
+
+    def check(self) -> None:
+        for name in ("states", "plans"):
+            items = getattr(self, name)
+            if not isinstance(items, list) or len(items) > MAX_LIST or not all(isinstance(i, dict) for i in items):
+                raise WireError(f"nearby.{name}: expected a list of at most {MAX_LIST} maps")
+        self.states = [_build(State, item) for item in self.states]
+        self.plans = [_build(PlanMsg, item) for item in self.plans]
+        drones = [m.drone for m in self.states]
+        if not drones or drones[0] != self.drone:
+            raise WireError("nearby.states: the first state must be the drone's own")
+        if len(set(drones)) != len(drones) or any(m.tick != self.tick for m in self.states):
+            raise WireError("nearby.states: a drone twice, or a state of another tick")
+        planned = [m.drone for m in self.plans]
+        if len(set(planned)) != len(planned) or not set(planned) <= set(drones[1:]):
+            raise WireError("nearby.plans: a drone twice, its own, or one whose state is not in it")
+        if any(m.tick >= self.tick for m in self.plans):
+            raise WireError("nearby.plans: a plan not older than the states")
+
+    def heard(self) -> list[str]:
+        """Every drone named in it (its own first)."""
+        return [m.drone for m in self.states]
 
 
 @dataclass
@@ -359,7 +382,7 @@ class LinkStats(Message):
 
 
 MESSAGES: dict[str, type[Message]] = {
-    cls.kind: cls for cls in (State, PlanMsg, Setpoint, Telemetry, Clock, Command, Event, Pose, MocapStatus,
+    cls.kind: cls for cls in (State, PlanMsg, Setpoint, Nearby, Telemetry, Clock, Command, Event, Pose, MocapStatus,
                               LinkStats)
 }
 _TYPES = {int: (int,), float: (int, float), str: (str,), bool: (bool,), list: (list,)}
@@ -419,6 +442,22 @@ def _decode(payload: bytes, expect: type[Message] | None, drones: Container[str]
     cls = MESSAGES.get(kind) if isinstance(kind, str) else None
     if cls is None or (expect is not None and cls is not expect):
         raise WireError(f"unexpected message kind {_short(data.get('kind'))}")
+    msg = _build(cls, data)
+    if drones is None:
+        return msg
+    drone = getattr(msg, "drone", None)
+    if drone and drone not in drones:
+        raise WireError(f"unknown drone id {drone!r}")
+    named = {"lost": msg.lost, "unapplied": msg.unapplied} if isinstance(msg, Clock) else \
+        {"states": msg.heard()} if isinstance(msg, Nearby) else {}
+    for name, ids in named.items():
+        if any(d not in drones for d in ids):
+            raise WireError(f"{cls.kind}.{name}: an unknown drone id")
+    return msg
+
+
+def _build(cls: type[Message], data: dict) -> Message:
+    """A message of ``cls`` from its decoded map: every field present, of its type, bounded; checked."""
     kwargs = {}
     for name, allowed in _FIELDS[cls]:
         if name not in data:
@@ -434,15 +473,6 @@ def _decode(payload: bytes, expect: type[Message] | None, drones: Container[str]
         raise
     except (TypeError, ValueError, OverflowError, AttributeError) as exc:  # a shape check() did not foresee
         raise WireError(f"{cls.kind}: malformed ({type(exc).__name__}: {exc})") from None
-    drone = getattr(msg, "drone", None)
-    if drones is not None and drone and drone not in drones:
-        raise WireError(f"unknown drone id {drone!r}")
-    if drones is not None and any(d not in drones for d in getattr(msg, "in_range", ())):
-        raise WireError("state.in_range: an unknown drone id")
-    if drones is not None and isinstance(msg, Clock):
-        for name in ("lost", "unapplied"):
-            if any(d not in drones for d in getattr(msg, name)):
-                raise WireError(f"clock.{name}: an unknown drone id")
     return msg
 
 

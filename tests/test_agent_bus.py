@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 import zenoh
 
-from swarm_common.bus import FAR_AHEAD, MALFORMED, BadMessages, BusConfig, open_session, subscribe, watch_liveliness
+from swarm_common.bus import MALFORMED, BadMessages, BusConfig, open_session, subscribe, watch_liveliness
 from swarm_common.wire import Clock, PlanMsg, State, encode
 from conftest import wait_until
-from test_agent_process import (  # noqa: F401 (bus, lockstep_agent, ranged, realtime_agent: fixtures)
-    DRONES, agent_on, bus, hear_everyone, lockstep_agent, plan, ranged, realtime_agent, state)
+from test_agent_process import (  # noqa: F401 (bus, lockstep_agent, realtime_agent: fixtures)
+    DRONES, agent_on, bus, hear_everyone, lockstep_agent, plan, realtime_agent, state)
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(60)]
 
@@ -68,16 +68,6 @@ def test_each_subscription_refuses_another_kind_and_unknown_drones_as_malformed(
         agent.close()
 
 
-def test_with_a_range_its_own_key_its_cells_and_plan_keys_refuse_another_kind_as_malformed(ranged, bus):
-    agent, keys = ranged, bus.keys
-    own = state("cf1", 2)
-    assert bus.put_until(keys.state_of(own), encode(own), lambda: "cf1" in agent.states)
-    bus.session.put(keys.state_of(own), encode(plan("cf1", 2)))  # comes on its own key and its cell's
-    bus.session.put(keys.plan("cf2"), encode(state("cf2", 2)))
-    assert wait_until(lambda: agent.bad.total == 3), agent.bad.reasons()
-    assert agent.bad.reasons() == {keys.state_of(own): {MALFORMED: 2}, keys.plan("cf2"): {MALFORMED: 1}}
-
-
 def test_plans_are_filed_by_tick_so_a_late_older_one_is_kept_too(bus):
     """A plan resent for a repeated lockstep tick may arrive after a newer one: it is the plan of
     its tick, and a neighbour of that tick needs it."""
@@ -119,17 +109,6 @@ def test_after_a_step_that_made_a_plan_lockstep_waits_for_the_neighbours_plans(l
     thread.join(5.0)
     assert stepped == [True] and len(agent.controller.steps) == 2
 
-
-
-def test_with_a_range_a_forged_plan_far_ahead_on_a_neighbours_plan_key_is_refused(ranged, bus):
-    """The plan subscriptions that follow the drone check the order of ticks as the others do."""
-    agent, keys = ranged, bus.keys
-    own = state("cf1", 2)
-    assert bus.put_until(keys.state_of(own), encode(own), lambda: "cf1" in agent.states)
-    assert bus.put_until(keys.plan("cf2"), encode(plan("cf2", 2)), lambda: 2 in agent.plans.get("cf2", {}))
-    bus.session.put(keys.plan("cf2"), encode(plan("cf2", 2 + 10_000)))
-    assert wait_until(lambda: agent.bad.total == 1), agent.bad.reasons()
-    assert agent.bad.reasons() == {keys.plan("cf2"): {FAR_AHEAD: 1}} and list(agent.plans["cf2"]) == [2]
 
 
 def test_only_tick_0_counts_a_neighbour_without_a_plan_as_a_flockmate(realtime_agent):

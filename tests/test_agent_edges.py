@@ -11,30 +11,25 @@ from agent.process import AgentProcess
 from swarm_common.bus import TRAFFIC, Impairment
 from swarm_common.wire import Command, encode
 from conftest import wait_until
-from test_agent_process import Outbox, agent_on, bus, make_agent, plan, ranged, state  # noqa: F401 (bus, ranged: fixtures)
+from test_agent_process import Outbox, agent_on, bus, make_agent, nearby, plan, ranged, state  # noqa: F401 (bus, ranged: fixtures)
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(60)]
 
 
 def test_a_drone_back_in_range_many_ticks_on_is_heard_at_once(ranged, bus):
-    """Out of range, a drone is forgotten: when it comes back, 200 ticks later, its first state and
+    """Out of range, a drone is no candidate: when it comes back, 200 ticks later, its state and
     plan are taken at once, neither refused nor mixed with what it sent before it left."""
-    agent, keys = ranged, bus.keys
-    own = state("cf1", 2)
-    assert bus.put_until(keys.state_of(own), encode(own), lambda: "cf1" in agent.states)
-    near = state("cf2", 2)
-    assert bus.put_until(keys.state_of(near), encode(near), lambda: "cf2" in agent.states)
-    assert bus.put_until(keys.plan("cf2"), encode(plan("cf2", 2)), lambda: 2 in agent.plans.get("cf2", {}))
-    away = state("cf2", 3, x=agent.hearing.heard + 0.1)  # past hearing, on a cell still subscribed
-    assert bus.put_until(keys.state_of(away), encode(away), lambda: agent.overheard == 1)
-    assert "cf2" not in agent.states and "cf2" not in agent.plans
-    for tick in range(13, 204, 10):  # meanwhile its own drone flies on (each step within the slack)
-        own = state("cf1", tick)
-        assert bus.put_until(keys.state_of(own), encode(own), lambda: agent.states["cf1"].tick == own.tick)
-    back = state("cf2", 203)
-    assert bus.put_until(keys.state_of(back), encode(back), lambda: "cf2" in agent.states)
-    assert bus.put_until(keys.plan("cf2"), encode(plan("cf2", 203)), lambda: 203 in agent.plans.get("cf2", {}))
-    assert agent.states["cf2"].tick == 203 and list(agent.plans["cf2"]) == [203] and agent.bad.total == 0
+    agent, key = ranged, bus.keys.nearby("cf1")
+    first = nearby(2, "cf2", plans=("cf2",))
+    assert bus.put_until(key, encode(first), lambda: 1 in agent.plans.get("cf2", {}))
+    for tick in range(3, 204, 10):  # cf2 away; its own drone flies on (each step within the slack)
+        alone = nearby(tick)
+        assert bus.put_until(key, encode(alone), lambda: agent.states["cf1"].tick == tick)
+        assert agent.near == [] and agent._candidates(agent.states["cf1"]) == []
+    back = nearby(204, "cf2", plans=("cf2",))
+    assert bus.put_until(key, encode(back), lambda: 203 in agent.plans.get("cf2", {}))
+    assert agent.near == ["cf2"] and agent.states["cf2"].tick == 204 and list(agent.plans["cf2"]) == [203]
+    assert agent.bad.total == 0
 
 
 @pytest.mark.parametrize("lockstep", [True, False], ids=["lockstep", "realtime"])

@@ -1,96 +1,117 @@
-"""What one agent with a communication range keeps of what it hears (a real Zenoh session, no flight)."""
+"""A communication range's relay (``swarm_common/nearby.py``): what the states' source sends each
+agent, and that an agent hears it and nothing else (real Zenoh sessions, no flight)."""
 
 import numpy as np
 import pytest
 
 from agent.factory import make_controller
-from agent.process import AgentProcess, Hearing
-from swarm_common.bus import BusConfig, free_port
+from agent.process import AgentProcess
+from swarm_common.bus import BadMessages, BusConfig, TickOrder, free_port, open_session
+from swarm_common.nearby import NearbyRelay, plan_bytes
 from swarm_common.scenario import load_scenario
-from swarm_common.wire import PlanMsg, State, cells_within
+from swarm_common.wire import MAX_INT, Keys, Nearby, PlanMsg, Sequencer, State, decode, encode
+from conftest import wait_until
 
 pytestmark = pytest.mark.timeout(60)  # a wait that never ends fails its test (mutation testing relies on it)
 
+DRONES = ["cf1", "cf2", "cf3", "cf4"]
+
+
+def state(drone: str, tick: int, x: float, y: float = 0.0) -> State:
+    return State(drone=drone, tick=tick, t=tick * 0.1, pos=np.array([x, y, 1.5]), vel=np.zeros(3), seq=tick + 1)
+
+
+def plan(drone: str, tick: int, horizon: int = 20) -> PlanMsg:
+    return PlanMsg(drone=drone, tick=tick, t0=tick * 0.1, dt=0.1, states=np.zeros((horizon + 1, 6)))
+
 
 @pytest.fixture
-def agent(request):
-    """cf1's agent, range 1.0 m (lockstep margin 1.26 m), on a bus of its own."""
-    lockstep = getattr(request, "param", True)
+def relay():
+    """A relay with a 1 m range on a session of its own (its plans fed through its callback)."""
+    session = open_session(BusConfig(hub_port=free_port(), is_hub=True))
+    out = NearbyRelay(session, Keys("relay-test"), DRONES, 1.0, 2, BadMessages("test"), TickOrder(0.1, keep_old=True))
+    yield out
+    out.close()
+    session.close()
+
+
+def test_each_drone_gets_itself_and_the_drones_within_range_in_drone_order(relay):
+    states = [state("cf1", 3, 0.0), state("cf2", 3, 1.0), state("cf3", 3, np.nextafter(1.0, 9)), state("cf4", 3, 0.4)]
+    msgs = {m.drone: m for m in relay.messages(states)}
+    assert {d: m.heard() for d, m in msgs.items()} == {
+        "cf1": ["cf1", "cf2", "cf4"], "cf2": ["cf2", "cf1", "cf3", "cf4"], "cf3": ["cf3", "cf2", "cf4"],
+        "cf4": ["cf4", "cf1", "cf2", "cf3"]}
+    assert all(m.tick == 3 and m.plans == [] for m in msgs.values())  # nobody has planned yet
+
+
+def test_plans_relayed_are_each_drones_newest_before_the_tick_nearest_first(relay):
+    for p in (plan("cf2", 2), plan("cf2", 3), plan("cf4", 1), plan("cf3", 2)):
+        relay._on_plan(p, "k")
+    states = [state("cf1", 3, 0.0), state("cf2", 3, 0.6), state("cf3", 3, 5.0), state("cf4", 3, 0.2)]
+    own = relay.messages(states)[0]
+    assert [(p.drone, p.tick) for p in own.plans] == [("cf4", 1), ("cf2", 2)]  # cf2's of tick 3 is not older
+    again = decode(encode(Sequencer().stamp(own)), Nearby, set(DRONES))  # what the agent decodes
+    assert again.heard() == ["cf1", "cf2", "cf4"] and [p.tick for p in again.plans] == [1, 2]
+
+
+def test_a_message_holds_the_plans_that_fit_and_says_once_when_fewer_than_k(relay, caplog):
+    long = 1000  # a horizon of 1000 steps: 54 KB a plan, one fits
+    for d in ("cf2", "cf3", "cf4"):
+        relay._on_plan(plan(d, 0, long), "k")
+    states = [state("cf1", 1, 0.0), state("cf2", 1, 0.1), state("cf3", 1, 0.2), state("cf4", 1, 0.3)]
+    for _ in range(2):
+        own = relay.messages(states)[0]
+        assert [p.drone for p in own.plans] == ["cf2"] and len(encode(own)) < 64 * 1024
+    assert relay.short == 2 * 4 and caplog.text.count("holds the plans of only 1 drones") == 1  # every drone's, twice
+    assert plan_bytes(plan("cf2", 0, long)) >= len(encode(plan("cf2", 0, long)))
+
+
+def test_an_agent_hears_its_nearby_message_over_the_bus_and_no_one_elses():
+    """A relay's session and cf1's agent: cf1 gets the states and plans of those in its range."""
     scenario = load_scenario("forest-a").with_overrides(swarm={"comm_radius": 1.0})
-    drones = ["cf1", "cf2", "cf3", "cf4"]
-    proc = AgentProcess("cf1", drones, make_controller("pf", scenario), np.zeros((0, 3)), 3, 0.5,
-                        BusConfig(hub_port=free_port(), is_hub=True), "hearing-test", lockstep=lockstep,
-                        ready_wait=0.0, hearing=Hearing.from_scenario(scenario, lockstep),
-                        starts={"cf1": np.array([0.0, 0.0, 1.5]), "cf2": np.array([0.5, 0.0, 1.5]),
-                                "cf3": np.array([9.0, 0.0, 1.5]), "cf4": np.array([0.0, 0.8, 1.5])})
-    yield proc
-    proc.close()
+    port = free_port()
+    relay_session = open_session(BusConfig(hub_port=port, is_hub=True))
+    relay = NearbyRelay(relay_session, Keys("hearing-test"), DRONES, 1.0, 3, BadMessages("test"),
+                        TickOrder(0.1, keep_old=True, ceiling=lambda: MAX_INT))
+    agent = AgentProcess("cf1", DRONES, make_controller("pf", scenario), np.zeros((0, 3)), 3, 0.5,
+                         BusConfig(hub_port=port), "hearing-test", ready_wait=0.0, comm_radius=1.0)
+    try:
+        cf2 = open_session(BusConfig(hub_port=port))  # cf2's agent publishes its plan; the relay takes it in
+        cf2.put(Keys("hearing-test").plan("cf2"), encode(Sequencer().stamp(plan("cf2", 0))))
+        assert wait_until(lambda: "cf2" in relay.plans)
+        cf2.close()
+        states = [state("cf1", 1, 0.0), state("cf2", 1, 0.5), state("cf3", 1, 3.0), state("cf4", 1, 3.2)]
+
+        def heard() -> bool:
+            relay.publish(states)
+            return wait_until(lambda: "cf2" in agent.states, 0.05)
+
+        assert wait_until(heard, 5.0)
+        assert sorted(agent.states) == ["cf1", "cf2"] and 0 in agent.plans["cf2"] and agent.near == ["cf2"]
+        assert agent.overheard == 0 and agent.bad.total == 0
+    finally:
+        agent.close()
+        relay.close()
+        relay_session.close()
 
 
-def state(drone, tick, x, y=0.0, seq=None, in_range=()):
-    return State(drone=drone, tick=tick, t=tick * 0.1, pos=np.array([x, y, 1.5]), vel=np.zeros(3),
-                 in_range=list(in_range), seq=seq if seq is not None else tick + 1, stamp=float(tick))
-
-
-def test_it_subscribes_to_the_cells_and_plans_near_its_start(agent):
-    assert set(agent.cell_subs) == cells_within([0.0, 0.0], agent.hearing.heard + 0.25)
-    assert set(agent.plan_subs) == {"cf2", "cf4"}  # cf3 starts 9 m away
-
-
-def test_a_drone_heard_beyond_range_is_forgotten_and_counted(agent):
-    agent._on_state(state("cf1", 3, 0.0), "k")
-    agent._on_state(state("cf2", 3, 0.6), "k")
-    agent._on_plan(PlanMsg(drone="cf2", tick=3, t0=0.3, states=np.tile([0.6, 0, 1.5, 0, 0, 0], (21, 1))), "k")
-    assert "cf2" in agent.states and 3 in agent.plans["cf2"] and agent.received == 3
-    agent._on_state(state("cf2", 4, 2.5), "k")  # beyond 1.0 + 1.26 m
-    assert "cf2" not in agent.states and "cf2" not in agent.plans and agent.overheard == 1
-    agent._follow(np.array([0.0, 0.0, 1.5]))
-    assert "cf2" in agent.plan_subs  # 2.5 m: within the kept radius (1.0 + 2 x 1.26), so still subscribed
-
-
-def test_a_late_state_from_beyond_range_does_not_erase_a_newer_one(agent):
-    agent._on_state(state("cf1", 5, 0.0), "k")
-    agent._on_state(state("cf2", 5, 0.6), "k")
-    agent._on_state(state("cf2", 2, 3.0), "k")  # an old state, reordered, from far away
-    assert agent.states["cf2"].tick == 5 and agent.overheard == 0
-
-
-def test_its_own_state_counts_once_though_it_comes_on_two_keys(agent):
-    own = state("cf1", 1, 0.0)
-    agent._on_state(own, "own key")
-    agent._on_state(own, "cell key")
-    assert agent.received == 1
-
-
-def test_lockstep_chooses_among_the_drones_the_state_names_in_range(agent):
-    agent._on_state(state("cf2", 7, 0.5), "k")
-    agent._on_state(state("cf4", 7, 0.0, 0.8), "k")
-    agent._on_state(state("cf3", 6, 0.3), "k")  # near, but of an older tick
-    own = state("cf1", 7, 0.0, in_range=["cf2", "cf3"])
-    agent._on_state(own, "k")
-    assert agent._candidates(own) == ["cf2"]  # cf4 not named; cf3 not of this tick
-    assert agent._needed(7) == ["cf1", "cf2", "cf3"]
-
-
-@pytest.mark.parametrize("agent", [False], indirect=True)
-def test_real_time_chooses_the_drones_heard_lately_in_drone_order(agent):
-    agent._on_state(state("cf4", 10, 0.0, 0.8), "k")
-    agent._on_state(state("cf2", 10, 0.5), "k")
-    agent._on_state(state("cf3", 2, 0.3), "k")  # 0.8 s old: past plan_timeout
-    own = state("cf1", 10, 0.0)
-    agent._on_state(own, "k")
-    assert agent._candidates(own) == ["cf2", "cf4"]
-    assert agent._chosen_neighbours(own) == ["cf2", "cf4"]
-    agent._on_state(state("cf4", 11, 0.0, 1.1), "k")  # still heard, but now beyond 1.0 m
-    assert agent._chosen_neighbours(own) == ["cf2"]
-
-
-def test_a_chosen_drone_whose_plans_it_did_not_hear_yet_is_subscribed_to_before_the_wait(agent):
-    """cf3 started 9 m away and came near while cf1 was not stepping (frozen, or written off): cf1
-    subscribes to its plans before it waits for them, so the simulator's repeats can reach it."""
-    assert "cf3" not in agent.plan_subs
-    agent._on_state(state("cf3", 4, 0.4), "k")
-    agent._on_state(state("cf1", 4, 0.0, in_range=["cf3"]), "k")
-    agent.plans_expected = False  # (no plan of tick 3 is coming in this test: do not wait for it)
-    obs = agent.observation(4)
-    assert [n.drone for n in obs.neighbours] == ["cf3"] and "cf3" in agent.plan_subs
+def test_the_relay_checks_the_plans_it_takes_in_as_every_receiver_does():
+    """A plan of a tick the simulator has not published yet is forged (far ahead of its ceiling); a
+    garbled one or another drone's on cf2's key is refused too: none is relayed."""
+    port, keys = free_port(), Keys("relay-checks")
+    session = open_session(BusConfig(hub_port=port, is_hub=True))
+    bad = BadMessages("relay")
+    relay = NearbyRelay(session, keys, DRONES, 1.0, 3, bad, TickOrder(0.1, keep_old=True, ceiling=lambda: 5))
+    sender = open_session(BusConfig(hub_port=port))
+    try:
+        good = encode(Sequencer().stamp(plan("cf2", 5)))
+        assert wait_until(lambda: sender.put(keys.plan("cf2"), good) or "cf2" in relay.plans, 5.0)
+        for payload in (encode(plan("cf2", 6)), b"garbage", encode(plan("cf3", 4))):
+            sender.put(keys.plan("cf2"), payload)
+        assert wait_until(lambda: bad.total == 3), bad.reasons()
+        assert set(bad.reasons()[keys.plan("cf2")]) == {"tick far ahead", "malformed", "wrong key"}
+        assert list(relay.plans) == ["cf2"] and list(relay.plans["cf2"]) == [5]
+    finally:
+        sender.close()
+        relay.close()
+        session.close()

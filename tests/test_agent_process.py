@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 
 from agent.controller import ControlOutput, Plan, SolveStats
-from agent.process import SOURCE_GRACE, AgentProcess, Hearing, command_messages
+from agent.process import SOURCE_GRACE, AgentProcess, command_messages
 from swarm_common.bus import BusConfig, PhysicalBounds, free_port, on_zenoh_thread, open_session
 from swarm_common.scenario import load_scenario
-from swarm_common.wire import Clock, Command, Keys, PlanMsg, State, cells_within, decode, encode
+from swarm_common.wire import Clock, Command, Keys, Nearby, PlanMsg, State, decode, encode
 from conftest import wait_until
 
 # A Zenoh bus of its own per test (a few tenths of a second each): slow, for `make test-fast`. A wait
@@ -96,6 +96,13 @@ def plan(drone: str, tick: int) -> PlanMsg:
     return PlanMsg(drone=drone, tick=tick, t0=tick * 0.1, dt=0.1, states=np.tile([X[drone], 0, 1.5, 0, 0, 0], (21, 1)))
 
 
+def nearby(tick: int, *others: str, plans: tuple[str, ...] = (), to: str = "cf1", **at: float) -> Nearby:
+    """``to``'s Nearby message of ``tick``: its state, those of ``others`` (x: ``at`` or X) and the
+    plans of tick-1 of ``plans``."""
+    return Nearby(drone=to, tick=tick, states=[state(d, tick, at.get(d)) for d in (to, *others)],
+                  plans=[plan(d, tick - 1) for d in plans])
+
+
 def hear_everyone(agent: AgentProcess, tick: int, lost: tuple[str, ...] = ()) -> None:
     """Every drone's state of ``tick``, every other drone's plan of tick-1; lockstep, the clock of
     ``tick`` (naming ``lost`` written off)."""
@@ -146,10 +153,10 @@ def outbox(lockstep_agent):
 
 # --- what it publishes --------------------------------------------------------------------------
 
-def test_a_step_publishes_setpoint_plan_and_telemetry_with_its_counters():
+def test_a_step_publishes_plan_setpoint_and_telemetry_with_its_counters():
     cmd = ControlOutput(acc=np.array([0.1, -0.2, 0.3]), plan=Plan(1.0, 0.05, np.ones((3, 6))),
                         stats=SolveStats(solve_time=0.004, iterations=7, status=1, violation=0.02))
-    setpoint, plan_msg, telemetry = command_messages("cf2", 10, 1.0, cmd, received=12, host="lab-1")
+    plan_msg, setpoint, telemetry = command_messages("cf2", 10, 1.0, cmd, received=12, host="lab-1")
     assert (setpoint.drone, setpoint.tick, setpoint.t) == ("cf2", 10, 1.0)
     np.testing.assert_array_equal(setpoint.acc, [0.1, -0.2, 0.3])
     assert (plan_msg.drone, plan_msg.tick, plan_msg.t0, plan_msg.dt) == ("cf2", 10, 1.0, 0.05)
@@ -174,7 +181,7 @@ def test_the_published_step_carries_the_counters_of_what_it_heard(lockstep_agent
     agent._on_state(state("cf2", 0, seq=50), "k")  # the same tick again (a repeat): the same state, not new
     hear_everyone(agent, 1)
     assert agent.step(1)
-    setpoint, plan_msg, telemetry = sorted(outbox.take(3), key=lambda m: m.seq)
+    plan_msg, setpoint, telemetry = sorted(outbox.take(3), key=lambda m: m.seq)
     assert (setpoint.kind, setpoint.tick, plan_msg.kind, plan_msg.tick) == ("setpoint", 1, "plan", 1)
     np.testing.assert_array_equal(setpoint.acc, [0.1, 0.0, 0.0])
     assert telemetry.kind == "telemetry"
@@ -182,7 +189,7 @@ def test_the_published_step_carries_the_counters_of_what_it_heard(lockstep_agent
     assert (telemetry.received, telemetry.neighbours, telemetry.stale_neighbours, telemetry.bad_messages,
             telemetry.host) == (11, 3, 0, 0, agent.host)
     assert (telemetry.solve_time, telemetry.iterations) == (0.002, 4)
-    assert setpoint.seq < plan_msg.seq < telemetry.seq
+    assert plan_msg.seq < setpoint.seq < telemetry.seq  # the plan first: the simulator relays it (a range)
 
 
 # --- what it files and forgets ------------------------------------------------------------------
@@ -623,43 +630,28 @@ def test_states_plans_clock_and_commands_arrive_and_bad_ones_are_counted_by_key(
         agent.close()
 
 
-def test_with_a_range_its_own_state_and_the_cells_near_it_arrive_checked(bus):
-    scenario = load_scenario("forest-a").with_overrides(swarm={"comm_radius": 1.0})
+def test_with_a_range_only_its_own_nearby_messages_arrive_and_bad_ones_are_counted(bus):
     keys = bus.keys
-    agent = agent_on(bus, True, hearing=Hearing.from_scenario(scenario, True),
-                     starts={d: np.array([X[d], 0.0, 1.5]) for d in DRONES})
+    agent = agent_on(bus, True, comm_radius=1.0)
     try:
-        own, near = state("cf1", 2), state("cf2", 2)
-        assert bus.put_until(keys.state_of(own), encode(own), lambda: "cf1" in agent.states)
-        assert bus.put_until(keys.state_of(near), encode(near), lambda: "cf2" in agent.states)
-        assert bus.put_until(keys.plan("cf2"), encode(plan("cf2", 2)), lambda: 2 in agent.plans.get("cf2", {}))
-        fast_own = State(drone="cf1", tick=3, t=0.3, pos=np.zeros(3), vel=np.array([99.0, 0, 0]))
-        far_own = state("cf1", 3 + 10_000)
-        for msg in (fast_own, far_own):
-            bus.session.put(keys.state_of(msg), encode(msg))
-        bus.session.put(keys.state_of(own), b"garbage")
-        bus.session.put(keys.plan("cf2"), b"garbage")
-        assert keys.state_of(own) == keys.state_of(fast_own) == keys.state_of(far_own)  # one cell
-        # each comes twice: on the subscription to its own drone's key and on its cell's
-        expected = {keys.state_of(own): 6, keys.plan("cf2"): 1}
-        assert wait_until(lambda: dict(agent.bad.counts) == expected), dict(agent.bad.counts)
-        assert agent.states["cf1"].tick == 2
+        good = nearby(2, "cf2", plans=("cf2",))
+        assert bus.put_until(keys.nearby("cf1"), encode(good), lambda: "cf2" in agent.states)
+        assert agent.states["cf1"].tick == 2 and 1 in agent.plans["cf2"] and agent.near == ["cf2"]
+        bus.session.put(keys.nearby("cf3"), encode(nearby(2, "cf4", to="cf3")))  # another agent's
+        bus.session.put(keys.state_of(state("cf4", 2)), encode(state("cf4", 2)))  # states' keys: not heard
+        fast = nearby(3, "cf2")
+        fast.states[1].vel = np.array([99.0, 0, 0])
+        bad = [b"garbage", encode(nearby(3, to="cf2")),  # cf2's message on cf1's key
+               encode(fast), encode(nearby(3 + 10_000)), encode(state("cf1", 3))]  # implausible, far ahead, a state
+        for payload in bad:
+            bus.session.put(keys.nearby("cf1"), payload)
+        assert wait_until(lambda: dict(agent.bad.counts) == {keys.nearby("cf1"): len(bad)}), dict(agent.bad.counts)
+        assert agent.states["cf1"].tick == 2 and "cf3" not in agent.states and "cf4" not in agent.states
     finally:
         agent.close()
 
 
 # --- the rules of one step ----------------------------------------------------------------------
-
-@pytest.mark.parametrize("lockstep", [True, False], ids=["lockstep", "realtime"])
-def test_a_range_gives_a_margin_of_what_two_drones_close_in_three_steps_or_one(lockstep):
-    scenario = load_scenario("forest-a").with_overrides(swarm={"comm_radius": 2.0})
-    assert Hearing.from_scenario(load_scenario("forest-a"), lockstep) is None  # no range: every drone heard
-    hearing = Hearing.from_scenario(scenario, lockstep)
-    dt, v, a = scenario.mission.dt, scenario.limits.v_max, scenario.limits.a_max
-    margin = (3 if lockstep else 1) * 2 * (v * dt + 0.5 * a * dt**2)
-    assert hearing.radius == 2.0 and hearing.margin == pytest.approx(margin, rel=1e-12)
-    assert hearing.heard == pytest.approx(2.0 + margin) and hearing.kept == pytest.approx(2.0 + 2 * margin)
-
 
 def test_the_first_step_trusts_neighbours_without_plans_and_waits_for_none(lockstep_agent):
     agent = lockstep_agent
@@ -766,116 +758,61 @@ def test_a_step_passed_or_stopped_is_not_taken(lockstep_agent):
     assert agent._passed(4)
 
 
-def test_with_a_range_lockstep_waits_for_the_drones_its_current_state_names(bus):
-    scenario = load_scenario("forest-a").with_overrides(swarm={"comm_radius": 1.0})
-    agent = agent_on(bus, True, hearing=Hearing.from_scenario(scenario, True))
+def test_with_a_range_lockstep_waits_for_its_own_nearby_message_only(bus):
+    agent = agent_on(bus, True, comm_radius=1.0)
     try:
-        assert agent._needed(7) == ["cf1"]
-        agent._on_state(State(drone="cf1", tick=6, t=0.6, pos=np.zeros(3), vel=np.zeros(3), in_range=["cf2"]), "k")
-        assert agent._needed(7) == ["cf1"]  # an older state's list does not count for tick 7
-        assert agent._needed(6) == ["cf1", "cf2"]
+        assert agent._needed(7) == ["cf1"]  # the states of those in range come in the same message
+        agent._on_nearby(nearby(6, "cf2"), "k")
+        assert agent._needed(7) == ["cf1"] and agent._needed(6) == ["cf1"]
     finally:
         agent.close()
 
 
 @pytest.fixture
 def ranged(bus):
-    """cf1's real-time agent with a range of 1 m, starting at x = 0 (cf2 at 0.5, cf3 at 1.0, cf4 at 1.5)."""
-    scenario = load_scenario("forest-a").with_overrides(swarm={"comm_radius": 1.0})
-    agent = agent_on(bus, False, hearing=Hearing.from_scenario(scenario, False),
-                     starts={d: np.array([X[d], 0.0, 1.5]) for d in DRONES})
+    """cf1's real-time agent with a range of 1 m (cf2 at x = 0.5, cf3 at 1.0, cf4 at 1.5)."""
+    agent = agent_on(bus, False, comm_radius=1.0)
     yield agent
     agent.close()
 
 
-def test_a_drone_exactly_at_the_hearing_distance_is_heard_and_one_just_past_it_forgotten(ranged):
+def test_a_drone_relayed_exactly_at_the_range_is_heard_and_one_just_past_it_dropped_and_counted(ranged):
     agent = ranged
-    heard = agent.hearing.heard
-    agent._on_state(State(drone="cf1", tick=1, t=0.1, pos=np.zeros(3), vel=np.zeros(3)), "k")
-    agent._on_state(State(drone="cf2", tick=1, t=0.1, pos=np.array([heard, 0, 0]), vel=np.zeros(3)), "k")
-    agent._on_state(State(drone="cf3", tick=1, t=0.1, pos=np.array([0, -np.nextafter(heard, 9), 0]),
-                          vel=np.zeros(3)), "k")
-    agent._on_state(State(drone="cf4", tick=1, t=0.1, pos=np.array([0, 0, -np.nextafter(heard, 9)]),
-                          vel=np.zeros(3)), "k")
-    assert sorted(agent.states) == ["cf1", "cf2"] and agent.overheard == 2
+    msg = nearby(1, "cf2", "cf3", "cf4", plans=("cf2", "cf4"), cf2=1.0, cf3=-np.nextafter(1.0, 9), cf4=2.0)
+    agent._on_nearby(msg, "k")
+    assert sorted(agent.states) == ["cf1", "cf2"] and agent.near == ["cf2"] and agent.overheard == 2
+    assert list(agent.plans) == ["cf2"]  # cf4's plan came with it, and went with it
+    assert agent.received == 3  # own state, cf2's, cf2's plan
 
 
-def test_a_plan_from_beyond_range_is_judged_by_where_it_starts_and_counted(ranged):
-    agent = ranged
-    agent._on_state(State(drone="cf1", tick=1, t=0.1, pos=np.zeros(3), vel=np.zeros(3)), "k")
-    far_start = PlanMsg(drone="cf2", tick=1, t0=0.1, dt=0.1, states=np.zeros((21, 6)))
-    far_start.states[0, 0] = 5.0  # the plan starts 5 m away; the rest of it is near
-    agent._on_plan(far_start, "k")
-    agent._on_plan(far_start, "k")
-    assert "cf2" not in agent.plans and agent.overheard == 2
-    near_start = PlanMsg(drone="cf2", tick=2, t0=0.2, dt=0.1, states=np.zeros((21, 6)))
-    near_start.states[1:, 0] = 5.0
-    agent._on_plan(near_start, "k")
-    assert 2 in agent.plans["cf2"]
-
-
-def test_real_time_with_a_range_chooses_among_the_drones_heard_within_the_plan_timeout(ranged):
-    agent = ranged
-    agent._on_state(state("cf2", 5), "k")  # 0.5 s before cf1's state: exactly the plan timeout
-    agent._on_state(state("cf3", 4), "k")  # 0.6 s before
-    own = state("cf1", 10)
-    agent._on_state(own, "k")
-    assert agent._candidates(own) == ["cf2"]
-
-
-def test_subscriptions_follow_the_drone_once_it_moved_a_quarter_cell(ranged):
-    agent = ranged
-    hearing = agent.hearing
-    start_cells = set(agent.cell_subs)
-    agent._follow(np.array([0.24, 0.0, 1.5]))
-    assert set(agent.cell_subs) == start_cells and agent.followed_at[0] == 0.0
-    agent._follow(np.array([0.0, 0.26, 1.5]))
-    assert agent.followed_at[1] == 0.26
-    where = np.array([6.0, 0.0, 1.5])
-    before = set(agent.cell_subs)
-    agent._follow(where)
-    wanted = cells_within(where, hearing.heard + 0.25)
-    kept = cells_within(where, hearing.kept + 0.25)
-    assert set(agent.cell_subs) == wanted | (before & kept) and before - kept  # (some of before were dropped)
-
-
-def test_plan_subscriptions_start_within_hearing_and_end_only_past_the_kept_distance(ranged):
-    agent = ranged
-    heard, kept = agent.hearing.heard, agent.hearing.kept
-    assert heard < X["cf4"] and set(agent.plan_subs) == {"cf2", "cf3"}  # cf4 starts beyond hearing
-    agent.last_seen.update(cf2=np.array([kept, 0.0, 1.5]), cf3=np.array([np.nextafter(kept, 99), 0.0, 1.5]),
-                           cf4=np.array([0.0, 0.0, 1.5]))
-    agent._follow(np.array([0.0, 0.0, 1.5]))
-    assert set(agent.plan_subs) == {"cf2", "cf4"}
-    agent.last_seen["cf3"] = np.array([heard, 0.0, 1.5])
-    agent._follow(np.array([0.0, 0.0, 1.5]))
-    assert set(agent.plan_subs) == {"cf2", "cf3", "cf4"}
-
-
-def test_a_range_too_wide_for_cells_hears_every_state_and_filters_by_distance(bus):
-    scenario = load_scenario("forest-a").with_overrides(swarm={"comm_radius": 40.0})
-    agent = agent_on(bus, False, hearing=Hearing.from_scenario(scenario, False),
-                     starts={d: np.array([X[d], 0.0, 1.5]) for d in DRONES})
+def test_a_repeated_lockstep_tick_counts_only_what_it_brings_anew(bus):
+    agent = agent_on(bus, True, comm_radius=1.0)
     try:
-        assert set(agent.cell_subs) == {"*"}
-        far = State(drone="cf2", tick=1, t=0.1, pos=np.array([30.0, -20.0, 1.5]), vel=np.zeros(3))
-        assert bus.put_until(bus.keys.state_of(far), encode(far), lambda: "cf2" in agent.states)
+        agent._on_nearby(nearby(4, "cf2", "cf3"), "k")
+        assert agent.received == 3
+        agent._on_nearby(nearby(4, "cf2", "cf3"), "k")  # the simulator repeats tick 4
+        assert agent.received == 3
+        agent._on_nearby(nearby(4, "cf2", "cf3", plans=("cf3",)), "k")  # its repeat brings a plan that was late
+        assert agent.received == 4 and 3 in agent.plans["cf3"]
     finally:
         agent.close()
 
 
-def test_a_skipped_step_with_a_range_still_moves_the_subscriptions(ranged):
+def test_with_a_range_it_chooses_among_the_drones_of_its_newest_nearby_message(ranged):
     agent = ranged
-    agent._on_state(State(drone="cf1", tick=3, t=0.3, pos=np.array([4.0, 0.0, 1.5]), vel=np.zeros(3)), "k")
-    before = set(agent.cell_subs)
-    assert not agent.step(4)  # no state of tick 4: skipped
-    assert set(agent.cell_subs) != before and agent.followed_at[0] == 4.0
+    agent._on_nearby(nearby(5, "cf2", "cf3", "cf4", cf4=0.9), "k")
+    own = agent.states["cf1"]
+    assert agent._candidates(own) == ["cf2", "cf3", "cf4"] and agent._chosen_neighbours(own) == ["cf2", "cf4", "cf3"]
+    agent._on_nearby(nearby(6, "cf3"), "k")  # cf2 and cf4 no longer in range: their old states do not count
+    own = agent.states["cf1"]
+    assert agent._candidates(own) == ["cf3"] and agent.states["cf2"].tick == 5
 
 
-def test_a_step_with_a_range_moves_the_subscriptions_after_publishing(ranged):
+def test_real_time_steps_once_per_tick_on_its_nearby_message(ranged):
     agent = ranged
-    agent._on_state(State(drone="cf1", tick=3, t=0.3, pos=np.array([4.0, 0.0, 1.5]), vel=np.zeros(3)), "k")
-    assert agent.step(3) and agent.followed_at[0] == 4.0
+    for msg in (nearby(5, "cf2"), nearby(5, "cf2"), nearby(4), nearby(6)):
+        agent._on_nearby(msg, "k")
+    assert [agent.ticks.get_nowait() for _ in range(agent.ticks.qsize())] == [5, 6]
 
 
 def test_the_published_counters_are_the_agents_own(ranged, bus):
@@ -883,74 +820,15 @@ def test_the_published_counters_are_the_agents_own(ranged, bus):
     outbox = Outbox(agent)
     try:
         agent.bad.add("k", "a test's bad message")
-        agent._on_state(State(drone="cf1", tick=9, t=0.9, pos=np.array([0.0, 0, 1.5]), vel=np.zeros(3)), "k")
-        agent._on_state(State(drone="cf4", tick=9, t=0.9, pos=np.array([5.0, 0, 1.5]), vel=np.zeros(3)), "k")  # overheard
-        agent._on_plan(plan("cf2", 0), "k")  # 0.9 s old at the step: stale
-        agent._on_state(State(drone="cf2", tick=9, t=0.9, pos=np.array([0.3, 0, 1.5]), vel=np.zeros(3)), "k")
+        stale = nearby(9, "cf2", "cf4", plans=("cf2",), cf2=0.3, cf4=5.0)  # cf4 relayed from 5 m: overheard
+        stale.plans[0] = plan("cf2", 0)  # 0.9 s old at the step: stale
+        agent._on_nearby(stale, "k")
         assert agent.step(9)
         telemetry = next(m for m in outbox.take(3) if m.kind == "telemetry")
         assert (telemetry.bad_messages, telemetry.stale_neighbours, telemetry.overheard, telemetry.neighbours,
                 telemetry.received) == (1, 1, 1, 1, 3)
     finally:
         outbox.close()
-
-
-def test_a_skipped_step_without_a_range_follows_nothing(realtime_agent):
-    agent = realtime_agent
-    agent._on_state(state("cf1", 3), "k")
-    assert not agent.step(4) and agent.followed_at is None
-
-
-def test_cells_are_worked_out_again_only_past_a_quarter_cell_from_where_they_were(ranged):
-    agent = ranged
-    agent._follow(np.array([6.0, 0.0, 1.5]))
-    agent._follow(np.array([6.2, 0.0, 1.5]))
-    assert agent.followed_at[0] == 6.0
-    agent._follow(np.array([6.25, 0.0, 1.5]))  # exactly a quarter cell: not past it
-    assert agent.followed_at[0] == 6.0
-
-
-def test_the_cells_subscribed_are_those_within_hearing_and_kept_until_past_the_kept_distance(ranged):
-    agent = ranged
-    hearing = agent.hearing
-    for i in range(10):  # jumps of 10 m, to places all over a cell: nothing of before is kept
-        where = np.array([10.0 * (i + 1) + 0.137 * i, 0.093 * i, 1.5])
-        agent._follow(where)
-        assert set(agent.cell_subs) == cells_within(where, hearing.heard + 0.25)
-    for x in np.arange(200.0, 203.0, 0.3):  # short moves: what lies within the kept distance stays
-        where = np.array([x, 0.4 * x - 80.0, 1.5])
-        before = set(agent.cell_subs)
-        agent._follow(where)
-        assert set(agent.cell_subs) == cells_within(where, hearing.heard + 0.25) | (
-            before & cells_within(where, hearing.kept + 0.25))
-
-
-def test_a_range_whose_kept_cells_are_too_many_hears_every_state(bus):
-    margin = Hearing.from_scenario(load_scenario("forest-a").with_overrides(swarm={"comm_radius": 1.0}), False).margin
-    radius = 9.0 - 0.25 - 1.5 * margin  # 400 cells reach 9 m: the heard ones within, the kept ones beyond
-    hearing = Hearing.from_scenario(load_scenario("forest-a").with_overrides(swarm={"comm_radius": radius}), False)
-    assert cells_within([0.0, 0.0], hearing.heard + 0.25, 400) is not None
-    assert cells_within([0.0, 0.0], hearing.kept + 0.25, 400) is None
-    agent = agent_on(bus, False, hearing=hearing, starts={d: np.array([X[d], 0.0, 1.5]) for d in DRONES})
-    try:
-        assert set(agent.cell_subs) == {"*"}
-    finally:
-        agent.close()
-
-
-def test_with_a_range_what_arrives_on_a_cell_or_plan_key_is_checked_like_everything_else(ranged, bus):
-    agent = ranged
-    keys = bus.keys
-    own = state("cf1", 2)
-    assert bus.put_until(keys.state_of(own), encode(own), lambda: "cf1" in agent.states)
-    stranger = State(drone="cf9", tick=2, t=0.2, pos=np.array([0.3, 0.0, 1.5]), vel=np.zeros(3))
-    cell_of_cf2 = keys.state_of(state("cf2", 2))
-    bus.session.put(keys.state_of(stranger), encode(stranger))  # not of this swarm
-    bus.session.put(cell_of_cf2, encode(plan("cf2", 2)))  # a plan on a state key
-    bus.session.put(keys.plan("cf2"), encode(state("cf2", 2)))  # a state on a plan key
-    expected = {keys.state_of(stranger): 1, cell_of_cf2: 1, keys.plan("cf2"): 1}
-    assert wait_until(lambda: dict(agent.bad.counts) == expected), dict(agent.bad.counts)
-    assert "cf9" not in agent.states and "cf2" not in agent.states and "cf2" not in agent.plans
 
 
 def test_lockstep_waits_at_tick_1_for_the_plans_of_tick_0(lockstep_agent):

@@ -21,7 +21,7 @@ from hypothesis import strategies as st
 
 from swarm_common.scenario import ConfigError, Scenario, load_scenario, scenario_from_toml, tomllib
 from swarm_common.schema import to_plain
-from swarm_common.wire import MAX_INT, MAX_SCALAR, MAX_VECTOR, MESSAGES, Message, WireError, decode, encode
+from swarm_common.wire import MAX_INT, MAX_SCALAR, MAX_VECTOR, MESSAGES, Message, Nearby, WireError, decode, encode
 
 settings.register_profile("ci", max_examples=150, derandomize=True, deadline=None,
                           suppress_health_check=[HealthCheck.too_slow])
@@ -64,8 +64,10 @@ def good_message(kind: str) -> dict[str, Any]:
 def check_record(msg: Message) -> None:
     """What a receiver may believe of any decoded message: typed, finite, bounded."""
     assert isinstance(msg, tuple(MESSAGES.values()))
+    for inner in (*msg.states, *msg.plans) if isinstance(msg, Nearby) else ():
+        check_record(inner)  # what a Nearby relays passes as if it had come alone
     for name, value in msg.body().items():
-        if isinstance(value, bool) or value is None:
+        if isinstance(value, bool) or value is None or isinstance(msg, Nearby) and name in ("states", "plans"):
             continue
         if isinstance(value, int):
             assert 0 <= value <= MAX_INT, name

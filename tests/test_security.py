@@ -99,6 +99,7 @@ def test_each_identity_owns_its_keys_only():
     assert cmd_holders == {"orchestrator", "operator"}
     state_holders = {name for name, g in table.items() if keys.state() in g.put}
     assert state_holders == {"sim", "mocap"}
+    assert {name for name, g in table.items() if keys.nearby() in g.put} == {"sim", "mocap"}  # what agents hear
     acl = access_control(SWARM, DRONES)
     assert acl["default_permission"] == "deny"
     assert {s["id"] for s in acl["subjects"]} == set(identities(DRONES))
@@ -164,10 +165,10 @@ def test_only_the_owner_may_put_on_its_keys(pki, router):
     keys = Keys(SWARM)
     forged = {  # identity -> (keys it must not put on, one key it owns)
         agent_identity("cf2"): ([keys.setpoint("cf1"), keys.plan("cf1"), keys.telemetry("cf1"), keys.state("cf1", "c0_0"),
-                                 keys.clock(), keys.cmd("all"), keys.event("sim"), keys.mocap("cf1")],
+                                 keys.nearby("cf1"), keys.clock(), keys.cmd("all"), keys.event("sim"), keys.mocap("cf1")],
                                 keys.setpoint("cf2")),
         "sim": ([keys.cmd("all"), keys.setpoint("cf1"), keys.event("radio")], keys.clock()),
-        "radio": ([keys.state("cf1", "c0_0"), keys.cmd("cf1")], keys.link("cf1")),
+        "radio": ([keys.state("cf1", "c0_0"), keys.nearby("cf1"), keys.cmd("cf1")], keys.link("cf1")),
         "emulator": ([keys.state("cf1", "c0_0"), keys.cmd("all")], keys.mocap("cf1")),
         "mocap": ([keys.clock(), keys.cmd("all")], keys.mocap_status()),
         "central": ([keys.cmd("all"), keys.state("cf1", "c0_0")], keys.setpoint("cf3")),

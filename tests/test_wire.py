@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from swarm_common.wire import (
-    CELL_SIZE, MAX_INT, MESSAGES, Clock, Command, Event, LinkStats, MocapStatus, PlanMsg, Pose, Setpoint, State, Telemetry,
-    Keys, Sequencer, WireError, cells_within, decode, drone_ids, encode, key_mismatch,
+    MAX_INT, MESSAGES, Clock, Command, Event, LinkStats, MocapStatus, Nearby, PlanMsg, Pose, Setpoint, State, Telemetry,
+    Keys, Sequencer, WireError, decode, drone_ids, encode, key_mismatch,
 )
 
 DRONES = {"cf1", "cf2", "cf3"}
@@ -27,6 +27,10 @@ GOOD = [
     Pose(name="body1", frame=10, t=0.1, pos=np.array([0.0, 0.0, 0.1])),
     MocapStatus(frame_rate=100.0, frames=10, rejected=0, lost=["body2"]),
     LinkStats(drone="cf1", phase="flying", connected=True, sent=100, link_quality=98.0, latency_ms=4.0),
+    Nearby(drone="cf1", tick=3, states=[
+        State(drone="cf1", tick=3, t=0.3, pos=np.array([1.0, 2.0, 1.5]), vel=np.array([0.5, 0.0, 0.0]), seq=7),
+        State(drone="cf2", tick=3, t=0.3, pos=np.array([1.5, 2.0, 1.5]), vel=np.zeros(3), seq=8)],
+        plans=[PlanMsg(drone="cf2", tick=2, t0=0.2, dt=0.1, states=np.ones((21, 6)), seq=40, stamp=1.5)]),
 ]
 
 
@@ -34,13 +38,21 @@ def raw(msg) -> dict:
     return msgpack.unpackb(encode(msg), raw=False)
 
 
+def same_body(got: dict, sent: dict) -> bool:
+    """Field by field: numbers equal, lists of numbers close, nested bodies (a Nearby's) alike."""
+    def alike(a, b):
+        if isinstance(b, list) and b and isinstance(b[0], dict):
+            return len(a) == len(b) and all(same_body(x, y) for x, y in zip(a, b))
+        return np.allclose(a, b) if isinstance(b, list) and b and not isinstance(b[0], str) else a == b
+    return got.keys() == sent.keys() and all(alike(got[name], value) for name, value in sent.items())
+
+
 @pytest.mark.parametrize("msg", GOOD, ids=lambda m: m.kind)
 def test_every_message_round_trips(msg):
-    back = decode(encode(msg), type(msg), DRONES)
-    for name, value in msg.body().items():
-        got = back.body()[name]
-        assert np.allclose(got, value) if isinstance(value, list) and value and not isinstance(value[0], str) \
-            else got == value
+    assert same_body(decode(encode(msg), type(msg), DRONES).body(), msg.body())
+
+
+NEAR = raw(GOOD[-1])  # the Nearby message's map
 
 
 def tampered(which: str, **changes) -> bytes:
@@ -179,13 +191,6 @@ def test_a_plan_of_up_to_a_thousand_steps_is_taken_and_a_longer_one_refused():
         decode(tampered("plan", states=[0.5] * (6 * 1002)), PlanMsg, DRONES)
 
 
-def test_cells_within_gives_none_exactly_past_its_limit():
-    """A radius r spans at most (2 r / CELL_SIZE + 2)^2 cells: 16 at r = 1 m."""
-    assert CELL_SIZE == 1.0
-    assert cells_within([0.3, 0.3, 1.0], 1.0, limit=16) is not None
-    assert cells_within([0.3, 0.3, 1.0], 1.0, limit=15) is None
-
-
 def test_bounds_are_inclusive_and_what_lies_past_them_is_refused():
     """Each bound as the contract states it: the value at the bound is taken, the next one is not."""
     assert decode(tampered("plan", dt=1e-3), PlanMsg, DRONES).dt == 1e-3
@@ -195,13 +200,11 @@ def test_bounds_are_inclusive_and_what_lies_past_them_is_refused():
     assert decode(tampered("state", pos=[1e6, -1e6, 0.0]), State, DRONES).pos[0] == 1e6
     with pytest.raises(WireError, match="pos: not finite or beyond"):
         decode(tampered("state", pos=[1.000001e6, 0.0, 0.0]), State, DRONES)
-    many = [f"d{i}" for i in range(256)]
-    assert len(decode(tampered("state", in_range=many), State, None).in_range) == 256
-    with pytest.raises(WireError, match="state.in_range: expected a list of drone ids"):
-        decode(tampered("state", in_range=many + ["d256"]), State, None)
-    assert decode(tampered("state", in_range=["d" * 64]), State, None).in_range == ["d" * 64]
-    with pytest.raises(WireError, match="state.in_range: expected a list of drone ids"):
-        decode(tampered("state", in_range=["d" * 65]), State, None)
+    own = NEAR["states"][0]
+    many = [{**own, "drone": f"d{i}"} for i in range(256)]
+    assert len(decode(tampered("nearby", drone="d0", states=many, plans=[]), Nearby, None).states) == 256
+    with pytest.raises(WireError, match="nearby.states: expected a list of at most 256 maps"):
+        decode(tampered("nearby", drone="d0", states=many + [{**own, "drone": "d256"}], plans=[]), Nearby, None)
 
 
 def test_an_error_quotes_a_bad_value_short():
@@ -240,6 +243,8 @@ def test_each_message_belongs_on_its_key_and_nowhere_else():
     assert key_mismatch(setpoint, keys.setpoint("cf1")) and key_mismatch(telemetry, keys.telemetry("cf2"))
     assert key_mismatch(command, keys.cmd("cf2")) is None and key_mismatch(command, keys.cmd("all"))
     assert key_mismatch(clock, "anything/at/all") is None  # the clock has one key, with no drone in it
+    assert keys.nearby("cf1") == "swarm/s1/nearby/cf1" and key_mismatch(GOOD[-1], keys.nearby("cf1")) is None
+    assert key_mismatch(GOOD[-1], keys.nearby("cf2")) == "nearby for cf1 on key swarm/s1/nearby/cf2"
 
 
 def test_drone_ids_and_sequence_numbers():
@@ -262,10 +267,21 @@ def test_drone_ids_and_sequence_numbers():
     (tampered("cmd", pos=["x", 0.0]), "cmd.pos: expected a finite number in [-1e+06, 1e+06], got 'x'"),
     (tampered("pose", name=""), "pose: empty rigid-body name"),
     (tampered("mocap", lost=[1, 2]), "mocap.lost: expected a list of body names"),
-    (tampered("state", in_range=["cf2", "cf2"]), "state.in_range: a drone named twice, or the drone itself"),
-    (tampered("state", in_range=["cf1"]), "state.in_range: a drone named twice, or the drone itself"),
-    (tampered("state", in_range=["all"]), "state.in_range: expected a list of drone ids"),
-    (tampered("state", in_range=["cf9"]), "state.in_range: an unknown drone id"),
+    (tampered("nearby", states=[]), "nearby.states: the first state must be the drone's own"),
+    (tampered("nearby", drone="cf2"), "nearby.states: the first state must be the drone's own"),
+    (tampered("nearby", states=[NEAR["states"][0]] * 2), "nearby.states: a drone twice, or a state of another tick"),
+    (tampered("nearby", tick=4), "nearby.states: a drone twice, or a state of another tick"),
+    (tampered("nearby", states=[{**NEAR["states"][0], "pos": [1.0]}]), "pos: expected a list of 3 numbers"),
+    (tampered("nearby", states=["cf1"]), "nearby.states: expected a list of at most 256 maps"),
+    (tampered("nearby", plans=[{**NEAR["plans"][0], "drone": "cf1"}]),
+     "nearby.plans: a drone twice, its own, or one whose state is not in it"),
+    (tampered("nearby", plans=[{**NEAR["plans"][0], "drone": "cf3"}]),
+     "nearby.plans: a drone twice, its own, or one whose state is not in it"),
+    (tampered("nearby", plans=[{**NEAR["plans"][0], "tick": 3}]), "nearby.plans: a plan not older than the states"),
+    (tampered("nearby", plans=[{**NEAR["plans"][0], "dt": 0.0}]),
+     "dt: expected a finite number in [0.001, 10], got 0.0"),
+    (tampered("nearby", states=[NEAR["states"][0], {**NEAR["states"][1], "drone": "cf9"}], plans=[]),
+     "nearby.states: an unknown drone id"),
     (tampered("clock", lost=["cf9"]), "clock.lost: an unknown drone id"),
     (tampered("clock", unapplied=["cf9"]), "clock.unapplied: an unknown drone id"),
     (tampered("plan", states=[0.0] * 7), "states: expected a flat list of 6 x (P+1) numbers, P <= 1000"),
@@ -323,42 +339,18 @@ def test_a_host_name_is_kept_and_vectors_arrive_as_floats():
 def test_every_key_without_arguments_is_the_wildcard_over_its_kind():
     keys = Keys("Lab7")
     assert [keys.state(), keys.plan(), keys.setpoint(), keys.telemetry(), keys.cmd(), keys.event(), keys.mocap(),
-            keys.link(), keys.clock(), keys.mocap_status()] == [
+            keys.link(), keys.clock(), keys.mocap_status(), keys.nearby()] == [
         "swarm/Lab7/state/*/*", "swarm/Lab7/plan/*", "swarm/Lab7/setpoint/*", "swarm/Lab7/telemetry/*",
         "swarm/Lab7/cmd/*", "swarm/Lab7/event/*", "swarm/Lab7/mocap/*", "swarm/Lab7/link/*", "swarm/Lab7/clock",
-        "swarm/Lab7/mocap-status"]
+        "swarm/Lab7/mocap-status", "swarm/Lab7/nearby/*"]
     assert Keys("X").state(cell="c0_0") == "swarm/X/state/c0_0/*" and Keys("X").state("cf1") == "swarm/X/state/*/cf1"
-
-
-def brute_force_cells(pos: list[float], radius: float, size: float) -> set[str]:
-    """Every cell whose nearest point to ``pos`` lies within ``radius``, by scanning a wide square."""
-    out = set()
-    reach = int(radius / size) + 3
-    cx, cy = math.floor(pos[0] / size), math.floor(pos[1] / size)
-    for ix in range(cx - reach, cx + reach + 1):
-        for iy in range(cy - reach, cy + reach + 1):
-            nearest = np.clip(pos[:2], [ix * size, iy * size], [(ix + 1) * size, (iy + 1) * size])
-            if np.hypot(*(np.asarray(pos[:2]) - nearest)) <= radius:
-                out.add(f"c{ix}_{iy}")
-    return out
 
 
 @pytest.mark.parametrize("size", [0.5, 1.0, 2.0])
 def test_cells_follow_the_cell_size(monkeypatch, size):
-    """Cell keys and the cells within a range, for other cell sizes than the shipped 1 m too."""
+    """Cell keys, for other cell sizes than the shipped 1 m too."""
     import swarm_common.wire as wire
 
     monkeypatch.setattr(wire, "CELL_SIZE", size)
     assert wire.cell_of([3.0, -1.0, 1.0]) == f"c{math.floor(3.0 / size)}_{math.floor(-1.0 / size)}"
-    rng = np.random.default_rng(1)
-    for _ in range(100):
-        pos, radius = list(rng.uniform(-9, 9, 3)), float(rng.uniform(0.05, 3.0))
-        assert wire.cells_within(pos, radius) == brute_force_cells(pos, radius, size)
-    # Cells are half-open, [i, i + 1) x CELL_SIZE as cell_of's floor makes them: from the centre of
-    # c0_0, the points at exactly the radius lie in c1_0 and c0_1 (listed), while c-1_0 and c0_-1
-    # only come arbitrarily close (not listed).
-    edge = [size / 2, size / 2, 1.0]
-    assert wire.cells_within(edge, size / 2) == {"c0_0", "c1_0", "c0_1"}
-    cells = (2 / size + 2) ** 2  # the most cells a 1 m range can touch
-    assert wire.cells_within([0.1, 0.1, 0.0], 1.0, limit=math.ceil(cells)) is not None
-    assert wire.cells_within([0.1, 0.1, 0.0], 1.0, limit=math.ceil(cells) - 1) is None
+    assert wire.cell_of([size / 2, size / 2, 1.0]) == "c0_0" and wire.cell_of([size, 0.0, 0.0]) == "c1_0"  # half-open

@@ -1,0 +1,113 @@
+"""A communication range's traffic, relayed by the states' source (docs/wire.md, "Nearby").
+
+With ``swarm.comm_radius`` set, an agent hears only the drones within that range. The states'
+source (the simulator's bridge, the mocap bridge) knows where every drone is, so each control
+step it sends each agent one ``Nearby`` message on ``nearby/<drone>``: that drone's state, the
+states of the drones within range, and the newest plans of the nearest of them, which it takes
+in from ``plan/*`` as their agents publish them. An agent's traffic per step is then one
+message whatever the swarm's size, and nobody declares or drops subscriptions as drones move
+(each declaration costs every Zenoh peer CPU: docs/nmpc.md).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+import numpy as np
+import zenoh
+
+from swarm_common.bus import MAX_PAYLOAD, TRAFFIC, BadMessages, PhysicalBounds, TickOrder, subscribe
+from swarm_common.wire import Keys, Nearby, PlanMsg, Sequencer, State, encode
+
+log = logging.getLogger("swarm.nearby")
+STATE_BYTES = 160  # a State's body on the wire, at most (drone id up to 64 characters)
+HEADER_BYTES = 1024  # a Nearby's own fields, and room to spare
+
+
+def plan_bytes(plan: PlanMsg) -> int:
+    """What ``plan`` adds to a Nearby message, at most (msgpack: 9 bytes per float)."""
+    return 9 * plan.states.size + 160
+
+
+class NearbyRelay:
+    """Per control step, one ``Nearby`` per drone: within ``radius`` (m), by the states it is given.
+
+    States come in drone order, so a receiver that breaks distance ties by listing order (as
+    ``agent/observation.py`` does) sees the drones in their id order. Plans go nearest first, as
+    many as a message holds (``MAX_PAYLOAD``): the K nearest a controller chooses are always among them
+    unless K plans of its horizon do not fit, which is logged once.
+    """
+
+    def __init__(self, session: zenoh.Session, keys: Keys, drones: list[str], radius: float, neighbours: int,
+                 bad: BadMessages, order: TickOrder, bounds: PhysicalBounds | None = None) -> None:
+        """``neighbours``: the K a controller chooses (the plans a message must hold); ``order``:
+        which plan ticks to believe (the simulator's ceiling: none newer than the states out)."""
+        self.radius, self.neighbours = radius, neighbours
+        self.lock = threading.Lock()
+        self.plans: dict[str, dict[int, PlanMsg]] = {}  # drone -> tick -> plan (the last few ticks)
+        self.publishers = {d: session.declare_publisher(keys.nearby(d)) for d in drones}
+        self.sub = subscribe(session, keys.plan(), PlanMsg, self._on_plan, bad, set(drones), order=order,
+                             bounds=bounds)
+        self.sent = 0  # Nearby messages put
+        self.short = 0  # messages that could not hold the plans of the K nearest
+        self.seq = Sequencer()
+
+    def _on_plan(self, msg: PlanMsg, key: str) -> None:
+        with self.lock:
+            history = self.plans.setdefault(msg.drone, {})
+            history[msg.tick] = msg  # (a plan resent for a repeated lockstep tick files where it was)
+            for old in [t for t in history if t < msg.tick - 3]:
+                del history[old]
+
+    def _plan_before(self, drone: str, tick: int) -> PlanMsg | None:
+        """``drone``'s newest plan of a tick before ``tick``: what a step of ``tick`` uses (in
+        lockstep the plan of tick-1, also when the simulator repeats a tick after some drones
+        have made their plans of it). The caller holds the lock."""
+        ticks = [t for t in self.plans.get(drone, ()) if t < tick]
+        return self.plans[drone][max(ticks)] if ticks else None
+
+    def messages(self, states: list[State]) -> list[Nearby]:
+        """The Nearby message of each drone in ``states`` (one tick's, in drone order)."""
+        if not states:
+            return []
+        pos = np.array([s.pos for s in states])
+        tick = states[0].tick
+        with self.lock:
+            plans = {s.drone: self._plan_before(s.drone, tick) for s in states}
+        out = []
+        for i, own in enumerate(states):
+            dist = np.linalg.norm(pos - pos[i], axis=1)  # (as agent/observation.py's choose_neighbours: the same bits)
+            near = [j for j in np.flatnonzero(dist <= self.radius).tolist() if j != i]
+            budget = MAX_PAYLOAD - HEADER_BYTES - STATE_BYTES * (len(near) + 1)
+            relayed = []
+            for j in sorted(near, key=lambda j: dist[j]):  # (stable: ties in drone order)
+                plan = plans[states[j].drone]
+                if plan is None:
+                    continue
+                budget -= plan_bytes(plan)
+                if budget < 0:
+                    if len(relayed) < self.neighbours:
+                        self.short += 1
+                        if self.short == 1:
+                            log.warning("a Nearby message holds the plans of only %d drones, fewer than the %d "
+                                        "neighbours a controller chooses: shorten the horizon or the range", len(relayed),
+                                        self.neighbours)
+                    break
+                relayed.append(plan)
+            out.append(Nearby(drone=own.drone, tick=own.tick, states=[own, *(states[j] for j in near)],
+                              plans=relayed))
+        return out
+
+    def publish(self, states: list[State]) -> None:
+        """Put each drone's Nearby message (``states``: one tick's, stamped, in drone order)."""
+        for msg in self.messages(states):
+            payload = encode(self.seq.stamp(msg))
+            self.publishers[msg.drone].put(payload)
+            TRAFFIC.put_out(len(payload))
+            self.sent += 1
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        for pub in self.publishers.values():
+            pub.undeclare()
