@@ -282,7 +282,7 @@ def run_fly(
         **about, "wall_time_s": wall,
         "flight_wall_time_s": flight_wall, "cpu_fraction": cpu, "phases": dict(phases()),
         "links": {d: s.body() for d, s in links.items()}, "events": recorder.events,
-        "bad_messages": dict(recorder.bad.counts),
+        "intake": recorder.intake(), "bad_messages": dict(recorder.bad.counts),
         "bad_reasons": recorder.bad.reasons(), "faults": [f.__dict__ for f in faults or []],
         "exit_codes": run.exit_codes(),
     }

@@ -58,9 +58,11 @@ def final_state(entries, drone):
     return by_drone(entries, "state", drone)[-1]
 
 
-@pytest.mark.parametrize("physics", ["point-mass", "crazyflow"])
-def test_three_drones_take_off_cross_the_forest_and_land_past_the_plane(crazyflies, tmp_path, physics):
-    forest = load_scenario("small-forest", OVERLAYS[physics])
+@pytest.mark.parametrize("physics, comm_radius", [("point-mass", None), ("crazyflow", None), ("point-mass", 1.2)],
+                         ids=["point-mass", "crazyflow", "point-mass-ranged"])
+def test_three_drones_take_off_cross_the_forest_and_land_past_the_plane(crazyflies, tmp_path, physics, comm_radius):
+    """Ranged: the agents hear only the Nearby messages the mocap bridge relays (``--comm-radius``)."""
+    forest = load_scenario("small-forest", OVERLAYS[physics]).with_overrides(swarm={"comm_radius": comm_radius})
     out = run_fly(crazyflies, forest, emulate=True, runs_root=tmp_path, progress=False, physics=physics)
     record = load_record(out.run_dir / "emulator.jsonl")
     rec = load_run(out.run_dir)
@@ -88,6 +90,9 @@ def test_three_drones_take_off_cross_the_forest_and_land_past_the_plane(crazyfli
     # The record's flight is the agents' part, from the hand-over (the drones airborne at t = 0), so
     # that its metrics compare with a simulated flight's: not the drones on the ground, taking off.
     assert rec.trajectory.t[0] == 0.0 and (rec.trajectory.pos[0, :, 2] > 0.8).all()
+    if comm_radius is not None:  # each agent took in its own state and those in range, nothing beyond
+        intake = rec.info["intake"]
+        assert all(intake[d]["received"] > 50 and intake[d]["overheard"] == 0 for d in ("cf1", "cf2", "cf3"))
 
 
 def test_a_killed_agent_hovers_then_lands_and_a_drone_without_mocap_lands(crazyflies, forest, tmp_path):

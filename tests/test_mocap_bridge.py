@@ -19,7 +19,7 @@ from mocap_bridge.sources import BodyFrame
 from orchestrator.distributed import _child_env, free_port
 from swarm_common.bus import BusConfig, on_zenoh_thread, open_session
 from swarm_common.schema import ConfigError, build
-from swarm_common.wire import Event, Keys, MocapStatus, Pose, Sequencer, State, WireError, decode, encode
+from swarm_common.wire import Event, Keys, MocapStatus, Nearby, PlanMsg, Pose, Sequencer, State, WireError, decode, encode
 
 pytestmark = pytest.mark.slow  # processes or closed-loop flights: `make test-fast` skips them
 
@@ -350,3 +350,46 @@ def test_bridge_reads_the_motioncapture_mock_in_process(hub):
         bridge.close()
         watch.close()
     assert not runner.is_alive()
+
+
+def test_with_a_range_the_bridge_relays_one_nearby_message_per_drone_and_tick(hub):
+    """``--comm-radius``: at 50 states a second, each drone's Nearby still goes once per tick, with
+    the drones within range and a plan its agent put on ``plan/<drone>``."""
+    port, session = hub
+    keys = Keys("mocaprelay")
+    got: dict[str, list[Nearby]] = {}
+    cond = threading.Condition()
+
+    def on_nearby(sample) -> None:
+        msg = decode(sample.payload.to_bytes(), Nearby)
+        with cond:
+            got.setdefault(msg.drone, []).append(msg)
+            cond.notify_all()
+
+    sub = session.declare_subscriber(keys.nearby(), on_zenoh_thread(on_nearby))
+    config = MocapConfig(bodies=(("cf1", "cf1"), ("cf2", "cf2"), ("cf3", "cf3")), source="mock", rate=50.0,
+                         comm_radius=1.0, neighbours=2,
+                         options=(("rigid_bodies", "cf1(0,0,1,1,0,0,0);cf2(0.5,0,1,1,0,0,0);cf3(5,0,1,1,0,0,0)"),))
+    bridge = MocapBridge(config, BusConfig(hub_port=port), "mocaprelay")
+    runner = threading.Thread(target=bridge.run, daemon=True)
+    runner.start()
+    try:
+        with cond:
+            assert cond.wait_for(lambda: len(got.get("cf1", [])) >= 3, 10), "no Nearby messages"
+            tick = got["cf1"][-1].tick
+        planned = PlanMsg(drone="cf2", tick=tick, t0=tick * 0.1, dt=0.1, states=np.zeros((21, 6)))
+        session.put(keys.plan("cf2"), encode(Sequencer().stamp(planned)))
+        with cond:
+            assert cond.wait_for(lambda: any(p.tick == tick for m in got["cf1"] for p in m.plans), 10), \
+                "cf2's plan never relayed to cf1"
+            cf1, cf3 = list(got["cf1"]), list(got["cf3"])
+        ticks = [m.tick for m in cf1]
+        assert ticks == sorted(set(ticks))  # one message per tick, though 5 states per tick went out
+        assert all(m.heard() == ["cf1", "cf2"] for m in cf1) and all(m.heard() == ["cf3"] for m in cf3)
+        assert all(p.drone == "cf2" and p.tick < m.tick for m in cf1 for p in m.plans)
+        assert bridge.relay.sent >= len(cf1) + len(cf3) and bridge.bad.total == 0
+    finally:
+        bridge.stop()
+        runner.join(5)
+        bridge.close()
+        sub.undeclare()
