@@ -148,3 +148,45 @@ def test_progress_bar_shows_runs_elapsed_and_eta(capsys):
     bar.close()
     err = capsys.readouterr().err
     assert "4/10 runs" in err and "5/10 runs" in err and "elapsed" in err and "ETA" in err
+
+
+TINY = """
+name = "tiny"
+[region]
+length = 2.0
+width = 6.0
+[swarm]
+n_agents = 3
+comm_radius = 1.5
+[obstacles]
+density = 0.0
+[start]
+center = [-0.5, 3.0, 1.5]
+size = [0.6, 2.0, 0.6]
+min_separation = 0.5
+[mission]
+duration = 12.0
+"""
+
+
+@pytest.mark.slow
+def test_swarm_size_flies_each_n_in_real_time_reports_it_and_resumes(tmp_path):
+    """``swarm experiment swarm-size``: one real-time flight per N (processes over Zenoh), a report
+    row each with its cost, JSON without NaN; run again, it flies nothing and rebuilds the same."""
+    from orchestrator.experiments.swarm_size import LOG_NAME, run_swarm_size
+
+    (tmp_path / "tiny.toml").write_text(TINY)
+    scenario = str(tmp_path / "tiny.toml")
+    report = run_swarm_size((2, 3), 1, tmp_path / "out", scenario=scenario, progress=False)
+    results = json.loads((tmp_path / "out" / "results.json").read_text())
+    flights = {f["agents"]: f for f in results["flights"]}
+    assert sorted(flights) == [2, 3] and all(f["completed"] and f["collisions"] == 0 for f in flights.values())
+    assert all(f["steps"] > 0 and f["cpu_ms_per_step"] > 0 and f["load_at_start"] is not None
+               for f in flights.values())
+    text = report.read_text()
+    assert "| 2 | 0 |" in text and "| 3 | 0 |" in text and "swarm-size.png" in text
+    assert matplotlib.image.imread(tmp_path / "out" / "swarm-size.png").shape[0] > 100
+    log = (tmp_path / "out" / "runs" / LOG_NAME).read_text()
+    run_swarm_size((2, 3), 1, tmp_path / "out", scenario=scenario, progress=False)
+    assert (tmp_path / "out" / "runs" / LOG_NAME).read_text() == log  # nothing flown again
+    assert json.loads((tmp_path / "out" / "results.json").read_text())["flights"] == results["flights"]

@@ -173,22 +173,7 @@ def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = 
             info = load_run(out.run_dir).info
         if runs_root:
             print(f"[bench loop] run record: {out.run_dir}", file=sys.stderr)
-        agents = [v for k, v in info["cpu_fraction"].items() if k.startswith("cf")]
-        rss = [v for k, v in info["rss_mb"].items() if k.startswith("cf")]
-        intake = list(info["received_per_second"].values())
-        loop = info["loop_latency"]
-        rows.append({"agents": n, "rate_hz": 1 / base.mission.dt, **loop,
-                     "missed_fraction": loop["missed"] / max(loop["steps"], 1),
-                     "solve_median_ms": info["solve_time_s"]["median"] * 1e3,
-                     "solve_p99_ms": info["solve_time_s"]["p99"] * 1e3,
-                     "cpu_per_agent": float(np.mean(agents)), "cpu_sim": info["cpu_fraction"].get("sim", 0.0),
-                     "router_percent": 100 * info["cpu_fraction"].get("router", 0.0),  # the run's router (secure, routed)
-                     "cpu_ms_per_step": float(np.mean(agents)) * base.mission.dt * 1e3,
-                     "rss_mb_per_agent": float(np.mean(rss)) if rss else float("nan"),
-                     "startup_s": info["startup_s"],
-                     "received_per_agent_per_s": float(np.mean(intake)) if intake else float("nan"),
-                     "messages_per_s": info["messages_per_second"],
-                     "collisions": out.summary.agent_collisions + out.summary.obstacle_collisions})
+        rows.append(loop_row(info, n, base.mission.dt, out.summary.agent_collisions + out.summary.obstacle_collisions))
         print(format_loop_table(rows[-1:]).splitlines()[-1], file=sys.stderr)
     print(format_loop_table(rows))
     if json_path:
@@ -198,6 +183,26 @@ def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = 
                        "solver": base.nmpc.solver, "results": rows}, fh, indent=2)
         print(f"wrote {json_path}")
     return rows
+
+
+def loop_row(info: dict, n: int, dt: float, collisions: int) -> dict:
+    """What a real-time flight of ``n`` agent processes cost, from its run record's ``info``
+    (run.json): missed steps, latency, solve times, CPU, memory and intake per agent, start-up."""
+    agents = [v for k, v in info["cpu_fraction"].items() if k.startswith("cf")]
+    rss = [v for k, v in info["rss_mb"].items() if k.startswith("cf")]
+    intake = list(info["received_per_second"].values())
+    loop = info["loop_latency"]
+    return {"agents": n, "rate_hz": 1 / dt, **loop,
+            "missed_fraction": loop["missed"] / max(loop["steps"], 1),
+            "solve_median_ms": info["solve_time_s"]["median"] * 1e3,
+            "solve_p99_ms": info["solve_time_s"]["p99"] * 1e3,
+            "cpu_per_agent": float(np.mean(agents)), "cpu_sim": info["cpu_fraction"].get("sim", 0.0),
+            "router_percent": 100 * info["cpu_fraction"].get("router", 0.0),  # the run's router (secure, routed)
+            "cpu_ms_per_step": float(np.mean(agents)) * dt * 1e3,
+            "rss_mb_per_agent": float(np.mean(rss)) if rss else float("nan"),
+            "startup_s": info["startup_s"],
+            "received_per_agent_per_s": float(np.mean(intake)) if intake else float("nan"),
+            "messages_per_s": info["messages_per_second"], "collisions": collisions}
 
 
 def format_loop_table(rows: list[dict]) -> str:

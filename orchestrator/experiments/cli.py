@@ -20,7 +20,7 @@ from orchestrator.experiments.report import (
 from orchestrator.experiments.runner import (
     Invocation, append_log, clock_text, fly_pending, is_finished, plan_jobs, read_log,
 )
-from orchestrator.experiments.sets import SETS, ExperimentSet
+from orchestrator.experiments.sets import SETS, SWARM_SIZES, ExperimentSet
 from orchestrator.experiments.sweep import DEFAULT_MODELS, MODELS
 from swarm_common.scenario import PLANTS, SOLVERS
 from swarm_common.cli import add_scenario_args, add_secure_args, at_least, load_from_args, positive_seconds
@@ -73,15 +73,28 @@ def run_experiment(
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
+    command = "swarm experiment " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["experiment"] else None
+    if args.set == "swarm-size":
+        from orchestrator.experiments.swarm_size import SCENARIO, run_swarm_size
+
+        if args.models:
+            raise ValueError("--models does not apply to swarm-size: it flies the decentralized NMPC, one process "
+                             "per drone")
+        started = time.perf_counter()
+        report = run_swarm_size(tuple(args.sizes or SWARM_SIZES), args.seeds or 2, args.out, args.runs,
+                                args.scenario or SCENARIO, command)
+        print(f"report: {report} ({clock_text(time.perf_counter() - started)})")
+        return 0
+    if args.sizes:
+        raise ValueError("--sizes applies to `swarm experiment swarm-size` only")
     models = tuple(args.models) if args.models else None
     kwargs = {"models": models} if models else {}
     if args.set == "compare":
         kwargs["scenario"] = args.scenario or "forest-c"
     elif args.scenario:
-        raise ValueError("--scenario applies to `swarm experiment compare` only")
+        raise ValueError("--scenario applies to `swarm experiment compare` and `swarm-size` only")
     exp = SETS[args.set](**kwargs)
-    command = "swarm experiment " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["experiment"] else None
-    result = run_experiment(exp, args.seeds, args.out, args.workers, args.runs, command)
+    result = run_experiment(exp, args.seeds or 10, args.out, args.workers, args.runs, command)
     print(f"report: {result.report} ({result.runs_flown} runs flown, {result.runs_reused} "
           f"reused, {clock_text(result.wall_time)})")
     return 1 if result.failures else 0
@@ -135,14 +148,21 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 def add_cli(sub: argparse._SubParsersAction) -> None:
     """Register ``swarm experiment``, ``sweep``, ``compare``, ``bench`` and ``tune-pf``."""
-    p = sub.add_parser("experiment", help="the paper's experiments (density, scalability, compare) as a report")
-    p.add_argument("set", choices=tuple(SETS), help="density: forests A/B/C; scalability: dref-*/vref-*; "
-                   "compare: PF vs NMPC on one scenario")
-    p.add_argument("--seeds", type=at_least(1), default=10, help="seeds 0..N-1 per case and model (default 10)")
-    p.add_argument("--workers", type=at_least(1), default=os.cpu_count(), help="parallel runs (default: all cores)")
+    p = sub.add_parser("experiment", help="the paper's experiments (density, scalability, compare) and the swarm's "
+                       "size (swarm-size) as a report")
+    p.add_argument("set", choices=(*SETS, "swarm-size"), help="density: forests A/B/C; scalability: dref-*/vref-*; "
+                   "compare: PF vs NMPC on one scenario; swarm-size: the decentralized NMPC over N agents, one "
+                   "process each, in real time (docs/report/swarm-size)")
+    p.add_argument("--seeds", type=at_least(1), default=None,
+                   help="seeds 0..N-1 per case and model (default 10; swarm-size: 2 per agent count)")
+    p.add_argument("--workers", type=at_least(1), default=os.cpu_count(),
+                   help="parallel runs (default: all cores; swarm-size flies one at a time)")
     p.add_argument("--out", default=None, help="report folder (default reports/<set>)")
     p.add_argument("--runs", default=None, help="run records folder (default <out>/runs)")
-    p.add_argument("--scenario", default=None, help="compare: the scenario (default forest-c)")
+    p.add_argument("--scenario", default=None, help="compare: the scenario (default forest-c); swarm-size: the "
+                   "scenario scaled to each N (default swarm-50)")
+    p.add_argument("--sizes", type=at_least(1), nargs="+", default=None,
+                   help=f"swarm-size only: the agent counts (default {' '.join(map(str, SWARM_SIZES))})")
     p.add_argument("--models", nargs="+", choices=tuple(MODELS), default=None,
                    help="override the set's models (default: the set's own: PF and both NMPC modes; scalability: PF "
                         "and the centralized NMPC, as the paper)")

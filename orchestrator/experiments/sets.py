@@ -134,6 +134,8 @@ class ExperimentSet:
 
 
 ALL_MODELS = ("pf", "nmpc-centralized", "nmpc-decentralized")
+# ``swarm experiment swarm-size`` (orchestrator/experiments/swarm_size.py): its agent counts.
+SWARM_SIZES = (5, 10, 20, 50)
 # The paper ran its sweeps with PF and its (centralized) NMPC (section 2.3, Supplementary Fig. 2).
 SCALABILITY_MODELS = ("pf", "nmpc-centralized")
 

@@ -1,0 +1,202 @@
+"""``swarm experiment swarm-size``: the decentralized swarm over N = 5 .. 50, in processes, in real time.
+
+The paper's scalability section sweeps d_ref and v_ref (``swarm experiment scalability``); its
+future work asks for costs independent of the number of agents. This experiment flies the
+scale case, ``swarm-50`` (a 1.5 m communication range; the start box widened with N, so what
+one agent hears stays the same), with one agent process per drone over Zenoh in real time, and
+reports per N both the flight (T, E_d, E_v, order, collisions, closest distances) and its cost
+(missed control steps, state-to-setpoint latency, solve time, CPU per agent per step, memory,
+start-up, intake). Flights go one at a time: each takes the whole machine. Each keeps its run
+record under ``<runs>/n<N>-s<seed>/``; one already there for the same world is not flown again.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from orchestrator.experiments.bench import loop_row
+from orchestrator.experiments.sets import SWARM_SIZES
+from swarm_common.runrecord import load_run, to_json
+from swarm_common.scenario import Scenario, load_scenario
+from swarm_common.world import make_world
+
+SCENARIO = "swarm-50"
+TARGET_CPU_MS = 1.5  # CPU per agent per control step the scale work aims at (docs/nmpc.md)
+LOG_NAME = "swarm-size-log.json"  # per flight: when it started and the load average then
+# (column title, row key, format): the report's one table, flight first, then cost.
+COLUMNS = (
+    ("N", "agents", "{:d}"), ("seed", "seed", "{:d}"), ("T (s)", "T", "{:.2f}"), ("E_d", "E_d", "{:.3f}"),
+    ("E_v", "E_v", "{:.3f}"), ("order", "order", "{:.3f}"), ("collisions", "collisions", "{:d}"),
+    ("closest drones (m)", "min_agent", "{:.3f}"), ("closest cylinder (m)", "min_obs", "{:.3f}"),
+    ("missed steps", "missed_text", "{}"), ("latency median / p99 (ms)", "latency_text", "{}"),
+    ("solve median / p99 (ms)", "solve_text", "{}"), ("CPU per agent per step (ms)", "cpu_ms_per_step", "{:.2f}"),
+    ("RSS per agent (MB)", "rss_mb_per_agent", "{:.0f}"), ("start-up (s)", "startup_s", "{:.1f}"),
+    ("taken in per agent per s", "received_per_agent_per_s", "{:.0f}"), ("load at start", "load_at_start", "{:.2f}"),
+)
+
+
+def recorded(run_dir: Path, scenario: Scenario, seed: int) -> bool:
+    """True if ``run_dir`` holds a complete real-time record of exactly this world."""
+    try:
+        json.loads((run_dir / "metrics.json").read_text())
+        info = json.loads((run_dir / "run.json").read_text())
+        toml = (run_dir / "scenario.toml").read_text()
+    except (OSError, ValueError):  # missing, torn or not text
+        return False
+    return (info.get("seed") == seed and info.get("clock") == "realtime" and "loop_latency" in info
+            and toml == make_world(scenario, seed).resolved_scenario().to_toml())
+
+
+def fly_one(scenario: Scenario, seed: int, run_dir: Path) -> None:
+    """One real-time flight; its record appears at ``run_dir`` only once complete."""
+    from orchestrator.distributed import run_distributed
+
+    partial = run_dir.parent / ".partial" / run_dir.name
+    shutil.rmtree(partial, ignore_errors=True)
+    out = run_distributed(scenario, "decentralized", "nmpc", seed, lockstep=False, runs_root=partial, progress=False)
+    shutil.rmtree(run_dir, ignore_errors=True)
+    out.run_dir.rename(run_dir)
+    shutil.rmtree(partial, ignore_errors=True)
+
+
+def row_of(run_dir: Path, n: int, seed: int, dt: float, load: float | None) -> dict:
+    """One flight's flight metrics and cost (``bench.loop_row``), from its record alone."""
+    info = load_run(run_dir).info
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    collisions = int(metrics["agent_collisions"]) + int(metrics["obstacle_collisions"])
+    row = {"seed": seed, "run": run_dir.name, **loop_row(info, n, dt, collisions),
+           "T": metrics["T"], "completed": metrics["completed"], "min_agent": metrics["min_agent_distance"],
+           "min_obs": metrics["min_obstacle_clearance"], "load_at_start": load,
+           **{k: metrics["mean"].get(k) for k in ("E_d", "E_v", "order")}}
+    row["missed_text"] = f"{row['missed']} / {row['steps']}"
+    row["latency_text"] = f"{row['median_ms']:.1f} / {row['p99_ms']:.1f}"
+    row["solve_text"] = f"{row['solve_median_ms']:.2f} / {row['solve_p99_ms']:.2f}"
+    return row
+
+
+def cell(row: dict, key: str, fmt: str) -> str:
+    value = row.get(key)
+    if value is None or (isinstance(value, float) and not np.isfinite(value)):
+        return "-"
+    return fmt.format(value)
+
+
+def markdown_table(rows: Sequence[dict]) -> str:
+    lines = ["| " + " | ".join(title for title, _, _ in COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
+    lines += ["| " + " | ".join(cell(r, key, fmt) for _, key, fmt in COLUMNS) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def write_figure(rows: Sequence[dict], path: Path) -> Path:
+    """CPU per agent per step and the latency's p99 over N, one point per flight."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (cpu, lat) = plt.subplots(1, 2, figsize=(10, 3.8))
+    n = [r["agents"] for r in rows]
+    cpu.plot(n, [r["cpu_ms_per_step"] for r in rows], "o", color="tab:blue", label="one flight")
+    cpu.axhline(TARGET_CPU_MS, color="tab:green", ls=":", label=f"target, {TARGET_CPU_MS:g} ms")
+    cpu.set(xlabel="agents N", ylabel="CPU per agent per control step (ms)", ylim=(0, None),
+            title="cost of one agent's control step")
+    lat.plot(n, [r["p99_ms"] for r in rows], "o", color="tab:red", label="p99, one flight")
+    lat.axhline(1e3 / rows[0]["rate_hz"], color="grey", ls="--", label="control period")
+    lat.set(xlabel="agents N", ylabel="state-to-setpoint latency (ms)", ylim=(0, None), title="latency")
+    for ax, where in ((cpu, "lower right"), (lat, "center right")):
+        ax.set_xticks(sorted(set(n)))
+        ax.grid(alpha=0.3)
+        ax.legend(loc=where)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def run_swarm_size(sizes: Sequence[int] = SWARM_SIZES, seeds: int = 2, out: Path | str | None = None,
+                   runs_dir: Path | str | None = None, scenario: str = SCENARIO, command: str | None = None,
+                   progress: bool = True) -> Path:
+    """Fly what is missing of N x seeds, then (re)write ``report.md``, ``results.json`` and the
+    figure under ``out`` from the run records; returns the report's path."""
+    if seeds < 1 or not sizes or min(sizes) < 1:
+        raise ValueError("swarm-size: need at least one seed and agent counts of at least 1")
+    out = Path(out) if out is not None else Path("reports") / "swarm-size"
+    runs = Path(runs_dir) if runs_dir is not None else out / "runs"
+    out.mkdir(parents=True, exist_ok=True)
+    runs.mkdir(parents=True, exist_ok=True)
+    log_path = runs / LOG_NAME
+    log = json.loads(log_path.read_text()) if log_path.is_file() else {}
+    base = load_scenario(scenario)
+    jobs = [(n, seed, base.with_agents(n), runs / f"n{n}-s{seed}") for n in sizes for seed in range(seeds)]
+    pending = [job for job in jobs if not recorded(job[3], job[2], job[1])]
+    started = time.perf_counter()
+    if progress:
+        print(f"swarm-size: {len(jobs)} flights, {len(jobs) - len(pending)} already recorded, {len(pending)} to fly "
+              f"(one at a time, real time)", file=sys.stderr, flush=True)
+    for i, (n, seed, sc, run_dir) in enumerate(pending, 1):
+        load = os.getloadavg()[0]
+        if progress:
+            print(f"[swarm-size {i}/{len(pending)}] {n} agents, seed {seed} (load average {load:.2f}) ...",
+                  file=sys.stderr, flush=True)
+        fly_one(sc, seed, run_dir)
+        log[run_dir.name] = {"started": time.strftime("%Y-%m-%d %H:%M:%S"), "load_at_start": round(load, 2)}
+        log_path.write_text(json.dumps(log, indent=1))  # as it goes: an interrupted sweep keeps what it flew
+        if progress:
+            r = row_of(run_dir, n, seed, sc.mission.dt, load)
+            print(f"[swarm-size {i}/{len(pending)}] {n} agents: missed {r['missed_text']}, CPU {r['cpu_ms_per_step']:.2f} "
+                  f"ms/step, latency p99 {r['p99_ms']:.1f} ms, collisions {r['collisions']}", file=sys.stderr, flush=True)
+    partial = runs / ".partial"
+    if partial.is_dir() and not any(partial.iterdir()):
+        partial.rmdir()
+    rows = [row_of(d, n, seed, sc.mission.dt, log.get(d.name, {}).get("load_at_start")) for n, seed, sc, d in jobs]
+    figure = write_figure(rows, out / "swarm-size.png")
+    command = command or f"swarm experiment swarm-size --sizes {' '.join(map(str, sizes))} --seeds {seeds}"
+    write_report(out, rows, figure, command, scenario, time.perf_counter() - started, len(pending))
+    (out / "results.json").write_text(to_json({"scenario": scenario, "sizes": list(sizes), "seeds": seeds,
+                                               "command": command, "flights": rows}))
+    return out / "report.md"
+
+
+def write_report(out: Path, rows: Sequence[dict], figure: Path, command: str, scenario: str, wall: float,
+                 flown: int) -> None:
+    by_n: dict[int, list[dict]] = {}
+    for r in rows:
+        by_n.setdefault(r["agents"], []).append(r)
+    cpu = {n: float(np.mean([r["cpu_ms_per_step"] for r in rs])) for n, rs in by_n.items()}
+    smallest = min(cpu)
+    lines = [
+        "# The decentralized swarm over its size: N agents, one process each, in real time",
+        "",
+        f"Command: `{command}` ({flown} flights flown by this invocation in {wall / 60:.1f} min; the load average at "
+        f"each flight's start is in the table). Machine: {os.cpu_count()} cores, {platform.platform()}.",
+        "",
+        f"Scenario `{scenario}` (`scenarios/{scenario}.toml`): a 1.5 m communication range, its start box widened "
+        "with N (`Scenario.with_agents`) so that the density, and what one agent hears, stays the same. Every "
+        "drone has its own agent process; the simulator bridge relays each agent its one Nearby message per "
+        "step (docs/wire.md, \"Nearby\"). Real time at 10 Hz, Zenoh peers on loopback, seeds 0.. per N.",
+        "",
+        "A step is missed when its setpoint reaches the recorder more than one period (100 ms) after its "
+        "state, or never. CPU per step is each agent process's user + system time over the flight divided by "
+        "its control steps: everything it does (Zenoh's threads, decoding, neighbour choice, the solve, "
+        "publishing). Taken in: states and plans per agent per second.",
+        "",
+        markdown_table(rows),
+        "",
+        f"![CPU per step and latency over N]({figure.name})",
+        "",
+        "CPU per agent per step, mean over the seeds, relative to N = "
+        f"{smallest}: " + ", ".join(f"N = {n}: {cpu[n]:.2f} ms ({cpu[n] / cpu[smallest]:.2f}x)" for n in sorted(cpu)),
+        "",
+        "Run records: the `runs` folder next to this report when it was made (not committed); "
+        "`swarm experiment swarm-size` with the same `--runs` rebuilds this report from them.",
+    ]
+    (out / "report.md").write_text("\n".join(lines) + "\n")
