@@ -19,10 +19,13 @@ import numpy as np
 
 from swarm_common.clock import HOST_NAME, MAX_HOST_NAME, wall_time
 
-SCHEMA_VERSION = 6  # 2: states on cell keys, Telemetry.overheard / neighbours; 3: event/<source>;
+SCHEMA_VERSION = 7  # 2: states on cell keys, Telemetry.overheard / neighbours; 3: event/<source>;
 # 4: Clock.lost and unapplied, Command.tick, the commands resume and writeoff; 5: Telemetry.host and its
 # traffic counters (messages_in, bytes_in, messages_out, bytes_out), Command.world and clock; 6: Nearby
-# (nearby/<drone>: a communication range's traffic, one message per agent and step), State.in_range gone
+# (nearby/<drone>: a communication range's traffic, one message per agent and step), State.in_range gone;
+# 7: a plan's states packed (bytes of little-endian float64, row by row), not a list of numbers
+PLAN_DTYPE = np.dtype("<f8")  # a plan's states on the wire: float64, so a plan arrives bit for bit as computed
+PLAN_ROW = 6 * PLAN_DTYPE.itemsize  # bytes per plan state (p, v)
 # A drone id is one key-expression chunk of ASCII letters, digits, - and _: cf1, drone-7 ("all" is
 # the command target of every drone, never a drone).
 DRONE_ID = re.compile(r"(?!all$)[A-Za-z][A-Za-z0-9_\-]*")
@@ -123,13 +126,14 @@ _NUMBER_TYPES = frozenset({int, float})
 
 
 def _vec(value: Any, n: int, name: str) -> np.ndarray:
+    """A short vector (a position, a velocity): n numbers, finite, within MAX_VECTOR."""
     # msgpack gives exactly int, float or bool: the types' set, built in C, is 6x faster than isinstance per item
     if not isinstance(value, list) or len(value) != n or not set(map(type, value)) <= _NUMBER_TYPES:
         raise WireError(f"{name}: expected a list of {n} numbers")
-    arr = np.asarray(value, dtype=float)
-    if not np.isfinite(arr).all() or np.abs(arr).max(initial=0.0) > MAX_VECTOR:
+    # (NaN fails every comparison and infinities the bound: one pass in Python beats numpy on 3 numbers)
+    if not all(-MAX_VECTOR <= v <= MAX_VECTOR for v in value):
         raise WireError(f"{name}: not finite or beyond {MAX_VECTOR:g}")
-    return arr
+    return np.array(value, dtype=float)
 
 
 def _finite(value: Any, name: str, lo: float = -MAX_SCALAR, hi: float = MAX_SCALAR) -> float:
@@ -192,15 +196,18 @@ class PlanMsg(Message):
 
     def body(self) -> dict[str, Any]:
         out = super().body()
-        out["states"] = np.asarray(self.states, dtype=float).ravel().tolist()
+        out["states"] = np.ascontiguousarray(self.states, dtype=PLAN_DTYPE).tobytes()
         return out
 
     def check(self) -> None:
         self.dt = _finite(self.dt, "dt", 1e-3, 10.0)
         states = self.states
-        if not isinstance(states, list) or not states or len(states) % 6 or len(states) > 6 * 1001:
-            raise WireError("states: expected a flat list of 6 x (P+1) numbers, P <= 1000")
-        self.states = _vec(states, len(states), "states").reshape(-1, 6)
+        if not isinstance(states, bytes) or not states or len(states) % PLAN_ROW or len(states) > PLAN_ROW * 1001:
+            raise WireError("states: expected 6 x (P+1) little-endian float64 as bytes, P <= 1000")
+        arr = np.frombuffer(states, dtype=PLAN_DTYPE).reshape(-1, 6)
+        if not np.isfinite(arr).all() or np.abs(arr).max() > MAX_VECTOR:
+            raise WireError(f"states: not finite or beyond {MAX_VECTOR:g}")
+        self.states = arr.astype(float)  # (a native, writable copy)
 
 
 @dataclass

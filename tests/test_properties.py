@@ -21,7 +21,7 @@ from hypothesis import strategies as st
 
 from swarm_common.scenario import ConfigError, Scenario, load_scenario, scenario_from_toml, tomllib
 from swarm_common.schema import to_plain
-from swarm_common.wire import MAX_INT, MAX_SCALAR, MAX_VECTOR, MESSAGES, Message, Nearby, WireError, decode, encode
+from swarm_common.wire import MAX_INT, MAX_SCALAR, MAX_VECTOR, MESSAGES, Message, Nearby, PlanMsg, WireError, decode, encode
 
 settings.register_profile("ci", max_examples=150, derandomize=True, deadline=None,
                           suppress_health_check=[HealthCheck.too_slow])
@@ -51,7 +51,10 @@ VECTORS = st.one_of(*(st.lists(st.floats(allow_nan=True, allow_infinity=True), m
 BOUNDS = st.sampled_from([-1, 0, MAX_INT, MAX_INT + 1, 2**63 - 1, -2**63, -MAX_SCALAR, MAX_SCALAR, 1.01 * MAX_SCALAR,
                           -1.01 * MAX_SCALAR, MAX_VECTOR, 1.01 * MAX_VECTOR, -1.01 * MAX_VECTOR, math.nan, math.inf])
 BOUND_VECTORS = st.one_of(*(st.lists(st.one_of(BOUNDS, st.just(0.0)), min_size=n, max_size=n) for n in (3, 6)))
-FIELD_VALUES = st.one_of(BOUNDS, BOUND_VECTORS, VALUES, VECTORS)
+# A plan's states are float64 bytes: well-shaped ones (rows of 6) holding edge values, and any bytes.
+PACKED = st.one_of(st.lists(st.one_of(BOUNDS, st.floats(), st.just(0.0)), min_size=6, max_size=30).map(
+    lambda v: np.asarray(v[:len(v) // 6 * 6], dtype="<f8").tobytes()), st.binary(max_size=200))
+FIELD_VALUES = st.one_of(BOUNDS, BOUND_VECTORS, VALUES, VECTORS, PACKED)
 
 
 def good_message(kind: str) -> dict[str, Any]:
@@ -66,6 +69,9 @@ def check_record(msg: Message) -> None:
     assert isinstance(msg, tuple(MESSAGES.values()))
     for inner in (*msg.states, *msg.plans) if isinstance(msg, Nearby) else ():
         check_record(inner)  # what a Nearby relays passes as if it had come alone
+    if isinstance(msg, PlanMsg):  # its states came as bytes: a float array, finite, bounded
+        assert msg.states.dtype == np.float64 and msg.states.shape[1] == 6
+        assert np.isfinite(msg.states).all() and np.abs(msg.states).max() <= MAX_VECTOR
     for name, value in msg.body().items():
         if isinstance(value, bool) or value is None or isinstance(msg, Nearby) and name in ("states", "plans"):
             continue

@@ -55,6 +55,11 @@ def test_every_message_round_trips(msg):
 NEAR = raw(GOOD[-1])  # the Nearby message's map
 
 
+def packed(values: list[float]) -> bytes:
+    """A plan's states as the wire carries them."""
+    return np.asarray(values, dtype="<f8").tobytes()
+
+
 def tampered(which: str, **changes) -> bytes:
     data = raw(next(m for m in GOOD if m.kind == which))
     data.update(changes)
@@ -85,10 +90,12 @@ def tampered(which: str, **changes) -> bytes:
     (tampered("telemetry", solve_time="fast"), "wrong type str"),
     (tampered("plan", dt=0.0), "dt: expected a finite number in [0.001, 10]"),
     (tampered("plan", dt=1e-300), "dt: expected a finite number in [0.001, 10]"),
-    (tampered("plan", states=[0.0] * 7), "states: expected a flat list"),
-    (tampered("plan", states=[]), "states: expected a flat list"),
-    (tampered("plan", states={"a": 1}), "states: expected a flat list"),
-    (tampered("plan", states=[1e300] * 12), "beyond"),
+    (tampered("plan", states=packed([0.0] * 6) + b"\0"), "states: expected 6 x (P+1)"),
+    (tampered("plan", states=b""), "states: expected 6 x (P+1)"),
+    (tampered("plan", states=[0.0] * 12), "states: expected 6 x (P+1)"),  # a list of numbers: the old form
+    (tampered("plan", states={"a": 1}), "states: expected 6 x (P+1)"),
+    (tampered("plan", states=packed([1e300] * 12)), "beyond"),
+    (tampered("plan", states=packed([float("nan")] + [0.0] * 5)), "not finite"),
     (tampered("cmd", command="selfdestruct"), "must be one of"),
     (tampered("cmd", pos=[1.0]), "cmd.pos"),
     (tampered("event", what="x" * 5000), "longer than"),
@@ -185,10 +192,19 @@ def test_every_number_and_vector_field_is_checked_and_named_in_the_error(msg):
 
 
 def test_a_plan_of_up_to_a_thousand_steps_is_taken_and_a_longer_one_refused():
-    longest = tampered("plan", states=[0.5] * (6 * 1001))
+    longest = tampered("plan", states=packed([0.5] * (6 * 1001)))
     assert decode(longest, PlanMsg, DRONES).states.shape == (1001, 6)
     with pytest.raises(WireError, match="P <= 1000"):
-        decode(tampered("plan", states=[0.5] * (6 * 1002)), PlanMsg, DRONES)
+        decode(tampered("plan", states=packed([0.5] * (6 * 1002))), PlanMsg, DRONES)
+
+
+def test_a_plan_arrives_bit_for_bit_as_computed_and_writable():
+    """Its states travel as float64 bytes: the receiver's array equals the sender's exactly (a
+    lockstep run over the bus equals the in-process flight), in the sender's row order."""
+    states = np.random.default_rng(4).normal(size=(21, 6)) * 1e3
+    back = decode(encode(PlanMsg(drone="cf2", tick=1, t0=0.1, dt=0.1, states=states)), PlanMsg, DRONES).states
+    assert back.dtype == np.float64 and back.flags.writeable and back.tobytes() == states.tobytes()
+    assert len(raw(PlanMsg(drone="cf2", states=states))["states"]) == 21 * 6 * 8
 
 
 def test_bounds_are_inclusive_and_what_lies_past_them_is_refused():
@@ -284,7 +300,7 @@ def test_drone_ids_and_sequence_numbers():
      "nearby.states: an unknown drone id"),
     (tampered("clock", lost=["cf9"]), "clock.lost: an unknown drone id"),
     (tampered("clock", unapplied=["cf9"]), "clock.unapplied: an unknown drone id"),
-    (tampered("plan", states=[0.0] * 7), "states: expected a flat list of 6 x (P+1) numbers, P <= 1000"),
+    (tampered("plan", states=[0.0] * 7), "states: expected 6 x (P+1) little-endian float64 as bytes, P <= 1000"),
     (tampered("telemetry", host="bad host!"),
      "telemetry.host 'bad host!': a host name is letters, digits, '.', '_' and '-', at most 64"),
 ])
@@ -331,8 +347,8 @@ def test_a_host_name_is_kept_and_vectors_arrive_as_floats():
     assert mixed.pos.tolist() == [1.0, 0.5, 3.0] and mixed.vel.tolist() == [0.0, 0.0, 1.0]
     with pytest.raises(WireError, match="^pos: expected a list of 3 numbers$"):
         decode(tampered("state", pos=[1, True, 3]), State, DRONES)  # a bool is no number here
-    plan = decode(tampered("plan", states=list(range(12))), PlanMsg, DRONES)
-    assert plan.states.dtype == np.float64 and plan.states.shape == (2, 6)
+    plan = decode(tampered("plan", states=packed(list(range(12)))), PlanMsg, DRONES)
+    assert plan.states.dtype == np.float64 and plan.states.shape == (2, 6) and plan.states[1, 0] == 6.0
     assert isinstance(decode(tampered("state", t=2), State, DRONES).t, float)
 
 
