@@ -110,9 +110,11 @@ def write_figure(rows: Sequence[dict], path: Path) -> Path:
     cpu.set(xlabel="agents N", ylabel="CPU per agent per control step (ms)", ylim=(0, None),
             title="cost of one agent's control step")
     lat.plot(n, [r["p99_ms"] for r in rows], "o", color="tab:red", label="p99, one flight")
+    lat.plot(n, [r["median_ms"] for r in rows], "s", color="tab:orange", ms=4, label="median, one flight")
     lat.axhline(1e3 / rows[0]["rate_hz"], color="grey", ls="--", label="control period")
-    lat.set(xlabel="agents N", ylabel="state-to-setpoint latency (ms)", ylim=(0, None), title="latency")
-    for ax, where in ((cpu, "lower right"), (lat, "center right")):
+    lat.set(xlabel="agents N", ylabel="state-to-setpoint latency (ms, log)", yscale="log", ylim=(1, 2e4),
+            title="latency")
+    for ax, where in ((cpu, "lower right"), (lat, "upper left")):
         ax.set_xticks(sorted(set(n)))
         ax.grid(alpha=0.3)
         ax.legend(loc=where)
@@ -138,7 +140,6 @@ def run_swarm_size(sizes: Sequence[int] = SWARM_SIZES, seeds: int = 2, out: Path
     base = load_scenario(scenario)
     jobs = [(n, seed, base.with_agents(n), runs / f"n{n}-s{seed}") for n in sizes for seed in range(seeds)]
     pending = [job for job in jobs if not recorded(job[3], job[2], job[1])]
-    started = time.perf_counter()
     if progress:
         print(f"swarm-size: {len(jobs)} flights, {len(jobs) - len(pending)} already recorded, {len(pending)} to fly "
               f"(one at a time, real time)", file=sys.stderr, flush=True)
@@ -147,8 +148,10 @@ def run_swarm_size(sizes: Sequence[int] = SWARM_SIZES, seeds: int = 2, out: Path
         if progress:
             print(f"[swarm-size {i}/{len(pending)}] {n} agents, seed {seed} (load average {load:.2f}) ...",
                   file=sys.stderr, flush=True)
+        stamp, flight_started = time.strftime("%Y-%m-%d %H:%M:%S"), time.perf_counter()
         fly_one(sc, seed, run_dir)
-        log[run_dir.name] = {"started": time.strftime("%Y-%m-%d %H:%M:%S"), "load_at_start": round(load, 2)}
+        log[run_dir.name] = {"started": stamp, "load_at_start": round(load, 2),
+                             "wall_s": round(time.perf_counter() - flight_started, 1)}
         log_path.write_text(json.dumps(log, indent=1))  # as it goes: an interrupted sweep keeps what it flew
         if progress:
             r = row_of(run_dir, n, seed, sc.mission.dt, load)
@@ -160,14 +163,15 @@ def run_swarm_size(sizes: Sequence[int] = SWARM_SIZES, seeds: int = 2, out: Path
     rows = [row_of(d, n, seed, sc.mission.dt, log.get(d.name, {}).get("load_at_start")) for n, seed, sc, d in jobs]
     figure = write_figure(rows, out / "swarm-size.png")
     command = command or f"swarm experiment swarm-size --sizes {' '.join(map(str, sizes))} --seeds {seeds}"
-    write_report(out, rows, figure, command, scenario, time.perf_counter() - started, len(pending))
+    walls = [log.get(d.name, {}).get("wall_s") for _, _, _, d in jobs]
+    write_report(out, rows, figure, command, scenario, sum(w for w in walls if w is not None), len(jobs))
     (out / "results.json").write_text(to_json({"scenario": scenario, "sizes": list(sizes), "seeds": seeds,
                                                "command": command, "flights": rows}))
     return out / "report.md"
 
 
 def write_report(out: Path, rows: Sequence[dict], figure: Path, command: str, scenario: str, wall: float,
-                 flown: int) -> None:
+                 flights: int) -> None:
     by_n: dict[int, list[dict]] = {}
     for r in rows:
         by_n.setdefault(r["agents"], []).append(r)
@@ -176,8 +180,9 @@ def write_report(out: Path, rows: Sequence[dict], figure: Path, command: str, sc
     lines = [
         "# The decentralized swarm over its size: N agents, one process each, in real time",
         "",
-        f"Command: `{command}` ({flown} flights flown by this invocation in {wall / 60:.1f} min; the load average at "
-        f"each flight's start is in the table). Machine: {os.cpu_count()} cores, {platform.platform()}.",
+        f"Command: `{command}` ({flights} flights, {wall / 60:.1f} min of flying with start-up, one after the "
+        f"other; the load average at each flight's start is in the table). Machine: {os.cpu_count()} cores, "
+        f"{platform.platform()}.",
         "",
         f"Scenario `{scenario}` (`scenarios/{scenario}.toml`): a 1.5 m communication range, its start box widened "
         "with N (`Scenario.with_agents`) so that the density, and what one agent hears, stays the same. Every "
@@ -195,6 +200,11 @@ def write_report(out: Path, rows: Sequence[dict], figure: Path, command: str, sc
         "",
         "CPU per agent per step, mean over the seeds, relative to N = "
         f"{smallest}: " + ", ".join(f"N = {n}: {cpu[n]:.2f} ms ({cpu[n] / cpu[smallest]:.2f}x)" for n in sorted(cpu)),
+        "",
+        "Missed control steps, all seeds: " + ", ".join(
+            f"N = {n}: {sum(r['missed'] for r in rs)} / {sum(r['steps'] for r in rs)}" for n, rs in sorted(by_n.items()))
+        + f". Flights completed: {sum(bool(r['completed']) for r in rows)} of {len(rows)}; collisions: "
+        f"{sum(r['collisions'] for r in rows)}.",
         "",
         "Run records: the `runs` folder next to this report when it was made (not committed); "
         "`swarm experiment swarm-size` with the same `--runs` rebuilds this report from them.",
