@@ -37,6 +37,7 @@ log = logging.getLogger("swarm.agent")
 # simulator repeats every 0.25 s; a replayed clock on the plain bus must not make every agent flood).
 RESEND_GAP = 0.1
 SOURCE_GRACE = 10.0  # s without the states' source (once started): the run is over, the agent ends
+UNRELAYED_AFTER = 5.0  # s after the start without its Nearby message (with a range): the agent says so, once
 
 
 def command_messages(drone: str, tick: int, t: float, cmd: ControlOutput, **counters: int | str) -> list[Message]:
@@ -99,6 +100,8 @@ class AgentProcess:
         self.world_id = world_id
         self.refused: str | None = None  # why this agent refused its run's start (then it ends, exit 2)
         self.started = False
+        self.started_at = 0.0  # monotonic time of the start command
+        self.said_unrelayed = False  # with a range: said that no Nearby message came after the start
         self.sources: set[str] = set()  # the states' sources whose liveliness tokens are up (sim, mocap)
         self.sources_gone_since: float | None = None
         self.bad = BadMessages(f"agent {drone}")
@@ -111,6 +114,7 @@ class AgentProcess:
         self.last_tick = -1
         self.comm_radius = comm_radius
         self.near: list[str] = []  # with a range: the drones in range in the newest Nearby message
+        self.range_mismatch = False  # a Nearby relayed for another range than this agent's (said once)
         self.known = set(self.drones)
         # Test harness: the neighbours' states and plans cross a lossy link (own state does not).
         self.lossy = dict(impaired=ImpairedLink(impairment), spared=frozenset({drone})) if impairment else {}
@@ -183,34 +187,58 @@ class AgentProcess:
 
     def _on_nearby(self, msg: Nearby, key: str) -> None:
         """With a range: this step's own state, the states of the drones in range and their plans,
-        in one message from the states' source. A drone it names beyond the range is dropped and
-        counted (``overheard``): this agent checks the range itself."""
+        in one message from the states' source. A drone it names beyond this agent's range is
+        dropped and counted (``overheard``): the agent checks the range itself. With the test
+        harness's lossy link, each neighbour's state and plan cross it on their own (own state not)."""
         own = msg.states[0]
+        others = msg.states[1:]
+        beyond = (np.linalg.norm(np.array([st.pos for st in others]) - own.pos, axis=1) > self.comm_radius).tolist() \
+            if others else []  # (the distances as ``choose_neighbours`` and the relay work them out: the same bits)
+        plans = {plan.drone: plan for plan in msg.plans}
+        relayed = [(st, plans.get(st.drone)) for st, far in zip(others, beyond) if not far]
+        impaired = self.lossy.get("impaired")
         with self.cond:
             previous = self.states.get(self.drone)
             if previous is not None and previous.tick > own.tick:
                 return  # (the order lets no older tick through; a guard, not a path)
-            repeat = previous is not None and previous.tick == own.tick
-            near = []
-            others = msg.states[1:]
-            if others:  # (the distances as ``choose_neighbours`` and the relay work them out: the same bits)
-                dist = np.linalg.norm(np.array([st.pos for st in others]) - own.pos, axis=1)
-                for st, beyond in zip(others, (dist > self.comm_radius).tolist()):
-                    if beyond:
-                        self.overheard += 1
-                        continue
-                    near.append(st.drone)
-                    self.states[st.drone] = st
-            for plan in msg.plans:
-                if plan.drone in near:
-                    self._file_plan(plan)
-            if not (self.lockstep and repeat):
-                self.received += 1 + len(near)  # (a repeated lockstep tick brings the same states again)
-            self.states[self.drone], self.near = own, near
+            if msg.radius != self.comm_radius and not self.range_mismatch:
+                self.range_mismatch = True
+                log.warning("agent %s: the states' source relays the drones within %g m, this agent's scenario "
+                            "says %g m (give both the same scenario: swarm mocap --comm-radius)", self.drone,
+                            msg.radius, self.comm_radius)
+            repeat = self.lockstep and previous is not None and previous.tick == own.tick
+            self.overheard += sum(beyond)
+            if not repeat:
+                self.received += 1  # (a repeated lockstep tick brings the same states again)
+            self.states[self.drone], self.near = own, []
+            for st, plan in relayed if impaired is None else ():
+                self._file_relayed(st, plan, own.tick, count=not repeat)
             self.cond.notify_all()
+        for st, plan in relayed if impaired is not None else ():  # (real time only: lockstep refuses --impair)
+            impaired.pass_on(lambda st=st, plan=plan: self._hear_late(st, plan))
         if not self.lockstep and own.tick > self.last_tick:
             self.last_tick = own.tick  # real time: act once per control step
             self.ticks.put(own.tick)
+
+    def _file_relayed(self, st: State, plan: PlanMsg | None, tick: int, count: bool) -> None:
+        """Keep a relayed neighbour's state and plan; in range at ``tick`` if that is own state's
+        (the caller holds ``self.cond``)."""
+        held = self.states.get(st.drone)
+        if held is None or held.tick <= st.tick:
+            self.states[st.drone] = st
+        if st.tick == tick and st.drone not in self.near:
+            self.near.append(st.drone)
+        if count:
+            self.received += 1
+        if plan is not None:
+            self._file_plan(plan)
+
+    def _hear_late(self, st: State, plan: PlanMsg | None) -> None:
+        """A relayed neighbour through the lossy link (at once, or late: then of an older tick than
+        own state, no candidate)."""
+        with self.cond:
+            self._file_relayed(st, plan, self.states[self.drone].tick, count=True)
+            self.cond.notify_all()
 
     def _plan_for(self, drone: str, tick: int) -> PlanMsg | None:
         """Lockstep: the neighbour's plan of tick-1 exactly (none if it was written off then: a thawed
@@ -281,7 +309,7 @@ class AgentProcess:
                 self.stop()
                 return
             with self.cond:
-                self.started = True
+                self.started, self.started_at = True, time.monotonic()
                 self.cond.notify_all()
         if msg.command in ("stop", "emergency"):
             self.stop()
@@ -420,6 +448,19 @@ class AgentProcess:
             TRAFFIC.put_out(len(payload))
         return True
 
+    def _say_if_unrelayed(self) -> None:
+        """With a range, once: no Nearby message ``UNRELAYED_AFTER`` s after the start (a states'
+        source that does not relay: a mocap bridge without ``--comm-radius``)."""
+        with self.cond:
+            silent = self.comm_radius is not None and self.started and self.drone not in self.states \
+                and time.monotonic() - self.started_at >= UNRELAYED_AFTER and not self.said_unrelayed
+            self.said_unrelayed |= silent
+        if silent:
+            log.warning("agent %s: no Nearby message on %s %.0f s after the start: with a communication range "
+                        "(%g m) the states' source must relay each agent its message (swarm mocap --comm-radius %g; "
+                        "swarm fly passes it from the scenario)", self.drone, self.keys.nearby(self.drone),
+                        UNRELAYED_AFTER, self.comm_radius, self.comm_radius)
+
     def run(self) -> int:
         """Until stopped (0), the start refused (2) or the states' source lost (1)."""
         while not self.stopped:
@@ -430,6 +471,7 @@ class AgentProcess:
                     log.error("agent %s: the states' source (simulator or mocap bridge) has been gone for %.0f s: "
                               "ending", self.drone, SOURCE_GRACE)
                     return 1
+                self._say_if_unrelayed()
                 continue
             if tick is None:
                 break

@@ -265,6 +265,9 @@ class MocapBridge:
             return 0
         log.info("mocap: reading %s; %d bodies (%s); states at %g Hz", self.source.description, len(self.drone_of),
                  ", ".join(f"{b}->{d}" for b, d in self.drone_of.items()), self.config.rate)
+        if self.relay is not None:
+            log.info("mocap: relaying each agent its Nearby message once per tick: the drones within %g m, the "
+                     "plans of the %d nearest at least", self.config.comm_radius, self.config.neighbours)
         self.t_start = time.monotonic()
         self._reader = threading.Thread(target=self._read, name="mocap-reader", daemon=True)
         self._reader.start()

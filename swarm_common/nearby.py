@@ -95,8 +95,8 @@ class NearbyRelay:
                                         self.neighbours)
                     break
                 relayed.append(plan)
-            out.append(Nearby(drone=own.drone, tick=own.tick, states=[own, *(states[j] for j in near)],
-                              plans=relayed))
+            out.append(Nearby(drone=own.drone, tick=own.tick, radius=self.radius,
+                              states=[own, *(states[j] for j in near)], plans=relayed))
         return out
 
     def publish(self, states: list[State]) -> None:

@@ -234,6 +234,7 @@ class Nearby(Message):
     key_field: ClassVar[str | None] = "drone"
     drone: str = ""
     tick: int = 0
+    radius: float = 0.0  # m: the communication range the source relays for (the agent checks it is its own)
     states: list = field(default_factory=list)  # State, own first
     plans: list = field(default_factory=list)  # PlanMsg, drones among the states' (never its own)
 

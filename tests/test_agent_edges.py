@@ -32,6 +32,26 @@ def test_a_drone_back_in_range_many_ticks_on_is_heard_at_once(ranged, bus):
     assert agent.bad.total == 0
 
 
+def test_with_a_range_the_lossy_link_drops_or_delays_each_relayed_neighbour_never_its_own_state(bus):
+    """``--impair`` with a communication range: each neighbour's state and plan in a Nearby message
+    cross the lossy link on their own; the drone's own state always arrives, at once."""
+    lost = agent_on(bus, False, comm_radius=1.0, impairment=Impairment(drop=1.0))
+    late = agent_on(bus, False, comm_radius=1.0, impairment=Impairment(delayed=1.0, delay=0.3))
+    try:
+        for agent in (lost, late):
+            agent._on_nearby(nearby(5, "cf2", "cf3", plans=("cf2",)), "k")
+            assert agent.states["cf1"].tick == 5 and agent.near == [] and "cf2" not in agent.states
+        late._on_nearby(nearby(6, "cf3"), "k")  # the next step comes before the delayed neighbours of tick 5
+        assert wait_until(lambda: late.states.get("cf3") is not None and late.states["cf3"].tick == 6, 5.0)
+        assert late.near == ["cf3"]  # tick 6's: a candidate; cf2's state of tick 5 came late, kept, no candidate
+        assert late.states["cf2"].tick == 5 and 4 in late.plans["cf2"]
+        assert lost.near == [] and lost.plans == {} and lost.received == 1
+        assert late.received == 2 + 3 + 1  # own states, neighbours' states, cf2's plan
+    finally:
+        lost.close()
+        late.close()
+
+
 @pytest.mark.parametrize("lockstep", [True, False], ids=["lockstep", "realtime"])
 def test_a_lossy_link_loses_the_neighbours_messages_but_never_the_drones_own_state(bus, lockstep):
     """The test harness's impairment (``--impair``): every neighbour's state and plan dropped at

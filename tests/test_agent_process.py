@@ -96,10 +96,11 @@ def plan(drone: str, tick: int) -> PlanMsg:
     return PlanMsg(drone=drone, tick=tick, t0=tick * 0.1, dt=0.1, states=np.tile([X[drone], 0, 1.5, 0, 0, 0], (21, 1)))
 
 
-def nearby(tick: int, *others: str, plans: tuple[str, ...] = (), to: str = "cf1", **at: float) -> Nearby:
-    """``to``'s Nearby message of ``tick``: its state, those of ``others`` (x: ``at`` or X) and the
-    plans of tick-1 of ``plans``."""
-    return Nearby(drone=to, tick=tick, states=[state(d, tick, at.get(d)) for d in (to, *others)],
+def nearby(tick: int, *others: str, plans: tuple[str, ...] = (), to: str = "cf1", radius: float = 1.0,
+           **at: float) -> Nearby:
+    """``to``'s Nearby message of ``tick`` for a range of ``radius``: its state, those of ``others``
+    (x: ``at`` or X) and the plans of tick-1 of ``plans``."""
+    return Nearby(drone=to, tick=tick, radius=radius, states=[state(d, tick, at.get(d)) for d in (to, *others)],
                   plans=[plan(d, tick - 1) for d in plans])
 
 
@@ -808,6 +809,14 @@ def test_with_a_range_it_chooses_among_the_drones_of_its_newest_nearby_message(r
     assert agent._candidates(own) == ["cf3"] and agent.states["cf2"].tick == 5
 
 
+def test_a_source_relaying_another_range_than_its_own_is_said_once(ranged, caplog):
+    agent = ranged
+    for tick in (1, 2):
+        agent._on_nearby(nearby(tick, "cf2", radius=2.5), "k")
+    assert caplog.text.count("relays the drones within 2.5 m, this agent's scenario says 1 m") == 1
+    assert agent.near == ["cf2"]  # the message itself is taken (the source's range is the wider one)
+
+
 def test_real_time_steps_once_per_tick_on_its_nearby_message(ranged):
     agent = ranged
     for msg in (nearby(5, "cf2"), nearby(5, "cf2"), nearby(4), nearby(6)):
@@ -844,3 +853,21 @@ def test_lockstep_waits_at_tick_1_for_the_plans_of_tick_0(lockstep_agent):
     agent._on_plan(plan("cf4", 0), "k")
     thread.join(5.0)
     assert out[0] is not None and all(n.plan is not None for n in out[0].neighbours)
+
+
+def test_with_a_range_an_agent_says_once_when_no_nearby_message_comes_after_the_start(bus, caplog, monkeypatch):
+    """A mocap bridge started without --comm-radius relays nothing: the agent says what is missing."""
+    import agent.process as process
+
+    monkeypatch.setattr(process, "UNRELAYED_AFTER", 0.0)
+    agent = agent_on(bus, False, comm_radius=1.0)
+    try:
+        agent._say_if_unrelayed()
+        assert "no Nearby message" not in caplog.text  # not started yet: nothing is due
+        agent._on_cmd(Command(target="all", command="start"), "k")
+        agent._say_if_unrelayed()
+        agent._say_if_unrelayed()
+        assert caplog.text.count("no Nearby message on swarm/process-test/nearby/cf1") == 1
+        assert "swarm mocap --comm-radius 1" in caplog.text
+    finally:
+        agent.close()

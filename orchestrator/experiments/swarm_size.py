@@ -141,7 +141,7 @@ def run_swarm_size(sizes: Sequence[int] = SWARM_SIZES, seeds: int = 2, out: Path
     jobs = [(n, seed, base.with_agents(n), runs / f"n{n}-s{seed}") for n in sizes for seed in range(seeds)]
     pending = [job for job in jobs if not recorded(job[3], job[2], job[1])]
     if progress:
-        print(f"swarm-size: {len(jobs)} flights, {len(jobs) - len(pending)} already recorded, {len(pending)} to fly "
+        print(f"swarm-size: {len(jobs)} flight(s), {len(jobs) - len(pending)} already recorded, {len(pending)} to fly "
               f"(one at a time, real time)", file=sys.stderr, flush=True)
     for i, (n, seed, sc, run_dir) in enumerate(pending, 1):
         load = os.getloadavg()[0]
@@ -164,18 +164,27 @@ def run_swarm_size(sizes: Sequence[int] = SWARM_SIZES, seeds: int = 2, out: Path
     figure = write_figure(rows, out / "swarm-size.png")
     command = command or f"swarm experiment swarm-size --sizes {' '.join(map(str, sizes))} --seeds {seeds}"
     walls = [log.get(d.name, {}).get("wall_s") for _, _, _, d in jobs]
-    write_report(out, rows, figure, command, scenario, sum(w for w in walls if w is not None), len(jobs))
+    write_report(out, rows, figure, command, base, sum(w for w in walls if w is not None), len(jobs), runs)
     (out / "results.json").write_text(to_json({"scenario": scenario, "sizes": list(sizes), "seeds": seeds,
                                                "command": command, "flights": rows}))
     return out / "report.md"
 
 
-def write_report(out: Path, rows: Sequence[dict], figure: Path, command: str, scenario: str, wall: float,
-                 flights: int) -> None:
+def write_report(out: Path, rows: Sequence[dict], figure: Path, command: str, scenario: Scenario, wall: float,
+                 flights: int, runs: Path) -> None:
     by_n: dict[int, list[dict]] = {}
     for r in rows:
         by_n.setdefault(r["agents"], []).append(r)
     cpu = {n: float(np.mean([r["cpu_ms_per_step"] for r in rs])) for n, rs in by_n.items()}
+    radius = scenario.swarm.comm_radius
+    hearing = (f"Scenario `{scenario.name}`: a {radius:g} m communication range, its start box widened along y "
+               "with N (`Scenario.with_agents`), so that the density stays the same. Every drone has its own agent "
+               "process; the simulator bridge relays each agent its one Nearby message per step (docs/wire.md, "
+               "\"Nearby\"). E_d counts each drone's nearest drones whether in range or not: a swarm that splits "
+               "into groups out of each other's range shows it as a large E_d." if radius is not None else
+               f"Scenario `{scenario.name}`: no communication range (every agent hears every drone, its traffic "
+               "grows with N), its start box as the scenario has it. Every drone has its own agent process.")
+    hearing += " Real time at 10 Hz, Zenoh peers on loopback, seeds 0.. per N."
     smallest = min(cpu)
     lines = [
         "# The decentralized swarm over its size: N agents, one process each, in real time",
@@ -184,10 +193,7 @@ def write_report(out: Path, rows: Sequence[dict], figure: Path, command: str, sc
         f"other; the load average at each flight's start is in the table). Machine: {os.cpu_count()} cores, "
         f"{platform.platform()}.",
         "",
-        f"Scenario `{scenario}` (`scenarios/{scenario}.toml`): a 1.5 m communication range, its start box widened "
-        "with N (`Scenario.with_agents`) so that the density, and what one agent hears, stays the same. Every "
-        "drone has its own agent process; the simulator bridge relays each agent its one Nearby message per "
-        "step (docs/wire.md, \"Nearby\"). Real time at 10 Hz, Zenoh peers on loopback, seeds 0.. per N.",
+        hearing,
         "",
         "A step is missed when its setpoint reaches the recorder more than one period (100 ms) after its "
         "state, or never. CPU per step is each agent process's user + system time over the flight divided by "
@@ -206,7 +212,7 @@ def write_report(out: Path, rows: Sequence[dict], figure: Path, command: str, sc
         + f". Flights completed: {sum(bool(r['completed']) for r in rows)} of {len(rows)}; collisions: "
         f"{sum(r['collisions'] for r in rows)}.",
         "",
-        "Run records: the `runs` folder next to this report when it was made (not committed); "
-        "`swarm experiment swarm-size` with the same `--runs` rebuilds this report from them.",
+        f"Run records: `{runs}` when this report was made (not committed); the same command rebuilds the "
+        "report from them, and flies only what is missing.",
     ]
     (out / "report.md").write_text("\n".join(lines) + "\n")
