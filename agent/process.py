@@ -26,7 +26,7 @@ import zenoh
 from agent.controller import ControlOutput, Controller, Observation, Plan
 from agent.observation import Heard, build_observation, choose_neighbours
 from swarm_common.bus import (
-    TRAFFIC, BadMessages, BusConfig, ImpairedLink, Impairment, PhysicalBounds, TickOrder, open_session, subscribe,
+    IMPLAUSIBLE, TRAFFIC, BadMessages, BusConfig, ImpairedLink, Impairment, PhysicalBounds, TickOrder, open_session, subscribe,
     wait_matched, watch_liveliness,
 )
 from swarm_common.clock import host_name
@@ -122,7 +122,7 @@ class AgentProcess:
         self.plan_order = TickOrder(dt, keep_old=True, follows=self.order)  # plans are filed by tick: a resent
         # older one counts; a plan as new as the newest state is never far ahead
         self.lossy["order"] = self.order
-        self.lossy["bounds"] = bounds
+        self.lossy["bounds"] = self.bounds = bounds
         self.session = open_session(bus)
         if comm_radius is None:
             heard = [subscribe(self.session, self.keys.state(), State, self._on_state, self.bad, self.known,
@@ -131,7 +131,7 @@ class AgentProcess:
                                **{**self.lossy, "order": self.plan_order})]
         else:
             heard = [subscribe(self.session, self.keys.nearby(drone), Nearby, self._on_nearby, self.bad, self.known,
-                               order=self.order, bounds=bounds)]
+                               order=self.order)]  # (its parts checked against the bounds one by one)
         self._subs = [
             *heard,
             subscribe(self.session, self.keys.clock(), Clock, self._on_clock, self.bad, order=self.order),
@@ -190,11 +190,16 @@ class AgentProcess:
         in one message from the states' source. A drone it names beyond this agent's range is
         dropped and counted (``overheard``): the agent checks the range itself. With the test
         harness's lossy link, each neighbour's state and plan cross it on their own (own state not)."""
-        own = msg.states[0]
-        others = msg.states[1:]
+        own, others, relayed_plans = msg.states[0], msg.states[1:], msg.plans
+        if self.bounds is not None:  # one implausible part is dropped, not the message (nor own state with it)
+            why = self.bounds.violation(own)
+            if why:
+                self.bad.add(key, f"own state: {why}", IMPLAUSIBLE)
+                return
+            others, relayed_plans = self._plausible(others, key), self._plausible(relayed_plans, key)
         beyond = (np.linalg.norm(np.array([st.pos for st in others]) - own.pos, axis=1) > self.comm_radius).tolist() \
             if others else []  # (the distances as ``choose_neighbours`` and the relay work them out: the same bits)
-        plans = {plan.drone: plan for plan in msg.plans}
+        plans = {plan.drone: plan for plan in relayed_plans}
         relayed = [(st, plans.get(st.drone)) for st, far in zip(others, beyond) if not far]
         impaired = self.lossy.get("impaired")
         with self.cond:
@@ -219,6 +224,17 @@ class AgentProcess:
         if not self.lockstep and own.tick > self.last_tick:
             self.last_tick = own.tick  # real time: act once per control step
             self.ticks.put(own.tick)
+
+    def _plausible(self, parts: list, key: str) -> list:
+        """The relayed states or plans within the bounds; each other one counted as bad."""
+        kept = []
+        for part in parts:
+            why = self.bounds.violation(part)
+            if why:
+                self.bad.add(key, f"{part.kind} of {part.drone}: {why}", IMPLAUSIBLE)
+            else:
+                kept.append(part)
+        return kept
 
     def _file_relayed(self, st: State, plan: PlanMsg | None, tick: int, count: bool) -> None:
         """Keep a relayed neighbour's state and plan; in range at ``tick`` if that is own state's

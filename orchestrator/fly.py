@@ -190,7 +190,7 @@ def run_fly(
                 # cflib gets "connection refused" from a port not yet bound: the radio starts after.
                 children.wait_alive({f"emulator/{d}" for d in drones}, start_timeout)
             radius = scenario.swarm.comm_radius  # with a range, the agents hear what the mocap bridge relays
-            relayed = [] if radius is None else ["--comm-radius", f"{radius:g}", "--neighbours",
+            relayed = [] if radius is None else ["--comm-radius", repr(radius), "--neighbours",
                                                  str(scenario.swarm.neighbours)]
             # The mocap bridge holds a body's last estimate until its own timeout; half the radio
             # bridge's keeps a lost body from landing later than 1.5 x mocap_timeout.

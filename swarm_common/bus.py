@@ -25,7 +25,9 @@ from typing import Callable
 import numpy as np
 import zenoh
 
-from swarm_common.wire import MAX_INT, Keys, Message, Nearby, PlanMsg, Setpoint, State, WireError, decode, key_mismatch
+from swarm_common.wire import (  # noqa: F401 (MAX_PAYLOAD: the bus's too)
+    MAX_INT, MAX_PAYLOAD, Keys, Message, PlanMsg, Setpoint, State, WireError, decode, key_mismatch,
+)
 
 log = logging.getLogger("swarm.bus")
 DEFAULT_PORT = 7450
@@ -226,7 +228,6 @@ HANDLER_ERROR = "handler error"  # the receiver failed on it (a bug, counted rat
 IMPLAUSIBLE = "implausible"  # beyond what a drone of this scenario can do (PhysicalBounds)
 TOO_LARGE = "too large"  # a payload over MAX_PAYLOAD bytes: not even decoded
 OTHER_KEYS = "(other keys)"  # where BadMessages counts past its MAX_KEYS distinct keys
-MAX_PAYLOAD = 64 * 1024  # bytes: a plan of 1001 states is about 54 KB; nothing on the bus needs more
 
 
 TRAFFIC_FIELDS = ("messages_in", "bytes_in", "messages_out", "bytes_out")
@@ -360,11 +361,6 @@ class PhysicalBounds:
             return None
         if isinstance(msg, Setpoint) and math.hypot(*msg.acc.tolist()) > self.acc:
             return f"acceleration {math.hypot(*msg.acc.tolist()):.1f} m/s^2 above {self.acc:.1f}"
-        if isinstance(msg, Nearby):  # what it relays, each as if it had come alone
-            for inner in (*msg.states, *msg.plans):
-                why = self.violation(inner)
-                if why:
-                    return f"{inner.kind} of {inner.drone}: {why}"
         return None
 
 

@@ -17,17 +17,13 @@ import threading
 import numpy as np
 import zenoh
 
-from swarm_common.bus import MAX_PAYLOAD, TRAFFIC, BadMessages, PhysicalBounds, TickOrder, subscribe
-from swarm_common.wire import Keys, Nearby, PlanMsg, Sequencer, State, encode
+from swarm_common.bus import TRAFFIC, BadMessages, PhysicalBounds, TickOrder, subscribe
+from swarm_common.wire import (
+    MAX_PAYLOAD, NEARBY_HEADER_BYTES, Keys, Nearby, PlanMsg, Sequencer, State, encode, plan_body_bytes,
+    state_body_bytes,
+)
 
 log = logging.getLogger("swarm.nearby")
-STATE_BYTES = 160  # a State's body on the wire, at most (drone id up to 64 characters)
-HEADER_BYTES = 1024  # a Nearby's own fields, and room to spare
-
-
-def plan_bytes(plan: PlanMsg) -> int:
-    """What ``plan`` adds to a Nearby message, at most (msgpack: 9 bytes per float)."""
-    return 9 * plan.states.size + 160
 
 
 class NearbyRelay:
@@ -79,13 +75,13 @@ class NearbyRelay:
         for i, own in enumerate(states):
             dist = np.linalg.norm(pos - pos[i], axis=1)  # (as agent/observation.py's choose_neighbours: the same bits)
             near = [j for j in np.flatnonzero(dist <= self.radius).tolist() if j != i]
-            budget = MAX_PAYLOAD - HEADER_BYTES - STATE_BYTES * (len(near) + 1)
+            budget = MAX_PAYLOAD - NEARBY_HEADER_BYTES - sum(state_body_bytes(states[j].drone) for j in (i, *near))
             relayed = []
             for j in sorted(near, key=lambda j: dist[j]):  # (stable: ties in drone order)
                 plan = plans[states[j].drone]
                 if plan is None:
                     continue
-                budget -= plan_bytes(plan)
+                budget -= plan_body_bytes(plan.drone, len(plan.states))
                 if budget < 0:
                     if len(relayed) < self.neighbours:
                         self.short += 1

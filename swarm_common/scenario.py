@@ -253,6 +253,17 @@ class Scenario:
         if self.nmpc.time_budget is not None and self.nmpc.time_budget > self.mission.dt:
             raise ConfigError(f"nmpc.time_budget = {self.nmpc.time_budget}: must be at most mission.dt = "
                               f"{self.mission.dt} (a later solve is a late setpoint)")
+        if self.swarm.comm_radius is not None:  # the K nearest plans, and every drone in range, in one Nearby
+            from swarm_common.wire import (
+                MAX_PAYLOAD, NEARBY_HEADER_BYTES, drone_ids, plan_body_bytes, state_body_bytes,
+            )
+
+            ids, k, rows = drone_ids(self.swarm.n_agents), self.swarm.neighbours, self.nmpc.horizon + 1
+            need = NEARBY_HEADER_BYTES + sum(map(state_body_bytes, ids)) + k * plan_body_bytes(ids[-1], rows)
+            if need > MAX_PAYLOAD:
+                raise ConfigError(f"swarm.neighbours = {k} plans of nmpc.horizon = {self.nmpc.horizon} steps (and "
+                                  f"{len(ids)} states) take {need} bytes, over the {MAX_PAYLOAD} of one Nearby "
+                                  "message (swarm.comm_radius): fewer neighbours or a shorter horizon")
         body = 2 * self.swarm.drone_radius
         if self.safety.d_agent is not None and self.safety.d_agent < body:
             raise ConfigError(f"safety.d_agent = {self.safety.d_agent}: must be at least 2 swarm.drone_radius = "

@@ -19,11 +19,12 @@ import numpy as np
 
 from swarm_common.clock import HOST_NAME, MAX_HOST_NAME, wall_time
 
-SCHEMA_VERSION = 7  # 2: states on cell keys, Telemetry.overheard / neighbours; 3: event/<source>;
+SCHEMA_VERSION = 8  # 2: states on cell keys, Telemetry.overheard / neighbours; 3: event/<source>;
 # 4: Clock.lost and unapplied, Command.tick, the commands resume and writeoff; 5: Telemetry.host and its
 # traffic counters (messages_in, bytes_in, messages_out, bytes_out), Command.world and clock; 6: Nearby
 # (nearby/<drone>: a communication range's traffic, one message per agent and step), State.in_range gone;
-# 7: a plan's states packed (bytes of little-endian float64, row by row), not a list of numbers
+# 7: a plan's states packed (bytes of little-endian float64, row by row), not a list of numbers; 8: Nearby.radius
+MAX_PAYLOAD = 64 * 1024  # bytes: every receiver refuses a larger message undecoded (a plan of 1001 states is 48 KB)
 PLAN_DTYPE = np.dtype("<f8")  # a plan's states on the wire: float64, so a plan arrives bit for bit as computed
 PLAN_ROW = 6 * PLAN_DTYPE.itemsize  # bytes per plan state (p, v)
 # A drone id is one key-expression chunk of ASCII letters, digits, - and _: cf1, drone-7 ("all" is
@@ -265,6 +266,19 @@ class Nearby(Message):
     def heard(self) -> list[str]:
         """Every drone named in it (its own first)."""
         return [m.drone for m in self.states]
+
+
+# What a Nearby message's parts take on the wire, at most (msgpack; measured, plus room for the
+# longest counters and a string header): how a states' source fills one within MAX_PAYLOAD.
+NEARBY_HEADER_BYTES = 256
+
+
+def state_body_bytes(drone: str) -> int:
+    return 128 + len(drone.encode())
+
+
+def plan_body_bytes(drone: str, rows: int) -> int:
+    return 96 + len(drone.encode()) + rows * PLAN_ROW
 
 
 @dataclass

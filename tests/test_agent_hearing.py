@@ -1,15 +1,18 @@
 """A communication range's relay (``swarm_common/nearby.py``): what the states' source sends each
 agent, and that an agent hears it and nothing else (real Zenoh sessions, no flight)."""
 
+import msgpack
 import numpy as np
 import pytest
 
 from agent.factory import make_controller
 from agent.process import AgentProcess
 from swarm_common.bus import BadMessages, BusConfig, TickOrder, free_port, open_session
-from swarm_common.nearby import NearbyRelay, plan_bytes
+from swarm_common.nearby import NearbyRelay
 from swarm_common.scenario import load_scenario
-from swarm_common.wire import MAX_INT, Keys, Nearby, PlanMsg, Sequencer, State, decode, encode
+from swarm_common.wire import (
+    MAX_INT, MAX_PAYLOAD, Keys, Nearby, PlanMsg, Sequencer, State, decode, encode, plan_body_bytes, state_body_bytes,
+)
 from conftest import wait_until
 
 pytestmark = pytest.mark.timeout(60)  # a wait that never ends fails its test (mutation testing relies on it)
@@ -63,7 +66,24 @@ def test_a_message_holds_the_plans_that_fit_and_says_once_when_fewer_than_k(rela
         own = relay.messages(states)[0]
         assert [p.drone for p in own.plans] == ["cf2"] and len(encode(own)) < 64 * 1024
     assert relay.short == 2 * 4 and caplog.text.count("holds the plans of only 1 drones") == 1  # every drone's, twice
-    assert plan_bytes(plan("cf2", 0, long)) >= len(encode(plan("cf2", 0, long)))
+    body = msgpack.packb(plan("cf2", 0, long).body(), use_bin_type=True)
+    assert len(body) <= plan_body_bytes("cf2", long + 1) <= len(body) + 64  # the estimate: at most, and close
+
+
+def test_a_message_holds_every_plan_that_fits_in_64_kib():
+    """Six drones in range with plans of 200 steps (9.6 KB each): all six fit, and the message too."""
+    drones = [f"cf{i}" for i in range(1, 8)]
+    session = open_session(BusConfig(hub_port=free_port(), is_hub=True))
+    relay = NearbyRelay(session, Keys("fit"), drones, 1.0, 6, BadMessages("test"), TickOrder(0.1, keep_old=True))
+    try:
+        for d in drones[1:]:
+            relay._on_plan(plan(d, 0, 200), "k")
+        own = relay.messages([state(d, 1, 0.1 * i) for i, d in enumerate(drones)])[0]
+        assert len(own.plans) == 6 and relay.short == 0 and len(encode(own)) <= MAX_PAYLOAD
+        assert len(msgpack.packb(own.states[0].body(), use_bin_type=True)) <= state_body_bytes("cf1")
+    finally:
+        relay.close()
+        session.close()
 
 
 def test_an_agent_hears_its_nearby_message_over_the_bus_and_no_one_elses():

@@ -647,7 +647,13 @@ def test_with_a_range_only_its_own_nearby_messages_arrive_and_bad_ones_are_count
         for payload in bad:
             bus.session.put(keys.nearby("cf1"), payload)
         assert wait_until(lambda: dict(agent.bad.counts) == {keys.nearby("cf1"): len(bad)}), dict(agent.bad.counts)
-        assert agent.states["cf1"].tick == 2 and "cf3" not in agent.states and "cf4" not in agent.states
+        # the implausible one lost only its cf2: its own state of tick 3 was taken
+        assert agent.states["cf1"].tick == 3 and agent.states["cf2"].tick == 2 and agent.near == []
+        assert "cf3" not in agent.states and "cf4" not in agent.states
+        wild = nearby(4, "cf2")
+        wild.states[0].vel = np.array([99.0, 0, 0])  # its own state implausible: nothing of it is taken
+        bus.session.put(keys.nearby("cf1"), encode(wild))
+        assert wait_until(lambda: agent.bad.total == len(bad) + 1) and agent.states["cf1"].tick == 3
     finally:
         agent.close()
 
@@ -871,3 +877,14 @@ def test_with_a_range_an_agent_says_once_when_no_nearby_message_comes_after_the_
         assert "swarm mocap --comm-radius 1" in caplog.text
     finally:
         agent.close()
+
+
+def test_a_relayed_plan_beyond_the_bounds_is_dropped_alone(ranged):
+    """A states' source that relays a bad plan (the mocap bridge does not check plans against a
+    scenario) costs the agent that plan, not its step."""
+    agent = ranged
+    msg = nearby(3, "cf2", "cf3", plans=("cf2", "cf3"))
+    msg.plans[0].states[:, 3] = 50.0  # cf2's plan flies at 50 m/s
+    agent._on_nearby(msg, "nearby/cf1")
+    assert agent.near == ["cf2", "cf3"] and "cf2" not in agent.plans and 2 in agent.plans["cf3"]
+    assert agent.bad.reasons() == {"nearby/cf1": {"implausible": 1}} and agent.states["cf1"].tick == 3

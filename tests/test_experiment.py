@@ -177,7 +177,8 @@ def test_swarm_size_flies_each_n_in_real_time_reports_it_and_resumes(tmp_path):
 
     (tmp_path / "tiny.toml").write_text(TINY)
     scenario = str(tmp_path / "tiny.toml")
-    report = run_swarm_size((2, 3), 1, tmp_path / "out", scenario=scenario, progress=False)
+    report, failures = run_swarm_size((2, 3, 2), 1, tmp_path / "out", scenario=scenario, progress=False)
+    assert failures == []
     results = json.loads((tmp_path / "out" / "results.json").read_text())
     flights = {f["agents"]: f for f in results["flights"]}
     assert sorted(flights) == [2, 3] and all(f["completed"] and f["collisions"] == 0 for f in flights.values())
@@ -186,7 +187,24 @@ def test_swarm_size_flies_each_n_in_real_time_reports_it_and_resumes(tmp_path):
     text = report.read_text()
     assert "| 2 | 0 |" in text and "| 3 | 0 |" in text and "swarm-size.png" in text
     assert matplotlib.image.imread(tmp_path / "out" / "swarm-size.png").shape[0] > 100
+    assert len(results["flights"]) == 2  # N = 2 named twice: flown once
     log = (tmp_path / "out" / "runs" / LOG_NAME).read_text()
     run_swarm_size((2, 3), 1, tmp_path / "out", scenario=scenario, progress=False)
     assert (tmp_path / "out" / "runs" / LOG_NAME).read_text() == log  # nothing flown again
     assert json.loads((tmp_path / "out" / "results.json").read_text())["flights"] == results["flights"]
+
+
+def test_swarm_size_reports_a_failed_flight_and_makes_no_report_of_none(tmp_path, monkeypatch):
+    import orchestrator.experiments.swarm_size as swarm_size
+
+    def broken(scenario, seed, run_dir):
+        raise RuntimeError("the simulator bridge exited (code 1)")
+
+    monkeypatch.setattr(swarm_size, "fly_one", broken)
+    (tmp_path / "tiny.toml").write_text(TINY)
+    (tmp_path / "out" / "runs").mkdir(parents=True)
+    (tmp_path / "out" / "runs" / swarm_size.LOG_NAME).write_text("{torn")  # a log cut short: read as empty
+    with pytest.raises(RuntimeError, match="no flight recorded, no report: 2 agents, seed 0: RuntimeError: the "
+                                           "simulator bridge exited"):
+        swarm_size.run_swarm_size((2,), 1, tmp_path / "out", scenario=str(tmp_path / "tiny.toml"), progress=False)
+    assert not (tmp_path / "out" / "report.md").exists()

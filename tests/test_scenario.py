@@ -165,3 +165,13 @@ def test_with_agents_keeps_a_ranged_swarms_density_and_leaves_others_box_alone()
     assert ten.start.size[1] == pytest.approx(swarm.start.size[1] / 5) and ten.start.size[0] == swarm.start.size[0]
     forest = load_scenario("forest-c")  # no range: the box is the scenario's
     assert forest.with_agents(8).start.size == forest.start.size and forest.with_agents(8).swarm.n_agents == 8
+
+
+def test_a_range_whose_neighbours_plans_cannot_fit_one_nearby_message_is_refused():
+    """With swarm.comm_radius every agent hears one Nearby message per step (docs/wire.md): its K
+    nearest plans and the states in range must fit the 64 KiB every receiver takes."""
+    base = load_scenario("swarm-50")
+    assert base.with_overrides(swarm={"neighbours": 50}).swarm.neighbours == 50  # 50 plans of 21 states: fit
+    with pytest.raises(ConfigError, match=r"swarm.neighbours = 50 plans of nmpc.horizon = 60 steps .* over the 65536"):
+        base.with_overrides(swarm={"neighbours": 50}, nmpc={"horizon": 60})
+    assert base.with_overrides(swarm={"neighbours": 50, "comm_radius": None}, nmpc={"horizon": 60})  # no range

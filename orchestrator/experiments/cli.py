@@ -81,10 +81,11 @@ def cmd_experiment(args: argparse.Namespace) -> int:
             raise ValueError("--models does not apply to swarm-size: it flies the decentralized NMPC, one process "
                              "per drone")
         started = time.perf_counter()
-        report = run_swarm_size(tuple(args.sizes or SWARM_SIZES), args.seeds or 2, args.out, args.runs,
-                                args.scenario or SCENARIO, command)
-        print(f"report: {report} ({clock_text(time.perf_counter() - started)})")
-        return 0
+        report, failures = run_swarm_size(tuple(args.sizes or SWARM_SIZES), args.seeds or 2, args.out, args.runs,
+                                          args.scenario or SCENARIO, command)
+        print(f"report: {report} ({clock_text(time.perf_counter() - started)}"
+              f"{f'; {len(failures)} flight(s) failed' if failures else ''})")
+        return 1 if failures else 0
     if args.sizes:
         raise ValueError("--sizes applies to `swarm experiment swarm-size` only")
     models = tuple(args.models) if args.models else None

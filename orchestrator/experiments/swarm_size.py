@@ -126,9 +126,9 @@ def write_figure(rows: Sequence[dict], path: Path) -> Path:
 
 def run_swarm_size(sizes: Sequence[int] = SWARM_SIZES, seeds: int = 2, out: Path | str | None = None,
                    runs_dir: Path | str | None = None, scenario: str = SCENARIO, command: str | None = None,
-                   progress: bool = True) -> Path:
+                   progress: bool = True) -> tuple[Path, list[str]]:
     """Fly what is missing of N x seeds, then (re)write ``report.md``, ``results.json`` and the
-    figure under ``out`` from the run records; returns the report's path."""
+    figure under ``out`` from the run records; returns the report's path and the failed flights."""
     if seeds < 1 or not sizes or min(sizes) < 1:
         raise ValueError("swarm-size: need at least one seed and agent counts of at least 1")
     out = Path(out) if out is not None else Path("reports") / "swarm-size"
@@ -136,20 +136,27 @@ def run_swarm_size(sizes: Sequence[int] = SWARM_SIZES, seeds: int = 2, out: Path
     out.mkdir(parents=True, exist_ok=True)
     runs.mkdir(parents=True, exist_ok=True)
     log_path = runs / LOG_NAME
-    log = json.loads(log_path.read_text()) if log_path.is_file() else {}
+    log = read_log(log_path)
     base = load_scenario(scenario)
+    sizes = tuple(dict.fromkeys(sizes))  # (each N once, in the order given)
     jobs = [(n, seed, base.with_agents(n), runs / f"n{n}-s{seed}") for n in sizes for seed in range(seeds)]
     pending = [job for job in jobs if not recorded(job[3], job[2], job[1])]
     if progress:
         print(f"swarm-size: {len(jobs)} flight(s), {len(jobs) - len(pending)} already recorded, {len(pending)} to fly "
               f"(one at a time, real time)", file=sys.stderr, flush=True)
+    failures: list[str] = []
     for i, (n, seed, sc, run_dir) in enumerate(pending, 1):
         load = os.getloadavg()[0]
         if progress:
             print(f"[swarm-size {i}/{len(pending)}] {n} agents, seed {seed} (load average {load:.2f}) ...",
                   file=sys.stderr, flush=True)
         stamp, flight_started = time.strftime("%Y-%m-%d %H:%M:%S"), time.perf_counter()
-        fly_one(sc, seed, run_dir)
+        try:
+            fly_one(sc, seed, run_dir)
+        except Exception as exc:  # a failed flight is reported; the others fly, and the report is made of them
+            failures.append(f"{n} agents, seed {seed}: {type(exc).__name__}: {exc}")
+            print(f"[swarm-size {i}/{len(pending)}] FAILED: {failures[-1]}", file=sys.stderr, flush=True)
+            continue
         log[run_dir.name] = {"started": stamp, "load_at_start": round(load, 2),
                              "wall_s": round(time.perf_counter() - flight_started, 1)}
         log_path.write_text(json.dumps(log, indent=1))  # as it goes: an interrupted sweep keeps what it flew
@@ -160,18 +167,36 @@ def run_swarm_size(sizes: Sequence[int] = SWARM_SIZES, seeds: int = 2, out: Path
     partial = runs / ".partial"
     if partial.is_dir() and not any(partial.iterdir()):
         partial.rmdir()
-    rows = [row_of(d, n, seed, sc.mission.dt, log.get(d.name, {}).get("load_at_start")) for n, seed, sc, d in jobs]
+    done = [job for job in jobs if recorded(job[3], job[2], job[1])]
+    if not done:
+        raise RuntimeError("swarm-size: no flight recorded, no report: " + "; ".join(failures))
+    rows = [row_of(d, n, seed, sc.mission.dt, log.get(d.name, {}).get("load_at_start")) for n, seed, sc, d in done]
     figure = write_figure(rows, out / "swarm-size.png")
     command = command or f"swarm experiment swarm-size --sizes {' '.join(map(str, sizes))} --seeds {seeds}"
-    walls = [log.get(d.name, {}).get("wall_s") for _, _, _, d in jobs]
-    write_report(out, rows, figure, command, base, sum(w for w in walls if w is not None), len(jobs), runs)
+    walls = [log.get(d.name, {}).get("wall_s") for _, _, _, d in done]
+    write_report(out, rows, figure, command, base, sum(w for w in walls if w is not None), len(done), runs, failures)
     (out / "results.json").write_text(to_json({"scenario": scenario, "sizes": list(sizes), "seeds": seeds,
-                                               "command": command, "flights": rows}))
-    return out / "report.md"
+                                               "command": command, "flights": rows, "failed": failures}))
+    return out / "report.md", failures
+
+
+def read_log(path: Path) -> dict:
+    """The flights' start times and loads (empty, with a warning, if the file is unreadable)."""
+    if not path.is_file():
+        return {}
+    try:
+        log = json.loads(path.read_text())
+    except (OSError, ValueError):
+        log = None
+    if not isinstance(log, dict):
+        print(f"swarm-size: {path} is unreadable: the flights' start loads are lost, the flights kept",
+              file=sys.stderr)
+        return {}
+    return log
 
 
 def write_report(out: Path, rows: Sequence[dict], figure: Path, command: str, scenario: Scenario, wall: float,
-                 flights: int, runs: Path) -> None:
+                 flights: int, runs: Path, failures: Sequence[str] = ()) -> None:
     by_n: dict[int, list[dict]] = {}
     for r in rows:
         by_n.setdefault(r["agents"], []).append(r)
@@ -215,4 +240,6 @@ def write_report(out: Path, rows: Sequence[dict], figure: Path, command: str, sc
         f"Run records: `{runs}` when this report was made (not committed); the same command rebuilds the "
         "report from them, and flies only what is missing.",
     ]
+    if failures:
+        lines += ["", "**Flights that failed** (not in the table): " + "; ".join(failures)]
     (out / "report.md").write_text("\n".join(lines) + "\n")
