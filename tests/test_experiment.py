@@ -192,12 +192,20 @@ def test_swarm_size_flies_each_n_in_real_time_reports_it_and_resumes(tmp_path):
     run_swarm_size((2, 3), 1, tmp_path / "out", scenario=scenario, progress=False)
     assert (tmp_path / "out" / "runs" / LOG_NAME).read_text() == log  # nothing flown again
     assert json.loads((tmp_path / "out" / "results.json").read_text())["flights"] == results["flights"]
+    # Through a router the same world is another flight: flown (next to the peers' record), not taken from it.
+    report, _ = run_swarm_size((2,), 1, tmp_path / "routed", runs_dir=tmp_path / "out" / "runs", scenario=scenario,
+                               progress=False, routed=True)
+    routed = json.loads((tmp_path / "routed" / "results.json").read_text())
+    assert routed["routed"] and routed["flights"][0]["router_percent"] > 0 and "client of one Zenoh router" in \
+        report.read_text()
+    assert (tmp_path / "out" / "runs" / LOG_NAME).read_text() != log and (tmp_path / "out" / "runs" / "n2-s0").is_dir()
+    assert routed["flights"][0]["run"] == "n2-s0-router"
 
 
 def test_swarm_size_reports_a_failed_flight_and_makes_no_report_of_none(tmp_path, monkeypatch):
     import orchestrator.experiments.swarm_size as swarm_size
 
-    def broken(scenario, seed, run_dir):
+    def broken(scenario, seed, run_dir, routed):
         raise RuntimeError("the simulator bridge exited (code 1)")
 
     monkeypatch.setattr(swarm_size, "fly_one", broken)

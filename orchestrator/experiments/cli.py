@@ -82,12 +82,12 @@ def cmd_experiment(args: argparse.Namespace) -> int:
                              "per drone")
         started = time.perf_counter()
         report, failures = run_swarm_size(tuple(args.sizes or SWARM_SIZES), args.seeds or 2, args.out, args.runs,
-                                          args.scenario or SCENARIO, command)
+                                          args.scenario or SCENARIO, command, routed=args.router)
         print(f"report: {report} ({clock_text(time.perf_counter() - started)}"
               f"{f'; {len(failures)} flight(s) failed' if failures else ''})")
         return 1 if failures else 0
-    if args.sizes:
-        raise ValueError("--sizes applies to `swarm experiment swarm-size` only")
+    if args.sizes or args.router:
+        raise ValueError("--sizes and --router apply to `swarm experiment swarm-size` only")
     models = tuple(args.models) if args.models else None
     kwargs = {"models": models} if models else {}
     if args.set == "compare":
@@ -164,6 +164,9 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
                    "scenario scaled to each N (default swarm-50)")
     p.add_argument("--sizes", type=at_least(1), nargs="+", default=None,
                    help=f"swarm-size only: the agent counts (default {' '.join(map(str, SWARM_SIZES))})")
+    p.add_argument("--router", action="store_true",
+                   help="swarm-size only: every process a client of one router on loopback, not a peer of every "
+                        "other (default: peers; docs/nmpc.md: cheaper for large swarms)")
     p.add_argument("--models", nargs="+", choices=tuple(MODELS), default=None,
                    help="override the set's models (default: the set's own: PF and both NMPC modes; scalability: PF "
                         "and the centralized NMPC, as the paper)")

@@ -7,7 +7,8 @@ one agent hears stays the same), with one agent process per drone over Zenoh in 
 reports per N both the flight (T, E_d, E_v, order, collisions, closest distances) and its cost
 (missed control steps, state-to-setpoint latency, solve time, CPU per agent per step, memory,
 start-up, intake). Flights go one at a time: each takes the whole machine. Each keeps its run
-record under ``<runs>/n<N>-s<seed>/``; one already there for the same world is not flown again.
+record under ``<runs>/n<N>-s<seed>/`` (``-router`` added with ``--router``); one already there for
+the same world and transport is not flown again.
 """
 
 from __future__ import annotations
@@ -44,8 +45,9 @@ COLUMNS = (
 )
 
 
-def recorded(run_dir: Path, scenario: Scenario, seed: int) -> bool:
-    """True if ``run_dir`` holds a complete real-time record of exactly this world."""
+def recorded(run_dir: Path, scenario: Scenario, seed: int, routed: bool = False) -> bool:
+    """True if ``run_dir`` holds a complete real-time record of exactly this world, flown on this
+    transport (peers, or every process a client of the run's router)."""
     try:
         json.loads((run_dir / "metrics.json").read_text())
         info = json.loads((run_dir / "run.json").read_text())
@@ -53,16 +55,21 @@ def recorded(run_dir: Path, scenario: Scenario, seed: int) -> bool:
     except (OSError, ValueError):  # missing, torn or not text
         return False
     return (info.get("seed") == seed and info.get("clock") == "realtime" and "loop_latency" in info
+            and ("router" in info.get("transport", {})) == routed
             and toml == make_world(scenario, seed).resolved_scenario().to_toml())
 
 
-def fly_one(scenario: Scenario, seed: int, run_dir: Path) -> None:
-    """One real-time flight; its record appears at ``run_dir`` only once complete."""
+def fly_one(scenario: Scenario, seed: int, run_dir: Path, routed: bool = False) -> None:
+    """One real-time flight; its record appears at ``run_dir`` only once complete. ``routed``: every
+    process a client of one plain router on loopback (``swarm run --router``)."""
     from orchestrator.distributed import run_distributed
+    from swarm_common.bus import BusConfig, free_port
 
     partial = run_dir.parent / ".partial" / run_dir.name
     shutil.rmtree(partial, ignore_errors=True)
-    out = run_distributed(scenario, "decentralized", "nmpc", seed, lockstep=False, runs_root=partial, progress=False)
+    bus = BusConfig(hub_port=free_port(), routed=True) if routed else None
+    out = run_distributed(scenario, "decentralized", "nmpc", seed, lockstep=False, runs_root=partial, progress=False,
+                          bus=bus)
     shutil.rmtree(run_dir, ignore_errors=True)
     out.run_dir.rename(run_dir)
     shutil.rmtree(partial, ignore_errors=True)
@@ -126,7 +133,7 @@ def write_figure(rows: Sequence[dict], path: Path) -> Path:
 
 def run_swarm_size(sizes: Sequence[int] = SWARM_SIZES, seeds: int = 2, out: Path | str | None = None,
                    runs_dir: Path | str | None = None, scenario: str = SCENARIO, command: str | None = None,
-                   progress: bool = True) -> tuple[Path, list[str]]:
+                   progress: bool = True, routed: bool = False) -> tuple[Path, list[str]]:
     """Fly what is missing of N x seeds, then (re)write ``report.md``, ``results.json`` and the
     figure under ``out`` from the run records; returns the report's path and the failed flights."""
     if seeds < 1 or not sizes or min(sizes) < 1:
@@ -139,8 +146,9 @@ def run_swarm_size(sizes: Sequence[int] = SWARM_SIZES, seeds: int = 2, out: Path
     log = read_log(log_path)
     base = load_scenario(scenario)
     sizes = tuple(dict.fromkeys(sizes))  # (each N once, in the order given)
-    jobs = [(n, seed, base.with_agents(n), runs / f"n{n}-s{seed}") for n in sizes for seed in range(seeds)]
-    pending = [job for job in jobs if not recorded(job[3], job[2], job[1])]
+    tail = "-router" if routed else ""
+    jobs = [(n, seed, base.with_agents(n), runs / f"n{n}-s{seed}{tail}") for n in sizes for seed in range(seeds)]
+    pending = [job for job in jobs if not recorded(job[3], job[2], job[1], routed)]
     if progress:
         print(f"swarm-size: {len(jobs)} flight(s), {len(jobs) - len(pending)} already recorded, {len(pending)} to fly "
               f"(one at a time, real time)", file=sys.stderr, flush=True)
@@ -152,7 +160,7 @@ def run_swarm_size(sizes: Sequence[int] = SWARM_SIZES, seeds: int = 2, out: Path
                   file=sys.stderr, flush=True)
         stamp, flight_started = time.strftime("%Y-%m-%d %H:%M:%S"), time.perf_counter()
         try:
-            fly_one(sc, seed, run_dir)
+            fly_one(sc, seed, run_dir, routed)
         except Exception as exc:  # a failed flight is reported; the others fly, and the report is made of them
             failures.append(f"{n} agents, seed {seed}: {type(exc).__name__}: {exc}")
             print(f"[swarm-size {i}/{len(pending)}] FAILED: {failures[-1]}", file=sys.stderr, flush=True)
@@ -167,16 +175,18 @@ def run_swarm_size(sizes: Sequence[int] = SWARM_SIZES, seeds: int = 2, out: Path
     partial = runs / ".partial"
     if partial.is_dir() and not any(partial.iterdir()):
         partial.rmdir()
-    done = [job for job in jobs if recorded(job[3], job[2], job[1])]
+    done = [job for job in jobs if recorded(job[3], job[2], job[1], routed)]
     if not done:
         raise RuntimeError("swarm-size: no flight recorded, no report: " + "; ".join(failures))
     rows = [row_of(d, n, seed, sc.mission.dt, log.get(d.name, {}).get("load_at_start")) for n, seed, sc, d in done]
     figure = write_figure(rows, out / "swarm-size.png")
     command = command or f"swarm experiment swarm-size --sizes {' '.join(map(str, sizes))} --seeds {seeds}"
     walls = [log.get(d.name, {}).get("wall_s") for _, _, _, d in done]
-    write_report(out, rows, figure, command, base, sum(w for w in walls if w is not None), len(done), runs, failures)
+    write_report(out, rows, figure, command, base, sum(w for w in walls if w is not None), len(done), runs, failures,
+                 routed)
     (out / "results.json").write_text(to_json({"scenario": scenario, "sizes": list(sizes), "seeds": seeds,
-                                               "command": command, "flights": rows, "failed": failures}))
+                                               "routed": routed, "command": command, "flights": rows,
+                                               "failed": failures}))
     return out / "report.md", failures
 
 
@@ -196,7 +206,7 @@ def read_log(path: Path) -> dict:
 
 
 def write_report(out: Path, rows: Sequence[dict], figure: Path, command: str, scenario: Scenario, wall: float,
-                 flights: int, runs: Path, failures: Sequence[str] = ()) -> None:
+                 flights: int, runs: Path, failures: Sequence[str] = (), routed: bool = False) -> None:
     by_n: dict[int, list[dict]] = {}
     for r in rows:
         by_n.setdefault(r["agents"], []).append(r)
@@ -209,7 +219,8 @@ def write_report(out: Path, rows: Sequence[dict], figure: Path, command: str, sc
                "into groups out of each other's range shows it as a large E_d." if radius is not None else
                f"Scenario `{scenario.name}`: no communication range (every agent hears every drone, its traffic "
                "grows with N), its start box as the scenario has it. Every drone has its own agent process.")
-    hearing += " Real time at 10 Hz, Zenoh peers on loopback, seeds 0.. per N."
+    hearing += (" Real time at 10 Hz, every process a client of one Zenoh router on loopback (`--router`), seeds "
+                "0.. per N." if routed else " Real time at 10 Hz, Zenoh peers on loopback, seeds 0.. per N.")
     smallest = min(cpu)
     lines = [
         "# The decentralized swarm over its size: N agents, one process each, in real time",
