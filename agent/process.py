@@ -26,7 +26,7 @@ import zenoh
 from agent.controller import ControlOutput, Controller, Observation, Plan
 from agent.observation import Heard, build_observation, choose_neighbours
 from swarm_common.bus import (
-    IMPLAUSIBLE, TRAFFIC, BadMessages, BusConfig, ImpairedLink, Impairment, PhysicalBounds, TickOrder, open_session, subscribe,
+    HANDLER_ERROR, IMPLAUSIBLE, TRAFFIC, BadMessages, BusConfig, ImpairedLink, Impairment, PhysicalBounds, TickOrder, open_session, subscribe,
     wait_matched, watch_liveliness,
 )
 from swarm_common.clock import host_name
@@ -131,7 +131,7 @@ class AgentProcess:
                                **{**self.lossy, "order": self.plan_order})]
         else:
             heard = [subscribe(self.session, self.keys.nearby(drone), Nearby, self._on_nearby, self.bad, self.known,
-                               order=self.order)]  # (its parts checked against the bounds one by one)
+                               order=self.order, bounds=bounds)]  # (own state: the rest part by part, _plausible)
         self._subs = [
             *heard,
             subscribe(self.session, self.keys.clock(), Clock, self._on_clock, self.bad, order=self.order),
@@ -191,17 +191,18 @@ class AgentProcess:
         dropped and counted (``overheard``): the agent checks the range itself. With the test
         harness's lossy link, each neighbour's state and plan cross it on their own (own state not)."""
         own, others, relayed_plans = msg.states[0], msg.states[1:], msg.plans
-        if self.bounds is not None:  # one implausible part is dropped, not the message (nor own state with it)
-            why = self.bounds.violation(own)
-            if why:
-                self.bad.add(key, f"own state: {why}", IMPLAUSIBLE)
-                return
-            others, relayed_plans = self._plausible(others, key), self._plausible(relayed_plans, key)
+        if self.bounds is not None:  # one implausible neighbour is dropped, not the message (own state: the
+            others, relayed_plans = self._plausible(others, key), self._plausible(relayed_plans, key)  # subscription)
         beyond = (np.linalg.norm(np.array([st.pos for st in others]) - own.pos, axis=1) > self.comm_radius).tolist() \
             if others else []  # (the distances as ``choose_neighbours`` and the relay work them out: the same bits)
         plans = {plan.drone: plan for plan in relayed_plans}
         relayed = [(st, plans.get(st.drone)) for st, far in zip(others, beyond) if not far]
         impaired = self.lossy.get("impaired")
+        late = []
+        if impaired is not None:  # (real time only: lockstep refuses --impair) what the lossy link does to each
+            verdicts = [impaired.verdict() for _ in relayed]
+            late = [part for part, v in zip(relayed, verdicts) if v == "late"]
+            relayed = [part for part, v in zip(relayed, verdicts) if v == "now"]
         with self.cond:
             previous = self.states.get(self.drone)
             if previous is not None and previous.tick > own.tick:
@@ -216,11 +217,11 @@ class AgentProcess:
             if not repeat:
                 self.received += 1  # (a repeated lockstep tick brings the same states again)
             self.states[self.drone], self.near = own, []
-            for st, plan in relayed if impaired is None else ():
+            for st, plan in relayed:  # (all filed before a waiting step sees own state)
                 self._file_relayed(st, plan, own.tick, count=not repeat)
             self.cond.notify_all()
-        for st, plan in relayed if impaired is not None else ():  # (real time only: lockstep refuses --impair)
-            impaired.pass_on(lambda st=st, plan=plan: self._hear_late(st, plan))
+        for st, plan in late:
+            impaired.later(lambda st=st, plan=plan: self._hear_late(st, plan, key))
         if not self.lockstep and own.tick > self.last_tick:
             self.last_tick = own.tick  # real time: act once per control step
             self.ticks.put(own.tick)
@@ -249,12 +250,15 @@ class AgentProcess:
         if plan is not None:
             self._file_plan(plan)
 
-    def _hear_late(self, st: State, plan: PlanMsg | None) -> None:
-        """A relayed neighbour through the lossy link (at once, or late: then of an older tick than
-        own state, no candidate)."""
-        with self.cond:
-            self._file_relayed(st, plan, self.states[self.drone].tick, count=True)
-            self.cond.notify_all()
+    def _hear_late(self, st: State, plan: PlanMsg | None, key: str) -> None:
+        """A relayed neighbour that the lossy link delivers late (on its timer thread): a candidate
+        only if own state is still of its tick. A failure is counted, never the timer's end."""
+        try:
+            with self.cond:
+                self._file_relayed(st, plan, self.states[self.drone].tick, count=True)
+                self.cond.notify_all()
+        except Exception as exc:
+            self.bad.add(key, f"handler error: {type(exc).__name__}: {exc}", HANDLER_ERROR)
 
     def _plan_for(self, drone: str, tick: int) -> PlanMsg | None:
         """Lockstep: the neighbour's plan of tick-1 exactly (none if it was written off then: a thawed

@@ -26,7 +26,7 @@ import numpy as np
 import zenoh
 
 from swarm_common.wire import (  # noqa: F401 (MAX_PAYLOAD: the bus's too)
-    MAX_INT, MAX_PAYLOAD, Keys, Message, PlanMsg, Setpoint, State, WireError, decode, key_mismatch,
+    MAX_INT, MAX_PAYLOAD, Keys, Message, Nearby, PlanMsg, Setpoint, State, WireError, decode, key_mismatch,
 )
 
 log = logging.getLogger("swarm.bus")
@@ -361,6 +361,9 @@ class PhysicalBounds:
             return None
         if isinstance(msg, Setpoint) and math.hypot(*msg.acc.tolist()) > self.acc:
             return f"acceleration {math.hypot(*msg.acc.tolist()):.1f} m/s^2 above {self.acc:.1f}"
+        if isinstance(msg, Nearby):  # its own state, before its tick is believed; the receiver checks the rest
+            why = self.violation(msg.states[0])
+            return f"own state: {why}" if why else None
         return None
 
 
@@ -490,19 +493,31 @@ class ImpairedLink:
         self.late = 0
         threading.Thread(target=self._deliver_late, daemon=True, name="impaired-link").start()
 
-    def pass_on(self, deliver: Callable[[], None]) -> None:
+    def verdict(self) -> str:
+        """What the link does to the next delivery: "drop", "late" or "now" (counted)."""
         with self.cond:
             draw = self.rng.random()
             if draw < self.impairment.drop:
                 self.dropped += 1
-                return
+                return "drop"
             if draw < self.impairment.drop + self.impairment.delayed:
                 self.late += 1
-                self.counter += 1
-                heapq.heappush(self.queue, (time.perf_counter() + self.impairment.delay, self.counter, deliver))
-                self.cond.notify()
-                return
-        deliver()
+                return "late"
+        return "now"
+
+    def later(self, deliver: Callable[[], None]) -> None:
+        """``deliver()`` after the impairment's delay, on the link's timer thread."""
+        with self.cond:
+            self.counter += 1
+            heapq.heappush(self.queue, (time.perf_counter() + self.impairment.delay, self.counter, deliver))
+            self.cond.notify()
+
+    def pass_on(self, deliver: Callable[[], None]) -> None:
+        verdict = self.verdict()
+        if verdict == "late":
+            self.later(deliver)
+        elif verdict == "now":
+            deliver()
 
     def _deliver_late(self) -> None:
         while True:

@@ -19,8 +19,8 @@ import zenoh
 
 from swarm_common.bus import TRAFFIC, BadMessages, PhysicalBounds, TickOrder, subscribe
 from swarm_common.wire import (
-    MAX_PAYLOAD, NEARBY_HEADER_BYTES, Keys, Nearby, PlanMsg, Sequencer, State, encode, plan_body_bytes,
-    state_body_bytes,
+    MAX_PAYLOAD, Keys, Nearby, PlanMsg, Sequencer, State, encode, plan_body_bytes,
+    nearby_header_bytes, state_body_bytes,
 )
 
 log = logging.getLogger("swarm.nearby")
@@ -75,7 +75,7 @@ class NearbyRelay:
         for i, own in enumerate(states):
             dist = np.linalg.norm(pos - pos[i], axis=1)  # (as agent/observation.py's choose_neighbours: the same bits)
             near = [j for j in np.flatnonzero(dist <= self.radius).tolist() if j != i]
-            budget = MAX_PAYLOAD - NEARBY_HEADER_BYTES - sum(state_body_bytes(states[j].drone) for j in (i, *near))
+            budget = MAX_PAYLOAD - nearby_header_bytes(own.drone) - sum(state_body_bytes(states[j].drone) for j in (i, *near))
             relayed = []
             for j in sorted(near, key=lambda j: dist[j]):  # (stable: ties in drone order)
                 plan = plans[states[j].drone]

@@ -255,11 +255,13 @@ class Scenario:
                               f"{self.mission.dt} (a later solve is a late setpoint)")
         if self.swarm.comm_radius is not None:  # the K nearest plans, and every drone in range, in one Nearby
             from swarm_common.wire import (
-                MAX_PAYLOAD, NEARBY_HEADER_BYTES, drone_ids, plan_body_bytes, state_body_bytes,
+                MAX_PAYLOAD, drone_ids, nearby_header_bytes, plan_body_bytes, state_body_bytes,
             )
 
-            ids, k, rows = drone_ids(self.swarm.n_agents), self.swarm.neighbours, self.nmpc.horizon + 1
-            need = NEARBY_HEADER_BYTES + sum(map(state_body_bytes, ids)) + k * plan_body_bytes(ids[-1], rows)
+            ids, rows = drone_ids(self.swarm.n_agents), self.nmpc.horizon + 1
+            k = self.swarm.neighbours
+            plans = min(k, len(ids) - 1)  # (no more neighbours than there are other drones)
+            need = nearby_header_bytes(ids[-1]) + sum(map(state_body_bytes, ids)) + plans * plan_body_bytes(ids[-1], rows)
             if need > MAX_PAYLOAD:
                 raise ConfigError(f"swarm.neighbours = {k} plans of nmpc.horizon = {self.nmpc.horizon} steps (and "
                                   f"{len(ids)} states) take {need} bytes, over the {MAX_PAYLOAD} of one Nearby "

@@ -270,7 +270,8 @@ class Nearby(Message):
 
 # What a Nearby message's parts take on the wire, at most (msgpack; measured, plus room for the
 # longest counters and a string header): how a states' source fills one within MAX_PAYLOAD.
-NEARBY_HEADER_BYTES = 256
+def nearby_header_bytes(drone: str) -> int:
+    return 160 + len(drone.encode())
 
 
 def state_body_bytes(drone: str) -> int:

@@ -888,3 +888,19 @@ def test_a_relayed_plan_beyond_the_bounds_is_dropped_alone(ranged):
     agent._on_nearby(msg, "nearby/cf1")
     assert agent.near == ["cf2", "cf3"] and "cf2" not in agent.plans and 2 in agent.plans["cf3"]
     assert agent.bad.reasons() == {"nearby/cf1": {"implausible": 1}} and agent.states["cf1"].tick == 3
+
+
+def test_an_implausible_own_state_ahead_in_ticks_does_not_move_the_order_past_the_real_ones(bus):
+    """Its own state is checked before its tick is believed: a garbled message of tick 15 must not
+    make the real ticks 6, 7, ... look old."""
+    keys = bus.keys
+    agent = agent_on(bus, False, comm_radius=1.0)
+    try:
+        assert bus.put_until(keys.nearby("cf1"), encode(nearby(5, "cf2")), lambda: "cf1" in agent.states)
+        wild = nearby(15, "cf2")
+        wild.states[0].vel = np.array([100.0, 0, 0])
+        bus.session.put(keys.nearby("cf1"), encode(wild))
+        assert wait_until(lambda: agent.bad.total == 1)
+        assert bus.put_until(keys.nearby("cf1"), encode(nearby(6, "cf2")), lambda: agent.states["cf1"].tick == 6)
+    finally:
+        agent.close()

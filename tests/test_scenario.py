@@ -175,3 +175,5 @@ def test_a_range_whose_neighbours_plans_cannot_fit_one_nearby_message_is_refused
     with pytest.raises(ConfigError, match=r"swarm.neighbours = 50 plans of nmpc.horizon = 60 steps .* over the 65536"):
         base.with_overrides(swarm={"neighbours": 50}, nmpc={"horizon": 60})
     assert base.with_overrides(swarm={"neighbours": 50, "comm_radius": None}, nmpc={"horizon": 60})  # no range
+    # 5 drones: at most 4 plans, whatever K says (4 of 200 steps fit)
+    assert base.with_overrides(swarm={"n_agents": 5, "neighbours": 10}, nmpc={"horizon": 200}, start={"size": [3, 3, 1]})

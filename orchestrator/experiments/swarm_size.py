@@ -180,7 +180,8 @@ def run_swarm_size(sizes: Sequence[int] = SWARM_SIZES, seeds: int = 2, out: Path
         raise RuntimeError("swarm-size: no flight recorded, no report: " + "; ".join(failures))
     rows = [row_of(d, n, seed, sc.mission.dt, log.get(d.name, {}).get("load_at_start")) for n, seed, sc, d in done]
     figure = write_figure(rows, out / "swarm-size.png")
-    command = command or f"swarm experiment swarm-size --sizes {' '.join(map(str, sizes))} --seeds {seeds}"
+    command = command or (f"swarm experiment swarm-size --sizes {' '.join(map(str, sizes))} --seeds {seeds}"
+                          f" --scenario {scenario} --out {out} --runs {runs}{' --router' if routed else ''}")
     walls = [log.get(d.name, {}).get("wall_s") for _, _, _, d in done]
     write_report(out, rows, figure, command, base, sum(w for w in walls if w is not None), len(done), runs, failures,
                  routed)
