@@ -439,13 +439,6 @@ class TickOrder:
         with self.lock:
             return self.newest.get(stream)
 
-    def forget(self, stream: str) -> None:
-        """Start ``stream`` afresh (its sender went out of hearing: it comes back many ticks on)."""
-        with self.lock:
-            self.newest.pop(stream, None)
-            self.rival.pop((stream, "old"), None)
-            self.rival.pop((stream, "far"), None)
-
 
 @dataclass(frozen=True)
 class Impairment:

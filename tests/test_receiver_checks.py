@@ -94,15 +94,12 @@ def test_a_late_joiner_locks_on_to_a_running_stream():
     assert verdicts[0] == "far" and "new" in verdicts and verdicts[-1] in ("new", "same")
 
 
-def test_keep_old_still_reports_old_and_forget_starts_afresh():
+def test_keep_old_still_reports_old():
     clock = Clock()
     order = TickOrder(0.1, keep_old=True, clock=clock)
     for k in (0, 1, 2):
         order.admit("plan/cf2", k)
     assert order.admit("plan/cf2", 1) == "old"  # the subscriber still delivers it (keep_old)
-    clock.now = 0.3
-    order.forget("plan/cf2")
-    assert order.admit("plan/cf2", 1) == "new"
 
 
 def test_physical_bounds_of_a_scenario():
