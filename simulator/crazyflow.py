@@ -93,7 +93,10 @@ class CrazyflowFleet:
         self.staged: np.ndarray | None = None  # the command crazyflow holds (state_control), None: none yet
         for i in range(self.n):
             self.cmd[0, i] = full_state(start[i], np.zeros(3), np.zeros(3))
-        self.fly(1)  # compiles the step now (seconds), not at the first tick
+        # Compiled now, not at the first ticks: the first step, and the second too (its inputs come out
+        # of the first in another form: ~0.25 s more, which a flying drone lost as a stall).
+        self.fly(2)
+        self.place(start, np.zeros_like(start), np.ones(self.n, dtype=bool))
 
     def place(self, pos: np.ndarray, vel: np.ndarray, which: np.ndarray) -> None:
         """Put drones ``which`` (bool, n) at ``pos``/``vel`` (n, 3): level, not rotating, their

@@ -78,6 +78,27 @@ def test_a_crazyflow_drone_takes_off_tracks_a_full_state_stream_and_lands_with_m
     assert float(np.median(point_errors)) < 0.005  # the light default tracks almost exactly
 
 
+@pytest.mark.slow  # builds and compiles a JAX simulation
+def test_a_built_fleet_compiles_nothing_more_while_it_flies():
+    """Every step is compiled when the fleet is built: a compile in flight stalls the emulator
+    (the second step's, 0.25 s, cost the drone that much of its take-off), whatever is commanded."""
+    import jax.monitoring
+
+    from simulator.crazyflow import CrazyflowFleet, full_state
+    compiles: list[str] = []
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda name, secs, **_: compiles.append(name) if "compile" in name else None)
+    fleet = CrazyflowFleet(np.array([[0.5, -0.5, 0.0], [1.0, 0.0, 0.0]]))
+    assert compiles  # (the listener hears JAX: the build did compile, or fetched from the disk cache)
+    compiles.clear()
+    fleet.fly(3)
+    fleet.command(0, full_state(np.array([0.5, -0.5, 0.3]), np.array([0.0, 0.0, 0.3]), np.zeros(3)))
+    fleet.fly(2)
+    fleet.place(np.array([[0.5, -0.5, 0.0], [1.0, 0.0, 0.0]]), np.zeros((2, 3)), np.array([False, True]))
+    fleet.fly(2)
+    assert compiles == []
+
+
 def test_point_mass_plant_is_the_firmware_model_stepped():
     spec = DroneSpec("cf1", "cf1", "127.0.0.1", 19850, (0.0, 0.0))
     a, b = DroneModel(spec, lambda *_, **__: None), DroneModel(spec, lambda *_, **__: None)
@@ -111,14 +132,42 @@ def test_the_swarm_flies_a_forest_on_crazyflies_fed_the_radio_bridges_setpoints(
     assert 0.0 < out.summary.tracking_median < 0.02  # a real drone's, not the model's exact 0
 
 
+FEED_GAP = 0.15  # s between setpoints (3 periods of the 20 Hz stream): the line was not fed
+SETTLE = 0.5  # s after a step onto the line (the stream's start, or after a gap) before it is judged
+
+
+def fed(times: list[float]) -> list[tuple[float, float]]:
+    """The spans of a setpoint stream (times of its setpoints) in which the drone had been fed the
+    moving line for SETTLE s without a gap longer than FEED_GAP."""
+    spans, begin = [], times[0] if times else 0.0
+    for a, b in zip(times, times[1:]):
+        if b - a > FEED_GAP:
+            if a > begin + SETTLE:
+                spans.append((begin + SETTLE, a))
+            begin = b
+    if times and times[-1] > begin + SETTLE:
+        spans.append((begin + SETTLE, times[-1]))
+    return spans
+
+
+def test_a_fed_span_starts_settled_and_ends_at_a_gap():
+    assert fed([]) == [] and fed([0.0, 0.05]) == []
+    times = [0.05 * i for i in range(41)]  # 2 s at 20 Hz, then a 0.3 s stall, then 1 s
+    times += [times[-1] + 0.3 + 0.05 * i for i in range(21)]
+    (a1, b1), (a2, b2) = fed(times)
+    assert (a1, b1) == pytest.approx((0.5, 2.0)) and (a2, b2) == pytest.approx((2.8, 3.3))
+
+
 @pytest.mark.slow  # starts the emulator (a JAX build of about 15 s) and flies over cflib in real time
 @pytest.mark.parametrize("physics", ["crazyflow", "point-mass"])
 def test_cflib_flies_an_emulated_crazyflow_drone_through_take_off_a_setpoint_stream_and_landing(physics, tmp_path):
     """The radio bridge's path over the real link: cflib over udp:// to ``swarm emulator
-    --physics``, mocap poses back over Zenoh. Take-off, 4 s of full-state setpoints at 0.3 m/s
+    --physics``, mocap poses back over Zenoh. Take-off, 4.5 s of full-state setpoints at 0.3 m/s
     along x (with the pose fed back as external position), hand-back, landing. The crazyflow
     Crazyflie follows within centimetres and lands with its motors off; the point mass is the
-    reference: the same path, with the bus's lag as its only error."""
+    reference: the same path, with the bus's lag as its only error. Judged only where the line
+    was fed: a stall of this (sending) process holds the firmware's setpoint, as a real one
+    would, and the line's jump after it is a step of the reference, like the start's (``fed``)."""
     import subprocess
     import sys
     import time
@@ -160,14 +209,17 @@ def test_cflib_flies_an_emulated_crazyflow_drone_through_take_off_a_setpoint_str
             poses.wait(lambda p: p.get("cf1") and p["cf1"][-1].pos[2] >= z_fly - 0.05, 20.0, "cf1 at take-off height")
             wait_until(lambda: phases(load_record(record), "cf1", "takeoff-done"), 20.0, "the take-off's end")
             start = time.monotonic()
+            sends: list[float] = []
 
             def send() -> None:
                 cf.extpos.send_extpos(*poses.of("cf1")[-1].pos)
                 t = time.monotonic() - start
                 ref = [x0 + 0.3 * t, y0, z_fly]
                 cf.commander.send_full_state_setpoint(ref, [0.3, 0, 0], [0, 0, 0], [0, 0, 0, 1], 0, 0, 0)
+                sends.append(t)
 
-            stream(send, lambda: time.monotonic() - start >= 4.0, "4 s of setpoints", timeout=10.0)
+            # (0.5 s to spare: a stall of the emulator, which this side does not see, is a gap there too)
+            stream(send, lambda: sum(b - a for a, b in fed(sends)) >= 4.0, "4 s of the line fed", timeout=10.0)
             cf.commander.send_notify_setpoint_stop()
             cf.high_level_commander.land(0.0, 1.5)
             got = wait_until(lambda: (lambda es: es if phases(es, "cf1", "landing-done") and any(
@@ -191,14 +243,17 @@ def test_cflib_flies_an_emulated_crazyflow_drone_through_take_off_a_setpoint_str
     from test_emulator import packets
     sent = packets(got, "cf1", "full_state")
     sent_t = np.array([p["t"] for p in sent])
+    spans = fed(list(sent_t))
     for s in states(got, "cf1"):
         k = int(np.searchsorted(sent_t, s["t"], side="right")) - 1
-        if k >= 0 and sent_t[0] + 0.5 <= s["t"] <= sent_t[-1]:  # past the step onto the moving reference
+        if any(a <= s["t"] <= b for a, b in spans):
             ref = np.array(sent[k]["values"]["pos"]) + np.array(sent[k]["values"]["vel"]) * (s["t"] - sent_t[k])
             errors.append(float(np.linalg.norm(np.array(s["pos"]) - ref)))
     median, worst = float(np.median(errors)), max(errors)
+    gaps = [round(float(b - a), 3) for a, b in zip(sent_t, sent_t[1:]) if b - a > FEED_GAP]
+    lost = [e["lost"] for e in got if e["event"] == "behind"]
     print(f"{physics}: tracking error over {len(errors)} recorded states: median {median * 100:.1f} cm, "
-          f"max {worst * 100:.1f} cm")
+          f"max {worst * 100:.1f} cm; setpoint gaps over {FEED_GAP} s: {gaps}; emulator stalls, s lost: {lost}")
     assert len(errors) >= 30  # 10 Hz states over the 3.5 s judged
     assert median < 0.05 and worst < 0.10  # a Crazyflie under Mellinger holds a 0.3 m/s line within centimetres
 
@@ -218,11 +273,16 @@ class HeldPlant:
 
 
 @pytest.mark.slow  # a real emulator in this process: its UDP socket, its loops and a bus session
-def test_packets_are_handled_while_the_plant_computes_its_physics():
+def test_packets_are_handled_while_the_plant_computes_its_physics(tmp_path):
     """A crazyflow step takes milliseconds (far more on a loaded machine). The emulator's loop
     must not hold the drones' lock meanwhile: held, the UDP thread waited, and setpoints reached
-    the emulated drones in bursts up to 0.9 s late (the Mellinger then lost the drone)."""
+    the emulated drones in bursts up to 0.9 s late (the Mellinger then lost the drone). The time
+    a stall cost the drones beyond one tick's 50 ms is in the record."""
     import socket
+    import time
+
+    from simulator.emulator.plants import MAX_TICK
+    from simulator.emulator.record import load_record
 
     from test_emulator import wait_until
 
@@ -233,9 +293,11 @@ def test_packets_are_handled_while_the_plant_computes_its_physics():
 
     (port,) = free_udp_ports(1)
     emulator = Emulator(EmulatorConfig(drones=(DroneSpec("cf1", "cf1", "127.0.0.1", port, (0.0, 0.0)),),
-                                       swarm_id="held", bus=BusConfig(hub_port=free_port(), is_hub=True)))
+                                       swarm_id="held", bus=BusConfig(hub_port=free_port(), is_hub=True),
+                                       record=tmp_path / "record.jsonl"))
     plant = emulator.plant = HeldPlant()
     sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    began = time.monotonic()
     try:
         emulator.start()
         assert plant.inside.wait(10.0), "the flight loop never reached the plant"
@@ -243,10 +305,17 @@ def test_packets_are_handled_while_the_plant_computes_its_physics():
         drone = emulator.drones["cf1"]
         wait_until(lambda: drone.bad_packets, 5.0, "the packet handled while the plant holds")
         assert drone.bad_packets == 1 and not plant.done.is_set()  # handled while the physics still ran
+        time.sleep(0.3)
+        plant.inside.clear()
+        plant.release.set()
+        assert plant.inside.wait(10.0)  # the tick after the stall (the next one held again)
+        stalled = time.monotonic() - began  # (the longest the stall can have been)
     finally:
         plant.release.set()
         sender.close()
         emulator.close()
+    lost = [e["lost"] for e in load_record(tmp_path / "record.jsonl") if e["event"] == "behind"]
+    assert lost and 0.3 - MAX_TICK - 0.001 <= max(lost) <= stalled - MAX_TICK
 
 
 def test_a_drone_that_hits_the_ground_hard_has_crashed_and_one_that_lands_has_not():

@@ -15,7 +15,7 @@ import numpy as np
 
 from simulator.emulator.config import EmulatorConfig
 from simulator.emulator.firmware import DroneModel
-from simulator.emulator.plants import make_plant
+from simulator.emulator.plants import MAX_TICK, make_plant
 from simulator.emulator.record import FlightRecord
 from simulator.emulator.service import EmulatedCrazyflie
 from swarm_common.bus import open_session
@@ -135,7 +135,9 @@ class Emulator:
                 continue
             next_tick = next_tick + period if next_tick + period > t - 0.1 else t + period
             with self.lock:
-                dt = min(t - last, 0.05)
+                dt = min(t - last, MAX_TICK)
+                if t - last > MAX_TICK:  # stalled (a loaded machine): the drones lose that time
+                    self.record.write({"t": round(t, 4), "event": "behind", "lost": round(t - last - MAX_TICK, 4)})
                 last = t
                 self.plant.advance(self.models, t, dt, self._unlocked)
                 for drone in self.drones.values():

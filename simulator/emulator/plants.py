@@ -20,6 +20,7 @@ from simulator.emulator.firmware import G, ControlTarget, DroneModel
 from swarm_common.schema import ConfigError
 
 PHYSICS = ("point-mass", "crazyflow")
+MAX_TICK = 0.05  # s: the most one tick flies; a stall beyond is lost (the record's "behind")
 
 
 Unlocked = Callable[[], AbstractContextManager]
@@ -63,7 +64,7 @@ class CrazyflowPlant:
     drone whose motors are off is not flown by crazyflow: it falls (or rests) as a point mass,
     and crazyflow's copy of it is held there, level and still."""
 
-    MAX_CATCH_UP = 5
+    MAX_CATCH_UP = round(MAX_TICK / BLOCK)
 
     def __init__(self, starts: Sequence[tuple[float, float]], drone: str = DEFAULT_CRAZYFLOW_DRONE) -> None:
         start = np.zeros((len(starts), 3))
