@@ -33,18 +33,43 @@ class Plan:
 
     def positions_at(self, t: float, steps: int) -> np.ndarray:
         """Positions (steps+1, 3) at t, t+dt, ...: the plan shifted to ``t``, extrapolated at its end."""
-        offset = (t - self.t0) / self.dt
-        idx = np.arange(steps + 1) + offset
-        last = len(self.states) - 1
-        base = np.minimum(np.maximum(np.floor(idx).astype(int), 0), last)  # (np.clip is slower)
-        frac = np.maximum(idx - base, 0.0)[:, None]
-        nxt = np.minimum(base + 1, last)
-        p = self.states[base, :3] + frac * (self.states[nxt, :3] - self.states[base, :3])
-        beyond = idx > last
-        if beyond.any():
-            tail = self.states[last]
-            p[beyond] = tail[:3] + ((idx[beyond] - last) * self.dt)[:, None] * tail[3:]
-        return p
+        return plans_positions_at(self.states[None], np.array([self.t0]), self.dt, t, steps)[0]
+
+
+def plans_positions_at(states: np.ndarray, t0: np.ndarray, dt: float, t: float, steps: int) -> np.ndarray:
+    """``Plan.positions_at`` for n plans of one length and step at once: ``states`` (n, L, 6)
+    starting at ``t0`` (n,); positions (n, steps+1, 3), linear between a plan's stages and at
+    constant velocity past its last."""
+    idx = np.arange(steps + 1)[None, :] + ((t - t0) / dt)[:, None]  # (n, steps+1), in stages
+    last = states.shape[1] - 1
+    base = np.minimum(np.maximum(np.floor(idx).astype(int), 0), last)  # (np.clip is slower)
+    frac = np.maximum(idx - base, 0.0)[..., None]
+    rows = np.arange(len(states))[:, None]
+    here = states[rows, base, :3]
+    p = here + frac * (states[rows, np.minimum(base + 1, last), :3] - here)
+    beyond = idx > last
+    if beyond.any():
+        tail = states[:, last]
+        coast = tail[:, None, :3] + ((idx - last) * dt)[..., None] * tail[:, None, 3:]
+        p = np.where(beyond[..., None], coast, p)
+    return p
+
+
+def predicted_positions(neighbours: Sequence[Neighbour], t: float, steps: int, dt: float) -> np.ndarray:
+    """(len(neighbours), steps+1, 3): each neighbour's ``predicted_positions``, the plans of one
+    length and step interpolated together (one set of array operations, not one per neighbour)."""
+    out = np.empty((len(neighbours), steps + 1, 3))
+    groups: dict[tuple[int, float], list[int]] = {}
+    for j, nbr in enumerate(neighbours):
+        if nbr.plan is None:
+            out[j] = nbr.predicted_positions(t, steps, dt)
+        else:
+            groups.setdefault((len(nbr.plan.states), nbr.plan.dt), []).append(j)
+    for (_, plan_dt), members in groups.items():
+        plans = [neighbours[j].plan for j in members]
+        out[members] = plans_positions_at(np.stack([p.states for p in plans]), np.array([p.t0 for p in plans]),
+                                          plan_dt, t, steps)
+    return out
 
 
 @dataclass(frozen=True)

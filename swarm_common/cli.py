@@ -8,6 +8,7 @@ the one ``swarm`` command. This module is what they have in common, so imports p
 from __future__ import annotations
 
 import argparse
+import gc
 import io
 import logging
 import re
@@ -282,7 +283,13 @@ class Process(Protocol):
 
 
 def run_process(proc: Process) -> int:
-    """Run a bus process until it ends, then close it (its session and tokens) whatever happened."""
+    """Run a bus process until it ends, then close it (its session and tokens) whatever happened.
+
+    What the process built to start (imports, solvers, the bus) is frozen out of the garbage
+    collector's reach first: its full collections then scan only what the flight makes (they
+    scanned the whole start-up heap, 15 % of an agent's main thread)."""
+    gc.collect()
+    gc.freeze()
     try:
         return proc.run()
     finally:

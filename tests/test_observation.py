@@ -90,3 +90,37 @@ def test_the_observation_carries_the_drones_own_time_state_and_the_obstacles():
     obs, _ = build_observation(1.2, np.array([1.0, 2.0, 3.0]), np.array([0.1, 0.0, 0.0]), [], trees, 0.5, False)
     assert obs.t == 1.2 and obs.pos.tolist() == [1.0, 2.0, 3.0] and obs.vel.tolist() == [0.1, 0.0, 0.0]
     assert obs.obstacles is trees and obs.neighbours == []
+
+
+def positions_one_by_one(plan: Plan, t: float, steps: int) -> np.ndarray:
+    """The reference: a plan's positions worked out stage by stage, as its docstring says."""
+    out = []
+    for k in range(steps + 1):
+        s = (t - plan.t0) / plan.dt + k
+        last = len(plan.states) - 1
+        if s > last:
+            out.append(plan.states[last, :3] + (s - last) * plan.dt * plan.states[last, 3:])
+        else:
+            i = min(max(int(np.floor(s)), 0), last)
+            f = max(s - i, 0.0)
+            out.append(plan.states[i, :3] + f * (plan.states[min(i + 1, last), :3] - plan.states[i, :3]))
+    return np.array(out)
+
+
+def test_neighbours_predicted_together_match_each_plan_worked_out_alone():
+    """The batched prediction (one set of array operations for every plan of one length and step)
+    gives each neighbour what its own plan gives: between stages, past the end, before the start,
+    and at constant velocity without a plan."""
+    from agent.controller import Neighbour, predicted_positions
+    rng = np.random.default_rng(7)
+    plans = [Plan(t0, dt, rng.normal(size=(length, 6))) for t0, dt, length in
+             [(0.95, 0.1, 21), (1.0, 0.1, 21), (0.12, 0.1, 21), (1.3, 0.1, 21), (0.9, 0.2, 21), (0.97, 0.1, 8)]]
+    neighbours = [Neighbour(f"cf{j}", 1.0, rng.normal(size=3), rng.normal(size=3), plan) for j, plan in enumerate(plans)]
+    neighbours.append(Neighbour("cfx", 0.9, np.array([1.0, 2.0, 1.0]), np.array([0.5, 0.0, 0.1])))
+    got = predicted_positions(neighbours, 1.0, 20, 0.1)
+    assert got.shape == (7, 21, 3)
+    for j, plan in enumerate(plans):
+        np.testing.assert_allclose(got[j], positions_one_by_one(plan, 1.0, 20), rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(got[j], plan.positions_at(1.0, 20))
+    np.testing.assert_allclose(got[6], np.array([1.05, 2.0, 1.01]) + 0.1 * np.arange(21)[:, None] * [0.5, 0.0, 0.1])
+    assert predicted_positions([], 1.0, 20, 0.1).shape == (0, 21, 3)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from agent.controller import ControlOutput, Observation
+from agent.controller import ControlOutput, Observation, predicted_positions
 from agent.nmpc.core import NmpcCore, obstacle_slots, sideways_guess
 from agent.nmpc.problem import OBSTACLE_SLOT, ProblemShape
 from swarm_common.scenario import Scenario
@@ -44,11 +44,11 @@ class LocalNmpcController:
         ext_pos = np.zeros((P, k, 3))
         active = np.zeros(k)
         neighbours = list(obs.neighbours)[:k]
-        for j, nbr in enumerate(neighbours):
-            predicted = nbr.predicted_positions(obs.t, P, self.shape.dt)
-            if np.isfinite(predicted).all():
-                ext_pos[:, j] = predicted[1:]
-                active[j] = 1.0
+        if neighbours:
+            predicted = predicted_positions(neighbours, obs.t, P, self.shape.dt)  # (K', P+1, 3)
+            finite = np.isfinite(predicted).all(axis=(1, 2))
+            ext_pos[:, : len(neighbours)] = predicted[:, 1:].transpose(1, 0, 2)
+            active[: len(neighbours)] = finite
         flockmates = active * np.array([float(n.cooperative) for n in neighbours] + [0.0] * (k - len(neighbours)))
         sep_w = np.zeros(1 + k)
         if flockmates.any():
