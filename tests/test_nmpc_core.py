@@ -392,3 +392,51 @@ def test_no_more_cylinders_than_slots_are_given_nearest_first():
     trees = np.array([[3.0, 0.0, 0.3], [1.0, 0.0, 0.5], [2.0, 0.0, 0.2], [0.0, 1.5, 0.1]])
     slots = obstacle_slots(np.array([0.0, 0.0, 1.0]), trees, 4.0, 2, 0.25)
     np.testing.assert_allclose(slots, [[1.0, 0.0, 0.75, 1.0], [0.0, 1.5, 0.35, 1.0]])
+
+
+def sideways_one_by_one(guess, vel, u_ref, slots, others, d_agent, active):
+    """The warm-start rule of ``core.sideways_guess`` worked out position by position: the oracle
+    for its compiled form."""
+    heading = np.array(vel[:2] if math.hypot(*vel[:2]) > 0.05 else u_ref[:2], dtype=float)
+    if math.hypot(*heading) < 1e-9:
+        return guess.copy()
+    heading /= math.hypot(*heading)
+    right = np.array([heading[1], -heading[0]])
+    out = guess.copy()
+    for k, g in enumerate(guess):
+        conflicts = [(c[:2], c[2] + 0.1) for c in slots if c[3] > 0]
+        conflicts += [(o[:2], d_agent + 0.15) for o, on in zip(others[k], active) if on and abs(g[2] - o[2]) < d_agent]
+        for centre, clearance in conflicts:
+            gap = g[:2] - centre
+            side = float(gap @ right)
+            depth = max(clearance - math.hypot(*gap), 0.0)
+            out[k, :2] += (1.0 if abs(side) < 1e-3 else math.copysign(1.0, side)) * depth * right
+    return out
+
+
+def test_the_sideways_guess_moves_each_guessed_position_out_of_its_conflicts_to_its_side():
+    """Cylinders within their keep-out plus 0.1 m and active drones within d_agent in height (within
+    d_agent + 0.15 m across) push a guessed position sideways, perpendicular to the heading, to
+    the side it lies on (dead centre: to the right); inactive slots and drones do not."""
+    from agent.nmpc.core import sideways_guess
+    rng = np.random.default_rng(3)
+    moved = 0
+    for trial in range(300):
+        guess = np.column_stack([rng.uniform(-2, 2, (20, 2)), 1 + rng.normal(0, 0.2, 20)])
+        vel = rng.normal(0, 1, 3) * (trial % 5 != 0)  # a fifth at rest: heading along u_ref
+        slots = np.zeros((8, 4))
+        live = rng.integers(0, 9)
+        slots[:live] = np.column_stack([rng.uniform(-2, 2, (live, 2)), rng.uniform(0.2, 0.6, live), np.ones(live)])
+        others = np.concatenate([rng.uniform(-2, 2, (20, 3, 2)), 1 + rng.normal(0, 0.3, (20, 3, 1))], axis=2)
+        active = (rng.random(3) > 0.3).astype(float)
+        if trial % 7 == 0 and live:
+            guess[:, :2] = slots[0, :2]  # dead centre on a cylinder's axis
+        got = sideways_guess(guess, vel, (1.0, 0.0, 0.0), slots, others, 0.4, active)
+        np.testing.assert_allclose(got, sideways_one_by_one(guess, vel, (1.0, 0.0, 0.0), slots, others, 0.4, active),
+                                   rtol=0, atol=1e-12)
+        moved += not np.array_equal(got, guess)
+    assert moved > 200
+    head_on = np.array([[0.5, 0.0, 1.0]])  # a drone straight ahead, heading +x: go right (-y)
+    got = sideways_guess(head_on, np.array([1.0, 0, 0]), (1.0, 0.0, 0.0), np.zeros((8, 4)),
+                         np.array([[[0.5, 0.0, 1.0]]]), 0.4, np.ones(1))
+    np.testing.assert_allclose(got, [[0.5, -0.55, 1.0]])

@@ -64,12 +64,12 @@ class LocalNmpcController:
         """Warm-start convention for symmetric conflicts (``core.sideways_guess``), against the
         neighbours' predictions and the cylinders in this drone's slots."""
         layout, P, k = self.core.problem.layout, self.shape.horizon, self.k
-        active = params[layout.slices["ext_active"]] > 0
+        active = params[layout.slices["ext_active"]]
         slots = params[layout.slices["obs"]].reshape(-1, OBSTACLE_SLOT)
-        ext = params[layout.slices["ext_pos"]].reshape(P, k, 3)[:, active]  # (P, K', 3)
+        ext = params[layout.slices["ext_pos"]].reshape(P, k, 3)
         guess_idx = self.core.pos_index[1:, 0]  # (P, 3): own predicted positions, stages 1..P
         out = w0.copy()
-        out[guess_idx] = sideways_guess(w0[guess_idx], vel, self.u_ref, slots, ext, self.d_agent)
+        out[guess_idx] = sideways_guess(w0[guess_idx], vel, self.u_ref, slots, ext, self.d_agent, active)
         return out
 
     def compute(self, obs: Observation) -> ControlOutput:
