@@ -162,6 +162,9 @@ class NmpcCore:
         self._u_all = np.concatenate(self.problem.u_index)  # every input, stage by stage
         self._s_all = np.concatenate(self.problem.s_index[1:])  # every slack, stages 1..P
         self._stage_steps = self.dt * self.a_box * np.arange(1, shape.horizon + 1)[:, None]
+        xs, us, ss = self.problem.x_index, self.problem.u_index, self.problem.s_index  # (shifted: stage k+1 -> k)
+        self._shift_to = np.concatenate([*xs[:-1], *us[:-1], *ss[1:-1]]).astype(int)
+        self._shift_from = np.concatenate([*xs[1:], *us[1:], *ss[2:]]).astype(int)
 
     def reset(self) -> None:
         """Forget what is carried between steps (warm start, fallback plans): the next solve starts cold."""
@@ -197,12 +200,8 @@ class NmpcCore:
     def shifted(self, w: np.ndarray) -> np.ndarray:
         """The previous solution moved one stage forward (last stage coasts), as a warm start."""
         out = w.copy()
-        xs, us, ss = self.problem.x_index, self.problem.u_index, self.problem.s_index
-        out[np.concatenate(xs[:-1])] = w[np.concatenate(xs[1:])]
+        out[self._shift_to] = w[self._shift_from]
         out[self.pos_index[-1]] += self.dt * w[self.vel_index[-1]]
-        out[np.concatenate(us[:-1])] = w[np.concatenate(us[1:])]
-        if len(ss) > 2:
-            out[np.concatenate(ss[1:-1])] = w[np.concatenate(ss[2:])]
         return out
 
     # --- solve and unpack --------------------------------------------------------------------
