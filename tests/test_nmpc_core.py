@@ -395,7 +395,7 @@ def test_no_more_cylinders_than_slots_are_given_nearest_first():
 
 
 def sideways_one_by_one(guess, vel, u_ref, slots, others, d_agent, active):
-    """The warm-start rule of ``core.sideways_guess`` worked out position by position: the oracle
+    """The warm-start rule of ``core.SidewaysGuess`` worked out position by position: the oracle
     for its compiled form."""
     heading = np.array(vel[:2] if math.hypot(*vel[:2]) > 0.05 else u_ref[:2], dtype=float)
     if math.hypot(*heading) < 1e-9:
@@ -418,7 +418,8 @@ def test_the_sideways_guess_moves_each_guessed_position_out_of_its_conflicts_to_
     """Cylinders within their keep-out plus 0.1 m and active drones within d_agent in height (within
     d_agent + 0.15 m across) push a guessed position sideways, perpendicular to the heading, to
     the side it lies on (dead centre: to the right); inactive slots and drones do not."""
-    from agent.nmpc.core import sideways_guess
+    from agent.nmpc.core import SidewaysGuess
+    sideways_guess = SidewaysGuess(20, 8, 3)
     rng = np.random.default_rng(3)
     moved = 0
     for trial in range(300):
@@ -437,6 +438,6 @@ def test_the_sideways_guess_moves_each_guessed_position_out_of_its_conflicts_to_
         moved += not np.array_equal(got, guess)
     assert moved > 200
     head_on = np.array([[0.5, 0.0, 1.0]])  # a drone straight ahead, heading +x: go right (-y)
-    got = sideways_guess(head_on, np.array([1.0, 0, 0]), (1.0, 0.0, 0.0), np.zeros((8, 4)),
+    got = SidewaysGuess(1, 8, 1)(head_on, np.array([1.0, 0, 0]), (1.0, 0.0, 0.0), np.zeros((8, 4)),
                          np.array([[[0.5, 0.0, 1.0]]]), 0.4, np.ones(1))
     np.testing.assert_allclose(got, [[0.5, -0.55, 1.0]])

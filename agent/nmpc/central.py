@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from agent.controller import ControlOutput
-from agent.nmpc.core import NmpcCore, obstacle_slots, sideways_guess
+from agent.nmpc.core import NmpcCore, SidewaysGuess, obstacle_slots
 from agent.nmpc.problem import OBSTACLE_SLOT, ProblemShape
 from swarm_common.geometry import nearest_neighbours, pairwise_distances
 from swarm_common.scenario import Scenario
@@ -32,6 +32,8 @@ class CentralizedSolver:
         self.clearance = scenario.obstacle_clearance
         self.d_agent = scenario.d_agent
         self.u_ref = scenario.mission.direction
+        n = self.shape.agents
+        self.sideways = SidewaysGuess(self.shape.horizon, self.shape.obstacle_slots, n - 1)
 
     def parameters(self, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
         n = self.shape.agents
@@ -48,7 +50,7 @@ class CentralizedSolver:
         )
 
     def break_symmetry(self, w0: np.ndarray, params: np.ndarray, vel: np.ndarray) -> np.ndarray:
-        """``core.sideways_guess`` for every drone, against the others' guesses and its cylinders."""
+        """``core.SidewaysGuess`` for every drone, against the others' guesses and its cylinders."""
         layout, n = self.core.problem.layout, self.shape.agents
         slots = params[layout.slices["obs"]].reshape(n, -1, OBSTACLE_SLOT)
         index = self.core.pos_index[1:]  # (P, n, 3)
@@ -56,7 +58,7 @@ class CentralizedSolver:
         out = w0.copy()
         for i in range(n):
             others = np.delete(guess, i, axis=1)
-            out[index[:, i]] = sideways_guess(guess[:, i], vel[i], self.u_ref, slots[i], others, self.d_agent)
+            out[index[:, i]] = self.sideways(guess[:, i], vel[i], self.u_ref, slots[i], others, self.d_agent)
         return out
 
     def solve(self, t: float, pos: np.ndarray, vel: np.ndarray) -> list[ControlOutput]:

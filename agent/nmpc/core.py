@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import lru_cache
 from typing import Callable
 
 import casadi as ca
@@ -60,71 +59,68 @@ def obstacle_slots(pos: np.ndarray, obstacles: np.ndarray, radius: float, slots:
     return out
 
 
-def sideways_guess(guess: np.ndarray, vel: np.ndarray, u_ref, slots: np.ndarray, others: np.ndarray,
-                   d_agent: float, active: np.ndarray | None = None) -> np.ndarray:
-    """Warm-start convention for symmetric conflicts (exact head-on, aimed at a cylinder axis).
+class SidewaysGuess:
+    """Warm-start convention for symmetric conflicts (exact head-on, aimed at a cylinder axis), for
+    guesses of ``stages`` positions, ``slots`` obstacle slots and ``others`` other drones.
 
-    ``guess`` (P, 3): one drone's guessed positions, stages 1..P; ``slots`` (M, 4): its obstacle
-    slots; ``others`` (P, K, 3): the other drones' predicted positions (``active`` (K,): those
-    that count; default all). A guessed position that comes within the safety distance (plus a
-    margin) of another drone or of a cylinder axis is moved sideways, perpendicular to the
+    Called with ``guess`` (P, 3): one drone's guessed positions, stages 1..P; ``slots`` (M, 4): its
+    obstacle slots; ``others`` (P, K, 3): the other drones' predicted positions (``active`` (K,):
+    those that count; default all). A guessed position that comes within the safety distance
+    (plus a margin) of another drone or of a cylinder axis is moved sideways, perpendicular to the
     heading, on the side it already lies on; dead-centre conflicts go to the right, so two drones
     meeting head-on pass on consistent sides. The problem and its optima are unchanged: only the
     solver's starting point, which symmetry would otherwise trap (an interior-point method on a
-    saddle; the rti solver's linearisation, a wall straight ahead). One compiled CasADi function
-    per shape (``_sideways``): a step pays one call, not two dozen array operations.
+    saddle; the rti solver's linearisation, a wall straight ahead).
+
+    One CasADi function, built with the controller (tenths of a second: never at a control step),
+    so a step pays one call rather than two dozen array operations.
     """
-    stages, k = len(guess), others.shape[1]
-    buffer, call, args, out = _sideways(stages, len(slots), k)
-    args[0][:] = guess.ravel()
-    args[1][:3], args[1][3:5], args[1][5] = vel, np.asarray(u_ref, dtype=float)[:2], d_agent
-    args[2][:] = slots.ravel()
-    args[3][:] = others.ravel()
-    args[4][:] = 1.0 if active is None else active
-    call()
-    return out.reshape(stages, 3).copy()
 
-
-@lru_cache(maxsize=None)
-def _sideways(stages: int, slots: int, others: int) -> tuple:
-    """``sideways_guess`` for one shape: the function's call buffer, its input arrays (guess,
-    [vel, u_ref_xy, d_agent], slots, others, active; bound once) and its output array."""
-    guess = ca.SX.sym("guess", 3, stages)  # column k: stage k+1 (a (P, 3) array's memory, column-major)
-    scalars = ca.SX.sym("scalars", 6)  # vel (3), u_ref x y, d_agent
-    slot = ca.SX.sym("slots", OBSTACLE_SLOT, slots)
-    ext = ca.SX.sym("others", 3 * others, stages)
-    active = ca.SX.sym("active", others)
-    vx, vy, d_agent = scalars[0], scalars[1], scalars[5]
-    moving = ca.sqrt(vx * vx + vy * vy) > 0.05
-    hx, hy = ca.if_else(moving, vx, scalars[3]), ca.if_else(moving, vy, scalars[4])
-    length = ca.sqrt(hx * hx + hy * hy)
-    still = length < 1e-9
-    rx, ry = hy / ca.if_else(still, 1.0, length), -hx / ca.if_else(still, 1.0, length)
-
-    def push(dx, dy, clearance):  # the signed depth of one conflict, along the right
+    def __init__(self, stages: int, slots: int, others: int) -> None:
+        self.stages = stages
+        guess = ca.SX.sym("guess", 3, stages)  # column k: stage k+1 (a (P, 3) array's memory, column-major)
+        scalars = ca.SX.sym("scalars", 6)  # vel (3), u_ref x y, d_agent
+        slot = ca.SX.sym("slots", OBSTACLE_SLOT, slots)
+        ext = ca.SX.sym("others", 3 * others, stages)
+        active = ca.SX.sym("active", others)
+        vx, vy, d_agent = scalars[0], scalars[1], scalars[5]
+        moving = ca.sqrt(vx * vx + vy * vy) > 0.05
+        hx, hy = ca.if_else(moving, vx, scalars[3]), ca.if_else(moving, vy, scalars[4])
+        length = ca.sqrt(hx * hx + hy * hy)
+        still = length < 1e-9
+        rx, ry = hy / ca.if_else(still, 1.0, length), -hx / ca.if_else(still, 1.0, length)
+        gx, gy, gz = guess[0, :], guess[1, :], guess[2, :]  # (1, P)
+        cylinders = slot.T  # (M, 4): x, y, keep-out, live
+        keep_out = ca.if_else(cylinders[:, 3] > 0, cylinders[:, 2] + 0.1, ca.SX.zeros(slots))
+        near = ca.logic_and(ca.repmat(active > 0, 1, stages), ca.fabs(ca.repmat(gz, others, 1) - ext[2::3, :]) < d_agent)
+        # Every conflict (cylinders first, then the drones) against every stage: (M + K, P).
+        dx = ca.vertcat(ca.repmat(gx, slots, 1) - ca.repmat(cylinders[:, 0], 1, stages), ca.repmat(gx, others, 1) - ext[0::3, :])
+        dy = ca.vertcat(ca.repmat(gy, slots, 1) - ca.repmat(cylinders[:, 1], 1, stages), ca.repmat(gy, others, 1) - ext[1::3, :])
+        clearance = ca.vertcat(ca.repmat(keep_out, 1, stages),
+                               ca.if_else(near, d_agent + 0.15, ca.SX.zeros(others, stages)))
         side = dx * rx + dy * ry
-        sign = ca.if_else(ca.fabs(side) < 1e-3, 1.0, ca.sign(side))
-        return sign * ca.fmax(clearance - ca.sqrt(dx * dx + dy * dy), 0.0)
+        sign = ca.if_else(ca.fabs(side) < 1e-3, ca.SX.ones(side.shape), ca.sign(side))
+        push = ca.sum1(sign * ca.fmax(clearance - ca.sqrt(dx * dx + dy * dy), 0.0))  # (1, P)
+        moved = ca.vertcat(gx + ca.if_else(still, 0.0, push * rx), gy + ca.if_else(still, 0.0, push * ry), gz)
+        function = ca.Function("sideways_guess", [guess, scalars, slot, ext, active], [moved])
+        self._args = [np.zeros(3 * stages), np.zeros(6), np.zeros(OBSTACLE_SLOT * slots), np.zeros(3 * others * stages),
+                      np.zeros(others)]
+        self._out = np.zeros(3 * stages)
+        self._buffer, self._call = function.buffer()
+        for index, arg in enumerate(self._args):
+            self._buffer.set_arg(index, memoryview(arg))
+        self._buffer.set_res(0, memoryview(self._out))
 
-    columns = []
-    for st in range(stages):
-        gx, gy, gz = guess[0, st], guess[1, st], guess[2, st]
-        total = 0
-        for m in range(slots):
-            total += push(gx - slot[0, m], gy - slot[1, m], ca.if_else(slot[3, m] > 0, slot[2, m] + 0.1, 0.0))
-        for j in range(others):
-            near = ca.logic_and(active[j] > 0, ca.fabs(gz - ext[3 * j + 2, st]) < d_agent)
-            total += push(gx - ext[3 * j, st], gy - ext[3 * j + 1, st], ca.if_else(near, d_agent + 0.15, 0.0))
-        columns.append(ca.vertcat(gx + ca.if_else(still, 0.0, total * rx), gy + ca.if_else(still, 0.0, total * ry), gz))
-    function = ca.Function("sideways_guess", [guess, scalars, slot, ext, active], [ca.horzcat(*columns)])
-    args = [np.zeros(3 * stages), np.zeros(6), np.zeros(OBSTACLE_SLOT * slots), np.zeros(3 * others * stages),
-            np.zeros(others)]
-    out = np.zeros(3 * stages)
-    buffer, call = function.buffer()
-    for index, arg in enumerate(args):
-        buffer.set_arg(index, memoryview(arg))
-    buffer.set_res(0, memoryview(out))
-    return buffer, call, args, out
+    def __call__(self, guess: np.ndarray, vel: np.ndarray, u_ref, slots: np.ndarray, others: np.ndarray,
+                 d_agent: float, active: np.ndarray | None = None) -> np.ndarray:
+        guess_in, scalars, slots_in, others_in, active_in = self._args
+        guess_in[:] = guess.ravel()
+        scalars[:3], scalars[3:5], scalars[5] = vel, np.asarray(u_ref, dtype=float)[:2], d_agent
+        slots_in[:] = slots.ravel()
+        others_in[:] = others.ravel()
+        active_in[:] = 1.0 if active is None else active
+        self._call()
+        return self._out.reshape(self.stages, 3).copy()
 
 
 @dataclass

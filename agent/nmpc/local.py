@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from agent.controller import ControlOutput, Observation, predicted_positions
-from agent.nmpc.core import NmpcCore, obstacle_slots, sideways_guess
+from agent.nmpc.core import NmpcCore, SidewaysGuess, obstacle_slots
 from agent.nmpc.problem import OBSTACLE_SLOT, ProblemShape
 from swarm_common.scenario import Scenario
 
@@ -34,6 +34,7 @@ class LocalNmpcController:
         self.d_agent = scenario.d_agent
         self.clearance = scenario.obstacle_clearance
         self.u_ref = scenario.mission.direction
+        self.sideways = SidewaysGuess(self.shape.horizon, self.shape.obstacle_slots, self.k)
 
     def reset(self) -> None:
         """The next step starts cold (the agent was written off by the simulator and comes back)."""
@@ -61,7 +62,7 @@ class LocalNmpcController:
         )
 
     def break_symmetry(self, w0: np.ndarray, params: np.ndarray, vel: np.ndarray) -> np.ndarray:
-        """Warm-start convention for symmetric conflicts (``core.sideways_guess``), against the
+        """Warm-start convention for symmetric conflicts (``core.SidewaysGuess``), against the
         neighbours' predictions and the cylinders in this drone's slots."""
         layout, P, k = self.core.problem.layout, self.shape.horizon, self.k
         active = params[layout.slices["ext_active"]]
@@ -69,7 +70,7 @@ class LocalNmpcController:
         ext = params[layout.slices["ext_pos"]].reshape(P, k, 3)
         guess_idx = self.core.pos_index[1:, 0]  # (P, 3): own predicted positions, stages 1..P
         out = w0.copy()
-        out[guess_idx] = sideways_guess(w0[guess_idx], vel, self.u_ref, slots, ext, self.d_agent, active)
+        out[guess_idx] = self.sideways(w0[guess_idx], vel, self.u_ref, slots, ext, self.d_agent, active)
         return out
 
     def compute(self, obs: Observation) -> ControlOutput:

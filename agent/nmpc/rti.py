@@ -100,7 +100,7 @@ class RtiSolver:
             raise ValueError("the rti solver expects the same double integrator for every drone and axis")
 
         # The guess's inputs are fitted to its positions (stages 1..P) as well as to its inputs, so
-        # that a guess whose positions were moved (``core.sideways_guess``) moves
+        # that a guess whose positions were moved (``core.SidewaysGuess``) moves
         # the plan: u = argmin ||p(u) - p_guess||^2 + GUESS_INPUT_WEIGHT ||u - u_guess||^2.
         self._pos_rows = pos[1:].ravel()
         G = self.T[self._pos_rows][:, : self.n_u]
