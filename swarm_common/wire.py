@@ -12,7 +12,7 @@ import reprlib
 import re
 import typing
 from dataclasses import dataclass, field, fields
-from typing import Any, ClassVar, Container
+from typing import Any, Callable, ClassVar, Container
 
 import msgpack
 import numpy as np
@@ -439,6 +439,40 @@ def _bounded(cls: type[Message], name: str, value: Any, allowed: tuple[type, ...
     return value
 
 
+def _field_check(cls: type[Message], name: str, allowed: tuple[type, ...] | None) -> Callable[[Any], Any]:
+    """One field's check as a decoded value meets it: of its type (msgpack gives exactly int,
+    float, bool, str, bytes, list, dict or None: compared by type, a bool is no number), then
+    ``_bounded``. The common types get a closure of their own (a Nearby has ~60 fields)."""
+    wrong = f"{cls.kind}.{name}: wrong type "
+    if allowed == _TYPES[float]:
+        label = f"{cls.kind}.{name}"
+
+        def number(value: Any) -> float:
+            if value.__class__ is not float and value.__class__ is not int:
+                raise WireError(wrong + type(value).__name__)
+            if not -MAX_SCALAR <= value <= MAX_SCALAR:  # (NaN fails the comparison too)
+                return _finite(value, label)  # raises, with its message
+            return float(value)
+        return number
+    if allowed == _TYPES[int]:
+        def counter(value: Any) -> int:
+            if value.__class__ is not int:
+                raise WireError(wrong + type(value).__name__)
+            if not 0 <= value <= MAX_INT:
+                raise WireError(f"{cls.kind}.{name}: {value} outside [0, {MAX_INT}]")
+            return value
+        return counter
+
+    def other(value: Any) -> Any:
+        if allowed and (not isinstance(value, allowed) or (bool not in allowed and isinstance(value, bool))):
+            raise WireError(wrong + type(value).__name__)
+        return _bounded(cls, name, value, allowed)
+    return other
+
+
+_CHECKS = {cls: [(name, _field_check(cls, name, allowed)) for name, allowed in specs] for cls, specs in _FIELDS.items()}
+
+
 def decode(payload: bytes, expect: type[Message] | None = None, drones: Container[str] | None = None) -> Message:
     """Bytes -> validated message; ``expect`` pins the kind, ``drones`` the known drone ids (a set).
 
@@ -482,13 +516,10 @@ def _decode(payload: bytes, expect: type[Message] | None, drones: Container[str]
 def _build(cls: type[Message], data: dict) -> Message:
     """A message of ``cls`` from its decoded map: every field present, of its type, bounded; checked."""
     kwargs = {}
-    for name, allowed in _FIELDS[cls]:
+    for name, check in _CHECKS[cls]:
         if name not in data:
             raise WireError(f"{cls.kind}: missing field {name!r}")
-        value = data[name]
-        if allowed and (not isinstance(value, allowed) or (bool not in allowed and isinstance(value, bool))):
-            raise WireError(f"{cls.kind}.{name}: wrong type {type(value).__name__}")
-        kwargs[name] = _bounded(cls, name, value, allowed)
+        kwargs[name] = check(data[name])
     msg = cls(**kwargs)
     try:
         msg.check()
