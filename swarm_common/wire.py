@@ -12,6 +12,7 @@ import reprlib
 import re
 import typing
 from dataclasses import dataclass, field, fields
+from functools import lru_cache
 from typing import Any, Callable, ClassVar, Container
 
 import msgpack
@@ -144,6 +145,12 @@ def _finite(value: Any, name: str, lo: float = -MAX_SCALAR, hi: float = MAX_SCAL
     return float(value)
 
 
+@lru_cache(maxsize=None)
+def _field_names(cls: type) -> tuple[str, ...]:
+    """A message class's field names, in order (``dataclasses.fields`` builds them anew each call)."""
+    return tuple(f.name for f in fields(cls))
+
+
 @dataclass
 class Message:
     kind: ClassVar[str] = ""
@@ -153,9 +160,9 @@ class Message:
 
     def body(self) -> dict[str, Any]:
         out = {}
-        for f in fields(self):
-            value = getattr(self, f.name)
-            out[f.name] = value.tolist() if isinstance(value, np.ndarray) else value
+        for name in _field_names(type(self)):
+            value = getattr(self, name)
+            out[name] = value.tolist() if isinstance(value, np.ndarray) else value
         return out
 
     def check(self) -> None:
