@@ -28,3 +28,16 @@ def test_loop_table_columns_stay_apart_with_large_numbers():
     assert line.split() == ["50", "5775", "5775", "5945.5", "30279.3", "39417.0", "122.8", "1020.3", "3.8",
                             "86", "34.4", "95", "123", "0"]
     assert len(line) == len(head)
+
+
+@pytest.mark.slow  # starts 3 (and then 3 more and a router) processes, each with a bus session
+def test_bench_idle_measures_every_session_it_started_as_peers_and_through_a_router(capsys):
+    """`swarm bench idle`: N real processes, each an idle session of the bus as an agent declares
+    it; each one's CPU comes back (a session that never reports is an error, not a smaller mean)."""
+    from orchestrator.experiments.idle import bench_idle
+
+    rows = bench_idle((3,), duration=0.5, settle=0.5) + bench_idle((3,), duration=0.5, routed=True, settle=0.5)
+    assert [(r["sessions"], r["routed"]) for r in rows] == [(3, False), (3, True)]
+    for row in rows:
+        assert 0.0 <= row["cpu_ms_per_s_mean"] <= row["cpu_ms_per_s_max"] < 1000.0
+    assert "sessions" in capsys.readouterr().out

@@ -135,6 +135,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from orchestrator.experiments.bench import bench_solver
 
+    if args.what == "idle":
+        from orchestrator.experiments.idle import bench_idle
+
+        bench_idle(tuple(args.agents), args.duration, args.router)
+        return 0
     if args.what == "loop":
         from orchestrator.experiments.bench import bench_loop
 
@@ -205,13 +210,15 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", default=None, help="also write the rows to this JSON file")
     p.set_defaults(func=cmd_sweep)
 
-    p = sub.add_parser("bench", help="benchmarks: `swarm bench solver`, `swarm bench loop`")
-    p.add_argument("what", choices=("solver", "loop"),
+    p = sub.add_parser("bench", help="benchmarks: `swarm bench solver`, `swarm bench loop`, `swarm bench idle`")
+    p.add_argument("what", choices=("solver", "loop", "idle"),
                    help="solver: one NMPC solve's time over a recorded forest flight; loop: the swarm's processes in "
-                        "real time, per agent count (docs/nmpc.md)")
+                        "real time, per agent count; idle: what a bus session costs doing nothing, per number of "
+                        "sessions (docs/nmpc.md)")
     p.add_argument("--agents", type=at_least(1), nargs="+", default=[5, 10, 20],
-                   help="loop only: agent counts (default: 5 10 20)")
-    p.add_argument("--duration", type=positive_seconds, default=15.0, help="loop only: seconds flown per agent count (default 15)")
+                   help="loop: agent counts; idle: session counts (default: 5 10 20)")
+    p.add_argument("--duration", type=positive_seconds, default=15.0,
+                   help="loop: seconds flown per agent count; idle: seconds measured per count (default 15)")
     p.add_argument("--scenario", default=None,
                    help="solver: the forest flown (default forest-c); loop: the swarm scaled to each agent count "
                         "(default swarm-50: a 1.5 m communication range, the start box widened with N)")
@@ -229,7 +236,7 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--runs", default=None, help="loop only: keep each flight's run record in this folder "
                                                 "(default: not kept)")
     p.add_argument("--router", action="store_true",
-                   help="loop only: every process a client of one loopback router, not a peer of every other "
+                   help="loop and idle: every process a client of one loopback router, not a peer of every other "
                         "(default: peers; swarm run --router)")
     add_secure_args(p)
     p.set_defaults(func=cmd_bench)
