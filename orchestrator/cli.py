@@ -170,6 +170,18 @@ def end_like_ctrl_c(also_sigint: bool) -> None:
         signal.signal(sig, interrupt)
 
 
+# `swarm run` from this many agents: a router, not peers (an idle peer pays 7 ms/s at 50, a client 1; docs/nmpc.md)
+ROUTED_FROM = 30
+
+
+def routed_run(args: argparse.Namespace, n_agents: int) -> bool:
+    """Whether ``swarm run`` makes every process a client of its own loopback router: asked
+    (``--router``), or from ``ROUTED_FROM`` agents on unless ``--peers`` or the bus is the user's
+    (a config file, routers to join, secure mode, agents elsewhere)."""
+    users_bus = args.zenoh_config or args.connect or args.secure or args.external
+    return args.router or (not args.peers and not users_bus and n_agents >= ROUTED_FROM)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from orchestrator.distributed import Fault, run_distributed
     from orchestrator.recorder import hosts_table
@@ -180,9 +192,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     scenario = load_from_args(args)  # with --agents applied
     end_like_ctrl_c(also_sigint=True)
     bus = None
-    if args.zenoh_config or args.connect or args.secure or args.router:
+    routed = routed_run(args, scenario.swarm.n_agents)
+    if routed and not args.router:
+        print(f"{scenario.swarm.n_agents} agents: every process a client of one router on loopback (a peer pays for "
+              f"every other; docs/nmpc.md); --peers keeps peers", flush=True)
+    if args.zenoh_config or args.connect or args.secure or routed:
         bus = BusConfig(hub_port=free_port(), config_file=args.zenoh_config, connect=tuple(args.connect),
-                        pki=args.pki if args.secure else None, routed=args.router)
+                        pki=args.pki if args.secure else None, routed=routed)
     title = f"{scenario.name} / {controller_title(args.controller, scenario)} / {args.mode} (distributed)"
     with metrics_printed_if_unwritten(title):
         outcome = run_distributed(scenario, args.mode, args.controller, args.seed, lockstep=not args.realtime,
@@ -324,9 +340,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh-config", default=None, help="a Zenoh config file for every process of the run")
     p.add_argument("--connect", action="append", default=[], type=zenoh_endpoint,
                    help="routers to join, e.g. tcp/10.0.0.1:7447 (every process of the run; docs/multi-machine.md)")
-    p.add_argument("--router", action="store_true",
-                   help="every process a client of one router that the run starts on loopback, not a peer of "
-                        "every other (default: peers): cheaper for large swarms (docs/nmpc.md, \"The real-time loop\")")
+    routing = p.add_mutually_exclusive_group()
+    routing.add_argument("--router", action="store_true",
+                         help=f"every process a client of one router that the run starts on loopback, not a peer of "
+                              f"every other (default: peers below {ROUTED_FROM} agents, this from {ROUTED_FROM} on): "
+                              "cheaper for large swarms (docs/nmpc.md, \"The real-time loop\")")
+    routing.add_argument("--peers", action="store_true",
+                         help=f"peers of each other even from {ROUTED_FROM} agents on (default: a router from there)")
     add_secure_args(p)
     add_view_arg(p)
     p.set_defaults(func=cmd_run)

@@ -271,3 +271,15 @@ def test_a_real_time_runs_loop_is_said_in_words():
 def test_router_with_routers_of_ones_own_is_refused(capsys, tmp_path):
     assert main(["run", "--router", "--connect", "tcp/127.0.0.1:7447", "--runs", str(tmp_path)]) == 2
     assert "--router starts the run's own router: not with --connect or --zenoh-config" in capsys.readouterr().err
+
+
+def test_a_large_swarm_runs_through_a_router_unless_told_or_the_bus_is_the_users():
+    from orchestrator.cli import ROUTED_FROM, build_parser, routed_run
+
+    def routed(*flags: str, n: int = ROUTED_FROM) -> bool:
+        return routed_run(build_parser().parse_args(["run", *flags]), n)
+
+    assert not routed(n=ROUTED_FROM - 1) and routed() and routed(n=50)
+    assert routed("--router", n=5)
+    assert not routed("--peers") and not routed("--secure") and not routed("--connect", "tcp/10.0.0.1:7447")
+    assert not routed("--external", "cf3") and not routed("--zenoh-config", "z.json5")
