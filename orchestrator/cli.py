@@ -190,6 +190,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     from swarm_common.metrics import format_summary
 
     scenario = load_from_args(args)  # with --agents applied
+    if args.peers and args.secure:
+        print("swarm run: --peers and --secure do not combine: secure mode runs every process through one router "
+              "(docs/security.md)", file=sys.stderr)
+        return 2
     end_like_ctrl_c(also_sigint=True)
     bus = None
     routed = routed_run(args, scenario.swarm.n_agents)

@@ -31,13 +31,17 @@ def test_loop_table_columns_stay_apart_with_large_numbers():
 
 
 @pytest.mark.slow  # starts 3 (and then 3 more and a router) processes, each with a bus session
-def test_bench_idle_measures_every_session_it_started_as_peers_and_through_a_router(capsys):
+def test_bench_idle_measures_every_session_it_started_as_peers_and_through_a_router(capsys, tmp_path):
     """`swarm bench idle`: N real processes, each an idle session of the bus as an agent declares
     it; each one's CPU comes back (a session that never reports is an error, not a smaller mean)."""
     from orchestrator.experiments.idle import bench_idle
 
-    rows = bench_idle((3,), duration=0.5, settle=0.5) + bench_idle((3,), duration=0.5, routed=True, settle=0.5)
+    rows = bench_idle((3,), duration=0.5, settle=0.5, json_path=str(tmp_path / "idle.json")) + \
+        bench_idle((3,), duration=0.5, routed=True, settle=0.5)
     assert [(r["sessions"], r["routed"]) for r in rows] == [(3, False), (3, True)]
     for row in rows:
         assert 0.0 <= row["cpu_ms_per_s_mean"] <= row["cpu_ms_per_s_max"] < 1000.0
-    assert "sessions" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "peers" in out and "clients of one router" in out
+    import json
+    assert json.loads((tmp_path / "idle.json").read_text())["results"] == rows[:1]

@@ -283,3 +283,10 @@ def test_a_large_swarm_runs_through_a_router_unless_told_or_the_bus_is_the_users
     assert routed("--router", n=5)
     assert not routed("--peers") and not routed("--secure") and not routed("--connect", "tcp/10.0.0.1:7447")
     assert not routed("--external", "cf3") and not routed("--zenoh-config", "z.json5")
+
+
+def test_peers_with_secure_mode_and_an_idle_bench_in_secure_mode_are_refused(capsys, tmp_path):
+    assert main(["run", "--peers", "--secure", "--runs", str(tmp_path)]) == 2
+    assert "--peers and --secure do not combine" in capsys.readouterr().err
+    assert main(["bench", "idle", "--secure"]) == 2
+    assert "--secure is for `bench loop`" in capsys.readouterr().err

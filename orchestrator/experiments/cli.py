@@ -138,7 +138,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "idle":
         from orchestrator.experiments.idle import bench_idle
 
-        bench_idle(tuple(args.agents), args.duration, args.router)
+        if args.secure:  # (the secure bus is one router's, whose access control the idle sessions have no role in)
+            print("swarm bench idle: --secure is for `bench loop` (secure mode runs through one router: measure "
+                  "that with --router)", file=sys.stderr)
+            return 2
+        bench_idle(tuple(args.agents), args.duration, args.router, json_path=args.json)
         return 0
     if args.what == "loop":
         from orchestrator.experiments.bench import bench_loop

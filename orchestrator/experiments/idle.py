@@ -13,6 +13,7 @@ A child is ``python -m orchestrator.experiments.idle --hub-port P [--hub] [--con
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import resource
 import subprocess
@@ -56,8 +57,9 @@ def idle_peer(args: argparse.Namespace) -> int:
 
 
 def bench_idle(counts: tuple[int, ...], duration: float = 10.0, routed: bool = False,
-               settle: float = 3.0) -> list[dict]:
-    """``swarm bench idle``: per count N, N idle sessions; their CPU in ms per second (mean, max)."""
+               settle: float = 3.0, json_path: str | None = None) -> list[dict]:
+    """``swarm bench idle``: per count N, N idle sessions; their CPU in ms per second (mean, max).
+    ``json_path``: also write the rows there. (The router's own CPU is not measured.)"""
     from orchestrator.distributed import REPO, _child_env, start_router, stop_router
     from swarm_common.bus import free_port
 
@@ -95,9 +97,15 @@ def bench_idle(counts: tuple[int, ...], duration: float = 10.0, routed: bool = F
         rows.append({"sessions": n, "routed": routed, "cpu_ms_per_s_mean": sum(values) / n,
                      "cpu_ms_per_s_max": max(values)})
         print(f"{n:>9} {rows[-1]['cpu_ms_per_s_mean']:>22.2f} {rows[-1]['cpu_ms_per_s_max']:>10.2f}", file=sys.stderr)
+    print(f"idle bus sessions, {'clients of one router (its own CPU not counted)' if routed else 'peers'}, "
+          f"{duration:g} s each:")
     print(f"{'sessions':>9} {'CPU ms/s mean':>22} {'max':>10}")
     for row in rows:
         print(f"{row['sessions']:>9} {row['cpu_ms_per_s_mean']:>22.2f} {row['cpu_ms_per_s_max']:>10.2f}")
+    if json_path:
+        with open(json_path, "w") as fh:
+            json.dump({"duration_s": duration, "routed": routed, "results": rows}, fh, indent=2)
+        print(f"wrote {json_path}")
     return rows
 
 
