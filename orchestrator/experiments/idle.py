@@ -81,8 +81,10 @@ def bench_idle(counts: tuple[int, ...], duration: float = 10.0, routed: bool = F
                          "--peers", str(n), "--duration", str(duration), "--settle", str(settle),
                          "--ready", str(ready_dir)], cwd=str(REPO), env=_child_env(), stdout=subprocess.PIPE,
                         stderr=subprocess.DEVNULL, text=True))
-                    if i == 0 and not routed:
-                        time.sleep(0.5)  # (the hub listens before the others connect to it)
+                    if i == 0 and not routed:  # the hub listens before the others connect to it
+                        up = time.monotonic() + UP_TIMEOUT
+                        while not any(ready_dir.iterdir()) and procs[0].poll() is None and time.monotonic() < up:
+                            time.sleep(0.05)
                 wait = UP_TIMEOUT + settle + duration + 30
                 outputs = [p.communicate(timeout=wait)[0].strip() for p in procs]
             finally:
