@@ -86,16 +86,23 @@ def test_a_built_fleet_compiles_nothing_more_while_it_flies():
 
     from simulator.crazyflow import CrazyflowFleet, full_state
     compiles: list[str] = []
-    jax.monitoring.register_event_duration_secs_listener(
-        lambda name, secs, **_: compiles.append(name) if "compile" in name else None)
-    fleet = CrazyflowFleet(np.array([[0.5, -0.5, 0.0], [1.0, 0.0, 0.0]]))
-    assert compiles  # (the listener hears JAX: the build did compile, or fetched from the disk cache)
-    compiles.clear()
-    fleet.fly(3)
-    fleet.command(0, full_state(np.array([0.5, -0.5, 0.3]), np.array([0.0, 0.0, 0.3]), np.zeros(3)))
-    fleet.fly(2)
-    fleet.place(np.array([[0.5, -0.5, 0.0], [1.0, 0.0, 0.0]]), np.zeros((2, 3)), np.array([False, True]))
-    fleet.fly(2)
+
+    def heard(name: str, secs: float, **_) -> None:
+        if "compile" in name:
+            compiles.append(name)
+
+    jax.monitoring.register_event_duration_secs_listener(heard)
+    try:
+        fleet = CrazyflowFleet(np.array([[0.5, -0.5, 0.0], [1.0, 0.0, 0.0]]))
+        assert compiles  # (the listener hears JAX: the build did compile, or fetched from the disk cache)
+        compiles.clear()
+        fleet.fly(3)
+        fleet.command(0, full_state(np.array([0.5, -0.5, 0.3]), np.array([0.0, 0.0, 0.3]), np.zeros(3)))
+        fleet.fly(2)
+        fleet.place(np.array([[0.5, -0.5, 0.0], [1.0, 0.0, 0.0]]), np.zeros((2, 3)), np.array([False, True]))
+        fleet.fly(2)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(heard)
     assert compiles == []
 
 
@@ -165,9 +172,11 @@ def test_cflib_flies_an_emulated_crazyflow_drone_through_take_off_a_setpoint_str
     --physics``, mocap poses back over Zenoh. Take-off, 4.5 s of full-state setpoints at 0.3 m/s
     along x (with the pose fed back as external position), hand-back, landing. The crazyflow
     Crazyflie follows within centimetres and lands with its motors off; the point mass is the
-    reference: the same path, with the bus's lag as its only error. Judged only where the line
-    was fed: a stall of this (sending) process holds the firmware's setpoint, as a real one
-    would, and the line's jump after it is a step of the reference, like the start's (``fed``)."""
+    reference: the same path, with the bus's lag as its only error. Judged wherever the line was
+    fed: a stall of this (sending) process holds the firmware's setpoint, as a real one would,
+    and the line's jump after it is a step of the reference, like the start's (``fed``); so is
+    a stall of the emulator's flight loop, which its record names (``behind``). A late delivery
+    of setpoints inside the emulator is judged."""
     import subprocess
     import sys
     import time
@@ -243,18 +252,21 @@ def test_cflib_flies_an_emulated_crazyflow_drone_through_take_off_a_setpoint_str
     from test_emulator import packets
     sent = packets(got, "cf1", "full_state")
     sent_t = np.array([p["t"] for p in sent])
-    spans = fed(list(sent_t))
+    assert len(sent) == len(sends)  # every setpoint reached the emulator (loopback): packet j is send j
+    from simulator.emulator.plants import MAX_TICK
+    unfed = [(sent_t[j], sent_t[j + 1] + SETTLE) for j in range(len(sends) - 1) if sends[j + 1] - sends[j] > FEED_GAP]
+    unfed += [(e["t"] - e["lost"] - MAX_TICK, e["t"] + SETTLE) for e in got if e["event"] == "behind"]
     for s in states(got, "cf1"):
         k = int(np.searchsorted(sent_t, s["t"], side="right")) - 1
-        if any(a <= s["t"] <= b for a, b in spans):
+        if sent_t[0] + SETTLE <= s["t"] <= sent_t[-1] and not any(a <= s["t"] <= b for a, b in unfed):
             ref = np.array(sent[k]["values"]["pos"]) + np.array(sent[k]["values"]["vel"]) * (s["t"] - sent_t[k])
             errors.append(float(np.linalg.norm(np.array(s["pos"]) - ref)))
     median, worst = float(np.median(errors)), max(errors)
-    gaps = [round(float(b - a), 3) for a, b in zip(sent_t, sent_t[1:]) if b - a > FEED_GAP]
+    gaps = [round(b - a, 3) for a, b in zip(sends, sends[1:]) if b - a > FEED_GAP]
     lost = [e["lost"] for e in got if e["event"] == "behind"]
     print(f"{physics}: tracking error over {len(errors)} recorded states: median {median * 100:.1f} cm, "
-          f"max {worst * 100:.1f} cm; setpoint gaps over {FEED_GAP} s: {gaps}; emulator stalls, s lost: {lost}")
-    assert len(errors) >= 30  # 10 Hz states over the 3.5 s judged
+          f"max {worst * 100:.1f} cm; sending gaps over {FEED_GAP} s: {gaps}; emulator stalls, s lost: {lost}")
+    assert len(errors) >= 30  # 10 Hz states over the 4 s fed (less what a stall of the emulator took out)
     assert median < 0.05 and worst < 0.10  # a Crazyflie under Mellinger holds a 0.3 m/s line within centimetres
 
 

@@ -441,3 +441,21 @@ def test_the_sideways_guess_moves_each_guessed_position_out_of_its_conflicts_to_
     got = SidewaysGuess(1, 8, 1)(head_on, np.array([1.0, 0, 0]), (1.0, 0.0, 0.0), np.zeros((8, 4)),
                          np.array([[[0.5, 0.0, 1.0]]]), 0.4, np.ones(1))
     np.testing.assert_allclose(got, [[0.5, -0.55, 1.0]])
+
+
+def test_a_sideways_guess_ignores_what_an_inactive_slot_or_drone_holds_even_a_nan():
+    from agent.nmpc.core import SidewaysGuess
+    guess = np.column_stack([np.linspace(0.0, 2.0, 20), np.zeros(20), np.ones(20)])
+    slots = np.zeros((8, 4))
+    slots[0] = [1.0, 0.05, 0.3, 1.0]
+    slots[1] = [np.nan, np.nan, np.nan, 0.0]  # dead
+    others = np.full((20, 2, 3), np.nan)
+    others[:, 0] = [1.5, 0.0, 1.0]
+    sideways = SidewaysGuess(20, 8, 2)
+    got = sideways(guess, np.array([1.0, 0, 0]), (1.0, 0.0, 0.0), slots, others, 0.4, np.array([1.0, 0.0]))
+    clean = slots.copy()
+    clean[1] = 0.0
+    expected = sideways(guess, np.array([1.0, 0, 0]), (1.0, 0.0, 0.0), clean, np.nan_to_num(others), 0.4,
+                        np.array([1.0, 0.0]))
+    assert np.isfinite(got).all() and not np.array_equal(got, guess)
+    np.testing.assert_array_equal(got, expected)

@@ -72,8 +72,8 @@ class SidewaysGuess:
     solver's starting point, which symmetry would otherwise trap (an interior-point method on a
     saddle; the rti solver's linearisation, a wall straight ahead).
 
-    One CasADi function, built with the controller (tenths of a second: never at a control step),
-    so a step pays one call rather than two dozen array operations.
+    One CasADi function, built with the controller (milliseconds; never at a control step: built
+    lazily it stalled the first one), so a step pays one call rather than two dozen array operations.
     """
 
     def __init__(self, stages: int, slots: int, others: int) -> None:
@@ -100,7 +100,9 @@ class SidewaysGuess:
                                ca.if_else(near, d_agent + 0.15, ca.SX.zeros(others, stages)))
         side = dx * rx + dy * ry
         sign = ca.if_else(ca.fabs(side) < 1e-3, ca.SX.ones(side.shape), ca.sign(side))
-        push = ca.sum1(sign * ca.fmax(clearance - ca.sqrt(dx * dx + dy * dy), 0.0))  # (1, P)
+        depth = ca.fmax(clearance - ca.sqrt(dx * dx + dy * dy), 0.0)
+        # (a conflict that does not count adds an exact 0, whatever its slot holds: a NaN there stays out)
+        push = ca.sum1(ca.if_else(clearance > 0, sign * depth, ca.SX.zeros(depth.shape)))  # (1, P)
         moved = ca.vertcat(gx + ca.if_else(still, 0.0, push * rx), gy + ca.if_else(still, 0.0, push * ry), gz)
         function = ca.Function("sideways_guess", [guess, scalars, slot, ext, active], [moved])
         self._args = [np.zeros(3 * stages), np.zeros(6), np.zeros(OBSTACLE_SLOT * slots), np.zeros(3 * others * stages),

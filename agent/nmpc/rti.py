@@ -194,7 +194,8 @@ class RtiSolver:
         self._was_active[:] = False
 
     def _cost(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The QP's Hessian and linear term at iterate q (absolute form: 0.5 x'Hx + f'x)."""
+        """The QP's Hessian and linear term at iterate q (absolute form: 0.5 x'Hx + f'x). The Hessian
+        is the solver's own buffer, rebuilt at the next call: use it before."""
         P, side = self.problem.shape.horizon, self._side
         h_u = (self._coef_pairs @ self._blocks).reshape(P, P, side, side).transpose(0, 2, 1, 3)
         H = self._hess

@@ -136,8 +136,9 @@ class Emulator:
             next_tick = next_tick + period if next_tick + period > t - 0.1 else t + period
             with self.lock:
                 dt = min(t - last, MAX_TICK)
-                if t - last > MAX_TICK:  # stalled (a loaded machine): the drones lose that time
-                    self.record.write({"t": round(t, 4), "event": "behind", "lost": round(t - last - MAX_TICK, 4)})
+                lost = round(t - last - MAX_TICK, 4)
+                if lost > 0:  # stalled (a loaded machine): the drones lose that time
+                    self.record.write({"t": round(t, 4), "event": "behind", "lost": lost})
                 last = t
                 self.plant.advance(self.models, t, dt, self._unlocked)
                 for drone in self.drones.values():

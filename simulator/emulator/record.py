@@ -39,10 +39,11 @@ class FlightRecord:
 def load_record(path: str | Path) -> list[dict[str, Any]]:
     """Entries of an emulator record, in order; a torn last line (process killed mid-write) is skipped.
 
-    Every entry has ``t`` (s since emulator start), ``event`` and, except ``start``/``stop``,
+    Every entry has ``t`` (s since emulator start), ``event`` and, except ``start``/``stop``/``behind``,
     ``drone``. Events: ``packet`` (``kind``, ``values``, optional ``ignored``), ``phase``
     (``what``), ``state`` (``pos``, ``vel``, ``yaw``, ``motors``, ``mode``, ``hl``, ``crashed``,
-    ``locked``), ``param`` (``name``, ``value``), ``bad-packet`` (``reason``, ``count``).
+    ``locked``), ``param`` (``name``, ``value``), ``bad-packet`` (``reason``, ``count``), ``behind``
+    (``lost``: s of flight every drone lost to a stall of the emulator).
     """
     entries = []
     for line in Path(path).read_text(encoding="utf-8").splitlines():
