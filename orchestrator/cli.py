@@ -182,6 +182,15 @@ def routed_run(args: argparse.Namespace, n_agents: int) -> bool:
     return args.router or (not args.peers and not users_bus and n_agents >= ROUTED_FROM)
 
 
+def recorded_after(args: argparse.Namespace, n_agents: int) -> bool:
+    """Whether ``swarm run`` writes run.rrd after the flight rather than as it flies: a real-time
+    run from ``ROUTED_FROM`` agents whose view is the headless default (file). Logging every
+    message to Rerun as it arrives cost a 30-agent flight 2384 of 7950 deadlines, against about
+    100 without (docs/nmpc.md); the recording built from the run record is the one ``swarm view``
+    builds."""
+    return args.realtime and args.view is None and view_mode(args) == "file" and n_agents >= ROUTED_FROM
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from orchestrator.distributed import Fault, run_distributed
     from orchestrator.recorder import hosts_table
@@ -204,11 +213,25 @@ def cmd_run(args: argparse.Namespace) -> int:
         bus = BusConfig(hub_port=free_port(), config_file=args.zenoh_config, connect=tuple(args.connect),
                         pki=args.pki if args.secure else None, routed=routed)
     title = f"{scenario.name} / {controller_title(args.controller, scenario)} / {args.mode} (distributed)"
+    after = recorded_after(args, scenario.swarm.n_agents)
+    if after:
+        print(f"{scenario.swarm.n_agents} agents in real time: the Rerun recording is written after the flight "
+              f"(--view file records as it flies)", flush=True)
     with metrics_printed_if_unwritten(title):
         outcome = run_distributed(scenario, args.mode, args.controller, args.seed, lockstep=not args.realtime,
                                   runs_root=args.runs, faults=[Fault.parse(f) for f in args.fault], bus=bus,
                                   impair=args.impair, external=args.external, swarm_id=args.swarm_id,
-                                  view=view_mode(args), web_port=args.web_port)
+                                  view="none" if after else view_mode(args), web_port=args.web_port)
+    if after:
+        from orchestrator.view.rerun_view import build_recording
+
+        try:
+            sink = build_recording(outcome.run_dir, "file")
+            if sink is not None:
+                sink.close()
+        except Exception as exc:  # the flight and its record stand; only the recording is missing
+            print(f"could not write run.rrd ({type(exc).__name__}: {exc}); `swarm view {outcome.run_dir}` builds it",
+                  file=sys.stderr)
     print(format_summary(outcome.summary, title))
     for event in outcome.events:
         print(f"  event t={event['t']:.1f} s  {event['source']}: {event['what']} {event['drone']}")

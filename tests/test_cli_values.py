@@ -290,3 +290,16 @@ def test_peers_with_secure_mode_and_an_idle_bench_in_secure_mode_are_refused(cap
     assert "--peers and --secure do not combine" in capsys.readouterr().err
     assert main(["bench", "idle", "--secure"]) == 2
     assert "--secure is for `bench loop`" in capsys.readouterr().err
+
+
+def test_a_large_real_time_run_without_a_display_records_after_the_flight(monkeypatch):
+    from orchestrator import cli
+    from orchestrator.view import rerun_view
+
+    def after(*flags: str, n: int = cli.ROUTED_FROM, display: bool = False) -> bool:
+        monkeypatch.setattr(rerun_view, "has_display", lambda: display)
+        return cli.recorded_after(cli.build_parser().parse_args(["run", *flags]), n)
+
+    assert after("--realtime") and after("--realtime", n=50)
+    assert not after("--realtime", n=cli.ROUTED_FROM - 1) and not after() and not after("--lockstep")
+    assert not after("--realtime", "--view", "file") and not after("--realtime", display=True)
