@@ -20,11 +20,12 @@ import numpy as np
 
 from swarm_common.clock import HOST_NAME, MAX_HOST_NAME, wall_time
 
-SCHEMA_VERSION = 8  # 2: states on cell keys, Telemetry.overheard / neighbours; 3: event/<source>;
+SCHEMA_VERSION = 9  # 2: states on cell keys, Telemetry.overheard / neighbours; 3: event/<source>;
 # 4: Clock.lost and unapplied, Command.tick, the commands resume and writeoff; 5: Telemetry.host and its
 # traffic counters (messages_in, bytes_in, messages_out, bytes_out), Command.world and clock; 6: Nearby
 # (nearby/<drone>: a communication range's traffic, one message per agent and step), State.in_range gone;
-# 7: a plan's states packed (bytes of little-endian float64, row by row), not a list of numbers; 8: Nearby.radius
+# 7: a plan's states packed (bytes of little-endian float64, row by row), not a list of numbers; 8: Nearby.radius;
+# 9: a Nearby's parts packed (drones, states as t/p/v rows, plan headers, the plans' rows), not a map per part
 MAX_PAYLOAD = 64 * 1024  # bytes: every receiver refuses a larger message undecoded (a plan of 1001 states is 48 KB)
 PLAN_DTYPE = np.dtype("<f8")  # a plan's states on the wire: float64, so a plan arrives bit for bit as computed
 PLAN_ROW = 6 * PLAN_DTYPE.itemsize  # bytes per plan state (p, v)
@@ -165,6 +166,11 @@ class Message:
             out[name] = value.tolist() if isinstance(value, np.ndarray) else value
         return out
 
+    @classmethod
+    def from_fields(cls, fields_: dict[str, Any]) -> "Message":
+        """The message of its decoded, type-checked wire fields (``check`` follows)."""
+        return cls(**fields_)
+
     def check(self) -> None:
         """Validate what the field types do not say, after decoding; raise WireError. (The decoder has
         already bounded every field by its type: floats finite within MAX_SCALAR, counters within
@@ -231,12 +237,20 @@ class Setpoint(Message):
         self.acc = _vec(self.acc, 3, "acc")
 
 
+NEARBY_STATE_ROW = 7 * PLAN_DTYPE.itemsize  # bytes per relayed state (t, p, v)
+_REAL = (float, int)  # msgpack's number types (a bool is none)
+
+
 @dataclass
 class Nearby(Message):
     """With a communication range, the states' source's one message to one agent per step: that
     drone's state first, then the states of the drones within range (of the same tick, in drone
-    order), and the newest plan of a tick before this one of each of those that has made one, as
-    their agents sent them."""
+    order), and the newest plan of a tick before this one of each of those that has made one.
+
+    On the wire the parts are packed (``body``): the drones' ids, their states as one block of
+    float64 rows (t, p, v), each plan's header (drone, tick, t0, dt, rows) and all plans' states
+    as one block. A receiver checks each block at once, not each number; the records it gets
+    back carry the message's seq and stamp (the source's)."""
 
     kind: ClassVar[str] = "nearby"
     key_field: ClassVar[str | None] = "drone"
@@ -247,28 +261,63 @@ class Nearby(Message):
     plans: list = field(default_factory=list)  # PlanMsg, drones among the states' (never its own)
 
     def body(self) -> dict[str, Any]:
-        out = super().body()
-        out["states"] = [m.body() for m in self.states]
-        out["plans"] = [m.body() for m in self.plans]
+        out = {name: getattr(self, name) for name in ("seq", "stamp", "drone", "tick", "radius")}
+        out["drones"] = [m.drone for m in self.states]
+        out["states"] = np.array([[m.t, *m.pos, *m.vel] for m in self.states], dtype=PLAN_DTYPE).tobytes()
+        out["plans"] = [[m.drone, int(m.tick), float(m.t0), float(m.dt), len(m.states)] for m in self.plans]
+        out["plan_states"] = b"".join(np.ascontiguousarray(m.states, dtype=PLAN_DTYPE).tobytes() for m in self.plans)
         return out
 
+    @classmethod
+    def from_fields(cls, fields_: dict[str, Any]) -> "Nearby":
+        wire = tuple(fields_.pop(name) for name in ("drones", "states", "plans", "plan_states"))
+        msg = cls(**fields_)
+        msg.__dict__["_wire"] = wire  # unpacked by check()
+        return msg
+
     def check(self) -> None:
-        for name in ("states", "plans"):
-            items = getattr(self, name)
-            if not isinstance(items, list) or len(items) > MAX_LIST or not all(isinstance(i, dict) for i in items):
-                raise WireError(f"nearby.{name}: expected a list of at most {MAX_LIST} maps")
-        self.states = [_build(State, item) for item in self.states]
-        self.plans = [_build(PlanMsg, item) for item in self.plans]
-        drones = [m.drone for m in self.states]
+        drones, rows, plans, plan_rows = self.__dict__.pop("_wire")
+        if len(drones) > MAX_LIST or not all(d.__class__ is str and len(d) <= MAX_TEXT for d in drones):
+            raise WireError(f"nearby.drones: expected a list of at most {MAX_LIST} drone ids")
         if not drones or drones[0] != self.drone:
             raise WireError("nearby.states: the first state must be the drone's own")
-        if len(set(drones)) != len(drones) or any(m.tick != self.tick for m in self.states):
-            raise WireError("nearby.states: a drone twice, or a state of another tick")
-        planned = [m.drone for m in self.plans]
+        if len(set(drones)) != len(drones):
+            raise WireError("nearby.states: a drone twice")
+        if not isinstance(rows, bytes) or len(rows) != len(drones) * NEARBY_STATE_ROW:
+            raise WireError("nearby.states: expected 7 little-endian float64 (t, p, v) per drone, as bytes")
+        block = np.frombuffer(rows, dtype=PLAN_DTYPE).reshape(-1, 7)
+        times = block[:, 0].tolist()
+        if not (np.abs(block[:, 1:]).max() <= MAX_VECTOR and all(-MAX_SCALAR <= t <= MAX_SCALAR for t in times)):
+            raise WireError(f"nearby.states: not finite or beyond {MAX_VECTOR:g} (t: {MAX_SCALAR:g})")  # (NaN
+        block = block.astype(float)  # (a native, writable copy; each state's vectors are views of it) fails too)
+        self.states = [State(drone=d, tick=self.tick, t=t, pos=block[i, 1:4], vel=block[i, 4:7], seq=self.seq,
+                             stamp=self.stamp) for i, (d, t) in enumerate(zip(drones, times))]
+        if len(plans) > MAX_LIST or not all(p.__class__ is list and len(p) == 5 for p in plans):
+            raise WireError(f"nearby.plans: expected a list of at most {MAX_LIST} lists (drone, tick, t0, dt, rows)")
+        for d, tick, t0, dt, n in plans:  # each as a plan's own fields are checked (PlanMsg)
+            if d.__class__ is not str or tick.__class__ is not int or n.__class__ is not int \
+                    or t0.__class__ not in _REAL or dt.__class__ not in _REAL:
+                raise WireError("nearby.plans: a header's types are not (str, int, number, number, int)")
+            if not (len(d) <= MAX_TEXT and 0 <= tick <= MAX_INT and -MAX_SCALAR <= t0 <= MAX_SCALAR
+                    and 1e-3 <= dt <= 10.0 and 1 <= n <= 1001):
+                raise WireError(f"nearby.plans: a header beyond its bounds (tick 0..{MAX_INT}, t0 finite, dt "
+                                "0.001..10 s, 1..1001 rows)")
+        if not isinstance(plan_rows, bytes) or len(plan_rows) != PLAN_ROW * sum(p[4] for p in plans):
+            raise WireError("nearby.plan_states: expected the plans' rows (6 little-endian float64 each), as bytes")
+        planned = [p[0] for p in plans]
         if len(set(planned)) != len(planned) or not set(planned) <= set(drones[1:]):
             raise WireError("nearby.plans: a drone twice, its own, or one whose state is not in it")
-        if any(m.tick >= self.tick for m in self.plans):
+        if any(p[1] >= self.tick for p in plans):
             raise WireError("nearby.plans: a plan not older than the states")
+        block = np.frombuffer(plan_rows, dtype=PLAN_DTYPE).reshape(-1, 6)
+        if block.size and not np.abs(block).max() <= MAX_VECTOR:
+            raise WireError(f"nearby.plan_states: not finite or beyond {MAX_VECTOR:g}")
+        block, start = block.astype(float), 0
+        self.plans = []
+        for d, tick, t0, dt, n in plans:
+            self.plans.append(PlanMsg(drone=d, tick=tick, t0=float(t0), dt=float(dt), states=block[start:start + n], seq=self.seq,
+                                      stamp=self.stamp))
+            start += n
 
     def heard(self) -> list[str]:
         """Every drone named in it (its own first)."""
@@ -282,11 +331,11 @@ def nearby_header_bytes(drone: str) -> int:
 
 
 def state_body_bytes(drone: str) -> int:
-    return 128 + len(drone.encode())
+    return NEARBY_STATE_ROW + 3 + len(drone.encode())
 
 
 def plan_body_bytes(drone: str, rows: int) -> int:
-    return 96 + len(drone.encode()) + rows * PLAN_ROW
+    return 32 + len(drone.encode()) + rows * PLAN_ROW
 
 
 @dataclass
@@ -415,10 +464,13 @@ MESSAGES: dict[str, type[Message]] = {
     cls.kind: cls for cls in (State, PlanMsg, Setpoint, Nearby, Telemetry, Clock, Command, Event, Pose, MocapStatus,
                               LinkStats)
 }
-_TYPES = {int: (int,), float: (int, float), str: (str,), bool: (bool,), list: (list,)}
+_TYPES = {int: (int,), float: (int, float), str: (str,), bool: (bool,), list: (list,), bytes: (bytes,)}
 # Per message class: (field name, the Python types its value may have on the wire, or None: checked in check()).
 _FIELDS = {cls: [(f.name, _TYPES.get(typing.get_type_hints(cls)[f.name])) for f in fields(cls)]
            for cls in MESSAGES.values()}
+_FIELDS[Nearby] = [(name, _TYPES[kind]) for name, kind in (
+    ("seq", int), ("stamp", float), ("drone", str), ("tick", int), ("radius", float), ("drones", list),
+    ("states", bytes), ("plans", list), ("plan_states", bytes))]  # packed (Nearby.body)
 
 
 def encode(msg: Message) -> bytes:
@@ -527,7 +579,7 @@ def _build(cls: type[Message], data: dict) -> Message:
         if name not in data:
             raise WireError(f"{cls.kind}: missing field {name!r}")
         kwargs[name] = check(data[name])
-    msg = cls(**kwargs)
+    msg = cls.from_fields(kwargs)
     try:
         msg.check()
     except WireError:

@@ -1,6 +1,8 @@
 """A communication range's relay (``swarm_common/nearby.py``): what the states' source sends each
 agent, and that an agent hears it and nothing else (real Zenoh sessions, no flight)."""
 
+from dataclasses import replace
+
 import msgpack
 import numpy as np
 import pytest
@@ -66,8 +68,9 @@ def test_a_message_holds_the_plans_that_fit_and_says_once_when_fewer_than_k(rela
         own = relay.messages(states)[0]
         assert [p.drone for p in own.plans] == ["cf2"] and len(encode(own)) < 64 * 1024
     assert relay.short == 2 * 4 and caplog.text.count("holds the plans of only 1 drones") == 1  # every drone's, twice
-    body = msgpack.packb(plan("cf2", 0, long).body(), use_bin_type=True)
-    assert len(body) <= plan_body_bytes("cf2", long + 1) <= len(body) + 64  # the estimate: at most, and close
+    bare = Nearby(drone="cf1", tick=MAX_INT, states=states[:2], seq=MAX_INT, stamp=1.8e9)
+    added = len(encode(replace(bare, plans=[plan("cf2", MAX_INT - 1, long)]))) - len(encode(bare))
+    assert added <= plan_body_bytes("cf2", long + 1) <= added + 64  # what a plan adds, estimated: at most, and close
 
 
 def test_a_message_holds_every_plan_that_fits_in_64_kib():
@@ -80,7 +83,9 @@ def test_a_message_holds_every_plan_that_fits_in_64_kib():
             relay._on_plan(plan(d, 0, 200), "k")
         own = relay.messages([state(d, 1, 0.1 * i) for i, d in enumerate(drones)])[0]
         assert len(own.plans) == 6 and relay.short == 0 and len(encode(own)) <= MAX_PAYLOAD
-        assert len(msgpack.packb(own.states[0].body(), use_bin_type=True)) <= state_body_bytes("cf1")
+        last = own.states[-1].drone  # what one more drone in range adds, its plan with it: at most the estimates
+        fewer = replace(own, states=own.states[:-1], plans=[p for p in own.plans if p.drone != last])
+        assert len(encode(own)) - len(encode(fewer)) <= state_body_bytes(last) + plan_body_bytes(last, 201)
     finally:
         relay.close()
         session.close()

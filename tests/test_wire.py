@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from swarm_common.wire import (
-    MAX_INT, MESSAGES, Clock, Command, Event, LinkStats, MocapStatus, Nearby, PlanMsg, Pose, Setpoint, State, Telemetry,
+    MAX_INT, MESSAGES, NEARBY_STATE_ROW, Clock, Command, Event, LinkStats, MocapStatus, Nearby, PlanMsg, Pose, Setpoint, State, Telemetry,
     Keys, Sequencer, WireError, decode, drone_ids, encode, key_mismatch,
 )
 
@@ -39,11 +39,11 @@ def raw(msg) -> dict:
 
 
 def same_body(got: dict, sent: dict) -> bool:
-    """Field by field: numbers equal, lists of numbers close, nested bodies (a Nearby's) alike."""
+    """Field by field: numbers close, lists (a Nearby's plan headers: lists in a list) item by item."""
     def alike(a, b):
-        if isinstance(b, list) and b and isinstance(b[0], dict):
-            return len(a) == len(b) and all(same_body(x, y) for x, y in zip(a, b))
-        return np.allclose(a, b) if isinstance(b, list) and b and not isinstance(b[0], str) else a == b
+        if isinstance(b, list):
+            return isinstance(a, list) and len(a) == len(b) and all(alike(x, y) for x, y in zip(a, b))
+        return bool(np.isclose(a, b)) if isinstance(b, float) else a == b
     return got.keys() == sent.keys() and all(alike(got[name], value) for name, value in sent.items())
 
 
@@ -216,11 +216,13 @@ def test_bounds_are_inclusive_and_what_lies_past_them_is_refused():
     assert decode(tampered("state", pos=[1e6, -1e6, 0.0]), State, DRONES).pos[0] == 1e6
     with pytest.raises(WireError, match="pos: not finite or beyond"):
         decode(tampered("state", pos=[1.000001e6, 0.0, 0.0]), State, DRONES)
-    own = NEAR["states"][0]
-    many = [{**own, "drone": f"d{i}"} for i in range(256)]
-    assert len(decode(tampered("nearby", drone="d0", states=many, plans=[]), Nearby, None).states) == 256
-    with pytest.raises(WireError, match="nearby.states: expected a list of at most 256 maps"):
-        decode(tampered("nearby", drone="d0", states=many + [{**own, "drone": "d256"}], plans=[]), Nearby, None)
+    row = NEAR["states"][:NEARBY_STATE_ROW]
+    many = [f"d{i}" for i in range(256)]
+    assert len(decode(tampered("nearby", drone="d0", drones=many, states=row * 256, plans=[], plan_states=b""),
+                      Nearby, None).states) == 256
+    with pytest.raises(WireError, match="nearby.drones: expected a list of at most 256 drone ids"):
+        decode(tampered("nearby", drone="d0", drones=many + ["d256"], states=row * 257, plans=[], plan_states=b""),
+               Nearby, None)
 
 
 def test_an_error_quotes_a_bad_value_short():
@@ -283,21 +285,40 @@ def test_drone_ids_and_sequence_numbers():
     (tampered("cmd", pos=["x", 0.0]), "cmd.pos: expected a finite number in [-1e+06, 1e+06], got 'x'"),
     (tampered("pose", name=""), "pose: empty rigid-body name"),
     (tampered("mocap", lost=[1, 2]), "mocap.lost: expected a list of body names"),
-    (tampered("nearby", states=[]), "nearby.states: the first state must be the drone's own"),
+    (tampered("nearby", drones=[], states=b""), "nearby.states: the first state must be the drone's own"),
     (tampered("nearby", drone="cf2"), "nearby.states: the first state must be the drone's own"),
-    (tampered("nearby", states=[NEAR["states"][0]] * 2), "nearby.states: a drone twice, or a state of another tick"),
-    (tampered("nearby", tick=4), "nearby.states: a drone twice, or a state of another tick"),
-    (tampered("nearby", states=[{**NEAR["states"][0], "pos": [1.0]}]), "pos: expected a list of 3 numbers"),
-    (tampered("nearby", states=["cf1"]), "nearby.states: expected a list of at most 256 maps"),
-    (tampered("nearby", plans=[{**NEAR["plans"][0], "drone": "cf1"}]),
+    (tampered("nearby", drones=["cf1", "cf1"]), "nearby.states: a drone twice"),
+    (tampered("nearby", drones=["cf1", 2]), "nearby.drones: expected a list of at most 256 drone ids"),
+    (tampered("nearby", drones=["cf1", "x" * 1025]), "nearby.drones: expected a list of at most 256 drone ids"),
+    (tampered("nearby", states=NEAR["states"][:-1]),
+     "nearby.states: expected 7 little-endian float64 (t, p, v) per drone, as bytes"),
+    (tampered("nearby", states=[0.3, 1.0, 2.0, 1.5, 0.5, 0.0, 0.0] * 2),  # a list of numbers: wrong type
+     "nearby.states: wrong type list"),
+    (tampered("nearby", states=packed([0.3, 1.0, 2.0, float("nan"), 0.5, 0.0, 0.0] * 2)),
+     "nearby.states: not finite or beyond 1e+06 (t: 1e+12)"),
+    (tampered("nearby", states=packed([0.3, 1.0, 2.0, 1.5, 0.5, 0.0, 2e6] * 2)),
+     "nearby.states: not finite or beyond 1e+06 (t: 1e+12)"),
+    (tampered("nearby", states=packed([float("inf"), 1.0, 2.0, 1.5, 0.5, 0.0, 0.0] * 2)),
+     "nearby.states: not finite or beyond 1e+06 (t: 1e+12)"),
+    (tampered("nearby", plans=[{"drone": "cf2", "tick": 2}]),  # the old form, a map per plan
+     "nearby.plans: expected a list of at most 256 lists (drone, tick, t0, dt, rows)"),
+    (tampered("nearby", plans=[["cf2", True, 0.2, 0.1, 21]]),
+     "nearby.plans: a header's types are not (str, int, number, number, int)"),
+    (tampered("nearby", plans=[["cf1", 2, 0.2, 0.1, 21]]),
      "nearby.plans: a drone twice, its own, or one whose state is not in it"),
-    (tampered("nearby", plans=[{**NEAR["plans"][0], "drone": "cf3"}]),
+    (tampered("nearby", plans=[["cf3", 2, 0.2, 0.1, 21]]),
      "nearby.plans: a drone twice, its own, or one whose state is not in it"),
-    (tampered("nearby", plans=[{**NEAR["plans"][0], "tick": 3}]), "nearby.plans: a plan not older than the states"),
-    (tampered("nearby", plans=[{**NEAR["plans"][0], "dt": 0.0}]),
-     "dt: expected a finite number in [0.001, 10], got 0.0"),
-    (tampered("nearby", states=[NEAR["states"][0], {**NEAR["states"][1], "drone": "cf9"}], plans=[]),
-     "nearby.states: an unknown drone id"),
+    (tampered("nearby", plans=[["cf2", 3, 0.2, 0.1, 21]]), "nearby.plans: a plan not older than the states"),
+    *((tampered("nearby", plans=[header]), "nearby.plans: a header beyond its bounds (tick 0..2147483647, t0 finite, "
+                                           "dt 0.001..10 s, 1..1001 rows)")
+      for header in (["cf2", 2, 0.2, 0.0, 21], ["cf2", 2, 0.2, 10.5, 21], ["cf2", -1, 0.2, 0.1, 21],
+                     ["cf2", 2, float("nan"), 0.1, 21], ["cf2", 2, 0.2, 0.1, 0], ["cf2", 2, 0.2, 0.1, 1002])),
+    (tampered("nearby", plans=[["cf2", 2, 0.2, 0.1, 20]]),
+     "nearby.plan_states: expected the plans' rows (6 little-endian float64 each), as bytes"),
+    (tampered("nearby", plan_states=packed([float("nan")] * 126)), "nearby.plan_states: not finite or beyond 1e+06"),
+    (tampered("nearby", plans=[], plan_states=packed([0.0] * 6)),
+     "nearby.plan_states: expected the plans' rows (6 little-endian float64 each), as bytes"),
+    (tampered("nearby", drones=["cf1", "cf9"], plans=[], plan_states=b""), "nearby.states: an unknown drone id"),
     (tampered("clock", lost=["cf9"]), "clock.lost: an unknown drone id"),
     (tampered("clock", unapplied=["cf9"]), "clock.unapplied: an unknown drone id"),
     (tampered("plan", states=[0.0] * 7), "states: expected 6 x (P+1) little-endian float64 as bytes, P <= 1000"),
@@ -370,3 +391,24 @@ def test_cells_follow_the_cell_size(monkeypatch, size):
     monkeypatch.setattr(wire, "CELL_SIZE", size)
     assert wire.cell_of([3.0, -1.0, 1.0]) == f"c{math.floor(3.0 / size)}_{math.floor(-1.0 / size)}"
     assert wire.cell_of([size / 2, size / 2, 1.0]) == "c0_0" and wire.cell_of([size, 0.0, 0.0]) == "c1_0"  # half-open
+
+
+def test_a_nearby_message_arrives_bit_for_bit_with_its_parts_in_order():
+    """Packed as blocks (states: t, p, v rows; plans: headers and one block of rows), a Nearby's
+    states and plans come back exactly as sent, in the sender's order, writable, each part stamped
+    with the message's seq and stamp; a state's tick is the message's."""
+    rng = np.random.default_rng(7)
+    states = [State(drone=d, tick=9, t=0.9 + 1e-9 * i, pos=rng.normal(size=3) * 100, vel=rng.normal(size=3))
+              for i, d in enumerate(["cf3", "cf1", "cf2"])]
+    plans = [PlanMsg(drone="cf2", tick=8, t0=0.8, dt=0.1, states=rng.normal(size=(21, 6))),
+             PlanMsg(drone="cf1", tick=5, t0=0.5, dt=0.05, states=rng.normal(size=(3, 6)))]
+    sent = Nearby(drone="cf3", tick=9, radius=1.5, states=states, plans=plans, seq=12, stamp=1.8e9)
+    got = decode(encode(sent), Nearby, DRONES)
+    assert [m.drone for m in got.states] == ["cf3", "cf1", "cf2"] and [m.drone for m in got.plans] == ["cf2", "cf1"]
+    for back, orig in zip(got.states, states):
+        assert (back.tick, back.t, back.seq, back.stamp) == (9, orig.t, 12, 1.8e9)
+        assert back.pos.tobytes() == orig.pos.tobytes() and back.vel.tobytes() == orig.vel.tobytes()
+    for back, orig in zip(got.plans, plans):
+        assert (back.tick, back.t0, back.dt, back.seq) == (orig.tick, orig.t0, orig.dt, 12)
+        assert back.states.tobytes() == orig.states.tobytes() and back.states.flags.writeable
+    assert got.states[0].pos.flags.writeable and len(raw(sent)["plan_states"]) == 24 * 6 * 8
