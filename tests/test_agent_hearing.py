@@ -3,7 +3,6 @@ agent, and that an agent hears it and nothing else (real Zenoh sessions, no flig
 
 from dataclasses import replace
 
-import msgpack
 import numpy as np
 import pytest
 
