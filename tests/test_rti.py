@@ -156,7 +156,7 @@ def test_a_rejected_step_leaves_nothing_of_itself_behind(monkeypatch):
         calls.append(1)
         if len(calls) == 3:  # 1: the guess, 2: the first step (always taken), 3: the second step, on trial
             solver._cost_value[0] = np.nan
-            solver._jac_nz[:] = np.nan
+            solver._jac_q[:] = np.nan
 
     solver._derivs = (buffer, poisoned)
     out = solver.solve(*args)

@@ -85,8 +85,13 @@ class RtiSolver:
         self.T = np.zeros((n_w, self.n_q))
         self.T[self._free, np.arange(self.n_q)] = 1.0
         self.T[states] = solve_states @ a_eq[:, self._free]
-        self._t_of_c = np.zeros((n_w, len(eq_rows)))
-        self._t_of_c[states] = solve_states
+        # c, the equality rows at w = 0, is the initial state (and nothing where the dynamics have no
+        # constant): only its rows that may be non-zero enter t = T_c c (structurally, from the NLP).
+        g_eq0 = ca.substitute(g_eq, w, ca.DM.zeros(n_w))
+        c_rows = np.flatnonzero(np.asarray(ca.evalf(ca.substitute(g_eq0, p, ca.DM.zeros(p.numel())))).ravel() != 0)
+        c_rows = np.union1d(c_rows, np.asarray(ca.jacobian(g_eq0, p).sparsity().get_triplet()[0], dtype=int))
+        self._t_of_c = np.zeros((n_w, len(c_rows)))
+        self._t_of_c[states] = solve_states[:, c_rows]
 
         # Each stage's positions and velocities: coef[k, 0 or 1, j] times input j, per drone and axis.
         pos, vel = problem.pos_index, problem.vel_index  # (P+1, n, 3)
@@ -134,7 +139,7 @@ class RtiSolver:
         m = len(in_rows)
         jac_q = ca.mtimes(ca.jacobian(g_in, w), T)
         outputs = [ca.densify(ca.mtimes(T.T, ca.gradient(nlp["f"], w))), ca.densify(ca.vertcat(*stage_blocks)),
-                   ca.vertcat(*free_block.nonzeros()), ca.densify(g_in), ca.vertcat(*jac_q.nonzeros()), nlp["f"]]
+                   ca.vertcat(*free_block.nonzeros()), ca.densify(g_in), ca.densify(jac_q), nlp["f"]]
         derivs = ca.Function("rti_derivs", [w, p], outputs)
         if compile:
             sizes = [derivs.nnz_out(k) for k in range(derivs.n_out())]
@@ -143,33 +148,36 @@ class RtiSolver:
                 lambda name: ca.Function("rti_derivs", [w, p], outputs, jit_options(name, ("-O2",))),
                 lambda cached: [cached.nnz_out(k) for k in range(cached.n_out())] == sizes
                 and cached.nnz_in(0) == n_w and cached.nnz_in(1) == problem.layout.size, (SOURCE_DIGEST,))
-        initial = ca.Function("rti_initial", [p], [ca.substitute(g_eq, w, ca.DM.zeros(n_w))])
+        initial = ca.Function("rti_initial", [p], [g_eq0[c_rows.tolist()]])
         self._lbg, self._ubg = problem.lbg[in_rows], problem.ubg[in_rows]
         if np.isfinite(self._ubg).any():
             raise ValueError("the rti solver expects safety rows bounded below only")
         self._states = states
-        # Buffers the compiled functions read and write (no per-call conversion).
-        self._w, self._p, self._c = np.zeros(n_w), np.zeros(problem.layout.size), np.zeros(len(eq_rows))
-        self._f_q, self._blocks = np.zeros(self.n_q), np.zeros(((P + 1) * len(self._pairs), side * side))
-        self._g, self._cost_value = np.zeros(m), np.zeros(1)
-        # The sparse outputs, and where their non-zeros go in the dense arrays the QP is built from.
-        self._free_nz, self._jac_nz = np.zeros(free_block.nnz()), np.zeros(jac_q.nnz())
-        self._free_hess, self._jac_q = np.zeros((self.n_q, self.n_q)), np.zeros((self.n_q, m))  # jac_q: (J T)'
+        # Buffers the compiled functions read and write (no per-call conversion). Every output is a
+        # view into one array (``_out``): one sum tells whether all of them are finite.
+        self._w, self._p, self._c = np.zeros(n_w), np.zeros(problem.layout.size), np.zeros(len(c_rows))
+        sizes = [self.n_q, (P + 1) * len(self._pairs) * side * side, free_block.nnz(), m, self.n_q * m, 1]
+        self._out = np.zeros(sum(sizes))
+        ends = np.cumsum(sizes)
+        self._f_q, blocks, self._free_nz, self._g, jac, self._cost_value = (
+            self._out[end - size: end] for size, end in zip(sizes, ends))
+        self._blocks = blocks.reshape((P + 1) * len(self._pairs), side * side)
+        self._jac_q = jac.reshape(self.n_q, m)  # (J T)': the dense output, column by column, is its rows
+        # The free block's non-zeros, and where they go in the dense array the QP is built from.
+        self._free_hess = np.zeros((self.n_q, self.n_q))
         rows, cols = (np.asarray(v, dtype=int) for v in free_block.sparsity().get_triplet())
         self._free_at = rows * self.n_q + cols
-        rows, cols = (np.asarray(v, dtype=int) for v in jac_q.sparsity().get_triplet())
-        self._jac_at = cols * m + rows
-        self._free_hess_flat, self._jac_q_flat = self._free_hess.reshape(-1), self._jac_q.reshape(-1)  # views
+        self._free_hess_flat = self._free_hess.reshape(-1)  # (a view)
         self._hess = np.zeros((self.n_q, self.n_q))  # the QP's Hessian, rebuilt in place at each step (_cost)
         self._hess_u = self._hess[: self.n_u, : self.n_u].reshape(P, side, P, side)
         self._hess_diagonal = self._hess.reshape(-1)[:: self.n_q + 1]
         if not (np.shares_memory(self._hess_u, self._hess) and np.shares_memory(self._hess_diagonal, self._hess)):
             raise AssertionError("the Hessian's block and diagonal must be views")
-        self._buffers = [self._w, self._f_q, self._blocks, self._free_nz, self._free_hess, self._g, self._jac_nz,
-                         self._jac_q, self._cost_value]  # all that an evaluation writes (restored after a rejected step)
-        self.derivatives = derivs  # (w, p) -> T' grad f, stage blocks, free block and J T (non-zeros), g, f
+        self._buffers = [self._w, self._out, self._free_hess]  # all that an evaluation writes (restored after a
+        # rejected step)
+        self.derivatives = derivs  # (w, p) -> T' grad f, stage blocks, free block (non-zeros), g, J T (dense), f
         self._derivs = self._bind(derivs, [self._w, self._p],
-                                  [self._f_q, self._blocks, self._free_nz, self._g, self._jac_nz, self._cost_value])
+                                  [self._f_q, self._blocks, self._free_nz, self._g, self._jac_q, self._cost_value])
         self._initial = self._bind(initial, [self._p], [self._c])
         self._rows_used, self._rounds = 0, 0  # the last QP's working set: rows, rounds to settle it
         self._was_active = np.zeros(m, dtype=bool)
@@ -209,7 +217,6 @@ class RtiSolver:
         self._w[:] = self.T @ q + t
         self._derivs[1]()
         self._free_hess_flat[self._free_at] = self._free_nz  # (through a flat view: 7x faster than .flat)
-        self._jac_q_flat[self._jac_at] = self._jac_nz
 
     def _qp_step(self, q: np.ndarray, t: np.ndarray, damping: float, bounds: tuple) -> tuple[np.ndarray | None, str]:
         """One SQP step from q (derivatives already evaluated there): the QP's solution over a
@@ -219,8 +226,8 @@ class RtiSolver:
         slacks are rarely needed, so most QPs have the inputs alone). None and why, on failure."""
         lb_q, ub_q, boxed, box_lb, box_ub = bounds
         n_u = self.n_u
-        if not math.isfinite(sum(float(a.sum()) for a in (self._f_q, self._blocks, self._free_nz, self._g, self._jac_nz))):
-            return None, "non-finite derivatives"  # (a NaN or an infinity anywhere makes the sum one)
+        if not math.isfinite(self._out.sum()):
+            return None, "non-finite derivatives"  # (a NaN or an infinity anywhere, the cost's too, makes the sum one)
         H, f = self._cost(q)
         if damping > 0:  # Levenberg-Marquardt: a shorter step along a scaled steepest descent
             extra = damping * np.diagonal(H)
