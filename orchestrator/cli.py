@@ -14,6 +14,7 @@ from swarm_common.cli import (
     positive_seconds,
     lossy_output, show_defaults, zenoh_endpoint,
 )
+from swarm_common.bus import ROUTED_FROM
 from swarm_common.clock import clock_offset
 from swarm_common.schema import ConfigError
 
@@ -170,8 +171,6 @@ def end_like_ctrl_c(also_sigint: bool) -> None:
         signal.signal(sig, interrupt)
 
 
-# `swarm run` from this many agents: a router, not peers (an idle peer pays 7 ms/s at 50, a client 1; docs/nmpc.md)
-ROUTED_FROM = 30
 
 
 def routed_run(args: argparse.Namespace, n_agents: int) -> bool:

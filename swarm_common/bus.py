@@ -39,6 +39,11 @@ DEFAULT_PORT = 7450
 CONTROL = {"congestion_control": zenoh.CongestionControl.BLOCK}
 
 
+# From this many agents ``swarm run`` and ``swarm bench loop`` make every process a client of one
+# loopback router, not a peer of every other: an idle peer pays 7 ms/s at 50, a client 1 (docs/nmpc.md).
+ROUTED_FROM = 30
+
+
 @dataclass(frozen=True)
 class BusConfig:
     """How a process joins the bus: the loopback hub by default, or a Zenoh config / routers.

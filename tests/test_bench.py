@@ -2,7 +2,8 @@
 
 import pytest
 
-from orchestrator.experiments.bench import BenchCase, case_scenario, format_loop_table
+from orchestrator.experiments.bench import BenchCase, case_scenario, format_loop_table, through_router
+from swarm_common.bus import ROUTED_FROM
 from swarm_common.scenario import load_scenario
 
 
@@ -23,11 +24,25 @@ def test_a_swarm_hearing_everyone_grows_its_box_as_the_cube_root():
 def test_loop_table_columns_stay_apart_with_large_numbers():
     row = {"agents": 50, "steps": 5775, "missed": 5775, "median_ms": 5945.5, "p99_ms": 30279.3, "max_ms": 39417.0,
            "solve_median_ms": 122.8, "solve_p99_ms": 1020.3, "cpu_ms_per_step": 3.8, "rss_mb_per_agent": 86.0,
-           "startup_s": 34.4, "received_per_agent_per_s": 95.0, "router_percent": 123.4, "collisions": 0}
-    head, _, line = format_loop_table([row]).splitlines()
+           "startup_s": 34.4, "received_per_agent_per_s": 95.0, "router_percent": 123.4, "collisions": 0,
+           "routed": True}
+    head, _, line, peers = format_loop_table([row, {**row, "routed": False, "router_percent": 0.0}]).splitlines()
     assert line.split() == ["50", "5775", "5775", "5945.5", "30279.3", "39417.0", "122.8", "1020.3", "3.8",
                             "86", "34.4", "95", "123", "0"]
-    assert len(line) == len(head)
+    assert peers.split()[-2] == "peers" and len(line) == len(head) == len(peers)
+
+
+def test_bench_loop_flies_as_swarm_run_does_unless_told():
+    """Peers below ROUTED_FROM agents, a router from there on (swarm run's default); --router and
+    --peers say otherwise, and not both at once."""
+    from orchestrator.cli import build_parser
+
+    assert [through_router(n, None) for n in (5, ROUTED_FROM - 1, ROUTED_FROM, 50)] == [False, False, True, True]
+    assert through_router(5, True) and not through_router(50, False)
+    parser = build_parser()
+    assert parser.parse_args(["bench", "loop", "--peers"]).peers
+    with pytest.raises(SystemExit):
+        parser.parse_args(["bench", "loop", "--peers", "--router"])
 
 
 @pytest.mark.slow  # starts 3 (and then 3 more and a router) processes, each with a bus session

@@ -21,6 +21,7 @@ import numpy as np
 from agent.nmpc.core import solver_settings
 from agent.nmpc.solver import make_solver
 from simulator.flight import DecentralizedPolicy, fly
+from swarm_common.bus import ROUTED_FROM
 from swarm_common.metrics import MetricParams, summarize
 from swarm_common.scenario import Scenario, load_scenario
 from swarm_common.world import make_world
@@ -140,7 +141,7 @@ def bench_solver(scenario_name: str = "forest-c", seed: int = 3, cases: list[str
 
 def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = (5, 10, 20), seed: int = 3,
                duration: float = 15.0, json_path: str | None = None, runs_root: str | None = None,
-               pki: str | None = None, solver: str | None = None, routed: bool = False) -> list[dict]:
+               pki: str | None = None, solver: str | None = None, routed: bool | None = None) -> list[dict]:
     """``swarm bench loop``: real-time flights with one process per drone over Zenoh.
 
     Per agent count: state-to-setpoint latency through the bus (median, p99, max), control steps
@@ -150,7 +151,8 @@ def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = 
     ``runs_root``: keep each flight's run record there (default: a temporary folder, removed).
     ``pki``: fly in secure mode (mTLS through one router, access control) with that PKI folder.
     ``solver``: the agents' NMPC solver (default: the scenario's).
-    ``routed``: every process a client of one plain router on loopback (default: peers).
+    ``routed``: every process a client of one plain router on loopback (True) or peers (False);
+    default: as ``swarm run`` flies, a router from ``ROUTED_FROM`` agents on.
     """
     from orchestrator.distributed import run_distributed
     from swarm_common.bus import BusConfig, free_port
@@ -161,28 +163,35 @@ def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = 
         base = base.with_overrides(nmpc={"solver": solver})
     rows = []
     for n in agent_counts:
+        via_router = through_router(n, routed)
         scenario = case_scenario(base, BenchCase(f"loop N={n}", "decentralized", n, base.nmpc.horizon),
                                  round(duration / base.mission.dt))
         print(f"[bench loop] {n} agents, real time, {duration:.0f} s of {scenario_name}"
-              f"{', secure' if pki else ''}{', through a router' if routed and not pki else ''} ...",
-              file=sys.stderr, flush=True)
-        bus = BusConfig(hub_port=free_port(), pki=pki, routed=routed) if pki or routed else None
+              f"{', secure' if pki else ''}{', through a router' if via_router and not pki else ', as peers' if not pki else ''}"
+              " ...", file=sys.stderr, flush=True)
+        bus = BusConfig(hub_port=free_port(), pki=pki, routed=via_router) if pki or via_router else None
         with tempfile.TemporaryDirectory() as scratch:
             out = run_distributed(scenario, "decentralized", "nmpc", seed, lockstep=False,
                                   runs_root=runs_root or scratch, progress=False, bus=bus)
             info = load_run(out.run_dir).info
         if runs_root:
             print(f"[bench loop] run record: {out.run_dir}", file=sys.stderr)
-        rows.append(loop_row(info, n, base.mission.dt, out.summary.agent_collisions + out.summary.obstacle_collisions))
+        rows.append({**loop_row(info, n, base.mission.dt, out.summary.agent_collisions + out.summary.obstacle_collisions),
+                     "routed": via_router or bool(pki)})
         print(format_loop_table(rows[-1:]).splitlines()[-1], file=sys.stderr)
     print(format_loop_table(rows))
     if json_path:
         with open(json_path, "w") as fh:
             json.dump({"scenario": scenario_name, "seed": seed, "duration_s": duration, "secure": bool(pki),
-                       "routed": routed or bool(pki),
                        "solver": base.nmpc.solver, "results": rows}, fh, indent=2)
         print(f"wrote {json_path}")
     return rows
+
+
+def through_router(agents: int, routed: bool | None) -> bool:
+    """Whether ``bench loop`` flies ``agents`` through a router: as asked, else as ``swarm run``
+    does (from ``ROUTED_FROM`` agents on), so that the bench measures what a user flies."""
+    return routed if routed is not None else agents >= ROUTED_FROM
 
 
 def loop_row(info: dict, n: int, dt: float, collisions: int) -> dict:
@@ -207,16 +216,17 @@ def loop_row(info: dict, n: int, dt: float, collisions: int) -> dict:
 
 def format_loop_table(rows: list[dict]) -> str:
     """One line per agent count: missed steps, latency, solve, CPU and memory per agent, start-up, intake,
-    and (secure mode) the router's CPU, % of one core."""
+    and the router's CPU, % of one core ("peers" when there was none)."""
     columns = [("agents", 6, "{:d}", "agents"), ("steps", 7, "{:d}", "steps"), ("missed", 7, "{:d}", "missed"),
                ("latency med ms", 15, "{:.1f}", "median_ms"), ("p99", 9, "{:.1f}", "p99_ms"),
                ("max", 9, "{:.1f}", "max_ms"), ("solve med ms", 13, "{:.1f}", "solve_median_ms"),
                ("p99", 8, "{:.1f}", "solve_p99_ms"), ("CPU/step ms", 12, "{:.1f}", "cpu_ms_per_step"),
                ("RSS MB", 7, "{:.0f}", "rss_mb_per_agent"), ("start s", 8, "{:.1f}", "startup_s"),
-               ("in/s", 7, "{:.0f}", "received_per_agent_per_s"), ("router %", 9, "{:.0f}", "router_percent"),
+               ("in/s", 7, "{:.0f}", "received_per_agent_per_s"), ("router %", 9, "{}", "router_column"),
                ("coll", 5, "{:d}", "collisions")]
     head = " ".join(f"{title:>{width}}" for title, width, _, _ in columns)
     lines = [head, "-" * len(head)]
     for r in rows:
+        r = {**r, "router_column": f"{r['router_percent']:.0f}" if r.get("routed") else "peers"}
         lines.append(" ".join(f"{fmt.format(r.get(key, float('nan'))):>{width}}" for _, width, fmt, key in columns))
     return "\n".join(lines)

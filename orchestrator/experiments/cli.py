@@ -22,6 +22,7 @@ from orchestrator.experiments.runner import (
 )
 from orchestrator.experiments.sets import SETS, SWARM_SIZES, ExperimentSet
 from orchestrator.experiments.sweep import DEFAULT_MODELS, MODELS
+from swarm_common.bus import ROUTED_FROM
 from swarm_common.scenario import PLANTS, SOLVERS
 from swarm_common.cli import add_scenario_args, add_secure_args, at_least, load_from_args, positive_seconds
 
@@ -142,13 +143,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
             print("swarm bench idle: --secure is for `bench loop` (secure mode runs through one router: measure "
                   "that with --router)", file=sys.stderr)
             return 2
-        bench_idle(tuple(args.agents), args.duration, args.router, json_path=args.json)
+        bench_idle(tuple(args.agents), args.duration, bool(args.router), json_path=args.json)
         return 0
     if args.what == "loop":
         from orchestrator.experiments.bench import bench_loop
 
         bench_loop(args.scenario or "swarm-50", tuple(args.agents), args.seed, args.duration, args.json, args.runs,
-                   args.pki if args.secure else None, args.solver, args.router)
+                   args.pki if args.secure else None, args.solver, True if args.router else False if args.peers else None)
         return 0
     compile = None if args.compile is None else args.compile == "on"
     bench_solver(args.scenario or "forest-c", args.seed, args.case or None, args.max_steps, args.json, compile,
@@ -239,8 +240,12 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", default=None, help="also write the measured numbers to this JSON file")
     p.add_argument("--runs", default=None, help="loop only: keep each flight's run record in this folder "
                                                 "(default: not kept)")
-    p.add_argument("--router", action="store_true",
-                   help="loop and idle: every process a client of one loopback router, not a peer of every other "
-                        "(default: peers; swarm run --router)")
+    routing = p.add_mutually_exclusive_group()
+    routing.add_argument("--router", action="store_true",
+                         help="loop and idle: every process a client of one loopback router, not a peer of every "
+                              f"other (default: idle peers; loop as swarm run flies, a router from {ROUTED_FROM} "
+                              "agents on)")
+    routing.add_argument("--peers", action="store_true",
+                         help=f"loop: peers of each other even from {ROUTED_FROM} agents on")
     add_secure_args(p)
     p.set_defaults(func=cmd_bench)
