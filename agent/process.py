@@ -8,6 +8,9 @@ setpoint, plan, telemetry.
 In lockstep, tick k uses the neighbours' plans of tick k-1 and waits for them with no time limit
 of its own (the simulator repeats a tick it lacks setpoints for, and the answer to a repeat resends
 them) until they come, the simulator names a newer tick, or the states' source is gone.
+In real time the agent does not hear the simulator's clock (one message less per step: at 50 agents,
+a tenth of a core): the run's stop command ends it, and a step more than ``RESTART_AFTER`` s after its
+previous one starts the controller cold.
 A neighbour counts as cooperative until its controller's liveliness token is seen to go, so the
 order in which tokens propagate at start-up cannot change what tick 0 computes.
 """
@@ -37,6 +40,9 @@ log = logging.getLogger("swarm.agent")
 # simulator repeats every 0.25 s; a replayed clock on the plain bus must not make every agent flood).
 RESEND_GAP = 0.1
 SOURCE_GRACE = 10.0  # s without the states' source (once started): the run is over, the agent ends
+# Real time: a step more than this after the agent's previous one (a frozen or starved agent) starts its
+# controller cold, as a lockstep agent's does when the simulator takes its drone back.
+RESTART_AFTER = 1.0
 UNRELAYED_AFTER = 5.0  # s after the start without its Nearby message (with a range): the agent says so, once
 
 
@@ -79,6 +85,7 @@ class AgentProcess:
         self.k = neighbours
         self.plan_timeout = plan_timeout
         self.lockstep = lockstep
+        self.dt = dt
         self.plan_wait = plan_wait
         self.keys = Keys(swarm_id)
         self.cond = threading.Condition()
@@ -134,7 +141,8 @@ class AgentProcess:
                                order=self.order, bounds=bounds)]  # (own state: the rest part by part, _plausible)
         self._subs = [
             *heard,
-            subscribe(self.session, self.keys.clock(), Clock, self._on_clock, self.bad, order=self.order),
+            *([subscribe(self.session, self.keys.clock(), Clock, self._on_clock, self.bad, order=self.order)]
+              if lockstep else []),
             subscribe(self.session, self.keys.cmd("**"), Command, self._on_cmd, self.bad),
             watch_liveliness(self.session, self.keys.alive("controller"), self._on_alive, history=True),
             *(watch_liveliness(self.session, self.keys.alive(role), self._on_source, history=True)
@@ -311,7 +319,10 @@ class AgentProcess:
         return d in self.gone or (self.lockstep and d in self.written_off_now)
 
     def _comes_back(self, tick: int) -> bool:
-        """True once, at the first step after the simulator wrote this drone off and took it back."""
+        """True once, at the first step after the simulator wrote this drone off and took it back
+        (lockstep; in real time: at a step more than ``RESTART_AFTER`` s after the previous one)."""
+        if not self.lockstep:
+            return self.stepped >= 0 and (tick - self.stepped) * self.dt > RESTART_AFTER
         with self.cond:
             if self.written_off and 0 <= self.readmitted <= tick:
                 self.written_off, self.readmitted = False, -1

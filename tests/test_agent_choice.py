@@ -83,7 +83,10 @@ def test_a_drone_the_simulators_clock_writes_off_is_gone_in_lockstep(agent):
     assert by_drone["cf3"].cooperative is True
 
 
-def test_it_starts_cold_once_when_taken_back(agent):
+def test_it_starts_cold_once_when_taken_back(lockstep_agent):
+    """Lockstep: by the simulator's clock (real time, which hears no clock, starts cold after a gap:
+    test_agent_process.py)."""
+    agent = lockstep_agent
     resets = []
     agent.controller.reset = lambda: resets.append(True)
     agent._on_clock(Clock(tick=5, t=0.5, lost=["cf1"]), "k")

@@ -427,6 +427,36 @@ def test_commands_and_the_last_clock_arrive_over_the_bus(lockstep_agent):
         other.close()
 
 
+def test_in_real_time_the_agent_hears_no_clock_and_ends_on_the_stop(realtime_agent):
+    """A real-time agent takes in no clock (one message less per step for every agent): the end of
+    the run's clock passes it by, and the orchestrator's stop, which answers that clock, ends it."""
+    agent = realtime_agent
+    other = open_session(BusConfig(hub_port=agent.bus_port))
+    try:
+        keys = Keys("process-test")
+        assert wait_until(lambda: (other.put(keys.cmd("all"), encode(Command(target="all", command="start"))),
+                                   agent.started)[1])
+        for _ in range(5):
+            other.put(keys.clock(), encode(Clock(tick=0, t=0.0, done=True)))
+        time.sleep(0.5)
+        assert not agent.stopped and agent.bad.total == 0
+        other.put(keys.cmd("all"), encode(Command(target="all", command="stop")))
+        assert wait_until(lambda: agent.stopped)
+        assert run_to_end(agent) == 0
+    finally:
+        other.close()
+
+
+def test_in_real_time_a_step_long_after_the_previous_one_starts_the_controller_cold(realtime_agent):
+    """Frozen or starved for more than RESTART_AFTER (1 s: ten ticks), the agent's next solve starts
+    cold, as a lockstep agent's does when the simulator takes its drone back; a skipped tick or two not."""
+    agent = realtime_agent
+    for tick in (3, 5, 15, 26, 27):
+        agent._on_state(state("cf1", tick), "k")
+        assert agent.step(tick)
+    assert agent.controller.steps == pytest.approx([0.3, 0.5, 1.5, 2.6, 2.7]) and agent.controller.resets == 1
+
+
 # --- resending a repeated tick ------------------------------------------------------------------
 
 def test_a_repeated_tick_resends_the_plan_before_and_its_own_step_at_most_once_per_gap(lockstep_agent, outbox,
@@ -605,7 +635,8 @@ def test_states_plans_clock_and_commands_arrive_and_bad_ones_are_counted_by_key(
         good = state("cf2", 3)
         assert bus.put_until(keys.state_of(good), encode(good), lambda: "cf2" in agent.states)
         assert bus.put_until(keys.plan("cf2"), encode(plan("cf2", 3)), lambda: 3 in agent.plans.get("cf2", {}))
-        assert bus.put_until(keys.clock(), encode(Clock(tick=3, t=0.3)), lambda: agent.clock_tick == 3)
+        if lockstep:  # (in real time the agent hears no clock)
+            assert bus.put_until(keys.clock(), encode(Clock(tick=3, t=0.3)), lambda: agent.clock_tick == 3)
         assert agent.bad.total == 0
         bad_cases = {  # key -> payloads each refused there
             keys.state_of(state("cf3", 3)): [
@@ -620,10 +651,10 @@ def test_states_plans_clock_and_commands_arrive_and_bad_ones_are_counted_by_key(
         for key, payloads in bad_cases.items():
             for payload in payloads:
                 bus.session.put(key, payload)
-        expected = {key: len(payloads) for key, payloads in bad_cases.items()}
+        expected = {key: len(payloads) for key, payloads in bad_cases.items() if lockstep or key != keys.clock()}
         assert wait_until(lambda: dict(agent.bad.counts) == expected), dict(agent.bad.counts)
         assert "cf3" not in agent.states and "cf3" not in agent.plans and "cf9" not in agent.states
-        assert agent.clock_tick == 3 and not agent.stopped
+        assert agent.clock_tick == (3 if lockstep else -1) and not agent.stopped
         assert bus.put_until(keys.cmd("cf1"), encode(Command(target="cf1", command="stop")), lambda: agent.stopped)
         sim_token.undeclare()
         assert wait_until(lambda: not agent.sources)
