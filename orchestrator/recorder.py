@@ -311,39 +311,44 @@ class Recorder:
         the first at which all drones were seen, a missing drone held at its previous state
         (the ``seen`` array marks the states that really arrived). From ``first_tick`` on, if set.
         """
-        with self.lock:
-            rows: list[tuple[int, dict[str, State]]] = []
-            held: dict[str, State] = {}
+        with self.lock:  # a snapshot, held briefly: the handlers wait on this lock, and the arrival
+            # times they take (the loop's latency) must not wait with them
             first = self.first_tick or 0
-            for k in sorted(self.states):
-                row = self.states[k]
-                held.update(row)
-                if k < first:
-                    continue
-                if len(row) == len(self.drones):
-                    rows.append((k, dict(row)))
-                elif hold_missing and len(held) == len(self.drones):
-                    rows.append((k, {**held, **row}))
-            n, steps = len(self.drones), len(rows)
-            pos, vel, acc = np.zeros((steps, n, 3)), np.zeros((steps, n, 3)), np.zeros((steps, n, 3))
-            solve, status = np.zeros((steps, n)), np.full((steps, n), -1, dtype=np.int8)
-            violation, iterations = np.zeros((steps, n)), np.zeros((steps, n), dtype=np.int32)
-            stale, seen = np.zeros((steps, n), dtype=np.int32), np.zeros((steps, n), dtype=bool)
-            used = np.zeros((steps, n), dtype=np.int32)
-            for r, (k, row) in enumerate(rows):
-                for d, i in self.index.items():
-                    st = row[d]
-                    pos[r, i], vel[r, i] = st.pos, st.vel
-                    seen[r, i] = st.tick == k
-                    if d in self.unapplied.get(k, ()):
-                        continue  # braked (late, lost, written off): what it sent did not fly
-                    if d in self.setpoints.get(k, {}):
-                        acc[r, i] = self.setpoints[k][d].acc
-                    tm = self.telemetry.get(k, {}).get(d)
-                    if tm is not None:
-                        solve[r, i], status[r, i] = tm.solve_time, tm.status
-                        violation[r, i], iterations[r, i] = tm.violation, tm.iterations
-                        stale[r, i], used[r, i] = tm.stale_neighbours, tm.neighbours
+            ticks = sorted(self.states)
+            states = [(k, dict(self.states[k])) for k in ticks]
+            setpoints = {k: dict(self.setpoints[k]) for k in ticks if k >= first and k in self.setpoints}
+            telemetry = {k: dict(self.telemetry[k]) for k in ticks if k >= first and k in self.telemetry}
+            unapplied = dict(self.unapplied)
+        rows: list[tuple[int, dict[str, State]]] = []
+        held: dict[str, State] = {}
+        for k, row in states:
+            held.update(row)
+            if k < first:
+                continue
+            if len(row) == len(self.drones):
+                rows.append((k, row))
+            elif hold_missing and len(held) == len(self.drones):
+                rows.append((k, {**held, **row}))
+        n, steps = len(self.drones), len(rows)
+        pos, vel, acc = np.zeros((steps, n, 3)), np.zeros((steps, n, 3)), np.zeros((steps, n, 3))
+        solve, status = np.zeros((steps, n)), np.full((steps, n), -1, dtype=np.int8)
+        violation, iterations = np.zeros((steps, n)), np.zeros((steps, n), dtype=np.int32)
+        stale, seen = np.zeros((steps, n), dtype=np.int32), np.zeros((steps, n), dtype=bool)
+        used = np.zeros((steps, n), dtype=np.int32)
+        for r, (k, row) in enumerate(rows):
+            for d, i in self.index.items():
+                st = row[d]
+                pos[r, i], vel[r, i] = st.pos, st.vel
+                seen[r, i] = st.tick == k
+                if d in unapplied.get(k, ()):
+                    continue  # braked (late, lost, written off): what it sent did not fly
+                if d in setpoints.get(k, {}):
+                    acc[r, i] = setpoints[k][d].acc
+                tm = telemetry.get(k, {}).get(d)
+                if tm is not None:
+                    solve[r, i], status[r, i] = tm.solve_time, tm.status
+                    violation[r, i], iterations[r, i] = tm.violation, tm.iterations
+                    stale[r, i], used[r, i] = tm.stale_neighbours, tm.neighbours
         extra = {"solve_time": solve, "status": status, "violation": violation, "iterations": iterations,
                  "stale_neighbours": stale, "neighbours": used}
         if hold_missing:

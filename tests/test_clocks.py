@@ -180,3 +180,26 @@ def test_the_hosts_table_survives_partial_and_edited_records():
                    {**good, "traffic_per_host": {"a": {"messages_in_per_s": None}, "b": {}}},
                    {**good, "traffic_per_host": {"a": None, "b": "x"}}, {**good, "loop_latency": [1, 2]}):
         assert "per host" in hosts_table(broken)
+
+
+def test_a_checkpoints_arrays_are_built_outside_the_lock_the_handlers_wait_on(recorder):
+    """The handlers take each message's arrival time (the loop's latency) and then the recorder's
+    lock; a checkpoint (the whole record, every second) holds that lock only to copy what it
+    reads, never while it builds the arrays, or every arrival behind it would be measured late."""
+    now = clock.wall_time()
+    for tick in range(3):
+        for d in ("cf1", "cf2"):
+            recorder._on_state(state(d, tick, now), "k")
+            recorder._on_setpoint(Setpoint(drone=d, tick=tick, t=tick * 0.1, acc=np.ones(3), stamp=now), "k")
+            recorder._on_telemetry(Telemetry(drone=d, tick=tick, solve_time=0.001 * (tick + 1)), "k")
+    lock = recorder.lock
+
+    class Watched(dict):
+        def items(self):
+            assert not lock.locked(), "the arrays are built under the handlers' lock"
+            return super().items()
+
+    recorder.index = Watched(recorder.index)
+    traj = recorder.trajectory(0.1)
+    assert traj.pos.shape == (3, 2, 3) and traj.acc_cmd.sum() == 3 * 2 * 3
+    assert traj.extra["solve_time"][:, 0].tolist() == pytest.approx([0.001, 0.002, 0.003])
