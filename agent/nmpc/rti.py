@@ -47,6 +47,11 @@ SOURCE_DIGEST = source_digest(__file__)  # this code, as imported: part of the c
 # within this of its bound (constraint units: m^2 for the safety rows, m/s for the velocity box).
 NEAR_BOUND = 0.3
 ROW_TOLERANCE = 1e-6  # a left-out row violated by more than this is added and the QP solved again
+# The rows' Jacobian comes out dense, straight into the QP's array, when more than this share of it is
+# structurally non-zero (a local problem: its drone's inputs reach every later row); otherwise its
+# non-zeros, scattered (the centralized one: a pair's rows touch two drones of N; dense, N = 10 would
+# write 6 MB per evaluation).
+JAC_DENSE = 0.25
 # How much the guess's inputs count against its positions when the plan's inputs are fitted to
 # both (m^2 per (m/s^2)^2). 0.1: a moved guess moves the plan enough to leave a symmetric stall,
 # and an unmoved one keeps its inputs (a dense forest flies as without the fit; 0.01 and below
@@ -138,8 +143,10 @@ class RtiSolver:
         T = ca.sparsify(ca.DM(self.T))
         m = len(in_rows)
         jac_q = ca.mtimes(ca.jacobian(g_in, w), T)
+        self._jac_dense = jac_q.nnz() > JAC_DENSE * jac_q.numel()
         outputs = [ca.densify(ca.mtimes(T.T, ca.gradient(nlp["f"], w))), ca.densify(ca.vertcat(*stage_blocks)),
-                   ca.vertcat(*free_block.nonzeros()), ca.densify(g_in), ca.densify(jac_q), nlp["f"]]
+                   ca.vertcat(*free_block.nonzeros()), ca.densify(g_in),
+                   ca.densify(jac_q) if self._jac_dense else ca.vertcat(*jac_q.nonzeros()), nlp["f"]]
         derivs = ca.Function("rti_derivs", [w, p], outputs)
         if compile:
             sizes = [derivs.nnz_out(k) for k in range(derivs.n_out())]
@@ -156,13 +163,20 @@ class RtiSolver:
         # Buffers the compiled functions read and write (no per-call conversion). Every output is a
         # view into one array (``_out``): one sum tells whether all of them are finite.
         self._w, self._p, self._c = np.zeros(n_w), np.zeros(problem.layout.size), np.zeros(len(c_rows))
-        sizes = [self.n_q, (P + 1) * len(self._pairs) * side * side, free_block.nnz(), m, self.n_q * m, 1]
+        sizes = [self.n_q, (P + 1) * len(self._pairs) * side * side, free_block.nnz(), m,
+                 self.n_q * m if self._jac_dense else jac_q.nnz(), 1]
         self._out = np.zeros(sum(sizes))
         ends = np.cumsum(sizes)
         self._f_q, blocks, self._free_nz, self._g, jac, self._cost_value = (
             self._out[end - size: end] for size, end in zip(sizes, ends))
         self._blocks = blocks.reshape((P + 1) * len(self._pairs), side * side)
-        self._jac_q = jac.reshape(self.n_q, m)  # (J T)': the dense output, column by column, is its rows
+        if self._jac_dense:
+            self._jac_out = self._jac_q = jac.reshape(self.n_q, m)  # (J T)': the dense output, column by column
+        else:  # its non-zeros, and where they go in (J T)'
+            self._jac_out, self._jac_q = jac, np.zeros((self.n_q, m))
+            rows, cols = (np.asarray(v, dtype=int) for v in jac_q.sparsity().get_triplet())
+            self._jac_at = cols * m + rows
+            self._jac_q_flat = self._jac_q.reshape(-1)  # (a view)
         # The free block's non-zeros, and where they go in the dense array the QP is built from.
         self._free_hess = np.zeros((self.n_q, self.n_q))
         rows, cols = (np.asarray(v, dtype=int) for v in free_block.sparsity().get_triplet())
@@ -173,11 +187,11 @@ class RtiSolver:
         self._hess_diagonal = self._hess.reshape(-1)[:: self.n_q + 1]
         if not (np.shares_memory(self._hess_u, self._hess) and np.shares_memory(self._hess_diagonal, self._hess)):
             raise AssertionError("the Hessian's block and diagonal must be views")
-        self._buffers = [self._w, self._out, self._free_hess]  # all that an evaluation writes (restored after a
-        # rejected step)
-        self.derivatives = derivs  # (w, p) -> T' grad f, stage blocks, free block (non-zeros), g, J T (dense), f
+        self._buffers = [self._w, self._out, self._free_hess, *([] if self._jac_dense else [self._jac_q])]  # all
+        # that an evaluation writes (restored after a rejected step)
+        self.derivatives = derivs  # (w, p) -> T' grad f, stage blocks, free block (non-zeros), g, J T, f
         self._derivs = self._bind(derivs, [self._w, self._p],
-                                  [self._f_q, self._blocks, self._free_nz, self._g, self._jac_q, self._cost_value])
+                                  [self._f_q, self._blocks, self._free_nz, self._g, self._jac_out, self._cost_value])
         self._initial = self._bind(initial, [self._p], [self._c])
         self._rows_used, self._rounds = 0, 0  # the last QP's working set: rows, rounds to settle it
         self._was_active = np.zeros(m, dtype=bool)
@@ -217,6 +231,8 @@ class RtiSolver:
         self._w[:] = self.T @ q + t
         self._derivs[1]()
         self._free_hess_flat[self._free_at] = self._free_nz  # (through a flat view: 7x faster than .flat)
+        if not self._jac_dense:
+            self._jac_q_flat[self._jac_at] = self._jac_out
 
     def _qp_step(self, q: np.ndarray, t: np.ndarray, damping: float, bounds: tuple) -> tuple[np.ndarray | None, str]:
         """One SQP step from q (derivatives already evaluated there): the QP's solution over a
