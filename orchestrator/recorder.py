@@ -462,7 +462,7 @@ class Checkpoint:
         try:
             trajectory = self.recorder.trajectory(self.dt, self.hold_missing)
             if len(trajectory.t):
-                write_trajectory(self.run_dir, trajectory)
+                write_trajectory(self.run_dir, trajectory, compressed=False)
             write_info(self.run_dir, {**self.info(), "status": "flying (partial record)"})
         except Exception as exc:  # the flight goes on without checkpoints; the final write reports it again
             if self.failed is None:

@@ -84,13 +84,16 @@ def _replace(path: Path, write) -> None:
         tmp.unlink(missing_ok=True)
 
 
-def write_trajectory(run_dir: Path, traj: Trajectory) -> None:
-    """``trajectory.npz``, replaced whole (runs on the bus rewrite it every second while they fly)."""
+def write_trajectory(run_dir: Path, traj: Trajectory, compressed: bool = True) -> None:
+    """``trajectory.npz``, replaced whole (runs on the bus rewrite it every second while they fly, then
+    ``compressed=False``: 50 drones over 27 s take 4 ms so, 50 ms compressed, in a process that records
+    the flight as it goes; the final record is compressed). ``np.load`` reads either."""
     traj.validate()
 
     def save(tmp: Path) -> None:
         with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, t=traj.t, pos=traj.pos, vel=traj.vel, acc_cmd=traj.acc_cmd, **traj.extra)
+            (np.savez_compressed if compressed else np.savez)(fh, t=traj.t, pos=traj.pos, vel=traj.vel,
+                                                              acc_cmd=traj.acc_cmd, **traj.extra)
 
     _replace(run_dir / "trajectory.npz", save)
 

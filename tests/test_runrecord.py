@@ -57,3 +57,26 @@ def test_a_record_written_before_the_safety_margin_still_loads_as_it_flew(tmp_pa
     inside = scenario_of_record('[start]\nkind = "explicit"\npositions = [[0.0, 5.0, 1.5], [0.0, 5.0, 1.5], '
                                 '[1.0, 5.0, 1.5], [2.0, 5.0, 1.5], [3.0, 5.0, 1.5]]\n[safety]\nd_agent = 0.2\n', "x")
     assert inside.safety.margin == 0.0  # two drones at one point: refused as a plan, read as a record
+
+
+def test_a_checkpoints_trajectory_is_stored_uncompressed_and_reads_as_the_final_one(tmp_path):
+    """While a run flies its checkpoints write trajectory.npz uncompressed (cheap in the process that
+    records the flight); the final record is compressed. Both read back the same arrays."""
+    import zipfile
+    from swarm_common.runrecord import Trajectory, write_trajectory
+
+    rng = np.random.default_rng(2)
+    traj = Trajectory(t=np.arange(4) * 0.1, pos=rng.random((4, 2, 3)), vel=rng.random((4, 2, 3)),
+                      acc_cmd=rng.random((4, 2, 3)), extra={"solve_time": rng.random((4, 2))})
+    read = {}
+    for compressed in (False, True):
+        folder = tmp_path / str(compressed)
+        folder.mkdir()
+        write_trajectory(folder, traj, compressed=compressed)
+        with zipfile.ZipFile(folder / "trajectory.npz") as z:
+            assert {i.compress_type for i in z.infolist()} == {zipfile.ZIP_DEFLATED if compressed else zipfile.ZIP_STORED}
+        with np.load(folder / "trajectory.npz") as f:
+            read[compressed] = {k: f[k] for k in f.files}
+    assert read[False].keys() == read[True].keys() and all(
+        np.array_equal(read[False][k], read[True][k]) for k in read[True])
+    np.testing.assert_array_equal(read[True]["pos"], traj.pos)
