@@ -438,8 +438,9 @@ def test_in_real_time_the_agent_hears_no_clock_and_ends_on_the_stop(realtime_age
                                    agent.started)[1])
         for _ in range(5):
             other.put(keys.clock(), encode(Clock(tick=0, t=0.0, done=True)))
-        time.sleep(0.5)
-        assert not agent.stopped and agent.bad.total == 0
+        other.put(keys.cmd("cf1"), b"garbage")  # behind the clocks on the same link: once it is counted, they passed
+        assert wait_until(lambda: agent.bad.total == 1)
+        assert not agent.stopped
         other.put(keys.cmd("all"), encode(Command(target="all", command="stop")))
         assert wait_until(lambda: agent.stopped)
         assert run_to_end(agent) == 0
