@@ -333,7 +333,7 @@ def run_distributed(
         "rss_mb": children.rss_mb, "received_per_second": recorder.received_per_second(),
         "intake": recorder.intake(), "clock_offsets": recorder.clock_offsets(),
         "traffic_per_host": recorder.traffic_per_host(),
-        "solve_time_s": timing_stats(trajectory.extra["solve_time"]),
+        "solve_time_s": timing_stats(trajectory.extra["solve_time"], trajectory.extra["status"]),
         "bad_messages": dict(recorder.bad.counts),
         "bad_reasons": recorder.bad.reasons(), "events": recorder.events,
         "exit_codes": run.exit_codes(), "lost_drones": recorder.lost, "missing_ticks": missing,

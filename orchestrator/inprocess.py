@@ -42,9 +42,13 @@ class RunOutcome:
     view: Any = None  # a web viewer still serving (the command calls finish_view after its output)
 
 
-def timing_stats(solve_time: np.ndarray) -> dict[str, float]:
-    """Median, p90, p99 and max of per-step solve times (seconds), over all drones."""
+def timing_stats(solve_time: np.ndarray, status: np.ndarray | None = None) -> dict[str, float]:
+    """Median, p90, p99 and max of per-step solve times (seconds), over all drones; with ``status``,
+    over the steps with a solve on record only (status -1: no telemetry came, or the setpoint did not
+    fly; counted as 0 s they made an overloaded run's median 0)."""
     flat = np.asarray(solve_time, dtype=float)[:-1].ravel()
+    if status is not None:
+        flat = flat[np.asarray(status)[:-1].ravel() >= 0]
     if flat.size == 0:
         return {}
     return {
@@ -86,7 +90,7 @@ def run_inprocess(
         "steps": result.steps,
         "setup_time_s": setup,
         "wall_time_s": result.wall_time,
-        "solve_time_s": timing_stats(result.trajectory.extra["solve_time"]),
+        "solve_time_s": timing_stats(result.trajectory.extra["solve_time"], result.trajectory.extra["status"]),
         "status_counts": {str(code): int((status == code).sum()) for code in np.unique(status)},
     }
     resolved = world.resolved_scenario()

@@ -1,5 +1,6 @@
 """``swarm bench``: the scaled scenarios and the loop table (the timings themselves are never asserted)."""
 
+import numpy as np
 import pytest
 
 from orchestrator.experiments.bench import BenchCase, case_scenario, format_loop_table, through_router
@@ -60,3 +61,16 @@ def test_bench_idle_measures_every_session_it_started_as_peers_and_through_a_rou
     assert "peers" in out and "clients of one router" in out
     import json
     assert json.loads((tmp_path / "idle.json").read_text())["results"] == rows[:1]
+
+
+def test_solve_time_figures_leave_out_the_steps_with_no_solve_on_record():
+    """A step without telemetry (or whose setpoint did not fly) has status -1 and solve time 0 in
+    the record: counted, an overloaded run's median came out 0.0 ms."""
+    from orchestrator.inprocess import timing_stats
+
+    solve = np.array([[0.002, 0.0], [0.004, 0.0], [0.0, 0.0], [9.9, 9.9]])  # (the last row: no step after it)
+    status = np.array([[0, -1], [1, -1], [-1, -1], [0, 0]])
+    assert timing_stats(solve, status) == pytest.approx({"median": 0.003, "p90": 0.0038, "p99": 0.00398,
+                                                         "max": 0.004})
+    assert timing_stats(solve)["median"] == 0.0  # (every step, as it was)
+    assert timing_stats(solve[:, 1:], status[:, 1:]) == {}

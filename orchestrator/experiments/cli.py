@@ -151,6 +151,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         bench_loop(args.scenario or "swarm-50", tuple(args.agents), args.seed, args.duration, args.json, args.runs,
                    args.pki if args.secure else None, args.solver, True if args.router else False if args.peers else None)
         return 0
+    if args.router or args.peers:
+        print("swarm bench solver: --router and --peers are for `bench loop` and `bench idle` (the solver bench "
+              "runs in one process, without a bus)", file=sys.stderr)
+        return 2
     compile = None if args.compile is None else args.compile == "on"
     bench_solver(args.scenario or "forest-c", args.seed, args.case or None, args.max_steps, args.json, compile,
                  args.solver)
