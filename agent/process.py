@@ -9,8 +9,9 @@ In lockstep, tick k uses the neighbours' plans of tick k-1 and waits for them wi
 of its own (the simulator repeats a tick it lacks setpoints for, and the answer to a repeat resends
 them) until they come, the simulator names a newer tick, or the states' source is gone.
 In real time the agent does not hear the simulator's clock (one message less per step: at 50 agents,
-a tenth of a core): the run's stop command ends it, and a step more than ``RESTART_AFTER`` s after its
-previous one starts the controller cold.
+a tenth of a core): the run's stop command ends it (or, once it has flown, the states' source gone), and
+it starts the controller cold when the simulator's failsafe takes its drone back (the simulator's
+``controller-recovered`` event) or at a step more than ``RESTART_AFTER`` s after its previous one.
 A neighbour counts as cooperative until its controller's liveliness token is seen to go, so the
 order in which tokens propagate at start-up cannot change what tick 0 computes.
 """
@@ -33,7 +34,9 @@ from swarm_common.bus import (
     wait_matched, watch_liveliness,
 )
 from swarm_common.clock import host_name
-from swarm_common.wire import Clock, Command, Keys, Message, Nearby, PlanMsg, Sequencer, Setpoint, State, Telemetry, encode
+from swarm_common.wire import (
+    Clock, Command, Event, Keys, Message, Nearby, PlanMsg, Sequencer, Setpoint, State, Telemetry, encode,
+)
 
 log = logging.getLogger("swarm.agent")
 # Lockstep: at most one resend per this many s, however often the clock of a tick comes again (the
@@ -142,7 +145,7 @@ class AgentProcess:
         self._subs = [
             *heard,
             *([subscribe(self.session, self.keys.clock(), Clock, self._on_clock, self.bad, order=self.order)]
-              if lockstep else []),
+              if lockstep else [subscribe(self.session, self.keys.event("sim"), Event, self._on_sim_event, self.bad)]),
             subscribe(self.session, self.keys.cmd("**"), Command, self._on_cmd, self.bad),
             watch_liveliness(self.session, self.keys.alive("controller"), self._on_alive, history=True),
             *(watch_liveliness(self.session, self.keys.alive(role), self._on_source, history=True)
@@ -154,6 +157,7 @@ class AgentProcess:
         self.sent: dict[int, list[tuple[str, bytes]]] = {}  # lockstep: the last two ticks' messages, encoded
         self.stepped = -1  # the newest tick computed
         self.written_off = False  # the simulator's clock names this drone lost (a frozen agent)
+        self.taken_back = False  # real time: the simulator's failsafe gave this drone back to its agent
         self.readmitted = -1  # the first tick, after being written off, whose clock no longer names it
         # Ready once the simulator's and recorder's subscriptions have reached this session (if any
         # run within a few seconds): the first setpoint and telemetry (with a range: plan, which the
@@ -320,9 +324,12 @@ class AgentProcess:
 
     def _comes_back(self, tick: int) -> bool:
         """True once, at the first step after the simulator wrote this drone off and took it back
-        (lockstep; in real time: at a step more than ``RESTART_AFTER`` s after the previous one)."""
+        (in real time also at a step more than ``RESTART_AFTER`` s after the previous one: the event
+        that says it was taken back is not repeated, and a congested link may drop it)."""
         if not self.lockstep:
-            return self.stepped >= 0 and (tick - self.stepped) * self.dt > RESTART_AFTER
+            with self.cond:
+                back, self.taken_back = self.taken_back, False
+            return back or (self.stepped >= 0 and (tick - self.stepped) * self.dt > RESTART_AFTER)
         with self.cond:
             if self.written_off and 0 <= self.readmitted <= tick:
                 self.written_off, self.readmitted = False, -1
@@ -345,6 +352,12 @@ class AgentProcess:
         if msg.command in ("stop", "emergency"):
             self.stop()
 
+    def _on_sim_event(self, msg: Event, key: str) -> None:
+        """Real time: the simulator's failsafe gave this drone back (its setpoints came in again)."""
+        if msg.what == "controller-recovered" and msg.drone == self.drone:
+            with self.cond:
+                self.taken_back = True
+
     def _refuses(self, start: Command) -> str | None:
         """Why this agent cannot fly the run that ``start`` starts (None: it can)."""
         if start.world and self.world_id and start.world != self.world_id:
@@ -362,10 +375,11 @@ class AgentProcess:
             self.sources_gone_since = None if self.sources else time.monotonic()
 
     def source_lost(self) -> bool:
-        """Started, and the states' source gone for ``SOURCE_GRACE`` s."""
+        """In a run (started, or stepped: an agent that joined after the start), and the states'
+        source gone for ``SOURCE_GRACE`` s."""
         with self.cond:
-            since = self.sources_gone_since
-        return self.started and since is not None and time.monotonic() - since >= SOURCE_GRACE
+            since, in_run = self.sources_gone_since, self.started or self.stepped >= 0
+        return in_run and since is not None and time.monotonic() - since >= SOURCE_GRACE
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         drone = str(sample.key_expr).rsplit("/", 1)[-1]

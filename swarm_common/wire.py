@@ -276,9 +276,14 @@ class Nearby(Message):
         return msg
 
     def check(self) -> None:
-        drones, rows, plans, plan_rows = self.__dict__.pop("_wire")
-        if len(drones) > MAX_LIST or not all(d.__class__ is str and len(d) <= MAX_TEXT for d in drones):
+        wire = self.__dict__.pop("_wire", None)
+        if wire is None:
+            return  # (built in code, or checked already: its parts are records)
+        drones, rows, plans, plan_rows = wire
+        if len(drones) > MAX_LIST:
             raise WireError(f"nearby.drones: expected a list of at most {MAX_LIST} drone ids")
+        if not all(d.__class__ is str and len(d) <= MAX_TEXT for d in drones):
+            raise WireError(f"nearby.drones: a drone id is a string of at most {MAX_TEXT} characters")
         if not drones or drones[0] != self.drone:
             raise WireError("nearby.states: the first state must be the drone's own")
         if len(set(drones)) != len(drones):

@@ -18,7 +18,7 @@ from agent.controller import ControlOutput, Plan, SolveStats
 from agent.process import SOURCE_GRACE, AgentProcess, command_messages
 from swarm_common.bus import BusConfig, PhysicalBounds, free_port, on_zenoh_thread, open_session
 from swarm_common.scenario import load_scenario
-from swarm_common.wire import Clock, Command, Keys, Nearby, PlanMsg, State, decode, encode
+from swarm_common.wire import Clock, Command, Event, Keys, Nearby, PlanMsg, State, decode, encode
 from conftest import wait_until
 
 # A Zenoh bus of its own per test (a few tenths of a second each): slow, for `make test-fast`. A wait
@@ -456,6 +456,36 @@ def test_in_real_time_a_step_long_after_the_previous_one_starts_the_controller_c
         agent._on_state(state("cf1", tick), "k")
         assert agent.step(tick)
     assert agent.controller.steps == pytest.approx([0.3, 0.5, 1.5, 2.6, 2.7]) and agent.controller.resets == 1
+
+
+def test_in_real_time_the_failsafe_giving_the_drone_back_starts_the_controller_cold_once(realtime_agent):
+    """The simulator's controller-recovered event for this drone (its failsafe took the drone back
+    from braking): the next step starts cold, once; the same event for another drone, or another
+    event for this one, not."""
+    agent = realtime_agent
+    agent._on_state(state("cf1", 3), "k")
+    assert agent.step(3)
+    for event in (Event(source="sim", what="controller-recovered", drone="cf2"),
+                  Event(source="sim", what="hovering", drone="cf1")):
+        agent._on_sim_event(event, "k")
+    agent._on_state(state("cf1", 4), "k")
+    assert agent.step(4) and agent.controller.resets == 0
+    agent._on_sim_event(Event(source="sim", what="controller-recovered", drone="cf1"), "k")
+    for tick in (5, 6):
+        agent._on_state(state("cf1", tick), "k")
+        assert agent.step(tick)
+    assert agent.controller.resets == 1
+
+
+def test_an_agent_that_joined_after_the_start_still_ends_once_the_source_is_gone(realtime_agent):
+    """No start command heard (it joined late), but it flew: once the states' source has been gone
+    for SOURCE_GRACE s its run is over (real time hears no end-of-run clock; no stop may come)."""
+    agent = realtime_agent
+    agent._on_state(state("cf1", 3), "k")
+    assert agent.step(3) and not agent.started
+    agent.sources_gone_since = time.monotonic() - SOURCE_GRACE - 0.5
+    assert agent.source_lost()
+    assert run_to_end(agent) == 1
 
 
 # --- resending a repeated tick ------------------------------------------------------------------

@@ -290,6 +290,8 @@ def test_peers_with_secure_mode_and_an_idle_bench_in_secure_mode_are_refused(cap
     assert "--peers and --secure do not combine" in capsys.readouterr().err
     assert main(["bench", "idle", "--secure"]) == 2
     assert "--secure is for `bench loop`" in capsys.readouterr().err
+    assert main(["bench", "loop", "--peers", "--secure"]) == 2
+    assert "--peers and --secure do not combine" in capsys.readouterr().err
     for flag in ("--router", "--peers"):  # (the solver bench has no bus)
         assert main(["bench", "solver", flag]) == 2
         assert "--router and --peers are for `bench loop` and `bench idle`" in capsys.readouterr().err

@@ -288,8 +288,8 @@ def test_drone_ids_and_sequence_numbers():
     (tampered("nearby", drones=[], states=b""), "nearby.states: the first state must be the drone's own"),
     (tampered("nearby", drone="cf2"), "nearby.states: the first state must be the drone's own"),
     (tampered("nearby", drones=["cf1", "cf1"]), "nearby.states: a drone twice"),
-    (tampered("nearby", drones=["cf1", 2]), "nearby.drones: expected a list of at most 256 drone ids"),
-    (tampered("nearby", drones=["cf1", "x" * 1025]), "nearby.drones: expected a list of at most 256 drone ids"),
+    (tampered("nearby", drones=["cf1", 2]), "nearby.drones: a drone id is a string of at most 1024 characters"),
+    (tampered("nearby", drones=["cf1", "x" * 1025]), "nearby.drones: a drone id is a string of at most 1024 characters"),
     (tampered("nearby", states=NEAR["states"][:-1]),
      "nearby.states: expected 7 little-endian float64 (t, p, v) per drone, as bytes"),
     (tampered("nearby", states=[0.3, 1.0, 2.0, 1.5, 0.5, 0.0, 0.0] * 2),  # a list of numbers: wrong type

@@ -148,6 +148,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "loop":
         from orchestrator.experiments.bench import bench_loop
 
+        if args.peers and args.secure:  # (as swarm run: the secure bus is one router's)
+            print("swarm bench loop: --peers and --secure do not combine (secure mode flies through one router)",
+                  file=sys.stderr)
+            return 2
+
         bench_loop(args.scenario or "swarm-50", tuple(args.agents), args.seed, args.duration, args.json, args.runs,
                    args.pki if args.secure else None, args.solver, True if args.router else False if args.peers else None)
         return 0
