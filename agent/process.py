@@ -42,7 +42,7 @@ log = logging.getLogger("swarm.agent")
 # Lockstep: at most one resend per this many s, however often the clock of a tick comes again (the
 # simulator repeats every 0.25 s; a replayed clock on the plain bus must not make every agent flood).
 RESEND_GAP = 0.1
-SOURCE_GRACE = 10.0  # s without the states' source (once started): the run is over, the agent ends
+SOURCE_GRACE = 10.0  # s without the states' source (once in a run): the run is over, the agent ends
 # Real time: a step more than this after the agent's previous one (a frozen or starved agent) starts its
 # controller cold, as a lockstep agent's does when the simulator takes its drone back.
 RESTART_AFTER = 1.0
