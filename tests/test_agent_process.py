@@ -413,24 +413,10 @@ def test_a_second_start_is_not_judged_again(lockstep_agent):
     assert agent.started and not agent.stopped and agent.refused is None
 
 
-def test_commands_and_the_last_clock_arrive_over_the_bus(lockstep_agent):
-    agent = lockstep_agent
-    other = open_session(BusConfig(hub_port=agent.bus_port))
-    try:
-        keys = Keys("process-test")
-        assert wait_until(lambda: (other.put(keys.cmd("all"), encode(Command(target="all", command="start"))),
-                                   agent.started)[1])
-        other.put(keys.clock(), encode(Clock(tick=0, t=0.0, done=True)))
-        assert wait_until(lambda: agent.stopped)
-        assert run_to_end(agent) == 0
-    finally:
-        other.close()
-
-
-def test_in_real_time_the_agent_hears_no_clock_and_ends_on_the_stop(realtime_agent):
-    """A real-time agent takes in no clock (one message less per step for every agent): the end of
-    the run's clock passes it by, and the orchestrator's stop, which answers that clock, ends it."""
-    agent = realtime_agent
+def test_the_last_clock_ends_a_lockstep_agent_and_the_stop_a_real_time_one(agent):
+    """Over the bus, after the start: the end-of-run clock ends a lockstep agent. A real-time agent
+    takes in no clock (one message less per step for every agent): it passes it by, and the
+    orchestrator's stop, which answers that clock, ends it."""
     other = open_session(BusConfig(hub_port=agent.bus_port))
     try:
         keys = Keys("process-test")
@@ -440,9 +426,10 @@ def test_in_real_time_the_agent_hears_no_clock_and_ends_on_the_stop(realtime_age
             other.put(keys.clock(), encode(Clock(tick=0, t=0.0, done=True)))
         other.put(keys.cmd("cf1"), b"garbage")  # behind the clocks on the same link: once it is counted, they passed
         assert wait_until(lambda: agent.bad.total == 1)
-        assert not agent.stopped
-        other.put(keys.cmd("all"), encode(Command(target="all", command="stop")))
-        assert wait_until(lambda: agent.stopped)
+        assert agent.stopped == agent.lockstep
+        if not agent.lockstep:
+            other.put(keys.cmd("all"), encode(Command(target="all", command="stop")))
+            assert wait_until(lambda: agent.stopped)
         assert run_to_end(agent) == 0
     finally:
         other.close()
