@@ -128,13 +128,16 @@ def every_row_qp(solver: RtiSolver, w0, params, lbx, ubx) -> np.ndarray:
     return solver.T @ np.asarray(x) + t
 
 
+@pytest.mark.parametrize("factored", [False, True])  # (a local QP is solved unfactored; forced here)
 @pytest.mark.parametrize("gap", [0.6, 0.05])  # a neighbour near (rows active), and inside the safety distance (slacks)
-def test_the_working_set_answer_is_the_whole_qp_s(gap):
+def test_the_working_set_answer_is_the_whole_qp_s(gap, factored):
     ctrl = LocalNmpcController(SMALL, kind="rti")
     near = Neighbour("b", 0.0, START.pos + [gap, 0.0, 0.0], np.zeros(3))
     obs = Observation(0.0, START.pos, START.vel, [near], START.obstacles)
     args = problem_of(ctrl, obs)
-    out = RtiSolver(ctrl.core.problem).solve(*args)
+    solver = RtiSolver(ctrl.core.problem)
+    solver.factored = factored
+    out = solver.solve(*args)
     whole = every_row_qp(RtiSolver(ctrl.core.problem), *args)
     assert out.success
     np.testing.assert_allclose(out.w, whole, atol=1e-7)
@@ -181,23 +184,35 @@ def test_nan_bounds_are_refused_and_a_reset_solver_answers_as_a_fresh_one():
 @pytest.mark.slow  # ten centralized drones, cold, about 20 s
 def test_a_working_set_that_needs_many_rounds_settles_on_ten_drones_at_high_speed():
     """Ten drones bunched near two cylinders, cold starts at up to ~15 m/s: one of these QPs needs
-    9 rounds to settle its working set (a fixed cap of 8 once made it fail)."""
+    9 rounds to settle its working set (a fixed cap of 8 once made it fail). Their QPs are large,
+    so DAQP gets them factored (``RtiSolver._solve_factored``, the inputs' bounds a working set of
+    rows too): the same plans as DAQP's own dense solve, with bounds held."""
     rng = np.random.default_rng(8)
     sc = scenario_from_toml('[swarm]\nn_agents = 10\n[nmpc]\nhorizon = 20\nobstacle_slots = 2\n')
     obstacles = np.column_stack([rng.normal(1, 1, (6, 1)), rng.normal(5, 1, (6, 1)), rng.uniform(0.1, 0.4, (6, 1))])
     central = CentralizedSolver(sc, obstacles, "rti")
-    rounds = []
+    solver, problem = central.core.solver, central.core.problem
+    dense = RtiSolver(problem)
+    dense.factored = False
+    assert solver.factored
+    rounds, at_bound = [], 0
     for _ in range(8):
         pos = np.array([0.0, 5.0, 1.5]) + rng.normal(0, 1.0, (10, 3))
         vel = rng.normal(0, 6.0, (10, 3))
         x0 = np.hstack([pos, vel])
         params = central.parameters(pos, vel)
         w0 = central.break_symmetry(central.core.initial_guess(x0), params, vel)
-        out = central.core.solver.solve(w0, params, *central.core.bounds(x0))
+        lbx, ubx = central.core.bounds(x0)
+        out = solver.solve(w0, params, lbx, ubx)
         assert out.success, out.status
-        assert inequality_rows(central.core.problem, out.w, params).min() >= -1e-6
-        rounds.append(central.core.solver.stats()["qp_rounds"])
+        assert inequality_rows(problem, out.w, params).min() >= -1e-6
+        assert (out.w >= lbx - 1e-7).all() and (out.w <= ubx + 1e-7).all()
+        rounds.append(solver.stats()["qp_rounds"])
+        np.testing.assert_allclose(out.w, dense.solve(w0, params, lbx, ubx).w, atol=1e-6)
+        inputs = np.concatenate(problem.u_index)
+        at_bound += int(np.isclose(out.w[inputs], ubx[inputs], atol=1e-7).sum() + np.isclose(out.w[inputs], lbx[inputs], atol=1e-7).sum())
     assert max(rounds) >= 9
+    assert at_bound > 0  # the inputs' bounds were held (they are rows of the factored QP)
 
 
 def test_overflowing_numbers_and_a_qp_solver_that_raises_are_failures_never_exceptions(monkeypatch):

@@ -32,6 +32,7 @@ import time
 import casadi as ca
 import daqp
 import numpy as np
+from scipy.linalg import lapack, solve_triangular
 
 from agent.nmpc.problem import Problem
 from agent.nmpc.compiled import cached_function, jit_options, source_digest
@@ -52,6 +53,15 @@ ROW_TOLERANCE = 1e-6  # a left-out row violated by more than this is added and t
 # non-zeros, scattered (the centralized one: a pair's rows touch two drones of N; dense, N = 10 would
 # write 6 MB per evaluation).
 JAC_DENSE = 0.25
+# A QP with at least this many variables is handed to DAQP factored (``_solve_factored``): DAQP's own
+# dense Cholesky and row transform are plain loops, LAPACK's take a tenth of the time from about 300
+# variables (the centralized N = 10 QP, 600 inputs: 52 -> 7.5 ms); below, the extra calls cost more
+# than they save (a local QP has 60).
+FACTOR_FROM = 200
+# ... as long as few of its variables' bounds are in the working set: each is a dense row of the
+# factored QP (a simple bound, cheap, in DAQP's own form). Ten drones started cold at 15 m/s saturate
+# hundreds of inputs: factored throughout, such a QP took 7-13 s, in DAQP's own form 1-3.5 s.
+FACTOR_BOUNDS = 0.1  # (share of the QP's variables)
 # How much the guess's inputs count against its positions when the plan's inputs are fitted to
 # both (m^2 per (m/s^2)^2). 0.1: a moved guess moves the plan enough to leave a symmetric stall,
 # and an unmoved one keeps its inputs (a dense forest flies as without the fit; 0.01 and below
@@ -198,6 +208,7 @@ class RtiSolver:
         self._stats: dict = {}
         self._keep_u = np.zeros(self.n_q, dtype=bool)
         self._keep_u[: self.n_u] = True
+        self.factored = self.n_q >= FACTOR_FROM  # how the QPs reach DAQP (``_solve_factored``)
 
     @staticmethod
     def _bind(function: ca.Function, args: list[np.ndarray], results: list[np.ndarray]):
@@ -254,8 +265,10 @@ class RtiSolver:
         work_box = (w_box - box_lb < NEAR_BOUND) | (box_ub - w_box < NEAR_BOUND)
         slack_on = (q[n_u:] > 1e-6) | (lb_q[n_u:] > 0)  # slacks the previous plan used, or held above 0
         keep = self._keep_u.copy()
-        # Each round that does not settle adds a row or a slack, so this ends by the time all are in.
-        for rounds in range(1, len(work_safe) + len(box_lb) + len(slack_on) + 2):
+        # Factored: the bounds of the inputs and slacks are rows too, a working set of their own.
+        work_bound = (q - lb_q < NEAR_BOUND) | (ub_q - q < NEAR_BOUND)
+        # Each round that does not settle adds a row, a bound or a slack, so this ends by the time all are in.
+        for rounds in range(1, len(work_safe) + len(box_lb) + len(slack_on) + 2 + (self.n_q if self.factored else 0)):
             safe = np.flatnonzero(work_safe)
             a_safe = self._jac_q[:, safe].T
             held = (a_safe[:, n_u:] != 0).any(axis=0)  # slacks that a working row holds
@@ -263,11 +276,16 @@ class RtiSolver:
             in_box = boxed[work_box]
             A = np.vstack([a_safe, self.T[in_box]])[:, keep]
             safe_offset = g[safe] - a_safe @ q
-            lower = np.concatenate([lb_q[keep], self._lbg[safe] - safe_offset, box_lb[work_box] - t[in_box]])
-            upper = np.concatenate([ub_q[keep], np.minimum(self._ubg[safe] - safe_offset, INF),
-                                    box_ub[work_box] - t[in_box]])
-            x_kept, _, flag, info = daqp.solve(H[np.ix_(keep, keep)], f[keep], A, upper, np.maximum(lower, -INF),
-                                               primal_start=q[keep])
+            lower = np.concatenate([self._lbg[safe] - safe_offset, box_lb[work_box] - t[in_box]])
+            upper = np.concatenate([np.minimum(self._ubg[safe] - safe_offset, INF), box_ub[work_box] - t[in_box]])
+            factored = self.factored and (work_bound & keep).sum() <= FACTOR_BOUNDS * keep.sum()
+            if factored:
+                x_kept, lam_rows, flag = self._solve_factored(H, f, A, lower, upper, keep, work_bound & keep, bounds, q)
+            else:
+                x_kept, _, flag, info = daqp.solve(H[np.ix_(keep, keep)], f[keep], A, np.concatenate([ub_q[keep], upper]),
+                                                   np.maximum(np.concatenate([lb_q[keep], lower]), -INF),
+                                                   primal_start=q[keep])
+                lam_rows = np.asarray(info["lam"])[int(keep.sum()):]  # (after the bounds')
             if flag < 1:
                 if (held & ~slack_on).any():  # infeasible without its slacks: give the rows theirs
                     slack_on |= held
@@ -282,7 +300,12 @@ class RtiSolver:
             box_now = w_box + self.T[boxed] @ (x - q)
             late_safe = ~work_safe & (safety < self._lbg - ROW_TOLERANCE)
             late_box = ~work_box & ((box_now < box_lb - ROW_TOLERANCE) | (box_now > box_ub + ROW_TOLERANCE))
-            lam_safe = np.asarray(info["lam"])[int(keep.sum()):][: len(safe)]  # < 0: a row held at its bound
+            if factored:
+                late_bound = keep & ~work_bound & ((x < lb_q - ROW_TOLERANCE) | (x > ub_q + ROW_TOLERANCE))
+                if late_bound.any():  # a solution beyond the bounds says little about the rows: bounds first
+                    work_bound |= late_bound
+                    continue
+            lam_safe = lam_rows[: len(safe)]  # < 0: a row held at its bound
             reduced = H[n_u:] @ x + f[n_u:] + a_safe[:, n_u:].T @ lam_safe
             wanted = held & ~keep[n_u:] & (reduced < -ROW_TOLERANCE)
             if not (late_safe.any() or late_box.any() or wanted.any()):
@@ -294,6 +317,31 @@ class RtiSolver:
             work_box |= late_box
             slack_on |= wanted
         return None, "qp working set did not settle"
+
+    @staticmethod
+    def _solve_factored(H: np.ndarray, f: np.ndarray, A: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+                        keep: np.ndarray, bounded: np.ndarray, bounds: tuple, q: np.ndarray):
+        """The QP over the ``keep`` variables, rows ``lower <= A x <= upper`` and the bounds of the
+        ``bounded`` variables, as DAQP solves it once LAPACK has factored it: with H = L L' and
+        v = L' x + L^-1 f it is min |v|^2 / 2 over rows A L^-T v, the same rows shifted (DAQP's own
+        reduction, done in LAPACK). Returns x, the multipliers of ``A``'s rows, DAQP's exit flag."""
+        lb_q, ub_q = bounds[0], bounds[1]
+        kept, on = np.flatnonzero(keep), np.flatnonzero(bounded)
+        L, info = lapack.dpotrf(H[np.ix_(keep, keep)], lower=1, clean=1)
+        if info != 0:
+            return None, None, -100  # (not positive definite: no QP solution to trust)
+        rows = np.zeros((len(A) + len(on), len(kept)))
+        rows[: len(A)] = A
+        rows[np.arange(len(A), len(rows)), np.searchsorted(kept, on)] = 1.0
+        M = solve_triangular(L, rows.T, lower=True, check_finite=False).T
+        c = solve_triangular(L, f[keep], lower=True, check_finite=False)
+        shift = M @ c
+        v, _, flag, out = daqp.solve(np.eye(len(kept)), np.zeros(len(kept)), M,
+                                     np.minimum(np.concatenate([upper, ub_q[on]]), INF) + shift,
+                                     np.maximum(np.concatenate([lower, lb_q[on]]), -INF) + shift,
+                                     primal_start=L.T @ q[keep] + c)
+        x = solve_triangular(L, np.asarray(v) - c, lower=True, trans="T", check_finite=False)
+        return x, np.asarray(out["lam"])[: len(A)], flag
 
     def solve(self, w0: np.ndarray, params: np.ndarray, lbx: np.ndarray, ubx: np.ndarray) -> SolveResult:
         """SQP steps from the guess w0, at most ``sqp_steps``. The first step is always taken (the
