@@ -208,6 +208,7 @@ class RtiSolver:
         self._stats: dict = {}
         self._keep_u = np.zeros(self.n_q, dtype=bool)
         self._keep_u[: self.n_u] = True
+        self._inputs = slice(0, self.n_u)
         self.factored = self.n_q >= FACTOR_FROM  # how the QPs reach DAQP (``_solve_factored``)
 
     @staticmethod
@@ -266,7 +267,7 @@ class RtiSolver:
         slack_on = (q[n_u:] > 1e-6) | (lb_q[n_u:] > 0)  # slacks the previous plan used, or held above 0
         keep = self._keep_u.copy()
         # Factored: the bounds of the inputs and slacks are rows too, a working set of their own.
-        work_bound = (q - lb_q < NEAR_BOUND) | (ub_q - q < NEAR_BOUND)
+        work_bound = ((q - lb_q < NEAR_BOUND) | (ub_q - q < NEAR_BOUND)) if self.factored else None
         # Each round that does not settle adds a row, a bound or a slack, so this ends by the time all are in.
         for rounds in range(1, len(work_safe) + len(box_lb) + len(slack_on) + 2 + (self.n_q if self.factored else 0)):
             safe = np.flatnonzero(work_safe)
@@ -274,7 +275,10 @@ class RtiSolver:
             held = (a_safe[:, n_u:] != 0).any(axis=0)  # slacks that a working row holds
             keep[n_u:] = slack_on & held
             in_box = boxed[work_box]
-            A = np.vstack([a_safe, self.T[in_box]])[:, keep]
+            # The variables kept: the inputs alone (the usual QP) as a slice, not gathered. (DAQP reads
+            # its arrays as C-contiguous, whatever their strides: a strided view gives wrong answers.)
+            sel = keep if keep[n_u:].any() else self._inputs
+            A = np.ascontiguousarray(np.vstack([a_safe, self.T[in_box]])[:, sel])
             safe_offset = g[safe] - a_safe @ q
             lower = np.concatenate([self._lbg[safe] - safe_offset, box_lb[work_box] - t[in_box]])
             upper = np.concatenate([np.minimum(self._ubg[safe] - safe_offset, INF), box_ub[work_box] - t[in_box]])
@@ -282,17 +286,18 @@ class RtiSolver:
             if factored:
                 x_kept, lam_rows, flag = self._solve_factored(H, f, A, lower, upper, keep, work_bound & keep, bounds, q)
             else:
-                x_kept, _, flag, info = daqp.solve(H[np.ix_(keep, keep)], f[keep], A, np.concatenate([ub_q[keep], upper]),
-                                                   np.maximum(np.concatenate([lb_q[keep], lower]), -INF),
-                                                   primal_start=q[keep])
-                lam_rows = np.asarray(info["lam"])[int(keep.sum()):]  # (after the bounds')
+                H_kept = H[np.ix_(keep, keep)] if sel is keep else np.ascontiguousarray(H[sel, sel])
+                x_kept, _, flag, info = daqp.solve(H_kept, f[sel], A, np.concatenate([ub_q[sel], upper]),
+                                                   np.maximum(np.concatenate([lb_q[sel], lower]), -INF),
+                                                   primal_start=q[sel])
+                lam_rows = np.asarray(info["lam"])[len(H_kept):]  # (after the bounds')
             if flag < 1:
                 if (held & ~slack_on).any():  # infeasible without its slacks: give the rows theirs
                     slack_on |= held
                     continue
                 return None, f"qp failed (daqp exit {flag})"
             x = np.zeros(self.n_q)
-            x[keep] = x_kept
+            x[sel] = x_kept
             if not np.isfinite(x).all():
                 return None, "qp gave a non-finite solution"
             # Every row at the new plan: safety rows linearised, velocity boxes exact.
@@ -306,8 +311,9 @@ class RtiSolver:
                     work_bound |= late_bound
                     continue
             lam_safe = lam_rows[: len(safe)]  # < 0: a row held at its bound
-            reduced = H[n_u:] @ x + f[n_u:] + a_safe[:, n_u:].T @ lam_safe
-            wanted = held & ~keep[n_u:] & (reduced < -ROW_TOLERANCE)
+            wanted = held & ~keep[n_u:]  # (each only if its reduced cost is negative)
+            if wanted.any():
+                wanted &= H[n_u:] @ x + f[n_u:] + a_safe[:, n_u:].T @ lam_safe < -ROW_TOLERANCE
             if not (late_safe.any() or late_box.any() or wanted.any()):
                 self._was_active[:] = False
                 self._was_active[safe[lam_safe != 0]] = True
