@@ -312,3 +312,22 @@ def test_rti_flies_the_forest_without_contact_and_the_same_way_twice(mode):
     assert (a.extra["status"][:-1] == STATUS_OK).mean() > 0.99
     flown = a.pos[-1, :, 0] - a.pos[0, :, 0]
     assert flown.min() > 0.5 * sc.mission.v_ref * sc.mission.duration  # every drone went on, into the forest
+
+
+def test_a_local_controller_solves_without_loading_scipy():
+    """Only a large (centralized) QP is factored by LAPACK through scipy: an agent process, which
+    solves local QPs alone, never loads it (about 20 MB and 0.1 s of start-up per process; at 50
+    agents, a gigabyte)."""
+    import subprocess
+    import sys
+    code = ("import sys\nfrom agent.nmpc.local import LocalNmpcController\nfrom swarm_common.scenario import load_scenario\n"
+            "from agent.controller import Observation, Neighbour\nimport numpy as np\n"
+            "ctrl = LocalNmpcController(load_scenario('forest-c'), kind='rti', compile=False)\n"
+            "assert not ctrl.core.solver.factored\n"
+            "obs = Observation(0.0, np.array([0.0, 5.0, 1.5]), np.array([0.5, 0.0, 0.0]), "
+            "[Neighbour('b', 0.0, np.array([0.5, 5.1, 1.5]), np.zeros(3))], np.array([[0.8, 5.02, 0.3]]))\n"
+            "assert ctrl.compute(obs).plan is not None\n"
+            "print('scipy' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"

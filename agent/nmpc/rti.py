@@ -32,7 +32,6 @@ import time
 import casadi as ca
 import daqp
 import numpy as np
-from scipy.linalg import lapack, solve_triangular
 
 from agent.nmpc.problem import Problem
 from agent.nmpc.compiled import cached_function, jit_options, source_digest
@@ -331,6 +330,8 @@ class RtiSolver:
         ``bounded`` variables, as DAQP solves it once LAPACK has factored it: with H = L L' and
         v = L' x + L^-1 f it is min |v|^2 / 2 over rows A L^-T v, the same rows shifted (DAQP's own
         reduction, done in LAPACK). Returns x, the multipliers of ``A``'s rows, DAQP's exit flag."""
+        from scipy.linalg import lapack, solve_triangular  # (here: a local QP is never factored, and scipy would
+        # add 20 MB and 0.1 s of start-up to every agent process)
         lb_q, ub_q = bounds[0], bounds[1]
         kept, on = np.flatnonzero(keep), np.flatnonzero(bounded)
         L, info = lapack.dpotrf(H[np.ix_(keep, keep)], lower=1, clean=1)
