@@ -275,7 +275,7 @@ class RtiSolver:
             keep[n_u:] = slack_on & held
             in_box = boxed[work_box]
             # The variables kept: the inputs alone (the usual QP) as a slice, not gathered. (DAQP reads
-            # its arrays as C-contiguous, whatever their strides: a strided view gives wrong answers.)
+            # its Hessian as C-contiguous, whatever its strides: a strided view of H gives wrong answers.)
             sel = keep if keep[n_u:].any() else self._inputs
             A = np.ascontiguousarray(np.vstack([a_safe, self.T[in_box]])[:, sel])
             safe_offset = g[safe] - a_safe @ q
