@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+import orchestrator  # noqa: F401 (first, before numpy loads: one BLAS thread, as every swarm process has, so
+# that a flight in this process is bit for bit the one its processes fly; the thread count moves the last bits)
 from swarm_common.scenario import Scenario, load_scenario
 
 REPO = Path(__file__).resolve().parent.parent

@@ -331,3 +331,59 @@ def test_a_local_controller_solves_without_loading_scipy():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
+
+
+def test_a_centralized_flight_solves_factored_and_flies_dense_s_plans():
+    """The centralized QP is large, so it reaches DAQP factored (``RtiSolver._solve_factored``): in a
+    warm closed loop its final round is factored at every step, and its plans are DAQP's own dense
+    form's on the same inputs (that solver flies alongside as the core's shadow)."""
+    from agent.nmpc.central import CentralizedPolicy
+    sc = load_scenario("forest-c").with_overrides(nmpc={"solver": "rti"}, mission={"duration": 3.0})
+    world = make_world(sc, 3)
+    policy = CentralizedPolicy(world, "rti", False)
+    core = policy.solver.core
+    dense = RtiSolver(core.problem)
+    dense.factored = False
+    core.shadow = dense
+    solver, plans, forms = core.solver, [], []
+    solve = solver.solve
+
+    def recorded(*args):
+        out = solve(*args)
+        plans.append(out.w)
+        forms.append(solver.stats().get("qp_factored"))
+        return out
+
+    solver.solve = recorded
+    fly(world, policy)
+    assert solver.factored and len(plans) >= 25 and all(forms)
+    for flown, shadow in zip(plans, core.shadow_results):
+        assert shadow.success
+        np.testing.assert_allclose(flown, shadow.w, atol=1e-8)
+
+
+def test_a_hessian_too_stiff_for_the_factored_form_is_solved_in_daqp_s_own():
+    """Extreme but allowed weights (speed and direction 1e6, effort 0) leave the Hessian nearly
+    singular: the factored form then finds the QP infeasible (an adversarial review's case), and
+    the round is solved again in DAQP's own form, which does not."""
+    rng = np.random.default_rng(7)
+    sc = scenario_from_toml('[swarm]\nn_agents = 4\n[nmpc]\nhorizon = 20\nobstacle_slots = 2\nw_nav = 1e6\n'
+                            'w_dir = 1e6\nw_u = 0.0\n')
+    obstacles = np.column_stack([rng.normal(1, 1, (6, 1)), rng.normal(5, 1, (6, 1)), rng.uniform(0.1, 0.4, (6, 1))])
+    central = CentralizedSolver(sc, obstacles, "rti")
+    solver, problem = central.core.solver, central.core.problem
+    assert solver.factored
+    rng = np.random.default_rng(7)
+    forms = []
+    for _ in range(6):
+        pos, vel = np.array([0.0, 5.0, 1.5]) + rng.normal(0, 0.5, (4, 3)), rng.normal(0, 3, (4, 3))
+        x0 = np.hstack([pos, vel])
+        params = central.parameters(pos, vel)
+        w0 = central.break_symmetry(central.core.initial_guess(x0), params, vel)
+        lbx, ubx = central.core.bounds(x0)
+        solver.reset()
+        out = solver.solve(w0, params, lbx, ubx)
+        assert out.success, out.status
+        assert inequality_rows(problem, out.w, params).min() >= -1e-6
+        forms.append(solver.stats()["qp_factored"])
+    assert not all(forms)  # (some were solved in DAQP's own form)

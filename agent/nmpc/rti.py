@@ -52,10 +52,10 @@ ROW_TOLERANCE = 1e-6  # a left-out row violated by more than this is added and t
 # non-zeros, scattered (the centralized one: a pair's rows touch two drones of N; dense, N = 10 would
 # write 6 MB per evaluation).
 JAC_DENSE = 0.25
-# A QP with at least this many variables is handed to DAQP factored (``_solve_factored``): DAQP's own
-# dense Cholesky and row transform are plain loops, LAPACK's take a tenth of the time from about 300
-# variables (the centralized N = 10 QP, 600 inputs: 52 -> 7.5 ms); below, the extra calls cost more
-# than they save (a local QP has 60).
+# A QP with at least this many variables (inputs and slacks) reaches DAQP factored (``_solve_factored``):
+# DAQP's own dense Cholesky and row transform are plain loops, LAPACK's take a tenth of the time from
+# about 300 variables (the centralized N = 10 QP, 600 inputs: 52 -> 7.5 ms; N = 3, 240 variables,
+# still 0.8x); below, the extra calls cost more than they save (a local QP has 80: 0.34 -> 0.46 ms).
 FACTOR_FROM = 200
 # ... as long as few of its variables' bounds are in the working set: each is a dense row of the
 # factored QP (a simple bound, cheap, in DAQP's own form). Ten drones started cold at 15 m/s saturate
@@ -203,12 +203,15 @@ class RtiSolver:
                                   [self._f_q, self._blocks, self._free_nz, self._g, self._jac_out, self._cost_value])
         self._initial = self._bind(initial, [self._p], [self._c])
         self._rows_used, self._rounds = 0, 0  # the last QP's working set: rows, rounds to settle it
+        self._factored_last = False  # whether the last QP's final round was solved factored
         self._was_active = np.zeros(m, dtype=bool)
         self._stats: dict = {}
         self._keep_u = np.zeros(self.n_q, dtype=bool)
         self._keep_u[: self.n_u] = True
         self._inputs = slice(0, self.n_u)
         self.factored = self.n_q >= FACTOR_FROM  # how the QPs reach DAQP (``_solve_factored``)
+        if self.factored:
+            import scipy.linalg  # noqa: F401 (loaded now, not in the first solve: 0.26 s, over a real-time step)
 
     @staticmethod
     def _bind(function: ca.Function, args: list[np.ndarray], results: list[np.ndarray]):
@@ -284,7 +287,10 @@ class RtiSolver:
             factored = self.factored and (work_bound & keep).sum() <= FACTOR_BOUNDS * keep.sum()
             if factored:
                 x_kept, lam_rows, flag = self._solve_factored(H, f, A, lower, upper, keep, work_bound & keep, bounds, q)
-            else:
+                # A Hessian too near singular for LAPACK's factor, or for DAQP's tolerances in the factored
+                # form (extreme weights: an adversarial review's), gets the round again in DAQP's own form.
+                factored = flag >= 1
+            if not factored:
                 H_kept = H[np.ix_(keep, keep)] if sel is keep else np.ascontiguousarray(H[sel, sel])
                 x_kept, _, flag, info = daqp.solve(H_kept, f[sel], A, np.concatenate([ub_q[sel], upper]),
                                                    np.maximum(np.concatenate([lb_q[sel], lower]), -INF),
@@ -316,7 +322,7 @@ class RtiSolver:
             if not (late_safe.any() or late_box.any() or wanted.any()):
                 self._was_active[:] = False
                 self._was_active[safe[lam_safe != 0]] = True
-                self._rows_used, self._rounds = int(work_safe.sum() + work_box.sum()), rounds
+                self._rows_used, self._rounds, self._factored_last = int(work_safe.sum() + work_box.sum()), rounds, factored
                 return x, "sqp step"
             work_safe |= late_safe
             work_box |= late_box
@@ -404,5 +410,5 @@ class RtiSolver:
                 continue
             q, cost, taken, damping, status = x, float(self._cost_value[0]), taken + 1, damping / 10, "sqp step"
         self._stats = {"success": True, "iter_count": taken, "return_status": status, "qp_rows": self._rows_used,
-                       "qp_rounds": self._rounds, "rows": len(self._g) + len(boxed)}
+                       "qp_rounds": self._rounds, "qp_factored": self._factored_last, "rows": len(self._g) + len(boxed)}
         return SolveResult(self.T @ q + t, True, taken, time.perf_counter() - start, status)
