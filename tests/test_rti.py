@@ -210,7 +210,8 @@ def test_a_working_set_that_needs_many_rounds_settles_on_ten_drones_at_high_spee
         rounds.append(solver.stats()["qp_rounds"])
         np.testing.assert_allclose(out.w, dense.solve(w0, params, lbx, ubx).w, atol=1e-6)
         inputs = np.concatenate(problem.u_index)
-        at_bound += int(np.isclose(out.w[inputs], ubx[inputs], atol=1e-7).sum() + np.isclose(out.w[inputs], lbx[inputs], atol=1e-7).sum())
+        at_bound += int(np.isclose(out.w[inputs], ubx[inputs], atol=1e-7).sum()
+                        + np.isclose(out.w[inputs], lbx[inputs], atol=1e-7).sum())
     assert max(rounds) >= 9
     assert at_bound > 0  # the inputs' bounds were held (they are rows of the factored QP)
 
@@ -320,7 +321,8 @@ def test_a_local_controller_solves_without_loading_scipy():
     agents, a gigabyte)."""
     import subprocess
     import sys
-    code = ("import sys\nfrom agent.nmpc.local import LocalNmpcController\nfrom swarm_common.scenario import load_scenario\n"
+    code = ("import sys\nfrom agent.nmpc.local import LocalNmpcController\n"
+            "from swarm_common.scenario import load_scenario\n"
             "from agent.controller import Observation, Neighbour\nimport numpy as np\n"
             "ctrl = LocalNmpcController(load_scenario('forest-c'), kind='rti', compile=False)\n"
             "assert not ctrl.core.solver.factored\n"

@@ -322,7 +322,8 @@ class RtiSolver:
             if not (late_safe.any() or late_box.any() or wanted.any()):
                 self._was_active[:] = False
                 self._was_active[safe[lam_safe != 0]] = True
-                self._rows_used, self._rounds, self._factored_last = int(work_safe.sum() + work_box.sum()), rounds, factored
+                self._rows_used, self._rounds = int(work_safe.sum() + work_box.sum()), rounds
+                self._factored_last = factored
                 return x, "sqp step"
             work_safe |= late_safe
             work_box |= late_box
@@ -336,8 +337,8 @@ class RtiSolver:
         ``bounded`` variables, as DAQP solves it once LAPACK has factored it: with H = L L' and
         v = L' x + L^-1 f it is min |v|^2 / 2 over rows A L^-T v, the same rows shifted (DAQP's own
         reduction, done in LAPACK). Returns x, the multipliers of ``A``'s rows, DAQP's exit flag."""
-        from scipy.linalg import lapack, solve_triangular  # (here: a local QP is never factored, and scipy would
-        # add 20 MB and 0.1 s of start-up to every agent process)
+        from scipy.linalg import lapack, solve_triangular  # (loaded when a factored solver is built; never in an
+        # agent, whose local QPs are not factored: scipy would add 20 MB and 0.1 s of start-up to each)
         lb_q, ub_q = bounds[0], bounds[1]
         kept, on = np.flatnonzero(keep), np.flatnonzero(bounded)
         L, info = lapack.dpotrf(H[np.ix_(keep, keep)], lower=1, clean=1)
