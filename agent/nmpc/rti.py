@@ -68,6 +68,12 @@ FACTOR_BOUNDS = 0.1  # (share of the QP's variables)
 GUESS_INPUT_WEIGHT = 0.1
 
 
+def kept_block(H: np.ndarray, keep: np.ndarray, sel: np.ndarray | slice) -> np.ndarray:
+    """H's block over the kept variables, C-contiguous (DAQP reads it so whatever its strides):
+    sliced when ``sel`` is a slice (the inputs alone: 600 of them at N = 10, 1 ms less than a gather)."""
+    return H[np.ix_(keep, keep)] if sel is keep else np.ascontiguousarray(H[sel, sel])
+
+
 class RtiSolver:
     """Same interface as ``solver.NlpSolver``: ``solve(w0, params, lbx, ubx) -> SolveResult``."""
 
@@ -277,8 +283,7 @@ class RtiSolver:
             held = (a_safe[:, n_u:] != 0).any(axis=0)  # slacks that a working row holds
             keep[n_u:] = slack_on & held
             in_box = boxed[work_box]
-            # The variables kept: the inputs alone (the usual QP) as a slice, not gathered. (DAQP reads
-            # its Hessian as C-contiguous, whatever its strides: a strided view of H gives wrong answers.)
+            # The variables kept: the inputs alone (the usual QP) as a slice, not gathered (``kept_block``).
             sel = keep if keep[n_u:].any() else self._inputs
             A = np.ascontiguousarray(np.vstack([a_safe, self.T[in_box]])[:, sel])
             safe_offset = g[safe] - a_safe @ q
@@ -286,12 +291,13 @@ class RtiSolver:
             upper = np.concatenate([np.minimum(self._ubg[safe] - safe_offset, INF), box_ub[work_box] - t[in_box]])
             factored = self.factored and (work_bound & keep).sum() <= FACTOR_BOUNDS * keep.sum()
             if factored:
-                x_kept, lam_rows, flag = self._solve_factored(H, f, A, lower, upper, keep, work_bound & keep, bounds, q)
+                x_kept, lam_rows, flag = self._solve_factored(kept_block(H, keep, sel), f[sel], A, lower, upper, keep,
+                                                              work_bound & keep, bounds, q[sel])
                 # A Hessian too near singular for LAPACK's factor, or for DAQP's tolerances in the factored
                 # form (extreme weights: an adversarial review's), gets the round again in DAQP's own form.
                 factored = flag >= 1
             if not factored:
-                H_kept = H[np.ix_(keep, keep)] if sel is keep else np.ascontiguousarray(H[sel, sel])
+                H_kept = kept_block(H, keep, sel)
                 x_kept, _, flag, info = daqp.solve(H_kept, f[sel], A, np.concatenate([ub_q[sel], upper]),
                                                    np.maximum(np.concatenate([lb_q[sel], lower]), -INF),
                                                    primal_start=q[sel])
@@ -333,27 +339,28 @@ class RtiSolver:
     @staticmethod
     def _solve_factored(H: np.ndarray, f: np.ndarray, A: np.ndarray, lower: np.ndarray, upper: np.ndarray,
                         keep: np.ndarray, bounded: np.ndarray, bounds: tuple, q: np.ndarray):
-        """The QP over the ``keep`` variables, rows ``lower <= A x <= upper`` and the bounds of the
-        ``bounded`` variables, as DAQP solves it once LAPACK has factored it: with H = L L' and
+        """The QP over the ``keep`` variables (H, f and the start q already theirs alone), rows
+        ``lower <= A x <= upper`` and the bounds of the ``bounded`` variables, as DAQP solves it once
+        LAPACK has factored it: with H = L L' and
         v = L' x + L^-1 f it is min |v|^2 / 2 over rows A L^-T v, the same rows shifted (DAQP's own
         reduction, done in LAPACK). Returns x, the multipliers of ``A``'s rows, DAQP's exit flag."""
         from scipy.linalg import lapack, solve_triangular  # (loaded when a factored solver is built; never in an
         # agent, whose local QPs are not factored: scipy would add 20 MB and 0.1 s of start-up to each)
         lb_q, ub_q = bounds[0], bounds[1]
         kept, on = np.flatnonzero(keep), np.flatnonzero(bounded)
-        L, info = lapack.dpotrf(H[np.ix_(keep, keep)], lower=1, clean=1)
+        L, info = lapack.dpotrf(H, lower=1, clean=1)
         if info != 0:
             return None, None, -100  # (not positive definite: no QP solution to trust)
         rows = np.zeros((len(A) + len(on), len(kept)))
         rows[: len(A)] = A
         rows[np.arange(len(A), len(rows)), np.searchsorted(kept, on)] = 1.0
         M = solve_triangular(L, rows.T, lower=True, check_finite=False).T
-        c = solve_triangular(L, f[keep], lower=True, check_finite=False)
+        c = solve_triangular(L, f, lower=True, check_finite=False)
         shift = M @ c
         v, _, flag, out = daqp.solve(np.eye(len(kept)), np.zeros(len(kept)), M,
                                      np.minimum(np.concatenate([upper, ub_q[on]]), INF) + shift,
                                      np.maximum(np.concatenate([lower, lb_q[on]]), -INF) + shift,
-                                     primal_start=L.T @ q[keep] + c)
+                                     primal_start=L.T @ q + c)
         x = solve_triangular(L, np.asarray(v) - c, lower=True, trans="T", check_finite=False)
         return x, np.asarray(out["lam"])[: len(A)], flag
 
