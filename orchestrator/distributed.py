@@ -43,6 +43,7 @@ from swarm_common.wire import Command, Keys, Sequencer, encode
 from swarm_common.world import World, make_world
 
 REPO = Path(__file__).resolve().parent.parent
+CPU_SAMPLE_GAP = 1.0  # s between two readings of the children's CPU and memory during a run
 
 
 @dataclass(frozen=True)
@@ -551,6 +552,7 @@ class Children:
         self._cpu_start: dict[str, tuple[float, float]] = {}  # name -> (wall, cpu seconds)
         self._cpu_last: dict[str, tuple[float, float]] = {}
         self.rss_mb: dict[str, float] = {}  # the largest resident memory seen per child
+        self._sampled_at = -math.inf  # perf_counter time of the last reading (``sample_cpu``)
         self.observed: dict[str, subprocess.Popen] = {}  # measured (CPU, memory) but not managed: the router
         self._sub = watch_liveliness(session, keys.alive(), self._on_alive, history=True)
 
@@ -660,9 +662,14 @@ class Children:
         self._cpu_start = {n: (now, _cpu_seconds(p.pid)) for n, p in {**self.procs, **self.observed}.items()}
         self._cpu_last = dict(self._cpu_start)
 
-    def sample_cpu(self) -> None:
-        """Read the live children's CPU times (a child that exits keeps its last reading)."""
+    def sample_cpu(self, min_gap: float = CPU_SAMPLE_GAP) -> None:
+        """Read the live children's CPU times and memory (a child that exits keeps its last reading),
+        unless the last reading is less than ``min_gap`` s old: the run loops call this every 50 ms,
+        and reading /proc for 50 children at that rate took 8 % of a core, beside the agents it measures."""
         now = time.perf_counter()
+        if now - self._sampled_at < min_gap:
+            return
+        self._sampled_at = now
         for name, proc in {**self.procs, **self.observed}.items():
             if proc.poll() is None and name in self._cpu_start:
                 self._cpu_last[name] = (now, _cpu_seconds(proc.pid))
@@ -671,7 +678,7 @@ class Children:
     def cpu_fractions(self) -> tuple[float, dict[str, float]]:
         """Wall time since ``start_cpu_clock`` and each child's CPU use over it (share of one core),
         up to its last reading."""
-        self.sample_cpu()
+        self.sample_cpu(min_gap=0.0)
         wall = time.perf_counter() - min((t for t, _ in self._cpu_start.values()), default=time.perf_counter())
         out = {}
         for name, (t0, c0) in self._cpu_start.items():

@@ -47,3 +47,27 @@ def test_a_token_that_is_not_there_is_not_found_and_the_wait_times_out(bus, tmp_
         children.wait_alive({"controller/cf1", "controller/cf2"}, timeout=1.5)
     assert children.alive == {"controller/cf2"}
     token.undeclare()
+
+
+def test_the_children_are_measured_once_a_second_in_flight_and_always_at_the_end(bus, tmp_path, monkeypatch):
+    import subprocess
+    import sys
+
+    import orchestrator.distributed as distributed
+
+    hub, _ = bus
+    children = Children(hub, Keys("children-test"), tmp_path)
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        children.observe("sleeper", child)
+        reads = []
+        monkeypatch.setattr(distributed, "_cpu_seconds", lambda pid: reads.append(pid) or 1.0)
+        children.start_cpu_clock()
+        for _ in range(20):  # a run loop's calls, 50 ms apart at most
+            children.sample_cpu()
+        assert len(reads) == 2  # the clock's start, then one reading (not one per call)
+        children.cpu_fractions()
+        assert len(reads) == 3  # the final reading is never skipped
+    finally:
+        child.kill()
+        child.wait()
