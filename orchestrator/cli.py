@@ -10,9 +10,8 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from swarm_common.cli import (
-    add_bus_args, add_scenario_args, add_secure_args, add_solver_arg, at_least, bus_from_args, load_from_args,
-    positive_seconds,
-    lossy_output, show_defaults, zenoh_endpoint,
+    add_bus_args, add_scenario_args, add_secure_args, add_solver_arg, at_least, bus_from_args, end_with_launcher,
+    load_from_args, lossy_output, positive_seconds, show_defaults, zenoh_endpoint,
 )
 from swarm_common.bus import ROUTED_FROM
 from swarm_common.clock import clock_offset
@@ -427,6 +426,7 @@ def main(argv: list[str] | None = None) -> int:
     from radio_bridge.cli import ACTIONS
 
     argv = sys.argv[1:] if argv is None else argv
+    end_with_launcher()
     quick = len(argv) > 1 and argv[0] == "radio" and argv[1] in ACTIONS and argv[1] != "run"
     args = (radio_command_parser() if quick else build_parser()).parse_args(argv)
     lossy_output("" if quick else args.command)  # a full disk under logs/ loses log lines, never the process

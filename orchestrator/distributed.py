@@ -34,7 +34,7 @@ from orchestrator.recorder import Checkpoint, Recorder
 from orchestrator.view.rerun_view import end_view, open_world_view
 from swarm_common.wire import drone_ids
 from swarm_common.bus import CONTROL, BusConfig, Impairment, PhysicalBounds, free_port, open_session, watch_liveliness
-from swarm_common.cli import ProgressLine
+from swarm_common.cli import LAUNCHER_ENV, ProgressLine
 from swarm_common.metrics import Summary
 from swarm_common.runrecord import new_run_dir, write_info, write_run, write_trajectory
 from swarm_common.scenario import Scenario
@@ -165,9 +165,14 @@ def controllers_on_bus(session: zenoh.Session, keys: Keys, timeout: float = 1.0,
     return found
 
 
-def _child_env() -> dict[str, str]:
+def _child_env(ends_with_run: bool = False) -> dict[str, str]:
+    """The environment of a process this run starts: this repository importable; ``ends_with_run``:
+    this process named as its launcher, whose death ends it (``swarm_common.cli.end_with_launcher``)."""
     env = dict(os.environ)
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    env.pop(LAUNCHER_ENV, None)
+    if ends_with_run:
+        env[LAUNCHER_ENV] = str(os.getpid())
     return env
 
 
@@ -406,10 +411,12 @@ class BusRun:
 
 def open_bus_run(run_dir: Path, world: World, drones: list[str], bus: BusConfig | None, swarm_id: str | None,
                  view: str = "none", web_port: int | None = None, wall_clock_events: bool = False,
-                 spawned: list[str] = (), roles: list[str] = ()) -> BusRun:
+                 spawned: list[str] = (), roles: list[str] = (), ends_with_run: bool = True) -> BusRun:
     """Write the resolved world into ``run_dir``, open the hub session (loopback by default) and
     the recorder (logging to Rerun unless ``view`` is none). Children run in the repository, so
-    every path they are given is absolute. Secure: ``spawned`` are the identities of the processes
+    every path they are given is absolute. ``ends_with_run``: the router and children end if this
+    process dies (a simulated run; ``swarm fly`` keeps them, so that the radio bridge lands every
+    drone with the mocap bridge's states, through the router). Secure: ``spawned`` are the identities of the processes
     this run starts (their certificates must be there, with the orchestrator's and the router's);
     the run's own router lets in only the agents and ``roles`` (with the orchestrator's)."""
     run_dir = run_dir.resolve()
@@ -443,9 +450,9 @@ def open_bus_run(run_dir: Path, world: World, drones: list[str], bus: BusConfig 
         if bus.secure and not (bus.config_file or bus.connect):
             router_pki = Pki(Path(bus.pki)).export("router", private / "router")
             router = start_router(str(router_pki.root), swarm_id, drones, bus.hub_port, logs / "router.log",
-                                  ["orchestrator", *roles])
+                                  ["orchestrator", *roles], ends_with_run=ends_with_run)
         elif bus.routed:
-            router = start_router(None, swarm_id, drones, bus.hub_port, logs / "router.log")
+            router = start_router(None, swarm_id, drones, bus.hub_port, logs / "router.log", ends_with_run=ends_with_run)
         sink = open_world_view(view, run_dir, resolved, world.obstacles, drones, web_port)
         session = open_session(hub)
     except BaseException:  # nothing of it left behind: the router stopped, the keys' copies removed
@@ -455,24 +462,25 @@ def open_bus_run(run_dir: Path, world: World, drones: list[str], bus: BusConfig 
         raise
     recorder = Recorder(session, keys, drones, sink, world.scenario.mission.dt, wall_clock_events,
                         PhysicalBounds.of_scenario(world.scenario))
-    children = Children(session, keys, logs)
+    children = Children(session, keys, logs, ends_with_run)
     if router is not None:
         children.observe("router", router)
     return BusRun(run_dir, resolved, logs, swarm_id, bus, keys, session, recorder, children, sink, router, private)
 
 
 def start_router(pki: str | None, swarm_id: str, drones: list[str], port: int, log: Path,
-                 roles: list[str] | None = None, timeout: float = 20.0) -> subprocess.Popen:
+                 roles: list[str] | None = None, timeout: float = 20.0, ends_with_run: bool = True) -> subprocess.Popen:
     """A router for one run as a child process (its output in ``log``), returned once its session is
     open: secure (``pki``) on ``tls/127.0.0.1:<port>``, letting in the drones' agents and ``roles``
-    (default: every role); plain (``pki`` None) on ``tcp/127.0.0.1:<port>``."""
+    (default: every role); plain (``pki`` None) on ``tcp/127.0.0.1:<port>``. ``ends_with_run``: it ends
+    if this process dies."""
     flags = (["--secure", "--pki", pki, "--swarm-id", swarm_id, "--drones", ",".join(drones),
               *(["--roles", ",".join(roles)] if roles is not None else []), "--listen", f"tls/127.0.0.1:{port}"]
              if pki is not None else ["--listen", f"tcp/127.0.0.1:{port}"])
     what = "secure router" if pki is not None else "router"
     with open(log, "w") as log_file:
         proc = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "router", *flags],
-                                env=_child_env(), stdout=log_file, stderr=subprocess.STDOUT, cwd=str(REPO),
+                                env=_child_env(ends_with_run), stdout=log_file, stderr=subprocess.STDOUT, cwd=str(REPO),
                                 start_new_session=True)
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -543,8 +551,9 @@ class Children:
     """A run's child processes: spawned with a log each, watched through their liveliness
     tokens, faults injected on request, and always stopped (stop command, SIGTERM, SIGKILL)."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, logs: Path) -> None:
-        self.logs = logs
+    def __init__(self, session: zenoh.Session, keys: Keys, logs: Path, ends_with_run: bool = True) -> None:
+        """``ends_with_run``: each child ends if this process dies (``_child_env``)."""
+        self.logs, self.ends_with_run = logs, ends_with_run
         self.session, self.keys, self.seq = session, keys, Sequencer()
         self.procs: dict[str, subprocess.Popen] = {}
         self.alive: set[str] = set()  # "<role>/<name>" of every live token
@@ -569,7 +578,8 @@ class Children:
         orchestrator, which then stops the children in order (drones land before mocap stops).
         """
         with open(self.logs / f"{name}.log", "w") as log_file:
-            self.procs[name] = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", *args], env=_child_env(),
+            self.procs[name] = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", *args],
+                                                env=_child_env(self.ends_with_run),
                                                 stdout=log_file, stderr=subprocess.STDOUT, cwd=str(REPO),
                                                 start_new_session=True)
 

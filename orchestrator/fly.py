@@ -134,7 +134,8 @@ def run_fly(
     spawned = ["mocap", "radio", *(["emulator"] if emulate else []), *(agent_identity(d) for d in drones)]
     run = open_bus_run(new_run_dir(runs_root, scenario.name, "nmpc", "fly" + ("-emulated" if emulate else ""),
                                    world.seed), world, drones, bus, swarm_id, view, web_port, wall_clock_events=True,
-                       spawned=spawned, roles=["operator", "mocap", "radio", *(["emulator"] if emulate else [])])
+                       spawned=spawned, roles=["operator", "mocap", "radio", *(["emulator"] if emulate else [])],
+                       ends_with_run=False)  # (if this process dies, the radio bridge lands every drone)
     run_dir, logs, swarm_id, keys = run.run_dir, run.logs, run.swarm_id, run.keys
     session, recorder, children = run.session, run.recorder, run.children
     shutil.copyfile(crazyflies, run_dir / "crazyflies.toml")

@@ -11,7 +11,9 @@ import argparse
 import gc
 import io
 import logging
+import os
 import re
+import signal
 import sys
 import time
 from typing import TYPE_CHECKING, Protocol, TextIO
@@ -38,6 +40,28 @@ class DefaultsShown(argparse.HelpFormatter):
 
 class RawDefaultsShown(DefaultsShown, argparse.RawDescriptionHelpFormatter):
     """``DefaultsShown``, keeping the description's own line breaks."""
+
+
+LAUNCHER_ENV = "SWARM_LAUNCHER_PID"  # set by a run for the processes it starts (``end_with_launcher``)
+
+
+def end_with_launcher() -> None:
+    """In a process that a run started (``LAUNCHER_ENV`` names the run's pid): SIGTERM when the run's
+    process dies (Linux ``PR_SET_PDEATHSIG``), so that a killed run (``kill -9``, an unhandled
+    signal) leaves no router, simulator or agent behind; each ends as a SIGTERM ends it. Exits at
+    once if the run is already gone. The variable is removed, so the process's own children are
+    not judged by it."""
+    launcher = os.environ.pop(LAUNCHER_ENV, None)
+    if not launcher or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if str(os.getppid()) != launcher:  # the run died before the line above: no signal will come
+        sys.exit(f"swarm: the run that started this process (pid {launcher}) is gone")
 
 
 def show_defaults(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
