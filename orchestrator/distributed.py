@@ -28,7 +28,7 @@ from typing import Any
 import zenoh
 
 from agent.factory import absolute_kind, check_kind, controller_label, is_plugin, load_plugin
-from agent.nmpc.compiled import compile_notice
+from agent.nmpc.local import compile_notice
 from orchestrator.inprocess import timing_stats
 from orchestrator.recorder import Checkpoint, Recorder
 from orchestrator.view.rerun_view import end_view, open_world_view
@@ -267,7 +267,7 @@ def run_distributed(
     try:
         for name, args in commands.items():
             children.spawn(name, args)
-        notice = compile_notice() if controller == "nmpc" and mode == "decentralized" else None
+        notice = compile_notice(scenario) if controller == "nmpc" and mode == "decentralized" else None
         if progress and notice:
             print(notice, file=sys.stderr)
         if external and progress:

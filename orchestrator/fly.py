@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from agent.nmpc.compiled import compile_notice
+from agent.nmpc.local import compile_notice
 from orchestrator.distributed import (
     Fault, FaultPlan, check_faults, controllers_on_bus, keep_partial_record, open_bus_run,
 )
@@ -208,7 +208,7 @@ def run_fly(
             children.spawn("radio", ["radio", "--crazyflies", str(crazyflies), "--scenario", world_file, *common,
                                      *run.child_bus("radio")])
             say(f"emergency stop from any terminal: swarm radio stop --swarm-id {swarm_id} {' '.join(run.bus.args())}")
-            notice = compile_notice()
+            notice = compile_notice(scenario)
             if notice:
                 say(notice)
             children.wait_alive(wanted, start_timeout)

@@ -8,6 +8,7 @@ import pytest
 from agent.nmpc.problem import ProblemShape
 from agent.nmpc.compiled import cache_dir, formulation_key
 from agent.nmpc.settings import SolverSettings
+from swarm_common.scenario import load_scenario
 
 pytestmark = pytest.mark.slow  # processes or closed-loop flights: `make test-fast` skips them
 
@@ -80,17 +81,41 @@ def test_the_cache_key_covers_the_dynamics_and_the_compiler_flags_as_imported():
 
 
 def test_a_user_is_told_when_the_agents_will_compile_their_solver_first(tmp_path, monkeypatch):
-    from agent.nmpc.compiled import compile_notice
+    import dataclasses
+
+    from agent.nmpc.local import compile_notice, local_shape
+    from agent.nmpc.core import solver_settings
+    from agent.nmpc.solver import compiled_entry
 
     monkeypatch.setenv("SWARM_CACHE_DIR", str(tmp_path))
     monkeypatch.setenv("SWARM_NMPC_COMPILE", "1")
-    assert "compile their NMPC solver first" in compile_notice() and str(tmp_path) in compile_notice()
+    scenario = load_scenario("forest-c")
+    notice = compile_notice(scenario)
+    assert "compile their NMPC solver first" in notice and str(tmp_path) in notice
     cache_dir().mkdir(parents=True)
-    (cache_dir() / "fatrop-0123.casadi").write_bytes(b"")  # one is cached: they load it
-    assert compile_notice() is None
-    (cache_dir() / "fatrop-0123.casadi").unlink()
+    (cache_dir() / "rti-0123.casadi").write_bytes(b"")  # another problem's solver is cached: not this one's
+    assert compile_notice(scenario) is not None
+    entry = compiled_entry(local_shape(scenario), solver_settings(scenario))
+    entry.write_bytes(b"")  # this one's is cached: they load it
+    assert compile_notice(scenario) is None
+    longer = dataclasses.replace(scenario, nmpc=dataclasses.replace(scenario.nmpc, horizon=scenario.nmpc.horizon + 5))
+    assert compile_notice(longer) is not None  # another horizon: another solver
+    entry.unlink()
     monkeypatch.setenv("SWARM_NMPC_COMPILE", "0")  # compilation off: nothing to wait for
-    assert compile_notice() is None
+    assert compile_notice(scenario) is None
+
+
+def test_the_cache_entry_named_is_the_one_the_agents_write(tmp_path, monkeypatch):
+    from agent.nmpc.local import LocalNmpcController, compile_notice, local_shape
+    from agent.nmpc.core import solver_settings
+    from agent.nmpc.solver import compiled_entry
+
+    monkeypatch.setenv("SWARM_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("SWARM_NMPC_COMPILE", "1")
+    scenario = load_scenario("forest-c").with_overrides(nmpc={"horizon": 4, "control_horizon": 4})
+    LocalNmpcController(scenario)  # compiles (a short horizon: seconds) and stores it
+    assert compiled_entry(local_shape(scenario), solver_settings(scenario)).is_file()
+    assert compile_notice(scenario) is None
 
 
 def test_a_cached_function_that_does_not_fit_the_problem_is_built_again(tmp_path, monkeypatch, capfd):

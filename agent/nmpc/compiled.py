@@ -45,13 +45,13 @@ def cache_dir() -> Path:
     return cache_root() / "solvers"
 
 
-def compile_notice() -> str | None:
-    """For a user about to wait on agents: that they compile their solver first, if no compiled
-    solver is cached yet (None: they load one; compilation off)."""
-    if os.environ.get("SWARM_NMPC_COMPILE", "1") == "0" or any(cache_dir().glob("*.casadi")):
+def compile_notice(entry: Path | None) -> str | None:
+    """For a user about to wait on agents: that they compile their solver first, if its cache
+    ``entry`` (``cache_path``; None: not compiled) is not there yet (None: they load it)."""
+    if entry is None or entry.is_file():
         return None
-    return (f"the agents compile their NMPC solver first (once: about 20 s on a 2-core laptop; "
-            f"cached afterwards in {cache_dir()})")
+    return (f"the agents compile their NMPC solver first (once for this problem: about 20 s on a 2-core "
+            f"laptop; cached afterwards in {entry.parent})")
 
 
 def _jit_name(key: str) -> str:
@@ -82,16 +82,21 @@ def formulation_key(shape: ProblemShape, settings: SolverSettings, compile: bool
     return hashlib.sha256(blob.encode()).hexdigest()[:20]
 
 
+def cache_path(kind: str, shape: ProblemShape, settings: SolverSettings, extra_digests: tuple = ()) -> Path:
+    """Where the compiled function of this formulation is cached (``cached_function``)."""
+    return cache_dir() / f"{kind}-{formulation_key(shape, settings, True, extra_digests)}.casadi"
+
+
 def cached_function(problem: Problem, settings: SolverSettings, kind: str, build: Callable[[str], ca.Function],
                     fits: Callable[[ca.Function], bool], extra_digests: tuple = ()) -> ca.Function:
     """A compiled function of ``problem`` from the disk cache; ``build(jit_name)`` makes it (JIT,
     binary embedded) when absent, and it is stored for the next process. A cached one that does
     not ``fits`` (its inputs' and outputs' sizes) is built again."""
     key = formulation_key(problem.shape, settings, True, extra_digests)
-    folder = cache_dir()
+    path = cache_path(kind, problem.shape, settings, extra_digests)
+    folder = path.parent
     folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"{kind}-{key}.casadi"
-    with open(folder / f"{kind}-{key}.lock", "w") as lock:
+    with open(path.with_suffix(".lock"), "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if path.is_file():
             try:

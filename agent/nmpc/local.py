@@ -5,8 +5,10 @@ from __future__ import annotations
 import numpy as np
 
 from agent.controller import ControlOutput, Observation, predicted_positions
-from agent.nmpc.core import NmpcCore, SidewaysGuess, obstacle_slots
+from agent.nmpc import compiled
+from agent.nmpc.core import NmpcCore, SidewaysGuess, obstacle_slots, solver_settings
 from agent.nmpc.problem import OBSTACLE_SLOT, ProblemShape
+from agent.nmpc.solver import compiled_entry
 from swarm_common.scenario import Scenario
 
 
@@ -15,6 +17,12 @@ def local_shape(scenario: Scenario) -> ProblemShape:
     return ProblemShape(agents=1, external=scenario.swarm.neighbours, horizon=prm.horizon,
                         control_horizon=prm.control_steps, obstacle_slots=prm.obstacle_slots,
                         dt=scenario.mission.dt)
+
+
+def compile_notice(scenario: Scenario) -> str | None:
+    """For a user about to wait on the agents of ``scenario``: that they compile their solver first,
+    when it is not in the cache yet (None: they load it, or do not compile)."""
+    return compiled.compile_notice(compiled_entry(local_shape(scenario), solver_settings(scenario)))
 
 
 class LocalNmpcController:

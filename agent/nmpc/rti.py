@@ -33,8 +33,10 @@ import casadi as ca
 import daqp
 import numpy as np
 
-from agent.nmpc.problem import Problem
-from agent.nmpc.compiled import cached_function, jit_options, source_digest
+from pathlib import Path
+
+from agent.nmpc.problem import Problem, ProblemShape
+from agent.nmpc.compiled import cache_path, cached_function, jit_options, source_digest
 from agent.nmpc.settings import SolveResult, SolverSettings
 
 # Added to the QP Hessian's diagonal, so the QP is strictly convex.
@@ -66,6 +68,11 @@ FACTOR_BOUNDS = 0.1  # (share of the QP's variables)
 # and an unmoved one keeps its inputs (a dense forest flies as without the fit; 0.01 and below
 # let the frequent small moves near cylinders steer the plan: forest-c seed 3, E_v 0.012 -> 0.020).
 GUESS_INPUT_WEIGHT = 0.1
+
+
+def cache_entry(shape: ProblemShape) -> Path:
+    """Where the compiled derivatives of ``shape``'s problem are cached (as ``RtiSolver`` files them)."""
+    return cache_path("rti", shape, SolverSettings("rti"), (SOURCE_DIGEST,))
 
 
 def kept_block(H: np.ndarray, keep: np.ndarray, sel: np.ndarray | slice) -> np.ndarray:

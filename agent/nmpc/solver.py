@@ -15,7 +15,10 @@ import time
 import casadi as ca
 import numpy as np
 
-from agent.nmpc.compiled import cached_function, jit_options, source_digest
+from pathlib import Path
+
+from agent.nmpc import rti
+from agent.nmpc.compiled import cache_path, cached_function, jit_options, source_digest
 from agent.nmpc.problem import Problem, ProblemShape, build_problem
 from agent.nmpc.rti import RtiSolver
 from agent.nmpc.settings import SolveResult, SolverSettings
@@ -88,8 +91,23 @@ def make_solver(shape: ProblemShape, settings: SolverSettings, compile: bool | N
     evaluations (measured: N = 5 no faster compiled, and N = 10 takes minutes to compile).
     ``SWARM_NMPC_COMPILE=0`` turns compilation off everywhere (the test suite does).
     """
-    if compile is None:
-        compile = os.environ.get("SWARM_NMPC_COMPILE", "1") != "0" and shape.agents == 1
+    compile = compiles(shape, compile)
     if settings.kind == "rti":
         return RtiSolver(build_problem(shape), settings, compile)
     return NlpSolver(build_problem(shape), settings, compile)
+
+
+def compiles(shape: ProblemShape, compile: bool | None = None) -> bool:
+    """Whether ``make_solver`` compiles the solver of ``shape`` (``compile`` None: its default)."""
+    if compile is None:
+        return os.environ.get("SWARM_NMPC_COMPILE", "1") != "0" and shape.agents == 1
+    return compile
+
+
+def compiled_entry(shape: ProblemShape, settings: SolverSettings, compile: bool | None = None) -> Path | None:
+    """The cache entry that ``make_solver`` loads, or compiles and stores (None: not compiled)."""
+    if not compiles(shape, compile):
+        return None
+    if settings.kind == "rti":
+        return rti.cache_entry(shape)
+    return cache_path(settings.kind, shape, settings, (SOURCE_DIGEST,))

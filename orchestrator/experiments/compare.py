@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.nmpc.local import compile_notice
 from orchestrator.distributed import run_distributed
 from orchestrator.experiments.sweep import summary_row
 from swarm_common.metrics import SERIES
@@ -26,6 +27,9 @@ def compare(scenario: Scenario, seeds: int, first_seed: int = 0, lockstep: bool 
             runs_root: Path | str = "runs", progress: bool = True) -> list[dict]:
     """One row per (mode, seed): metrics plus timing and bus figures from the run record."""
     rows = []
+    notice = compile_notice(scenario)
+    if progress and notice:
+        print(f"[compare] {notice}", file=sys.stderr, flush=True)
     for seed in range(first_seed, first_seed + seeds):
         for mode in MODES:
             out = run_distributed(scenario, mode, "nmpc", seed, lockstep=lockstep, runs_root=runs_root,
