@@ -25,7 +25,7 @@ from mocap_bridge.filter import BodyTrack, Estimate, FilterConfig, Outcome
 from mocap_bridge.sources import SOURCES, BodyFrame, FrameSource, make_source
 from swarm_common.fleet import load_crazyflies
 from swarm_common.bus import BadMessages, BusConfig, StatePublishers, TickOrder, open_session
-from swarm_common.nearby import NearbyRelay
+from swarm_common.nearby import NearbyRelay, publish_states
 from swarm_common.schema import ConfigError, build, spec, to_plain
 from swarm_common.wire import DRONE_ID, Event, Keys, MocapStatus, Sequencer, State, encode
 
@@ -231,11 +231,9 @@ class MocapBridge:
             log.info("mocap: t=%.2f %s %s", t, what, drone)
             self.event_pub.put(encode(self.seq.stamp(Event(source="mocap", what=what, drone=drone, t=t))))
         self.tick = max(self.tick, tick)
-        for state in states:
-            self.state_pubs.put(state, encode(self.seq.stamp(state)))  # on its cell's key
-        if self.relay is not None and tick > self.relayed_tick:  # with a range: each agent's one message per tick
-            self.relayed_tick = tick
-            self.relay.publish(states)
+        relay = self.relay if tick > self.relayed_tick else None  # with a range: each agent's one message per tick
+        self.relayed_tick = max(self.relayed_tick, tick)
+        publish_states(states, self.state_pubs, self.seq, relay)  # (the Nearby messages first)
         self.stats.states_published += len(states)
 
     def status(self, window: float) -> MocapStatus:

@@ -21,7 +21,7 @@ from simulator.failsafe import Failsafe
 from simulator.physics import make_physics
 from swarm_common.bus import BadMessages, BusConfig, PhysicalBounds, StatePublishers, TickOrder, open_session, subscribe, watch_liveliness
 from swarm_common.dynamics import braking_acceleration
-from swarm_common.nearby import NearbyRelay
+from swarm_common.nearby import NearbyRelay, publish_states
 from swarm_common.wire import Clock, Command, Event, Keys, Sequencer, Setpoint, State, drone_ids, encode
 from swarm_common.world import World
 
@@ -167,14 +167,9 @@ class SimBridge:
     def publish(self, tick: int, done: bool = False) -> None:
         t = tick * self.dt
         self.published_tick = max(self.published_tick, tick)  # before the states: answers may come at once
-        states = []
-        for d, i in self.index.items():
-            msg = self.seq.stamp(State(drone=d, tick=tick, t=t, pos=self.physics.pos[i].copy(),
-                                       vel=self.physics.vel[i].copy()))
-            self.state_pubs.put(msg, encode(msg))  # on its cell's key
-            states.append(msg)
-        if self.relay is not None:  # with a range: each agent's one message of this tick
-            self.relay.publish(states)
+        states = [State(drone=d, tick=tick, t=t, pos=self.physics.pos[i].copy(), vel=self.physics.vel[i].copy())
+                  for d, i in self.index.items()]
+        publish_states(states, self.state_pubs, self.seq, self.relay)  # (with a range, the Nearby messages first)
         self.clock_pub.put(encode(self.seq.stamp(self._clock(tick, done))))
 
     def _clock(self, tick: int, done: bool) -> Clock:

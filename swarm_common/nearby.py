@@ -17,7 +17,7 @@ import threading
 import numpy as np
 import zenoh
 
-from swarm_common.bus import TRAFFIC, BadMessages, PhysicalBounds, TickOrder, subscribe
+from swarm_common.bus import TRAFFIC, BadMessages, PhysicalBounds, StatePublishers, TickOrder, subscribe
 from swarm_common.wire import (
     MAX_PAYLOAD, Keys, Nearby, PlanMsg, Sequencer, State, encode, plan_body_bytes,
     nearby_header_bytes, state_body_bytes,
@@ -107,3 +107,18 @@ class NearbyRelay:
         self.sub.undeclare()
         for pub in self.publishers.values():
             pub.undeclare()
+
+
+def publish_states(states: list[State], publishers: StatePublishers, seq: Sequencer,
+                   relay: NearbyRelay | None = None) -> None:
+    """One tick's states from a states' source (in drone order), stamped together, as the one sample
+    they are; then, with a range, each agent's Nearby message (``relay``: its step waits on it), and
+    only then each drone's own State on its cell's key (the recorder's and the view's then: at 50
+    drones the 50 puts before them held back every agent's input by milliseconds). The loop's
+    latency counts from the states' stamps."""
+    for state in states:
+        seq.stamp(state)
+    if relay is not None:
+        relay.publish(states)
+    for state in states:
+        publishers.put(state, encode(state))
