@@ -562,6 +562,7 @@ class Children:
         self._cpu_last: dict[str, tuple[float, float]] = {}
         self.rss_mb: dict[str, float] = {}  # the largest resident memory seen per child
         self._sampled_at = -math.inf  # perf_counter time of the last reading (``sample_cpu``)
+        self._own_cpu_start: tuple[float, float] | None = None  # (wall, CPU seconds) of this process at the start
         self.observed: dict[str, subprocess.Popen] = {}  # measured (CPU, memory) but not managed: the router
         self._sub = watch_liveliness(session, keys.alive(), self._on_alive, history=True)
 
@@ -671,6 +672,7 @@ class Children:
         now = time.perf_counter()
         self._cpu_start = {n: (now, _cpu_seconds(p.pid)) for n, p in {**self.procs, **self.observed}.items()}
         self._cpu_last = dict(self._cpu_start)
+        self._own_cpu_start = (now, time.process_time())
 
     def sample_cpu(self, min_gap: float = CPU_SAMPLE_GAP) -> None:
         """Read the live children's CPU times and memory (a child that exits keeps its last reading),
@@ -687,7 +689,7 @@ class Children:
 
     def cpu_fractions(self) -> tuple[float, dict[str, float]]:
         """Wall time since ``start_cpu_clock`` and each child's CPU use over it (share of one core),
-        up to its last reading."""
+        up to its last reading; ``orchestrator``: this process's own (its recorder and run loop)."""
         self.sample_cpu(min_gap=0.0)
         wall = time.perf_counter() - min((t for t, _ in self._cpu_start.values()), default=time.perf_counter())
         out = {}
@@ -695,6 +697,9 @@ class Children:
             t1, c1 = self._cpu_last[name]
             if t1 > t0:
                 out[name] = (c1 - c0) / (t1 - t0)
+        if self._own_cpu_start is not None:
+            t0, c0 = self._own_cpu_start
+            out["orchestrator"] = (time.process_time() - c0) / max(time.perf_counter() - t0, 1e-9)
         return wall, out
 
     def exit_codes(self) -> dict[str, int | None]:

@@ -66,8 +66,10 @@ def test_the_children_are_measured_once_a_second_in_flight_and_always_at_the_end
         for _ in range(20):  # a run loop's calls, 50 ms apart at most
             children.sample_cpu()
         assert len(reads) == 2  # the clock's start, then one reading (not one per call)
-        children.cpu_fractions()
+        sum(range(3 * 10**6))  # this process's own work counts too
+        _, cpu = children.cpu_fractions()
         assert len(reads) == 3  # the final reading is never skipped
+        assert cpu["sleeper"] == 0.0 and cpu["orchestrator"] > 0.0
     finally:
         child.kill()
         child.wait()

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 import tempfile
 from dataclasses import dataclass
@@ -170,6 +171,7 @@ def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = 
               f"{', secure' if pki else ''}{', through a router' if via_router and not pki else ', as peers' if not pki else ''}"
               " ...", file=sys.stderr, flush=True)
         bus = BusConfig(hub_port=free_port(), pki=pki, routed=via_router) if pki or via_router else None
+        load = os.getloadavg()[0]  # (the table's "load": what else ran, as a benchmark is quoted with)
         with tempfile.TemporaryDirectory() as scratch:
             out = run_distributed(scenario, "decentralized", "nmpc", seed, lockstep=False,
                                   runs_root=runs_root or scratch, progress=False, bus=bus)
@@ -177,7 +179,7 @@ def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = 
         if runs_root:
             print(f"[bench loop] run record: {out.run_dir}", file=sys.stderr)
         rows.append({**loop_row(info, n, base.mission.dt, out.summary.agent_collisions + out.summary.obstacle_collisions),
-                     "routed": via_router or bool(pki)})
+                     "routed": via_router or bool(pki), "load_at_start": load})
         print(format_loop_table(rows[-1:]).splitlines()[-1], file=sys.stderr)
     print(format_loop_table(rows))
     if json_path:
@@ -206,6 +208,8 @@ def loop_row(info: dict, n: int, dt: float, collisions: int) -> dict:
             "solve_median_ms": info["solve_time_s"]["median"] * 1e3,
             "solve_p99_ms": info["solve_time_s"]["p99"] * 1e3,
             "cpu_per_agent": float(np.mean(agents)), "cpu_sim": info["cpu_fraction"].get("sim", 0.0),
+            "sim_percent": 100 * info["cpu_fraction"].get("sim", float("nan")),
+            "orchestrator_percent": 100 * info["cpu_fraction"].get("orchestrator", float("nan")),  # recorder, run loop
             "router_percent": 100 * info["cpu_fraction"].get("router", 0.0),  # the run's router (secure, routed)
             "cpu_ms_per_step": float(np.mean(agents)) * dt * 1e3,
             "rss_mb_per_agent": float(np.mean(rss)) if rss else float("nan"),
@@ -216,14 +220,16 @@ def loop_row(info: dict, n: int, dt: float, collisions: int) -> dict:
 
 def format_loop_table(rows: list[dict]) -> str:
     """One line per agent count: missed steps, latency, solve, CPU and memory per agent, start-up, intake,
-    and the router's CPU, % of one core ("peers" when there was none)."""
+    the simulator's, the orchestrator's (its recorder) and the router's CPU, % of one core ("peers" when
+    there was no router), and the load average at the case's start."""
     columns = [("agents", 6, "{:d}", "agents"), ("steps", 7, "{:d}", "steps"), ("missed", 7, "{:d}", "missed"),
                ("latency med ms", 15, "{:.1f}", "median_ms"), ("p99", 9, "{:.1f}", "p99_ms"),
                ("max", 9, "{:.1f}", "max_ms"), ("solve med ms", 13, "{:.1f}", "solve_median_ms"),
                ("p99", 8, "{:.1f}", "solve_p99_ms"), ("CPU/step ms", 12, "{:.1f}", "cpu_ms_per_step"),
                ("RSS MB", 7, "{:.0f}", "rss_mb_per_agent"), ("start s", 8, "{:.1f}", "startup_s"),
-               ("in/s", 7, "{:.0f}", "received_per_agent_per_s"), ("router %", 9, "{}", "router_column"),
-               ("coll", 5, "{:d}", "collisions")]
+               ("in/s", 7, "{:.0f}", "received_per_agent_per_s"), ("sim %", 6, "{:.0f}", "sim_percent"),
+               ("orch %", 7, "{:.0f}", "orchestrator_percent"), ("router %", 9, "{}", "router_column"),
+               ("coll", 5, "{:d}", "collisions"), ("load", 6, "{:.2f}", "load_at_start")]
     head = " ".join(f"{title:>{width}}" for title, width, _, _ in columns)
     lines = [head, "-" * len(head)]
     for r in rows:
