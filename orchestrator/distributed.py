@@ -528,10 +528,11 @@ def _wait_stopped(pid: int, timeout: float) -> None:
 
 
 def _rss_mb(pid: int) -> float:
-    """Resident memory of a live process (Linux /proc), MB; 0 where unavailable."""
+    """The largest resident memory of a live process so far (Linux /proc ``VmHWM``: exact, however
+    rarely read), MB; 0 where unavailable."""
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
+            if line.startswith("VmHWM:"):
                 return int(line.split()[1]) / 1024
     except (OSError, ValueError, IndexError):
         pass

@@ -113,12 +113,16 @@ def publish_states(states: list[State], publishers: StatePublishers, seq: Sequen
                    relay: NearbyRelay | None = None) -> None:
     """One tick's states from a states' source (in drone order), stamped together, as the one sample
     they are; then, with a range, each agent's Nearby message (``relay``: its step waits on it), and
-    only then each drone's own State on its cell's key (the recorder's and the view's then: at 50
-    drones the 50 puts before them held back every agent's input by milliseconds). The loop's
-    latency counts from the states' stamps."""
+    only then the drones' own State messages on their cells' keys (the recorder's and the view's:
+    at 50 drones the 50 puts before them held back every agent's input by milliseconds). The loop's
+    latency counts from the states' stamps. The first state goes out at once, before the relay: the
+    recorder reads the sender's clock from the quickest states (``state_sender_ahead_ms``), and the
+    relay's milliseconds between stamp and put would read as a clock offset."""
     for state in states:
         seq.stamp(state)
+    if states:
+        publishers.put(states[0], encode(states[0]))
     if relay is not None:
         relay.publish(states)
-    for state in states:
+    for state in states[1:]:
         publishers.put(state, encode(state))

@@ -9,7 +9,7 @@ import pytest
 from agent.factory import make_controller
 from agent.process import AgentProcess
 from swarm_common.bus import BadMessages, BusConfig, TickOrder, free_port, open_session
-from swarm_common.nearby import NearbyRelay
+from swarm_common.nearby import NearbyRelay, publish_states
 from swarm_common.scenario import load_scenario
 from swarm_common.wire import (
     MAX_INT, MAX_PAYLOAD, Keys, Nearby, PlanMsg, Sequencer, State, decode, encode, plan_body_bytes, state_body_bytes,
@@ -46,6 +46,29 @@ def test_each_drone_gets_itself_and_the_drones_within_range_in_drone_order(relay
         "cf1": ["cf1", "cf2", "cf4"], "cf2": ["cf2", "cf1", "cf3", "cf4"], "cf3": ["cf3", "cf2", "cf4"],
         "cf4": ["cf4", "cf1", "cf2", "cf3"]}
     assert all(m.tick == 3 and m.plans == [] for m in msgs.values())  # nobody has planned yet
+
+
+def test_a_ticks_states_are_stamped_together_and_the_agents_messages_go_before_all_but_the_first_state(relay):
+    """The loop's latency counts from the stamps (the sample), so every stamp comes first; each
+    agent's Nearby goes out before the recorder's states (at 50 drones, 50 puts held them back),
+    except the first state: the recorder reads the sender's clock from the quickest state, and the
+    relay's time between stamp and put read as a 10 ms clock offset (at 20 drones)."""
+    events = []
+
+    class Publishers:
+        def put(self, st, payload):
+            assert decode(payload, State).stamp == st.stamp > 0
+            events.append(("state", st.drone))
+
+    stamped = []
+    relay.publish = lambda states: (stamped.extend(s.stamp for s in states), events.append(("relay", len(states))))
+    states = [state(d, 3, x) for d, x in zip(DRONES, (0.0, 0.5, 2.0, 2.4))]
+    publish_states(states, Publishers(), Sequencer(), relay)
+    assert events == [("state", "cf1"), ("relay", 4), ("state", "cf2"), ("state", "cf3"), ("state", "cf4")]
+    assert all(stamp > 0 for stamp in stamped) and len(set(s.seq for s in states)) == 4
+    events.clear()
+    publish_states(states, Publishers(), Sequencer())  # without a range: the states alone, in drone order
+    assert events == [("state", d) for d in DRONES]
 
 
 def test_plans_relayed_are_each_drones_newest_before_the_tick_nearest_first(relay):
