@@ -37,6 +37,9 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--neighbours", type=int, default=3, metavar="K",
                    help="with --comm-radius: the K nearest a controller chooses, whose plans a message must hold "
                         "(default 3)")
+    p.add_argument("--end-with-flight", action="store_true",
+                   help="end once the flight's orchestrator and radio bridge are both gone (swarm fly sets it: a "
+                        "killed orchestrator leaves nothing behind once the radio bridge has landed every drone)")
     add_bus_args(p)
     p.set_defaults(func=cmd_mocap)
 
@@ -78,9 +81,11 @@ def _raise_terminated(signum: int, frame) -> None:
 def cmd_mocap(args: argparse.Namespace) -> int:
     """Run the bridge until SIGINT (exit code 130) or SIGTERM (0)."""
     from mocap_bridge.bridge import MocapBridge
+    from swarm_common.bus import FlightWatch
 
     setup_logging()
     bridge = MocapBridge(config_from_args(args), bus_from_args(args, "mocap"), args.swarm_id)
+    watch = FlightWatch(bridge.session, bridge.keys, bridge.stop) if args.end_with_flight else None
     try:
         # A vendor connect may block holding the GIL, where no Python handler can run: until the
         # source is open, SIGINT and SIGTERM end the process at once (peers see its token go).
@@ -93,4 +98,6 @@ def cmd_mocap(args: argparse.Namespace) -> int:
         return 0
     finally:
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        if watch is not None:
+            watch.close()
         bridge.close()

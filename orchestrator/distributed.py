@@ -267,7 +267,8 @@ def run_distributed(
     try:
         for name, args in commands.items():
             children.spawn(name, args)
-        notice = compile_notice(scenario) if controller == "nmpc" and mode == "decentralized" else None
+        local_agents = controller == "nmpc" and mode == "decentralized" and len(external) < len(drones)
+        notice = compile_notice(scenario) if local_agents else None
         if progress and notice:
             print(notice, file=sys.stderr)
         if external and progress:

@@ -184,7 +184,7 @@ def run_fly(
         try:
             if emulate:
                 children.spawn("emulator", ["emulator", "--crazyflies", str(crazyflies), "--scenario", world_file,
-                                            "--record", str(run_dir / "emulator.jsonl"), *common,
+                                            "--record", str(run_dir / "emulator.jsonl"), "--end-with-flight", *common,
                                             *run.child_bus("emulator"), "--physics", physics,
                                             *[a for h in hide_mocap or [] for a in ("--hide-mocap", h)]])
                 wanted |= {f"emulator/{d}" for d in drones}
@@ -198,7 +198,8 @@ def run_fly(
             children.spawn("mocap", ["mocap", "--source", "bus" if emulate else mocap_source, "--host", mocap_host,
                                      "--crazyflies", str(crazyflies), "--rate", "50",
                                      "--timeout", f"{flight.mocap_timeout / 2:g}",
-                                     "--dt", str(scenario.mission.dt), *relayed, *common, *run.child_bus("mocap")])
+                                     "--dt", str(scenario.mission.dt), "--end-with-flight", *relayed, *common,
+                                     *run.child_bus("mocap")])
             doubled = sorted(controllers_on_bus(session, keys) & set(drones))
             if doubled:  # another agent for one of these drones (left over, another terminal): never two
                 raise ValueError(f"an agent for {', '.join(doubled)} is already on swarm {swarm_id!r}: stop it first")

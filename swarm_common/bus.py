@@ -572,6 +572,52 @@ def watch_liveliness(session: zenoh.Session, key: str, handler: Callable[[zenoh.
     return session.liveliness().declare_subscriber(key, on_zenoh_thread(guarded), history=history)
 
 
+class FlightWatch:
+    """For a process that ``swarm fly`` starts and that would otherwise outlive a killed orchestrator
+    (the mocap bridge, the emulator): ``on_over()``, once, when the flight is over with nobody left
+    to say so, i.e. the orchestrator's and the radio bridge's liveliness tokens both seen, then both
+    gone for ``grace`` s. While the radio bridge is up it may be landing the drones (with this
+    process's states), so nothing ends; it ends itself once every drone is down."""
+
+    ROLES = ("orchestrator", "radio")
+
+    def __init__(self, session: zenoh.Session, keys: Keys, on_over: Callable[[], None], grace: float = 5.0) -> None:
+        self.on_over, self.grace = on_over, grace
+        self.lock = threading.Lock()
+        self.up: dict[str, set[str]] = {role: set() for role in self.ROLES}
+        self.seen: set[str] = set()
+        self.empty_since: float | None = None
+        self.over = threading.Event()
+        self._subs = [watch_liveliness(session, keys.alive(role), lambda sample, role=role: self._on(role, sample),
+                                       history=True) for role in self.ROLES]
+        threading.Thread(target=self._watch, name="flight-watch", daemon=True).start()
+
+    def _on(self, role: str, sample: zenoh.Sample) -> None:
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self.lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.up[role].add(name)
+                self.seen.add(role)
+            else:
+                self.up[role].discard(name)
+            gone = self.seen == set(self.ROLES) and not any(self.up.values())
+            self.empty_since = (self.empty_since or time.monotonic()) if gone else None
+
+    def _watch(self) -> None:
+        while not self.over.wait(0.2):
+            with self.lock:
+                since = self.empty_since
+            if since is not None and time.monotonic() - since >= self.grace:
+                self.over.set()
+                log.warning("the flight's orchestrator and radio bridge have been gone for %.0f s: ending", self.grace)
+                self.on_over()
+
+    def close(self) -> None:
+        self.over.set()
+        for sub in self._subs:
+            sub.undeclare()
+
+
 def subscribe(
     session: zenoh.Session,
     key: str,

@@ -37,12 +37,14 @@ def children_of(pid: int) -> list[tuple[int, str]]:
     return out
 
 
+def alive(proc: tuple[int, str]) -> bool:
+    """Whether the process ``(PID, start time)`` (``children_of``) still runs (a zombie has ended)."""
+    fields = _stat(proc[0])
+    return fields is not None and fields[19] == proc[1] and fields[0] != "Z"
+
+
 def end_processes(procs: list[tuple[int, str]], grace: float = 5.0) -> None:
     """SIGTERM these processes (only these: by PID and start time), SIGKILL those left after ``grace``."""
-    def alive(proc: tuple[int, str]) -> bool:
-        fields = _stat(proc[0])
-        return fields is not None and fields[19] == proc[1] and fields[0] != "Z"  # a zombie has ended
-
     def send(sig: int) -> None:
         for proc in procs:
             if alive(proc):

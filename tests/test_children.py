@@ -73,3 +73,27 @@ def test_the_children_are_measured_once_a_second_in_flight_and_always_at_the_end
     finally:
         child.kill()
         child.wait()
+
+
+def test_a_flights_helper_ends_only_once_the_orchestrator_and_the_radio_bridge_are_both_gone(bus):
+    """``FlightWatch`` (the mocap bridge and the emulator that `swarm fly` starts): never while the
+    radio bridge may be landing, never before both were seen, then after its grace."""
+    import threading
+
+    from swarm_common.bus import FlightWatch
+
+    hub, other = bus
+    keys = Keys("flight-watch")
+    over = threading.Event()
+    watch = FlightWatch(hub, keys, over.set, grace=0.5)
+    try:
+        orchestrator = other.liveliness().declare_token(keys.alive("orchestrator", "fly"))
+        assert not over.wait(1.0)  # the radio bridge not yet seen: the flight is still starting
+        radio = other.liveliness().declare_token(keys.alive("radio", "bridge"))
+        assert wait_until(lambda: watch.seen == {"orchestrator", "radio"})
+        orchestrator.undeclare()  # killed: the radio bridge lands every drone meanwhile
+        assert not over.wait(1.5)
+        radio.undeclare()  # every drone down, the radio bridge ended
+        assert over.wait(5.0)
+    finally:
+        watch.close()

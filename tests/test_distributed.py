@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import children_of, end_processes, wait_until
+from conftest import alive, children_of, end_processes, wait_until
 from orchestrator.distributed import Fault, free_port, run_distributed
 from swarm_common.bus import BusConfig, on_zenoh_thread, open_session
 from swarm_common.runrecord import load_run, recompute_metrics
@@ -406,8 +406,7 @@ def test_sigkill_mid_flight_leaves_a_readable_partial_record(tmp_path, env_with_
         proc.wait(10)
         # Each ends with its run (SIGTERM from the kernel, swarm_common.cli.end_with_launcher): the simulator
         # would fly on to the end of its mission, the agents 10 s on without their states' source.
-        assert wait_until(lambda: not any(_alive(pid) for pid, _ in children), timeout=8.0), \
-            [pid for pid, _ in children if _alive(pid)]
+        assert wait_until(lambda: not any(alive(p) for p in children), timeout=8.0), [p for p in children if alive(p)]
     finally:
         end_processes(children, grace=0.0)  # any left: stopped by PID
     rec = load_run(run_dir)

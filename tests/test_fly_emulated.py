@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from orchestrator.distributed import Fault
-from conftest import children_of, end_processes
+from conftest import alive, children_of, end_processes, wait_until
 from orchestrator.fly import run_fly
 from swarm_common.fleet import Flight
 from simulator.emulator.record import load_record
@@ -227,6 +227,9 @@ def test_a_killed_orchestrator_lands_every_drone(crazyflies, forest, tmp_path):
         assert landed == {"cf1", "cf2", "cf3"}
         assert not any(e.get("what") == "crashed" for e in load_record(record_path))
         assert "orchestrator lost: landing every drone" in (record_path.parent / "logs" / "radio.log").read_text()
+        # Then nothing is left: the radio bridge ends once every drone is down, the mocap bridge and the
+        # emulator 5 s after it (FlightWatch), the agents 10 s after their states' source.
+        assert wait_until(lambda: not any(alive(p) for p in orphans), timeout=40.0), [p for p in orphans if alive(p)]
     finally:
         session.close()
         if fly.poll() is None:

@@ -121,7 +121,10 @@ def cmd_tune_pf(args: argparse.Namespace) -> int:
 def cmd_compare(args: argparse.Namespace) -> int:
     from orchestrator.experiments.compare import run_compare
 
+    from orchestrator.cli import end_like_ctrl_c
+
     scenario = load_from_args(args)  # with --agents applied
+    end_like_ctrl_c(also_sigint=True)  # (SIGTERM stops the run under way as Ctrl-C does: its record kept)
     run_compare(scenario, args.seeds, args.first_seed, not args.realtime, args.runs, args.json)
     return 0
 
@@ -146,8 +149,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         bench_idle(tuple(args.agents), args.duration, bool(args.router), json_path=args.json)
         return 0
     if args.what == "loop":
+        from orchestrator.cli import end_like_ctrl_c
         from orchestrator.experiments.bench import bench_loop
 
+        end_like_ctrl_c(also_sigint=True)  # (SIGTERM ends it as Ctrl-C does: the run stopped, its scratch folder removed)
         if args.peers and args.secure:  # (as swarm run: the secure bus is one router's)
             print("swarm bench loop: --peers and --secure do not combine (secure mode flies through one router)",
                   file=sys.stderr)

@@ -64,14 +64,21 @@ def cmd_emulator(args: argparse.Namespace) -> int:
         stop.set()
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    watch = None
     try:
         emulator.start()
+        if args.end_with_flight:
+            from swarm_common.bus import FlightWatch
+
+            watch = FlightWatch(emulator.session, emulator.keys, stop.set)
         while not stop.wait(0.5):
             if not all(thread.is_alive() for thread in emulator.threads):
                 log.error("an emulator thread died; stopping")
                 return 1
         return 0
     finally:
+        if watch is not None:
+            watch.close()
         emulator.close()
         for s, handler in previous.items():
             signal.signal(s, handler)
@@ -96,6 +103,8 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
                    help=f"CRTP protocol version reported ({PROTOCOL_RANGE[0]}..{PROTOCOL_RANGE[1]}, "
                         f"default {DEFAULT_PROTOCOL}); DRONE=N for one drone")
     add_physics_args(p)
+    p.add_argument("--end-with-flight", action="store_true",
+                   help="end once the flight's orchestrator and radio bridge are both gone (swarm fly --emulate sets it)")
     p.set_defaults(func=cmd_emulator)
 
 
