@@ -417,9 +417,10 @@ def open_bus_run(run_dir: Path, world: World, drones: list[str], bus: BusConfig 
     the recorder (logging to Rerun unless ``view`` is none). Children run in the repository, so
     every path they are given is absolute. ``ends_with_run``: the router and children end if this
     process dies (a simulated run; ``swarm fly`` keeps them, so that the radio bridge lands every
-    drone with the mocap bridge's states, through the router). Secure: ``spawned`` are the identities of the processes
-    this run starts (their certificates must be there, with the orchestrator's and the router's);
-    the run's own router lets in only the agents and ``roles`` (with the orchestrator's)."""
+    drone with the mocap bridge's states, through the router). Secure: ``spawned`` are the
+    identities of the processes this run starts (their certificates must be there, with the
+    orchestrator's and the router's); the run's own router lets in only the agents and ``roles``
+    (with the orchestrator's)."""
     run_dir = run_dir.resolve()
     resolved = world.resolved_scenario()
     (run_dir / "scenario.toml").write_text(resolved.to_toml())

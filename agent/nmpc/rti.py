@@ -28,12 +28,11 @@ from __future__ import annotations
 
 import math
 import time
+from pathlib import Path
 
 import casadi as ca
 import daqp
 import numpy as np
-
-from pathlib import Path
 
 from agent.nmpc.problem import Problem, ProblemShape
 from agent.nmpc.compiled import cache_path, cached_function, jit_options, source_digest

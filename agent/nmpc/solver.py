@@ -11,11 +11,10 @@ from __future__ import annotations
 
 import os
 import time
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
-
-from pathlib import Path
 
 from agent.nmpc import rti
 from agent.nmpc.compiled import cache_path, cached_function, jit_options, source_digest
