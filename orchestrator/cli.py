@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import sys
 from contextlib import contextmanager
 from pathlib import Path
 
 from swarm_common.cli import (
-    add_bus_args, add_scenario_args, add_secure_args, add_solver_arg, at_least, bus_from_args, end_with_launcher,
-    load_from_args, lossy_output, positive_seconds, show_defaults, zenoh_endpoint,
+    add_bus_args, add_scenario_args, add_secure_args, add_solver_arg, at_least, bus_from_args, end_like_ctrl_c,
+    end_with_launcher, load_from_args, lossy_output, positive_seconds, show_defaults, zenoh_endpoint,
 )
 from swarm_common.bus import ROUTED_FROM
 from swarm_common.clock import clock_offset
@@ -152,24 +151,6 @@ def view_mode(args: argparse.Namespace) -> str:
     from orchestrator.view.rerun_view import default_view_mode
 
     return args.view or default_view_mode()
-
-
-def end_like_ctrl_c(also_sigint: bool) -> None:
-    """SIGTERM and SIGHUP end ``swarm run`` / ``swarm fly`` as Ctrl-C does: every child stopped (drones
-    landed first), the run record kept. Once one arrived, further ones are ignored, so nothing cuts
-    that clean-up short (with ``also_sigint``, a second Ctrl-C too; ``swarm fly`` leaves Ctrl-C to
-    its default, and the radio bridge's own second Ctrl-C remains the emergency stop)."""
-    caught = (signal.SIGTERM, signal.SIGHUP, *((signal.SIGINT,) if also_sigint else ()))
-
-    def interrupt(signum: int, frame) -> None:
-        for sig in caught:
-            signal.signal(sig, signal.SIG_IGN)
-        raise KeyboardInterrupt(signal.Signals(signum).name)
-
-    for sig in caught:
-        signal.signal(sig, interrupt)
-
-
 
 
 def routed_run(args: argparse.Namespace, n_agents: int) -> bool:

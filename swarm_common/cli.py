@@ -64,6 +64,22 @@ def end_with_launcher() -> None:
         sys.exit(f"swarm: the run that started this process (pid {launcher}) is gone")
 
 
+def end_like_ctrl_c(also_sigint: bool) -> None:
+    """SIGTERM and SIGHUP end ``swarm run`` / ``swarm fly`` (``compare``, ``bench loop``) as Ctrl-C does:
+    every child stopped (drones landed first), the run record kept. Once one arrived, further ones are ignored, so nothing cuts
+    that clean-up short (with ``also_sigint``, a second Ctrl-C too; ``swarm fly`` leaves Ctrl-C to
+    its default, and the radio bridge's own second Ctrl-C remains the emergency stop)."""
+    caught = (signal.SIGTERM, signal.SIGHUP, *((signal.SIGINT,) if also_sigint else ()))
+
+    def interrupt(signum: int, frame) -> None:
+        for sig in caught:
+            signal.signal(sig, signal.SIG_IGN)
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    for sig in caught:
+        signal.signal(sig, interrupt)
+
+
 def show_defaults(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """``parser`` and every subcommand's parser below it print their options' defaults in --help."""
     raw = issubclass(parser.formatter_class, argparse.RawDescriptionHelpFormatter)

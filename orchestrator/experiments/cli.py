@@ -24,7 +24,9 @@ from orchestrator.experiments.sets import SETS, SWARM_SIZES, ExperimentSet
 from orchestrator.experiments.sweep import DEFAULT_MODELS, MODELS
 from swarm_common.bus import ROUTED_FROM
 from swarm_common.scenario import PLANTS, SOLVERS
-from swarm_common.cli import add_scenario_args, add_secure_args, at_least, load_from_args, positive_seconds
+from swarm_common.cli import (
+    add_scenario_args, add_secure_args, at_least, end_like_ctrl_c, load_from_args, positive_seconds,
+)
 
 def run_experiment(
     exp: ExperimentSet,
@@ -121,8 +123,6 @@ def cmd_tune_pf(args: argparse.Namespace) -> int:
 def cmd_compare(args: argparse.Namespace) -> int:
     from orchestrator.experiments.compare import run_compare
 
-    from orchestrator.cli import end_like_ctrl_c
-
     scenario = load_from_args(args)  # with --agents applied
     end_like_ctrl_c(also_sigint=True)  # (SIGTERM stops the run under way as Ctrl-C does: its record kept)
     run_compare(scenario, args.seeds, args.first_seed, not args.realtime, args.runs, args.json)
@@ -149,7 +149,6 @@ def cmd_bench(args: argparse.Namespace) -> int:
         bench_idle(tuple(args.agents), args.duration, bool(args.router), json_path=args.json)
         return 0
     if args.what == "loop":
-        from orchestrator.cli import end_like_ctrl_c
         from orchestrator.experiments.bench import bench_loop
 
         end_like_ctrl_c(also_sigint=True)  # (SIGTERM ends it as Ctrl-C does: the run stopped, its scratch folder removed)
