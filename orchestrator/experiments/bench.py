@@ -208,7 +208,6 @@ def loop_row(info: dict, n: int, dt: float, collisions: int) -> dict:
             "solve_median_ms": info["solve_time_s"]["median"] * 1e3,
             "solve_p99_ms": info["solve_time_s"]["p99"] * 1e3,
             "cpu_per_agent": float(np.mean(agents)), "cpu_sim": info["cpu_fraction"].get("sim", 0.0),
-            "sim_percent": 100 * info["cpu_fraction"].get("sim", float("nan")),
             "orchestrator_percent": 100 * info["cpu_fraction"].get("orchestrator", float("nan")),  # recorder, run loop
             "router_percent": 100 * info["cpu_fraction"].get("router", 0.0),  # the run's router (secure, routed)
             "cpu_ms_per_step": float(np.mean(agents)) * dt * 1e3,
@@ -233,6 +232,7 @@ def format_loop_table(rows: list[dict]) -> str:
     head = " ".join(f"{title:>{width}}" for title, width, _, _ in columns)
     lines = [head, "-" * len(head)]
     for r in rows:
-        r = {**r, "router_column": f"{r['router_percent']:.0f}" if r.get("routed") else "peers"}
+        r = {**r, "router_column": f"{r['router_percent']:.0f}" if r.get("routed") else "peers",
+             "sim_percent": 100 * r.get("cpu_sim", float("nan"))}
         lines.append(" ".join(f"{fmt.format(r.get(key, float('nan'))):>{width}}" for _, width, fmt, key in columns))
     return "\n".join(lines)
