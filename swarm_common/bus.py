@@ -82,8 +82,7 @@ class BusConfig:
                            "and access-control settings (docs/security.md)")
         if self.config_file:
             return zenoh.Config.from_file(self.config_file)
-        conf = zenoh.Config()
-        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf = _base_config()
         if self.secure:
             if not self.identity:
                 raise BusError("secure bus: this process has no identity (a bug: BusConfig.as_identity)")
@@ -204,17 +203,28 @@ class StatePublishers:
             pub.put(payload)
 
 
+def _base_config() -> zenoh.Config:
+    """What every session and router of ours sets, whatever its role: no multicast scouting (the
+    endpoints are given) and no shared memory. With it, Zenoh carries messages of 3 KB and more
+    (a Nearby at 50 agents) through shared memory, and a watchdog thread in each process, with
+    the ``net`` runtime's, woke about four times per control step of an agent: 0.1 ms of its CPU
+    and a switch each time, and 17 MB of each agent's memory, the pool's (docs/nmpc.md, 2026-12-18, evening)."""
+    conf = zenoh.Config()
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("transport/shared_memory/enabled", "false")
+    return conf
+
+
 def router_config(listen: list[str], pki: str | None = None, access_control: dict | None = None,
                   connect: list[str] | None = None) -> zenoh.Config:
     """A Zenoh router listening on ``listen`` endpoints (no multicast scouting), joined to the
     routers at ``connect`` (a router per host); with ``pki``, on mutually authenticated TLS only,
     as identity ``router``, enforcing ``access_control``."""
-    conf = zenoh.Config()
+    conf = _base_config()
     conf.insert_json5("mode", '"router"')
     conf.insert_json5("listen/endpoints", json.dumps(listen))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
-    conf.insert_json5("scouting/multicast/enabled", "false")
     if pki is not None:
         from swarm_common.security import Pki
 

@@ -3,6 +3,7 @@ log that cannot be written. Otherwise its liveliness token would stay, and other
 
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -106,3 +107,63 @@ def test_a_reader_that_stops_early_ends_the_command_quietly(env_with_repo):
     finally:
         os.close(write)
     assert done.returncode == 141 and done.stderr == "", done.stderr  # as a Unix tool ends on SIGPIPE
+
+
+
+BIG_MESSAGES = """
+import json, os, sys, time
+import zenoh
+from swarm_common.bus import BusConfig, open_session
+kind, role, port = sys.argv[1], sys.argv[2], int(sys.argv[3])
+if kind == "ours":
+    session = open_session(BusConfig(hub_port=port, is_hub=role == "hub"))
+else:  # Zenoh's defaults, on the same endpoints
+    conf = zenoh.Config()
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}" if role == "hub" else "tcp/127.0.0.1:0"]))
+    conf.insert_json5("connect/endpoints", json.dumps([] if role == "hub" else [f"tcp/127.0.0.1:{port}"]))
+    session = zenoh.open(conf)
+if role == "hub":
+    publisher = session.declare_publisher("t/big")
+    for _ in range(40):
+        publisher.put(bytes(8000))  # (a Nearby at 50 agents is 3-8 KB)
+        time.sleep(0.1)
+else:
+    got = []
+    subscriber = session.declare_subscriber("t/big", lambda sample: got.append(len(sample.payload)))
+    time.sleep(2.0)
+    print(len(got), ",".join(open(f"/proc/self/task/{t}/comm").read().strip() for t in os.listdir("/proc/self/task")))
+os._exit(0)  # (no close: zenoh-python's callback thread would keep a process with default settings alive)
+"""
+
+
+@pytest.mark.parametrize("kind", ["default", "ours"])
+def test_our_sessions_keep_no_shared_memory_threads(env_with_repo, kind):
+    """Zenoh's shared memory carries messages of 3 KB and more (a Nearby at 50 agents) between
+    processes, with a watchdog thread in each: our sessions turn it off (``_base_config``). Zenoh's
+    defaults, with the same messages, show the check sees the thread where there is one."""
+    from swarm_common.bus import free_port
+
+    port = free_port()
+    hub = subprocess.Popen([sys.executable, "-c", BIG_MESSAGES, kind, "hub", str(port)], env=env_with_repo)
+    try:
+        time.sleep(0.7)
+        done = subprocess.run([sys.executable, "-c", BIG_MESSAGES, kind, "peer", str(port)], env=env_with_repo,
+                              capture_output=True, timeout=60, text=True)
+    finally:
+        hub.kill()
+        hub.wait(timeout=10)
+    assert done.returncode == 0, done.stderr[-2000:]
+    received, threads = done.stdout.strip().splitlines()[-1].split(" ", 1)
+    assert int(received) >= 5, done.stdout
+    assert any(name.startswith("Watchdog") for name in threads.split(",")) == (kind == "default"), threads
+
+
+def test_our_routers_keep_no_shared_memory_either():
+    import json
+
+    from swarm_common.bus import router_config
+
+    settings = json.loads(str(router_config(["tcp/127.0.0.1:0"])))
+    assert settings["transport"]["shared_memory"]["enabled"] is False
+    assert settings["scouting"]["multicast"]["enabled"] is False
