@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import signal
 import shutil
 import subprocess
@@ -263,6 +264,7 @@ def run_distributed(
                                                             "bad_reasons": recorder.bad.reasons()}).start()
     startup = flight_wall = 0.0
     cpu: dict[str, float] = {}
+    cpu_threads: dict[str, dict[str, float]] = {}
     failure: BaseException | None = None
     try:
         for name, args in commands.items():
@@ -313,6 +315,7 @@ def run_distributed(
         if progress:
             line.show(f"  t = {recorder.last_tick * dt:5.1f} s  messages {recorder.messages}  (flight over)", final=True)
         flight_wall, cpu = children.cpu_fractions()
+        cpu_threads = children.cpu_by_thread()
         if not recorder.wait_last_states(10.0):
             print(f"the last states (tick {recorder.done_tick}) did not all reach the recorder within 10 s; "
                   "the record ends earlier", file=sys.stderr)
@@ -337,7 +340,7 @@ def run_distributed(
         **about, "wall_time_s": wall, "flight_wall_time_s": flight_wall,
         "messages_recorded": recorder.messages, "messages_per_second": recorder.messages / flight_wall if flight_wall > 0 else None,
         "startup_s": startup, "loop_latency": recorder.loop_latency(dt), "cpu_fraction": cpu,
-        "rss_mb": children.rss_mb, "received_per_second": recorder.received_per_second(),
+        "cpu_by_thread": cpu_threads, "rss_mb": children.rss_mb, "received_per_second": recorder.received_per_second(),
         "intake": recorder.intake(), "clock_offsets": recorder.clock_offsets(),
         "traffic_per_host": recorder.traffic_per_host(),
         "solve_time_s": timing_stats(trajectory.extra["solve_time"], trajectory.extra["status"]),
@@ -550,6 +553,27 @@ def _cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _thread_cpu(pid: int) -> dict[str, float]:
+    """A live process's CPU time (s) per kind of thread: its threads' names without a trailing
+    ``-<n>`` (Zenoh's runtimes are ``rx-0``, ``rx-1``, ``tx-0``...; the main thread is ``python``),
+    threads alive now only; {} where unavailable. From Linux's ``schedstat`` (nanoseconds: a
+    thread's ``stat`` counts 10 ms ticks, coarser than a sending thread's whole flight)."""
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return {}
+    out: dict[str, float] = {}
+    for tid in tids:
+        try:
+            name = Path(f"/proc/{pid}/task/{tid}/comm").read_text().strip()
+            on_cpu = int(Path(f"/proc/{pid}/task/{tid}/schedstat").read_text().split()[0]) / 1e9
+        except (OSError, ValueError, IndexError):
+            continue  # (a thread that ended meanwhile, or a kernel without schedstat)
+        kind = re.sub(r"-\d+$", "", name)
+        out[kind] = out.get(kind, 0.0) + on_cpu
+    return out
+
+
 class Children:
     """A run's child processes: spawned with a log each, watched through their liveliness
     tokens, faults injected on request, and always stopped (stop command, SIGTERM, SIGKILL)."""
@@ -562,6 +586,7 @@ class Children:
         self.alive: set[str] = set()  # "<role>/<name>" of every live token
         self.changed = threading.Condition()
         self._cpu_start: dict[str, tuple[float, float]] = {}  # name -> (wall, cpu seconds)
+        self._threads_start: dict[str, tuple[float, dict[str, float]]] = {}  # name -> (wall, per kind of thread)
         self._cpu_last: dict[str, tuple[float, float]] = {}
         self.rss_mb: dict[str, float] = {}  # the largest resident memory seen per child
         self._sampled_at = -math.inf  # perf_counter time of the last reading (``sample_cpu``)
@@ -675,6 +700,7 @@ class Children:
         now = time.perf_counter()
         self._cpu_start = {n: (now, _cpu_seconds(p.pid)) for n, p in {**self.procs, **self.observed}.items()}
         self._cpu_last = dict(self._cpu_start)
+        self._threads_start = {n: (now, _thread_cpu(p.pid)) for n, p in {**self.procs, **self.observed}.items()}
         self._own_cpu_start = (now, time.process_time())
 
     def sample_cpu(self, min_gap: float = CPU_SAMPLE_GAP) -> None:
@@ -704,6 +730,22 @@ class Children:
             t0, c0 = self._own_cpu_start
             out["orchestrator"] = (time.process_time() - c0) / max(time.perf_counter() - t0, 1e-9)
         return wall, out
+
+    def cpu_by_thread(self) -> dict[str, dict[str, float]]:
+        """Each live child's CPU use since ``start_cpu_clock`` per kind of thread (``_thread_cpu``),
+        share of one core: where a process's time goes (its main thread, Zenoh's receiving and
+        sending threads). Read twice only, at the start and now (50 agents' threads once a second
+        would cost what ``sample_cpu``'s gap saves); a thread that ended between counts nowhere."""
+        out = {}
+        now = time.perf_counter()
+        for name, proc in {**self.procs, **self.observed}.items():
+            if proc.poll() is not None or name not in self._threads_start:
+                continue
+            t0, start = self._threads_start[name]
+            if now > t0:
+                out[name] = {kind: (cpu - start.get(kind, 0.0)) / (now - t0)
+                             for kind, cpu in sorted(_thread_cpu(proc.pid).items())}
+        return out
 
     def exit_codes(self) -> dict[str, int | None]:
         return {name: p.returncode for name, p in self.procs.items()}

@@ -3,7 +3,9 @@
 import numpy as np
 import pytest
 
-from orchestrator.experiments.bench import BenchCase, case_scenario, format_loop_table, through_router
+from orchestrator.experiments.bench import (
+    BenchCase, agent_threads, case_scenario, format_loop_table, format_threads, through_router,
+)
 from swarm_common.bus import ROUTED_FROM
 from swarm_common.scenario import load_scenario
 
@@ -31,6 +33,18 @@ def test_loop_table_columns_stay_apart_with_large_numbers():
     assert line.split() == ["50", "5775", "5775", "5945.5", "30279.3", "39417.0", "122.8", "1020.3", "3.8",
                             "86", "34.4", "95", "102", "118", "123", "0", "47.25"]
     assert peers.split()[-3] == "peers" and len(line) == len(head) == len(peers)
+
+
+def test_an_agents_cpu_by_thread_is_the_mean_over_the_agents_in_ms_per_step():
+    by_thread = {"cf1": {"python": 0.02, "rx": 0.008}, "cf2": {"python": 0.01, "tx": 0.002},
+                 "sim": {"python": 0.5}, "router": {"rx": 0.3}}  # (shares of one core; not agents)
+    threads = agent_threads(by_thread, dt=0.1)
+    assert list(threads) == ["python", "rx", "tx"]  # most first
+    assert threads["python"] == pytest.approx(1.5) and threads["rx"] == pytest.approx(0.4)
+    assert threads["tx"] == pytest.approx(0.1)  # (cf1 had none: 0 in its mean)
+    line = format_threads({"agents": 2, "agent_threads_ms_per_step": threads})
+    assert line == "  2 agents, CPU per step by thread (ms): python 1.50, rx 0.40, tx 0.10"
+    assert format_threads({"agents": 2}).endswith("not measured")  # (a record from before the field)
 
 
 def test_bench_loop_flies_as_swarm_run_does_unless_told():

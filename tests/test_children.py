@@ -75,6 +75,44 @@ def test_the_children_are_measured_once_a_second_in_flight_and_always_at_the_end
         child.wait()
 
 
+WORKERS = """
+import ctypes, sys, threading, time
+def work(name, cpu):
+    ctypes.CDLL(None).prctl(15, name.encode())  # PR_SET_NAME: as Zenoh names its runtimes' threads
+    end = time.thread_time() + cpu
+    while time.thread_time() < end:
+        pass
+    print(name, flush=True)
+    time.sleep(60)
+for name, cpu in (("busy-0", 0.3), ("busy-1", 0.3), ("idle-0", 0.0)):
+    threading.Thread(target=work, args=(name, cpu), daemon=True).start()
+time.sleep(60)
+"""
+
+
+def test_a_childs_cpu_is_split_by_its_kinds_of_thread(bus, tmp_path):
+    """``cpu_by_thread``: each kind of thread's CPU (Zenoh's ``rx-0`` and ``rx-1`` are one kind,
+    ``rx``) since the clock's start, none of what came before it."""
+    import subprocess
+    import sys
+
+    hub, _ = bus
+    children = Children(hub, Keys("children-test"), tmp_path)
+    child = subprocess.Popen([sys.executable, "-c", WORKERS], stdout=subprocess.PIPE, text=True)
+    try:
+        children.observe("workers", child)
+        children.start_cpu_clock()  # (before the workers' work, which then counts)
+        assert sorted(child.stdout.readline().strip() for _ in range(3)) == ["busy-0", "busy-1", "idle-0"]
+        cpu = children.cpu_by_thread()["workers"]  # (shares of one core, all over the same wall time)
+        assert {"busy", "idle", "python"} <= set(cpu) and not any(kind[-2:] in ("-0", "-1") for kind in cpu), cpu
+        assert cpu["busy"] > 10 * cpu["idle"] and cpu["busy"] > 5 * cpu["python"]  # (two workers' 0.6 s, one kind)
+        children.start_cpu_clock()  # a new start: what the workers did before counts no more
+        assert children.cpu_by_thread()["workers"]["busy"] < 0.1 * cpu["busy"]
+    finally:
+        child.kill()
+        child.wait()
+
+
 def test_a_flights_helper_ends_only_once_the_orchestrator_and_the_radio_bridge_are_both_gone(bus):
     """``FlightWatch`` (the mocap bridge and the emulator that `swarm fly` starts): never while the
     radio bridge may be landing, never before both were seen, then after its grace."""

@@ -182,6 +182,8 @@ def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = 
                      "routed": via_router or bool(pki), "load_at_start": load})
         print(format_loop_table(rows[-1:]).splitlines()[-1], file=sys.stderr)
     print(format_loop_table(rows))
+    for row in rows:
+        print(format_threads(row))
     if json_path:
         with open(json_path, "w") as fh:
             json.dump({"scenario": scenario_name, "seed": seed, "duration_s": duration, "secure": bool(pki),
@@ -214,7 +216,23 @@ def loop_row(info: dict, n: int, dt: float, collisions: int) -> dict:
             "rss_mb_per_agent": float(np.mean(rss)) if rss else float("nan"),
             "startup_s": info["startup_s"],
             "received_per_agent_per_s": float(np.mean(intake)) if intake else float("nan"),
-            "messages_per_s": info["messages_per_second"], "collisions": collisions}
+            "messages_per_s": info["messages_per_second"], "collisions": collisions,
+            "agent_threads_ms_per_step": agent_threads(info.get("cpu_by_thread", {}), dt)}
+
+
+def agent_threads(by_thread: dict[str, dict[str, float]], dt: float) -> dict[str, float]:
+    """An agent's CPU per control step (ms) per kind of thread (run.json's ``cpu_by_thread``), the
+    mean over the agents; most first."""
+    agents = [kinds for name, kinds in by_thread.items() if name.startswith("cf")]
+    kinds = {kind for one in agents for kind in one}
+    means = {kind: float(np.mean([one.get(kind, 0.0) for one in agents])) * dt * 1e3 for kind in kinds}
+    return dict(sorted(means.items(), key=lambda kv: -kv[1]))
+
+
+def format_threads(row: dict) -> str:
+    """One line: where an agent's CPU per step went, by thread (those above 0.01 ms)."""
+    parts = [f"{kind} {ms:.2f}" for kind, ms in row.get("agent_threads_ms_per_step", {}).items() if ms >= 0.01]
+    return f"  {row['agents']} agents, CPU per step by thread (ms): {', '.join(parts) or 'not measured'}"
 
 
 def format_loop_table(rows: list[dict]) -> str:
