@@ -65,7 +65,7 @@ def add_fleet_args(p: argparse.ArgumentParser) -> None:
 def cmd_router(args: argparse.Namespace) -> int:
     import zenoh
 
-    from swarm_common.bus import router_config
+    from swarm_common.bus import config_from_file, router_config
     from swarm_common.security import ROLES, Pki, access_control
 
     setup_logging()
@@ -80,7 +80,7 @@ def cmd_router(args: argparse.Namespace) -> int:
                          "--connect to another router does not combine with it")
     listen = args.listen or [DEFAULT_SECURE_ENDPOINT if args.secure else DEFAULT_ROUTER_ENDPOINT]
     if args.zenoh_config:
-        conf = zenoh.Config.from_file(args.zenoh_config)
+        conf = config_from_file(args.zenoh_config)
         listen = [f"what {args.zenoh_config} says"]
     elif args.secure:
         plain = [e for e in listen if not e.startswith("tls/")]

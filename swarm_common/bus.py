@@ -81,7 +81,7 @@ class BusConfig:
             raise BusError("--secure and --zenoh-config do not combine: a config file would replace the TLS "
                            "and access-control settings (docs/security.md)")
         if self.config_file:
-            return zenoh.Config.from_file(self.config_file)
+            return config_from_file(self.config_file)
         conf = _base_config()
         if self.secure:
             if not self.identity:
@@ -207,11 +207,26 @@ def _base_config() -> zenoh.Config:
     """What every session and router of ours sets, whatever its role: no multicast scouting (the
     endpoints are given) and no shared memory. With it, Zenoh carries messages of 3 KB and more
     (a Nearby at 50 agents) through shared memory, and a watchdog thread in each process, with
-    the ``net`` runtime's, woke about four times per control step of an agent: 0.1 ms of its CPU
-    and a switch each time, and 17 MB of each agent's memory, the pool's (docs/nmpc.md, 2026-12-18, evening)."""
+    the ``net`` runtime's, woke about four times per control step of an agent (0.1 ms of its CPU),
+    and each process mapped the 16 MB pool (docs/nmpc.md, 2026-12-18, evening)."""
     conf = zenoh.Config()
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("transport/shared_memory/enabled", "false")
+    return conf
+
+
+def config_from_file(path: str | Path) -> zenoh.Config:
+    """A user's Zenoh config file (``--zenoh-config``), as written, except that shared memory is off
+    when the file does not mention ``shared_memory`` (as in every other mode, ``_base_config``).
+    Raises BusError naming the file, with Zenoh's whole message, when it cannot be read."""
+    try:
+        text = Path(path).read_text()
+        conf = zenoh.Config.from_file(str(path))
+    except (OSError, zenoh.ZError) as exc:
+        why = str(exc).split(" at /")[0].strip() if isinstance(exc, zenoh.ZError) else exc.strerror or str(exc)
+        raise BusError(f"cannot read the Zenoh config {path}: {why}") from None
+    if "shared_memory" not in text:
+        conf.insert_json5("transport/shared_memory/enabled", "false")
     return conf
 
 

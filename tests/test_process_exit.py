@@ -167,3 +167,24 @@ def test_our_routers_keep_no_shared_memory_either():
     settings = json.loads(str(router_config(["tcp/127.0.0.1:0"])))
     assert settings["transport"]["shared_memory"]["enabled"] is False
     assert settings["scouting"]["multicast"]["enabled"] is False
+
+
+def test_a_users_config_file_gets_shared_memory_off_unless_it_says_otherwise(tmp_path):
+    import json
+
+    from swarm_common.bus import BusConfig, BusError, config_from_file
+
+    silent = tmp_path / "silent.json5"
+    silent.write_text('{ mode: "peer", scouting: { multicast: { enabled: false } } }')
+    settings = json.loads(str(BusConfig(hub_port=7447, config_file=str(silent)).zenoh_config()))
+    assert settings["transport"]["shared_memory"]["enabled"] is False and settings["mode"] == "peer"
+    chosen = tmp_path / "chosen.json5"
+    chosen.write_text("{ transport: { shared_memory: { enabled: true } } }")
+    assert json.loads(str(config_from_file(chosen)))["transport"]["shared_memory"]["enabled"] is True
+    broken = tmp_path / "broken.json5"
+    broken.write_text('{ mode: "peer", transport: { shared_memory: { enabled: fals } } }')
+    with pytest.raises(BusError, match="cannot read the Zenoh config .*broken.json5: .+") as err:
+        config_from_file(broken)
+    assert len(str(err.value)) > len(f"cannot read the Zenoh config {broken}: ") + 10  # (Zenoh's whole message)
+    with pytest.raises(BusError, match="cannot read the Zenoh config .*missing.json5: No such file"):
+        config_from_file(tmp_path / "missing.json5")
