@@ -14,6 +14,7 @@ import json
 import logging
 import math
 import random
+import re
 import socket
 import threading
 import time
@@ -205,27 +206,33 @@ class StatePublishers:
 
 def _base_config() -> zenoh.Config:
     """What every session and router of ours sets, whatever its role: no multicast scouting (the
-    endpoints are given) and no shared memory. With it, Zenoh carries messages of 3 KB and more
-    (a Nearby at 50 agents) through shared memory, and a watchdog thread in each process, with
-    the ``net`` runtime's, woke about four times per control step of an agent (0.1 ms of its CPU),
-    and each process mapped the 16 MB pool (docs/nmpc.md, 2026-12-18, evening)."""
+    endpoints are given) and no shared memory. With shared memory on, Zenoh carries messages of
+    3 KB and more (a Nearby at 50 agents) through a 16 MB pool that each process maps, and from the
+    first such message on, each process keeps watchdog threads and its ``net`` runtime on timers
+    of about 20 wakeups a second each, traffic or not: in an agent at 10 Hz, four wakeups and 0.1 ms
+    of CPU per control step (docs/nmpc.md, 2026-12-18, evening)."""
     conf = zenoh.Config()
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("transport/shared_memory/enabled", "false")
     return conf
 
 
+_SETS_SHARED_MEMORY = re.compile(r"""["']?shared_memory["']?\s*:\s*\{[^{}]*?["']?enabled["']?\s*:""")
+_JSON5_COMMENT = re.compile(r"//[^\n]*|/\*.*?\*/", re.S)
+
+
 def config_from_file(path: str | Path) -> zenoh.Config:
     """A user's Zenoh config file (``--zenoh-config``), as written, except that shared memory is off
-    when the file does not mention ``shared_memory`` (as in every other mode, ``_base_config``).
-    Raises BusError naming the file, with Zenoh's whole message, when it cannot be read."""
+    unless the file sets ``transport: { shared_memory: { enabled: ... } }`` itself (as in every other
+    mode, ``_base_config``). Raises BusError naming the file, with Zenoh's whole message, when it
+    cannot be read."""
     try:
         text = Path(path).read_text()
         conf = zenoh.Config.from_file(str(path))
     except (OSError, zenoh.ZError) as exc:
         why = str(exc).split(" at /")[0].strip() if isinstance(exc, zenoh.ZError) else exc.strerror or str(exc)
         raise BusError(f"cannot read the Zenoh config {path}: {why}") from None
-    if "shared_memory" not in text:
+    if not _SETS_SHARED_MEMORY.search(_JSON5_COMMENT.sub("", text)):
         conf.insert_json5("transport/shared_memory/enabled", "false")
     return conf
 

@@ -7,6 +7,7 @@ import time
 
 import pytest
 
+from swarm_common.bus import BusConfig
 from swarm_common.cli import LossyStream
 
 pytestmark = pytest.mark.slow  # processes: `make test-fast` skips them
@@ -109,7 +110,6 @@ def test_a_reader_that_stops_early_ends_the_command_quietly(env_with_repo):
     assert done.returncode == 141 and done.stderr == "", done.stderr  # as a Unix tool ends on SIGPIPE
 
 
-
 BIG_MESSAGES = """
 import json, os, sys, time
 import zenoh
@@ -133,7 +133,7 @@ else:
     subscriber = session.declare_subscriber("t/big", lambda sample: got.append(len(sample.payload)))
     time.sleep(2.0)
     print(len(got), ",".join(open(f"/proc/self/task/{t}/comm").read().strip() for t in os.listdir("/proc/self/task")))
-os._exit(0)  # (no close: zenoh-python's callback thread would keep a process with default settings alive)
+os._exit(0)  # (an unclosed session's callback subscriber would hold up the interpreter's exit)
 """
 
 
@@ -159,14 +159,23 @@ def test_our_sessions_keep_no_shared_memory_threads(env_with_repo, kind):
     assert any(name.startswith("Watchdog") for name in threads.split(",")) == (kind == "default"), threads
 
 
-def test_our_routers_keep_no_shared_memory_either():
+def test_every_kind_of_session_and_router_of_ours_has_shared_memory_off(tmp_path):
+    """The hub, a peer, a client of routers, a secure client and a router: the test above runs
+    only a peer and the hub, and a peer of a hub with shared memory on would keep none either."""
     import json
 
     from swarm_common.bus import router_config
+    from swarm_common.security import Pki
 
-    settings = json.loads(str(router_config(["tcp/127.0.0.1:0"])))
-    assert settings["transport"]["shared_memory"]["enabled"] is False
-    assert settings["scouting"]["multicast"]["enabled"] is False
+    pki = Pki(tmp_path / "pki")
+    pki.init(["router", "agent-cf1"], ())
+    buses = [BusConfig(hub_port=7447, is_hub=True), BusConfig(hub_port=7447),
+             BusConfig(hub_port=7447, connect=("tcp/127.0.0.1:7447",)),
+             BusConfig(hub_port=7447, pki=str(pki.root), identity="agent-cf1")]
+    for settings in [json.loads(str(bus.zenoh_config())) for bus in buses] + [json.loads(str(router_config(
+            ["tcp/127.0.0.1:0"]))), json.loads(str(router_config(["tls/127.0.0.1:0"], str(pki.root))))]:
+        assert settings["transport"]["shared_memory"]["enabled"] is False
+        assert settings["scouting"]["multicast"]["enabled"] is False
 
 
 def test_a_users_config_file_gets_shared_memory_off_unless_it_says_otherwise(tmp_path):
@@ -181,6 +190,9 @@ def test_a_users_config_file_gets_shared_memory_off_unless_it_says_otherwise(tmp
     chosen = tmp_path / "chosen.json5"
     chosen.write_text("{ transport: { shared_memory: { enabled: true } } }")
     assert json.loads(str(config_from_file(chosen)))["transport"]["shared_memory"]["enabled"] is True
+    mentioned = tmp_path / "mentioned.json5"  # (a comment, or another of its settings, is no choice)
+    mentioned.write_text('// shared_memory: later\n{ transport: { shared_memory: { mode: "lazy" } } }')
+    assert json.loads(str(config_from_file(mentioned)))["transport"]["shared_memory"]["enabled"] is False
     broken = tmp_path / "broken.json5"
     broken.write_text('{ mode: "peer", transport: { shared_memory: { enabled: fals } } }')
     with pytest.raises(BusError, match="cannot read the Zenoh config .*broken.json5: .+") as err:
