@@ -204,6 +204,13 @@ class StatePublishers:
             pub.put(payload)
 
 
+# Batches of 64 KB a link may queue for sending at the data priority (Zenoh's default: 2, its most: 16).
+# Without shared memory a tick's burst from the states' source is the whole of its 50 Nearby messages
+# and 50 states, ~300 KB at 50 agents: with 2 batches the rest was dropped (25-32 ticks of states
+# missing from the record per 30 s flight). Lazily allocated: only a burst uses them.
+TX_DATA_BATCHES = 16
+
+
 def _base_config() -> zenoh.Config:
     """What every session and router of ours sets, whatever its role: no multicast scouting (the
     endpoints are given) and no shared memory. With shared memory on, Zenoh carries messages of
@@ -214,6 +221,7 @@ def _base_config() -> zenoh.Config:
     conf = zenoh.Config()
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("transport/shared_memory/enabled", "false")
+    conf.insert_json5("transport/link/tx/queue/size/data", str(TX_DATA_BATCHES))
     return conf
 
 

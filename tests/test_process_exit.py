@@ -161,10 +161,11 @@ def test_our_sessions_keep_no_shared_memory_threads(env_with_repo, kind):
 
 def test_every_kind_of_session_and_router_of_ours_has_shared_memory_off(tmp_path):
     """The hub, a peer, a client of routers, a secure client and a router: the test above runs
-    only a peer and the hub, and a peer of a hub with shared memory on would keep none either."""
+    only a peer and the hub, and a peer of a hub with shared memory on would keep none either.
+    Each also queues enough to send a tick's burst whole (``TX_DATA_BATCHES``)."""
     import json
 
-    from swarm_common.bus import router_config
+    from swarm_common.bus import TX_DATA_BATCHES, router_config
     from swarm_common.security import Pki
 
     pki = Pki(tmp_path / "pki")
@@ -176,6 +177,8 @@ def test_every_kind_of_session_and_router_of_ours_has_shared_memory_off(tmp_path
             ["tcp/127.0.0.1:0"]))), json.loads(str(router_config(["tls/127.0.0.1:0"], str(pki.root))))]:
         assert settings["transport"]["shared_memory"]["enabled"] is False
         assert settings["scouting"]["multicast"]["enabled"] is False
+        assert settings["transport"]["link"]["tx"]["queue"]["size"]["data"] == TX_DATA_BATCHES > 2  # (a tick's
+        # burst without shared memory: Zenoh's 2 batches dropped states at 50 agents)
 
 
 def test_a_users_config_file_gets_shared_memory_off_unless_it_says_otherwise(tmp_path):
