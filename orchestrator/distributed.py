@@ -265,6 +265,7 @@ def run_distributed(
     startup = flight_wall = 0.0
     cpu: dict[str, float] = {}
     cpu_threads: dict[str, dict[str, float]] = {}
+    pss: dict[str, float] = {}
     failure: BaseException | None = None
     try:
         for name, args in commands.items():
@@ -315,7 +316,7 @@ def run_distributed(
         if progress:
             line.show(f"  t = {recorder.last_tick * dt:5.1f} s  messages {recorder.messages}  (flight over)", final=True)
         flight_wall, cpu = children.cpu_fractions()
-        cpu_threads = children.cpu_by_thread()
+        cpu_threads, pss = children.cpu_by_thread(), children.pss_mb()
         if not recorder.wait_last_states(10.0):
             print(f"the last states (tick {recorder.done_tick}) did not all reach the recorder within 10 s; "
                   "the record ends earlier", file=sys.stderr)
@@ -340,7 +341,7 @@ def run_distributed(
         **about, "wall_time_s": wall, "flight_wall_time_s": flight_wall,
         "messages_recorded": recorder.messages, "messages_per_second": recorder.messages / flight_wall if flight_wall > 0 else None,
         "startup_s": startup, "loop_latency": recorder.loop_latency(dt), "cpu_fraction": cpu,
-        "cpu_by_thread": cpu_threads, "rss_mb": children.rss_mb, "received_per_second": recorder.received_per_second(),
+        "cpu_by_thread": cpu_threads, "rss_mb": children.rss_mb, "pss_mb": pss, "received_per_second": recorder.received_per_second(),
         "intake": recorder.intake(), "clock_offsets": recorder.clock_offsets(),
         "traffic_per_host": recorder.traffic_per_host(),
         "solve_time_s": timing_stats(trajectory.extra["solve_time"], trajectory.extra["status"]),
@@ -538,6 +539,20 @@ def _rss_mb(pid: int) -> float:
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
             if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return 0.0
+
+
+def _pss_mb(pid: int) -> float:
+    """A live process's proportional set size now (Linux /proc ``smaps_rollup``: its resident pages,
+    each shared one split between the processes that map it), MB; 0 where unavailable. What N
+    agents take of the machine's memory together is N times this, not N times their RSS: 50 agents
+    share their libraries' pages."""
+    try:
+        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+            if line.startswith("Pss:"):
                 return int(line.split()[1]) / 1024
     except (OSError, ValueError, IndexError):
         pass
@@ -746,6 +761,12 @@ class Children:
                 out[name] = {kind: (cpu - start.get(kind, 0.0)) / (now - t0)
                              for kind, cpu in sorted(_thread_cpu(proc.pid).items())}
         return out
+
+    def pss_mb(self) -> dict[str, float]:
+        """Each live child's proportional set size now (``_pss_mb``), MB: read once, at the end of the
+        flight (the kernel walks the process's page tables for it)."""
+        return {name: _pss_mb(proc.pid) for name, proc in {**self.procs, **self.observed}.items()
+                if proc.poll() is None}
 
     def exit_codes(self) -> dict[str, int | None]:
         return {name: p.returncode for name, p in self.procs.items()}

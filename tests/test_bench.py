@@ -27,11 +27,11 @@ def test_a_swarm_hearing_everyone_grows_its_box_as_the_cube_root():
 def test_loop_table_columns_stay_apart_with_large_numbers():
     row = {"agents": 50, "steps": 5775, "missed": 5775, "median_ms": 5945.5, "p99_ms": 30279.3, "max_ms": 39417.0,
            "solve_median_ms": 122.8, "solve_p99_ms": 1020.3, "cpu_ms_per_step": 3.8, "rss_mb_per_agent": 86.0,
-           "startup_s": 34.4, "received_per_agent_per_s": 95.0, "cpu_sim": 1.016, "orchestrator_percent": 118.0,
+           "pss_mb_per_agent": 41.0, "startup_s": 34.4, "received_per_agent_per_s": 95.0, "cpu_sim": 1.016, "orchestrator_percent": 118.0,
            "router_percent": 123.4, "collisions": 0, "routed": True, "load_at_start": 47.25}
     head, _, line, peers = format_loop_table([row, {**row, "routed": False, "router_percent": 0.0}]).splitlines()
     assert line.split() == ["50", "5775", "5775", "5945.5", "30279.3", "39417.0", "122.8", "1020.3", "3.8",
-                            "86", "34.4", "95", "102", "118", "123", "0", "47.25"]
+                            "86", "41", "34.4", "95", "102", "118", "123", "0", "47.25"]
     assert peers.split()[-3] == "peers" and len(line) == len(head) == len(peers)
 
 

@@ -75,6 +75,36 @@ def test_the_children_are_measured_once_a_second_in_flight_and_always_at_the_end
         child.wait()
 
 
+def test_a_childs_pss_counts_its_shared_pages_once_for_all_who_map_them(bus, tmp_path):
+    """Two children of the same program: each one's PSS is under its RSS (their libraries' pages are
+    shared), and an ended child has none."""
+    import subprocess
+    import sys
+
+    import orchestrator.distributed as distributed
+
+    hub, _ = bus
+    children = Children(hub, Keys("children-test"), tmp_path)
+    program = "import numpy, sys; print(flush=True); sys.stdin.read()"
+    kids = [subprocess.Popen([sys.executable, "-c", program], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+            for _ in range(2)]
+    try:
+        for i, kid in enumerate(kids):
+            children.observe(f"kid{i}", kid)
+            kid.stdout.readline()  # (numpy is loaded)
+        pss = children.pss_mb()
+        for i, kid in enumerate(kids):
+            rss = distributed._rss_mb(kid.pid)
+            assert 0 < pss[f"kid{i}"] < rss, (pss, rss)
+        kids[1].stdin.close()
+        kids[1].wait(timeout=30)
+        assert set(children.pss_mb()) == {"kid0"}
+    finally:
+        for kid in kids:
+            kid.kill()
+            kid.wait()
+
+
 WORKERS = """
 import ctypes, sys, threading, time
 def work(name, cpu):

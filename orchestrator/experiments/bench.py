@@ -203,6 +203,7 @@ def loop_row(info: dict, n: int, dt: float, collisions: int) -> dict:
     (run.json): missed steps, latency, solve times, CPU, memory and intake per agent, start-up."""
     agents = [v for k, v in info["cpu_fraction"].items() if k.startswith("cf")]
     rss = [v for k, v in info["rss_mb"].items() if k.startswith("cf")]
+    pss = [v for k, v in info.get("pss_mb", {}).items() if k.startswith("cf")]
     intake = list(info["received_per_second"].values())
     loop = info["loop_latency"]
     return {"agents": n, "rate_hz": 1 / dt, **loop,
@@ -214,6 +215,7 @@ def loop_row(info: dict, n: int, dt: float, collisions: int) -> dict:
             "router_percent": 100 * info["cpu_fraction"].get("router", 0.0),  # the run's router (secure, routed)
             "cpu_ms_per_step": float(np.mean(agents)) * dt * 1e3,
             "rss_mb_per_agent": float(np.mean(rss)) if rss else float("nan"),
+            "pss_mb_per_agent": float(np.mean(pss)) if pss else float("nan"),
             "startup_s": info["startup_s"],
             "received_per_agent_per_s": float(np.mean(intake)) if intake else float("nan"),
             "messages_per_s": info["messages_per_second"], "collisions": collisions,
@@ -243,7 +245,8 @@ def format_loop_table(rows: list[dict]) -> str:
                ("latency med ms", 15, "{:.1f}", "median_ms"), ("p99", 9, "{:.1f}", "p99_ms"),
                ("max", 9, "{:.1f}", "max_ms"), ("solve med ms", 13, "{:.1f}", "solve_median_ms"),
                ("p99", 8, "{:.1f}", "solve_p99_ms"), ("CPU/step ms", 12, "{:.1f}", "cpu_ms_per_step"),
-               ("RSS MB", 7, "{:.0f}", "rss_mb_per_agent"), ("start s", 8, "{:.1f}", "startup_s"),
+               ("RSS MB", 7, "{:.0f}", "rss_mb_per_agent"), ("PSS MB", 7, "{:.0f}", "pss_mb_per_agent"),
+               ("start s", 8, "{:.1f}", "startup_s"),
                ("in/s", 7, "{:.0f}", "received_per_agent_per_s"), ("sim %", 6, "{:.0f}", "sim_percent"),
                ("orch %", 7, "{:.0f}", "orchestrator_percent"), ("router %", 9, "{}", "router_column"),
                ("coll", 5, "{:d}", "collisions"), ("load", 6, "{:.2f}", "load_at_start")]
