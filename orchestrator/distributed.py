@@ -533,30 +533,29 @@ def _wait_stopped(pid: int, timeout: float) -> None:
         time.sleep(0.005)
 
 
-def _rss_mb(pid: int) -> float:
-    """The largest resident memory of a live process so far (Linux /proc ``VmHWM``: exact, however
-    rarely read), MB; 0 where unavailable."""
+def _proc_kb_as_mb(pid: int, file: str, field: str) -> float:
+    """A ``field: <n> kB`` line of a live process's /proc file, MB; 0 where unavailable."""
     try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
+        for line in Path(f"/proc/{pid}/{file}").read_text().splitlines():
+            if line.startswith(field + ":"):
                 return int(line.split()[1]) / 1024
     except (OSError, ValueError, IndexError):
         pass
     return 0.0
+
+
+def _rss_mb(pid: int) -> float:
+    """The largest resident memory of a live process so far (``VmHWM``: exact, however rarely
+    read), MB; 0 where unavailable."""
+    return _proc_kb_as_mb(pid, "status", "VmHWM")
 
 
 def _pss_mb(pid: int) -> float:
-    """A live process's proportional set size now (Linux /proc ``smaps_rollup``: its resident pages,
-    each shared one split between the processes that map it), MB; 0 where unavailable. What N
-    agents take of the machine's memory together is N times this, not N times their RSS: 50 agents
-    share their libraries' pages."""
-    try:
-        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
-            if line.startswith("Pss:"):
-                return int(line.split()[1]) / 1024
-    except (OSError, ValueError, IndexError):
-        pass
-    return 0.0
+    """A live process's proportional set size now (``smaps_rollup``: its resident pages, each shared
+    one split between the processes that map it), MB; 0 where unavailable. What N agents take of
+    the machine's memory together is N times this, not N times their RSS: 50 agents share their
+    libraries' pages."""
+    return _proc_kb_as_mb(pid, "smaps_rollup", "Pss")
 
 
 def _cpu_seconds(pid: int) -> float:

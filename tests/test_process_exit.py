@@ -111,7 +111,7 @@ def test_a_reader_that_stops_early_ends_the_command_quietly(env_with_repo):
 
 
 BIG_MESSAGES = """
-import json, os, sys, time
+import json, os, sys, threading, time
 import zenoh
 from swarm_common.bus import BusConfig, open_session
 kind, role, port = sys.argv[1], sys.argv[2], int(sys.argv[3])
@@ -125,14 +125,16 @@ else:  # Zenoh's defaults, on the same endpoints
     session = zenoh.open(conf)
 if role == "hub":
     publisher = session.declare_publisher("t/big")
-    for _ in range(40):
+    while True:  # (until the test ends it)
         publisher.put(bytes(8000))  # (a Nearby at 50 agents is 3-8 KB)
-        time.sleep(0.1)
+        time.sleep(0.05)  # (a rate, not a wait)
 else:
-    got = []
-    subscriber = session.declare_subscriber("t/big", lambda sample: got.append(len(sample.payload)))
-    time.sleep(2.0)
-    print(len(got), ",".join(open(f"/proc/self/task/{t}/comm").read().strip() for t in os.listdir("/proc/self/task")))
+    got = threading.Semaphore(0)
+    subscriber = session.declare_subscriber("t/big", lambda sample: got.release())
+    for _ in range(10):  # shared memory's threads start with the first large message
+        if not got.acquire(timeout=30):
+            raise SystemExit("no message from the hub")
+    print(10, ",".join(open(f"/proc/self/task/{t}/comm").read().strip() for t in os.listdir("/proc/self/task")))
 os._exit(0)  # (an unclosed session's callback subscriber would hold up the interpreter's exit)
 """
 
@@ -146,8 +148,7 @@ def test_our_sessions_keep_no_shared_memory_threads(env_with_repo, kind):
 
     port = free_port()
     hub = subprocess.Popen([sys.executable, "-c", BIG_MESSAGES, kind, "hub", str(port)], env=env_with_repo)
-    try:
-        time.sleep(0.7)
+    try:  # (the peer connects as soon as the hub listens: Zenoh retries)
         done = subprocess.run([sys.executable, "-c", BIG_MESSAGES, kind, "peer", str(port)], env=env_with_repo,
                               capture_output=True, timeout=60, text=True)
     finally:
