@@ -34,10 +34,11 @@ def axis_distances(pos: np.ndarray, obstacles: np.ndarray) -> np.ndarray:
 def nearest_obstacles(
     pos: np.ndarray, obstacles: np.ndarray, radius: float, slots: int
 ) -> np.ndarray:
-    """Up to ``slots`` cylinders whose surface lies within ``radius`` of ``pos`` (3,), nearest first."""
+    """Up to ``slots`` cylinders whose surface lies within ``radius`` of ``pos`` (3,), nearest first
+    (ties: the first listed; numpy's default sort leaves their order to the machine's SIMD sort)."""
     if len(obstacles) == 0 or slots == 0:
         return np.zeros((0, 3))
     surface = axis_distances(pos[None], obstacles)[0] - obstacles[:, 2]
     idx = np.flatnonzero(surface <= radius)
-    idx = idx[np.argsort(surface[idx])][:slots]
+    idx = idx[np.argsort(surface[idx], kind="stable")][:slots]
     return obstacles[idx]

@@ -16,7 +16,7 @@ import pytest
 from agent.controller import (
     STATUS_FALLBACK_BRAKE, STATUS_FALLBACK_PLAN, STATUS_OK, STATUS_SUBOPTIMAL, Observation,
 )
-from agent.nmpc.core import DYNAMICS_TOLERANCE, obstacle_slots, scalar_params, solver_settings
+from agent.nmpc.core import DYNAMICS_TOLERANCE, ObstacleSlots, obstacle_slots, scalar_params, solver_settings
 from agent.nmpc.local import LocalNmpcController
 from agent.nmpc.problem import SCALARS
 from agent.nmpc.settings import SolveResult
@@ -261,6 +261,34 @@ def test_scalar_parameters_and_obstacle_slots_come_from_the_scenario():
     np.testing.assert_allclose(slots, [[1.0, 0.0, 0.75, 1.0], [3.0, 0.0, 0.55, 1.0], [0.0, 0.0, 0.0, 0.0]])
     assert solver_settings(SMALL).kind == SMALL.nmpc.solver and solver_settings(SMALL, "ipopt").kind == "ipopt"
     assert solver_settings(SMALL).max_iter == SMALL.nmpc.max_iter and solver_settings(SMALL).tol == SMALL.nmpc.tolerance
+
+
+def test_the_per_map_slot_finder_gives_the_slots_of_the_whole_map_bit_for_bit():
+    """``ObstacleSlots`` (cylinders listed per grid cell, plain Python) against ``obstacle_slots``
+    (numpy over the whole map): random forests and positions, on cell borders, at a cylinder's
+    range exactly, in ties, far off the map, not finite, and past its cell cap."""
+    rng = np.random.default_rng(7)
+    for trial in range(40):
+        m = int(rng.integers(0, 40))
+        trees = np.column_stack([rng.uniform(-5, 15, m), rng.uniform(-5, 15, m), rng.uniform(0.1, 0.6, m)])
+        if m >= 2 and trial % 4 == 0:  # a tie: two cylinders mirrored about the drone's x
+            trees[1] = [2 * 4.0 - trees[0, 0], trees[0, 1], trees[0, 2]]
+        radius, slots = float(rng.uniform(0.5, 6.0)), int(rng.integers(0, 9))
+        finder = ObstacleSlots(trees, radius, slots, 0.25)
+        points = [rng.uniform(-8, 18, 3) for _ in range(60)]
+        points += [np.array([0.5 * int(rng.integers(-10, 30)), 0.5 * int(rng.integers(-10, 30)), 1.0])  # cell corners
+                   for _ in range(20)]
+        if m:
+            points.append(np.array([trees[0, 0] + trees[0, 2] + radius, trees[0, 1], 1.0]))  # at its range exactly
+            points.append(np.array([4.0, trees[0, 1], 1.0]))  # midway between the tie (trial % 4 == 0)
+        points += [np.array([1e5, -3e4, 1.0]), np.array([np.nan, 1.0, 1.0]), np.array([np.inf, 0.0, 1.0])]
+        for pos in points:
+            np.testing.assert_array_equal(finder(pos), obstacle_slots(pos, trees, radius, slots, 0.25))
+    finder = ObstacleSlots(np.array([[0.0, 0.0, 0.3]]), 4.0, 2, 0.25)
+    for i in range(ObstacleSlots.MAX_CELLS + 10):  # a drone wandering over more cells than are kept
+        pos = np.array([0.5 * (i % 100) - 25.0, 0.5 * (i // 100) - 25.0, 1.0])
+        np.testing.assert_array_equal(finder(pos), obstacle_slots(pos, finder.obstacles, 4.0, 2, 0.25))
+    assert len(finder._cells) <= ObstacleSlots.MAX_CELLS
 
 
 VARIED = np.array([[0.4, 0.1, 0.0], [0.3, -0.2, 0.1], [0.2, 0.0, 0.0], [0.1, 0.0, -0.1]])

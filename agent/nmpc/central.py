@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from agent.controller import ControlOutput
-from agent.nmpc.core import NmpcCore, SidewaysGuess, obstacle_slots
+from agent.nmpc.core import NmpcCore, ObstacleSlots, SidewaysGuess
 from agent.nmpc.problem import OBSTACLE_SLOT, ProblemShape
 from swarm_common.geometry import nearest_neighbours, pairwise_distances
 from swarm_common.scenario import Scenario
@@ -34,6 +34,7 @@ class CentralizedSolver:
         self.u_ref = scenario.mission.direction
         n = self.shape.agents
         self.sideways = SidewaysGuess(self.shape.horizon, self.shape.obstacle_slots, n - 1)
+        self.slots = ObstacleSlots(obstacles, self.sensing_radius, self.shape.obstacle_slots, self.clearance)
 
     def parameters(self, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
         n = self.shape.agents
@@ -42,9 +43,7 @@ class CentralizedSolver:
             nbr = nearest_neighbours(pairwise_distances(pos), self.k)
             for i in range(n):
                 sep_w[i, nbr[i]] = self.w_sep / nbr.shape[1]
-        slots = np.stack([obstacle_slots(p, self.obstacles, self.sensing_radius, self.shape.obstacle_slots,
-                                         self.clearance)
-                          for p in pos])
+        slots = np.stack([self.slots(p) for p in pos])
         return self.core.problem.layout.pack(
             x0=np.hstack([pos, vel]), sep_w=sep_w, obs=slots, scalars=self.core.scalars,
         )

@@ -59,6 +59,51 @@ def obstacle_slots(pos: np.ndarray, obstacles: np.ndarray, radius: float, slots:
     return out
 
 
+class ObstacleSlots:
+    """``obstacle_slots`` for one fixed map, per step in plain Python over a few cylinders: the
+    cylinders that can be within range anywhere in a drone's grid cell are listed the first time a
+    drone is there (a step's numpy calls over the whole map cost 20 us, this 4; same slots, bit
+    for bit: the same distances, ties to the first listed)."""
+
+    CELL = 0.5  # m, side of a grid cell
+    MAX_CELLS = 4096  # cells listed at most (then the list starts again: a drone far off its map)
+
+    def __init__(self, obstacles: np.ndarray, radius: float, slots: int, clearance: float) -> None:
+        self.obstacles, self.radius, self.slots, self.clearance = obstacles, radius, slots, clearance
+        self._rows = [(float(x), float(y), float(r)) for x, y, r in np.asarray(obstacles, dtype=float)]
+        self._reach = radius + self.CELL * math.sqrt(0.5) + 1e-9  # from a cell's centre: its half diagonal more
+        self._cells: dict[tuple[int, int], list[int]] = {}
+
+    def _candidates(self, x: float, y: float) -> list[int]:
+        key = (math.floor(x / self.CELL), math.floor(y / self.CELL))
+        listed = self._cells.get(key)
+        if listed is None:
+            if len(self._cells) >= self.MAX_CELLS:
+                self._cells.clear()
+            cx, cy = (key[0] + 0.5) * self.CELL, (key[1] + 0.5) * self.CELL
+            listed = self._cells[key] = [j for j, (ox, oy, r) in enumerate(self._rows)
+                                         if math.hypot(cx - ox, cy - oy) - r <= self._reach]
+        return listed
+
+    def __call__(self, pos: np.ndarray) -> np.ndarray:
+        """(slots, 4) rows as ``obstacle_slots(pos, obstacles, radius, slots, clearance)``."""
+        x, y = float(pos[0]), float(pos[1])
+        if self.slots == 0 or not (math.isfinite(x) and math.isfinite(y)):
+            return obstacle_slots(pos, self.obstacles, self.radius, self.slots, self.clearance)
+        near = []
+        for j in self._candidates(x, y):
+            ox, oy, r = self._rows[j]
+            surface = math.sqrt((x - ox) * (x - ox) + (y - oy) * (y - oy)) - r
+            if surface <= self.radius:
+                near.append((surface, j))
+        near.sort()
+        out = np.zeros((self.slots, OBSTACLE_SLOT))
+        for slot, (_, j) in enumerate(near[: self.slots]):
+            ox, oy, r = self._rows[j]
+            out[slot] = (ox, oy, r + self.clearance, 1.0)
+        return out
+
+
 class SidewaysGuess:
     """Warm-start convention for symmetric conflicts (exact head-on, aimed at a cylinder axis), for
     guesses of ``stages`` positions, ``slots`` obstacle slots and ``others`` other drones.

@@ -6,7 +6,7 @@ import numpy as np
 
 from agent.controller import ControlOutput, Observation, predicted_positions
 from agent.nmpc import compiled
-from agent.nmpc.core import NmpcCore, SidewaysGuess, obstacle_slots, solver_settings
+from agent.nmpc.core import NmpcCore, ObstacleSlots, SidewaysGuess, solver_settings
 from agent.nmpc.problem import OBSTACLE_SLOT, ProblemShape
 from agent.nmpc.solver import compiled_entry
 from swarm_common.scenario import Scenario
@@ -43,6 +43,7 @@ class LocalNmpcController:
         self.clearance = scenario.obstacle_clearance
         self.u_ref = scenario.mission.direction
         self.sideways = SidewaysGuess(self.shape.horizon, self.shape.obstacle_slots, self.k)
+        self._slots: ObstacleSlots | None = None  # for the map of the latest observation
 
     def reset(self) -> None:
         """The next step starts cold (the agent was written off by the simulator and comes back)."""
@@ -63,7 +64,9 @@ class LocalNmpcController:
         if flockmates.any():
             sep_w[1:] = self.w_sep * flockmates / flockmates.sum()
         ext_pos[:, active == 0] = obs.pos + 1e3  # far away: inactive slots stay harmless
-        slots = obstacle_slots(obs.pos, obs.obstacles, self.sensing_radius, self.shape.obstacle_slots, self.clearance)
+        if self._slots is None or self._slots.obstacles is not obs.obstacles:
+            self._slots = ObstacleSlots(obs.obstacles, self.sensing_radius, self.shape.obstacle_slots, self.clearance)
+        slots = self._slots(obs.pos)
         return self.core.problem.layout.pack(
             x0=np.concatenate([obs.pos, obs.vel]), ext_pos=ext_pos, ext_active=active, sep_w=sep_w,
             obs=slots, scalars=self.core.scalars,
