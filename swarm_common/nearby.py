@@ -19,7 +19,7 @@ import zenoh
 
 from swarm_common.bus import TRAFFIC, BadMessages, PhysicalBounds, StatePublishers, TickOrder, subscribe
 from swarm_common.wire import (
-    MAX_PAYLOAD, Keys, Nearby, PlanMsg, Sequencer, State, encode, plan_body_bytes,
+    MAX_PAYLOAD, Keys, Nearby, NearbyPacker, PlanMsg, Sequencer, State, encode, plan_body_bytes,
     nearby_header_bytes, state_body_bytes,
 )
 
@@ -70,15 +70,23 @@ class NearbyRelay:
         pos = np.array([s.pos for s in states])
         tick = states[0].tick
         with self.lock:
-            plans = {s.drone: self._plan_before(s.drone, tick) for s in states}
+            plans = [self._plan_before(s.drone, tick) for s in states]
+        # Row i: the distances from drone i, as agent/observation.py's choose_neighbours works them out
+        # (``norm(pos - pos[i], axis=1)``: the same differences and sums, so the same bits), for all at once.
+        dist = np.linalg.norm(pos[None, :, :] - pos[:, None, :], axis=2)
+        rows, cols = np.nonzero(dist <= self.radius)
+        within: list[list[int]] = [[] for _ in states]
+        for i, j in zip(rows.tolist(), cols.tolist()):  # (row by row, each in drone order)
+            if i != j:
+                within[i].append(j)
+        sizes = [state_body_bytes(s.drone) for s in states]
         out = []
         for i, own in enumerate(states):
-            dist = np.linalg.norm(pos - pos[i], axis=1)  # (as agent/observation.py's choose_neighbours: the same bits)
-            near = [j for j in np.flatnonzero(dist <= self.radius).tolist() if j != i]
-            budget = MAX_PAYLOAD - nearby_header_bytes(own.drone) - sum(state_body_bytes(states[j].drone) for j in (i, *near))
+            near, row = within[i], dist[i].tolist()
+            budget = MAX_PAYLOAD - nearby_header_bytes(own.drone) - sizes[i] - sum(sizes[j] for j in near)
             relayed = []
-            for j in sorted(near, key=lambda j: dist[j]):  # (stable: ties in drone order)
-                plan = plans[states[j].drone]
+            for j in sorted(near, key=row.__getitem__):  # (stable: ties in drone order)
+                plan = plans[j]
                 if plan is None:
                     continue
                 budget -= plan_body_bytes(plan.drone, len(plan.states))
@@ -97,8 +105,9 @@ class NearbyRelay:
 
     def publish(self, states: list[State]) -> None:
         """Put each drone's Nearby message (``states``: one tick's, stamped, in drone order)."""
+        packer = NearbyPacker()  # (each state and plan packed once, whatever the messages it is in)
         for msg in self.messages(states):
-            payload = encode(self.seq.stamp(msg))
+            payload = packer.encode(self.seq.stamp(msg))
             self.publishers[msg.drone].put(payload)
             TRAFFIC.put_out(len(payload))
             self.sent += 1

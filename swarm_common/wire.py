@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import reprlib
 import re
+import struct
 import typing
 from dataclasses import dataclass, field, fields
 from functools import lru_cache
@@ -261,11 +262,18 @@ class Nearby(Message):
     plans: list = field(default_factory=list)  # PlanMsg, drones among the states' (never its own)
 
     def body(self) -> dict[str, Any]:
+        return self.packed_body(nearby_state_row, nearby_plan_part)
+
+    def packed_body(self, state_row: Callable[["State"], bytes],
+                    plan_part: Callable[["PlanMsg"], tuple[list, bytes]]) -> dict[str, Any]:
+        """``body``, each state's row and each plan's header and rows from the functions given
+        (``NearbyPacker``'s remember them across one tick's messages)."""
         out = {name: getattr(self, name) for name in ("seq", "stamp", "drone", "tick", "radius")}
         out["drones"] = [m.drone for m in self.states]
-        out["states"] = np.array([[m.t, *m.pos, *m.vel] for m in self.states], dtype=PLAN_DTYPE).tobytes()
-        out["plans"] = [[m.drone, int(m.tick), float(m.t0), float(m.dt), len(m.states)] for m in self.plans]
-        out["plan_states"] = b"".join(np.ascontiguousarray(m.states, dtype=PLAN_DTYPE).tobytes() for m in self.plans)
+        out["states"] = b"".join([state_row(m) for m in self.states])
+        parts = [plan_part(m) for m in self.plans]
+        out["plans"] = [header for header, _ in parts]
+        out["plan_states"] = b"".join([rows for _, rows in parts])
         return out
 
     @classmethod
@@ -327,6 +335,47 @@ class Nearby(Message):
     def heard(self) -> list[str]:
         """Every drone named in it (its own first)."""
         return [m.drone for m in self.states]
+
+
+_STATE_ROW = struct.Struct("<7d")  # a Nearby's state row: t, p, v as little-endian float64 (PLAN_DTYPE)
+
+
+def nearby_state_row(state: State) -> bytes:
+    """A state's row in a Nearby message: t, p, v (``NEARBY_STATE_ROW`` bytes)."""
+    return _STATE_ROW.pack(state.t, *state.pos, *state.vel)
+
+
+def nearby_plan_part(plan: PlanMsg) -> tuple[list, bytes]:
+    """A plan's header in a Nearby message (drone, tick, t0, dt, rows) and its rows (``PLAN_ROW`` bytes each)."""
+    return ([plan.drone, int(plan.tick), float(plan.t0), float(plan.dt), len(plan.states)],
+            np.ascontiguousarray(plan.states, dtype=PLAN_DTYPE).tobytes())
+
+
+class NearbyPacker:
+    """Encodes one tick's Nearby messages (``encode``'s bytes), each state's row and each plan's
+    part packed once: a drone's state and plan are in the message of every drone in its range. For
+    the messages of one tick (the states and plans alive while it encodes them): it keys them by
+    identity."""
+
+    def __init__(self) -> None:
+        self._rows: dict[int, bytes] = {}
+        self._plans: dict[int, tuple[list, bytes]] = {}
+
+    def _row(self, state: State) -> bytes:
+        row = self._rows.get(id(state))
+        if row is None:
+            row = self._rows[id(state)] = nearby_state_row(state)
+        return row
+
+    def _plan(self, plan: PlanMsg) -> tuple[list, bytes]:
+        part = self._plans.get(id(plan))
+        if part is None:
+            part = self._plans[id(plan)] = nearby_plan_part(plan)
+        return part
+
+    def encode(self, msg: Nearby) -> bytes:
+        return msgpack.packb({"v": SCHEMA_VERSION, "kind": msg.kind, **msg.packed_body(self._row, self._plan)},
+                             use_bin_type=True)
 
 
 # What a Nearby message's parts take on the wire, at most (msgpack; measured, plus room for the

@@ -12,7 +12,8 @@ from swarm_common.bus import BadMessages, BusConfig, TickOrder, free_port, open_
 from swarm_common.nearby import NearbyRelay, publish_states
 from swarm_common.scenario import load_scenario
 from swarm_common.wire import (
-    MAX_INT, MAX_PAYLOAD, Keys, Nearby, PlanMsg, Sequencer, State, decode, encode, plan_body_bytes, state_body_bytes,
+    MAX_INT, MAX_PAYLOAD, Keys, Nearby, NearbyPacker, PlanMsg, Sequencer, State, decode, encode, plan_body_bytes,
+    state_body_bytes,
 )
 from conftest import wait_until
 
@@ -69,6 +70,34 @@ def test_a_ticks_states_are_stamped_together_and_the_agents_messages_go_before_a
     events.clear()
     publish_states(states, Publishers(), Sequencer())  # without a range: the states alone, in drone order
     assert events == [("state", d) for d in DRONES]
+
+
+def test_the_relay_picks_each_range_as_an_agent_checks_it_and_packs_each_message_as_encode_does():
+    """Thirty drones, some a hair inside or outside another's range: each message names exactly the
+    drones whose distance, as the agent works it out (``norm(pos - own, axis=1)``), is within the
+    range; and its bytes, with each state and plan packed once for the tick, are ``encode``'s."""
+    rng = np.random.default_rng(3)
+    drones = [f"cf{i}" for i in range(1, 31)]
+    pos = rng.uniform(0, 3, (30, 3))
+    pos[1] = pos[0] + np.array([np.nextafter(1.0, 0), 0, 0])  # cf2 a hair inside cf1's 1 m range
+    pos[2] = pos[0] + np.array([0, np.nextafter(1.0, 2), 0])  # cf3 a hair outside
+    session = open_session(BusConfig(hub_port=free_port(), is_hub=True))
+    relay = NearbyRelay(session, Keys("pack"), drones, 1.0, 3, BadMessages("test"), TickOrder(0.1, keep_old=True))
+    try:
+        for d in drones[::2]:
+            relay._on_plan(PlanMsg(drone=d, tick=4, t0=0.4, dt=0.1, states=rng.normal(size=(21, 6))), "k")
+        states = [State(drone=d, tick=5, t=0.5, pos=p, vel=rng.normal(size=3), seq=1) for d, p in zip(drones, pos)]
+        msgs = relay.messages(states)
+        packer, seq = NearbyPacker(), Sequencer()
+        for i, msg in enumerate(msgs):
+            dist = np.linalg.norm(pos - pos[i], axis=1)
+            assert msg.heard()[1:] == [d for j, d in enumerate(drones) if j != i and dist[j] <= 1.0]
+            assert packer.encode(seq.stamp(msg)) == encode(msg)
+        assert "cf2" in msgs[0].heard() and "cf3" not in msgs[0].heard()
+        assert sum(len(m.plans) for m in msgs) > 20  # plans packed once, relayed in many messages
+    finally:
+        relay.close()
+        session.close()
 
 
 def test_plans_relayed_are_each_drones_newest_before_the_tick_nearest_first(relay):
