@@ -1,5 +1,7 @@
 """``swarm bench``: the scaled scenarios and the loop table (the timings themselves are never asserted)."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -88,3 +90,31 @@ def test_solve_time_figures_leave_out_the_steps_with_no_solve_on_record():
                                                          "max": 0.004})
     assert timing_stats(solve)["median"] == 0.0  # (every step, as it was)
     assert timing_stats(solve[:, 1:], status[:, 1:]) == {}
+
+
+def test_bench_step_replays_one_drones_recorded_steps_after_each_idle_gap(capsys, tmp_path):
+    """`swarm bench step`: cf1's observations of a short lockstep flight, each replayed through a
+    fresh controller after each gap; a row per gap, the back-to-back one the ratios' base."""
+    from orchestrator.experiments.step import bench_step, record_observations
+
+    scenario = load_scenario("swarm-50").with_agents(3).with_overrides(mission={"duration": 0.4})
+    seen = record_observations(scenario, 3)
+    assert len(seen) == 4 and all(o.t == pytest.approx(0.1 * k) for k, o in enumerate(seen))
+    rows = bench_step("swarm-50", 3, agents=3, max_steps=4, gaps_ms=(0.0, 2.0), json_path=str(tmp_path / "step.json"))
+    assert [(r["gap_ms"], r["steps"]) for r in rows] == [(0.0, 4), (2.0, 4)]
+    assert all(0 < r["median_ms"] <= r["p90_ms"] for r in rows) and rows[0]["vs_back_to_back"] == 1.0
+    assert rows[1]["vs_back_to_back"] == pytest.approx(rows[1]["median_ms"] / rows[0]["median_ms"])
+    written = json.loads((tmp_path / "step.json").read_text())
+    assert written["rows"] == rows and written["agents"] == 3 and written["solver"] == "rti"
+    assert "idle gap ms" in capsys.readouterr().out
+    without_base = bench_step("swarm-50", 3, agents=3, max_steps=2, gaps_ms=(5.0,))
+    assert without_base[0]["vs_back_to_back"] is None  # (no back-to-back row: no ratio, JSON null)
+
+
+def test_bench_step_takes_its_options_and_refuses_the_bus_ones():
+    from orchestrator.cli import build_parser
+
+    parser = build_parser()
+    args = parser.parse_args(["bench", "step", "--agents", "8", "--max-steps", "50", "--solver", "fatrop"])
+    assert (args.what, args.agents, args.max_steps, args.solver) == ("step", [8], 50, "fatrop")
+    assert args.func(parser.parse_args(["bench", "step", "--router"])) == 2

@@ -161,9 +161,15 @@ def cmd_bench(args: argparse.Namespace) -> int:
                    args.pki if args.secure else None, args.solver, True if args.router else False if args.peers else None)
         return 0
     if args.router or args.peers:
-        print("swarm bench solver: --router and --peers are for `bench loop` and `bench idle` (the solver bench "
-              "runs in one process, without a bus)", file=sys.stderr)
+        print(f"swarm bench {args.what}: --router and --peers are for `bench loop` and `bench idle` (the {args.what} "
+              "bench runs in one process, without a bus)", file=sys.stderr)
         return 2
+    if args.what == "step":
+        from orchestrator.experiments.step import bench_step
+
+        bench_step(args.scenario or "swarm-50", args.seed, args.agents[0], args.max_steps or 150, json_path=args.json,
+                   solver=args.solver)
+        return 0
     compile = None if args.compile is None else args.compile == "on"
     bench_solver(args.scenario or "forest-c", args.seed, args.case or None, args.max_steps, args.json, compile,
                  args.solver)
@@ -228,13 +234,16 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", default=None, help="also write the rows to this JSON file")
     p.set_defaults(func=cmd_sweep)
 
-    p = sub.add_parser("bench", help="benchmarks: `swarm bench solver`, `swarm bench loop`, `swarm bench idle`")
-    p.add_argument("what", choices=("solver", "loop", "idle"),
-                   help="solver: one NMPC solve's time over a recorded forest flight; loop: the swarm's processes in "
-                        "real time, per agent count; idle: what a bus session costs doing nothing, per number of "
-                        "sessions (docs/nmpc.md)")
+    p = sub.add_parser("bench", help="benchmarks: `swarm bench solver`, `swarm bench step`, `swarm bench loop`, "
+                                     "`swarm bench idle`")
+    p.add_argument("what", choices=("solver", "step", "loop", "idle"),
+                   help="solver: one NMPC solve's time over a recorded forest flight; step: one agent's control step "
+                        "in CPU time, back to back and after idle gaps as an agent of a 10 Hz loop has them; loop: the "
+                        "swarm's processes in real time, per agent count; idle: what a bus session costs doing "
+                        "nothing, per number of sessions (docs/nmpc.md)")
     p.add_argument("--agents", type=at_least(1), nargs="+", default=[5, 10, 20],
-                   help="loop: agent counts; idle: session counts (default: 5 10 20)")
+                   help="loop: agent counts; idle: session counts (default: 5 10 20); step: the drones of the "
+                        "flight whose first drone's steps are replayed (its first value; default 5)")
     p.add_argument("--duration", type=positive_seconds, default=15.0,
                    help="loop: seconds flown per agent count; idle: seconds measured per count (default 15)")
     p.add_argument("--scenario", default=None,
@@ -244,7 +253,8 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--case", action="append", default=[],
                    help='solver only: only this case, e.g. "local P=20" or "central N=5 P=20" (repeatable; '
                         'default: every case)')
-    p.add_argument("--max-steps", type=at_least(1), default=None, help="solver only: cap each flight at this many steps")
+    p.add_argument("--max-steps", type=at_least(1), default=None,
+                   help="solver: cap each flight at this many steps; step: the flight's (default 150)")
     p.add_argument("--compile", choices=("on", "off"), default=None,
                    help="solver only: JIT-compile the solvers (default: local on, centralized off)")
     p.add_argument("--solver", choices=SOLVERS, default=None,
