@@ -115,7 +115,7 @@ def every_row_qp(solver: RtiSolver, w0, params, lbx, ubx) -> np.ndarray:
     by DAQP in one go: what the working set must reproduce."""
     import daqp
 
-    q, t, (lb_q, ub_q, boxed, box_lb, box_ub) = solver.start(w0, params, lbx, ubx)
+    q, t, (lb_q, ub_q, boxed, box_lb, box_ub, _) = solver.start(w0, params, lbx, ubx)
     H, f = solver._cost(q)
     rows = solver._jac_q.T
     A = np.vstack([rows, solver.T[boxed]])

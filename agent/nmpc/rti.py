@@ -203,6 +203,8 @@ class RtiSolver:
         rows, cols = (np.asarray(v, dtype=int) for v in free_block.sparsity().get_triplet())
         self._free_at = rows * self.n_q + cols
         self._free_hess_flat = self._free_hess.reshape(-1)  # (a view)
+        self._h_u = np.zeros((P * P, side * side))  # the inputs' block of it, as the stage blocks give it (_cost)
+        self._boxed_rows: dict[bytes, np.ndarray] = {}  # T's rows of the boxed states, per set of them (start)
         self._hess = np.zeros((self.n_q, self.n_q))  # the QP's Hessian, rebuilt in place at each step (_cost)
         self._hess_u = self._hess[: self.n_u, : self.n_u].reshape(P, side, P, side)
         self._hess_diagonal = self._hess.reshape(-1)[:: self.n_q + 1]
@@ -245,7 +247,7 @@ class RtiSolver:
         """The QP's Hessian and linear term at iterate q (absolute form: 0.5 x'Hx + f'x). The Hessian
         is the solver's own buffer, rebuilt at the next call: use it before."""
         P, side = self.problem.shape.horizon, self._side
-        h_u = (self._coef_pairs @ self._blocks).reshape(P, P, side, side).transpose(0, 2, 1, 3)
+        h_u = np.matmul(self._coef_pairs, self._blocks, out=self._h_u).reshape(P, P, side, side).transpose(0, 2, 1, 3)
         H = self._hess
         np.copyto(H, self._free_hess)
         self._hess_u += h_u  # (a view of H's input block as (P, side, P, side): no copy of h_u)
@@ -266,7 +268,7 @@ class RtiSolver:
         no row left out is violated, and no slack left out (at 0) would lower the cost (its
         reduced cost, the L1 penalty's weight minus its rows' multipliers, is not negative; the
         slacks are rarely needed, so most QPs have the inputs alone). None and why, on failure."""
-        lb_q, ub_q, boxed, box_lb, box_ub = bounds
+        lb_q, ub_q, boxed, box_lb, box_ub, t_boxed = bounds
         n_u = self.n_u
         if not math.isfinite(self._out.sum()):
             return None, "non-finite derivatives"  # (a NaN or an infinity anywhere, the cost's too, makes the sum one)
@@ -291,7 +293,7 @@ class RtiSolver:
             in_box = boxed[work_box]
             # The variables kept: the inputs alone (the usual QP) as a slice, not gathered (``kept_block``).
             sel = keep if keep[n_u:].any() else self._inputs
-            A = np.ascontiguousarray(np.vstack([a_safe, self.T[in_box]])[:, sel])
+            A = np.ascontiguousarray(np.vstack([a_safe, t_boxed[work_box]])[:, sel])
             safe_offset = g[safe] - a_safe @ q
             lower = np.concatenate([self._lbg[safe] - safe_offset, box_lb[work_box] - t[in_box]])
             upper = np.concatenate([np.minimum(self._ubg[safe] - safe_offset, INF), box_ub[work_box] - t[in_box]])
@@ -318,8 +320,9 @@ class RtiSolver:
             if not np.isfinite(x).all():
                 return None, "qp gave a non-finite solution"
             # Every row at the new plan: safety rows linearised, velocity boxes exact.
-            safety = g + (x - q) @ self._jac_q
-            box_now = w_box + self.T[boxed] @ (x - q)
+            step = x - q
+            safety = g + step @ self._jac_q
+            box_now = w_box + t_boxed @ step
             late_safe = ~work_safe & (safety < self._lbg - ROW_TOLERANCE)
             late_box = ~work_box & ((box_now < box_lb - ROW_TOLERANCE) | (box_now > box_ub + ROW_TOLERANCE))
             if factored:
@@ -334,7 +337,7 @@ class RtiSolver:
             if not (late_safe.any() or late_box.any() or wanted.any()):
                 self._was_active[:] = False
                 self._was_active[safe[lam_safe != 0]] = True
-                self._rows_used, self._rounds = int(work_safe.sum() + work_box.sum()), rounds
+                self._rows_used, self._rounds = np.count_nonzero(work_safe) + np.count_nonzero(work_box), rounds
                 self._factored_last = factored
                 return x, "sqp step"
             work_safe |= late_safe
@@ -395,7 +398,14 @@ class RtiSolver:
         q = w0[self._free].copy()
         q[: self.n_u] = self._fit_pos @ (w0[self._pos_rows] - t[self._pos_rows]) + self._fit_inputs @ q[: self.n_u]
         boxed = self._states[np.isfinite(lbx[self._states]) | np.isfinite(ubx[self._states])]
-        bounds = (np.maximum(lbx[self._free], -INF), np.minimum(ubx[self._free], INF), boxed, lbx[boxed], ubx[boxed])
+        key = boxed.tobytes()
+        t_boxed = self._boxed_rows.get(key)
+        if t_boxed is None:  # (the same states every step: the velocities' boxes)
+            if len(self._boxed_rows) > 8:
+                self._boxed_rows.clear()
+            t_boxed = self._boxed_rows[key] = self.T[boxed]
+        bounds = (np.maximum(lbx[self._free], -INF), np.minimum(ubx[self._free], INF), boxed, lbx[boxed], ubx[boxed],
+                  t_boxed)
         self._evaluate(q, t)
         return q, t, bounds
 
