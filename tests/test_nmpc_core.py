@@ -281,7 +281,8 @@ def test_the_per_map_slot_finder_gives_the_slots_of_the_whole_map_bit_for_bit():
         if m:
             points.append(np.array([trees[0, 0] + trees[0, 2] + radius, trees[0, 1], 1.0]))  # at its range exactly
             points.append(np.array([4.0, trees[0, 1], 1.0]))  # midway between the tie (trial % 4 == 0)
-        points += [np.array([1e5, -3e4, 1.0]), np.array([np.nan, 1.0, 1.0]), np.array([np.inf, 0.0, 1.0])]
+        points += [np.array([1e5, -3e4, 1.0]), np.array([np.nan, 1.0, 1.0]), np.array([np.inf, 0.0, 1.0]),
+                   np.array([1e308, 0.0, 1.0]), np.array([0.0, -1e12, 1.0])]
         for pos in points:
             np.testing.assert_array_equal(finder(pos), obstacle_slots(pos, trees, radius, slots, 0.25))
     finder = ObstacleSlots(np.array([[0.0, 0.0, 0.3]]), 4.0, 2, 0.25)

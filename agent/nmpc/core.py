@@ -67,6 +67,7 @@ class ObstacleSlots:
 
     CELL = 0.5  # m, side of a grid cell
     MAX_CELLS = 4096  # cells listed at most (then the list starts again: a drone far off its map)
+    MAX_COORDINATE = 1e9  # m: beyond, the whole map's numpy (a cell's index would not be exact, or overflow)
 
     def __init__(self, obstacles: np.ndarray, radius: float, slots: int, clearance: float) -> None:
         self.obstacles, self.radius, self.slots, self.clearance = obstacles, radius, slots, clearance
@@ -88,7 +89,7 @@ class ObstacleSlots:
     def __call__(self, pos: np.ndarray) -> np.ndarray:
         """(slots, 4) rows as ``obstacle_slots(pos, obstacles, radius, slots, clearance)``."""
         x, y = float(pos[0]), float(pos[1])
-        if self.slots == 0 or not (math.isfinite(x) and math.isfinite(y)):
+        if self.slots == 0 or not (abs(x) <= self.MAX_COORDINATE and abs(y) <= self.MAX_COORDINATE):  # (NaN too)
             return obstacle_slots(pos, self.obstacles, self.radius, self.slots, self.clearance)
         near = []
         for j in self._candidates(x, y):
