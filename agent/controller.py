@@ -8,6 +8,7 @@ build an ``Observation`` (own state, K nearest neighbours with their plans, the 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Protocol, Sequence
 
@@ -55,20 +56,41 @@ def plans_positions_at(states: np.ndarray, t0: np.ndarray, dt: float, t: float, 
     return p
 
 
+def plan_rows_at(plan: Plan, t: float, steps: int) -> list[tuple[float, float, float]]:
+    """``plan.positions_at(t, steps)`` in plain Python, bit for bit (the same operations, one
+    number at a time), for a finite shift ``(t - t0) / dt``. An agent steps every 100 ms, and
+    after such a gap numpy's two dozen calls on three plans cost it 0.3 ms, this 0.2 (docs/nmpc.md,
+    "One agent's control step"); back to back numpy is the quicker."""
+    states, dt = plan.states, plan.dt
+    rows = states[:, :3].tolist()
+    last = len(rows) - 1
+    shift = (t - plan.t0) / dt
+    px, py, pz, vx, vy, vz = states[last].tolist()
+    out = []
+    append, floor = out.append, math.floor
+    for j in range(steps + 1):
+        idx = j + shift
+        if idx > last:  # past the plan's end: at its last velocity
+            c = (idx - last) * dt
+            append((px + c * vx, py + c * vy, pz + c * vz))
+            continue
+        base = min(max(floor(idx), 0), last)
+        frac = max(idx - base, 0.0)
+        a, b = rows[base], rows[min(base + 1, last)]
+        append((a[0] + frac * (b[0] - a[0]), a[1] + frac * (b[1] - a[1]), a[2] + frac * (b[2] - a[2])))
+    return out
+
+
 def predicted_positions(neighbours: Sequence[Neighbour], t: float, steps: int, dt: float) -> np.ndarray:
-    """(len(neighbours), steps+1, 3): each neighbour's ``predicted_positions``, the plans of one
-    length and step interpolated together (one set of array operations, not one per neighbour)."""
+    """(len(neighbours), steps+1, 3): each neighbour's ``predicted_positions``, bit for bit; a
+    plan's in plain Python (``plan_rows_at``), unless its shift in time is not finite."""
     out = np.empty((len(neighbours), steps + 1, 3))
-    groups: dict[tuple[int, float], list[int]] = {}
     for j, nbr in enumerate(neighbours):
-        if nbr.plan is None:
-            out[j] = nbr.predicted_positions(t, steps, dt)
+        plan = nbr.plan
+        if plan is not None and math.isfinite((t - plan.t0) / plan.dt):
+            out[j] = plan_rows_at(plan, t, steps)
         else:
-            groups.setdefault((len(nbr.plan.states), nbr.plan.dt), []).append(j)
-    for (_, plan_dt), members in groups.items():
-        plans = [neighbours[j].plan for j in members]
-        out[members] = plans_positions_at(np.stack([p.states for p in plans]), np.array([p.t0 for p in plans]),
-                                          plan_dt, t, steps)
+            out[j] = nbr.predicted_positions(t, steps, dt)
     return out
 
 

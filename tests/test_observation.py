@@ -124,3 +124,7 @@ def test_neighbours_predicted_together_match_each_plan_worked_out_alone():
         np.testing.assert_array_equal(got[j], plan.positions_at(1.0, 20))
     np.testing.assert_allclose(got[6], np.array([1.05, 2.0, 1.01]) + 0.1 * np.arange(21)[:, None] * [0.5, 0.0, 0.1])
     assert predicted_positions([], 1.0, 20, 0.1).shape == (0, 21, 3)
+    for t0 in (np.nan, np.inf, 1e300):  # a shift in time that is not finite (or huge): as the plan's own, no raise
+        odd = Neighbour("cfy", 1.0, np.zeros(3), np.zeros(3), Plan(t0, 1e-300, rng.normal(size=(21, 6))))
+        with np.errstate(all="ignore"):  # (numpy's own path, which says so)
+            np.testing.assert_array_equal(predicted_positions([odd], 1.0, 20, 0.1)[0], odd.plan.positions_at(1.0, 20))
