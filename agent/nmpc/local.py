@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import math
+from itertools import chain
+
 import numpy as np
 
-from agent.controller import ControlOutput, Observation, predicted_positions
+from agent.controller import ControlOutput, Observation, plan_rows_at
 from agent.nmpc import compiled
 from agent.nmpc.core import NmpcCore, ObstacleSlots, SidewaysGuess, solver_settings
 from agent.nmpc.problem import OBSTACLE_SLOT, ProblemShape
@@ -44,33 +47,46 @@ class LocalNmpcController:
         self.u_ref = scenario.mission.direction
         self.sideways = SidewaysGuess(self.shape.horizon, self.shape.obstacle_slots, self.k)
         self._slots: ObstacleSlots | None = None  # for the map of the latest observation
+        self._layout_order = list(self.core.problem.layout.slices)  # the parameter blocks, as the vector holds them
+        self._scalars = self.core.scalars.tolist()
 
     def reset(self) -> None:
         """The next step starts cold (the agent was written off by the simulator and comes back)."""
         self.core.reset()
 
     def parameters(self, obs: Observation) -> np.ndarray:
+        """The solve's parameter vector (``ParamLayout``), built in plain Python but for one array: an
+        agent steps after 95 ms idle, when each numpy call costs it a few microseconds more (docs/nmpc.md,
+        "One agent's control step"). Each neighbour's slot holds its predicted positions, stages 1..P
+        (``predicted_positions``' numbers), while all of them are finite; otherwise it is inactive, far away."""
         P, k = self.shape.horizon, self.k
-        ext_pos = np.zeros((P, k, 3))
-        active = np.zeros(k)
         neighbours = list(obs.neighbours)[:k]
-        if neighbours:
-            predicted = predicted_positions(neighbours, obs.t, P, self.shape.dt)  # (K', P+1, 3)
-            finite = np.isfinite(predicted).all(axis=(1, 2))
-            ext_pos[:, : len(neighbours)] = predicted[:, 1:].transpose(1, 0, 2)
-            active[: len(neighbours)] = finite
-        flockmates = active * np.array([float(n.cooperative) for n in neighbours] + [0.0] * (k - len(neighbours)))
-        sep_w = np.zeros(1 + k)
-        if flockmates.any():
-            sep_w[1:] = self.w_sep * flockmates / flockmates.sum()
-        ext_pos[:, active == 0] = obs.pos + 1e3  # far away: inactive slots stay harmless
+        far = tuple(obs.pos + 1e3)  # far away: inactive slots stay harmless
+        rows, active, flockmates = [], [], []
+        for nbr in neighbours:
+            plan = nbr.plan
+            if plan is not None and math.isfinite((obs.t - plan.t0) / plan.dt):
+                predicted = plan_rows_at(plan, obs.t, P)
+            else:
+                predicted = nbr.predicted_positions(obs.t, P, self.shape.dt).tolist()
+            live = all(math.isfinite(v) for row in predicted for v in row)
+            rows.append(predicted if live else None)
+            active.append(1.0 if live else 0.0)
+            flockmates.append(float(live) * float(nbr.cooperative))
+        rows += [None] * (k - len(rows))
+        active += [0.0] * (k - len(active))
+        flockmates += [0.0] * (k - len(flockmates))
+        total = sum(flockmates)
+        sep_w = [0.0] + ([self.w_sep * f / total for f in flockmates] if any(flockmates) else [0.0] * k)
+        ext = [v for stage in range(1, P + 1) for slot in rows for v in (slot[stage] if slot is not None else far)]
         if self._slots is None or self._slots.obstacles is not obs.obstacles:
             self._slots = ObstacleSlots(obs.obstacles, self.sensing_radius, self.shape.obstacle_slots, self.clearance)
-        slots = self._slots(obs.pos)
-        return self.core.problem.layout.pack(
-            x0=np.concatenate([obs.pos, obs.vel]), ext_pos=ext_pos, ext_active=active, sep_w=sep_w,
-            obs=slots, scalars=self.core.scalars,
-        )
+        blocks = {"x0": [*obs.pos, *obs.vel], "ext_pos": ext, "ext_active": active, "sep_w": sep_w,
+                  "obs": self._slots(obs.pos).ravel().tolist(), "scalars": self._scalars}
+        out = np.array(list(chain.from_iterable(blocks[name] for name in self._layout_order)))
+        if len(out) != self.core.problem.layout.size:
+            raise AssertionError(f"parameters: {len(out)} numbers for a layout of {self.core.problem.layout.size}")
+        return out
 
     def break_symmetry(self, w0: np.ndarray, params: np.ndarray, vel: np.ndarray) -> np.ndarray:
         """Warm-start convention for symmetric conflicts (``core.SidewaysGuess``), against the
