@@ -353,25 +353,25 @@ def nearby_plan_part(plan: PlanMsg) -> tuple[list, bytes]:
 
 class NearbyPacker:
     """Encodes one tick's Nearby messages (``encode``'s bytes), each state's row and each plan's
-    part packed once: a drone's state and plan are in the message of every drone in its range. For
-    the messages of one tick (the states and plans alive while it encodes them): it keys them by
-    identity."""
+    part packed once: a drone's state and plan are in the message of every drone in its range.
+    For one tick's messages: it knows a state or plan by its identity (and keeps it, so that no
+    other takes its ``id``), so one changed after it was packed would go out as it was."""
 
     def __init__(self) -> None:
-        self._rows: dict[int, bytes] = {}
-        self._plans: dict[int, tuple[list, bytes]] = {}
+        self._rows: dict[int, tuple[State, bytes]] = {}
+        self._plans: dict[int, tuple[PlanMsg, tuple[list, bytes]]] = {}
 
     def _row(self, state: State) -> bytes:
-        row = self._rows.get(id(state))
-        if row is None:
-            row = self._rows[id(state)] = nearby_state_row(state)
-        return row
+        known = self._rows.get(id(state))
+        if known is None:
+            known = self._rows[id(state)] = (state, nearby_state_row(state))
+        return known[1]
 
     def _plan(self, plan: PlanMsg) -> tuple[list, bytes]:
-        part = self._plans.get(id(plan))
-        if part is None:
-            part = self._plans[id(plan)] = nearby_plan_part(plan)
-        return part
+        known = self._plans.get(id(plan))
+        if known is None:
+            known = self._plans[id(plan)] = (plan, nearby_plan_part(plan))
+        return known[1]
 
     def encode(self, msg: Nearby) -> bytes:
         return msgpack.packb({"v": SCHEMA_VERSION, "kind": msg.kind, **msg.packed_body(self._row, self._plan)},

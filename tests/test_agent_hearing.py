@@ -94,6 +94,11 @@ def test_the_relay_picks_each_range_as_an_agent_checks_it_and_packs_each_message
             assert msg.heard()[1:] == [d for j, d in enumerate(drones) if j != i and dist[j] <= 1.0]
             assert packer.encode(seq.stamp(msg)) == encode(msg)
         assert "cf2" in msgs[0].heard() and "cf3" not in msgs[0].heard()
+        for k in range(3):  # a packer kept across ticks: each new state is packed, even where a freed one lived
+            st = State(drone="cf1", tick=6 + k, t=0.6 + 0.1 * k, pos=np.array([float(k), 0.0, 1.0]), vel=np.zeros(3))
+            msg = Nearby(drone="cf1", tick=6 + k, radius=1.0, states=[st])
+            assert packer.encode(msg) == encode(msg)
+            del st, msg
         assert sum(len(m.plans) for m in msgs) > 20  # plans packed once, relayed in many messages
     finally:
         relay.close()

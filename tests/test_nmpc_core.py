@@ -285,6 +285,19 @@ def test_the_per_map_slot_finder_gives_the_slots_of_the_whole_map_bit_for_bit():
                    np.array([1e308, 0.0, 1.0]), np.array([0.0, -1e12, 1.0])]
         for pos in points:
             np.testing.assert_array_equal(finder(pos), obstacle_slots(pos, trees, radius, slots, 0.25))
+    far_map = np.array([[-5931868.001340155, -5931920.001340155, 8388933.541663261]])  # (an adversarial review's)
+    for pos in (np.array([4.5, -47.5, 1.0]), np.array([9e5, 9e5, 1.0])):
+        np.testing.assert_array_equal(ObstacleSlots(far_map, 1.0, 1, 0.25)(pos), obstacle_slots(pos, far_map, 1.0, 1, 0.25))
+    wide = np.array([[1.0, 2.0, 0.1, 7.0], [3.0, 2.0, 0.2, 7.0]])  # a map with a fourth column: its first three count
+    np.testing.assert_array_equal(ObstacleSlots(wide, 4.0, 2, 0.25)(np.array([0.0, 2.0, 1.0])),
+                                  obstacle_slots(np.array([0.0, 2.0, 1.0]), wide, 4.0, 2, 0.25))
+    rng = np.random.default_rng(11)
+    for scale in (1e5, 9e5):  # cylinders far from the origin and large, within the grid's bound: still exact
+        trees = np.column_stack([rng.uniform(-scale, scale, 30), rng.uniform(-scale, scale, 30), rng.uniform(0, scale / 10, 30)])
+        finder = ObstacleSlots(trees, 1000.0, 4, 0.25)
+        for pos in trees[:, :2] + rng.normal(0, scale / 5, (30, 2)):
+            p3 = np.array([*pos, 1.0])
+            np.testing.assert_array_equal(finder(p3), obstacle_slots(p3, trees, 1000.0, 4, 0.25))
     finder = ObstacleSlots(np.array([[0.0, 0.0, 0.3]]), 4.0, 2, 0.25)
     for i in range(ObstacleSlots.MAX_CELLS + 10):  # a drone wandering over more cells than are kept
         pos = np.array([0.5 * (i % 100) - 25.0, 0.5 * (i // 100) - 25.0, 1.0])

@@ -67,12 +67,20 @@ class ObstacleSlots:
 
     CELL = 0.5  # m, side of a grid cell
     MAX_CELLS = 4096  # cells listed at most (then the list starts again: a drone far off its map)
-    MAX_COORDINATE = 1e9  # m: beyond, the whole map's numpy (a cell's index would not be exact, or overflow)
+    # m: a position, a cylinder or a range beyond this takes the whole map's numpy. Within it every
+    # distance is below 10^7 m, so its rounding (~10^-9 m) stays far below the cells' margin.
+    MAX_COORDINATE = 1e6
+    MARGIN = 1e-6  # m added to a cell's reach (a cylinder listed needlessly costs only its distance)
 
     def __init__(self, obstacles: np.ndarray, radius: float, slots: int, clearance: float) -> None:
+        """``obstacles`` (M, 3+): x, y, radius per cylinder, float64 as a scenario's map is; ``radius``,
+        ``clearance``: floats (other types: as ``obstacle_slots`` computes, to within their rounding)."""
         self.obstacles, self.radius, self.slots, self.clearance = obstacles, radius, slots, clearance
-        self._rows = [(float(x), float(y), float(r)) for x, y, r in np.asarray(obstacles, dtype=float)]
-        self._reach = radius + self.CELL * math.sqrt(0.5) + 1e-9  # from a cell's centre: its half diagonal more
+        table = np.asarray(obstacles, dtype=float)
+        self._rows = [(x, y, r) for x, y, r in table[:, :3].tolist()] if table.ndim == 2 else []
+        self._reach = radius + self.CELL * math.sqrt(0.5) + self.MARGIN  # from a cell's centre: its half diagonal more
+        self._gridded = abs(radius) <= self.MAX_COORDINATE and all(
+            abs(v) <= self.MAX_COORDINATE for row in self._rows for v in row)
         self._cells: dict[tuple[int, int], list[int]] = {}
 
     def _candidates(self, x: float, y: float) -> list[int]:
@@ -89,8 +97,8 @@ class ObstacleSlots:
     def __call__(self, pos: np.ndarray) -> np.ndarray:
         """(slots, 4) rows as ``obstacle_slots(pos, obstacles, radius, slots, clearance)``."""
         x, y = float(pos[0]), float(pos[1])
-        if self.slots == 0 or not (abs(x) <= self.MAX_COORDINATE and abs(y) <= self.MAX_COORDINATE):  # (NaN too)
-            return obstacle_slots(pos, self.obstacles, self.radius, self.slots, self.clearance)
+        if self.slots == 0 or not (self._gridded and abs(x) <= self.MAX_COORDINATE and abs(y) <= self.MAX_COORDINATE):
+            return obstacle_slots(pos, self.obstacles, self.radius, self.slots, self.clearance)  # (NaN: here too)
         near = []
         for j in self._candidates(x, y):
             ox, oy, r = self._rows[j]
