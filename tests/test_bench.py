@@ -117,4 +117,7 @@ def test_bench_step_takes_its_options_and_refuses_the_bus_ones():
     parser = build_parser()
     args = parser.parse_args(["bench", "step", "--agents", "8", "--max-steps", "50", "--solver", "fatrop"])
     assert (args.what, args.agents, args.max_steps, args.solver) == ("step", [8], 50, "fatrop")
-    assert args.func(parser.parse_args(["bench", "step", "--router"])) == 2
+    assert parser.parse_args(["bench", "step"]).agents[0] == 5
+    for refused in (["--router"], ["--secure"], ["--compile", "on"], ["--case", "local P=20"], ["--runs", "x"],
+                    ["--agents", "3", "5"], ["--json", "/nonexistent-folder/step.json"]):
+        assert args.func(parser.parse_args(["bench", "step", *refused])) == 2, refused  # (before any flight)

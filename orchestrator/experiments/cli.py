@@ -136,6 +136,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+BENCH_AGENTS = [5, 10, 20]  # `swarm bench --agents`'s default
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from orchestrator.experiments.bench import bench_solver
 
@@ -167,6 +170,17 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "step":
         from orchestrator.experiments.step import bench_step
 
+        ignored = [flag for flag, given in (("--secure", args.secure), ("--case", args.case), ("--compile", args.compile),
+                                            ("--runs", args.runs)) if given]
+        if ignored or (len(args.agents) > 1 and args.agents != BENCH_AGENTS):  # (the default's first value: 5)
+            what = ", ".join(ignored) or "more than one --agents"
+            print(f"swarm bench step: {what}: not for this bench (one drone's steps in one process, compiled as an "
+                  "agent's; --agents: the drones of the flight it records)", file=sys.stderr)
+            return 2
+        if args.json and not os.access(Path(args.json).resolve().parent, os.W_OK):
+            print(f"swarm bench step: --json {args.json}: its folder does not exist or is not writable",
+                  file=sys.stderr)
+            return 2
         bench_step(args.scenario or "swarm-50", args.seed, args.agents[0], args.max_steps or 150, json_path=args.json,
                    solver=args.solver)
         return 0
@@ -241,14 +255,15 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
                         "in CPU time, back to back and after idle gaps as an agent of a 10 Hz loop has them; loop: the "
                         "swarm's processes in real time, per agent count; idle: what a bus session costs doing "
                         "nothing, per number of sessions (docs/nmpc.md)")
-    p.add_argument("--agents", type=at_least(1), nargs="+", default=[5, 10, 20],
+    p.add_argument("--agents", type=at_least(1), nargs="+", default=list(BENCH_AGENTS),
                    help="loop: agent counts; idle: session counts (default: 5 10 20); step: the drones of the "
                         "flight whose first drone's steps are replayed (its first value; default 5)")
     p.add_argument("--duration", type=positive_seconds, default=15.0,
                    help="loop: seconds flown per agent count; idle: seconds measured per count (default 15)")
     p.add_argument("--scenario", default=None,
                    help="solver: the forest flown (default forest-c); loop: the swarm scaled to each agent count "
-                        "(default swarm-50: a 1.5 m communication range, the start box widened with N)")
+                        "(default swarm-50: a 1.5 m communication range, the start box widened with N); step: the "
+                        "flight recorded (default swarm-50)")
     p.add_argument("--seed", type=at_least(0), default=3, help="world and start seed (default 3)")
     p.add_argument("--case", action="append", default=[],
                    help='solver only: only this case, e.g. "local P=20" or "central N=5 P=20" (repeatable; '

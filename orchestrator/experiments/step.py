@@ -8,7 +8,10 @@ cost: one drone's observations are recorded from an in-process lockstep flight (
 the agents' own rule for what each drone sees), then replayed through a fresh controller of the same
 kind the agent runs, with a sleep of each gap before each step. The figure is the controller's
 ``compute`` (neighbours' predictions, parameters, warm start, solve, plan) in thread CPU time,
-``time.thread_time``; the bus's decoding and publishing are ``swarm bench loop``'s (docs/nmpc.md).
+``time.thread_time`` (the whole of it: ``orchestrator`` keeps OpenBLAS to one thread); the bus's
+decoding and publishing are ``swarm bench loop``'s (docs/nmpc.md). It replays the NMPC controller
+(an agent's default) without the real-time deadline, which changes what a late solve flies, not
+what it costs; the observations are a lockstep flight's, every message on time.
 """
 
 from __future__ import annotations
@@ -86,7 +89,7 @@ def format_step_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def bench_step(scenario_name: str = "swarm-50", seed: int = 3, agents: int = 10, max_steps: int = 150,
+def bench_step(scenario_name: str = "swarm-50", seed: int = 3, agents: int = 5, max_steps: int = 150,
                gaps_ms: tuple[float, ...] = GAPS_MS, json_path: str | None = None,
                solver: str | None = None) -> list[dict]:
     """Record one drone's observations in a flight of ``agents`` drones (at most ``max_steps``), then
@@ -94,8 +97,10 @@ def bench_step(scenario_name: str = "swarm-50", seed: int = 3, agents: int = 10,
     base = load_scenario(scenario_name)
     scenario = base.with_agents(agents).with_overrides(mission={"duration": max_steps * base.mission.dt})
     load = os.getloadavg()[0]
-    print(f"[bench step] recording cf1's observations: {agents} drones of {scenario_name}, seed {seed}, "
-          f"at most {max_steps} steps (load average {load:.2f}) ...", file=sys.stderr, flush=True)
+    wait = max_steps * sum(gaps_ms) / 1e3
+    print(f"[bench step] recording cf1's observations: {agents} drone{'s' if agents != 1 else ''} of {scenario_name}, "
+          f"seed {seed}, at most {max_steps} steps (load average {load:.2f}); then about {wait:.0f} s of replays "
+          "and their idle gaps ...", file=sys.stderr, flush=True)
     observations = record_observations(scenario, seed, solver=solver)
     neighbours = float(np.mean([len(o.neighbours) for o in observations])) if observations else 0.0
     print(f"[bench step] {len(observations)} steps recorded, {neighbours:.1f} neighbours a step on average",
@@ -108,7 +113,8 @@ def bench_step(scenario_name: str = "swarm-50", seed: int = 3, agents: int = 10,
     print(format_step_table(rows))
     if json_path:
         with open(json_path, "w") as fh:
-            json.dump({"scenario": scenario_name, "seed": seed, "agents": agents, "solver": solver or base.nmpc.solver,
+            json.dump({"scenario": scenario_name, "seed": seed, "agents": agents, "max_steps": max_steps,
+                       "solver": solver or base.nmpc.solver, "date": time.strftime("%Y-%m-%d %H:%M:%S"),
                        "load_average": load, "neighbours_mean": neighbours,
                        "rows": rows}, fh, indent=2)
         print(f"wrote {json_path}")
