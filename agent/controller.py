@@ -81,17 +81,13 @@ def plan_rows_at(plan: Plan, t: float, steps: int) -> list[tuple[float, float, f
     return out
 
 
-def predicted_positions(neighbours: Sequence[Neighbour], t: float, steps: int, dt: float) -> np.ndarray:
-    """(len(neighbours), steps+1, 3): each neighbour's ``predicted_positions``, bit for bit; a
+def predicted_rows(nbr: Neighbour, t: float, steps: int, dt: float) -> list:
+    """``nbr.predicted_positions(t, steps, dt)`` as steps+1 rows of Python floats, bit for bit: a
     plan's in plain Python (``plan_rows_at``), unless its shift in time is not finite."""
-    out = np.empty((len(neighbours), steps + 1, 3))
-    for j, nbr in enumerate(neighbours):
-        plan = nbr.plan
-        if plan is not None and math.isfinite((t - plan.t0) / plan.dt):
-            out[j] = plan_rows_at(plan, t, steps)
-        else:
-            out[j] = nbr.predicted_positions(t, steps, dt)
-    return out
+    plan = nbr.plan
+    if plan is not None and math.isfinite((t - plan.t0) / plan.dt):
+        return plan_rows_at(plan, t, steps)
+    return nbr.predicted_positions(t, steps, dt).tolist()
 
 
 @dataclass(frozen=True)

@@ -107,24 +107,24 @@ def positions_one_by_one(plan: Plan, t: float, steps: int) -> np.ndarray:
     return np.array(out)
 
 
-def test_neighbours_predicted_together_match_each_plan_worked_out_alone():
-    """The batched prediction (one set of array operations for every plan of one length and step)
-    gives each neighbour what its own plan gives: between stages, past the end, before the start,
-    and at constant velocity without a plan."""
-    from agent.controller import Neighbour, predicted_positions
+def test_neighbours_predicted_in_plain_python_match_each_plan_worked_out_in_numpy():
+    """``predicted_rows`` (the local NMPC's parameters, in plain Python) gives each neighbour what
+    its own plan gives (``Plan.positions_at``, numpy), bit for bit: between stages, past the end,
+    before the start, another step and length, and at constant velocity without a plan."""
+    from agent.controller import Neighbour, predicted_rows
     rng = np.random.default_rng(7)
     plans = [Plan(t0, dt, rng.normal(size=(length, 6))) for t0, dt, length in
              [(0.95, 0.1, 21), (1.0, 0.1, 21), (0.12, 0.1, 21), (1.3, 0.1, 21), (0.9, 0.2, 21), (0.97, 0.1, 8)]]
     neighbours = [Neighbour(f"cf{j}", 1.0, rng.normal(size=3), rng.normal(size=3), plan) for j, plan in enumerate(plans)]
-    neighbours.append(Neighbour("cfx", 0.9, np.array([1.0, 2.0, 1.0]), np.array([0.5, 0.0, 0.1])))
-    got = predicted_positions(neighbours, 1.0, 20, 0.1)
-    assert got.shape == (7, 21, 3)
-    for j, plan in enumerate(plans):
-        np.testing.assert_allclose(got[j], positions_one_by_one(plan, 1.0, 20), rtol=0, atol=1e-12)
-        np.testing.assert_array_equal(got[j], plan.positions_at(1.0, 20))
-    np.testing.assert_allclose(got[6], np.array([1.05, 2.0, 1.01]) + 0.1 * np.arange(21)[:, None] * [0.5, 0.0, 0.1])
-    assert predicted_positions([], 1.0, 20, 0.1).shape == (0, 21, 3)
+    for nbr, plan in zip(neighbours, plans):
+        got = np.array(predicted_rows(nbr, 1.0, 20, 0.1))
+        assert got.shape == (21, 3)
+        np.testing.assert_allclose(got, positions_one_by_one(plan, 1.0, 20), rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(got, plan.positions_at(1.0, 20))
+    coasting = Neighbour("cfx", 0.9, np.array([1.0, 2.0, 1.0]), np.array([0.5, 0.0, 0.1]))
+    np.testing.assert_allclose(predicted_rows(coasting, 1.0, 20, 0.1),
+                               np.array([1.05, 2.0, 1.01]) + 0.1 * np.arange(21)[:, None] * [0.5, 0.0, 0.1])
     for t0 in (np.nan, np.inf, 1e300):  # a shift in time that is not finite (or huge): as the plan's own, no raise
         odd = Neighbour("cfy", 1.0, np.zeros(3), np.zeros(3), Plan(t0, 1e-300, rng.normal(size=(21, 6))))
         with np.errstate(all="ignore"):  # (numpy's own path, which says so)
-            np.testing.assert_array_equal(predicted_positions([odd], 1.0, 20, 0.1)[0], odd.plan.positions_at(1.0, 20))
+            np.testing.assert_array_equal(np.array(predicted_rows(odd, 1.0, 20, 0.1)), odd.plan.positions_at(1.0, 20))

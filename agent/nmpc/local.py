@@ -7,7 +7,7 @@ from itertools import chain
 
 import numpy as np
 
-from agent.controller import ControlOutput, Observation, plan_rows_at
+from agent.controller import ControlOutput, Observation, predicted_rows
 from agent.nmpc import compiled
 from agent.nmpc.core import NmpcCore, ObstacleSlots, SidewaysGuess, solver_settings
 from agent.nmpc.problem import OBSTACLE_SLOT, ProblemShape
@@ -58,17 +58,13 @@ class LocalNmpcController:
         """The solve's parameter vector (``ParamLayout``), built in plain Python but for one array: an
         agent steps after 95 ms idle, when each numpy call costs it a few microseconds more (docs/nmpc.md,
         "One agent's control step"). Each neighbour's slot holds its predicted positions, stages 1..P
-        (``predicted_positions``' numbers), while all of them are finite; otherwise it is inactive, far away."""
+        (``predicted_rows``), while all of them are finite; otherwise it is inactive, far away."""
         P, k = self.shape.horizon, self.k
         neighbours = list(obs.neighbours)[:k]
         far = tuple(obs.pos + 1e3)  # far away: inactive slots stay harmless
         rows, active, flockmates = [], [], []
         for nbr in neighbours:
-            plan = nbr.plan
-            if plan is not None and math.isfinite((obs.t - plan.t0) / plan.dt):
-                predicted = plan_rows_at(plan, obs.t, P)
-            else:
-                predicted = nbr.predicted_positions(obs.t, P, self.shape.dt).tolist()
+            predicted = predicted_rows(nbr, obs.t, P, self.shape.dt)
             live = all(math.isfinite(v) for row in predicted for v in row)
             rows.append(predicted if live else None)
             active.append(1.0 if live else 0.0)
