@@ -83,9 +83,10 @@ def plan_rows_at(plan: Plan, t: float, steps: int) -> list[tuple[float, float, f
 
 def predicted_rows(nbr: Neighbour, t: float, steps: int, dt: float) -> list:
     """``nbr.predicted_positions(t, steps, dt)`` as steps+1 rows of Python floats, bit for bit: a
-    plan's in plain Python (``plan_rows_at``), unless its shift in time is not finite."""
+    plan's in plain Python (``plan_rows_at``), unless its shift in time is not finite (or its step 0:
+    numpy's division, which gives inf, not Python's, which raises)."""
     plan = nbr.plan
-    if plan is not None and math.isfinite((t - plan.t0) / plan.dt):
+    if plan is not None and plan.dt != 0 and math.isfinite((t - plan.t0) / plan.dt):
         return plan_rows_at(plan, t, steps)
     return nbr.predicted_positions(t, steps, dt).tolist()
 

@@ -111,13 +111,15 @@ def test_bench_step_replays_one_drones_recorded_steps_after_each_idle_gap(capsys
     assert without_base[0]["vs_back_to_back"] is None  # (no back-to-back row: no ratio, JSON null)
 
 
-def test_bench_step_takes_its_options_and_refuses_the_bus_ones():
+def test_bench_step_takes_its_options_and_refuses_the_bus_ones(tmp_path):
     from orchestrator.cli import build_parser
 
     parser = build_parser()
     args = parser.parse_args(["bench", "step", "--agents", "8", "--max-steps", "50", "--solver", "fatrop"])
     assert (args.what, args.agents, args.max_steps, args.solver) == ("step", [8], 50, "fatrop")
-    assert parser.parse_args(["bench", "step"]).agents[0] == 5
     for refused in (["--router"], ["--secure"], ["--compile", "on"], ["--case", "local P=20"], ["--runs", "x"],
-                    ["--agents", "3", "5"], ["--json", "/nonexistent-folder/step.json"]):
+                    ["--duration", "3"], ["--agents", "3", "5"], ["--agents", "5", "10", "20"],
+                    ["--json", "/nonexistent-folder/step.json"], ["--json", str(tmp_path)], ["--json", ""]):
         assert args.func(parser.parse_args(["bench", "step", *refused])) == 2, refused  # (before any flight)
+    loop = parser.parse_args(["bench", "loop"])  # (loop's and idle's defaults, resolved where they are used)
+    assert loop.agents is None and loop.duration is None

@@ -288,6 +288,9 @@ def test_the_per_map_slot_finder_gives_the_slots_of_the_whole_map_bit_for_bit():
     far_map = np.array([[-5931868.001340155, -5931920.001340155, 8388933.541663261]])  # (an adversarial review's)
     for pos in (np.array([4.5, -47.5, 1.0]), np.array([9e5, 9e5, 1.0])):
         np.testing.assert_array_equal(ObstacleSlots(far_map, 1.0, 1, 0.25)(pos), obstacle_slots(pos, far_map, 1.0, 1, 0.25))
+    for flat in (np.array([1.0, 2.0, 0.5]), None):  # not a map: refused as obstacle_slots refuses it, not taken as empty
+        with pytest.raises((IndexError, TypeError)):
+            ObstacleSlots(flat, 4.0, 2, 0.25)(np.zeros(3))
     wide = np.array([[1.0, 2.0, 0.1, 7.0], [3.0, 2.0, 0.2, 7.0]])  # a map with a fourth column: its first three count
     np.testing.assert_array_equal(ObstacleSlots(wide, 4.0, 2, 0.25)(np.array([0.0, 2.0, 1.0])),
                                   obstacle_slots(np.array([0.0, 2.0, 1.0]), wide, 4.0, 2, 0.25))

@@ -124,7 +124,7 @@ def test_neighbours_predicted_in_plain_python_match_each_plan_worked_out_in_nump
     coasting = Neighbour("cfx", 0.9, np.array([1.0, 2.0, 1.0]), np.array([0.5, 0.0, 0.1]))
     np.testing.assert_allclose(predicted_rows(coasting, 1.0, 20, 0.1),
                                np.array([1.05, 2.0, 1.01]) + 0.1 * np.arange(21)[:, None] * [0.5, 0.0, 0.1])
-    for t0 in (np.nan, np.inf, 1e300):  # a shift in time that is not finite (or huge): as the plan's own, no raise
-        odd = Neighbour("cfy", 1.0, np.zeros(3), np.zeros(3), Plan(t0, 1e-300, rng.normal(size=(21, 6))))
+    for t0, step in ((np.nan, 1e-300), (np.inf, 1e-300), (1e300, 1e-300), (0.5, 0.0), (0.5, -0.0)):  # a shift in
+        odd = Neighbour("cfy", 1.0, np.zeros(3), np.zeros(3), Plan(t0, step, rng.normal(size=(21, 6))))  # time not finite
         with np.errstate(all="ignore"):  # (numpy's own path, which says so)
             np.testing.assert_array_equal(np.array(predicted_rows(odd, 1.0, 20, 0.1)), odd.plan.positions_at(1.0, 20))

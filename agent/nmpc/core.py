@@ -77,7 +77,7 @@ class ObstacleSlots:
         ``clearance``: floats (other types: as ``obstacle_slots`` computes, to within their rounding)."""
         self.obstacles, self.radius, self.slots, self.clearance = obstacles, radius, slots, clearance
         table = np.asarray(obstacles, dtype=float)
-        self._rows = [(x, y, r) for x, y, r in table[:, :3].tolist()] if table.ndim == 2 else []
+        self._rows = [(x, y, r) for x, y, r in table[:, :3].tolist()] if table.size else []  # (not (M, 3+): raises)
         self._reach = radius + self.CELL * math.sqrt(0.5) + self.MARGIN  # from a cell's centre: its half diagonal more
         self._gridded = abs(radius) <= self.MAX_COORDINATE and all(
             abs(v) <= self.MAX_COORDINATE for row in self._rows for v in row)

@@ -48,7 +48,6 @@ class LocalNmpcController:
         self.sideways = SidewaysGuess(self.shape.horizon, self.shape.obstacle_slots, self.k)
         self._slots: ObstacleSlots | None = None  # for the map of the latest observation
         self._layout_order = list(self.core.problem.layout.slices)  # the parameter blocks, as the vector holds them
-        self._scalars = self.core.scalars.tolist()
 
     def reset(self) -> None:
         """The next step starts cold (the agent was written off by the simulator and comes back)."""
@@ -78,7 +77,7 @@ class LocalNmpcController:
         if self._slots is None or self._slots.obstacles is not obs.obstacles:
             self._slots = ObstacleSlots(obs.obstacles, self.sensing_radius, self.shape.obstacle_slots, self.clearance)
         blocks = {"x0": [*obs.pos, *obs.vel], "ext_pos": ext, "ext_active": active, "sep_w": sep_w,
-                  "obs": self._slots(obs.pos).ravel().tolist(), "scalars": self._scalars}
+                  "obs": self._slots(obs.pos).ravel().tolist(), "scalars": self.core.scalars.tolist()}
         out = np.array(list(chain.from_iterable(blocks[name] for name in self._layout_order)))
         if len(out) != self.core.problem.layout.size:
             raise AssertionError(f"parameters: {len(out)} numbers for a layout of {self.core.problem.layout.size}")

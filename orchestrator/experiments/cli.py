@@ -136,7 +136,17 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
-BENCH_AGENTS = [5, 10, 20]  # `swarm bench --agents`'s default
+BENCH_AGENTS = [5, 10, 20]  # `swarm bench loop` and `idle`: --agents' default
+BENCH_DURATION = 15.0  # ... and --duration's, s
+
+
+def writable_file(path: str) -> bool:
+    """Whether ``path`` can be written as a file (its folder exists and is writable; it is not a
+    folder; if it exists, it is writable): checked before a long run, not after it."""
+    target = Path(path)
+    if not path or target.is_dir() or not target.parent.resolve().is_dir():
+        return False
+    return os.access(target, os.W_OK) if target.exists() else os.access(target.parent.resolve(), os.W_OK)
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -149,7 +159,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
             print("swarm bench idle: --secure is for `bench loop` (secure mode runs through one router: measure "
                   "that with --router)", file=sys.stderr)
             return 2
-        bench_idle(tuple(args.agents), args.duration, bool(args.router), json_path=args.json)
+        bench_idle(tuple(args.agents or BENCH_AGENTS), args.duration or BENCH_DURATION, bool(args.router),
+                   json_path=args.json)
         return 0
     if args.what == "loop":
         from orchestrator.experiments.bench import bench_loop
@@ -160,7 +171,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
                   file=sys.stderr)
             return 2
 
-        bench_loop(args.scenario or "swarm-50", tuple(args.agents), args.seed, args.duration, args.json, args.runs,
+        bench_loop(args.scenario or "swarm-50", tuple(args.agents or BENCH_AGENTS), args.seed, args.duration or BENCH_DURATION,
+                   args.json, args.runs,
                    args.pki if args.secure else None, args.solver, True if args.router else False if args.peers else None)
         return 0
     if args.router or args.peers:
@@ -171,18 +183,19 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from orchestrator.experiments.step import bench_step
 
         ignored = [flag for flag, given in (("--secure", args.secure), ("--case", args.case), ("--compile", args.compile),
-                                            ("--runs", args.runs)) if given]
-        if ignored or (len(args.agents) > 1 and args.agents != BENCH_AGENTS):  # (the default's first value: 5)
+                                            ("--runs", args.runs is not None), ("--duration", args.duration is not None))
+                   if given]
+        if ignored or (args.agents and len(args.agents) > 1):
             what = ", ".join(ignored) or "more than one --agents"
             print(f"swarm bench step: {what}: not for this bench (one drone's steps in one process, compiled as an "
                   "agent's; --agents: the drones of the flight it records)", file=sys.stderr)
             return 2
-        if args.json and not os.access(Path(args.json).resolve().parent, os.W_OK):
-            print(f"swarm bench step: --json {args.json}: its folder does not exist or is not writable",
+        if args.json is not None and not writable_file(args.json):
+            print(f"swarm bench step: --json {args.json}: cannot write there (no such folder, a folder, or read-only)",
                   file=sys.stderr)
             return 2
-        bench_step(args.scenario or "swarm-50", args.seed, args.agents[0], args.max_steps or 150, json_path=args.json,
-                   solver=args.solver)
+        bench_step(args.scenario or "swarm-50", args.seed, (args.agents or [5])[0], args.max_steps or 150,
+                   json_path=args.json, solver=args.solver)
         return 0
     compile = None if args.compile is None else args.compile == "on"
     bench_solver(args.scenario or "forest-c", args.seed, args.case or None, args.max_steps, args.json, compile,
@@ -255,10 +268,10 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
                         "in CPU time, back to back and after idle gaps as an agent of a 10 Hz loop has them; loop: the "
                         "swarm's processes in real time, per agent count; idle: what a bus session costs doing "
                         "nothing, per number of sessions (docs/nmpc.md)")
-    p.add_argument("--agents", type=at_least(1), nargs="+", default=list(BENCH_AGENTS),
+    p.add_argument("--agents", type=at_least(1), nargs="+", default=None,
                    help="loop: agent counts; idle: session counts (default: 5 10 20); step: the drones of the "
-                        "flight whose first drone's steps are replayed (its first value; default 5)")
-    p.add_argument("--duration", type=positive_seconds, default=15.0,
+                        "flight whose first drone's steps are replayed (one value; default 5)")
+    p.add_argument("--duration", type=positive_seconds, default=None,
                    help="loop: seconds flown per agent count; idle: seconds measured per count (default 15)")
     p.add_argument("--scenario", default=None,
                    help="solver: the forest flown (default forest-c); loop: the swarm scaled to each agent count "
