@@ -107,12 +107,14 @@ def test_a_childs_pss_counts_its_shared_pages_once_for_all_who_map_them(bus, tmp
 
 WORKERS = """
 import ctypes, sys, threading, time
+said = threading.Lock()  # (two threads' prints interleave otherwise: 'busy-0busy-1', then an empty line)
 def work(name, cpu):
     ctypes.CDLL(None).prctl(15, name.encode())  # PR_SET_NAME: as Zenoh names its runtimes' threads
     end = time.thread_time() + cpu
     while time.thread_time() < end:
         pass
-    print(name, flush=True)
+    with said:
+        print(name, flush=True)
     time.sleep(60)
 for name, cpu in (("busy-0", 0.3), ("busy-1", 0.3), ("idle-0", 0.0)):
     threading.Thread(target=work, args=(name, cpu), daemon=True).start()
