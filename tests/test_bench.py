@@ -107,8 +107,10 @@ def test_bench_step_replays_one_drones_recorded_steps_after_each_idle_gap(capsys
     written = json.loads((tmp_path / "step.json").read_text())
     assert written["rows"] == rows and written["agents"] == 3 and written["solver"] == "rti"
     assert "idle gap ms" in capsys.readouterr().out
-    without_base = bench_step("swarm-50", 3, agents=3, max_steps=2, gaps_ms=(5.0,))
+    without_base = bench_step("swarm-50", 3, agents=3, max_steps=2, gaps_ms=(5.0,), json_path=str(tmp_path / "b.json"))
     assert without_base[0]["vs_back_to_back"] is None  # (no back-to-back row: no ratio, JSON null)
+    assert json.loads((tmp_path / "b.json").read_text())["rows"][0]["vs_back_to_back"] is None
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["b.json", "step.json"]  # (no temporary file left)
 
 
 def test_bench_step_takes_its_options_and_refuses_the_bus_ones(tmp_path):
@@ -123,3 +125,23 @@ def test_bench_step_takes_its_options_and_refuses_the_bus_ones(tmp_path):
         assert args.func(parser.parse_args(["bench", "step", *refused])) == 2, refused  # (before any flight)
     loop = parser.parse_args(["bench", "loop"])  # (loop's and idle's defaults, resolved where they are used)
     assert loop.agents is None and loop.duration is None
+
+
+def test_bench_step_stopped_halfway_leaves_the_rows_it_has(tmp_path, monkeypatch):
+    """The JSON is written after each gap, whole: a bench stopped in its second gap leaves the first."""
+    from orchestrator.experiments import step
+
+    real = step.replay
+    calls = []
+
+    def replay_then_stop(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(step, "replay", replay_then_stop)
+    with pytest.raises(KeyboardInterrupt):
+        step.bench_step("swarm-50", 3, agents=2, max_steps=2, gaps_ms=(0.0, 1.0), json_path=str(tmp_path / "s.json"))
+    written = json.loads((tmp_path / "s.json").read_text())
+    assert [r["gap_ms"] for r in written["rows"]] == [0.0] and written["max_steps"] == 2

@@ -102,20 +102,30 @@ def bench_step(scenario_name: str = "swarm-50", seed: int = 3, agents: int = 5, 
           f"seed {seed}, at most {max_steps} steps (load average {load:.2f}); then about {wait:.0f} s of replays "
           "and their idle gaps ...", file=sys.stderr, flush=True)
     observations = record_observations(scenario, seed, solver=solver)
-    neighbours = float(np.mean([len(o.neighbours) for o in observations])) if observations else 0.0
+    if not observations:
+        raise ValueError(f"{scenario_name}: the flight recorded no step of cf1 (raise --max-steps)")
+    neighbours = float(np.mean([len(o.neighbours) for o in observations]))
     print(f"[bench step] {len(observations)} steps recorded, {neighbours:.1f} neighbours a step on average",
           file=sys.stderr, flush=True)
-    times_by_gap = {}
+    head = {"scenario": scenario_name, "seed": seed, "agents": agents, "max_steps": max_steps,
+            "solver": solver or base.nmpc.solver, "date": time.strftime("%Y-%m-%d %H:%M:%S"), "load_average": load,
+            "neighbours_mean": neighbours}
+    times_by_gap: dict[float, np.ndarray] = {}
     for gap in gaps_ms:
         print(f"[bench step] {len(observations)} steps, each after {gap:g} ms idle ...", file=sys.stderr, flush=True)
         times_by_gap[gap] = replay(scenario, observations, gap / 1e3, solver)
+        if json_path:  # (after each gap: a bench stopped halfway leaves the rows it has)
+            write_json(json_path, {**head, "rows": step_rows(times_by_gap)})
     rows = step_rows(times_by_gap)
     print(format_step_table(rows))
     if json_path:
-        with open(json_path, "w") as fh:
-            json.dump({"scenario": scenario_name, "seed": seed, "agents": agents, "max_steps": max_steps,
-                       "solver": solver or base.nmpc.solver, "date": time.strftime("%Y-%m-%d %H:%M:%S"),
-                       "load_average": load, "neighbours_mean": neighbours,
-                       "rows": rows}, fh, indent=2)
         print(f"wrote {json_path}")
     return rows
+
+
+def write_json(path: str, data: dict) -> None:
+    """``data`` to ``path`` whole or not at all (written beside it, then moved over it)."""
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w") as fh:
+        json.dump(data, fh, indent=2, allow_nan=False)
+    os.replace(tmp, path)
