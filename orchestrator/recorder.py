@@ -57,6 +57,7 @@ class Recorder:
         self.setpoints: dict[int, dict[str, Setpoint]] = defaultdict(dict)
         self.telemetry: dict[int, dict[str, Telemetry]] = defaultdict(dict)
         self.setpoint_arrival: dict[tuple[int, str], float] = {}  # wall clock at this process
+        self.setpoint_stamp: dict[tuple[int, str], float] = {}  # the first one's stamp (its controller's clock)
         self.events: list[dict] = []
         self.latest: dict[str, State] = {}
         # ``swarm fly``: the tick of the hand-over to the agents. The trajectory starts there and its
@@ -153,6 +154,7 @@ class Recorder:
             self.setpoint_lag[msg.drone].add(arrival, arrival - msg.stamp)
             self.setpoints[msg.tick][msg.drone] = msg
             self.setpoint_arrival.setdefault((msg.tick, msg.drone), arrival)
+            self.setpoint_stamp.setdefault((msg.tick, msg.drone), msg.stamp)
             self.messages += 1
 
     def _first_and_last_telemetry(self) -> tuple[dict[str, Telemetry], dict[str, Telemetry]]:
@@ -199,6 +201,7 @@ class Recorder:
             latencies: dict[str, list[float]] = defaultdict(list)
             missed: Counter = Counter()
             expected: Counter = Counter()
+            answered, returned = [], []  # controllers on this host: state to setpoint stamp, stamp to arrival
             for k in ticks:
                 for d, st in self.states[k].items():
                     host = hosts.get(d, "")
@@ -208,10 +211,19 @@ class Recorder:
                         missed[host] += 1
                     if arrival is not None:
                         latencies[host].append(arrival - st.stamp)
+                        put = self.setpoint_stamp.get((k, d))
+                        if host == self.host and put is not None:
+                            answered.append(put - st.stamp)
+                            returned.append(arrival - put)
             lag = self.state_lag.value()
         out = _latency_figures(sum(expected.values()), sum(missed.values()), [x for v in latencies.values() for x in v])
         out["clock"] = "state stamps and setpoint arrivals both on the recorder's host"
         out["state_sender_ahead_ms"] = None if lag is None else -lag * 1e3
+        if answered:
+            out["split"] = {"steps": len(answered), "to_setpoint_ms": _median_p99(answered),
+                            "to_recorder_ms": _median_p99(returned),
+                            "of": "the controllers on the recorder's host (one clock): from the state's stamp to "
+                                  "the setpoint's (the bus to the controller, and its step), then to the arrival here"}
         if hosts:
             out["by_host"] = {h or "unknown": {**_latency_figures(expected[h], missed[h], latencies[h]),
                                                "local": h == self.host}
@@ -414,6 +426,12 @@ class LagEstimate:
     def value(self) -> float | None:
         values = self.minima + ([self.current[1]] if self.current is not None else [])
         return float(np.median(values)) if values else None
+
+
+def _median_p99(seconds: list[float]) -> dict:
+    """The median and p99 of durations given in s, in ms."""
+    lat = np.array(seconds)
+    return {"median": float(np.median(lat) * 1e3), "p99": float(np.percentile(lat, 99) * 1e3)}
 
 
 def _latency_figures(steps: int, missed: int, latencies: list[float]) -> dict:

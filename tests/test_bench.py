@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from orchestrator.experiments.bench import (
-    BenchCase, agent_threads, case_scenario, format_loop_table, format_threads, through_router,
+    BenchCase, agent_threads, case_scenario, format_loop_table, format_split, format_threads, through_router,
 )
 from swarm_common.bus import ROUTED_FROM
 from swarm_common.scenario import load_scenario
@@ -47,6 +47,15 @@ def test_an_agents_cpu_by_thread_is_the_mean_over_the_agents_in_ms_per_step():
     line = format_threads({"agents": 2, "agent_threads_ms_per_step": threads})
     assert line == "  2 agents, CPU per step by thread (ms): python 1.50, rx 0.40, tx 0.10"
     assert format_threads({"agents": 2}).endswith("not measured")  # (a record from before the field)
+
+
+def test_the_latency_split_line_reads_the_run_records_split():
+    split = {"steps": 9, "to_setpoint_ms": {"median": 31.04, "p99": 61.0},
+             "to_recorder_ms": {"median": 22.1, "p99": 50.2}}
+    assert format_split({"agents": 50, "split": split}) == (
+        "  50 agents, latency in two parts (ms, median / p99): state to setpoint put 31.0 / 61.0, "
+        "put to the recorder 22.1 / 50.2")
+    assert format_split({"agents": 50}) == ""  # (no controller on the recorder's host, or an older record)
 
 
 def test_bench_loop_flies_as_swarm_run_does_unless_told():

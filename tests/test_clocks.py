@@ -113,6 +113,23 @@ def test_traffic_and_latency_per_controller_host(recorder):
     assert latency["median_ms"] == pytest.approx(20.0, abs=11)
 
 
+def test_the_latency_splits_at_the_setpoint_stamp_for_the_controllers_on_this_host(recorder):
+    """cf1's controller runs on the recorder's host: its setpoints' stamps split the latency into the
+    way to the setpoint's put and the way back. cf2's runs elsewhere (another clock): not in the split."""
+    for tick in range(11):
+        for drone, host in (("cf1", recorder.host), ("cf2", "companion")):
+            sent = clock.wall_time() - 0.05
+            recorder._on_state(state(drone, tick, sent), "k")
+            answer = Setpoint(drone=drone, tick=tick, t=tick * 0.1, acc=np.zeros(3), stamp=sent + 0.03)
+            recorder._on_setpoint(answer, "k")
+            recorder._on_telemetry(Telemetry(drone=drone, tick=tick, host=host), "k")
+    split = recorder.loop_latency(0.1)["split"]
+    assert split["steps"] == 10  # cf1's, the last tick being the end of the run
+    assert split["to_setpoint_ms"]["median"] == pytest.approx(30.0, abs=0.01)
+    assert split["to_recorder_ms"]["median"] == pytest.approx(20.0, abs=5)
+    assert split["to_recorder_ms"]["p99"] >= split["to_recorder_ms"]["median"]
+
+
 def test_traffic_counts_each_way_and_wraps_as_the_wire_needs():
     traffic = Traffic()
     traffic.took_in(100)

@@ -184,6 +184,9 @@ def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = 
     print(format_loop_table(rows))
     for row in rows:
         print(format_threads(row))
+        split = format_split(row)
+        if split:
+            print(split)
     if json_path:
         with open(json_path, "w") as fh:
             json.dump({"scenario": scenario_name, "seed": seed, "duration_s": duration, "secure": bool(pki),
@@ -235,6 +238,17 @@ def format_threads(row: dict) -> str:
     """One line: where an agent's CPU per step went, by thread (those above 0.01 ms)."""
     parts = [f"{kind} {ms:.2f}" for kind, ms in row.get("agent_threads_ms_per_step", {}).items() if ms >= 0.01]
     return f"  {row['agents']} agents, CPU per step by thread (ms): {', '.join(parts) or 'not measured'}"
+
+
+def format_split(row: dict) -> str:
+    """One line: the latency in two parts (run.json ``loop_latency.split``, the controllers on the
+    recorder's host): state to the setpoint's stamp, then the setpoint's way here; '' without it."""
+    split = row.get("split")
+    if not split:
+        return ""
+    there, back = split["to_setpoint_ms"], split["to_recorder_ms"]
+    return (f"  {row['agents']} agents, latency in two parts (ms, median / p99): state to setpoint put "
+            f"{there['median']:.1f} / {there['p99']:.1f}, put to the recorder {back['median']:.1f} / {back['p99']:.1f}")
 
 
 def format_loop_table(rows: list[dict]) -> str:
