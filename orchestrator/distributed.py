@@ -31,7 +31,7 @@ import zenoh
 from agent.factory import absolute_kind, check_kind, controller_label, is_plugin, load_plugin
 from agent.nmpc.local import compile_notice
 from orchestrator.inprocess import timing_stats
-from orchestrator.recorder import Checkpoint, Recorder
+from orchestrator.recorder import Checkpoint, Recorder, prompt_arrivals
 from orchestrator.view.rerun_view import end_view, open_world_view
 from swarm_common.wire import drone_ids
 from swarm_common.bus import CONTROL, BusConfig, Impairment, PhysicalBounds, free_port, open_session, watch_liveliness
@@ -202,6 +202,9 @@ def run_distributed(
     """
     if mode == "centralized" and controller != "nmpc":
         raise ValueError("the centralized mode runs the NMPC: use --controller nmpc")
+    if mode == "centralized" and not lockstep and scenario.mission.phases > 1:
+        raise ValueError(f"mission.phases = {scenario.mission.phases} spreads the agents' steps over the period; the "
+                         "centralized solve steps every drone at once: phases = 1, or --mode decentralized")
     check_kind(controller)
     if is_plugin(controller):
         load_plugin(controller)  # refuse a plug-in that cannot load before any process starts
@@ -466,8 +469,9 @@ def open_bus_run(run_dir: Path, world: World, drones: list[str], bus: BusConfig 
         if private is not None:
             shutil.rmtree(private, ignore_errors=True)
         raise
+    prompt_arrivals()
     recorder = Recorder(session, keys, drones, sink, world.scenario.mission.dt, wall_clock_events,
-                        PhysicalBounds.of_scenario(world.scenario))
+                        PhysicalBounds.of_scenario(world.scenario), world.scenario.mission.phases)
     children = Children(session, keys, logs, ends_with_run)
     if router is not None:
         children.observe("router", router)

@@ -115,6 +115,9 @@ def run_fly(
     Test hooks: ``faults`` (kill/freeze an agent at t s after hand-over), ``hide_mocap``
     (``cf2@3.0``: the emulator stops showing that body 3 s after its take-off), ``emergency_at``.
     """
+    if scenario.mission.phases > 1:
+        raise ValueError(f"{scenario.name}: mission.phases = {scenario.mission.phases}, but the mocap bridge relays "
+                         "every drone's Nearby message at once (slots are the simulator's): phases = 1 to fly it")
     config = load_crazyflies(crazyflies)  # refused before anything starts
     crazyflies = Path(crazyflies).resolve()  # the file checked is the file every child reads
     drones = drone_ids(len(config.drone))

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import math
+import sys
 import threading
 import time
 from collections import Counter, defaultdict
@@ -19,20 +20,37 @@ import zenoh
 
 from swarm_common.bus import TRAFFIC_FIELDS, BadMessages, PhysicalBounds, TickOrder, counter_step, subscribe
 from swarm_common.clock import host_name, wall_time
+from swarm_common.nearby import slots
 from swarm_common.runrecord import Trajectory, write_info, write_trajectory
 from swarm_common.wire import Clock, Event, Keys, PlanMsg, Setpoint, State, Telemetry
 
 log = logging.getLogger("swarm.recorder")
 
 
+# s between the switches of this process's GIL (Python's default: 0.005). The recorder stamps a setpoint's
+# arrival on a Python thread, which waits for the GIL behind the process's others (the checkpoint building
+# the trajectory, telemetry, the view): by up to 5 ms a turn, 100 ms and more in a loaded 50-agent flight,
+# read as latency that the control loop never had (docs/nmpc.md, "Slots"). ``prompt_arrivals()`` sets it.
+ARRIVAL_SWITCH_INTERVAL = 0.0005
+
+
+def prompt_arrivals() -> None:
+    """Make this process's Python threads switch the GIL every ``ARRIVAL_SWITCH_INTERVAL`` s: for the
+    process that records a run (its arrivals are the loop's latency)."""
+    sys.setswitchinterval(ARRIVAL_SWITCH_INTERVAL)
+
+
 class Recorder:
     def __init__(self, session: zenoh.Session, keys: Keys, drones: list[str], sink=None, dt: float = 0.1,
-                 events_on_state_clock: bool = False, bounds: PhysicalBounds | None = None) -> None:
+                 events_on_state_clock: bool = False, bounds: PhysicalBounds | None = None, phases: int = 1) -> None:
         """``events_on_state_clock`` (real flights, where every process has a clock of its own):
         an event's time is its arrival here put on the states' clock (never its sender's stamp: the
         sender's host clock may be off). ``bounds``: states and setpoints beyond what a drone can
-        do are not recorded (counted as bad)."""
+        do are not recorded (counted as bad). ``phases``: the scenario's mission.phases (a drone's
+        latency counts from its slot's clock, when the simulator flies slots)."""
         self.drones = drones
+        self.slot_of = slots(drones, phases)
+        self.slot_stamps: dict[tuple[int, int], float] = {}  # (tick, slot) -> its clock's stamp (the first)
         self.sink, self.dt = sink, dt
         self.events_on_state_clock = events_on_state_clock
         self.host = host_name()
@@ -191,7 +209,8 @@ class Recorder:
         every drone and per controller host (``by_host``; ``local``: the host of this recorder).
 
         A control step misses its deadline when its setpoint never came or came later than dt
-        after the state (by then the next state is out). Both ends are this host's clock: the
+        after the state (by then the next state is out). With the simulator's slots
+        (mission.phases), a drone's state is its slot's: the latency counts from that slot's clock. Both ends are this host's clock: the
         states' sender (the simulator, or the mocap bridge) runs beside the recorder, and the
         controllers' clocks never enter (``state_sender_ahead_ms`` checks the first).
         """
@@ -207,17 +226,20 @@ class Recorder:
                     host = hosts.get(d, "")
                     expected[host] += 1
                     arrival = self.setpoint_arrival.get((k, d))
-                    if arrival is None or arrival - st.stamp > dt:
+                    # From the state its step answered: the period's, or (slots) its slot's clock's stamp.
+                    sent = self.slot_stamps.get((k, self.slot_of.get(d, 0)), st.stamp) if self.slot_of.get(d) \
+                        else st.stamp
+                    if arrival is None or arrival - sent > dt:
                         missed[host] += 1
                     if arrival is not None:
-                        latencies[host].append(arrival - st.stamp)
+                        latencies[host].append(arrival - sent)
                         put = self.setpoint_stamp.get((k, d))
                         if host == self.host and put is not None:
-                            answered.append(put - st.stamp)
+                            answered.append(put - sent)
                             returned.append(arrival - put)
             lag = self.state_lag.value()
         out = _latency_figures(sum(expected.values()), sum(missed.values()), [x for v in latencies.values() for x in v])
-        out["clock"] = "state stamps and setpoint arrivals both on the recorder's host"
+        out["clock"] = "state stamps (with slots, the slot's clock) and setpoint arrivals both on the recorder's host"
         out["state_sender_ahead_ms"] = None if lag is None else -lag * 1e3
         if answered:
             out["split"] = {"steps": len(answered), "to_setpoint_ms": _median_p99(answered),
@@ -269,6 +291,7 @@ class Recorder:
 
     def _on_clock(self, msg: Clock, key: str) -> None:
         with self.lock:
+            self.slot_stamps.setdefault((msg.tick, msg.slot), msg.stamp)
             self.last_tick = max(self.last_tick, msg.tick)
             if msg.done and not self.done.is_set():  # the first end-of-run clock (its repeats say the same)
                 self.lost = list(msg.lost)

@@ -21,7 +21,7 @@ from simulator.failsafe import Failsafe
 from simulator.physics import make_physics
 from swarm_common.bus import BadMessages, BusConfig, PhysicalBounds, StatePublishers, TickOrder, open_session, subscribe, watch_liveliness
 from swarm_common.dynamics import braking_acceleration
-from swarm_common.nearby import NearbyRelay, publish_states
+from swarm_common.nearby import NearbyRelay, publish_states, slots
 from swarm_common.wire import Clock, Command, Event, Keys, Sequencer, Setpoint, State, drone_ids, encode
 from swarm_common.world import World
 
@@ -73,6 +73,12 @@ class SimBridge:
         self.final_lost: list[str] | None = None  # fixed when the flight ends (or at the stop command)
         self.unapplied: list[str] = []  # the drones whose setpoint of the last tick stepped was not applied
         self.failsafe = Failsafe(self.ids, self.scenario.limits.a_max, self.dt)
+        # Real time with mission.phases: the period's slots, each with its drones' Nearby messages and
+        # setpoints (lockstep: one slot, every drone at once, as the scenario's validation says).
+        self.phases = 1 if lockstep else self.scenario.mission.phases
+        slot_of = slots(self.ids, self.phases)
+        self.slot_drones = [{d for d in self.ids if slot_of[d] == g} for g in range(self.phases)]
+        self.slot_acc = np.zeros((len(self.ids), 3))  # each drone's command, as its slot last decided it
         self.bad = BadMessages("sim-bridge")
         self.seq = Sequencer()
         self.session = open_session(bus)
@@ -164,19 +170,32 @@ class SimBridge:
         self._flush()
 
     # --- stepping -----------------------------------------------------------------------
-    def publish(self, tick: int, done: bool = False) -> None:
-        t = tick * self.dt
+    def publish(self, tick: int, done: bool = False, slot: int = 0) -> None:
+        """The states of ``tick`` (with a range, the Nearby messages first), then its clock. With
+        mission.phases, ``slot`` > 0 is a later slot of the period: its drones' Nearby messages (every
+        drone's state at the slot's time), no State messages (the record's are the period's start), and
+        the slot's clock, stamped before them (the recorder's latency of the slot's drones counts from it)."""
+        t = tick * self.dt + slot * self.dt / self.phases
         self.published_tick = max(self.published_tick, tick)  # before the states: answers may come at once
         states = [State(drone=d, tick=tick, t=t, pos=self.physics.pos[i].copy(), vel=self.physics.vel[i].copy())
                   for d, i in self.index.items()]
-        publish_states(states, self.state_pubs, self.seq, self.relay)  # (with a range, the Nearby messages first)
-        self.clock_pub.put(encode(self.seq.stamp(self._clock(tick, done))))
+        if self.phases == 1:
+            publish_states(states, self.state_pubs, self.seq, self.relay)  # (with a range, the Nearby messages first)
+            self.clock_pub.put(encode(self.seq.stamp(self._clock(tick, done))))
+            return
+        clock = self.seq.stamp(self._clock(tick, done, slot))
+        if slot == 0:
+            publish_states(states, self.state_pubs, self.seq, self.relay, self.slot_drones[0])
+        else:
+            self.relay.publish(states, self.slot_drones[slot])
+        self.clock_pub.put(encode(clock))
 
-    def _clock(self, tick: int, done: bool) -> Clock:
-        """The clock of ``tick``, naming the drones written off; the last one (every repeat of it)
-        names those that ended the flight so, as fixed when it ended."""
+    def _clock(self, tick: int, done: bool, slot: int = 0) -> Clock:
+        """The clock of ``tick`` (of its ``slot``), naming the drones written off; the last one (every
+        repeat of it) names those that ended the flight so, as fixed when it ended."""
         lost = self.final_lost if done and self.final_lost is not None else self.lost()
-        return Clock(tick=tick, t=tick * self.dt, done=done, lost=list(lost), unapplied=list(self.unapplied))
+        return Clock(tick=tick, t=tick * self.dt + slot * self.dt / self.phases, done=done, lost=list(lost),
+                     unapplied=list(self.unapplied), slot=slot)
 
     def lost(self) -> list[str]:
         """Drones written off: landed (or landing) by the failsafe, or without a live controller whose
@@ -197,23 +216,24 @@ class SimBridge:
         """Per drone: its controller is alive and its setpoints are not stale."""
         return {d: d in self.controllers and self.misses[d] < self.stale_misses for d in self.ids}
 
-    def decide(self, tick: int) -> np.ndarray:
+    def decide(self, tick: int, drones: set[str] | None = None) -> np.ndarray:
         """The accelerations of tick ``tick`` (``commands``), its events published."""
         with self.cond:
-            acc, events = self.commands(tick)
+            acc, events = self.commands(tick, drones)
             for what, drone in events:
                 self._queue(what, drone)
         self._flush()
         return acc
 
-    def commands(self, tick: int) -> tuple[np.ndarray, list[tuple[str, str]]]:
+    def commands(self, tick: int, drones: set[str] | None = None) -> tuple[np.ndarray, list[tuple[str, str]]]:
         """Accelerations for tick k (the drone's setpoint, or braking without a fresh one; the
         failsafe's landing once it lands a drone), and the events (what, drone) to publish once
-        the lock is released."""
+        the lock is released. ``drones``: only theirs (a slot's, mission.phases); the other rows brake."""
         brake = braking_acceleration(self.physics.vel, self.scenario.limits.a_max, self.dt)
         acc = brake.copy()
         events: list[tuple[str, str]] = []
-        for d, i in self.index.items():
+        judged = self.index if drones is None else {d: i for d, i in self.index.items() if d in drones}
+        for d, i in judged.items():
             sp = self.setpoints.get(d)
             fresh = sp is not None and (sp.tick == tick if self.lockstep else 0 <= tick - sp.tick <= FRESH_TICKS)
             if fresh and d in self.controllers:
@@ -223,17 +243,18 @@ class SimBridge:
                 self.misses[d] += 1
                 if self.misses[d] == self.stale_misses:
                     events.append(("controller-stale", d))
-        for event in self.failsafe.update(tick * self.dt, self.controlled(), self.physics.pos, self.index):
+        for event in self.failsafe.update(self.physics_time, self.controlled(), self.physics.pos, self.index):
             what, drone = event.split(":", 1)
             events.append((what, drone))
         applied = set()
-        for d, i in self.index.items():
+        for d, i in judged.items():
             sp = self.setpoints.get(d)
             if self.failsafe.overrides(d):
                 acc[i] = self.failsafe.acceleration(d, self.physics.pos[i], self.physics.vel[i])
             elif self.misses[d] == 0 and d in self.controllers and sp is not None:
                 applied.add(d)
-        self.unapplied = [d for d in self.ids if d not in applied]
+        before = set(self.unapplied) - set(judged)  # (a slot's drones judged anew, the others as they were)
+        self.unapplied = [d for d in self.ids if d in before or (d in judged and d not in applied)]
         return acc, events
 
     def _await_setpoints(self, tick: int) -> None:
@@ -272,6 +293,24 @@ class SimBridge:
             self.publish(tick)
         for drone in late:  # the run now depends on the scheduling: the record says where
             self._event("deadline-missed", drone)
+
+    def _fly_slots(self, tick: int, next_wall: float) -> float:
+        """Real time with mission.phases: one period slot by slot. At each slot its drones' Nearby
+        messages go out (the states at the slot's time) and their commands are decided from their
+        newest setpoints, held for a period, so each drone's setpoint steers one period after the
+        state it answered, as without slots; the plant moves slot by slot. The wall clock of the
+        slot after the period's last (perf_counter) is returned."""
+        h = self.dt / self.phases
+        acc = self.slot_acc
+        for slot, drones in enumerate(self.slot_drones):
+            self.physics_time = tick * self.dt + slot * h
+            self.publish(tick, slot=slot)
+            rows = [self.index[d] for d in drones]
+            acc[rows] = self.decide(tick, drones)[rows]
+            next_wall += h
+            time.sleep(max(0.0, next_wall - time.perf_counter()))
+            self.physics.substep(acc, h)
+        return next_wall
 
     def _hold(self, tick: int) -> None:
         """Lockstep: stop before tick ``tick`` until the resume command of that tick (a ``hold``
@@ -318,6 +357,9 @@ class SimBridge:
                 break
             if tick in self.holds:
                 self._hold(tick)
+            if self.phases > 1:
+                next_wall = self._fly_slots(tick, next_wall)
+                continue
             self.publish(tick)
             if self.lockstep:
                 self._await_setpoints(tick)

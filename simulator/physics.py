@@ -67,6 +67,17 @@ class SwarmPhysics:
         return cmd
 
 
+    def substep(self, acc_cmd: np.ndarray, h: float) -> np.ndarray:
+        """Apply commands for ``h`` s, a slot of a control period (``mission.phases``: each drone's
+        command changes at its own slot). The plain double integrator only: the scenario refuses
+        phases with latency or lag, and with neither ``step`` is ``substep`` over the whole period."""
+        cmd = self.sanitize(acc_cmd)
+        self.acc = cmd
+        self.pos, self.vel = step(self.pos, self.vel, cmd, h)
+        self.vel = clip_norm(self.vel, self.v_max)
+        return cmd
+
+
 class CrazyflowPhysics(SwarmPhysics):
     """The same interface, with crazyflow Crazyflies (``simulator/crazyflow.py``) as the drones.
 
@@ -106,6 +117,10 @@ class CrazyflowPhysics(SwarmPhysics):
         for i, integrator in enumerate(self.integrators):  # the reference the drone hovers under
             integrator.anchor(hover[i], np.zeros(3))
         self.reference = hover
+
+    def substep(self, acc_cmd: np.ndarray, h: float) -> np.ndarray:
+        raise NotImplementedError("the crazyflow plant steps whole control periods (mission.phases needs the "
+                                  "double integrator)")
 
     def step(self, acc_cmd: np.ndarray) -> np.ndarray:
         cmd = self.sanitize(acc_cmd)

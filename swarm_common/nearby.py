@@ -63,26 +63,30 @@ class NearbyRelay:
         ticks = [t for t in self.plans.get(drone, ()) if t < tick]
         return self.plans[drone][max(ticks)] if ticks else None
 
-    def messages(self, states: list[State]) -> list[Nearby]:
-        """The Nearby message of each drone in ``states`` (one tick's, in drone order)."""
+    def messages(self, states: list[State], to: set[str] | None = None) -> list[Nearby]:
+        """The Nearby message of each drone in ``states`` (one tick's, in drone order), or of those
+        in ``to`` (a slot's, ``mission.phases``): every drone's state counts as a neighbour's."""
         if not states:
             return []
         pos = np.array([s.pos for s in states])
         tick = states[0].tick
-        with self.lock:
-            plans = [self._plan_before(s.drone, tick) for s in states]
-        # Row i: the distances from drone i, as agent/observation.py's choose_neighbours works them out
-        # (``norm(pos - pos[i], axis=1)``: the same differences and sums, so the same bits), for all at once.
-        dist = np.linalg.norm(pos[None, :, :] - pos[:, None, :], axis=2)
+        owners = list(range(len(states))) if to is None else [i for i, s in enumerate(states) if s.drone in to]
+        # Row r: the distances from drone owners[r], as agent/observation.py's choose_neighbours works them
+        # out (``norm(pos - pos[i], axis=1)``: the same differences and sums, so the same bits), all at once.
+        dist = np.linalg.norm(pos[None, :, :] - pos[owners, None, :], axis=2)
         rows, cols = np.nonzero(dist <= self.radius)
-        within: list[list[int]] = [[] for _ in states]
-        for i, j in zip(rows.tolist(), cols.tolist()):  # (row by row, each in drone order)
-            if i != j:
-                within[i].append(j)
+        within: list[list[int]] = [[] for _ in owners]
+        for r, j in zip(rows.tolist(), cols.tolist()):  # (row by row, each in drone order)
+            if owners[r] != j:
+                within[r].append(j)
+        heard = sorted({j for near in within for j in near})
+        with self.lock:
+            plans = {j: self._plan_before(states[j].drone, tick) for j in heard}
         sizes = [state_body_bytes(s.drone) for s in states]
         out = []
-        for i, own in enumerate(states):
-            near, row = within[i], dist[i].tolist()
+        for r, i in enumerate(owners):
+            own = states[i]
+            near, row = within[r], dist[r].tolist()
             budget = MAX_PAYLOAD - nearby_header_bytes(own.drone) - sizes[i] - sum(sizes[j] for j in near)
             relayed = []
             for j in sorted(near, key=row.__getitem__):  # (stable: ties in drone order)
@@ -103,10 +107,11 @@ class NearbyRelay:
                               states=[own, *(states[j] for j in near)], plans=relayed))
         return out
 
-    def publish(self, states: list[State]) -> None:
-        """Put each drone's Nearby message (``states``: one tick's, stamped, in drone order)."""
+    def publish(self, states: list[State], to: set[str] | None = None) -> None:
+        """Put each drone's Nearby message, or those of the drones ``to`` (``states``: one tick's,
+        stamped, in drone order)."""
         packer = NearbyPacker()  # (each state and plan packed once, whatever the messages it is in)
-        for msg in self.messages(states):
+        for msg in self.messages(states, to):
             payload = packer.encode(self.seq.stamp(msg))
             self.publishers[msg.drone].put(payload)
             TRAFFIC.put_out(len(payload))
@@ -118,20 +123,26 @@ class NearbyRelay:
             pub.undeclare()
 
 
+def slots(drones: list[str], phases: int) -> dict[str, int]:
+    """Each drone's slot of the control period (``mission.phases``): the i-th drone's is i mod phases."""
+    return {d: i % phases for i, d in enumerate(drones)}
+
+
 def publish_states(states: list[State], publishers: StatePublishers, seq: Sequencer,
-                   relay: NearbyRelay | None = None) -> None:
+                   relay: NearbyRelay | None = None, relay_to: set[str] | None = None) -> None:
     """One tick's states from a states' source (in drone order), stamped together, as the one sample
     they are; then, with a range, each agent's Nearby message (``relay``: its step waits on it), and
     only then the drones' own State messages on their cells' keys (the recorder's and the view's:
     at 50 drones the 50 puts before them held back every agent's input by milliseconds). The loop's
     latency counts from the states' stamps. The first state goes out at once, before the relay: the
     recorder reads the sender's clock from the quickest states (``state_sender_ahead_ms``), and the
-    relay's milliseconds between stamp and put would read as a clock offset."""
+    relay's milliseconds between stamp and put would read as a clock offset. ``relay_to``: only
+    these drones' Nearby messages (the first slot's of a period, ``mission.phases``)."""
     for state in states:
         seq.stamp(state)
     if states:
         publishers.put(states[0], encode(states[0]))
     if relay is not None:
-        relay.publish(states)
+        relay.publish(states, relay_to)
     for state in states[1:]:
         publishers.put(state, encode(state))

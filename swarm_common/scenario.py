@@ -20,6 +20,7 @@ except ModuleNotFoundError:  # Python 3.10
 import tomli_w
 
 from swarm_common.schema import ConfigError, build, deep_merge, spec, to_plain
+from swarm_common.wire import MAX_PHASES
 from swarm_common.world import make_world
 
 REPO_SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
@@ -109,6 +110,9 @@ class Mission:
                                            "edge (x_min + length)")
     dt: float = spec(0.1, lo=0.005, hi=1.0, doc="control period, s (code)")
     duration: float = spec(60.0, lo=0.1, hi=3600.0, doc="cap on the mission time, s")
+    phases: int = spec(1, lo=1, hi=MAX_PHASES, doc="real time with a communication range: the drones' control steps spread "
+                                           "over this many slots of the period (drone i in slot i mod phases), so "
+                                           "that they do not all compute at once; 1: all at once (lockstep always)")
     transient: float = spec(2.0, lo=0.0, hi=3600.0, doc="metrics ignore t < transient, s")
 
     def validate(self, where: str) -> None:
@@ -266,6 +270,14 @@ class Scenario:
                 raise ConfigError(f"swarm.neighbours = {k} plans of nmpc.horizon = {self.nmpc.horizon} steps (and "
                                   f"{len(ids)} states) take {need} bytes, over the {MAX_PAYLOAD} of one Nearby "
                                   "message (swarm.comm_radius): fewer neighbours or a shorter horizon")
+        if self.mission.phases > 1:  # (each slot's states come from the plant stepped to its time)
+            if self.swarm.comm_radius is None:
+                raise ConfigError(f"mission.phases = {self.mission.phases} needs swarm.comm_radius: a slot's agents "
+                                  "step on their Nearby messages, which only a communication range brings")
+            r = self.realism
+            if r.plant != "double-integrator" or r.latency_steps or r.acc_lag_tau:
+                raise ConfigError(f"mission.phases = {self.mission.phases}: the simulator steps the plant slot by slot "
+                                  "only as the double integrator without latency_steps or acc_lag_tau (realism)")
         body = 2 * self.swarm.drone_radius
         if self.safety.d_agent is not None and self.safety.d_agent < body:
             raise ConfigError(f"safety.d_agent = {self.safety.d_agent}: must be at least 2 swarm.drone_radius = "

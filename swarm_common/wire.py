@@ -21,12 +21,14 @@ import numpy as np
 
 from swarm_common.clock import HOST_NAME, MAX_HOST_NAME, wall_time
 
-SCHEMA_VERSION = 9  # 2: states on cell keys, Telemetry.overheard / neighbours; 3: event/<source>;
+SCHEMA_VERSION = 10  # 2: states on cell keys, Telemetry.overheard / neighbours; 3: event/<source>;
 # 4: Clock.lost and unapplied, Command.tick, the commands resume and writeoff; 5: Telemetry.host and its
 # traffic counters (messages_in, bytes_in, messages_out, bytes_out), Command.world and clock; 6: Nearby
 # (nearby/<drone>: a communication range's traffic, one message per agent and step), State.in_range gone;
 # 7: a plan's states packed (bytes of little-endian float64, row by row), not a list of numbers; 8: Nearby.radius;
-# 9: a Nearby's parts packed (drones, states as t/p/v rows, plan headers, the plans' rows), not a map per part
+# 9: a Nearby's parts packed (drones, states as t/p/v rows, plan headers, the plans' rows), not a map per part;
+# 10: Clock.slot (real time with mission.phases: one clock per slot of the period)
+MAX_PHASES = 20  # slots of a control period at most (scenario mission.phases)
 MAX_PAYLOAD = 64 * 1024  # bytes: every receiver refuses a larger message undecoded (a plan of 1001 states is 48 KB)
 PLAN_DTYPE = np.dtype("<f8")  # a plan's states on the wire: float64, so a plan arrives bit for bit as computed
 PLAN_ROW = 6 * PLAN_DTYPE.itemsize  # bytes per plan state (p, v)
@@ -429,8 +431,11 @@ class Clock(Message):
     done: bool = False
     lost: list = field(default_factory=list)  # the drones written off (done: those that ended so)
     unapplied: list = field(default_factory=list)  # the drones whose setpoint of tick - 1 was not applied
+    slot: int = 0  # real time with mission.phases: the slot of the period whose Nearby messages went out with it
 
     def check(self) -> None:
+        if self.slot >= MAX_PHASES:
+            raise WireError(f"clock.slot {self.slot}: slots are 0..{MAX_PHASES - 1}")
         for name in ("lost", "unapplied"):
             names = getattr(self, name)
             if not isinstance(names, list) or len(names) > MAX_LIST \

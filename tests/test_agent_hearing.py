@@ -9,7 +9,7 @@ import pytest
 from agent.factory import make_controller
 from agent.process import AgentProcess
 from swarm_common.bus import BadMessages, BusConfig, TickOrder, free_port, open_session
-from swarm_common.nearby import NearbyRelay, publish_states
+from swarm_common.nearby import NearbyRelay, publish_states, slots
 from swarm_common.scenario import load_scenario
 from swarm_common.wire import (
     MAX_INT, MAX_PAYLOAD, Keys, Nearby, NearbyPacker, PlanMsg, Sequencer, State, decode, encode, plan_body_bytes,
@@ -62,7 +62,7 @@ def test_a_ticks_states_are_stamped_together_and_the_agents_messages_go_before_a
             events.append(("state", st.drone))
 
     stamped = []
-    relay.publish = lambda states: (stamped.extend(s.stamp for s in states), events.append(("relay", len(states))))
+    relay.publish = lambda states, to=None: (stamped.extend(s.stamp for s in states), events.append(("relay", len(states))))
     states = [state(d, 3, x) for d, x in zip(DRONES, (0.0, 0.5, 2.0, 2.4))]
     publish_states(states, Publishers(), Sequencer(), relay)
     assert events == [("state", "cf1"), ("relay", 4), ("state", "cf2"), ("state", "cf3"), ("state", "cf4")]
@@ -100,6 +100,29 @@ def test_the_relay_picks_each_range_as_an_agent_checks_it_and_packs_each_message
             assert packer.encode(msg) == encode(msg)
             del st, msg
         assert sum(len(m.plans) for m in msgs) > 20  # plans packed once, relayed in many messages
+    finally:
+        relay.close()
+        session.close()
+
+
+def test_a_slots_messages_are_the_whole_ticks_messages_of_its_drones():
+    """With mission.phases the simulator relays a slot's drones only: their messages, bytes and all, are
+    those the whole tick's relay makes for them (every drone's state counted as a neighbour's)."""
+    rng = np.random.default_rng(5)
+    drones = [f"cf{i}" for i in range(1, 21)]
+    session = open_session(BusConfig(hub_port=free_port(), is_hub=True))
+    relay = NearbyRelay(session, Keys("slots"), drones, 1.0, 3, BadMessages("test"), TickOrder(0.1, keep_old=True))
+    try:
+        for d in drones[1::2]:
+            relay._on_plan(PlanMsg(drone=d, tick=2, t0=0.2, dt=0.1, states=rng.normal(size=(21, 6))), "k")
+        states = [State(drone=d, tick=3, t=0.3, pos=p, vel=rng.normal(size=3), seq=1)
+                  for d, p in zip(drones, rng.uniform(0, 2, (20, 3)))]
+        whole = {m.drone: encode(m) for m in relay.messages(states)}
+        for phases in (2, 3, 7):
+            for slot in range(phases):
+                to = {d for d, g in slots(drones, phases).items() if g == slot}
+                assert {m.drone: encode(m) for m in relay.messages(states, to)} == {d: whole[d] for d in to}
+        assert slots(drones, 3)["cf1"] == 0 and slots(drones, 3)["cf2"] == 1 and slots(drones, 3)["cf4"] == 0
     finally:
         relay.close()
         session.close()

@@ -134,6 +134,22 @@ def test_bench_step_takes_its_options_and_refuses_the_bus_ones(tmp_path):
         assert args.func(parser.parse_args(["bench", "step", *refused])) == 2, refused  # (before any flight)
     loop = parser.parse_args(["bench", "loop"])  # (loop's and idle's defaults, resolved where they are used)
     assert loop.agents is None and loop.duration is None
+    for what in ("step", "solver", "idle"):  # (slots are a real-time flight's)
+        assert args.func(parser.parse_args(["bench", what, "--phases", "5"])) == 2, what
+
+
+def test_slots_are_refused_where_every_drone_steps_at_once(tmp_path):
+    """The centralized solve in real time and the mocap bridge (swarm fly) step every drone at once: a
+    scenario with slots is refused before anything starts. Lockstep flies as without them."""
+    from orchestrator.distributed import run_distributed
+    from orchestrator.fly import run_fly
+
+    slotted = load_scenario("swarm-50").with_agents(5).with_overrides(mission={"phases": 5})
+    with pytest.raises(ValueError, match="centralized solve steps every drone at once"):
+        run_distributed(slotted, "centralized", lockstep=False, runs_root=tmp_path, progress=False)
+    with pytest.raises(ValueError, match="the mocap bridge relays every drone's Nearby message at once"):
+        run_fly(tmp_path / "crazyflies.yaml", slotted, runs_root=tmp_path)
+    assert not any(tmp_path.iterdir())  # (nothing started, nothing written)
 
 
 def test_bench_step_stopped_halfway_leaves_the_rows_it_has(tmp_path, monkeypatch):

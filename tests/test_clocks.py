@@ -13,7 +13,7 @@ from conftest import REPO, SWARM
 from orchestrator.distributed import _child_env, free_port
 from orchestrator.recorder import Recorder
 from swarm_common.bus import COUNTER_WRAP, BusConfig, Traffic, counter_step, open_session, router_config
-from swarm_common.wire import Event, Keys, Setpoint, State, Telemetry
+from swarm_common.wire import Clock, Event, Keys, Setpoint, State, Telemetry
 
 
 @pytest.fixture
@@ -128,6 +128,31 @@ def test_the_latency_splits_at_the_setpoint_stamp_for_the_controllers_on_this_ho
     assert split["to_setpoint_ms"]["median"] == pytest.approx(30.0, abs=0.01)
     assert split["to_recorder_ms"]["median"] == pytest.approx(20.0, abs=5)
     assert split["to_recorder_ms"]["p99"] >= split["to_recorder_ms"]["median"]
+
+
+def test_with_slots_a_drones_latency_counts_from_its_slots_clock():
+    """mission.phases = 2: cf2's Nearby goes out half a period after the tick's states, with the clock
+    of slot 1; its latency counts from that clock's stamp (from the states' stamp it would read 50 ms
+    more, and each of its steps would miss the period). A slot whose clock never came counts from the
+    states' stamp (never less than the latency was)."""
+    session = open_session(BusConfig(hub_port=free_port(), is_hub=True))
+    rec = Recorder(session, Keys("slots"), ["cf1", "cf2"], dt=0.1, phases=2)
+    try:
+        for tick in range(11):
+            start = clock.wall_time() - 0.2
+            rec._on_clock(Clock(tick=tick, t=tick * 0.1, stamp=start), "k")
+            if tick != 4:  # slot 1's clock of tick 4 is lost
+                rec._on_clock(Clock(tick=tick, t=tick * 0.1 + 0.05, slot=1, stamp=start + 0.15), "k")
+            for drone in ("cf1", "cf2"):
+                rec._on_state(state(drone, tick, start), "k")
+            rec.setpoint_arrival[(tick, "cf1")] = start + 0.01
+            rec.setpoint_arrival[(tick, "cf2")] = start + 0.16
+        latency = rec.loop_latency(0.1)
+        assert latency["steps"] == 20 and latency["missed"] == 1  # cf2 at tick 4: 160 ms from the states
+        assert latency["median_ms"] == pytest.approx(10.0, abs=0.01)
+        assert latency["max_ms"] == pytest.approx(160.0, abs=0.01)
+    finally:
+        session.close()
 
 
 def test_traffic_counts_each_way_and_wraps_as_the_wire_needs():

@@ -38,3 +38,23 @@ def test_constant_velocity_and_braking():
     np.testing.assert_allclose(acc[0], [-2.0, 0, 0])
     np.testing.assert_allclose(acc[1], [-0.5, 0, 0])
     assert np.all(np.linalg.norm(clip_norm(np.array([[3.0, 4, 0]]), 1.0), axis=1) <= 1 + 1e-12)
+
+
+def test_a_period_in_slots_moves_the_plant_as_the_whole_period_does():
+    """mission.phases: the simulator moves the plant slot by slot; with the command held, the slots
+    add up to the period's step (the same double integrator), and limits still hold."""
+    from simulator.physics import SwarmPhysics
+    from swarm_common.scenario import load_scenario
+
+    scenario = load_scenario("swarm-50").with_overrides(mission={"phases": 5})
+    rng = np.random.default_rng(1)
+    start = rng.uniform(0, 3, (4, 3))
+    whole, slotted = SwarmPhysics(scenario, start), SwarmPhysics(scenario, start)
+    for _ in range(20):
+        acc = rng.uniform(-0.5, 0.5, (4, 3))
+        whole.step(acc)
+        for _ in range(5):
+            slotted.substep(acc, scenario.mission.dt / 5)
+    assert np.allclose(slotted.pos, whole.pos, atol=1e-12) and np.allclose(slotted.vel, whole.vel, atol=1e-12)
+    slotted.substep(np.full((4, 3), [50.0, 0.0, np.nan]), 0.02)  # beyond a_max, and a NaN: limited, braked
+    assert np.isfinite(slotted.pos).all() and (np.linalg.norm(slotted.acc, axis=1) <= scenario.limits.a_max + 1e-9).all()

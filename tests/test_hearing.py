@@ -9,6 +9,7 @@ from orchestrator.inprocess import run_inprocess
 from swarm_common.runrecord import load_run
 from swarm_common.scenario import scenario_from_toml
 from swarm_common.wire import Keys, State, cell_of, drone_ids, key_mismatch
+from conftest import wait_until
 
 pytestmark = pytest.mark.slow  # processes or closed-loop flights: `make test-fast` skips them
 
@@ -80,3 +81,61 @@ def test_twenty_drones_with_a_range_fly_as_in_process_and_use_only_drones_in_ran
         assert intake["received"] == len(pos) + in_range[:, i].sum() + in_range[1:, i].sum(), drone
         received.append(intake["received"])
     assert sum(received) < n * (2 * (n - 1) + 1) * len(pos) / 2  # under half of what hearing everyone takes
+
+
+def test_in_real_time_slots_spread_the_agents_steps_over_the_period(tmp_path):
+    """mission.phases = 3, real time, processes: each drone's Nearby comes once per tick, at its slot's
+    time (drone i's at tick * dt + (i mod 3) * dt / 3, its neighbours' states of that moment), each slot
+    with its clock; the flight ends without collision and the loop's latency counts every step."""
+    import socket
+    import threading
+
+    from swarm_common.bus import BusConfig, free_port, on_zenoh_thread, open_session
+    from swarm_common.nearby import slots
+    from swarm_common.wire import Clock, Nearby, decode
+
+    scenario = scenario_from_toml(WIDE).with_overrides(swarm={"n_agents": 6}, mission={"phases": 3, "duration": 15.0})
+    port, keys, dt = free_port(), Keys("slots"), scenario.mission.dt
+    drones = drone_ids(6)
+    heard: list[Nearby] = []
+    clocks: list[Clock] = []
+    done: dict = {}
+    flight = threading.Thread(target=lambda: done.update(out=run_distributed(
+        scenario, seed=2, lockstep=False, runs_root=tmp_path, progress=False, bus=BusConfig(hub_port=port),
+        swarm_id="slots")))
+    flight.start()
+
+    def hub_up() -> bool:
+        with socket.socket() as s:
+            return s.connect_ex(("127.0.0.1", port)) == 0
+
+    listener = None
+    try:
+        assert wait_until(hub_up, 60.0)
+        listener = open_session(BusConfig(hub_port=port))
+        subs = [listener.declare_subscriber(keys.nearby(), on_zenoh_thread(
+                    lambda s: heard.append(decode(s.payload.to_bytes(), Nearby, set(drones))))),
+                listener.declare_subscriber(keys.clock(), on_zenoh_thread(
+                    lambda s: clocks.append(decode(s.payload.to_bytes(), Clock))))]
+        flight.join(180.0)
+    finally:
+        flight.join(180.0)
+        if listener is not None:
+            for sub in subs:
+                sub.undeclare()
+            listener.close()
+    out = done["out"]
+    assert out.summary.completed and out.summary.agent_collisions == 0 and out.summary.obstacle_collisions == 0
+    slot_of = slots(drones, 3)
+    seen = [(m.tick, m.drone) for m in heard]
+    assert len(set(seen)) == len(seen) > 6 * 20  # one message per drone and tick, for 20 ticks and more
+    for msg in heard:  # its own state and its neighbours' at its slot's time
+        slot_time = msg.tick * dt + slot_of[msg.drone] * dt / 3
+        assert all(st.t == pytest.approx(slot_time, abs=1e-9) for st in msg.states), (msg.drone, msg.tick)
+    ticks = {c.tick for c in clocks if not c.done}
+    assert len(ticks) > 20
+    for c in clocks:
+        assert c.t == pytest.approx(c.tick * dt + c.slot * dt / 3, abs=1e-9)
+    assert all({c.slot for c in clocks if c.tick == k} == {0, 1, 2} for k in sorted(ticks)[1:-1])
+    loop = load_run(out.run_dir).info["loop_latency"]
+    assert loop["steps"] > 6 * 20 and "median_ms" in loop

@@ -167,6 +167,22 @@ def test_with_agents_keeps_a_ranged_swarms_density_and_leaves_others_box_alone()
     assert forest.with_agents(8).start.size == forest.start.size and forest.with_agents(8).swarm.n_agents == 8
 
 
+def test_slots_of_the_period_need_a_range_and_the_plain_plant():
+    """mission.phases: a slot's agents step on their Nearby messages (a range), and the simulator moves
+    the plant slot by slot (the double integrator without latency or lag)."""
+    base = load_scenario("swarm-50")
+    assert base.with_overrides(mission={"phases": 5}).mission.phases == 5
+    assert load_scenario("forest-b").mission.phases == 1  # (every drone at once)
+    with pytest.raises(ConfigError, match="needs swarm.comm_radius"):
+        base.with_overrides(mission={"phases": 2}, swarm={"comm_radius": None})
+    for realism in ({"latency_steps": 1}, {"acc_lag_tau": 0.05}, {"plant": "crazyflow"}):
+        with pytest.raises(ConfigError, match="slot by slot only as the double integrator"):
+            base.with_overrides(mission={"phases": 2}, realism=realism)
+    for bad in (0, 21, 2.5):
+        with pytest.raises(ConfigError, match="mission.phases"):
+            base.with_overrides(mission={"phases": bad})
+
+
 def test_a_range_whose_neighbours_plans_cannot_fit_one_nearby_message_is_refused():
     """With swarm.comm_radius every agent hears one Nearby message per step (docs/wire.md): its K
     nearest plans and the states in range must fit the 64 KiB every receiver takes."""
@@ -174,6 +190,7 @@ def test_a_range_whose_neighbours_plans_cannot_fit_one_nearby_message_is_refused
     assert base.with_overrides(swarm={"neighbours": 50}).swarm.neighbours == 50  # 50 plans of 21 states: fit
     with pytest.raises(ConfigError, match=r"swarm.neighbours = 50 plans of nmpc.horizon = 60 steps .* over the 65536"):
         base.with_overrides(swarm={"neighbours": 50}, nmpc={"horizon": 60})
-    assert base.with_overrides(swarm={"neighbours": 50, "comm_radius": None}, nmpc={"horizon": 60})  # no range
+    assert base.with_overrides(swarm={"neighbours": 50, "comm_radius": None}, nmpc={"horizon": 60},
+                               mission={"phases": 1})  # no range (nor its slots)
     # 5 drones: at most 4 plans, whatever K says (4 of 200 steps fit)
     assert base.with_overrides(swarm={"n_agents": 5, "neighbours": 10}, nmpc={"horizon": 200}, start={"size": [3, 3, 1]})

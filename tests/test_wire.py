@@ -21,7 +21,7 @@ GOOD = [
     PlanMsg(drone="cf2", tick=3, t0=0.3, dt=0.1, states=np.arange(126, dtype=float).reshape(21, 6)),
     Setpoint(drone="cf3", tick=3, t=0.3, acc=np.array([0.1, -0.2, 0.0])),
     Telemetry(drone="cf1", tick=3, solve_time=0.002, iterations=12, status=0, violation=0.0),
-    Clock(tick=4, t=0.4, done=False, lost=["cf2"], unapplied=["cf2", "cf3"]),
+    Clock(tick=4, t=0.4, done=False, lost=["cf2"], unapplied=["cf2", "cf3"], slot=3),
     Command(target="cf2", command="land", pos=[1.0, 2.0]),
     Event(source="sim", what="controller-lost", drone="cf2", t=1.0),
     Pose(name="body1", frame=10, t=0.1, pos=np.array([0.0, 0.0, 0.1])),
@@ -358,6 +358,15 @@ def test_list_text_counter_and_status_bounds_are_inclusive():
     assert decode(tampered("event", what="x" * 1024), Event).what == "x" * 1024
     with pytest.raises(WireError, match="^event.what: longer than 1024 characters$"):
         decode(tampered("event", what="x" * 1025), Event)
+
+
+def test_a_clock_names_its_slot_of_the_period_within_the_most_a_scenario_has():
+    from swarm_common.wire import MAX_PHASES
+
+    assert decode(encode(Clock(tick=4, slot=MAX_PHASES - 1)), Clock).slot == MAX_PHASES - 1
+    for bad in (MAX_PHASES, -1, 1.5):
+        with pytest.raises(WireError, match="slot"):
+            decode(encode(Clock(tick=4, slot=bad)), Clock)
 
 
 def test_a_host_name_is_kept_and_vectors_arrive_as_floats():

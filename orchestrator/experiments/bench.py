@@ -142,7 +142,8 @@ def bench_solver(scenario_name: str = "forest-c", seed: int = 3, cases: list[str
 
 def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = (5, 10, 20), seed: int = 3,
                duration: float = 15.0, json_path: str | None = None, runs_root: str | None = None,
-               pki: str | None = None, solver: str | None = None, routed: bool | None = None) -> list[dict]:
+               pki: str | None = None, solver: str | None = None, routed: bool | None = None,
+               phases: int | None = None) -> list[dict]:
     """``swarm bench loop``: real-time flights with one process per drone over Zenoh.
 
     Per agent count: state-to-setpoint latency through the bus (median, p99, max), control steps
@@ -153,7 +154,8 @@ def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = 
     ``pki``: fly in secure mode (mTLS through one router, access control) with that PKI folder.
     ``solver``: the agents' NMPC solver (default: the scenario's).
     ``routed``: every process a client of one plain router on loopback (True) or peers (False);
-    default: as ``swarm run`` flies, a router from ``ROUTED_FROM`` agents on.
+    default: as ``swarm run`` flies, a router from ``ROUTED_FROM`` agents on. ``phases``: the
+    scenario's mission.phases (the agents' steps spread over that many slots of the period).
     """
     from orchestrator.distributed import run_distributed
     from swarm_common.bus import BusConfig, free_port
@@ -162,12 +164,15 @@ def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = 
     base = load_scenario(scenario_name)
     if solver:
         base = base.with_overrides(nmpc={"solver": solver})
+    if phases is not None:
+        base = base.with_overrides(mission={"phases": phases})
     rows = []
     for n in agent_counts:
         via_router = through_router(n, routed)
         scenario = case_scenario(base, BenchCase(f"loop N={n}", "decentralized", n, base.nmpc.horizon),
                                  round(duration / base.mission.dt))
-        print(f"[bench loop] {n} agents, real time, {duration:.0f} s of {scenario_name}"
+        print(f"[bench loop] {n} agents, real time{f' in {base.mission.phases} slots' if base.mission.phases > 1 else ''}, "
+              f"{duration:.0f} s of {scenario_name}"
               f"{', secure' if pki else ''}{', through a router' if via_router and not pki else ', as peers' if not pki else ''}"
               " ...", file=sys.stderr, flush=True)
         bus = BusConfig(hub_port=free_port(), pki=pki, routed=via_router) if pki or via_router else None
@@ -179,7 +184,7 @@ def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = 
         if runs_root:
             print(f"[bench loop] run record: {out.run_dir}", file=sys.stderr)
         rows.append({**loop_row(info, n, base.mission.dt, out.summary.agent_collisions + out.summary.obstacle_collisions),
-                     "routed": via_router or bool(pki), "load_at_start": load})
+                     "routed": via_router or bool(pki), "load_at_start": load, "phases": base.mission.phases})
         print(format_loop_table(rows[-1:]).splitlines()[-1], file=sys.stderr)
     print(format_loop_table(rows))
     for row in rows:

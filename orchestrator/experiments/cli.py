@@ -152,6 +152,9 @@ def writable_file(path: str) -> bool:
 def cmd_bench(args: argparse.Namespace) -> int:
     from orchestrator.experiments.bench import bench_solver
 
+    if args.phases is not None and args.what != "loop":
+        print(f"swarm bench {args.what}: --phases is for `bench loop` (the slots of a real-time period)", file=sys.stderr)
+        return 2
     if args.what == "idle":
         from orchestrator.experiments.idle import bench_idle
 
@@ -173,7 +176,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         bench_loop(args.scenario or "swarm-50", tuple(args.agents or BENCH_AGENTS), args.seed, args.duration or BENCH_DURATION,
                    args.json, args.runs,
-                   args.pki if args.secure else None, args.solver, True if args.router else False if args.peers else None)
+                   args.pki if args.secure else None, args.solver, True if args.router else False if args.peers else None,
+                   args.phases)
         return 0
     if args.router or args.peers:
         print(f"swarm bench {args.what}: --router and --peers are for `bench loop` and `bench idle` (the {args.what} "
@@ -288,6 +292,9 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--solver", choices=SOLVERS, default=None,
                    help="the NMPC solver flown (default: the scenario's, rti unless it says otherwise); solver: "
                         "IPOPT solves the same problems alongside")
+    p.add_argument("--phases", type=at_least(1), default=None,
+                   help="loop only: the agents' control steps spread over this many slots of the period (the "
+                        "scenario's mission.phases; default: the scenario's, 1 for swarm-50: all at once)")
     p.add_argument("--json", default=None, help="also write the measured numbers to this JSON file")
     p.add_argument("--runs", default=None, help="loop only: keep each flight's run record in this folder "
                                                 "(default: not kept)")
