@@ -295,18 +295,19 @@ class SimBridge:
             self._event("deadline-missed", drone)
 
     def _fly_slots(self, tick: int, next_wall: float) -> float:
-        """Real time with mission.phases: one period slot by slot. At each slot its drones' Nearby
-        messages go out (the states at the slot's time) and their commands are decided from their
-        newest setpoints, held for a period, so each drone's setpoint steers one period after the
-        state it answered, as without slots; the plant moves slot by slot. The wall clock of the
-        slot after the period's last (perf_counter) is returned."""
+        """Real time with mission.phases: one period slot by slot. At each slot its drones' commands
+        are decided from their newest setpoints (those answering the tick before: this tick's
+        states are not out yet), held for a period, then their Nearby messages go out (the states at
+        the slot's time), with the slot's clock naming the drones not applied. So each drone's setpoint
+        steers one period after the state it answered, as without slots; the plant moves slot by
+        slot. The wall clock of the slot after the period's last (perf_counter) is returned."""
         h = self.dt / self.phases
         acc = self.slot_acc
         for slot, drones in enumerate(self.slot_drones):
             self.physics_time = tick * self.dt + slot * h
-            self.publish(tick, slot=slot)
             rows = [self.index[d] for d in drones]
-            acc[rows] = self.decide(tick, drones)[rows]
+            acc[rows] = self.decide(tick, drones)[rows]  # (before the slot's messages: its clock says which it applied)
+            self.publish(tick, slot=slot)
             next_wall += h
             time.sleep(max(0.0, next_wall - time.perf_counter()))
             self.physics.substep(acc, h)
