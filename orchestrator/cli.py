@@ -234,8 +234,13 @@ def loop_line(loop: dict) -> str:
     missed = f"{loop.get('missed', 0)} of {loop.get('steps', 0)} control steps missed their period"
     if "median_ms" not in loop:
         return missed
-    return (f"{missed}; state to setpoint median {loop['median_ms']:.1f} ms, p99 {loop['p99_ms']:.1f} ms, "
-            f"max {loop['max_ms']:.1f} ms")
+    line = (f"{missed}; state to setpoint at the recorder median {loop['median_ms']:.1f} ms, p99 "
+            f"{loop['p99_ms']:.1f} ms, max {loop['max_ms']:.1f} ms")
+    split = loop.get("split")
+    if split:  # (the controllers on the recorder's host)
+        line += (f" (medians: {split['to_setpoint_ms']['median']:.1f} ms to the setpoint's put, "
+                 f"{split['to_recorder_ms']['median']:.1f} ms on to the recorder)")
+    return line
 
 
 def cmd_fly(args: argparse.Namespace) -> int:

@@ -202,6 +202,9 @@ def run_distributed(
     """
     if mode == "centralized" and controller != "nmpc":
         raise ValueError("the centralized mode runs the NMPC: use --controller nmpc")
+    refused = scenario.slots_refused(realtime=not lockstep)
+    if refused:
+        raise ValueError(refused)
     if mode == "centralized" and not lockstep and scenario.mission.phases > 1:
         raise ValueError(f"mission.phases = {scenario.mission.phases} spreads the agents' steps over the period; the "
                          "centralized solve steps every drone at once: phases = 1, or --mode decentralized")

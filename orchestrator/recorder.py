@@ -29,8 +29,8 @@ log = logging.getLogger("swarm.recorder")
 
 # s between the switches of this process's GIL (Python's default: 0.005). The recorder stamps a setpoint's
 # arrival on a Python thread, which waits for the GIL behind the process's others (the checkpoint building
-# the trajectory, telemetry, the view): by up to 5 ms a turn, 100 ms and more in a loaded 50-agent flight,
-# read as latency that the control loop never had (docs/nmpc.md, "Slots"). ``prompt_arrivals()`` sets it.
+# the trajectory, telemetry, the view), up to 5 ms a turn: read as latency that the control loop never had.
+# At 50 agents in 5 slots, p99 89 -> 33 ms (docs/nmpc.md, "Slots"). ``prompt_arrivals()`` sets it.
 ARRIVAL_SWITCH_INTERVAL = 0.0005
 
 

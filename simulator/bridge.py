@@ -22,6 +22,7 @@ from simulator.physics import make_physics
 from swarm_common.bus import BadMessages, BusConfig, PhysicalBounds, StatePublishers, TickOrder, open_session, subscribe, watch_liveliness
 from swarm_common.dynamics import braking_acceleration
 from swarm_common.nearby import NearbyRelay, publish_states, slots
+from swarm_common.schema import ConfigError
 from swarm_common.wire import Clock, Command, Event, Keys, Sequencer, Setpoint, State, drone_ids, encode
 from swarm_common.world import World
 
@@ -75,6 +76,9 @@ class SimBridge:
         self.failsafe = Failsafe(self.ids, self.scenario.limits.a_max, self.dt)
         # Real time with mission.phases: the period's slots, each with its drones' Nearby messages and
         # setpoints (lockstep: one slot, every drone at once, as the scenario's validation says).
+        refused = self.scenario.slots_refused(realtime=not lockstep)
+        if refused:
+            raise ConfigError(refused)
         self.phases = 1 if lockstep else self.scenario.mission.phases
         slot_of = slots(self.ids, self.phases)
         self.slot_drones = [{d for d in self.ids if slot_of[d] == g} for g in range(self.phases)]

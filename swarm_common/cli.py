@@ -91,18 +91,19 @@ def show_defaults(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     return parser
 
 
-def at_least(low: int):
-    """An argparse type: a whole number >= ``low``, refused with the rule otherwise."""
+def at_least(low: int, high: int | None = None):
+    """An argparse type: a whole number >= ``low`` (and <= ``high``), refused with the rule otherwise."""
     def parse(text: str) -> int:
         try:
             value = int(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-        if value < low:
-            raise argparse.ArgumentTypeError(f"{value}: must be at least {low}")
+        if value < low or (high is not None and value > high):
+            raise argparse.ArgumentTypeError(f"{value}: must be at least {low}"
+                                             + (f" and at most {high}" if high is not None else ""))
         return value
 
-    parse.__name__ = f"whole number >= {low}"
+    parse.__name__ = f"whole number >= {low}" + (f" and <= {high}" if high is not None else "")
     return parse
 
 

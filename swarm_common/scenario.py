@@ -242,6 +242,22 @@ class Scenario:
     nmpc: NmpcParams = spec(NmpcParams())
     realism: Realism = spec(Realism())
 
+    def slots_refused(self, realtime: bool) -> str | None:
+        """Why a flight of this scenario cannot step in its ``mission.phases`` slots (None: it can, or
+        it does not: phases is 1, or lockstep, which steps every drone at once whatever phases says)."""
+        phases, realism = self.mission.phases, self.realism
+        if not realtime or phases == 1:
+            return None
+        if self.swarm.comm_radius is None:
+            return (f"mission.phases = {phases} needs swarm.comm_radius: a slot's agents step on their Nearby "
+                    "messages, which only a communication range brings (or phases = 1)")
+        if realism.plant != "double-integrator" or realism.latency_steps or realism.acc_lag_tau:
+            return (f"mission.phases = {phases}: the simulator steps the plant slot by slot only as the double "
+                    f"integrator without latency or lag (here realism.plant = {realism.plant} (--plant), "
+                    f"latency_steps = {realism.latency_steps}, acc_lag_tau = {realism.acc_lag_tau:g}); an overlay "
+                    "with [mission] phases = 1 flies it every drone at once")
+        return None
+
     def validate(self, where: str) -> None:
         if self.start.kind == "explicit" and len(self.start.positions) != self.swarm.n_agents:
             raise ConfigError(
@@ -270,14 +286,6 @@ class Scenario:
                 raise ConfigError(f"swarm.neighbours = {k} plans of nmpc.horizon = {self.nmpc.horizon} steps (and "
                                   f"{len(ids)} states) take {need} bytes, over the {MAX_PAYLOAD} of one Nearby "
                                   "message (swarm.comm_radius): fewer neighbours or a shorter horizon")
-        if self.mission.phases > 1:  # (each slot's states come from the plant stepped to its time)
-            if self.swarm.comm_radius is None:
-                raise ConfigError(f"mission.phases = {self.mission.phases} needs swarm.comm_radius: a slot's agents "
-                                  "step on their Nearby messages, which only a communication range brings")
-            r = self.realism
-            if r.plant != "double-integrator" or r.latency_steps or r.acc_lag_tau:
-                raise ConfigError(f"mission.phases = {self.mission.phases}: the simulator steps the plant slot by slot "
-                                  "only as the double integrator without latency_steps or acc_lag_tau (realism)")
         body = 2 * self.swarm.drone_radius
         if self.safety.d_agent is not None and self.safety.d_agent < body:
             raise ConfigError(f"safety.d_agent = {self.safety.d_agent}: must be at least 2 swarm.drone_radius = "

@@ -139,9 +139,10 @@ def test_bench_step_takes_its_options_and_refuses_the_bus_ones(tmp_path):
 
 
 def test_slots_are_refused_where_every_drone_steps_at_once(tmp_path):
-    """The centralized solve in real time and the mocap bridge (swarm fly) step every drone at once: a
-    scenario with slots is refused before anything starts. Lockstep flies as without them."""
+    """The centralized solve in real time (also swarm compare's) and the mocap bridge (swarm fly) step
+    every drone at once, and the slots step the plain plant only: refused before anything starts."""
     from orchestrator.distributed import run_distributed
+    from orchestrator.experiments.compare import compare
     from orchestrator.fly import run_fly
 
     slotted = load_scenario("swarm-50").with_agents(5).with_overrides(mission={"phases": 5})
@@ -149,6 +150,11 @@ def test_slots_are_refused_where_every_drone_steps_at_once(tmp_path):
         run_distributed(slotted, "centralized", lockstep=False, runs_root=tmp_path, progress=False)
     with pytest.raises(ValueError, match="the mocap bridge relays every drone's Nearby message at once"):
         run_fly(tmp_path / "crazyflies.yaml", slotted, runs_root=tmp_path)
+    with pytest.raises(ValueError, match="centralized solve that swarm compare also flies"):
+        compare(slotted, 1, lockstep=False, runs_root=tmp_path)  # (before its decentralized flight)
+    lagging = slotted.with_overrides(realism={"acc_lag_tau": 0.05})  # slots step the plain plant only
+    with pytest.raises(ValueError, match="slot by slot only as the double integrator"):
+        run_distributed(lagging, lockstep=False, runs_root=tmp_path, progress=False)
     assert not any(tmp_path.iterdir())  # (nothing started, nothing written)
 
 

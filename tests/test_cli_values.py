@@ -262,9 +262,12 @@ def test_in_a_log_the_progress_is_plain_lines_now_and_then_and_the_last_one():
 def test_a_real_time_runs_loop_is_said_in_words():
     from orchestrator.cli import loop_line
 
-    line = loop_line({"steps": 669, "missed": 2, "median_ms": 11.84, "p99_ms": 22.4, "max_ms": 34.6})
-    assert line == ("2 of 669 control steps missed their period; state to setpoint median 11.8 ms, p99 22.4 ms, "
-                    "max 34.6 ms")
+    loop = {"steps": 669, "missed": 2, "median_ms": 11.84, "p99_ms": 22.4, "max_ms": 34.6}
+    line = loop_line(loop)
+    assert line == ("2 of 669 control steps missed their period; state to setpoint at the recorder median 11.8 ms, "
+                    "p99 22.4 ms, max 34.6 ms")
+    split = {"to_setpoint_ms": {"median": 8.04, "p99": 20.0}, "to_recorder_ms": {"median": 3.7, "p99": 9.0}}
+    assert loop_line({**loop, "split": split}) == line + " (medians: 8.0 ms to the setpoint's put, 3.7 ms on to the recorder)"
     assert loop_line({"steps": 10, "missed": 10}) == "10 of 10 control steps missed their period"
 
 

@@ -167,17 +167,22 @@ def test_with_agents_keeps_a_ranged_swarms_density_and_leaves_others_box_alone()
     assert forest.with_agents(8).start.size == forest.start.size and forest.with_agents(8).swarm.n_agents == 8
 
 
-def test_slots_of_the_period_need_a_range_and_the_plain_plant():
+def test_slots_of_the_period_need_a_range_and_the_plain_plant_in_real_time_only():
     """mission.phases: a slot's agents step on their Nearby messages (a range), and the simulator moves
-    the plant slot by slot (the double integrator without latency or lag)."""
+    the plant slot by slot (the double integrator without latency or lag). Lockstep steps every drone
+    at once whatever phases says: nothing refused there."""
     base = load_scenario("swarm-50")
-    assert base.with_overrides(mission={"phases": 5}).mission.phases == 5
+    assert base.mission.phases == 5 and base.slots_refused(realtime=True) is None
     assert load_scenario("forest-b").mission.phases == 1  # (every drone at once)
-    with pytest.raises(ConfigError, match="needs swarm.comm_radius"):
-        base.with_overrides(mission={"phases": 2}, swarm={"comm_radius": None})
+    no_range = base.with_overrides(swarm={"comm_radius": None})
+    assert "needs swarm.comm_radius" in no_range.slots_refused(realtime=True)
     for realism in ({"latency_steps": 1}, {"acc_lag_tau": 0.05}, {"plant": "crazyflow"}):
-        with pytest.raises(ConfigError, match="slot by slot only as the double integrator"):
-            base.with_overrides(mission={"phases": 2}, realism=realism)
+        other = base.with_overrides(realism=realism)
+        assert "slot by slot only as the double integrator" in other.slots_refused(realtime=True)
+        assert "phases = 1" in other.slots_refused(realtime=True)  # (what to do about it)
+        assert other.slots_refused(realtime=False) is None
+        assert other.with_overrides(mission={"phases": 1}).slots_refused(realtime=True) is None
+    assert no_range.slots_refused(realtime=False) is None
     for bad in (0, 21, 2.5):
         with pytest.raises(ConfigError, match="mission.phases"):
             base.with_overrides(mission={"phases": bad})
@@ -190,7 +195,6 @@ def test_a_range_whose_neighbours_plans_cannot_fit_one_nearby_message_is_refused
     assert base.with_overrides(swarm={"neighbours": 50}).swarm.neighbours == 50  # 50 plans of 21 states: fit
     with pytest.raises(ConfigError, match=r"swarm.neighbours = 50 plans of nmpc.horizon = 60 steps .* over the 65536"):
         base.with_overrides(swarm={"neighbours": 50}, nmpc={"horizon": 60})
-    assert base.with_overrides(swarm={"neighbours": 50, "comm_radius": None}, nmpc={"horizon": 60},
-                               mission={"phases": 1})  # no range (nor its slots)
+    assert base.with_overrides(swarm={"neighbours": 50, "comm_radius": None}, nmpc={"horizon": 60})  # no range
     # 5 drones: at most 4 plans, whatever K says (4 of 200 steps fit)
     assert base.with_overrides(swarm={"n_agents": 5, "neighbours": 10}, nmpc={"horizon": 200}, start={"size": [3, 3, 1]})

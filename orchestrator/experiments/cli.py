@@ -24,6 +24,7 @@ from orchestrator.experiments.sets import SETS, SWARM_SIZES, ExperimentSet
 from orchestrator.experiments.sweep import DEFAULT_MODELS, MODELS
 from swarm_common.bus import ROUTED_FROM
 from swarm_common.scenario import PLANTS, SOLVERS
+from swarm_common.wire import MAX_PHASES
 from swarm_common.cli import (
     add_scenario_args, add_secure_args, at_least, end_like_ctrl_c, load_from_args, positive_seconds,
 )
@@ -292,9 +293,9 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--solver", choices=SOLVERS, default=None,
                    help="the NMPC solver flown (default: the scenario's, rti unless it says otherwise); solver: "
                         "IPOPT solves the same problems alongside")
-    p.add_argument("--phases", type=at_least(1), default=None,
+    p.add_argument("--phases", type=at_least(1, MAX_PHASES), default=None,
                    help="loop only: the agents' control steps spread over this many slots of the period (the "
-                        "scenario's mission.phases; default: the scenario's, 1 for swarm-50: all at once)")
+                        "scenario's mission.phases; default: the scenario's, 5 for swarm-50; 1: all at once)")
     p.add_argument("--json", default=None, help="also write the measured numbers to this JSON file")
     p.add_argument("--runs", default=None, help="loop only: keep each flight's run record in this folder "
                                                 "(default: not kept)")

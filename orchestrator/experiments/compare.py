@@ -26,6 +26,10 @@ MODES = ("decentralized", "centralized")
 def compare(scenario: Scenario, seeds: int, first_seed: int = 0, lockstep: bool = True,
             runs_root: Path | str = "runs", progress: bool = True) -> list[dict]:
     """One row per (mode, seed): metrics plus timing and bus figures from the run record."""
+    if not lockstep and scenario.mission.phases > 1:  # (refused before the first flight, not after it)
+        raise ValueError(f"{scenario.name}: mission.phases = {scenario.mission.phases} spreads the agents' steps over "
+                         "the period, and the centralized solve that swarm compare also flies steps every drone at "
+                         "once: compare in lockstep, or with an overlay setting [mission] phases = 1")
     rows = []
     notice = compile_notice(scenario)
     if progress and notice:
