@@ -154,6 +154,9 @@ def cmd_central(args: argparse.Namespace) -> int:
 
     setup_logging()
     world = make_world(load_from_args(args))
+    if args.realtime and world.scenario.mission.phases > 1:
+        raise ValueError(f"mission.phases = {world.scenario.mission.phases} spreads the agents' steps over the period; "
+                         "the centralized solve steps every drone at once: an overlay with [mission] phases = 1")
     proc = CentralProcess(world, drone_ids(world.scenario.swarm.n_agents), bus_from_args(args, "central"), args.swarm_id,
                           enforce_deadline=args.realtime)
     return run_process(proc)

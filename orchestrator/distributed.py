@@ -31,10 +31,12 @@ import zenoh
 from agent.factory import absolute_kind, check_kind, controller_label, is_plugin, load_plugin
 from agent.nmpc.local import compile_notice
 from orchestrator.inprocess import timing_stats
-from orchestrator.recorder import Checkpoint, Recorder, prompt_arrivals
+from orchestrator.recorder import Checkpoint, Recorder
 from orchestrator.view.rerun_view import end_view, open_world_view
 from swarm_common.wire import drone_ids
-from swarm_common.bus import CONTROL, BusConfig, Impairment, PhysicalBounds, free_port, open_session, watch_liveliness
+from swarm_common.bus import (
+    CONTROL, BusConfig, Impairment, PhysicalBounds, free_port, open_session, prompt_arrivals, watch_liveliness,
+)
 from swarm_common.cli import LAUNCHER_ENV, ProgressLine
 from swarm_common.metrics import Summary
 from swarm_common.runrecord import new_run_dir, write_info, write_run, write_trajectory

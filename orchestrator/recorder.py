@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import logging
 import math
-import sys
 import threading
 import time
 from collections import Counter, defaultdict
@@ -25,19 +24,6 @@ from swarm_common.runrecord import Trajectory, write_info, write_trajectory
 from swarm_common.wire import Clock, Event, Keys, PlanMsg, Setpoint, State, Telemetry
 
 log = logging.getLogger("swarm.recorder")
-
-
-# s between the switches of this process's GIL (Python's default: 0.005). The recorder stamps a setpoint's
-# arrival on a Python thread, which waits for the GIL behind the process's others (the checkpoint building
-# the trajectory, telemetry, the view), up to 5 ms a turn: read as latency that the control loop never had.
-# At 50 agents in 5 slots, p99 89 -> 33 ms (docs/nmpc.md, "Slots"). ``prompt_arrivals()`` sets it.
-ARRIVAL_SWITCH_INTERVAL = 0.0005
-
-
-def prompt_arrivals() -> None:
-    """Make this process's Python threads switch the GIL every ``ARRIVAL_SWITCH_INTERVAL`` s: for the
-    process that records a run (its arrivals are the loop's latency)."""
-    sys.setswitchinterval(ARRIVAL_SWITCH_INTERVAL)
 
 
 class Recorder:
@@ -296,8 +282,8 @@ class Recorder:
             if msg.done and not self.done.is_set():  # the first end-of-run clock (its repeats say the same)
                 self.lost = list(msg.lost)
                 self.done_tick = msg.tick
-            if msg.unapplied and msg.tick > 0:
-                self.unapplied[msg.tick - 1] = frozenset(msg.unapplied)
+            if msg.unapplied and msg.tick > 0:  # (with slots, each slot's clock names its own: joined)
+                self.unapplied[msg.tick - 1] = self.unapplied.get(msg.tick - 1, frozenset()) | frozenset(msg.unapplied)
         if msg.done:
             self.done.set()
 

@@ -198,8 +198,11 @@ class SimBridge:
         """The clock of ``tick`` (of its ``slot``), naming the drones written off; the last one (every
         repeat of it) names those that ended the flight so, as fixed when it ended."""
         lost = self.final_lost if done and self.final_lost is not None else self.lost()
+        # With slots, only the drones of the slots decided so far this tick (those of later slots still
+        # carry the tick before's verdict); the recorder joins a tick's clocks.
+        judged = set().union(*self.slot_drones[:slot + 1])
         return Clock(tick=tick, t=tick * self.dt + slot * self.dt / self.phases, done=done, lost=list(lost),
-                     unapplied=list(self.unapplied), slot=slot)
+                     unapplied=[d for d in self.unapplied if d in judged], slot=slot)
 
     def lost(self) -> list[str]:
         """Drones written off: landed (or landing) by the failsafe, or without a live controller whose

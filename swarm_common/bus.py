@@ -16,6 +16,7 @@ import math
 import random
 import re
 import socket
+import sys
 import threading
 import time
 from collections import Counter
@@ -209,6 +210,20 @@ class StatePublishers:
 # and 50 states, ~300 KB at 50 agents: with 2 batches the rest was dropped (25-32 ticks of states
 # missing from the record per 30 s flight). Lazily allocated: only a burst uses them.
 TX_DATA_BATCHES = 16
+
+
+# s between the switches of a process's GIL (Python's default: 0.005). A message's handler runs on a
+# Python thread, which waits for the GIL behind the process's others, up to 5 ms a turn. In the recorder
+# (the checkpoint building the trajectory, telemetry, the view) that wait was read as latency the control
+# loop never had: at 50 agents in 5 slots, p99 89 -> 33 ms (docs/nmpc.md, "Slots"); in the simulator it
+# holds back the setpoints it applies. ``prompt_arrivals()`` sets it, in both processes.
+ARRIVAL_SWITCH_INTERVAL = 0.0005
+
+
+def prompt_arrivals() -> None:
+    """Make this process's Python threads switch the GIL every ``ARRIVAL_SWITCH_INTERVAL`` s: for the
+    processes whose arrivals count, the recorder's (the loop's latency) and the simulator's (its setpoints)."""
+    sys.setswitchinterval(ARRIVAL_SWITCH_INTERVAL)
 
 
 def _base_config() -> zenoh.Config:

@@ -124,7 +124,7 @@ class NearbyRelay:
 
 
 def slots(drones: list[str], phases: int) -> dict[str, int]:
-    """Each drone's slot of the control period (``mission.phases``): the i-th drone's is i mod phases."""
+    """Each drone's slot of the control period (``mission.phases``): the i-th drone's (in the given order, the 0th first) is i mod phases."""
     return {d: i % phases for i, d in enumerate(drones)}
 
 

@@ -110,9 +110,10 @@ class Mission:
                                            "edge (x_min + length)")
     dt: float = spec(0.1, lo=0.005, hi=1.0, doc="control period, s (code)")
     duration: float = spec(60.0, lo=0.1, hi=3600.0, doc="cap on the mission time, s")
-    phases: int = spec(1, lo=1, hi=MAX_PHASES, doc="real time with a communication range: the drones' control steps spread "
-                                           "over this many slots of the period (drone i in slot i mod phases), so "
-                                           "that they do not all compute at once; 1: all at once (lockstep always)")
+    phases: int = spec(1, lo=1, hi=MAX_PHASES,
+                       doc="real time with a communication range: the drones' control steps spread over this many "
+                           "slots of the period (the i-th drone, cf1 the 0th, in slot i mod phases), so that they do "
+                           "not all compute at once; 1: all at once (lockstep always)")
     transient: float = spec(2.0, lo=0.0, hi=3600.0, doc="metrics ignore t < transient, s")
 
     def validate(self, where: str) -> None:
@@ -256,6 +257,11 @@ class Scenario:
                     f"integrator without latency or lag (here realism.plant = {realism.plant} (--plant), "
                     f"latency_steps = {realism.latency_steps}, acc_lag_tau = {realism.acc_lag_tau:g}); an overlay "
                     "with [mission] phases = 1 flies it every drone at once")
+        oldest = self.mission.dt * (2 - 1 / phases)  # a neighbour's plan of the tick before, from an earlier slot
+        if self.nmpc.plan_timeout < oldest - 1e-9:
+            return (f"mission.phases = {phases}: a neighbour in an earlier slot has planned up to {oldest:g} s before "
+                    f"a step (its plan of the tick before), over nmpc.plan_timeout = {self.nmpc.plan_timeout:g} s: "
+                    f"its plans would count as stale; a plan_timeout of {oldest:g} s or more, or phases = 1")
         return None
 
     def validate(self, where: str) -> None:

@@ -152,6 +152,11 @@ def test_slots_are_refused_where_every_drone_steps_at_once(tmp_path):
         run_fly(tmp_path / "crazyflies.yaml", slotted, runs_root=tmp_path)
     with pytest.raises(ValueError, match="centralized solve that swarm compare also flies"):
         compare(slotted, 1, lockstep=False, runs_root=tmp_path)  # (before its decentralized flight)
+    from orchestrator.cli import build_parser
+
+    central = build_parser().parse_args(["central", "--realtime", "--scenario", "swarm-50"])  # (started by hand)
+    with pytest.raises(ValueError, match="the centralized solve steps every drone at once"):
+        central.func(central)
     lagging = slotted.with_overrides(realism={"acc_lag_tau": 0.05})  # slots step the plain plant only
     with pytest.raises(ValueError, match="slot by slot only as the double integrator"):
         run_distributed(lagging, lockstep=False, runs_root=tmp_path, progress=False)

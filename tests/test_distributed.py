@@ -565,3 +565,32 @@ def test_connecting_to_a_router_of_ones_own_on_the_hub_port_starts_no_second_one
         assert rec.info["transport"] == {"secure": False, "router": f"tcp/127.0.0.1:{port}"}
     finally:
         stop_router(router)
+
+
+def test_with_slots_each_slots_clock_names_the_drones_it_did_not_apply_and_the_recorder_joins_them(tmp_path):
+    """A slot's clock names, of the drones not applied, only those of the slots decided so far this tick
+    (a later slot's drone still carries the tick before's verdict); the recorder joins a tick's clocks,
+    so a drone applied in a later slot is not blanked in the record, nor one not applied forgotten."""
+    from orchestrator.recorder import Recorder
+    from simulator.bridge import SimBridge
+    from swarm_common.scenario import load_scenario
+    from swarm_common.wire import Clock
+    from swarm_common.world import make_world
+
+    scenario = load_scenario("swarm-50").with_agents(6).with_overrides(mission={"phases": 3})  # cf1, cf4 slot 0 ...
+    bridge = SimBridge(make_world(scenario, 1), BusConfig(hub_port=free_port()), "slot-clocks", lockstep=False)
+    try:
+        bridge.unapplied = ["cf2", "cf3", "cf4"]
+        assert [bridge._clock(5, False, slot).unapplied for slot in range(3)] == [["cf4"], ["cf2", "cf4"],
+                                                                                   ["cf2", "cf3", "cf4"]]
+        assert bridge._clock(5, False, 2).slot == 2 and bridge._clock(5, False, 1).t == pytest.approx(0.5 + 0.1 / 3)
+    finally:
+        bridge.close()
+    session = open_session(BusConfig(hub_port=free_port(), is_hub=True))
+    rec = Recorder(session, Keys("slot-clocks"), [f"cf{i}" for i in range(1, 7)], dt=0.1, phases=3)
+    try:
+        for slot, named in enumerate((["cf4"], [], ["cf3"])):
+            rec._on_clock(Clock(tick=6, slot=slot, unapplied=named), "k")
+        assert rec.unapplied == {5: frozenset({"cf3", "cf4"})}
+    finally:
+        session.close()

@@ -183,6 +183,9 @@ def test_slots_of_the_period_need_a_range_and_the_plain_plant_in_real_time_only(
         assert other.slots_refused(realtime=False) is None
         assert other.with_overrides(mission={"phases": 1}).slots_refused(realtime=True) is None
     assert no_range.slots_refused(realtime=False) is None
+    # A neighbour in an earlier slot has planned up to dt (2 - 1/P) before a step: 0.18 s with 5 slots.
+    assert "over nmpc.plan_timeout = 0.1 s" in base.with_overrides(nmpc={"plan_timeout": 0.1}).slots_refused(True)
+    assert base.with_overrides(nmpc={"plan_timeout": 0.18}).slots_refused(realtime=True) is None
     for bad in (0, 21, 2.5):
         with pytest.raises(ConfigError, match="mission.phases"):
             base.with_overrides(mission={"phases": bad})
