@@ -11,11 +11,9 @@ from swarm_common.cli import (
 
 def cmd_sim_bridge(args: argparse.Namespace) -> int:
     from simulator.bridge import SimBridge
-    from swarm_common.bus import prompt_arrivals
     from swarm_common.world import make_world
 
     setup_logging()
-    prompt_arrivals()  # (its setpoints' handler waits behind its stepping no more than 0.5 ms a turn)
     bridge = SimBridge(make_world(load_from_args(args), args.seed), bus_from_args(args, "sim"), args.swarm_id,
                        lockstep=not args.realtime, autostart=args.autostart, holds=set(args.hold_at))
     return run_process(bridge)

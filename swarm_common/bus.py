@@ -215,14 +215,16 @@ TX_DATA_BATCHES = 16
 # s between the switches of a process's GIL (Python's default: 0.005). A message's handler runs on a
 # Python thread, which waits for the GIL behind the process's others, up to 5 ms a turn. In the recorder
 # (the checkpoint building the trajectory, telemetry, the view) that wait was read as latency the control
-# loop never had: at 50 agents in 5 slots, p99 89 -> 33 ms (docs/nmpc.md, "Slots"); in the simulator it
-# holds back the setpoints it applies. ``prompt_arrivals()`` sets it, in both processes.
+# loop never had: at 50 agents in 5 slots, p99 89 -> 33 ms (docs/nmpc.md, "Slots"). ``prompt_arrivals()``
+# sets it in the recording process. Not in the simulator: its main thread sleeps between its slots (its
+# setpoints' handler waited 0.24 ms median, 2.2 ms p99 longer than the recorder's at 10 agents in 5 slots),
+# and in a tick's burst the switches could hold back its relay, which every agent waits for.
 ARRIVAL_SWITCH_INTERVAL = 0.0005
 
 
 def prompt_arrivals() -> None:
     """Make this process's Python threads switch the GIL every ``ARRIVAL_SWITCH_INTERVAL`` s: for the
-    processes whose arrivals count, the recorder's (the loop's latency) and the simulator's (its setpoints)."""
+    process that records a run (its arrivals are the loop's latency)."""
     sys.setswitchinterval(ARRIVAL_SWITCH_INTERVAL)
 
 
