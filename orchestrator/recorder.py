@@ -196,7 +196,8 @@ class Recorder:
 
         A control step misses its deadline when its setpoint never came or came later than dt
         after the state (by then the next state is out). With the simulator's slots
-        (mission.phases), a drone's state is its slot's: the latency counts from that slot's clock. Both ends are this host's clock: the
+        (mission.phases), a drone's state is its slot's: the latency counts from that slot's
+        clock (from the period's states if it never came). Both ends are this host's clock: the
         states' sender (the simulator, or the mocap bridge) runs beside the recorder, and the
         controllers' clocks never enter (``state_sender_ahead_ms`` checks the first).
         """
@@ -212,9 +213,8 @@ class Recorder:
                     host = hosts.get(d, "")
                     expected[host] += 1
                     arrival = self.setpoint_arrival.get((k, d))
-                    # From the state its step answered: the period's, or (slots) its slot's clock's stamp.
-                    sent = self.slot_stamps.get((k, self.slot_of.get(d, 0)), st.stamp) if self.slot_of.get(d) \
-                        else st.stamp
+                    slot = self.slot_of.get(d, 0)  # from the state its step answered: (slots) its slot's clock's
+                    sent = self.slot_stamps.get((k, slot), st.stamp) if slot else st.stamp
                     if arrival is None or arrival - sent > dt:
                         missed[host] += 1
                     if arrival is not None:

@@ -75,7 +75,7 @@ class SimBridge:
         self.unapplied: list[str] = []  # the drones whose setpoint of the last tick stepped was not applied
         self.failsafe = Failsafe(self.ids, self.scenario.limits.a_max, self.dt)
         # Real time with mission.phases: the period's slots, each with its drones' Nearby messages and
-        # setpoints (lockstep: one slot, every drone at once, as the scenario's validation says).
+        # setpoints (lockstep: one slot, every drone at once).
         refused = self.scenario.slots_refused(realtime=not lockstep)
         if refused:
             raise ConfigError(refused)

@@ -66,7 +66,6 @@ class SwarmPhysics:
         self.vel = clip_norm(self.vel, self.v_max)
         return cmd
 
-
     def substep(self, acc_cmd: np.ndarray, h: float) -> np.ndarray:
         """Apply commands for ``h`` s, a slot of a control period (``mission.phases``: each drone's
         command changes at its own slot). The plain double integrator only: the scenario refuses
@@ -119,8 +118,9 @@ class CrazyflowPhysics(SwarmPhysics):
         self.reference = hover
 
     def substep(self, acc_cmd: np.ndarray, h: float) -> np.ndarray:
-        raise NotImplementedError("the crazyflow plant steps whole control periods (mission.phases needs the "
-                                  "double integrator)")
+        from swarm_common.schema import ConfigError
+
+        raise ConfigError("the crazyflow plant steps whole control periods (mission.phases needs the double integrator)")
 
     def step(self, acc_cmd: np.ndarray) -> np.ndarray:
         cmd = self.sanitize(acc_cmd)
