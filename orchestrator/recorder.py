@@ -36,7 +36,7 @@ class Recorder:
         latency counts from its slot's clock, when the simulator flies slots)."""
         self.drones = drones
         self.slot_of = slots(drones, phases)
-        self.slot_stamps: dict[tuple[int, int], float] = {}  # (tick, slot) -> its clock's stamp (the first)
+        self.slot_stamps: dict[tuple[int, int], float] = {}  # (tick, slot) -> its clock's stamp (the earliest)
         self.sink, self.dt = sink, dt
         self.events_on_state_clock = events_on_state_clock
         self.host = host_name()
@@ -277,7 +277,10 @@ class Recorder:
 
     def _on_clock(self, msg: Clock, key: str) -> None:
         with self.lock:
-            self.slot_stamps.setdefault((msg.tick, msg.slot), msg.stamp)
+            # The earliest stamp of a (tick, slot): a repeat, or a clock put later by another, never shortens the
+            # latency counted from it.
+            key = (msg.tick, msg.slot)
+            self.slot_stamps[key] = min(self.slot_stamps.get(key, msg.stamp), msg.stamp)
             self.last_tick = max(self.last_tick, msg.tick)
             if msg.done and not self.done.is_set():  # the first end-of-run clock (its repeats say the same)
                 self.lost = list(msg.lost)

@@ -138,10 +138,13 @@ def test_with_slots_a_drones_latency_counts_from_its_slots_clock():
     session = open_session(BusConfig(hub_port=free_port(), is_hub=True))
     rec = Recorder(session, Keys("slots"), ["cf1", "cf2"], dt=0.1, phases=2)
     try:
+        starts = {}
         for tick in range(11):
-            start = clock.wall_time() - 0.2
+            start = starts[tick] = clock.wall_time() - 0.2
             rec._on_clock(Clock(tick=tick, t=tick * 0.1, stamp=start), "k")
             if tick != 4:  # slot 1's clock of tick 4 is lost
+                if tick == 6:  # a clock of slot 1 stamped later comes first: it does not shorten the latency
+                    rec._on_clock(Clock(tick=tick, t=tick * 0.1 + 0.05, slot=1, stamp=start + 0.159), "k")
                 rec._on_clock(Clock(tick=tick, t=tick * 0.1 + 0.05, slot=1, stamp=start + 0.15), "k")
             for drone in ("cf1", "cf2"):
                 rec._on_state(state(drone, tick, start), "k")
@@ -151,6 +154,7 @@ def test_with_slots_a_drones_latency_counts_from_its_slots_clock():
         assert latency["steps"] == 20 and latency["missed"] == 1  # cf2 at tick 4: 160 ms from the states
         assert latency["median_ms"] == pytest.approx(10.0, abs=0.01)
         assert latency["max_ms"] == pytest.approx(160.0, abs=0.01)
+        assert rec.slot_stamps[(6, 1)] == starts[6] + 0.15  # (the earlier of the two)
     finally:
         session.close()
 
