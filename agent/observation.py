@@ -7,6 +7,7 @@ runtimes cannot disagree on neighbour choice, plan staleness or who counts as co
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -29,16 +30,31 @@ class Heard:
     alive: bool = True  # its controller's liveliness token has not been seen to go
 
 
-def choose_neighbours(own_pos: np.ndarray, others_pos: np.ndarray, k: int,
-                      comm_radius: float | None = None) -> np.ndarray:
-    """Indices into ``others_pos`` (M, 3) of the ``k`` nearest to ``own_pos``, nearest first;
-    with a communication range, only those within ``comm_radius`` (m)."""
-    if len(others_pos) == 0:
-        return np.zeros(0, dtype=int)
-    dist = np.linalg.norm(others_pos - own_pos, axis=1)
-    order = np.argsort(dist, kind="stable")  # ties: the first listed (drone-id order) wins
+def distances(own_pos: Sequence[float], others_pos: Sequence[Sequence[float]]) -> list[float]:
+    """The distances (m) from ``own_pos`` to each of ``others_pos`` (rows of x, y, z), in plain Python:
+    bit for bit ``np.linalg.norm(others_pos - own_pos, axis=1)`` (the same differences, squares, sum
+    in the same order and a correctly rounded root), and the relay's (``swarm_common/nearby.py``). An
+    agent works out a few per step after an idle gap, where each numpy call costs it microseconds."""
+    x, y, z = own_pos
+    sqrt = math.sqrt
+    return [sqrt((px - x) * (px - x) + (py - y) * (py - y) + (pz - z) * (pz - z)) for px, py, pz in others_pos]
+
+
+def choose_neighbours(own_pos: np.ndarray, others_pos: np.ndarray | Sequence[np.ndarray], k: int,
+                      comm_radius: float | None = None) -> list[int]:
+    """Indices into ``others_pos`` ((M, 3), or M positions) of the ``k`` nearest to ``own_pos``, nearest
+    first (ties: the first listed, i.e. drone-id order); with a communication range, only those
+    within ``comm_radius`` (m)."""
+    rows = others_pos.tolist() if isinstance(others_pos, np.ndarray) else [p.tolist() for p in others_pos]
+    if not rows:
+        return []
+    dist = distances(own_pos.tolist(), rows)
+    if not all(map(math.isfinite, dist)):  # (NaN: numpy's order puts it last; Python's sort would not)
+        order = np.argsort(np.array(dist), kind="stable").tolist()
+    else:
+        order = sorted(range(len(dist)), key=dist.__getitem__)  # (stable)
     if comm_radius is not None:
-        order = order[dist[order] <= comm_radius]
+        order = [j for j in order if dist[j] <= comm_radius]
     return order[:k]
 
 

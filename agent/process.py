@@ -28,7 +28,7 @@ import numpy as np
 import zenoh
 
 from agent.controller import ControlOutput, Controller, Observation, Plan
-from agent.observation import Heard, build_observation, choose_neighbours
+from agent.observation import Heard, build_observation, choose_neighbours, distances
 from swarm_common.bus import (
     HANDLER_ERROR, IMPLAUSIBLE, TRAFFIC, BadMessages, BusConfig, ImpairedLink, Impairment, PhysicalBounds, TickOrder, open_session, subscribe,
     wait_matched, watch_liveliness,
@@ -205,8 +205,8 @@ class AgentProcess:
         own, others, relayed_plans = msg.states[0], msg.states[1:], msg.plans
         if self.bounds is not None:  # one implausible neighbour is dropped, not the message (own state: the
             others, relayed_plans = self._plausible(others, key), self._plausible(relayed_plans, key)  # subscription)
-        beyond = (np.linalg.norm(np.array([st.pos for st in others]) - own.pos, axis=1) > self.comm_radius).tolist() \
-            if others else []  # (the distances as ``choose_neighbours`` and the relay work them out: the same bits)
+        beyond = [d > self.comm_radius for d in distances(own.pos.tolist(), [st.pos.tolist() for st in others])]
+        # (the distances as ``choose_neighbours`` and the relay work them out: the same bits)
         plans = {plan.drone: plan for plan in relayed_plans}
         relayed = [(st, plans.get(st.drone)) for st, far in zip(others, beyond) if not far]
         impaired = self.lossy.get("impaired")
@@ -403,7 +403,7 @@ class AgentProcess:
         others = self._candidates(own)
         if not others:
             return []
-        nearest = choose_neighbours(own.pos, np.array([self.states[d].pos for d in others]), self.k, self.comm_radius)
+        nearest = choose_neighbours(own.pos, [self.states[d].pos for d in others], self.k, self.comm_radius)
         return [others[j] for j in nearest]
 
     def _needed(self, tick: int) -> list[str]:

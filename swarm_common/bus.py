@@ -396,9 +396,11 @@ class PhysicalBounds:
         """Speed and acceleration only (a fleet file's ``[flight]`` limits), no box."""
         return cls(speed=3 * v_max + 1.0, acc=3 * a_max + 1.0)
 
-    def _where(self, pos: np.ndarray) -> str | None:
-        if self.lo is not None and not all(lo <= p <= hi for lo, p, hi in zip(self.lo, pos.tolist(), self.hi)):
-            return f"position {np.round(pos, 2).tolist()} outside the reachable box"
+    def _where(self, pos: np.ndarray | list[float]) -> str | None:
+        """Why a position (an array, or its list) is outside the reachable box, or None."""
+        row = pos.tolist() if isinstance(pos, np.ndarray) else pos
+        if self.lo is not None and not all(lo <= p <= hi for lo, p, hi in zip(self.lo, row, self.hi)):
+            return f"position {np.round(np.asarray(pos, dtype=float), 2).tolist()} outside the reachable box"
         return None
 
     def violation(self, msg: Message) -> str | None:
@@ -411,12 +413,14 @@ class PhysicalBounds:
             if speed > self.speed:
                 return f"speed {speed:.1f} m/s above {self.speed:.1f}"
             return self._where(msg.pos)
-        if isinstance(msg, PlanMsg):
-            vel = msg.states[:, 3:6]
-            top = math.sqrt(float(np.einsum("ij,ij->i", vel, vel).max()))
+        if isinstance(msg, PlanMsg):  # (plain Python over its rows: an agent checks a Nearby's few plans
+            rows = msg.states.tolist()  # every step, and each numpy call costs it microseconds after its idle gap)
+            if not rows:
+                return None
+            top = math.sqrt(max(r[3] * r[3] + r[4] * r[4] + r[5] * r[5] for r in rows))
             if top > self.speed:
                 return f"plan speed {top:.1f} m/s above {self.speed:.1f}"
-            for pos in (msg.states[0, :3], msg.states[-1, :3]):
+            for pos in (rows[0][:3], rows[-1][:3]):
                 why = self._where(pos)
                 if why:
                     return f"plan {why}"

@@ -46,9 +46,9 @@ def test_a_state_travels_only_on_its_own_cells_key():
 def test_only_drones_within_the_range_are_chosen():
     own = np.zeros(3)
     others = np.array([[1.6, 0, 0], [0.5, 0, 0], [0, 3.0, 0], [0, 0, 1.0]])
-    assert choose_neighbours(own, others, 3).tolist() == [1, 3, 0]
-    assert choose_neighbours(own, others, 3, comm_radius=1.5).tolist() == [1, 3]
-    assert choose_neighbours(own, others, 3, comm_radius=0.2).tolist() == []
+    assert choose_neighbours(own, others, 3) == [1, 3, 0]
+    assert choose_neighbours(own, others, 3, comm_radius=1.5) == [1, 3]
+    assert choose_neighbours(own, others, 3, comm_radius=0.2) == []
 
 
 @pytest.mark.slow

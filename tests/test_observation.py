@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from agent.controller import Plan
-from agent.observation import Heard, build_observation, choose_neighbours
+from agent.observation import Heard, build_observation, choose_neighbours, distances
 
 OBSTACLES = np.zeros((0, 3))
 
@@ -17,10 +17,10 @@ def plan_at(t0: float) -> Plan:
 def test_the_k_nearest_are_chosen_nearest_first_when_more_drones_are_heard():
     own = np.array([0.0, 0.0, 1.0])
     others = np.array([[3.0, 0, 1], [0.5, 0, 1], [0, -2.0, 1], [0, 1.0, 1], [6.0, 0, 1], [0, 0, 2.5]])
-    assert choose_neighbours(own, others, 3).tolist() == [1, 3, 5]
-    assert choose_neighbours(own, others, 1).tolist() == [1]
-    assert choose_neighbours(own, others, 10).tolist() == [1, 3, 5, 2, 0, 4]
-    assert choose_neighbours(own, np.zeros((0, 3)), 3).tolist() == []
+    assert choose_neighbours(own, others, 3) == [1, 3, 5]
+    assert choose_neighbours(own, others, 1) == [1]
+    assert choose_neighbours(own, others, 10) == [1, 3, 5, 2, 0, 4]
+    assert choose_neighbours(own, np.zeros((0, 3)), 3) == []
 
 
 def observe(heard, t=1.0, timeout=0.5, first=False):
@@ -64,7 +64,7 @@ def test_the_observation_carries_the_neighbours_state_and_predicts_it_at_constan
 
 def test_one_heard_drone_is_chosen_and_none_gives_indices_that_select_nothing():
     own = np.array([0.0, 0.0, 1.0])
-    assert choose_neighbours(own, np.array([[4.0, 0.0, 1.0]]), 3).tolist() == [0]
+    assert choose_neighbours(own, np.array([[4.0, 0.0, 1.0]]), 3) == [0]
     none = np.zeros((0, 3))
     assert none[choose_neighbours(own, none, 3)].shape == (0, 3)  # integer indices, usable as such
 
@@ -75,14 +75,14 @@ def test_ties_go_to_the_first_listed_drone_however_many_are_heard():
     axes = np.vstack([np.eye(3), -np.eye(3)])
     others = np.vstack([axes, axes, 2 * axes, 2 * axes])[np.random.default_rng(3).permutation(24)]
     near = np.flatnonzero(np.linalg.norm(others, axis=1) == 1.0)
-    assert choose_neighbours(np.zeros(3), others, 3).tolist() == near[:3].tolist()
+    assert choose_neighbours(np.zeros(3), others, 3) == near[:3].tolist()
 
 
 def test_with_a_range_only_the_drones_within_it_are_chosen_its_edge_included():
     own = np.array([0.0, 0.0, 1.0])
     others = np.array([[1.5, 0.0, 1.0], [0.5, 0.0, 1.0], [1.5000001, 0.0, 1.0], [0.0, 1.0, 1.0]])
-    assert choose_neighbours(own, others, 3, comm_radius=1.5).tolist() == [1, 3, 0]
-    assert choose_neighbours(own, others, 3, comm_radius=0.1).tolist() == []
+    assert choose_neighbours(own, others, 3, comm_radius=1.5) == [1, 3, 0]
+    assert choose_neighbours(own, others, 3, comm_radius=0.1) == []
 
 
 def test_the_observation_carries_the_drones_own_time_state_and_the_obstacles():
@@ -128,3 +128,16 @@ def test_neighbours_predicted_in_plain_python_match_each_plan_worked_out_in_nump
         odd = Neighbour("cfy", 1.0, np.zeros(3), np.zeros(3), Plan(t0, step, rng.normal(size=(21, 6))))  # time not finite
         with np.errstate(all="ignore"):  # (numpy's own path, which says so)
             np.testing.assert_array_equal(np.array(predicted_rows(odd, 1.0, 20, 0.1)), odd.plan.positions_at(1.0, 20))
+
+
+def test_the_plain_python_distances_are_numpys_bit_for_bit_and_a_nan_goes_last():
+    """The agent's neighbour choice and range check work out distances in plain Python; the relay
+    (``swarm_common/nearby.py``) in numpy. They must agree to the bit, or a drone exactly at the
+    range's edge is in range for one and not the other."""
+    rng = np.random.default_rng(11)
+    for scale in (1e-3, 1.0, 1.5, 1e3, 1e6):
+        own, others = rng.normal(size=3) * scale, rng.normal(size=(2000, 3)) * scale
+        assert distances(own.tolist(), others.tolist()) == np.linalg.norm(others - own, axis=1).tolist()
+    others = np.array([[np.nan, 0.0, 1.0], [1.0, 0.0, 1.0], [0.5, 0.0, 1.0]])
+    assert choose_neighbours(np.array([0.0, 0.0, 1.0]), others, 3) == [2, 1, 0]  # (as numpy's argsort orders it)
+    assert choose_neighbours(np.array([0.0, 0.0, 1.0]), list(others), 2, comm_radius=0.7) == [2]

@@ -119,6 +119,17 @@ def test_physical_bounds_of_a_scenario():
     assert bounds.violation(PlanMsg(drone="cf1", states=plan)) is None
     plan[5, 4] = bounds.speed + 0.5
     assert "plan speed" in bounds.violation(PlanMsg(drone="cf1", states=plan))
+    plan[5, 4] = 0.0
+    plan[-1, 1] = sc.region.width + reach + 1  # its last position: outside
+    assert "plan position" in bounds.violation(PlanMsg(drone="cf1", states=plan))
+    plan[-1, 1], plan[0, 2] = 0.0, -1.5  # its first: under the ground
+    assert "plan position" in bounds.violation(PlanMsg(drone="cf1", states=plan))
+    plan[0, 2] = 1.0
+    for speed in (bounds.speed * (1 - 1e-9), bounds.speed * (1 + 1e-9)):  # any row, any axis, either side of the bound
+        for row, axis in ((0, 3), (10, 5), (20, 4)):
+            plan[row, axis] = speed
+            assert (bounds.violation(PlanMsg(drone="cf1", states=plan)) is not None) == (speed > bounds.speed)
+            plan[row, axis] = 0.0
     assert bounds.violation(Setpoint(drone="cf1", acc=np.array([a, 0, 0]))) is None
     assert "acceleration" in bounds.violation(Setpoint(drone="cf1", acc=np.array([0, 0, 3 * a + 1.5])))
 

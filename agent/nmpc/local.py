@@ -64,7 +64,7 @@ class LocalNmpcController:
         rows, active, flockmates = [], [], []
         for nbr in neighbours:
             predicted = predicted_rows(nbr, obs.t, P, self.shape.dt)
-            live = all(math.isfinite(v) for row in predicted for v in row)
+            live = all(map(math.isfinite, chain.from_iterable(predicted)))
             rows.append(predicted if live else None)
             active.append(1.0 if live else 0.0)
             flockmates.append(float(live) * float(nbr.cooperative))
@@ -73,7 +73,8 @@ class LocalNmpcController:
         flockmates += [0.0] * (k - len(flockmates))
         total = sum(flockmates)
         sep_w = [0.0] + ([self.w_sep * f / total for f in flockmates] if any(flockmates) else [0.0] * k)
-        ext = [v for stage in range(1, P + 1) for slot in rows for v in (slot[stage] if slot is not None else far)]
+        stages = [slot[1:] if slot is not None else [far] * P for slot in rows]  # per slot, stages 1..P
+        ext = list(chain.from_iterable(chain.from_iterable(zip(*stages))))  # stage by stage, slot by slot
         if self._slots is None or self._slots.obstacles is not obs.obstacles:
             self._slots = ObstacleSlots(obs.obstacles, self.sensing_radius, self.shape.obstacle_slots, self.clearance)
         blocks = {"x0": [*obs.pos, *obs.vel], "ext_pos": ext, "ext_active": active, "sep_w": sep_w,

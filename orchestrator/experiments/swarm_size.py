@@ -222,6 +222,11 @@ def write_report(out: Path, rows: Sequence[dict], figure: Path, command: str, sc
                "grows with N), its start box as the scenario has it. Every drone has its own agent process.")
     hearing += (" Real time at 10 Hz, every process a client of one Zenoh router on loopback (`--router`), seeds "
                 "0.. per N." if routed else " Real time at 10 Hz, Zenoh peers on loopback, seeds 0.. per N.")
+    phases = scenario.mission.phases
+    slotted = phases > 1 and radius is not None
+    hearing += (f" The agents step in {phases} slots of the period (`mission.phases`; docs/nmpc.md, \"Slots\"): "
+                f"the i-th drone's Nearby message goes out (i mod {phases}) / {phases} of a period after its start."
+                if slotted else " Every agent steps at the start of the period (`mission.phases` = 1).")
     smallest = min(cpu)
     lines = [
         "# The decentralized swarm over its size: N agents, one process each, in real time",
