@@ -212,7 +212,7 @@ class PlanMsg(Message):
     states: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))
 
     def body(self) -> dict[str, Any]:
-        out = super().body()
+        out = {name: getattr(self, name) for name in _field_names(type(self))}  # (its states not as lists first)
         out["states"] = np.ascontiguousarray(self.states, dtype=PLAN_DTYPE).tobytes()
         return out
 
