@@ -141,7 +141,7 @@ class AgentProcess:
                                **{**self.lossy, "order": self.plan_order})]
         else:
             heard = [subscribe(self.session, self.keys.nearby(drone), Nearby, self._on_nearby, self.bad, self.known,
-                               order=self.order, bounds=bounds)]  # (own state: the rest part by part, _plausible)
+                               order=self.order, bounds=bounds)]  # (own state: the rest part by part, _take_nearest)
         self._subs = [
             *heard,
             *([subscribe(self.session, self.keys.clock(), Clock, self._on_clock, self.bad, order=self.order)]
@@ -200,21 +200,23 @@ class AgentProcess:
     def _on_nearby(self, msg: Nearby, key: str) -> None:
         """With a range: this step's own state, the states of the drones in range and their plans,
         in one message from the states' source. A drone it names beyond this agent's range is
-        dropped and counted (``overheard``): the agent checks the range itself. With the test
-        harness's lossy link, each neighbour's state and plan cross it on their own (own state not)."""
-        own, others, relayed_plans = msg.states[0], msg.states[1:], msg.plans
-        if self.bounds is not None:  # one implausible neighbour is dropped, not the message (own state: the
-            others, relayed_plans = self._plausible(others, key), self._plausible(relayed_plans, key)  # subscription)
-        beyond = [d > self.comm_radius for d in distances(own.pos.tolist(), [st.pos.tolist() for st in others])]
+        dropped and counted (``overheard``): the agent checks the range itself. Of those in range it
+        takes the K nearest that are plausible (``_take_nearest``): the only ones a step can use.
+        With the test harness's lossy link, each neighbour's state and plan cross it on their own
+        (own state not)."""
+        own, others = msg.states[0], msg.states[1:]
+        dist = distances(own.pos.tolist(), [st.pos.tolist() for st in others])
         # (the distances as ``choose_neighbours`` and the relay work them out: the same bits)
-        plans = {plan.drone: plan for plan in relayed_plans}
-        relayed = [(st, plans.get(st.drone)) for st, far in zip(others, beyond) if not far]
+        plans = {plan.drone: plan for plan in msg.plans}
+        relayed = [(d, st, plans.get(st.drone)) for d, st in zip(dist, others) if d <= self.comm_radius]
+        overheard = len(others) - len(relayed)
         impaired = self.lossy.get("impaired")
         late = []
         if impaired is not None:  # (real time only: lockstep refuses --impair) what the lossy link does to each
             verdicts = [impaired.verdict() for _ in relayed]
             late = [part for part, v in zip(relayed, verdicts) if v == "late"]
             relayed = [part for part, v in zip(relayed, verdicts) if v == "now"]
+        taken, passed_over = self._take_nearest(relayed, key)
         with self.cond:
             previous = self.states.get(self.drone)
             if previous is not None and previous.tick > own.tick:
@@ -225,29 +227,50 @@ class AgentProcess:
                             "says %g m (give both the same scenario: swarm mocap --comm-radius)", self.drone,
                             msg.radius, self.comm_radius)
             repeat = self.lockstep and previous is not None and previous.tick == own.tick
-            self.overheard += sum(beyond)
+            self.overheard += overheard
             if not repeat:
-                self.received += 1  # (a repeated lockstep tick brings the same states again)
+                self.received += 1 + passed_over  # (a repeated lockstep tick brings the same states again)
             self.states[self.drone], self.near = own, []
-            for st, plan in relayed:  # (all filed before a waiting step sees own state)
+            for st, plan in taken:  # (all filed before a waiting step sees own state)
                 self._file_relayed(st, plan, own.tick, count=not repeat)
             self.cond.notify_all()
-        for st, plan in late:
+        for _, st, plan in late:
             impaired.later(lambda st=st, plan=plan: self._hear_late(st, plan, key))
         if not self.lockstep and own.tick > self.last_tick:
             self.last_tick = own.tick  # real time: act once per control step
             self.ticks.put(own.tick)
 
-    def _plausible(self, parts: list, key: str) -> list:
-        """The relayed states or plans within the bounds; each other one counted as bad."""
-        kept = []
-        for part in parts:
-            why = self.bounds.violation(part)
-            if why:
-                self.bad.add(key, f"{part.kind} of {part.drone}: {why}", IMPLAUSIBLE)
-            else:
-                kept.append(part)
-        return kept
+    def _take_nearest(self, relayed: list[tuple[float, State, PlanMsg | None]],
+                      key: str) -> tuple[list[tuple[State, PlanMsg | None]], int]:
+        """The K nearest of the relayed (distance, state, plan) whose states are plausible, in drone
+        order, each with its plan if that is plausible too; and how many states and plans, farther
+        than those, were taken in unchecked (a step chooses its K nearest: it never uses them). An
+        implausible state or plan is counted as bad and dropped alone (the next nearest takes its place)."""
+        order = sorted(range(len(relayed)), key=lambda j: relayed[j][0])  # (stable: ties in drone order)
+        taken: list[int] = []
+        plans: dict[int, PlanMsg | None] = {}
+        for n, j in enumerate(order):
+            if len(taken) == self.k:
+                passed_over = sum(1 + (relayed[i][2] is not None) for i in order[n:])
+                break
+            _, st, plan = relayed[j]
+            if self.bounds is not None:
+                if not self._plausible(st, key):
+                    continue
+                if plan is not None and not self._plausible(plan, key):
+                    plan = None
+            taken.append(j)
+            plans[j] = plan
+        else:
+            passed_over = 0
+        return [(relayed[j][1], plans[j]) for j in sorted(taken)], passed_over
+
+    def _plausible(self, part: State | PlanMsg, key: str) -> bool:
+        """Whether a relayed state or plan is within the bounds; one that is not is counted as bad."""
+        why = self.bounds.violation(part)
+        if why:
+            self.bad.add(key, f"{part.kind} of {part.drone}: {why}", IMPLAUSIBLE)
+        return not why
 
     def _file_relayed(self, st: State, plan: PlanMsg | None, tick: int, count: bool) -> None:
         """Keep a relayed neighbour's state and plan; in range at ``tick`` if that is own state's
@@ -266,6 +289,11 @@ class AgentProcess:
         """A relayed neighbour that the lossy link delivers late (on its timer thread): a candidate
         only if own state is still of its tick. A failure is counted, never the timer's end."""
         try:
+            if self.bounds is not None:
+                if not self._plausible(st, key):
+                    return
+                if plan is not None and not self._plausible(plan, key):
+                    plan = None
             with self.cond:
                 self._file_relayed(st, plan, self.states[self.drone].tick, count=True)
                 self.cond.notify_all()

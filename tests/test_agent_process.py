@@ -953,3 +953,29 @@ def test_an_implausible_own_state_ahead_in_ticks_does_not_move_the_order_past_th
         assert bus.put_until(keys.nearby("cf1"), encode(nearby(6, "cf2")), lambda: agent.states["cf1"].tick == 6)
     finally:
         agent.close()
+
+
+def test_with_a_range_the_k_nearest_plausible_are_taken_and_an_implausible_one_gives_way_to_the_next(bus):
+    """cf1 with K = 2 and five drones in range: it takes the two nearest whose states are plausible,
+    in drone order; an implausible near one is counted and the next nearest takes its place, and a bad
+    plan goes alone. What it passes over still counts as taken in (``received``)."""
+    drones = ["cf1", "cf2", "cf3", "cf4", "cf5", "cf6"]
+    agent = AgentProcess("cf1", drones, CountingController(), np.zeros((0, 3)), 2, 0.5, BusConfig(hub_port=bus.port),
+                         "process-test", lockstep=False, plan_wait=0.05, ready_wait=0.0, comm_radius=2.0,
+                         bounds=PhysicalBounds.of_scenario(load_scenario("forest-a")), dt=0.1)
+    try:
+        at = {"cf2": 1.5, "cf3": 0.4, "cf4": 0.2, "cf5": 0.9, "cf6": 0.9}
+        msg = Nearby(drone="cf1", tick=5, radius=2.0,
+                     states=[state(d, 5, at.get(d, 0.0)) for d in drones],
+                     plans=[PlanMsg(drone=d, tick=4, t0=0.4, dt=0.1, states=np.tile([at[d], 0, 1.5, 0, 0, 0], (21, 1)))
+                            for d in ("cf3", "cf4", "cf5")])
+        msg.states[3].vel = np.array([99.0, 0, 0])  # cf4, the nearest: implausible
+        msg.plans[0].states[:, 3] = 50.0  # cf3's plan: implausible
+        agent._on_nearby(msg, "nearby/cf1")
+        assert agent.near == ["cf3", "cf5"]  # cf4 gave way to cf5 (cf6, as near, comes after it in drone order)
+        assert "cf3" not in agent.plans and 4 in agent.plans["cf5"] and "cf4" not in agent.states
+        assert agent.bad.reasons() == {"nearby/cf1": {"implausible": 2}}
+        assert agent.received == 1 + 2 + 1 + 2  # own, cf3 and cf5 with cf5's plan, cf2 and cf6 passed over
+        assert agent._chosen_neighbours(agent.states["cf1"]) == ["cf3", "cf5"]
+    finally:
+        agent.close()
