@@ -225,14 +225,16 @@ def write_report(out: Path, rows: Sequence[dict], figure: Path, command: str, sc
     phases = scenario.mission.phases
     slotted = phases > 1 and radius is not None
     hearing += (f" The agents step in {phases} slots of the period (`mission.phases`; docs/nmpc.md, \"Slots\"): "
-                f"the i-th drone's Nearby message goes out (i mod {phases}) / {phases} of a period after its start."
+                f"the i-th drone in id order (cf1 the 0th) gets its Nearby message (i mod {phases}) / {phases} of a "
+                "period after the period's start."
                 if slotted else " Every agent steps at the start of the period (`mission.phases` = 1).")
     smallest = min(cpu)
     lines = [
         "# The decentralized swarm over its size: N agents, one process each, in real time",
         "",
         f"Command: `{command}` ({flights} flights, {wall / 60:.1f} min of flying with start-up, one after the "
-        f"other; the load average at each flight's start is in the table). Machine: {os.cpu_count()} cores, "
+        "other; the load average at each flight's start is in the table: a one-minute average, so it still "
+        f"carries the flight before). Machine: {os.cpu_count()} cores, "
         f"{platform.platform()}.",
         "",
         hearing,
