@@ -138,6 +138,18 @@ def test_bench_step_takes_its_options_and_refuses_the_bus_ones(tmp_path):
         assert args.func(parser.parse_args(["bench", what, "--phases", "5"])) == 2, what
 
 
+def test_bench_loop_refuses_slots_its_scenario_cannot_fly_and_a_flight_under_a_period(capsys):
+    """Before the first flight's progress line, naming the flag."""
+    from orchestrator.cli import main
+
+    for argv, said in ((["--scenario", "forest-c", "--phases", "5"], "--phases 5: mission.phases = 5 needs swarm.comm_radius"),
+                       (["--scenario", "forest-c", "--phases", "5"], "(or --phases 1)"),  # (the flag, not the field)
+                       (["--duration", "0.01"], "--duration 0.01: at least one control period (0.1 s)")):
+        assert main(["bench", "loop", "--agents", "5", *argv]) == 2, argv
+        err = capsys.readouterr().err
+        assert said in err and "[bench loop]" not in err, err
+
+
 def test_slots_are_refused_where_every_drone_steps_at_once(tmp_path):
     """The centralized solve in real time (also swarm compare's) and the mocap bridge (swarm fly) step
     every drone at once, and the slots step the plain plant only: refused before anything starts."""

@@ -24,7 +24,7 @@ from agent.nmpc.solver import make_solver
 from simulator.flight import DecentralizedPolicy, fly
 from swarm_common.bus import ROUTED_FROM
 from swarm_common.metrics import MetricParams, summarize
-from swarm_common.scenario import Scenario, load_scenario
+from swarm_common.scenario import ConfigError, Scenario, load_scenario
 from swarm_common.world import make_world
 
 
@@ -166,6 +166,11 @@ def bench_loop(scenario_name: str = "swarm-50", agent_counts: tuple[int, ...] = 
         base = base.with_overrides(nmpc={"solver": solver})
     if phases is not None:
         base = base.with_overrides(mission={"phases": phases})
+        why = base.slots_refused(realtime=True)
+        if why:  # (before the first flight's progress line)
+            raise ConfigError(f"--phases {phases}: {why.replace('or phases = 1', 'or --phases 1')}")
+    if round(duration / base.mission.dt) < 1:
+        raise ConfigError(f"--duration {duration:g}: at least one control period ({base.mission.dt:g} s)")
     rows = []
     for n in agent_counts:
         via_router = through_router(n, routed)
