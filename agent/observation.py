@@ -40,15 +40,16 @@ def distances(own_pos: Sequence[float], others_pos: Sequence[Sequence[float]]) -
     return [sqrt((px - x) * (px - x) + (py - y) * (py - y) + (pz - z) * (pz - z)) for px, py, pz in others_pos]
 
 
-def choose_neighbours(own_pos: np.ndarray, others_pos: np.ndarray | Sequence[np.ndarray], k: int,
-                      comm_radius: float | None = None) -> list[int]:
-    """Indices into ``others_pos`` ((M, 3), or M positions) of the ``k`` nearest to ``own_pos``, nearest
+def choose_neighbours(own_pos: np.ndarray | Sequence[float], others_pos: np.ndarray | Sequence[Sequence[float]],
+                      k: int, comm_radius: float | None = None) -> list[int]:
+    """Indices into ``others_pos`` ((M, 3), or M positions: arrays or lists) of the ``k`` nearest to ``own_pos``, nearest
     first (ties: the first listed, i.e. drone-id order); with a communication range, only those
     within ``comm_radius`` (m)."""
-    rows = others_pos.tolist() if isinstance(others_pos, np.ndarray) else [p.tolist() for p in others_pos]
+    rows = others_pos.tolist() if isinstance(others_pos, np.ndarray) else \
+        [p.tolist() if isinstance(p, np.ndarray) else p for p in others_pos]
     if not rows:
         return []
-    dist = distances(own_pos.tolist(), rows)
+    dist = distances(own_pos.tolist() if isinstance(own_pos, np.ndarray) else own_pos, rows)
     if not all(map(math.isfinite, dist)):  # (NaN: numpy's order puts it last; Python's sort would not)
         order = np.argsort(np.array(dist), kind="stable").tolist()
     else:

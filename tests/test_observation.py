@@ -141,3 +141,4 @@ def test_the_plain_python_distances_are_numpys_bit_for_bit_and_a_nan_goes_last()
     others = np.array([[np.nan, 0.0, 1.0], [1.0, 0.0, 1.0], [0.5, 0.0, 1.0]])
     assert choose_neighbours(np.array([0.0, 0.0, 1.0]), others, 3) == [2, 1, 0]  # (as numpy's argsort orders it)
     assert choose_neighbours(np.array([0.0, 0.0, 1.0]), list(others), 2, comm_radius=0.7) == [2]
+    assert choose_neighbours([0.0, 0.0, 1.0], [[1.0, 0.0, 1.0], [0.5, 0.0, 1.0]], 1) == [1]  # (lists too)
