@@ -13,6 +13,7 @@ import heapq
 import json
 import logging
 import math
+import os
 import random
 import re
 import socket
@@ -147,6 +148,9 @@ class BusError(RuntimeError):
 
 
 def open_session(config: BusConfig) -> zenoh.Session:
+    runtime = os.environ.get("ZENOH_RUNTIME")
+    if runtime is not None and not runtime.strip():  # (as `export ZENOH_RUNTIME=` leaves it: empty means unset,
+        del os.environ["ZENOH_RUNTIME"]  # where Zenoh would panic at its first session)
     try:
         return zenoh.open(config.zenoh_config())
     except zenoh.ZError as exc:
@@ -162,6 +166,13 @@ def open_session(config: BusConfig) -> zenoh.Session:
         elif any(e.startswith("tls/") for e in config.connect):
             hint = " (a tls/ endpoint is a secure router: add --secure and --pki)"
         raise BusError(f"cannot open the Zenoh session{hint}: {text}") from None
+    except BaseException as exc:  # a panic in Zenoh's Rust (pyo3's PanicException is no Exception)
+        if type(exc).__name__ != "PanicException":
+            raise
+        text = str(exc).splitlines()[0][:200] if str(exc) else "no message"
+        hint = f" (is ZENOH_RUNTIME={os.environ['ZENOH_RUNTIME']!r} Zenoh's runtime syntax? unset it)" \
+            if os.environ.get("ZENOH_RUNTIME") else ""
+        raise BusError(f"cannot open the Zenoh session: Zenoh failed inside{hint}: {text}") from None
 
 
 def wait_matched(publishers, timeout: float) -> bool:

@@ -204,3 +204,19 @@ def test_a_users_config_file_gets_shared_memory_off_unless_it_says_otherwise(tmp
     assert len(str(err.value)) > len(f"cannot read the Zenoh config {broken}: ") + 10  # (Zenoh's whole message)
     with pytest.raises(BusError, match="cannot read the Zenoh config .*missing.json5: No such file"):
         config_from_file(tmp_path / "missing.json5")
+
+
+def test_an_empty_zenoh_runtime_counts_as_unset_and_a_malformed_one_is_a_clear_error():
+    """Zenoh reads ZENOH_RUNTIME at a process's first session and panics on an empty or malformed one
+    (a Rust panic, which no ``except Exception`` catches): empty is taken as unset, and a malformed
+    one is a BusError that names it. Each case in a process of its own (the runtime is per process)."""
+    import os
+
+    code = ("from swarm_common.bus import BusConfig, BusError, free_port, open_session\n"
+            "try:\n    open_session(BusConfig(hub_port=free_port(), is_hub=True)).close()\n    print('opened')\n"
+            "except BusError as exc:\n    print('refused:', exc)\n")
+    for runtime, said in (("", "opened"), ("(rx: (bogus: 1))", "refused: cannot open the Zenoh session: Zenoh failed "
+                                           "inside (is ZENOH_RUNTIME='(rx: (bogus: 1))' Zenoh's runtime syntax?")):
+        done = subprocess.run([sys.executable, "-c", code], env={**os.environ, "ZENOH_RUNTIME": runtime},
+                              capture_output=True, text=True, timeout=60)
+        assert done.returncode == 0 and said in done.stdout, (runtime, done.stdout, done.stderr[-2000:])
