@@ -42,9 +42,9 @@ def distances(own_pos: Sequence[float], others_pos: Sequence[Sequence[float]]) -
 
 def choose_neighbours(own_pos: np.ndarray | Sequence[float], others_pos: np.ndarray | Sequence[Sequence[float]],
                       k: int, comm_radius: float | None = None) -> list[int]:
-    """Indices into ``others_pos`` ((M, 3), or M positions: arrays or lists) of the ``k`` nearest to ``own_pos``, nearest
-    first (ties: the first listed, i.e. drone-id order); with a communication range, only those
-    within ``comm_radius`` (m)."""
+    """Indices into ``others_pos`` ((M, 3), or M positions: arrays or lists) of the ``k`` nearest to
+    ``own_pos``, nearest first (ties: the first listed, i.e. drone-id order); with a communication
+    range, only those within ``comm_radius`` (m)."""
     rows = others_pos.tolist() if isinstance(others_pos, np.ndarray) else \
         [p.tolist() if isinstance(p, np.ndarray) else p for p in others_pos]
     if not rows:

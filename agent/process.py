@@ -247,30 +247,29 @@ class AgentProcess:
         than those, were taken in unchecked (a step chooses its K nearest: it never uses them). An
         implausible state or plan is counted as bad and dropped alone (the next nearest takes its place)."""
         order = sorted(range(len(relayed)), key=lambda j: relayed[j][0])  # (stable: ties in drone order)
-        taken: list[int] = []
-        plans: dict[int, PlanMsg | None] = {}
+        taken: dict[int, PlanMsg | None] = {}  # index into relayed -> its plan, if plausible
         for n, j in enumerate(order):
             if len(taken) == self.k:
-                passed_over = sum(1 + (relayed[i][2] is not None) for i in order[n:])
-                break
-            _, st, plan = relayed[j]
-            if self.bounds is not None:
-                if not self._plausible(st, key):
-                    continue
-                if plan is not None and not self._plausible(plan, key):
-                    plan = None
-            taken.append(j)
-            plans[j] = plan
-        else:
-            passed_over = 0
-        return [(relayed[j][1], plans[j]) for j in sorted(taken)], passed_over
+                return [(relayed[i][1], taken[i]) for i in sorted(taken)], \
+                    sum(1 + (relayed[i][2] is not None) for i in order[n:])
+            plausible, plan = self._checked(relayed[j][1], relayed[j][2], key)
+            if plausible:
+                taken[j] = plan
+        return [(relayed[i][1], taken[i]) for i in sorted(taken)], 0
 
-    def _plausible(self, part: State | PlanMsg, key: str) -> bool:
-        """Whether a relayed state or plan is within the bounds; one that is not is counted as bad."""
-        why = self.bounds.violation(part)
-        if why:
-            self.bad.add(key, f"{part.kind} of {part.drone}: {why}", IMPLAUSIBLE)
-        return not why
+    def _checked(self, st: State, plan: PlanMsg | None, key: str) -> tuple[bool, PlanMsg | None]:
+        """Whether a relayed state is within the bounds, and its plan if that is too; each that is
+        not is counted as bad (no bounds: both pass)."""
+        if self.bounds is None:
+            return True, plan
+        for part in (st, plan):
+            why = self.bounds.violation(part) if part is not None else None
+            if why:
+                self.bad.add(key, f"{part.kind} of {part.drone}: {why}", IMPLAUSIBLE)
+                if part is st:
+                    return False, None
+                plan = None
+        return True, plan
 
     def _file_relayed(self, st: State, plan: PlanMsg | None, tick: int, count: bool) -> None:
         """Keep a relayed neighbour's state and plan; in range at ``tick`` if that is own state's
@@ -289,11 +288,9 @@ class AgentProcess:
         """A relayed neighbour that the lossy link delivers late (on its timer thread): a candidate
         only if own state is still of its tick. A failure is counted, never the timer's end."""
         try:
-            if self.bounds is not None:
-                if not self._plausible(st, key):
-                    return
-                if plan is not None and not self._plausible(plan, key):
-                    plan = None
+            plausible, plan = self._checked(st, plan, key)
+            if not plausible:
+                return
             with self.cond:
                 self._file_relayed(st, plan, self.states[self.drone].tick, count=True)
                 self.cond.notify_all()

@@ -579,8 +579,9 @@ def _cpu_seconds(pid: int) -> float:
 def _thread_cpu(pid: int) -> dict[str, float]:
     """A live process's CPU time (s) per kind of thread: its threads' names without a trailing
     ``-<n>`` (Zenoh's runtimes are ``rx-0``, ``rx-1``, ``tx-0``...; the main thread is ``python``
-    or ``python3``, the interpreter's name), threads alive now only; {} where unavailable. From Linux's ``schedstat`` (nanoseconds: a
-    thread's ``stat`` counts 10 ms ticks, coarser than a sending thread's whole flight)."""
+    or ``python3``, the interpreter's name), threads alive now only; {} where unavailable. From
+    Linux's ``schedstat`` (nanoseconds: a thread's ``stat`` counts 10 ms ticks, coarser than a
+    sending thread's whole flight)."""
     try:
         tids = os.listdir(f"/proc/{pid}/task")
     except OSError:
