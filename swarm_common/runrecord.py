@@ -13,10 +13,12 @@ import json
 import math
 import os
 import platform
+import subprocess
 import threading
 import time
 import zipfile
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -45,7 +47,28 @@ class Trajectory:
                 raise ValueError(f"{where}: {name} has shape {arr.shape}, expected ({steps}, N, 3)")
 
 
+@lru_cache(maxsize=1)
+def code_revision() -> str | None:
+    """The git commit this code runs from (12 hex digits, ``+dirty`` when tracked files differ from
+    it), or None outside a git checkout or without git. Once per process (a run's record is
+    rewritten as it goes)."""
+    top = Path(__file__).resolve().parent.parent
+    if not (top / ".git").exists():
+        return None
+    try:
+        head = subprocess.run(["git", "-C", str(top), "rev-parse", "--short=12", "HEAD"],
+                              capture_output=True, text=True, timeout=10)
+        changed = subprocess.run(["git", "-C", str(top), "status", "--porcelain", "--untracked-files=no"],
+                                 capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    if head.returncode != 0 or changed.returncode != 0:
+        return None
+    return head.stdout.strip() + ("+dirty" if changed.stdout.strip() else "")
+
+
 def versions() -> dict[str, str]:
+    """What ran: Python, the packages, and the code's git commit (``code``, where there is one)."""
     from importlib import metadata
 
     out = {"python": platform.python_version()}
@@ -54,6 +77,9 @@ def versions() -> dict[str, str]:
             out[dist] = metadata.version(dist)
         except metadata.PackageNotFoundError:
             pass
+    code = code_revision()
+    if code:
+        out["code"] = code
     return out
 
 

@@ -186,6 +186,10 @@ def test_swarm_size_flies_each_n_in_real_time_reports_it_and_resumes(tmp_path):
                for f in flights.values())
     text = report.read_text()
     assert "| 2 | 0 |" in text and "| 3 | 0 |" in text and "swarm-size.png" in text
+    from swarm_common.runrecord import code_revision
+
+    if code_revision():  # (a git checkout: each flight's run.json names the commit, and the report says it)
+        assert all(f["code"] == code_revision() for f in flights.values()) and f"Code: `{code_revision()}`" in text
     assert matplotlib.image.imread(tmp_path / "out" / "swarm-size.png").shape[0] > 100
     assert len(results["flights"]) == 2  # N = 2 named twice: flown once
     log = (tmp_path / "out" / "runs" / LOG_NAME).read_text()

@@ -80,3 +80,20 @@ def test_a_checkpoints_trajectory_is_stored_uncompressed_and_reads_as_the_final_
     assert read[False].keys() == read[True].keys() and all(
         np.array_equal(read[False][k], read[True][k]) for k in read[True])
     np.testing.assert_array_equal(read[True]["pos"], traj.pos)
+
+
+def test_run_json_names_the_git_commit_the_code_ran_from(tmp_path):
+    """``versions.code``: this checkout's HEAD (``+dirty`` when tracked files differ), so a report
+    built from run records can say what code flew them; none outside a git checkout."""
+    import subprocess
+    from pathlib import Path
+
+    from swarm_common.runrecord import versions
+
+    top = Path(__file__).resolve().parent.parent
+    head = subprocess.run(["git", "-C", str(top), "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True)
+    if head.returncode != 0:
+        assert "code" not in versions()
+        return
+    code = versions()["code"]
+    assert code.split("+")[0] == head.stdout.strip() and code in (head.stdout.strip(), head.stdout.strip() + "+dirty")

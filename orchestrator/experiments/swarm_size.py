@@ -83,6 +83,7 @@ def row_of(run_dir: Path, n: int, seed: int, dt: float, load: float | None) -> d
     row = {"seed": seed, "run": run_dir.name, **loop_row(info, n, dt, collisions),
            "T": metrics["T"], "completed": metrics["completed"], "min_agent": metrics["min_agent_distance"],
            "min_obs": metrics["min_obstacle_clearance"], "load_at_start": load,
+           "code": info.get("versions", {}).get("code"),  # (the git commit it flew on; None: not recorded)
            **{k: metrics["mean"].get(k) for k in ("E_d", "E_v", "order")}}
     row["missed_text"] = f"{row['missed']} / {row['steps']}"
     row["latency_text"] = f"{row['median_ms']:.1f} / {row['p99_ms']:.1f}"
@@ -229,13 +230,20 @@ def write_report(out: Path, rows: Sequence[dict], figure: Path, command: str, sc
                 "period after the period's start."
                 if slotted else " Every agent steps at the start of the period (`mission.phases` = 1).")
     smallest = min(cpu)
+    codes = sorted({r["code"] for r in rows if r.get("code")})
+    unrecorded = sum(not r.get("code") for r in rows)
+    if not codes:
+        code = "Code: not recorded (these run records predate run.json's `versions.code`)."
+    else:
+        code = ("Code: " + ", ".join(f"`{c}`" for c in codes) + " (the git commit each flight's run.json names"
+                + (f"; {unrecorded} of the records name none)." if unrecorded else ")."))
     lines = [
         "# The decentralized swarm over its size: N agents, one process each, in real time",
         "",
         f"Command: `{command}` ({flights} flights, {wall / 60:.1f} min of flying with start-up, one after the "
         "other; the load average at each flight's start is in the table: a one-minute average, so it still "
         f"carries the flight before). Machine: {os.cpu_count()} cores, "
-        f"{platform.platform()}.",
+        f"{platform.platform()}. {code}",
         "",
         hearing,
         "",
