@@ -39,7 +39,7 @@ from swarm_common.bus import (
 )
 from swarm_common.cli import LAUNCHER_ENV, ProgressLine
 from swarm_common.metrics import Summary
-from swarm_common.runrecord import new_run_dir, write_info, write_run, write_trajectory
+from swarm_common.runrecord import code_revision, new_run_dir, write_info, write_run, write_trajectory
 from swarm_common.scenario import Scenario
 from swarm_common.security import Pki, agent_identity, identities
 from swarm_common.wire import Command, Keys, Sequencer, encode
@@ -434,6 +434,7 @@ def open_bus_run(run_dir: Path, world: World, drones: list[str], bus: BusConfig 
     orchestrator's and the router's); the run's own router lets in only the agents and ``roles``
     (with the orchestrator's)."""
     run_dir = run_dir.resolve()
+    code_revision()  # (the git commit run.json names, asked of git now, not in the flight's first checkpoint)
     resolved = world.resolved_scenario()
     (run_dir / "scenario.toml").write_text(resolved.to_toml())
     logs = run_dir / "logs"
