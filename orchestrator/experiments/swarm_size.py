@@ -233,7 +233,8 @@ def write_report(out: Path, rows: Sequence[dict], figure: Path, command: str, sc
     codes = sorted({r["code"] for r in rows if r.get("code")})
     unrecorded = sum(not r.get("code") for r in rows)
     if not codes:
-        code = "Code: not recorded (these run records predate run.json's `versions.code`)."
+        code = ("Code: not recorded (records from before run.json's `versions.code`, or flown from code outside a "
+                "git checkout).")
     else:
         code = ("Code: " + ", ".join(f"`{c}`" for c in codes) + " (the git commit each flight's run.json names"
                 + (f"; {unrecorded} of the records name none)." if unrecorded else ")."))
